@@ -1,0 +1,3 @@
+fn main() {
+    println!("bench farm: not implemented yet");
+}

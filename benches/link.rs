@@ -1,0 +1,3 @@
+fn main() {
+    println!("bench link: not implemented yet");
+}

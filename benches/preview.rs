@@ -1,0 +1,3 @@
+fn main() {
+    println!("bench preview: not implemented yet");
+}

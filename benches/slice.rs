@@ -1,0 +1,3 @@
+fn main() {
+    println!("bench slice: not implemented yet");
+}

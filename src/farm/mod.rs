@@ -1,0 +1,3 @@
+//! The print-farm daemon: watcher, spool, scheduler, status, systemd integration.
+//!
+//! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.

@@ -1,0 +1,12 @@
+//! lampshade: a photo and an open lampshade surface become a printed lithophane lampshade.
+//!
+//! Data flows one way: surface + image → [`litho`] → closed mesh → [`slice`] → layer masks →
+//! [`printer`]. [`farm`] orchestrates and is the only part that touches the drop folder.
+
+pub mod cli;
+pub mod farm;
+pub mod litho;
+pub mod mesh;
+pub mod preview;
+pub mod printer;
+pub mod slice;

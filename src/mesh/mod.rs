@@ -1,0 +1,63 @@
+//! Indexed triangle meshes: the type, reading and writing, topology checks, refinement, shapes.
+
+pub mod io;
+pub mod refine;
+pub mod shapes;
+pub mod topology;
+
+/// An indexed triangle mesh in millimetres, f64 positions, counter-clockwise faces.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TriMesh {
+    /// Vertex positions (x, y, z) in mm.
+    pub positions: Vec<[f64; 3]>,
+    /// Faces as indices into `positions`, counter-clockwise seen from the side the normal points to.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl TriMesh {
+    /// A mesh from positions and faces.
+    pub fn new(positions: Vec<[f64; 3]>, triangles: Vec<[u32; 3]>) -> Self {
+        Self { positions, triangles }
+    }
+
+    /// Number of vertices.
+    pub fn vertex_count(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Number of faces.
+    pub fn face_count(&self) -> usize {
+        self.triangles.len()
+    }
+
+    /// The three corner positions of face `f`.
+    pub fn corners(&self, f: usize) -> [[f64; 3]; 3] {
+        let [a, b, c] = self.triangles[f];
+        [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
+    }
+
+    /// Signed volume enclosed (positive for a closed, outward-oriented mesh).
+    pub fn signed_volume(&self) -> f64 {
+        (0..self.triangles.len())
+            .map(|f| {
+                let [a, b, c] = self.corners(f);
+                (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
+                    / 6.0
+            })
+            .sum()
+    }
+
+    /// Axis-aligned bounding box (min, max); `None` for an empty mesh.
+    pub fn bounds(&self) -> Option<([f64; 3], [f64; 3])> {
+        let mut it = self.positions.iter();
+        let first = *it.next()?;
+        Some(it.fold((first, first), |(mut lo, mut hi), p| {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+            (lo, hi)
+        }))
+    }
+}

@@ -1,0 +1,98 @@
+//! Open surfaces of revolution about +y (the paper's axis), front facing +z, normals outward.
+
+use super::TriMesh;
+use std::f64::consts::TAU;
+
+/// Revolve a profile of (radius, height) points about +y into an open surface of `segments` columns.
+///
+/// Consecutive profile points are joined by `rows_per_span` rows of quads, each split into two
+/// triangles; faces point away from the axis. Needs ≥ 2 points, ≥ 3 segments, radii > 0.
+pub fn revolve(profile: &[(f64, f64)], segments: usize, rows_per_span: usize) -> TriMesh {
+    assert!(profile.len() >= 2 && segments >= 3 && rows_per_span >= 1);
+    let mut rings: Vec<(f64, f64)> = Vec::new();
+    for w in profile.windows(2) {
+        let ((r0, h0), (r1, h1)) = (w[0], w[1]);
+        for k in 0..rows_per_span {
+            let t = k as f64 / rows_per_span as f64;
+            rings.push((r0 + (r1 - r0) * t, h0 + (h1 - h0) * t));
+        }
+    }
+    rings.push(*profile.last().unwrap());
+    let mut positions = Vec::with_capacity(rings.len() * segments);
+    for &(r, h) in &rings {
+        for j in 0..segments {
+            // Angle 0 at the front (+z); the seam region (−z) sits mid-row, as in real exports.
+            let a = TAU * j as f64 / segments as f64;
+            positions.push([r * a.sin(), h, r * a.cos()]);
+        }
+    }
+    let mut triangles = Vec::with_capacity((rings.len() - 1) * segments * 2);
+    let idx = |i: usize, j: usize| (i * segments + j % segments) as u32;
+    let rising = profile.last().unwrap().1 > profile[0].1;
+    for i in 0..rings.len() - 1 {
+        for j in 0..segments {
+            let (a, b, c, d) = (idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j));
+            // With j increasing counter-clockwise seen from +y and rows rising, (a, b, c) faces outward.
+            if rising {
+                triangles.push([a, b, c]);
+                triangles.push([a, c, d]);
+            } else {
+                triangles.push([a, c, b]);
+                triangles.push([a, d, c]);
+            }
+        }
+    }
+    TriMesh::new(positions, triangles)
+}
+
+/// An open cylinder of radius `r` and height `h`, base at y = 0.
+pub fn cylinder(r: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
+    revolve(&[(r, 0.0), (r, h)], segments, rows)
+}
+
+/// An open cone frustum from radius `r0` at y = 0 to `r1` at y = `h`.
+pub fn cone(r0: f64, r1: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
+    revolve(&[(r0, 0.0), (r1, h)], segments, rows)
+}
+
+/// A zone of a sphere of radius `r` between heights `y0` and `y1` (|y| < r), centred at the origin.
+pub fn sphere_zone(r: f64, y0: f64, y1: f64, segments: usize, rows: usize) -> TriMesh {
+    let profile: Vec<(f64, f64)> = (0..=rows)
+        .map(|k| {
+            let y = y0 + (y1 - y0) * k as f64 / rows as f64;
+            ((r * r - y * y).sqrt(), y)
+        })
+        .collect();
+    revolve(&profile, segments, 1)
+}
+
+/// A vase: radius `r` modulated by a smooth bulge and neck along its height `h`.
+pub fn vase(r: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
+    let profile: Vec<(f64, f64)> = (0..=rows)
+        .map(|k| {
+            let t = k as f64 / rows as f64;
+            let bulge = 1.0 + 0.25 * (std::f64::consts::PI * t).sin() - 0.12 * (TAU * t).sin();
+            (r * bulge, h * t)
+        })
+        .collect();
+    revolve(&profile, segments, 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cylinder_normals_point_outward() {
+        let m = cylinder(10.0, 20.0, 32, 4);
+        for f in 0..m.face_count() {
+            let [a, b, c] = m.corners(f);
+            let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+            let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            let centre = [(a[0] + b[0] + c[0]) / 3.0, (a[2] + b[2] + c[2]) / 3.0];
+            assert!(n[0] * centre[0] + n[2] * centre[1] > 0.0, "face {f} points inward");
+        }
+        assert_eq!(m.vertex_count(), 32 * 5);
+    }
+}

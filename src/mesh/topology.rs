@@ -1,0 +1,3 @@
+//! Edge topology: boundary loops, manifoldness, orientation checks.
+//!
+//! Owner: mesh topology work (issue 2).

@@ -1,0 +1,42 @@
+//! What the host streams: a job as a sequence of layers with their exposure and motion.
+
+/// One layer as the printer executes it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PrintLayer {
+    /// 0-based layer index.
+    pub index: u32,
+    /// Height of the layer's top above the plate, mm.
+    pub z_mm: f32,
+    /// UV exposure, seconds.
+    pub exposure_s: f32,
+    /// Wait with the light off before exposing, seconds.
+    pub light_off_delay_s: f32,
+    /// Lift distance after exposure, mm.
+    pub lift_mm: f32,
+    /// Lift speed, mm/min.
+    pub lift_speed_mm_min: f32,
+    /// Retract speed, mm/min.
+    pub retract_speed_mm_min: f32,
+    /// Light PWM, 0..=255.
+    pub pwm: u8,
+    /// The mask, run-length encoded as a `.goo` layer's image data.
+    pub mask: Vec<u8>,
+}
+
+/// A source of layers that need not all be in memory at once.
+pub trait LayerSource: Send {
+    /// Number of layers in the job.
+    fn layer_count(&self) -> u32;
+    /// Layer `index` (0-based).
+    fn layer(&mut self, index: u32) -> anyhow::Result<PrintLayer>;
+}
+
+/// A job held in memory (tests, small jobs).
+impl LayerSource for Vec<PrintLayer> {
+    fn layer_count(&self) -> u32 {
+        self.len() as u32
+    }
+    fn layer(&mut self, index: u32) -> anyhow::Result<PrintLayer> {
+        self.get(index as usize).cloned().ok_or_else(|| anyhow::anyhow!("no layer {index}"))
+    }
+}

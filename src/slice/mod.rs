@@ -1,0 +1,3 @@
+//! Resin slicing: sections, anti-aliased rasteriser, printer file formats, printer profiles.
+//!
+//! Owner: slicer work (issue 3).
