@@ -1,0 +1,3 @@
+//! Printer file formats.
+
+pub mod goo;
