@@ -1,10 +1,252 @@
-//! `lampshade generate`.
+//! `lampshade generate`: an open lampshade surface and a photo become a closed, printable STL.
+
+use crate::litho::{self, image, Curve, Params};
+use crate::mesh::io::{self, ReadOptions};
+use anyhow::{bail, Context};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Grey-to-thickness curve on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CurveArg {
+    /// Eq. 3.8: thickness linear in grey.
+    Linear,
+    /// Light let through linear in brightness (needs --transmission-per-mm).
+    BeerLambert,
+}
 
 /// Arguments of `lampshade generate`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Open lampshade surface: STL (binary or ASCII), OBJ or PLY, in mm.
+    #[arg(long)]
+    pub surface: PathBuf,
+    /// Photo: PNG, JPEG, WebP, TIFF or BMP.
+    #[arg(long)]
+    pub image: PathBuf,
+    /// Output binary STL of the closed lithophane.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Minimum wall thickness in mm (brightest pixel).
+    #[arg(long, default_value_t = 1.0)]
+    pub tmin: f64,
+    /// Maximum wall thickness in mm (darkest pixel).
+    #[arg(long, default_value_t = 2.4)]
+    pub tmax: f64,
+    /// Grey-to-thickness curve.
+    #[arg(long, value_enum, default_value = "linear")]
+    pub curve: CurveArg,
+    /// Fraction of light 1 mm of the material lets through, in (0, 1) (for beer-lambert).
+    #[arg(long)]
+    pub transmission_per_mm: Option<f64>,
+    /// Target vertex spacing in mm (default: about one vertex per mapped image pixel).
+    #[arg(long)]
+    pub spacing: Option<f64>,
+    /// Refuse surfaces (as read and after refinement) with more triangles than this.
+    #[arg(long, default_value_t = 4_000_000)]
+    pub max_triangles: usize,
+    /// Refuse images with more pixels than this (checked from the header, before decoding).
+    #[arg(long, default_value_t = 100_000_000)]
+    pub max_pixels: u64,
+    /// Also weld surface vertices closer than this many mm (exact duplicates always weld).
+    #[arg(long)]
+    pub weld_tolerance: Option<f64>,
+    /// Write a JSON report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+}
+
+/// What `generate` measured, written with `--report`.
+#[derive(Debug, serde::Serialize)]
+pub struct Report {
+    /// The surface file read.
+    pub surface: PathBuf,
+    /// The image file read.
+    pub image: PathBuf,
+    /// The STL written.
+    pub out: PathBuf,
+    /// Image size in pixels.
+    pub image_size: [u32; 2],
+    /// Vertices of the surface as read (after welding).
+    pub vertices_read: usize,
+    /// Faces of the surface as read (after dropping degenerate faces).
+    pub faces_read: usize,
+    /// Vertices written.
+    pub vertices_written: usize,
+    /// Faces written.
+    pub faces_written: usize,
+    /// Seconds reading the surface.
+    pub read_surface_seconds: f64,
+    /// Seconds reading and converting the image.
+    pub read_image_seconds: f64,
+    /// Seconds in the lithophane pipeline.
+    pub generate_seconds: f64,
+    /// Seconds writing the STL.
+    pub write_seconds: f64,
+}
 
 /// Run `lampshade generate`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`lampshade generate` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let params = params_from(&args)?;
+    refuse_overwriting_inputs(&args)?;
+    let mut progress = Progress::new(std::io::stderr().is_terminal());
+
+    progress.stage("read surface");
+    let t = Instant::now();
+    let opts = ReadOptions { weld_tolerance: args.weld_tolerance, max_triangles: args.max_triangles as u64 };
+    let surface = io::read_mesh_with(&args.surface, &opts)?;
+    let read_surface_seconds = t.elapsed().as_secs_f64();
+
+    progress.stage("read image");
+    let t = Instant::now();
+    let photo = image::load_gray(&args.image, args.max_pixels)?;
+    let read_image_seconds = t.elapsed().as_secs_f64();
+
+    progress.stage("generate");
+    let t = Instant::now();
+    // Surface problems (topology, size, seam) are the surface file's; name it.
+    let lithophane =
+        litho::generate(&surface, &photo, &params).with_context(|| args.surface.display().to_string())?;
+    let generate_seconds = t.elapsed().as_secs_f64();
+
+    progress.stage("write");
+    let t = Instant::now();
+    io::write_stl(&args.out, &lithophane.mesh)?;
+    let write_seconds = t.elapsed().as_secs_f64();
+    progress.finish();
+
+    let report = Report {
+        surface: args.surface.clone(),
+        image: args.image.clone(),
+        out: args.out.clone(),
+        image_size: [photo.width, photo.height],
+        vertices_read: surface.vertex_count(),
+        faces_read: surface.face_count(),
+        vertices_written: lithophane.mesh.vertex_count(),
+        faces_written: lithophane.mesh.face_count(),
+        read_surface_seconds,
+        read_image_seconds,
+        generate_seconds,
+        write_seconds,
+    };
+    if let Some(path) = &args.report {
+        write_json(path, &report)?;
+    }
+    eprintln!(
+        "{}: {} triangles ({} read from {}), {:.2} s",
+        args.out.display(),
+        report.faces_written,
+        report.faces_read,
+        args.surface.display(),
+        read_surface_seconds + read_image_seconds + generate_seconds + write_seconds
+    );
+    Ok(())
+}
+
+/// Generation settings from the command line, checked.
+fn params_from(args: &Args) -> anyhow::Result<Params> {
+    let curve = match (args.curve, args.transmission_per_mm) {
+        (CurveArg::Linear, None) => Curve::Linear,
+        (CurveArg::Linear, Some(_)) => bail!("--transmission-per-mm only applies to --curve beer-lambert"),
+        (CurveArg::BeerLambert, Some(t)) if t > 0.0 && t < 1.0 => {
+            Curve::BeerLambert { transmission_per_mm: t }
+        }
+        (CurveArg::BeerLambert, Some(t)) => bail!("--transmission-per-mm must be between 0 and 1, got {t}"),
+        (CurveArg::BeerLambert, None) => {
+            bail!("--curve beer-lambert needs --transmission-per-mm (the fraction 1 mm of the material lets through)")
+        }
+    };
+    if !(args.tmin.is_finite() && args.tmax.is_finite() && args.tmin > 0.0 && args.tmax > args.tmin) {
+        bail!("thickness needs 0 < --tmin < --tmax, got --tmin {} --tmax {}", args.tmin, args.tmax);
+    }
+    if let Some(s) = args.spacing {
+        if !(s.is_finite() && s > 0.0) {
+            bail!("--spacing must be a positive length in mm, got {s}");
+        }
+    }
+    // `..Default` keeps fields this CLI does not set (they grow with the pipeline).
+    #[allow(clippy::needless_update)]
+    let params = Params {
+        tmin: args.tmin,
+        tmax: args.tmax,
+        curve,
+        spacing_mm: args.spacing,
+        max_triangles: args.max_triangles,
+        ..Params::default()
+    };
+    Ok(params)
+}
+
+/// Never write the result (or the report) over an input file.
+fn refuse_overwriting_inputs(args: &Args) -> anyhow::Result<()> {
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => a == b,
+    };
+    for input in [&args.surface, &args.image] {
+        for output in std::iter::once(&args.out).chain(args.report.as_ref()) {
+            if same(input, output) {
+                bail!("{}: refusing to overwrite an input file with an output", output.display());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Write JSON through a temporary file renamed into place.
+fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).with_context(|| path.display().to_string())?;
+    serde_json::to_writer_pretty(&mut tmp, value).with_context(|| path.display().to_string())?;
+    tmp.persist(path).map_err(|e| e.error).with_context(|| path.display().to_string())?;
+    Ok(())
+}
+
+/// One spinner per stage on a terminal; silent otherwise (logs and pipes stay clean).
+struct Progress {
+    enabled: bool,
+    current: Option<(indicatif::ProgressBar, Instant)>,
+}
+
+impl Progress {
+    fn new(enabled: bool) -> Self {
+        Self { enabled, current: None }
+    }
+
+    /// Close the running stage (showing its time) and start `name`.
+    fn stage(&mut self, name: &str) {
+        self.finish();
+        if !self.enabled {
+            return;
+        }
+        let bar = indicatif::ProgressBar::new_spinner();
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {msg} {elapsed}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+        );
+        bar.set_message(name.to_string());
+        bar.enable_steady_tick(Duration::from_millis(100));
+        self.current = Some((bar, Instant::now()));
+    }
+
+    fn finish(&mut self) {
+        if let Some((bar, start)) = self.current.take() {
+            let msg = format!("{} {:.2} s", bar.message(), start.elapsed().as_secs_f64());
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("✓ {msg}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+            );
+            bar.finish_with_message(msg);
+        }
+    }
+}
+
+impl Drop for Progress {
+    fn drop(&mut self) {
+        // On an error the spinner must not keep drawing over the message.
+        if let Some((bar, _)) = self.current.take() {
+            bar.finish_and_clear();
+        }
+    }
 }

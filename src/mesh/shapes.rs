@@ -78,6 +78,34 @@ pub fn vase(r: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
     revolve(&profile, segments, 1)
 }
 
+/// A non-rotational band: radius `r` with three lobes that twist with height, over height `h`.
+///
+/// Cross-sections stay star-shaped about the axis (lobe depth 15 %), so faces still point away
+/// from the axis; the same column/row layout and orientation as [`revolve`].
+pub fn freeform(r: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
+    assert!(segments >= 3 && rows >= 1 && r > 0.0 && h > 0.0);
+    let mut positions = Vec::with_capacity((rows + 1) * segments);
+    for i in 0..=rows {
+        let t = i as f64 / rows as f64;
+        for j in 0..segments {
+            let a = TAU * j as f64 / segments as f64;
+            let rad =
+                r * (1.0 + 0.15 * (3.0 * a + 2.0 * t).cos()) * (1.0 + 0.2 * (std::f64::consts::PI * t).sin());
+            positions.push([rad * a.sin(), h * t, 0.8 * rad * a.cos()]);
+        }
+    }
+    let idx = |i: usize, j: usize| (i * segments + j % segments) as u32;
+    let mut triangles = Vec::with_capacity(rows * segments * 2);
+    for i in 0..rows {
+        for j in 0..segments {
+            let (a, b, c, d) = (idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j));
+            triangles.push([a, b, c]);
+            triangles.push([a, c, d]);
+        }
+    }
+    TriMesh::new(positions, triangles)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -94,5 +122,21 @@ mod tests {
             assert!(n[0] * centre[0] + n[2] * centre[1] > 0.0, "face {f} points inward");
         }
         assert_eq!(m.vertex_count(), 32 * 5);
+    }
+
+    #[test]
+    fn freeform_normals_point_outward_and_it_is_not_round() {
+        let m = freeform(40.0, 60.0, 48, 12);
+        for f in 0..m.face_count() {
+            let [a, b, c] = m.corners(f);
+            let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+            let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            let centre = [(a[0] + b[0] + c[0]) / 3.0, (a[2] + b[2] + c[2]) / 3.0];
+            assert!(n[0] * centre[0] + n[2] * centre[1] > 0.0, "face {f} points inward");
+        }
+        let radii: Vec<f64> = m.positions[..48].iter().map(|p| (p[0] * p[0] + p[2] * p[2]).sqrt()).collect();
+        let (lo, hi) = radii.iter().fold((f64::MAX, 0.0f64), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+        assert!(hi / lo > 1.3, "radius {lo}..{hi}: should not be a surface of revolution");
     }
 }

@@ -1,0 +1,367 @@
+//! `lampshade surface` and `lampshade generate` run as the real binary: bad inputs give a clear
+//! error naming the file, a non-zero exit and no panic, and leave the inputs untouched.
+
+use lampshade::mesh::{io, shapes, TriMesh};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_lampshade"))
+}
+
+fn asset(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join(name)
+}
+
+fn run(args: &[&std::ffi::OsStr]) -> Output {
+    bin().args(args).output().expect("run lampshade")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Run `generate` on `surface` and `image`, expect a failure whose message contains every one of
+/// `needles`, and check that no input changed and no output appeared.
+fn expect_failure(dir: &Path, surface: &Path, image: &Path, needles: &[&str]) {
+    let before: Vec<Vec<u8>> = [surface, image].iter().map(|p| std::fs::read(p).unwrap()).collect();
+    let out = dir.join("lampshade-out.stl");
+    let o = run(&[
+        "generate".as_ref(),
+        "--surface".as_ref(),
+        surface.as_os_str(),
+        "--image".as_ref(),
+        image.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--spacing".as_ref(),
+        "3".as_ref(),
+    ]);
+    let err = stderr(&o);
+    assert!(!o.status.success(), "expected failure, got success; stderr: {err}");
+    assert!(!err.contains("panicked"), "panic: {err}");
+    for n in needles {
+        assert!(err.contains(n), "stderr lacks {n:?}: {err}");
+    }
+    let after: Vec<Vec<u8>> = [surface, image].iter().map(|p| std::fs::read(p).unwrap()).collect();
+    assert!(before == after, "an input file changed");
+    assert!(!out.exists(), "an output was written despite the error");
+}
+
+fn good_surface(dir: &Path) -> PathBuf {
+    let p = dir.join("shade.stl");
+    io::write_stl(&p, &shapes::cylinder(30.0, 40.0, 48, 8)).unwrap();
+    p
+}
+
+/// A cylinder with its bottom (and, if `both`, its top) closed by a fan around a centre vertex.
+fn capped_cylinder(both: bool) -> TriMesh {
+    let n = 24;
+    let mut m = shapes::cylinder(30.0, 40.0, n, 4);
+    let rows = 5;
+    let bottom = m.positions.len() as u32;
+    m.positions.push([0.0, 0.0, 0.0]);
+    for j in 0..n {
+        // The cap faces point down (away from the solid), opposite the band's bottom edge use.
+        m.triangles.push([bottom, ((j + 1) % n) as u32, j as u32]);
+    }
+    if both {
+        let top = m.positions.len() as u32;
+        m.positions.push([0.0, 40.0, 0.0]);
+        let base = ((rows - 1) * n) as u32;
+        for j in 0..n {
+            m.triangles.push([top, base + j as u32, base + ((j + 1) % n) as u32]);
+        }
+    }
+    m
+}
+
+#[test]
+fn truncated_stl_is_refused_with_counts() {
+    let d = tempfile::tempdir().unwrap();
+    let s = good_surface(d.path());
+    let bytes = std::fs::read(&s).unwrap();
+    let t = d.path().join("cut.stl");
+    std::fs::write(&t, &bytes[..bytes.len() - 70]).unwrap();
+    let n = (bytes.len() - 84) / 50;
+    let needle = format!("truncated: header says {n} triangles, file holds {}", n - 2);
+    expect_failure(d.path(), &t, &asset("coffee.jpg"), &["cut.stl", &needle]);
+}
+
+#[test]
+fn nan_coordinates_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let s = good_surface(d.path());
+    let mut bytes = std::fs::read(&s).unwrap();
+    let at = 84 + 50 * 10 + 16;
+    bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let p = d.path().join("nan.stl");
+    std::fs::write(&p, &bytes).unwrap();
+    expect_failure(d.path(), &p, &asset("coffee.jpg"), &["nan.stl", "non-finite", "triangle 10"]);
+}
+
+#[test]
+fn empty_files_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let empty = d.path().join("empty.stl");
+    std::fs::write(&empty, b"").unwrap();
+    expect_failure(d.path(), &empty, &asset("coffee.jpg"), &["empty.stl", "empty file"]);
+    let s = good_surface(d.path());
+    let empty_img = d.path().join("empty.png");
+    std::fs::write(&empty_img, b"").unwrap();
+    expect_failure(d.path(), &s, &empty_img, &["empty.png", "not an image"]);
+}
+
+#[test]
+fn text_file_named_jpg_is_not_an_image() {
+    let d = tempfile::tempdir().unwrap();
+    let s = good_surface(d.path());
+    let img = d.path().join("photo.jpg");
+    std::fs::write(&img, "Dear printer, please print my photo.\n").unwrap();
+    expect_failure(d.path(), &s, &img, &["photo.jpg", "not an image"]);
+}
+
+/// A PNG whose header claims `w` × `h` grey pixels, with a tiny IDAT: a few bytes on disk.
+fn png_header_only(w: u32, h: u32) -> Vec<u8> {
+    fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let mut crc = crc32fast::Hasher::new();
+        crc.update(kind);
+        crc.update(data);
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        out.extend_from_slice(&crc.finalize().to_be_bytes());
+    }
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&w.to_be_bytes());
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 0, 0, 0, 0]);
+    chunk(&mut out, b"IHDR", &ihdr);
+    chunk(&mut out, b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]);
+    chunk(&mut out, b"IEND", &[]);
+    out
+}
+
+#[test]
+fn huge_png_is_refused_from_its_header() {
+    let d = tempfile::tempdir().unwrap();
+    let s = good_surface(d.path());
+    let img = d.path().join("huge.png");
+    std::fs::write(&img, png_header_only(40_000, 40_000)).unwrap();
+    let t = std::time::Instant::now();
+    expect_failure(d.path(), &s, &img, &["huge.png", "40000 × 40000", "limit"]);
+    // Decoding 1.6 G pixels would take far longer (and ~1.6 GB); the header alone is instant.
+    assert!(t.elapsed().as_secs() < 10);
+}
+
+#[test]
+fn closed_mesh_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("closed.stl");
+    io::write_stl(&p, &capped_cylinder(true)).unwrap();
+    expect_failure(d.path(), &p, &asset("coffee.jpg"), &["closed.stl", "no boundary loop"]);
+}
+
+#[test]
+fn one_boundary_loop_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("cup.stl");
+    io::write_stl(&p, &capped_cylinder(false)).unwrap();
+    expect_failure(d.path(), &p, &asset("coffee.jpg"), &["cup.stl: ", "1 boundary loop found"]);
+}
+
+#[test]
+fn non_manifold_edge_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let mut m = shapes::cylinder(30.0, 40.0, 24, 4);
+    // A fin on an interior edge: that edge now borders three faces.
+    let [a, b, _] = m.triangles[30];
+    let fin = m.positions.len() as u32;
+    let (pa, pb) = (m.positions[a as usize], m.positions[b as usize]);
+    m.positions.push([(pa[0] + pb[0]) * 0.7, (pa[1] + pb[1]) * 0.5 + 3.0, (pa[2] + pb[2]) * 0.7]);
+    m.triangles.push([a, b, fin]);
+    let p = d.path().join("fin.obj");
+    let mut s = String::new();
+    for q in &m.positions {
+        s.push_str(&format!("v {} {} {}\n", q[0], q[1], q[2]));
+    }
+    for t in &m.triangles {
+        s.push_str(&format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1));
+    }
+    std::fs::write(&p, s).unwrap();
+    expect_failure(d.path(), &p, &asset("coffee.jpg"), &["fin.obj", "more than two triangles"]);
+}
+
+#[test]
+fn bad_settings_are_refused_before_reading() {
+    let d = tempfile::tempdir().unwrap();
+    let s = good_surface(d.path());
+    let out = d.path().join("o.stl");
+    let base = |extra: &[&str]| {
+        let mut a: Vec<std::ffi::OsString> = vec![
+            "generate".into(),
+            "--surface".into(),
+            s.clone().into(),
+            "--image".into(),
+            asset("coffee.jpg").into(),
+            "--out".into(),
+            out.clone().into(),
+        ];
+        a.extend(extra.iter().map(|x| x.into()));
+        bin().args(a).output().unwrap()
+    };
+    for (extra, needle) in [
+        (&["--tmin", "3", "--tmax", "2"][..], "--tmin"),
+        (&["--curve", "beer-lambert"][..], "--transmission-per-mm"),
+        (&["--curve", "beer-lambert", "--transmission-per-mm", "1.5"][..], "between 0 and 1"),
+        (&["--spacing=-1"][..], "--spacing"),
+        (&["--spacing", "0"][..], "--spacing"),
+    ] {
+        let o = base(extra);
+        let e = stderr(&o);
+        assert!(!o.status.success() && e.contains(needle) && !e.contains("panicked"), "{extra:?}: {e}");
+    }
+    // The output may not overwrite an input.
+    let o = bin()
+        .args(["generate", "--surface"])
+        .arg(&s)
+        .arg("--image")
+        .arg(asset("coffee.jpg"))
+        .arg("--out")
+        .arg(&s)
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("refusing to overwrite"), "{}", stderr(&o));
+    assert_eq!(io::read_mesh(&s).unwrap().face_count(), 48 * 8 * 2);
+}
+
+#[test]
+fn surface_writes_each_shape_and_the_z_axis_variant() {
+    let d = tempfile::tempdir().unwrap();
+    for shape in ["cylinder", "cone", "sphere", "vase", "freeform"] {
+        let p = d.path().join(format!("{shape}.stl"));
+        let o = bin()
+            .args([
+                "surface",
+                "--shape",
+                shape,
+                "--radius",
+                "40",
+                "--height",
+                "60",
+                "--segments",
+                "32",
+                "--rows",
+                "6",
+            ])
+            .arg("--out")
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{shape}: {}", stderr(&o));
+        let m = io::read_mesh(&p).unwrap();
+        assert_eq!(m.face_count(), 32 * 6 * 2, "{shape}");
+        let (lo, hi) = m.bounds().unwrap();
+        assert!((hi[1] - lo[1] - 60.0).abs() < 1e-3, "{shape}: height along y {}", hi[1] - lo[1]);
+    }
+    let p = d.path().join("profile.stl");
+    let o = bin()
+        .args([
+            "surface",
+            "--shape",
+            "profile",
+            "--profile",
+            "40,0;55,50;30,100",
+            "--axis",
+            "z",
+            "--rows",
+            "4",
+        ])
+        .arg("--out")
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (lo, hi) = io::read_mesh(&p).unwrap().bounds().unwrap();
+    assert!((hi[2] - lo[2] - 100.0).abs() < 1e-3 && lo[2].abs() < 1e-3, "axis z: {lo:?} {hi:?}");
+    // A bad profile is an error, not a panic.
+    let o = bin()
+        .args(["surface", "--shape", "profile", "--profile", "40,0"])
+        .arg("--out")
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("two") && !stderr(&o).contains("panicked"));
+}
+
+/// Each undirected edge with the directions it is used in.
+fn edge_uses(m: &TriMesh) -> HashMap<[u32; 2], (u32, u32)> {
+    let mut map = HashMap::new();
+    for t in &m.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            let e = map.entry([a.min(b), a.max(b)]).or_insert((0, 0));
+            if a < b {
+                e.0 += 1;
+            } else {
+                e.1 += 1;
+            }
+        }
+    }
+    map
+}
+
+#[test]
+fn surface_then_generate_makes_a_closed_lampshade() {
+    let d = tempfile::tempdir().unwrap();
+    let shade = d.path().join("shade.stl");
+    let o = bin()
+        .args([
+            "surface",
+            "--shape",
+            "cylinder",
+            "--radius",
+            "30",
+            "--height",
+            "45",
+            "--segments",
+            "24",
+            "--rows",
+            "1",
+        ])
+        .arg("--out")
+        .arg(&shade)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = d.path().join("lampshade.stl");
+    let report = d.path().join("report.json");
+    let o = bin()
+        .arg("generate")
+        .arg("--surface")
+        .arg(&shade)
+        .arg("--image")
+        .arg(asset("coffee.jpg"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--spacing", "1.5"])
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = io::read_mesh(&out).unwrap();
+    // Closed and consistently oriented: every edge used once in each direction.
+    for (e, uses) in edge_uses(&m) {
+        assert_eq!(uses, (1, 1), "edge {e:?}");
+    }
+    assert!(m.signed_volume() > 0.0);
+    // The coarse 48-sliver input was refined towards 1.5 mm spacing.
+    assert!(m.face_count() > 4 * 48 * 20, "{} faces", m.face_count());
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(json["surface"].as_str().unwrap(), shade.to_str().unwrap());
+    assert_eq!(json["faces_written"].as_u64().unwrap() as usize, m.face_count());
+    assert!(json["write_seconds"].as_f64().unwrap() >= 0.0);
+}
