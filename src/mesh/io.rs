@@ -1,6 +1,7 @@
 //! Reading surfaces (STL binary/ASCII, OBJ, PLY) and writing binary STL.
 //!
-//! Every reader streams through a `BufReader` into flat corner or index arrays, then one pass
+//! Binary STL goes through `stl_io`; ASCII STL, OBJ and PLY have small readers here. Every reader
+//! streams through a `BufReader` into flat corner or index arrays, then one pass
 //! welds equal positions (STL carries no connectivity), drops degenerate and zero-area faces and
 //! compacts the vertex list. Errors name the file.
 
@@ -193,11 +194,8 @@ struct MaskedHeader<R> {
 impl<R: Read> Read for MaskedHeader<R> {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
         let n = self.inner.read(buf)?;
-        for (i, b) in buf[..n].iter_mut().enumerate() {
-            if self.pos + (i as u64) < 80 {
-                *b = 0;
-            }
-        }
+        let masked = (80u64.saturating_sub(self.pos) as usize).min(n);
+        buf[..masked].fill(0);
         self.pos += n as u64;
         Ok(n)
     }
@@ -254,14 +252,11 @@ fn read_stl(
         }
         capacity = declared as usize;
     }
+    if format == Format::AsciiStl {
+        return read_ascii_stl(path, file, opts);
+    }
     let mut reader = MaskedHeader { inner: BufReader::with_capacity(1 << 16, file), pos: 0 };
-    let mut iter: Box<dyn stl_io::TriangleIterator<Item = std::io::Result<stl_io::Triangle>>> =
-        if format == Format::BinaryStl {
-            stl_io::create_stl_reader(&mut reader)
-        } else {
-            stl_io::create_stl_reader(&mut reader.inner)
-        }
-        .map_err(|e| stl_error(path, e, 0))?;
+    let mut iter = stl_io::create_stl_reader(&mut reader).map_err(|e| stl_error(path, e, 0))?;
     let mut positions = Vec::with_capacity(capacity * 3);
     let mut triangles = Vec::with_capacity(capacity);
     for (t, tri) in iter.by_ref().enumerate() {
@@ -281,6 +276,57 @@ fn read_stl(
                 limit: opts.max_triangles,
             });
         }
+    }
+    Ok(RawMesh { positions, triangles })
+}
+
+/// ASCII STL by hand: `stl_io`'s reader needs "solid " with a space, allocates per line and
+/// reports NaN as a generic parse error; this one takes any `solid` line and names the line.
+fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Result<RawMesh, MeshIoError> {
+    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let mut lines = Lines::new(BufReader::with_capacity(1 << 16, file));
+    let mut positions: Vec<[f64; 3]> = Vec::new();
+    let mut triangles: Vec<[u32; 3]> = Vec::new();
+    let mut in_loop = 0usize; // vertices seen in the current loop
+    while let Some((n, line)) = lines.next_line().map_err(io_err)? {
+        let mut toks = line.split_ascii_whitespace();
+        match toks.next() {
+            Some("vertex") => {
+                let (x, y, z) = (parse_f64(toks.next()), parse_f64(toks.next()), parse_f64(toks.next()));
+                let (Some(x), Some(y), Some(z)) = (x, y, z) else {
+                    return Err(parse_error(path, "STL", n, "a vertex needs three numbers"));
+                };
+                if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                    return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("line {n}") });
+                }
+                positions.push([x, y, z]);
+                in_loop += 1;
+            }
+            Some("endloop") => {
+                if in_loop != 3 {
+                    return Err(parse_error(
+                        path,
+                        "STL",
+                        n,
+                        format!("a facet needs 3 vertices, found {in_loop}"),
+                    ));
+                }
+                let b = (positions.len() - 3) as u32;
+                triangles.push([b, b + 1, b + 2]);
+                in_loop = 0;
+                if triangles.len() as u64 > opts.max_triangles {
+                    return Err(MeshIoError::TooLarge {
+                        path: path.to_path_buf(),
+                        count: triangles.len() as u64,
+                        limit: opts.max_triangles,
+                    });
+                }
+            }
+            _ => {}
+        }
+    }
+    if in_loop != 0 {
+        return Err(parse_error(path, "STL", lines.number, "file ends inside a facet (truncated?)"));
     }
     Ok(RawMesh { positions, triangles })
 }
@@ -656,7 +702,12 @@ struct PositionHasher(u64);
 
 impl Hasher for PositionHasher {
     fn finish(&self) -> u64 {
-        self.0
+        // splitmix64's finaliser: f32-derived f64 keys have all-zero low mantissa bits, and the
+        // table indexes by low bits, so they must be mixed down from the high ones.
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
     }
     fn write(&mut self, bytes: &[u8]) {
         for chunk in bytes.chunks(8) {
@@ -691,7 +742,8 @@ pub fn weld(positions: &[[f64; 3]], triangles: &[[u32; 3]], tolerance: Option<f6
     // Canonical id per input vertex: the first vertex seen at that position.
     let mut canon: Vec<u32> = Vec::with_capacity(positions.len());
     let mut exact: PositionMap<[u64; 3]> = PositionMap::default();
-    exact.reserve(positions.len() / 2);
+    // A manifold triangle soup has about one distinct position per six corners.
+    exact.reserve(positions.len() / 5);
     // + 0.0 turns -0.0 into 0.0 so both hash alike.
     let key = |p: &[f64; 3]| [(p[0] + 0.0).to_bits(), (p[1] + 0.0).to_bits(), (p[2] + 0.0).to_bits()];
     for (i, p) in positions.iter().enumerate() {
@@ -860,6 +912,23 @@ mod tests {
         assert_same_faces(&from_bin, &m);
         assert_same_faces(&from_asc, &m);
         assert_eq!(from_bin.triangles, from_asc.triangles);
+    }
+
+    #[test]
+    fn ascii_stl_edge_cases() {
+        let d = dir();
+        let facet = |z: &str| {
+            format!("facet normal 0 0 1\n outer loop\n  vertex 0 0 0\n  vertex 1 0 {z}\n  vertex 0 1 0\n endloop\nendfacet\n")
+        };
+        // A bare "solid" line (no name) and CRLF line ends are common in exports.
+        let p = d.path().join("bare.stl");
+        std::fs::write(&p, format!("solid\r\n{}endsolid\r\n", facet("0")).replace('\n', "\r\n")).unwrap();
+        assert_eq!(read_mesh(&p).unwrap().face_count(), 1);
+        std::fs::write(&p, format!("solid x\n{}{}endsolid x\n", facet("0"), facet("-inf"))).unwrap();
+        let e = read_mesh(&p).unwrap_err();
+        assert!(matches!(e, MeshIoError::NotFinite { ref at, .. } if at == "line 12"), "{e}");
+        std::fs::write(&p, "solid x\nfacet normal 0 0 1\n outer loop\n  vertex 0 0 0\n").unwrap();
+        assert!(read_mesh(&p).unwrap_err().to_string().contains("truncated"));
     }
 
     #[test]
