@@ -176,12 +176,12 @@ fn one_boundary_loop_is_refused() {
 fn non_manifold_edge_is_refused() {
     let d = tempfile::tempdir().unwrap();
     let mut m = shapes::cylinder(30.0, 40.0, 24, 4);
-    // A fin on an interior edge: that edge now borders three faces.
-    let [a, b, _] = m.triangles[30];
+    // A fin on a quad's diagonal (interior), oriented like the face across it: three faces there.
+    let [a, b, _] = m.triangles[31];
     let fin = m.positions.len() as u32;
     let (pa, pb) = (m.positions[a as usize], m.positions[b as usize]);
     m.positions.push([(pa[0] + pb[0]) * 0.7, (pa[1] + pb[1]) * 0.5 + 3.0, (pa[2] + pb[2]) * 0.7]);
-    m.triangles.push([a, b, fin]);
+    m.triangles.push([b, a, fin]);
     let p = d.path().join("fin.obj");
     let mut s = String::new();
     for q in &m.positions {
@@ -358,10 +358,33 @@ fn surface_then_generate_makes_a_closed_lampshade() {
         assert_eq!(uses, (1, 1), "edge {e:?}");
     }
     assert!(m.signed_volume() > 0.0);
-    // The coarse 48-sliver input was refined towards 1.5 mm spacing.
-    assert!(m.face_count() > 4 * 48 * 20, "{} faces", m.face_count());
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert_eq!(json["surface"].as_str().unwrap(), shade.to_str().unwrap());
     assert_eq!(json["faces_written"].as_u64().unwrap() as usize, m.face_count());
     assert!(json["write_seconds"].as_f64().unwrap() >= 0.0);
+}
+
+#[test]
+fn coarse_cad_surface_is_refined_to_the_spacing() {
+    let d = tempfile::tempdir().unwrap();
+    // 48 slivers, 3.9 mm wide and 45 mm tall, like a coarse CAD export.
+    let shade = d.path().join("cad.stl");
+    io::write_stl(&shade, &shapes::cylinder(30.0, 45.0, 24, 1)).unwrap();
+    let out = d.path().join("lampshade.stl");
+    let o = bin()
+        .arg("generate")
+        .arg("--surface")
+        .arg(&shade)
+        .arg("--image")
+        .arg(asset("coffee.jpg"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--spacing", "1.5"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = io::read_mesh(&out).unwrap();
+    // Inner and outer wall each cover 2π·30 × 45 mm² at ≤ 1.5 mm spacing: thousands of faces.
+    let per_wall = (2.0 * std::f64::consts::PI * 30.0 * 45.0) / (1.5 * 1.5);
+    assert!(m.face_count() as f64 > 2.0 * per_wall, "{} faces: the surface was not refined", m.face_count());
 }

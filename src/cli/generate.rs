@@ -105,9 +105,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     progress.stage("generate");
     let t = Instant::now();
-    // Surface problems (topology, size, seam) are the surface file's; name it.
-    let lithophane =
-        litho::generate(&surface, &photo, &params).with_context(|| args.surface.display().to_string())?;
+    // Surface problems (topology, size, seam) are the surface file's; name it. The message is
+    // formatted once here so a wrapped source error is not printed twice.
+    let lithophane = litho::generate(&surface, &photo, &params)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.surface.display()))?;
     let generate_seconds = t.elapsed().as_secs_f64();
 
     progress.stage("write");
