@@ -1,5 +1,6 @@
 //! Indexed triangle meshes: the type, reading and writing, topology checks, refinement, shapes.
 
+pub mod intersect;
 pub mod io;
 pub mod refine;
 pub mod shapes;

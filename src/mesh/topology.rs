@@ -15,8 +15,355 @@ pub struct EdgeReport {
     pub misoriented_edges: Vec<[u32; 2]>,
 }
 
+impl EdgeReport {
+    /// True when every edge is shared by exactly two consistently oriented faces.
+    pub fn is_closed_manifold(&self) -> bool {
+        self.boundary_edges.is_empty()
+            && self.nonmanifold_edges.is_empty()
+            && self.misoriented_edges.is_empty()
+    }
+}
+
+/// One directed half-edge, keyed by its undirected edge so that sorting groups an edge's uses.
+#[derive(Clone, Copy)]
+struct HalfEdge {
+    key: u64,
+    /// True when the face traverses the edge from the smaller to the larger index.
+    forward: bool,
+}
+
+fn edge_key(a: u32, b: u32) -> u64 {
+    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+    ((lo as u64) << 32) | hi as u64
+}
+
+fn key_edge(key: u64) -> [u32; 2] {
+    [(key >> 32) as u32, key as u32]
+}
+
+/// All half-edges of `mesh`, sorted so that the uses of one undirected edge are adjacent.
+fn sorted_half_edges(mesh: &TriMesh) -> Vec<HalfEdge> {
+    let mut h: Vec<HalfEdge> = Vec::with_capacity(mesh.triangles.len() * 3);
+    for t in &mesh.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            h.push(HalfEdge { key: edge_key(a, b), forward: a < b });
+        }
+    }
+    if h.len() > 200_000 {
+        use rayon::slice::ParallelSliceMut;
+        h.par_sort_unstable_by_key(|e| e.key);
+    } else {
+        h.sort_unstable_by_key(|e| e.key);
+    }
+    h
+}
+
 /// Classify every edge of `mesh`.
 pub fn edge_report(mesh: &TriMesh) -> EdgeReport {
-    let _ = mesh;
-    todo!("edge_report lands with the lithophane work")
+    let h = sorted_half_edges(mesh);
+    let mut report = EdgeReport::default();
+    let mut i = 0;
+    while i < h.len() {
+        let mut j = i + 1;
+        while j < h.len() && h[j].key == h[i].key {
+            j += 1;
+        }
+        let [lo, hi] = key_edge(h[i].key);
+        match j - i {
+            1 => report.boundary_edges.push(if h[i].forward { [lo, hi] } else { [hi, lo] }),
+            2 => {
+                if h[i].forward == h[i + 1].forward {
+                    report.misoriented_edges.push([lo, hi]);
+                }
+            }
+            _ => report.nonmanifold_edges.push([lo, hi]),
+        }
+        i = j;
+    }
+    report
+}
+
+/// Number of distinct undirected edges.
+pub fn edge_count(mesh: &TriMesh) -> usize {
+    let h = sorted_half_edges(mesh);
+    let mut n = 0;
+    for (i, e) in h.iter().enumerate() {
+        if i == 0 || h[i - 1].key != e.key {
+            n += 1;
+        }
+    }
+    n
+}
+
+/// Euler characteristic V − E + F, counting only vertices some face uses.
+pub fn euler_characteristic(mesh: &TriMesh) -> i64 {
+    let mut used = vec![false; mesh.positions.len()];
+    for t in &mesh.triangles {
+        for &v in t {
+            if let Some(u) = used.get_mut(v as usize) {
+                *u = true;
+            }
+        }
+    }
+    let v = used.iter().filter(|&&u| u).count() as i64;
+    v - edge_count(mesh) as i64 + mesh.triangles.len() as i64
+}
+
+/// Number of edge-connected components of faces.
+pub fn face_components(mesh: &TriMesh) -> usize {
+    // Union–find over vertices: faces sharing a vertex of one component are connected through it,
+    // which equals edge-connectivity on a manifold without pinched vertices (checked separately).
+    let n = mesh.positions.len();
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            p[x as usize] = p[p[x as usize] as usize];
+            x = p[x as usize];
+        }
+        x
+    }
+    for t in &mesh.triangles {
+        let r0 = find(&mut parent, t[0]);
+        for &v in &t[1..] {
+            let r = find(&mut parent, v);
+            if r != r0 {
+                parent[r as usize] = r0;
+            }
+        }
+    }
+    let mut roots = std::collections::HashSet::new();
+    for t in &mesh.triangles {
+        roots.insert(find(&mut parent, t[0]));
+    }
+    roots.len()
+}
+
+/// Boundary loops in order, each following the faces' orientation (a face's boundary edge a→b is
+/// followed by the boundary edge leaving b). Errors on a vertex where two boundary loops touch.
+pub fn boundary_loops(mesh: &TriMesh) -> Result<Vec<Vec<u32>>, TopologyError> {
+    let report = edge_report(mesh);
+    loops_from_edges(&report.boundary_edges)
+}
+
+fn loops_from_edges(edges: &[[u32; 2]]) -> Result<Vec<Vec<u32>>, TopologyError> {
+    let mut next: std::collections::HashMap<u32, u32> = std::collections::HashMap::with_capacity(edges.len());
+    for &[a, b] in edges {
+        if next.insert(a, b).is_some() {
+            return Err(TopologyError::PinchedVertex { vertex: a });
+        }
+    }
+    let mut starts: Vec<u32> = next.keys().copied().collect();
+    starts.sort_unstable();
+    let mut seen: std::collections::HashSet<u32> = std::collections::HashSet::with_capacity(edges.len());
+    let mut loops = Vec::new();
+    for s in starts {
+        if seen.contains(&s) {
+            continue;
+        }
+        let mut lp = vec![s];
+        seen.insert(s);
+        let mut v = s;
+        loop {
+            let Some(&w) = next.get(&v) else {
+                // An edge ends at a vertex no boundary edge leaves: orientation is broken there.
+                return Err(TopologyError::PinchedVertex { vertex: v });
+            };
+            if w == s {
+                break;
+            }
+            if !seen.insert(w) {
+                return Err(TopologyError::PinchedVertex { vertex: w });
+            }
+            lp.push(w);
+            v = w;
+        }
+        loops.push(lp);
+    }
+    Ok(loops)
+}
+
+/// Why a surface is not an open lampshade band.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum TopologyError {
+    /// No faces at all.
+    #[error("the surface has no triangles")]
+    Empty,
+    /// A coordinate is NaN or infinite.
+    #[error("vertex {vertex} has a non-finite coordinate")]
+    NonFinite {
+        /// The offending vertex.
+        vertex: usize,
+    },
+    /// A face refers to a vertex that does not exist or repeats a vertex.
+    #[error("face {face} refers to a missing or repeated vertex")]
+    BadFace {
+        /// The offending face.
+        face: usize,
+    },
+    /// Edges shared by three or more faces.
+    #[error(
+        "{count} edge(s) shared by more than two triangles (e.g. between vertices {} and {}); a lampshade \
+         surface must be a 2-manifold",
+        example[0],
+        example[1]
+    )]
+    NonManifoldEdges {
+        /// How many such edges.
+        count: usize,
+        /// One of them.
+        example: [u32; 2],
+    },
+    /// Neighbouring faces with opposite orientation.
+    #[error(
+        "{count} edge(s) where neighbouring triangles are oriented inconsistently (e.g. between vertices {} \
+         and {}); the surface must be an oriented 2-manifold",
+        example[0],
+        example[1]
+    )]
+    Misoriented {
+        /// How many such edges.
+        count: usize,
+        /// One of them.
+        example: [u32; 2],
+    },
+    /// Boundary loops touch at a vertex (a bow-tie).
+    #[error("boundary loops touch at vertex {vertex}; the surface is not a 2-manifold there")]
+    PinchedVertex {
+        /// The offending vertex.
+        vertex: u32,
+    },
+    /// Not exactly two boundary loops.
+    #[error("{}", loop_count_message(*found))]
+    BoundaryLoops {
+        /// How many loops were found.
+        found: usize,
+    },
+    /// More than one piece.
+    #[error("the surface has {components} separate pieces; a lampshade surface must be one piece")]
+    Disconnected {
+        /// Number of pieces.
+        components: usize,
+    },
+    /// Two loops but not a band (handles or pinched vertices).
+    #[error(
+        "Euler characteristic is {euler}, expected 0 for a band between two loops; the surface has handles \
+         or pinched vertices"
+    )]
+    NotABand {
+        /// V − E + F.
+        euler: i64,
+    },
+}
+
+fn loop_count_message(found: usize) -> String {
+    let what = match found {
+        0 => "no boundary loop found (the mesh is closed)".to_string(),
+        1 => "1 boundary loop found".to_string(),
+        n => format!("{n} boundary loops found"),
+    };
+    format!("{what}; a lampshade surface needs an open top and bottom (exactly two boundary loops)")
+}
+
+/// Check that `mesh` is a lampshade band: finite, one piece, an oriented 2-manifold with exactly two
+/// boundary loops and Euler characteristic 0. Returns the two loops (in face orientation).
+pub fn check_lampshade(mesh: &TriMesh) -> Result<[Vec<u32>; 2], TopologyError> {
+    if mesh.triangles.is_empty() {
+        return Err(TopologyError::Empty);
+    }
+    if let Some(vertex) = mesh.positions.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+        return Err(TopologyError::NonFinite { vertex });
+    }
+    let n = mesh.positions.len() as u32;
+    if let Some(face) = mesh
+        .triangles
+        .iter()
+        .position(|t| t.iter().any(|&v| v >= n) || t[0] == t[1] || t[1] == t[2] || t[0] == t[2])
+    {
+        return Err(TopologyError::BadFace { face });
+    }
+    let report = edge_report(mesh);
+    if let Some(&example) = report.nonmanifold_edges.first() {
+        return Err(TopologyError::NonManifoldEdges { count: report.nonmanifold_edges.len(), example });
+    }
+    if let Some(&example) = report.misoriented_edges.first() {
+        return Err(TopologyError::Misoriented { count: report.misoriented_edges.len(), example });
+    }
+    let mut loops = loops_from_edges(&report.boundary_edges)?;
+    if loops.len() != 2 {
+        return Err(TopologyError::BoundaryLoops { found: loops.len() });
+    }
+    let components = face_components(mesh);
+    if components != 1 {
+        return Err(TopologyError::Disconnected { components });
+    }
+    let euler = euler_characteristic(mesh);
+    if euler != 0 {
+        return Err(TopologyError::NotABand { euler });
+    }
+    let b = loops.pop().unwrap_or_default();
+    let a = loops.pop().unwrap_or_default();
+    Ok([a, b])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::shapes;
+
+    #[test]
+    fn cylinder_is_a_band_with_two_ordered_loops() {
+        let m = shapes::cylinder(10.0, 20.0, 24, 3);
+        let [a, b] = check_lampshade(&m).unwrap();
+        assert_eq!(a.len(), 24);
+        assert_eq!(b.len(), 24);
+        assert_eq!(euler_characteristic(&m), 0);
+        // Consecutive loop vertices are joined by boundary edges.
+        let r = edge_report(&m);
+        for lp in [&a, &b] {
+            for k in 0..lp.len() {
+                let e = [lp[k], lp[(k + 1) % lp.len()]];
+                assert!(r.boundary_edges.contains(&e), "{e:?} is not a boundary edge");
+            }
+        }
+    }
+
+    #[test]
+    fn flipped_face_and_extra_face_are_reported() {
+        let mut m = shapes::cylinder(10.0, 20.0, 12, 2);
+        m.triangles[5].swap(1, 2);
+        let r = edge_report(&m);
+        assert!(!r.misoriented_edges.is_empty());
+        assert!(matches!(check_lampshade(&m), Err(TopologyError::Misoriented { .. })));
+
+        let mut m = shapes::cylinder(10.0, 20.0, 12, 2);
+        let [a, b, _] = m.triangles[7];
+        m.positions.push([0.0, 50.0, 0.0]);
+        m.triangles.push([a, b, m.positions.len() as u32 - 1]);
+        let err = check_lampshade(&m).unwrap_err();
+        assert!(matches!(err, TopologyError::NonManifoldEdges { count: 1, .. }), "{err}");
+    }
+
+    #[test]
+    fn loop_count_errors_name_the_problem() {
+        // A cylinder with its top fan-closed has one loop.
+        let mut m = shapes::cylinder(10.0, 20.0, 12, 2);
+        let top: Vec<u32> = (24..36).collect();
+        m.positions.push([0.0, 20.0, 0.0]);
+        let c = m.positions.len() as u32 - 1;
+        for k in 0..12 {
+            m.triangles.push([top[k], top[(k + 1) % 12], c]);
+        }
+        let err = check_lampshade(&m).unwrap_err();
+        assert_eq!(err, TopologyError::BoundaryLoops { found: 1 });
+        assert!(err.to_string().starts_with("1 boundary loop found; a lampshade surface needs an open top"));
+    }
+
+    #[test]
+    fn nan_and_empty_are_errors() {
+        let mut m = shapes::cylinder(10.0, 20.0, 12, 2);
+        m.positions[3][1] = f64::NAN;
+        assert_eq!(check_lampshade(&m), Err(TopologyError::NonFinite { vertex: 3 }));
+        assert_eq!(check_lampshade(&TriMesh::default()), Err(TopologyError::Empty));
+    }
 }

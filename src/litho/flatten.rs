@@ -1,0 +1,304 @@
+//! §3.3.2–3.3.3: flatten the opened band onto a rectangle (Eq. 3.1–3.5) and measure the distortion.
+
+use super::cut::Cut;
+use super::laplacian::{cotangent_weights, System, Weights};
+use super::orient::{axis_point, cross, dot, norm, sub};
+use super::LithoError;
+use crate::mesh::TriMesh;
+
+/// min, 5th percentile, median, 95th percentile and max of a sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Stats {
+    /// Smallest value.
+    pub min: f64,
+    /// 5th percentile.
+    pub p5: f64,
+    /// Median.
+    pub median: f64,
+    /// 95th percentile.
+    pub p95: f64,
+    /// Largest value.
+    pub max: f64,
+}
+
+impl Stats {
+    /// Stats of `values` (NaNs dropped); all zero when empty.
+    pub fn of(mut values: Vec<f64>) -> Self {
+        values.retain(|v| v.is_finite());
+        if values.is_empty() {
+            return Self::default();
+        }
+        values.sort_unstable_by(f64::total_cmp);
+        let q = |p: f64| values[((values.len() - 1) as f64 * p).round() as usize];
+        Self { min: values[0], p5: q(0.05), median: q(0.5), p95: q(0.95), max: values[values.len() - 1] }
+    }
+}
+
+/// How much the flat map stretches each triangle.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Distortion {
+    /// Flat area / surface area per triangle (1 = area kept).
+    pub area_ratio: Stats,
+    /// Larger singular value σ1 of each triangle's map.
+    pub sigma1: Stats,
+    /// Smaller singular value σ2.
+    pub sigma2: Stats,
+    /// σ1 / σ2 (1 = no shear or anisotropic stretch).
+    pub sigma_ratio: Stats,
+}
+
+/// The flat map of a cut band.
+#[derive(Clone, Debug)]
+pub struct Flat {
+    /// 2-D coordinates per cut-mesh vertex; the rectangle is centred at the origin, +x right, +y up.
+    pub uv: Vec<[f64; 2]>,
+    /// Rectangle size (L, D) in mm.
+    pub size: [f64; 2],
+    /// Triangles whose flat image is inverted or degenerate (0 after a successful flatten).
+    pub flipped: usize,
+    /// Whether the fixed-boundary fallback was used because the paper's map inverted triangles.
+    pub fallback: bool,
+    /// Distortion statistics.
+    pub distortion: Distortion,
+}
+
+fn chord(mesh: &TriMesh, chain: &[u32], axes: [usize; 2]) -> f64 {
+    chain
+        .windows(2)
+        .map(|w| {
+            let (a, b) = (mesh.positions[w[0] as usize], mesh.positions[w[1] as usize]);
+            ((b[axes[0]] - a[axes[0]]).powi(2) + (b[axes[1]] - a[axes[1]]).powi(2)).sqrt()
+        })
+        .sum()
+}
+
+/// Eq. 3.2 (S_a, S_b: top and bottom lengths in x–z) and Eq. 3.4 (S_l, S_r: seam lengths in y–z).
+pub fn boundary_lengths(cut: &Cut) -> [f64; 4] {
+    let m = &cut.mesh;
+    [
+        chord(m, &cut.top, [0, 2]),
+        chord(m, &cut.bottom, [0, 2]),
+        chord(m, &cut.left, [1, 2]),
+        chord(m, &cut.right, [1, 2]),
+    ]
+}
+
+/// Signed area of a flat triangle.
+fn flat_area(uv: &[[f64; 2]], t: [u32; 3]) -> f64 {
+    let [a, b, c] = t.map(|v| uv[v as usize]);
+    0.5 * ((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+}
+
+/// Count flat triangles with non-positive area (the map keeps counter-clockwise faces CCW).
+pub fn flipped_count(mesh: &TriMesh, uv: &[[f64; 2]]) -> usize {
+    mesh.triangles.iter().filter(|&&t| !(flat_area(uv, t) > 0.0)).count()
+}
+
+/// Per-triangle area ratio and singular values of the surface → flat map.
+pub fn distortion(mesh: &TriMesh, uv: &[[f64; 2]]) -> Distortion {
+    let mut area = Vec::with_capacity(mesh.triangles.len());
+    let mut s1 = Vec::with_capacity(mesh.triangles.len());
+    let mut s2 = Vec::with_capacity(mesh.triangles.len());
+    let mut ratio = Vec::with_capacity(mesh.triangles.len());
+    for (f, &t) in mesh.triangles.iter().enumerate() {
+        let [p0, p1, p2] = mesh.corners(f);
+        let e1 = sub(p1, p0);
+        let l1 = norm(e1);
+        let n = cross(e1, sub(p2, p0));
+        let a3 = norm(n);
+        if !(l1 > 0.0 && a3 > 1e-300) {
+            continue;
+        }
+        // Local orthonormal frame of the triangle: q1 = (l1, 0), q2 = (qx, qy).
+        let ex = e1.map(|c| c / l1);
+        let ey = cross(n.map(|c| c / a3), ex);
+        let d2 = sub(p2, p0);
+        let (qx, qy) = (dot(d2, ex), dot(d2, ey));
+        let [f0, f1, f2] = t.map(|v| uv[v as usize]);
+        let (u1, u2) = ([f1[0] - f0[0], f1[1] - f0[1]], [f2[0] - f0[0], f2[1] - f0[1]]);
+        // J = F Q⁻¹ with Q = [[l1, qx], [0, qy]].
+        let j00 = u1[0] / l1;
+        let j10 = u1[1] / l1;
+        let j01 = (u2[0] - j00 * qx) / qy;
+        let j11 = (u2[1] - j10 * qx) / qy;
+        let det = j00 * j11 - j01 * j10;
+        let fro = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11;
+        let disc = ((fro * fro - 4.0 * det * det).max(0.0)).sqrt();
+        let a = ((fro + disc) / 2.0).sqrt();
+        let b = ((fro - disc).max(0.0) / 2.0).sqrt();
+        area.push(det);
+        s1.push(a);
+        s2.push(b);
+        ratio.push(if b > 0.0 { a / b } else { f64::INFINITY });
+    }
+    Distortion {
+        area_ratio: Stats::of(area),
+        sigma1: Stats::of(s1),
+        sigma2: Stats::of(s2),
+        sigma_ratio: Stats::of(ratio),
+    }
+}
+
+/// Eq. 3.1: the divergence b of the per-triangle "unrolled x" field. Each triangle, turned upright to
+/// face the viewer, has x increasing along its horizontal tangent t = normalize(P(y × r)) (r from the
+/// axis, P the projection onto the triangle); b_i = Σ_t A_t ∇φ_i · t.
+fn x_divergence(mesh: &TriMesh, c0: [f64; 3], c1: [f64; 3]) -> Vec<f64> {
+    let mut b = vec![0.0; mesh.positions.len()];
+    for (f, t) in mesh.triangles.iter().enumerate() {
+        let p = mesh.corners(f);
+        let n = cross(sub(p[1], p[0]), sub(p[2], p[0]));
+        let a2 = norm(n);
+        if !(a2 > 1e-300) {
+            continue;
+        }
+        let nh = n.map(|c| c / a2);
+        let m = [0, 1, 2].map(|k| (p[0][k] + p[1][k] + p[2][k]) / 3.0);
+        let ap = axis_point(c0, c1, m[1]);
+        let r = [m[0] - ap[0], 0.0, m[2] - ap[2]];
+        // y × r, the direction of increasing angle (+x at the front).
+        let tang = [r[2], 0.0, -r[0]];
+        let mut g = sub(tang, nh.map(|c| c * dot(tang, nh)));
+        let gl = norm(g);
+        if !(gl > 1e-12 * norm(tang).max(1e-300)) {
+            continue;
+        }
+        g = g.map(|c| c / gl);
+        for k in 0..3 {
+            // A ∇φ_k = ½ n̂ × (p_{k+2} − p_{k+1}).
+            let e = sub(p[(k + 2) % 3], p[(k + 1) % 3]);
+            b[t[k] as usize] += 0.5 * dot(cross(nh, e), g);
+        }
+    }
+    b
+}
+
+fn arg_best(mesh: &TriMesh, chain: &[u32], key: impl Fn([f64; 3]) -> f64) -> u32 {
+    // Interior of the chain only: its ends are seam corners, fixed already.
+    let inner = if chain.len() > 2 { &chain[1..chain.len() - 1] } else { chain };
+    inner
+        .iter()
+        .copied()
+        .max_by(|&a, &b| key(mesh.positions[a as usize]).total_cmp(&key(mesh.positions[b as usize])))
+        .unwrap_or(chain[0])
+}
+
+/// Flatten `cut` (paper frame). `surface_system` is the uncut surface's Laplacian with its top and
+/// bottom loops constrained (Eq. 3.3 is solved on the uncut band, so the two copies of a seam vertex get
+/// one height); `surface_top`/`surface_bottom` are those loops.
+pub fn flatten(
+    cut: &Cut,
+    surface: &TriMesh,
+    surface_system: &System,
+    surface_bottom: &[u32],
+    surface_top: &[u32],
+) -> Result<Flat, LithoError> {
+    let m = &cut.mesh;
+    let n = m.positions.len();
+    let [sa, sb, sl, sr] = boundary_lengths(cut);
+    let half_l = (sa + sb) / 4.0;
+    let half_d = (sl + sr) / 4.0;
+    if !(half_l > 0.0 && half_d > 0.0) {
+        return Err(LithoError::Degenerate("the surface has zero width or height".into()));
+    }
+    let (c0, c1) = super::cut::loop_centroids(surface, surface_bottom, surface_top);
+
+    // Eq. 3.1 with the seam sides and p5..p10 fixed (§3.3.2).
+    let weights = cotangent_weights(m);
+    let mut fixed = vec![false; n];
+    let mut xval = vec![0.0; n];
+    for &v in &cut.left {
+        fixed[v as usize] = true;
+        xval[v as usize] = -half_l;
+    }
+    for &v in &cut.right {
+        fixed[v as usize] = true;
+        xval[v as usize] = half_l;
+    }
+    let p5 = arg_best(m, &cut.top, |p| -p[0]);
+    let p6 = arg_best(m, &cut.top, |p| p[0]);
+    let p7 = arg_best(m, &cut.bottom, |p| p[0]);
+    let p8 = arg_best(m, &cut.bottom, |p| -p[0]);
+    let p9 = arg_best(m, &cut.top, |p| p[2]);
+    let p10 = arg_best(m, &cut.bottom, |p| p[2]);
+    for (v, x) in [
+        (p5, -half_l / 2.0),
+        (p8, -half_l / 2.0),
+        (p6, half_l / 2.0),
+        (p7, half_l / 2.0),
+        (p9, 0.0),
+        (p10, 0.0),
+    ] {
+        if !fixed[v as usize] {
+            fixed[v as usize] = true;
+            xval[v as usize] = x;
+        }
+    }
+    let b = x_divergence(m, c0, c1);
+    let xs = System::new(&weights, &fixed)?;
+    let x = xs.solve(&[xval], Some(&[b])).pop().unwrap_or_default();
+    drop(xs);
+
+    // Eq. 3.3–3.5: Δy harmonic, top at +D/2 and bottom at −D/2.
+    let ns = surface.positions.len();
+    let mut dy = vec![0.0; ns];
+    for &v in surface_top {
+        dy[v as usize] = half_d - surface.positions[v as usize][1];
+    }
+    for &v in surface_bottom {
+        dy[v as usize] = -half_d - surface.positions[v as usize][1];
+    }
+    let dy = surface_system.solve(&[dy], None).pop().unwrap_or_default();
+    let uv: Vec<[f64; 2]> = (0..n)
+        .map(|c| {
+            let o = cut.original[c] as usize;
+            [x[c], surface.positions[o][1] + dy[o]]
+        })
+        .collect();
+    let flipped = flipped_count(m, &uv);
+    let size = [2.0 * half_l, 2.0 * half_d];
+    if flipped == 0 && uv.iter().all(|p| p[0].is_finite() && p[1].is_finite()) {
+        let distortion = distortion(m, &uv);
+        return Ok(Flat { uv, size, flipped, fallback: false, distortion });
+    }
+    let uv = fixed_boundary_map(cut, &weights, half_l, half_d)?;
+    let flipped = flipped_count(m, &uv);
+    let distortion = distortion(m, &uv);
+    Ok(Flat { uv, size, flipped, fallback: true, distortion })
+}
+
+/// Fallback: the whole boundary pinned to the rectangle by chord length, positive weights inside.
+/// With a convex boundary and positive weights the map cannot fold (Tutte, Floater).
+fn fixed_boundary_map(
+    cut: &Cut,
+    weights: &Weights,
+    half_l: f64,
+    half_d: f64,
+) -> Result<Vec<[f64; 2]>, LithoError> {
+    let m = &cut.mesh;
+    let n = m.positions.len();
+    let mut fixed = vec![false; n];
+    let mut xv = vec![0.0; n];
+    let mut yv = vec![0.0; n];
+    let mut place = |chain: &[u32], from: [f64; 2], to: [f64; 2]| {
+        let len: Vec<f64> = std::iter::once(0.0)
+            .chain(chain.windows(2).scan(0.0, |s, w| {
+                *s += norm(sub(m.positions[w[1] as usize], m.positions[w[0] as usize]));
+                Some(*s)
+            }))
+            .collect();
+        let total = len.last().copied().unwrap_or(0.0).max(1e-300);
+        for (i, &v) in chain.iter().enumerate() {
+            let t = len[i] / total;
+            fixed[v as usize] = true;
+            xv[v as usize] = from[0] + t * (to[0] - from[0]);
+            yv[v as usize] = from[1] + t * (to[1] - from[1]);
+        }
+    };
+    place(&cut.bottom, [-half_l, -half_d], [half_l, -half_d]);
+    place(&cut.top, [-half_l, half_d], [half_l, half_d]);
+    place(&cut.left, [-half_l, -half_d], [-half_l, half_d]);
+    place(&cut.right, [half_l, -half_d], [half_l, half_d]);
+    let sys = System::new(weights, &fixed)?;
+    let sol = sys.solve(&[xv, yv], None);
+    Ok((0..n).map(|i| [sol[0][i], sol[1][i]]).collect())
+}

@@ -1,0 +1,158 @@
+//! §3.4: fit the image over the flat rectangle (Eq. 3.6–3.7) and turn grey into thickness (Eq. 3.8).
+
+use super::image::GrayImage;
+use super::{Curve, LithoError, Params};
+
+/// Cover fit of a `width` × `height` image over a flat rectangle, centred (Eq. 3.6–3.7).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Cover {
+    /// Pixels per millimetre, α = min(W / L, H / D) (Eq. 3.6): the image covers the rectangle.
+    pub alpha: f64,
+    /// Image width W in pixels.
+    pub width: u32,
+    /// Image height H in pixels.
+    pub height: u32,
+}
+
+impl Cover {
+    /// Eq. 3.6 for an image over a rectangle of `size_mm` = (L, D).
+    pub fn fit(width: u32, height: u32, size_mm: [f64; 2]) -> Self {
+        let alpha = (width as f64 / size_mm[0]).min(height as f64 / size_mm[1]);
+        Self { alpha, width, height }
+    }
+
+    /// Eq. 3.7 without the rounding: continuous pixel coordinates (column, row) of a flat point,
+    /// where pixel (i, j) spans [i, i + 1) × [j, j + 1). Flat +y is up, so it maps to smaller rows.
+    pub fn pixel(&self, flat: [f64; 2]) -> [f64; 2] {
+        [flat[0] * self.alpha + self.width as f64 / 2.0, self.height as f64 / 2.0 - flat[1] * self.alpha]
+    }
+
+    /// Size of one mapped pixel on the surface, in mm.
+    pub fn pixel_mm(&self) -> f64 {
+        1.0 / self.alpha
+    }
+}
+
+/// Bilinear sample of `image` at continuous pixel coordinates (pixel centres at i + 0.5), clamped at
+/// the edges.
+pub fn sample_bilinear(image: &GrayImage, at: [f64; 2]) -> f64 {
+    let (w, h) = (image.width as usize, image.height as usize);
+    let x = (at[0] - 0.5).clamp(0.0, (w - 1) as f64);
+    let y = (at[1] - 0.5).clamp(0.0, (h - 1) as f64);
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+    let g = |x: usize, y: usize| image.pixels[y * w + x] as f64;
+    let top = g(x0, y0) * (1.0 - fx) + g(x1, y0) * fx;
+    let bottom = g(x0, y1) * (1.0 - fx) + g(x1, y1) * fx;
+    top * (1.0 - fy) + bottom * fy
+}
+
+/// Grey → thickness with the image's grey range (`gmin`, `gmax`).
+#[derive(Clone, Copy, Debug)]
+pub struct ThicknessCurve {
+    tmin: f64,
+    tmax: f64,
+    gmin: f64,
+    gmax: f64,
+    curve: Curve,
+}
+
+impl ThicknessCurve {
+    /// The curve for `params` over an image whose grey spans `gmin..=gmax`.
+    pub fn new(params: &Params, gmin: f64, gmax: f64) -> Self {
+        Self { tmin: params.tmin, tmax: params.tmax, gmin, gmax, curve: params.curve }
+    }
+
+    /// Wall thickness in mm for grey `g`: bright is thin.
+    pub fn thickness(&self, g: f64) -> f64 {
+        let range = self.gmax - self.gmin;
+        // Brightness s in 0..1 (a flat image is all bright: thinnest wall).
+        let s = if range > 1e-12 { ((g - self.gmin) / range).clamp(0.0, 1.0) } else { 1.0 };
+        match self.curve {
+            // Eq. 3.8: d = Tmin + (Tmax − Tmin)(Gmax − G)/(Gmax − Gmin).
+            Curve::Linear => self.tmin + (self.tmax - self.tmin) * (1.0 - s),
+            // Light through d mm is T^d; make it linear in brightness between T^Tmax and T^Tmin.
+            Curve::BeerLambert { transmission_per_mm: t } => {
+                let dark = t.powf(self.tmax);
+                let bright = t.powf(self.tmin);
+                let light = dark + s * (bright - dark);
+                (light.ln() / t.ln()).clamp(self.tmin, self.tmax)
+            }
+        }
+    }
+}
+
+/// Check the image is usable and return its grey range (Gmin, Gmax).
+pub fn grey_range(image: &GrayImage) -> Result<(f64, f64), LithoError> {
+    let n = image.width as usize * image.height as usize;
+    if n == 0 || image.pixels.len() != n {
+        return Err(LithoError::InvalidImage(format!(
+            "image is {} × {} but holds {} grey values",
+            image.width,
+            image.height,
+            image.pixels.len()
+        )));
+    }
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for &p in &image.pixels {
+        if !p.is_finite() {
+            return Err(LithoError::InvalidImage("image holds a non-finite grey value".into()));
+        }
+        lo = lo.min(p as f64);
+        hi = hi.max(p as f64);
+    }
+    Ok((lo, hi))
+}
+
+/// Eq. 3.6–3.8 for every flat point: bilinear grey at its pixel, then thickness.
+pub fn thickness_map(
+    flat: &[[f64; 2]],
+    image: &GrayImage,
+    cover: &Cover,
+    curve: &ThicknessCurve,
+) -> Vec<f64> {
+    flat.iter().map(|&f| curve.thickness(sample_bilinear(image, cover.pixel(f)))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cover_fit_centres_and_covers() {
+        let c = Cover::fit(500, 800, [400.0, 200.0]);
+        assert_eq!(c.alpha, 1.25);
+        assert_eq!(c.pixel([0.0, 0.0]), [250.0, 400.0]);
+        // Left and right edges land on the image's edges, top/bottom inside it (cropped).
+        assert_eq!(c.pixel([-200.0, 0.0])[0], 0.0);
+        assert_eq!(c.pixel([200.0, 0.0])[0], 500.0);
+        assert_eq!(c.pixel([0.0, 100.0])[1], 275.0);
+    }
+
+    #[test]
+    fn bilinear_interpolates_between_pixel_centres() {
+        let img = GrayImage { width: 2, height: 1, pixels: vec![0.0, 1.0] };
+        assert_eq!(sample_bilinear(&img, [0.5, 0.5]), 0.0);
+        assert_eq!(sample_bilinear(&img, [1.0, 0.5]), 0.5);
+        assert_eq!(sample_bilinear(&img, [1.25, 0.5]), 0.75);
+        assert_eq!(sample_bilinear(&img, [9.0, 0.5]), 1.0);
+    }
+
+    #[test]
+    fn beer_lambert_light_is_linear_in_brightness() {
+        let t = 0.6;
+        let p = Params { curve: Curve::BeerLambert { transmission_per_mm: t }, ..Params::default() };
+        let c = ThicknessCurve::new(&p, 0.0, 1.0);
+        assert!((c.thickness(1.0) - p.tmin).abs() < 1e-12);
+        assert!((c.thickness(0.0) - p.tmax).abs() < 1e-12);
+        let light = |g: f64| t.powf(c.thickness(g));
+        let (l0, l1) = (light(0.0), light(1.0));
+        for g in [0.1, 0.35, 0.5, 0.8] {
+            assert!((light(g) - (l0 + g * (l1 - l0))).abs() < 1e-12);
+        }
+        let lin = ThicknessCurve::new(&Params::default(), 0.2, 0.6);
+        assert!((lin.thickness(0.4) - 1.7).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,87 @@
+//! Flattening (paper §3.3): sizes, no inverted triangles, robustness on slivers.
+
+use lampshade::litho::{self, flatten};
+use lampshade::mesh::{shapes, TriMesh};
+use std::f64::consts::TAU;
+
+#[test]
+fn cylinder_unrolls_to_its_circumference_by_its_height() {
+    let (r, h) = (40.0, 90.0);
+    let m = shapes::cylinder(r, h, 128, 40);
+    let u = litho::unroll(&m).unwrap();
+    let [l, d] = u.size;
+    assert!((l / (TAU * r) - 1.0).abs() < 1e-3, "width {l} vs {}", TAU * r);
+    assert!((d / h - 1.0).abs() < 1e-3, "height {d} vs {h}");
+    // The flat coordinates really span the rectangle, and the map keeps areas on a developable surface.
+    let (xmin, xmax) = u.flat.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p[0]), b.max(p[0])));
+    let (ymin, ymax) = u.flat.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p[1]), b.max(p[1])));
+    assert!(((xmax - xmin) / (TAU * r) - 1.0).abs() < 1e-3);
+    assert!(((ymax - ymin) / h - 1.0).abs() < 1e-3);
+    assert_eq!(u.flipped, 0);
+    assert!(
+        (u.distortion.area_ratio.min - 1.0).abs() < 2e-3 && (u.distortion.area_ratio.max - 1.0).abs() < 2e-3
+    );
+    assert!(u.distortion.sigma_ratio.max < 1.005);
+}
+
+#[test]
+fn front_unrolls_to_the_centre_and_plus_x_to_the_right() {
+    let m = shapes::cylinder(30.0, 60.0, 64, 16);
+    let u = litho::unroll(&m).unwrap();
+    for (c, p) in u.flat.iter().enumerate() {
+        let q = u.cut.positions[c];
+        let a = q[0].atan2(q[2]); // 0 at the front, +π/2 at +x
+        if a.abs() < 3.0 {
+            let expect = a / std::f64::consts::PI * u.size[0] / 2.0;
+            assert!((p[0] - expect).abs() < 0.02 * u.size[0], "vertex {c}: x {} vs {expect}", p[0]);
+        }
+        assert!((p[1] - (q[1] - 30.0)).abs() < 1e-6);
+    }
+}
+
+fn twisted_vase() -> TriMesh {
+    // Non-rotational: the radius carries a five-lobed bump that grows with height.
+    let mut m = shapes::vase(45.0, 120.0, 120, 40);
+    for p in &mut m.positions {
+        let a = p[0].atan2(p[2]);
+        let s = 1.0 + 0.08 * (5.0 * a).sin() * (p[1] / 120.0);
+        p[0] *= s;
+        p[2] *= s;
+    }
+    m
+}
+
+#[test]
+fn shapes_flatten_without_inverted_triangles() {
+    let shapes = [
+        shapes::cone(50.0, 25.0, 80.0, 96, 24),
+        shapes::sphere_zone(50.0, -35.0, 40.0, 96, 30),
+        shapes::vase(40.0, 100.0, 96, 30),
+        twisted_vase(),
+    ];
+    for (i, m) in shapes.iter().enumerate() {
+        let u = litho::unroll(m).unwrap();
+        assert_eq!(u.flipped, 0, "shape {i}");
+        assert_eq!(flatten::flipped_count(&u.cut, &u.flat), 0, "shape {i}");
+        assert!(u.flat.iter().all(|p| p[0].is_finite() && p[1].is_finite()), "shape {i}");
+        assert!(u.distortion.area_ratio.median > 0.5 && u.distortion.area_ratio.median < 2.0, "shape {i}");
+    }
+}
+
+#[test]
+fn slivers_and_obtuse_triangles_give_a_clean_map() {
+    // Few columns and many rows: every triangle is a long sliver with an obtuse corner after a shear.
+    let mut m = shapes::cylinder(30.0, 200.0, 40, 400);
+    for p in &mut m.positions {
+        let a = p[0].atan2(p[2]) + 0.004 * p[1];
+        let r = 30.0;
+        (p[0], p[2]) = (r * a.sin(), r * a.cos());
+    }
+    // And a CAD-style cylinder of 2 × 100 long faces.
+    let coarse = shapes::cylinder(30.0, 200.0, 100, 1);
+    for m in [m, coarse] {
+        let u = litho::unroll(&m).unwrap();
+        assert!(u.flat.iter().all(|p| p[0].is_finite() && p[1].is_finite()));
+        assert_eq!(flatten::flipped_count(&u.cut, &u.flat), 0);
+    }
+}
