@@ -1,5 +1,518 @@
 //! Resin slicing: sections, anti-aliased rasteriser, printer file formats, printer profiles.
 //!
-//! Owner: slicer work (issue 3).
+//! [`slice_mesh`] places a closed mesh on the plate (its +y axis along the printer's z, centred,
+//! bottom rim at z = 0), cuts each layer's mid-plane, rasterises the contours with exact-area
+//! anti-aliasing straight into `.goo` run-length data, and hands each finished layer to a sink in
+//! order. Layers are made in parallel in small batches, so memory stays flat however many layers.
 
 pub mod format;
+pub mod profile;
+pub mod raster;
+pub mod section;
+pub mod solids;
+
+use crate::mesh::TriMesh;
+use crate::printer::job::PrintLayer;
+use format::goo::{GooHeader, RleEncoder};
+use profile::{Material, PrinterProfile};
+use raster::{Quantiser, Rasteriser};
+use rayon::prelude::*;
+use section::{contour_breaks, edge_vertices, mid_plane, section, LayerBuckets, Segment};
+use std::cell::RefCell;
+
+/// Why a mesh could not be sliced.
+#[derive(Debug, thiserror::Error)]
+pub enum SliceError {
+    /// Nothing to slice.
+    #[error("the mesh has no triangles")]
+    EmptyMesh,
+    /// A setting is out of range.
+    #[error("{0}")]
+    Settings(String),
+    /// The placed part exceeds the build volume.
+    #[error(
+        "the part is {:.2} × {:.2} × {:.2} mm (x × y × z) but {} builds {:.2} × {:.2} × {:.2} mm: too large by {}",
+        size[0], size[1], size[2], printer, build[0], build[1], build[2], overflow_text(.overflow)
+    )]
+    TooLarge {
+        /// Printer model name.
+        printer: String,
+        /// Part size on the plate, mm.
+        size: [f64; 3],
+        /// Build volume, mm.
+        build: [f64; 3],
+        /// How far each axis overflows (0 where it fits), mm.
+        overflow: [f64; 3],
+    },
+    /// The mesh is not a closed, consistently oriented surface.
+    #[error("the mesh is not a closed, consistently oriented solid: {0}")]
+    NotClosed(String),
+    /// A layer's section does not close (an open edge or a flipped face crosses it).
+    #[error(
+        "layer {layer} (z = {z_mm:.3} mm): the section does not close at {} (open edges or flipped faces there)",
+        places(.at)
+    )]
+    OpenSection {
+        /// Layer index.
+        layer: u32,
+        /// Mid-plane height above the plate, mm.
+        z_mm: f64,
+        /// Where, in the mesh's own coordinates (mm): midpoints of the offending mesh edges.
+        at: Vec<[f64; 3]>,
+    },
+    /// The layer sink failed (e.g. writing the printer file).
+    #[error(transparent)]
+    Sink(#[from] anyhow::Error),
+}
+
+fn overflow_text(o: &[f64; 3]) -> String {
+    let parts: Vec<String> = ["x", "y", "z"]
+        .iter()
+        .zip(o)
+        .filter(|(_, &v)| v > 0.0)
+        .map(|(a, v)| format!("{v:.2} mm in {a}"))
+        .collect();
+    parts.join(", ")
+}
+
+fn places(at: &[[f64; 3]]) -> String {
+    let mut s: Vec<String> =
+        at.iter().take(5).map(|p| format!("({:.3}, {:.3}, {:.3})", p[0], p[1], p[2])).collect();
+    if at.len() > 5 {
+        s.push(format!("and {} more", at.len() - 5));
+    }
+    s.join(", ")
+}
+
+/// How to slice: layer height (the material's if `None`) and anti-aliasing steps.
+#[derive(Clone, Debug)]
+pub struct SliceOptions {
+    /// Layer height in mm; the material's default when `None`.
+    pub layer_height_mm: Option<f64>,
+    /// Grey steps per edge pixel, 1 (no anti-aliasing) ..= 16.
+    pub aa: u8,
+}
+
+impl Default for SliceOptions {
+    fn default() -> Self {
+        SliceOptions { layer_height_mm: None, aa: 16 }
+    }
+}
+
+/// Where the part sits: plate coordinates are mesh (x, −z, y) shifted by `offset_mm`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Placement {
+    /// Size on the plate (x, y, z), mm.
+    pub size_mm: [f64; 3],
+    /// Added to the rotated mesh coordinates to centre it and put its bottom at z = 0, mm.
+    pub offset_mm: [f64; 3],
+    /// Layer height, mm.
+    pub layer_height_mm: f64,
+    /// Number of layers.
+    pub layers: u32,
+}
+
+/// One finished layer as the sink receives it.
+#[derive(Clone, Debug)]
+pub struct SlicedLayer {
+    /// What the printer executes; `mask` is the `.goo` image data.
+    pub layer: PrintLayer,
+    /// Exposed area (grey-weighted), mm².
+    pub lit_area_mm2: f64,
+}
+
+/// Totals of a slice.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SliceSummary {
+    /// Number of layers.
+    pub layers: u32,
+    /// Layer height, mm.
+    pub layer_height_mm: f64,
+    /// Part size on the plate (x, y, z), mm.
+    pub size_mm: [f64; 3],
+    /// Estimated print time (exposure, light-off delays, lift and retract moves), s.
+    pub print_time_s: f64,
+    /// Resin volume from the exposed (grey-weighted) areas, mm³.
+    pub resin_volume_mm3: f64,
+    /// Resin weight, g.
+    pub resin_weight_g: f64,
+    /// Resin cost in the material's currency.
+    pub resin_price: f64,
+    /// Exposed area of each layer, mm².
+    pub lit_area_mm2: Vec<f64>,
+    /// Total size of the encoded masks, bytes.
+    pub mask_bytes: u64,
+}
+
+/// Place `mesh` on `printer`'s plate and check it fits.
+pub fn place(
+    mesh: &TriMesh,
+    printer: &PrinterProfile,
+    layer_height_mm: f64,
+) -> Result<Placement, SliceError> {
+    if mesh.triangles.is_empty() {
+        return Err(SliceError::EmptyMesh);
+    }
+    let (lo, hi) = mesh.bounds().ok_or(SliceError::EmptyMesh)?;
+    // Plate (X, Y, Z) = mesh (x, −z, y): a proper rotation, so faces keep their orientation.
+    let size = [hi[0] - lo[0], hi[2] - lo[2], hi[1] - lo[1]];
+    let build = [printer.display_mm[0], printer.display_mm[1], printer.z_max_mm];
+    let overflow = [0, 1, 2].map(|k| (size[k] - build[k]).max(0.0));
+    if overflow.iter().any(|&o| o > 0.0) {
+        return Err(SliceError::TooLarge { printer: printer.name.clone(), size, build, overflow });
+    }
+    let offset = [-(lo[0] + hi[0]) / 2.0, (lo[2] + hi[2]) / 2.0, -lo[1]];
+    let layers = (size[2] / layer_height_mm - 1e-9).ceil().max(1.0) as u32;
+    Ok(Placement { size_mm: size, offset_mm: offset, layer_height_mm, layers })
+}
+
+/// What one layer prints with (everything but the mask), per the material's bottom/transition rules.
+pub fn layer_settings(material: &Material, index: u32, layer_height_mm: f64) -> PrintLayer {
+    let bottom = material.is_bottom_layer(index);
+    PrintLayer {
+        index,
+        z_mm: ((index + 1) as f64 * layer_height_mm) as f32,
+        exposure_s: material.exposure_for_layer(index) as f32,
+        light_off_delay_s: if bottom { material.bottom_light_off_delay_s } else { material.light_off_delay_s }
+            as f32,
+        lift_mm: if bottom { material.bottom_lift_mm } else { material.lift_mm } as f32,
+        lift_speed_mm_min: if bottom { material.bottom_lift_speed_mm_min } else { material.lift_speed_mm_min }
+            as f32,
+        retract_speed_mm_min: if bottom {
+            material.bottom_retract_speed_mm_min
+        } else {
+            material.retract_speed_mm_min
+        } as f32,
+        pwm: if bottom { material.bottom_pwm } else { material.pwm },
+        mask: Vec::new(),
+    }
+}
+
+/// Seconds a layer takes: light-off delay, exposure, lift and retract over the lift distance.
+pub fn layer_seconds(l: &PrintLayer) -> f64 {
+    let moves = l.lift_mm as f64 * 60.0 / l.lift_speed_mm_min as f64
+        + l.lift_mm as f64 * 60.0 / l.retract_speed_mm_min as f64;
+    l.light_off_delay_s as f64 + l.exposure_s as f64 + moves
+}
+
+/// Refuse meshes that are not closed, oriented 2-manifolds, naming where the problems are.
+///
+/// Uses `mesh::topology::edge_report`. [`slice_mesh`] also refuses sections that do not close,
+/// so a bad mesh never becomes garbage layers even without this whole-mesh check.
+pub fn check_closed(mesh: &TriMesh) -> Result<(), SliceError> {
+    let r = crate::mesh::topology::edge_report(mesh);
+    let mid = |e: &[u32; 2]| {
+        let (a, b) = (mesh.positions[e[0] as usize], mesh.positions[e[1] as usize]);
+        [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0, (a[2] + b[2]) / 2.0]
+    };
+    let mut problems = Vec::new();
+    for (what, edges) in [
+        ("open edges", &r.boundary_edges),
+        ("edges shared by more than two faces", &r.nonmanifold_edges),
+        ("edges of flipped faces", &r.misoriented_edges),
+    ] {
+        if !edges.is_empty() {
+            let at: Vec<[f64; 3]> = edges.iter().map(mid).collect();
+            problems.push(format!("{} {what} at {}", edges.len(), places(&at)));
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(SliceError::NotClosed(problems.join("; ")))
+    }
+}
+
+/// A triangle active in a batch of layers, with the layers it crosses.
+#[derive(Clone, Copy)]
+struct Active {
+    t: u32,
+    first: u32,
+    last: u32,
+}
+
+/// Per-thread scratch reused across layers.
+struct Workspace {
+    raster: Rasteriser,
+    segments: Vec<Segment>,
+}
+
+thread_local! {
+    static WORKSPACE: RefCell<Option<Workspace>> = const { RefCell::new(None) };
+}
+
+/// Layers made per parallel batch: enough to keep both cores busy, few enough to keep memory flat.
+const BATCH: u32 = 32;
+
+/// Slice `mesh` for `printer` and `material`, calling `sink` with each layer in order as it is made.
+///
+/// The mesh must be closed and consistently oriented (see [`check_closed`]); a section that does not
+/// close is an error naming where. Returns the totals.
+pub fn slice_mesh(
+    mesh: &TriMesh,
+    printer: &PrinterProfile,
+    material: &Material,
+    opts: &SliceOptions,
+    mut sink: impl FnMut(SlicedLayer) -> anyhow::Result<()>,
+) -> Result<SliceSummary, SliceError> {
+    let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
+    if !(h.is_finite() && (0.005..=0.5).contains(&h)) {
+        return Err(SliceError::Settings(format!("layer height {h} mm is outside 0.005..=0.5 mm")));
+    }
+    if !(1..=16).contains(&opts.aa) {
+        return Err(SliceError::Settings(format!("anti-aliasing {} is outside 1..=16", opts.aa)));
+    }
+    let placement = place(mesh, printer, h)?;
+    let [w, hp] = printer.resolution_px;
+    let [px, py] = printer.pitch_mm();
+    let (dw, dh) = (printer.display_mm[0], printer.display_mm[1]);
+    let off = placement.offset_mm;
+    // Positions in raster units: x in pixels from the left, y in pixel rows from the top, z in mm.
+    let positions: Vec<[f64; 3]> = mesh
+        .positions
+        .iter()
+        .map(|p| {
+            let (x, y, z) = (p[0] + off[0], -p[2] + off[1], p[1] + off[2]);
+            let mut u = (x + dw / 2.0) / px;
+            let mut v = (dh / 2.0 - y) / py;
+            if printer.mirror_x {
+                u = w as f64 - u;
+            }
+            if printer.mirror_y {
+                v = hp as f64 - v;
+            }
+            [u, v, z]
+        })
+        .collect();
+    let tris = &mesh.triangles[..];
+    let n = placement.layers;
+    let buckets = LayerBuckets::new(&positions, tris, n, h);
+    let q = Quantiser::new(opts.aa);
+    let pixel_area = px * py;
+
+    let make_layer = |i: u32, active: &[Active]| -> Result<(Vec<u8>, f64), SliceError> {
+        WORKSPACE.with(|cell| {
+            let mut slot = cell.borrow_mut();
+            if slot.as_ref().is_none_or(|ws| ws.raster.width() != w || ws.raster.height() != hp) {
+                *slot = Some(Workspace { raster: Rasteriser::new(w, hp), segments: Vec::new() });
+            }
+            let ws = slot.as_mut().unwrap();
+            ws.segments.clear();
+            let zc = mid_plane(i, h);
+            let crossing = active.iter().filter(|a| a.first <= i && i <= a.last).map(|a| a.t);
+            section(&positions, tris, crossing, zc, &mut ws.segments);
+            if let Some(breaks) = contour_breaks(&ws.segments) {
+                let at = breaks
+                    .iter()
+                    .map(|&k| {
+                        let [a, b] = edge_vertices(k).map(|v| mesh.positions[v as usize]);
+                        [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0, (a[2] + b[2]) / 2.0]
+                    })
+                    .collect();
+                return Err(SliceError::OpenSection { layer: i, z_mm: zc, at });
+            }
+            for s in &ws.segments {
+                ws.raster.add_line(s.a[0], s.a[1], s.b[0], s.b[1]);
+            }
+            let mut enc = RleEncoder::with_buffer(Vec::with_capacity(ws.segments.len() * 16 + 64));
+            let mut lit = 0u64;
+            ws.raster.drain_runs(&q, |g, len| {
+                lit += g as u64 * len as u64;
+                enc.run(g, len);
+            });
+            Ok((enc.finish(), lit as f64 / 255.0 * pixel_area))
+        })
+    };
+
+    let mut summary = SliceSummary {
+        layers: n,
+        layer_height_mm: h,
+        size_mm: placement.size_mm,
+        print_time_s: 0.0,
+        resin_volume_mm3: 0.0,
+        resin_weight_g: 0.0,
+        resin_price: 0.0,
+        lit_area_mm2: Vec::with_capacity(n as usize),
+        mask_bytes: 0,
+    };
+    let mut active: Vec<Active> = Vec::new();
+    let mut start = 0;
+    while start < n {
+        let end = (start + BATCH).min(n);
+        active.retain(|a| a.last >= start);
+        active.extend(buckets.starting_in(start..end).iter().map(|&t| {
+            let (first, last) = buckets.span(t);
+            Active { t, first, last }
+        }));
+        let made: Vec<Result<(Vec<u8>, f64), SliceError>> =
+            (start..end).into_par_iter().map(|i| make_layer(i, &active)).collect();
+        for (i, r) in (start..end).zip(made) {
+            let (mask, lit) = r?;
+            let mut layer = layer_settings(material, i, h);
+            summary.print_time_s += layer_seconds(&layer);
+            summary.resin_volume_mm3 += lit * h;
+            summary.lit_area_mm2.push(lit);
+            summary.mask_bytes += mask.len() as u64;
+            layer.mask = mask;
+            sink(SlicedLayer { layer, lit_area_mm2: lit })?;
+        }
+        start = end;
+    }
+    summary.resin_weight_g = summary.resin_volume_mm3 / 1000.0 * material.density_g_ml;
+    summary.resin_price = summary.resin_volume_mm3 / 1e6 * material.price_per_litre;
+    Ok(summary)
+}
+
+/// The `.goo` header for a job: display, material settings and, when known, the slice totals.
+pub fn goo_header(
+    printer: &PrinterProfile,
+    material_key: &str,
+    material: &Material,
+    layer_height_mm: f64,
+    aa: u8,
+    summary: Option<&SliceSummary>,
+) -> GooHeader {
+    let m = material;
+    let mut h = GooHeader {
+        file_time: String::new(),
+        printer_name: printer.name.clone(),
+        printer_type: "MSLA".into(),
+        profile_name: material_key.into(),
+        anti_aliasing_level: aa as u16,
+        grey_level: if aa > 1 { 1 } else { 0 },
+        x_resolution: printer.resolution_px[0] as u16,
+        y_resolution: printer.resolution_px[1] as u16,
+        x_mirror: printer.mirror_x,
+        y_mirror: printer.mirror_y,
+        x_size_mm: printer.display_mm[0] as f32,
+        y_size_mm: printer.display_mm[1] as f32,
+        z_size_mm: printer.z_max_mm as f32,
+        layer_thickness_mm: layer_height_mm as f32,
+        exposure_s: m.exposure_s as f32,
+        exposure_delay_mode: false,
+        turn_off_time_s: m.light_off_delay_s as f32,
+        bottom_exposure_s: m.bottom_exposure_s as f32,
+        bottom_layers: m.bottom_layers,
+        bottom_lift_mm: m.bottom_lift_mm as f32,
+        bottom_lift_speed: m.bottom_lift_speed_mm_min as f32,
+        lift_mm: m.lift_mm as f32,
+        lift_speed: m.lift_speed_mm_min as f32,
+        bottom_retract_mm: m.bottom_lift_mm as f32,
+        bottom_retract_speed: m.bottom_retract_speed_mm_min as f32,
+        retract_mm: m.lift_mm as f32,
+        retract_speed: m.retract_speed_mm_min as f32,
+        bottom_pwm: m.bottom_pwm as u16,
+        pwm: m.pwm as u16,
+        // Per-layer definitions carry each layer's own exposure and motion (transition layers).
+        advance_mode: true,
+        grey_scale_8bit: true,
+        transition_layers: m.transition_layers.min(u16::MAX as u32) as u16,
+        ..GooHeader::default()
+    };
+    if let Some(s) = summary {
+        h.total_layers = s.layers;
+        h.printing_time_s = s.print_time_s.round() as u32;
+        h.total_volume_mm3 = s.resin_volume_mm3 as f32;
+        h.total_weight_g = s.resin_weight_g as f32;
+        h.total_price = s.resin_price as f32;
+    }
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use format::goo::decode_runs;
+    use profile::Profiles;
+
+    fn small_printer() -> PrinterProfile {
+        PrinterProfile {
+            name: "test".into(),
+            resolution_px: [400, 300],
+            display_mm: [40.0, 30.0],
+            z_max_mm: 20.0,
+            mirror_x: false,
+            mirror_y: false,
+        }
+    }
+
+    #[test]
+    fn ring_layers_cover_the_annulus_and_get_their_settings() {
+        let p = Profiles::builtin();
+        let m = p.material("standard").unwrap();
+        let mesh = solids::closed_ring(12.0, 2.0, 1.0, 1024);
+        let mut layers = Vec::new();
+        let s = slice_mesh(
+            &mesh,
+            &small_printer(),
+            m,
+            &SliceOptions { layer_height_mm: Some(0.1), aa: 16 },
+            |l| {
+                layers.push(l);
+                Ok(())
+            },
+        )
+        .unwrap();
+        assert_eq!(s.layers, 10);
+        let exact = std::f64::consts::PI * (144.0 - 100.0);
+        for l in &layers {
+            let mut lit = 0f64;
+            decode_runs(&l.layer.mask, |g, n| lit += g as f64 / 255.0 * n as f64).unwrap();
+            let area = lit * 0.01;
+            assert!((area - exact).abs() / exact < 5e-4, "layer {}: {area} vs {exact}", l.layer.index);
+            assert!((l.lit_area_mm2 - area).abs() < 1e-9);
+        }
+        assert_eq!(layers[0].layer.exposure_s, m.bottom_exposure_s as f32);
+        assert_eq!(layers[9].layer.exposure_s, m.exposure_s as f32);
+        assert!((layers[9].layer.z_mm - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn too_large_names_the_overflow_per_axis() {
+        let mesh = solids::closed_ring(20.0, 2.0, 25.0, 64);
+        let e = slice_mesh(
+            &mesh,
+            &small_printer(),
+            Profiles::builtin().material("standard").unwrap(),
+            &SliceOptions::default(),
+            |_| Ok(()),
+        )
+        .unwrap_err();
+        match &e {
+            SliceError::TooLarge { overflow, .. } => {
+                assert!(
+                    overflow[0] == 0.0
+                        && (overflow[1] - 10.0).abs() < 1e-9
+                        && (overflow[2] - 5.0).abs() < 1e-9
+                );
+            }
+            other => panic!("{other}"),
+        }
+        let msg = e.to_string();
+        assert!(
+            msg.contains("10.00 mm in y") && msg.contains("5.00 mm in z") && !msg.contains("in x"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn an_open_mesh_is_refused_with_where() {
+        let mut mesh = solids::closed_ring(10.0, 2.0, 1.0, 64);
+        // Drop one outer-wall face: the hole is at radius 10, angle 0 (+z), 0 < y < 1.
+        mesh.triangles.remove(0);
+        let e = slice_mesh(
+            &mesh,
+            &small_printer(),
+            Profiles::builtin().material("standard").unwrap(),
+            &SliceOptions::default(),
+            |_| Ok(()),
+        )
+        .unwrap_err();
+        match e {
+            SliceError::OpenSection { layer: 0, at, .. } => {
+                assert!(at.iter().all(|p| p[2] > 9.0 && p[0].abs() < 1.5), "{at:?}");
+            }
+            other => panic!("{other}"),
+        }
+    }
+}
