@@ -14,8 +14,8 @@
 //! self-intersecting meshes would be under-counted where windings of opposite sign meet inside one
 //! pixel; such meshes are rejected before slicing.
 //!
-//! Only cells are stored (a few per edge crossing), never a full-resolution bitmap: a layer of an
-//! 11520 × 5120 display holds tens of thousands of cells, and spans between cells are emitted as runs.
+//! Only per-row edge pieces are stored (one per edge and row crossed) plus one dense scratch row,
+//! never a full-resolution bitmap; spans between edge pixels are emitted as runs.
 
 /// Coverage → grey, quantised to `aa` steps (1 = threshold at one half, no anti-aliasing).
 #[derive(Clone, Debug)]
@@ -40,25 +40,36 @@ impl Quantiser {
     }
 }
 
+/// The part of one edge inside one pixel-row strip: x from `xl` to `xr` (xl ≤ xr), signed height `dy`.
 #[derive(Clone, Copy, Debug)]
-struct Cell {
-    x: u32,
-    cover: f32,
-    area: f32,
+struct Piece {
+    xl: f64,
+    xr: f64,
+    dy: f64,
 }
 
 /// Accumulates oriented edges of one layer and emits its pixels as runs.
+///
+/// Edges are stored as per-row pieces (one per edge and row crossed); at emission each row's pieces
+/// are sorted, deposited as cells into a dense scratch row and swept left to right.
 #[derive(Debug)]
 pub struct Rasteriser {
     width: u32,
     height: u32,
-    rows: Vec<Vec<Cell>>,
+    rows: Vec<Vec<Piece>>,
+    /// Dense per-column (area, cover) scratch for the row being emitted; all zero between rows.
+    cells: Vec<[f32; 2]>,
 }
 
 impl Rasteriser {
     /// An empty layer of `width` × `height` pixels.
     pub fn new(width: u32, height: u32) -> Self {
-        Rasteriser { width, height, rows: (0..height).map(|_| Vec::new()).collect() }
+        Rasteriser {
+            width,
+            height,
+            rows: (0..height).map(|_| Vec::new()).collect(),
+            cells: vec![[0.0; 2]; width as usize],
+        }
     }
 
     /// Image width in pixels.
@@ -73,7 +84,7 @@ impl Rasteriser {
 
     /// Add the oriented edge from (x0, y0) to (x1, y1), in pixel units (x right, y = row down).
     pub fn add_line(&mut self, x0: f64, y0: f64, x1: f64, y1: f64) {
-        // Horizontal edges carry no cover; `!(a < b)` style tests also drop NaNs.
+        // Horizontal edges carry no cover; the comparisons also drop NaNs.
         let (sign, xa, ya, xb, yb) = if y0 < y1 {
             (1.0, x0, y0, x1, y1)
         } else if y1 < y0 {
@@ -85,6 +96,8 @@ impl Rasteriser {
         if !(yb > 0.0 && ya < h) {
             return;
         }
+        // Edges left of the display still cover what lies right of them; right of it, nothing.
+        let w = self.width as f64;
         let dxdy = (xb - xa) / (yb - ya);
         let r0 = ya.max(0.0) as usize;
         let r1 = (yb.min(h).ceil() as usize).min(self.height as usize);
@@ -94,45 +107,22 @@ impl Rasteriser {
             if sy1 <= sy0 {
                 continue;
             }
-            let sx0 = xa + (sy0 - ya) * dxdy;
-            let sx1 = xa + (sy1 - ya) * dxdy;
-            self.add_piece(r, sx0, sx1, sign * (sy1 - sy0));
-        }
-    }
-
-    /// Deposit a piece inside row strip `r` spanning x from `xa` to `xb` with signed height `dy`.
-    #[inline]
-    fn add_piece(&mut self, r: usize, xa: f64, xb: f64, dy: f64) {
-        let w = self.width as f64;
-        let (xl, xr) = if xa <= xb { (xa, xb) } else { (xb, xa) };
-        // Edges left of the display still cover what lies right of them; right of it, nothing.
-        let (xl, xr) = (xl.clamp(0.0, w), xr.clamp(0.0, w));
-        let last = self.width as i64 - 1;
-        let cl = (xl as i64).min(last);
-        let cr = (xr as i64).min(last);
-        let row = &mut self.rows[r];
-        if cl == cr {
-            let area = dy * ((cl + 1) as f64 - 0.5 * (xl + xr));
-            row.push(Cell { x: cl as u32, cover: dy as f32, area: area as f32 });
-            return;
-        }
-        // The piece's dy splits over columns in proportion to its x extent in each.
-        let per_x = dy / (xr - xl);
-        for c in cl..=cr {
-            let a = xl.max(c as f64);
-            let b = xr.min((c + 1) as f64);
-            let d = (b - a) * per_x;
-            let area = d * ((c + 1) as f64 - 0.5 * (a + b));
-            row.push(Cell { x: c as u32, cover: d as f32, area: area as f32 });
+            let sx0 = (xa + (sy0 - ya) * dxdy).clamp(0.0, w);
+            let sx1 = (xa + (sy1 - ya) * dxdy).clamp(0.0, w);
+            let (xl, xr) = if sx0 <= sx1 { (sx0, sx1) } else { (sx1, sx0) };
+            self.rows[r].push(Piece { xl, xr, dy: sign * (sy1 - sy0) });
         }
     }
 
     /// Emit the whole image as runs `(grey, length)`, top row first, and clear for the next layer.
     pub fn drain_runs(&mut self, q: &Quantiser, mut run: impl FnMut(u8, u32)) {
         let w = self.width;
+        let last = w as usize - 1;
+        let col = |x: f64| (x as usize).min(last);
+        let cells = &mut self.cells;
         let mut empty: u32 = 0;
-        for cells in &mut self.rows {
-            if cells.is_empty() {
+        for pieces in &mut self.rows {
+            if pieces.is_empty() {
                 empty += w;
                 continue;
             }
@@ -140,33 +130,66 @@ impl Rasteriser {
                 run(0, empty);
                 empty = 0;
             }
-            cells.sort_unstable_by_key(|c| c.x);
+            pieces.sort_unstable_by(|a, b| a.xl.total_cmp(&b.xl));
             let mut acc = 0f32;
-            let mut pos = 0u32;
+            let mut pos = 0usize;
             let mut i = 0;
-            while i < cells.len() {
-                let x = cells[i].x;
-                let (mut area, mut cover) = (0f32, 0f32);
-                while i < cells.len() && cells[i].x == x {
-                    area += cells[i].area;
-                    cover += cells[i].cover;
+            while i < pieces.len() {
+                // A cluster: pieces whose columns touch, deposited as cells, then swept.
+                let c0 = col(pieces[i].xl);
+                let mut c1 = c0;
+                while i < pieces.len() && col(pieces[i].xl) <= c1 {
+                    let p = pieces[i];
+                    c1 = c1.max(col(p.xr));
+                    deposit(cells, p, last);
                     i += 1;
                 }
-                if x > pos {
-                    run(q.grey(acc), x - pos);
+                if c0 > pos {
+                    run(q.grey(acc), (c0 - pos) as u32);
                 }
-                run(q.grey(acc + area), 1);
-                acc += cover;
-                pos = x + 1;
+                for cell in &mut cells[c0..=c1] {
+                    let [area, cover] = *cell;
+                    run(q.grey(acc + area), 1);
+                    acc += cover;
+                    *cell = [0.0; 2];
+                }
+                pos = c1 + 1;
             }
-            if pos < w {
-                run(q.grey(acc), w - pos);
+            if pos < w as usize {
+                run(q.grey(acc), (w as usize - pos) as u32);
             }
-            cells.clear();
+            pieces.clear();
         }
         if empty > 0 {
             run(0, empty);
         }
+    }
+}
+
+/// Deposit a piece's cover and area into the cells (columns) it spans.
+///
+/// A cell's cover is the signed height of the piece within it; its area is that height times the
+/// part of the cell right of the piece (the piece is straight, so its mean x decides).
+#[inline]
+fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) {
+    let cl = (p.xl as usize).min(last);
+    let cr = (p.xr as usize).min(last);
+    if cl == cr {
+        let area = p.dy * ((cl + 1) as f64 - 0.5 * (p.xl + p.xr));
+        let c = &mut cells[cl];
+        c[0] += area as f32;
+        c[1] += p.dy as f32;
+        return;
+    }
+    // The piece's dy splits over columns in proportion to its x extent in each.
+    let per_x = p.dy / (p.xr - p.xl);
+    for (k, c) in cells[cl..=cr].iter_mut().enumerate() {
+        let x = (cl + k) as f64;
+        let a = p.xl.max(x);
+        let b = p.xr.min(x + 1.0);
+        let d = (b - a) * per_x;
+        c[0] += (d * (x + 1.0 - 0.5 * (a + b))) as f32;
+        c[1] += d as f32;
     }
 }
 

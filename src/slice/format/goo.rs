@@ -626,6 +626,20 @@ impl RleEncoder {
     }
 }
 
+/// Check a layer's image data for its leading 0x55 and its checksum.
+pub fn check_image_data(data: &[u8]) -> Result<(), RleError> {
+    if data.len() < 2 || data[0] != IMAGE_MAGIC {
+        return Err(RleError::NoMagic);
+    }
+    let chunks = &data[1..data.len() - 1];
+    let found = data[data.len() - 1];
+    let expected = !chunks.iter().fold(0u8, |s, &b| s.wrapping_add(b));
+    if found != expected {
+        return Err(RleError::Checksum { found, expected });
+    }
+    Ok(())
+}
+
 /// Check a layer's image data: magic, checksum and that the runs cover exactly `pixels` pixels.
 pub fn verify_image_data(data: &[u8], pixels: u64) -> Result<(), RleError> {
     let mut n = 0u64;
@@ -640,15 +654,8 @@ pub fn verify_image_data(data: &[u8], pixels: u64) -> Result<(), RleError> {
 ///
 /// Checks the magic and the checksum first. Returns the number of pixels decoded.
 pub fn decode_runs(data: &[u8], mut run: impl FnMut(u8, u32)) -> Result<u64, RleError> {
-    if data.len() < 2 || data[0] != IMAGE_MAGIC {
-        return Err(RleError::NoMagic);
-    }
+    check_image_data(data)?;
     let chunks = &data[1..data.len() - 1];
-    let found = data[data.len() - 1];
-    let expected = !chunks.iter().fold(0u8, |s, &b| s.wrapping_add(b));
-    if found != expected {
-        return Err(RleError::Checksum { found, expected });
-    }
     let mut i = 0;
     let mut prev: u8 = 0;
     let mut total = 0u64;
@@ -697,7 +704,6 @@ pub struct GooWriter {
     path: PathBuf,
     header: GooHeader,
     layers: u32,
-    pixels: u64,
 }
 
 impl GooWriter {
@@ -709,13 +715,13 @@ impl GooWriter {
         let io = |source| GooError::Io { path: part.clone(), source };
         let mut out = BufWriter::with_capacity(1 << 20, File::create(&part).map_err(io)?);
         out.write_all(&header.to_bytes()).map_err(io)?;
-        let pixels = header.x_resolution as u64 * header.y_resolution as u64;
-        Ok(GooWriter { out, part, path: path.to_path_buf(), header, layers: 0, pixels })
+        Ok(GooWriter { out, part, path: path.to_path_buf(), header, layers: 0 })
     }
 
     /// Append one layer: its definition and its image data (`0x55`, chunks, checksum).
     pub fn write_layer(&mut self, def: &LayerDef, image_data: &[u8]) -> Result<(), GooError> {
-        verify_image_data(image_data, self.pixels).map_err(|e| GooError::Format {
+        // Magic and checksum only: a full decode per layer would cost as much as making it.
+        check_image_data(image_data).map_err(|e| GooError::Format {
             path: self.path.clone(),
             what: format!("layer {}: {e}", self.layers),
         })?;
