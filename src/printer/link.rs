@@ -1,0 +1,213 @@
+//! A serial port driven from tokio: blocking reader and writer threads bridged with channels.
+//!
+//! Works for anything `serialport` opens (pty, USB CDC, UART). The port is opened in exclusive
+//! mode (TIOCEXCL + flock), so a port held by another process is refused at once.
+
+use std::io::{Read, Write};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::mpsc;
+
+/// Why a port could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// The path does not exist.
+    #[error("{port}: no such serial port")]
+    Missing {
+        /// Port path.
+        port: String,
+    },
+    /// Another process holds the port.
+    #[error("{port}: port is in use by another process ({detail})")]
+    Busy {
+        /// Port path.
+        port: String,
+        /// OS detail.
+        detail: String,
+    },
+    /// Any other open failure (permissions, not a tty, …).
+    #[error("{port}: cannot open serial port: {detail}")]
+    Other {
+        /// Port path.
+        port: String,
+        /// OS detail.
+        detail: String,
+    },
+}
+
+/// What the reader thread delivers.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LinkEvent {
+    /// One text line, newline and `\r` stripped.
+    Line(String),
+    /// The port hung up or failed; no more events follow.
+    Closed(String),
+}
+
+/// An open serial link.
+pub struct SerialLink {
+    port_name: String,
+    tx: Option<std::sync::mpsc::Sender<Vec<u8>>>,
+    rx: mpsc::UnboundedReceiver<LinkEvent>,
+    stop: Arc<AtomicBool>,
+    written: Arc<AtomicU64>,
+    closed: bool,
+}
+
+/// Open `port` exclusively at `baud` (ignored by ptys) and start the reader and writer threads.
+pub fn open(port: &str, baud: u32) -> Result<SerialLink, OpenError> {
+    if std::fs::metadata(port).is_err() {
+        return Err(OpenError::Missing { port: port.to_string() });
+    }
+    let p = serialport::new(port, baud)
+        .timeout(Duration::from_millis(50))
+        .open_native()
+        .map_err(|e| classify_open_error(port, e))?;
+    let reader = p.try_clone_native().map_err(|e| classify_open_error(port, e))?;
+    let mut writer = p;
+    let stop = Arc::new(AtomicBool::new(false));
+    let written = Arc::new(AtomicU64::new(0));
+    let (ev_tx, ev_rx) = mpsc::unbounded_channel();
+    let (wr_tx, wr_rx) = std::sync::mpsc::channel::<Vec<u8>>();
+
+    let stop_r = stop.clone();
+    let ev_tx_r = ev_tx.clone();
+    let name = port.to_string();
+    std::thread::Builder::new()
+        .name(format!("serial-rx {name}"))
+        .spawn(move || read_loop(reader, ev_tx_r, stop_r))
+        .map_err(|e| OpenError::Other { port: port.to_string(), detail: e.to_string() })?;
+    let written_w = written.clone();
+    std::thread::Builder::new()
+        .name(format!("serial-tx {name}"))
+        .spawn(move || {
+            while let Ok(buf) = wr_rx.recv() {
+                if let Err(e) = writer.write_all(&buf).and_then(|_| writer.flush()) {
+                    let _ = ev_tx.send(LinkEvent::Closed(format!("write failed: {e}")));
+                    return;
+                }
+                written_w.fetch_add(buf.len() as u64, Ordering::Relaxed);
+            }
+        })
+        .map_err(|e| OpenError::Other { port: port.to_string(), detail: e.to_string() })?;
+    Ok(SerialLink { port_name: port.to_string(), tx: Some(wr_tx), rx: ev_rx, stop, written, closed: false })
+}
+
+fn classify_open_error(port: &str, e: serialport::Error) -> OpenError {
+    let detail = e.to_string();
+    let lower = detail.to_lowercase();
+    let busy = matches!(e.kind, serialport::ErrorKind::NoDevice)
+        || lower.contains("busy")
+        || lower.contains("would block")
+        || lower.contains("temporarily unavailable");
+    if matches!(e.kind, serialport::ErrorKind::Io(std::io::ErrorKind::NotFound))
+        || lower.contains("no such file")
+    {
+        OpenError::Missing { port: port.to_string() }
+    } else if busy {
+        OpenError::Busy { port: port.to_string(), detail }
+    } else {
+        OpenError::Other { port: port.to_string(), detail }
+    }
+}
+
+fn read_loop(mut port: serialport::TTYPort, tx: mpsc::UnboundedSender<LinkEvent>, stop: Arc<AtomicBool>) {
+    let mut buf = vec![0u8; 4096];
+    let mut line = Vec::with_capacity(256);
+    while !stop.load(Ordering::Relaxed) {
+        match port.read(&mut buf) {
+            Ok(0) => {
+                let _ = tx.send(LinkEvent::Closed("end of file".into()));
+                return;
+            }
+            Ok(n) => {
+                for &b in &buf[..n] {
+                    if b == b'\n' {
+                        let s = String::from_utf8_lossy(&line).trim_end_matches('\r').to_string();
+                        line.clear();
+                        if !s.is_empty() && tx.send(LinkEvent::Line(s)).is_err() {
+                            return;
+                        }
+                    } else if line.len() < 4096 {
+                        line.push(b);
+                    }
+                }
+            }
+            Err(e)
+                if e.kind() == std::io::ErrorKind::TimedOut
+                    || e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => {
+                let _ = tx.send(LinkEvent::Closed(format!("read failed: {e}")));
+                return;
+            }
+        }
+    }
+}
+
+impl SerialLink {
+    /// The port path this link was opened on.
+    pub fn port_name(&self) -> &str {
+        &self.port_name
+    }
+
+    /// Queue bytes for the writer thread (never blocks the runtime).
+    pub fn send(&mut self, bytes: Vec<u8>) {
+        if let Some(tx) = &self.tx {
+            if tx.send(bytes).is_err() {
+                self.closed = true;
+            }
+        }
+    }
+
+    /// Queue a text line; `\n` is appended.
+    pub fn send_line(&mut self, line: &str) {
+        let mut b = Vec::with_capacity(line.len() + 1);
+        b.extend_from_slice(line.as_bytes());
+        b.push(b'\n');
+        self.send(b);
+    }
+
+    /// Next event, or `None` after `deadline`.
+    pub async fn recv_until(&mut self, deadline: tokio::time::Instant) -> Option<LinkEvent> {
+        if self.closed {
+            return Some(LinkEvent::Closed("link closed".into()));
+        }
+        match tokio::time::timeout_at(deadline, self.rx.recv()).await {
+            Ok(Some(ev)) => {
+                if matches!(ev, LinkEvent::Closed(_)) {
+                    self.closed = true;
+                }
+                Some(ev)
+            }
+            Ok(None) => {
+                self.closed = true;
+                Some(LinkEvent::Closed("link threads ended".into()))
+            }
+            Err(_) => None,
+        }
+    }
+
+    /// An event that is already waiting, without waiting.
+    pub fn try_recv(&mut self) -> Option<LinkEvent> {
+        self.rx.try_recv().ok()
+    }
+
+    /// Bytes the writer thread has handed to the OS.
+    pub fn bytes_written(&self) -> u64 {
+        self.written.load(Ordering::Relaxed)
+    }
+
+    /// True once the link reported a failure.
+    pub fn is_closed(&self) -> bool {
+        self.closed
+    }
+}
+
+impl Drop for SerialLink {
+    fn drop(&mut self) {
+        // Dropping the sender ends the writer; the flag ends the reader within its 50 ms timeout.
+        self.tx = None;
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}

@@ -1,0 +1,1082 @@
+//! A mock resin printer behind a pseudo-terminal, following docs/printer-protocol.md.
+//!
+//! One thread owns the pty master and does everything: reads (throttled to `baud_limit`),
+//! parses, answers, and runs the layer executor on its own clock (scaled by `time_scale`).
+//! The mock keeps the slave end open itself, so a host closing and reopening the port is
+//! invisible to it; a `disconnect-at` fault closes the whole pair and makes a new one behind
+//! the same symlink, so the host sees a hang-up and must reopen.
+
+use crate::printer::protocol::{
+    parse_command_line, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce, ParsedLine,
+    PrinterStatus, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
+};
+use nix::poll::{PollFd, PollFlags, PollTimeout};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::fs::File;
+use std::io::Write;
+use std::os::fd::{AsFd, OwnedFd};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// A printer model the mock can pretend to be.
+///
+/// Private lookup until the slicer's printer profiles are merged; the lead may point this at them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MockModel {
+    /// Profile name.
+    pub name: &'static str,
+    /// Display pixels (x, y).
+    pub resolution: (u32, u32),
+    /// Pixel pitch, µm.
+    pub pitch_um: f32,
+    /// Z travel, mm.
+    pub z_max_mm: f32,
+}
+
+/// The models `--printer` knows.
+pub const MOCK_MODELS: &[MockModel] = &[
+    MockModel { name: "saturn3-ultra", resolution: (11520, 5120), pitch_um: 19.0, z_max_mm: 260.0 },
+    MockModel { name: "mars4-ultra", resolution: (8520, 4320), pitch_um: 18.0, z_max_mm: 175.0 },
+    MockModel { name: "photon-mono-m5s", resolution: (11520, 5120), pitch_um: 19.0, z_max_mm: 200.0 },
+    MockModel { name: "generic-4k", resolution: (3840, 2400), pitch_um: 50.0, z_max_mm: 150.0 },
+];
+
+/// Look a model up by name.
+pub fn mock_model(name: &str) -> Option<MockModel> {
+    MOCK_MODELS.iter().copied().find(|m| m.name == name)
+}
+
+/// Faults to inject. Every layer-triggered fault fires once.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Faults {
+    /// Probability that a received bit is flipped.
+    pub bit_error: f64,
+    /// Probability that a frame `ack` (in G-code mode: an `ok`) is not sent.
+    pub drop_ack: f64,
+    /// Close the pty after this layer finished and make a new one (host sees a hang-up).
+    pub disconnect_at: Option<u32>,
+    /// Reboot (forget everything, announce `start`) after this layer finished.
+    pub reboot_at: Option<u32>,
+    /// Raise a printer fault (`Error:fault resin low`) after this layer finished.
+    pub error_at: Option<u32>,
+    /// Probability of `busy:` keep-alives (with a short delay) before a command's `ok`.
+    pub busy: f64,
+    /// Probability that a good command line is answered with a resend request instead.
+    pub resend: f64,
+}
+
+impl Faults {
+    /// Parse `bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02,...`.
+    pub fn parse(s: &str) -> Result<Faults, String> {
+        let mut f = Faults::default();
+        for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
+            let (k, v) =
+                item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
+            let prob = |v: &str| -> Result<f64, String> {
+                let p: f64 = v.parse().map_err(|_| format!("fault {k}={v}: not a number"))?;
+                if (0.0..=1.0).contains(&p) {
+                    Ok(p)
+                } else {
+                    Err(format!("fault {k}={v}: a probability must lie in 0..=1"))
+                }
+            };
+            let layer = |v: &str| v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a layer index"));
+            match k {
+                "bit-error" => f.bit_error = prob(v)?,
+                "drop-ack" => f.drop_ack = prob(v)?,
+                "busy" => f.busy = prob(v)?,
+                "resend" => f.resend = prob(v)?,
+                "disconnect-at" => f.disconnect_at = Some(layer(v)?),
+                "reboot-at" => f.reboot_at = Some(layer(v)?),
+                "error-at" => f.error_at = Some(layer(v)?),
+                _ => {
+                    return Err(format!(
+                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at)"
+                    ))
+                }
+            }
+        }
+        Ok(f)
+    }
+}
+
+/// How to run a mock printer.
+#[derive(Debug, Clone)]
+pub struct MockOptions {
+    /// Where to put the symlink to the pty slave.
+    pub link: PathBuf,
+    /// Model (resolution and pitch announced).
+    pub model: MockModel,
+    /// Multiplies every motion and exposure time (0 = instant).
+    pub time_scale: f64,
+    /// One JSON line per executed layer (or G-code line) is appended here.
+    pub journal: Option<PathBuf>,
+    /// Throttle received bytes to this line rate (8N1: 10 bits per byte).
+    pub baud_limit: Option<u32>,
+    /// Faults to inject.
+    pub faults: Faults,
+    /// Plain G-code mode (for `send`): no layer protocol, every executed line is journaled.
+    pub gcode: bool,
+    /// Seed of the fault RNG (deterministic faults).
+    pub seed: u64,
+    /// Layer slots.
+    pub slots: u32,
+    /// Largest frame payload accepted.
+    pub max_payload: u32,
+    /// Frames the printer can buffer in flight (announced).
+    pub window: u32,
+}
+
+impl MockOptions {
+    /// Defaults: saturn3-ultra, time scale 0.001, 4 slots, 4 KiB frames, window 8, no faults.
+    pub fn new(link: impl Into<PathBuf>) -> Self {
+        MockOptions {
+            link: link.into(),
+            model: MOCK_MODELS[0],
+            time_scale: 0.001,
+            journal: None,
+            baud_limit: None,
+            faults: Faults::default(),
+            gcode: false,
+            seed: 1,
+            slots: 4,
+            max_payload: 4096,
+            window: 8,
+        }
+    }
+}
+
+/// One executed layer, as journaled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournalEntry {
+    /// Job id.
+    pub job: String,
+    /// Layer index.
+    pub index: u32,
+    /// Layer top, mm.
+    pub z: f32,
+    /// Exposure, s.
+    pub exposure: f32,
+    /// CRC-32 of the mask bytes.
+    pub crc: u32,
+}
+
+/// One executed G-code line (G-code mode), as journaled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GcodeEntry {
+    /// Line number it arrived with.
+    pub line: u32,
+    /// The command.
+    pub cmd: String,
+}
+
+/// Counters a running mock keeps.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MockStats {
+    /// Bytes read from the line.
+    pub bytes_in: u64,
+    /// Good frames received.
+    pub frames_ok: u64,
+    /// Frames that failed their CRC.
+    pub frames_bad: u64,
+    /// Bits flipped by the bit-error fault.
+    pub bits_flipped: u64,
+    /// Acks dropped by the drop-ack fault.
+    pub acks_dropped: u64,
+    /// Layers executed (journaled).
+    pub layers_executed: u32,
+    /// Times the executor was ready for the next layer but its slot was empty (after the first layer).
+    pub starved: u32,
+    /// Total time spent starving, in printer seconds (wall time divided by time scale).
+    pub starved_s: f64,
+    /// Largest number of layers held in slots when a layer started (how far ahead the host was).
+    pub max_ahead: u32,
+    /// Sum over started layers of layers held ahead, for a mean.
+    pub sum_ahead: u64,
+    /// Disconnects performed.
+    pub disconnects: u32,
+    /// Reboots performed.
+    pub reboots: u32,
+    /// Command lines answered with a resend request.
+    pub resends_requested: u32,
+    /// Executed G-code lines (G-code mode).
+    pub gcode_lines: u32,
+}
+
+/// A running mock printer; stops when dropped.
+pub struct MockPrinter {
+    link: PathBuf,
+    stop: Arc<AtomicBool>,
+    stats: Arc<Mutex<MockStats>>,
+    journal: Arc<Mutex<Vec<JournalEntry>>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// Why a mock could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum MockError {
+    /// The pty pair could not be made.
+    #[error("cannot open a pseudo-terminal: {0}")]
+    Pty(String),
+    /// The symlink could not be placed.
+    #[error("{path}: cannot place the link to the pseudo-terminal: {detail}")]
+    Link {
+        /// Link path.
+        path: PathBuf,
+        /// OS detail.
+        detail: String,
+    },
+    /// The journal could not be opened.
+    #[error("{path}: cannot open the journal: {detail}")]
+    Journal {
+        /// Journal path.
+        path: PathBuf,
+        /// OS detail.
+        detail: String,
+    },
+}
+
+impl MockPrinter {
+    /// Make the pty, place the symlink and start the printer thread.
+    pub fn spawn(opts: MockOptions) -> Result<MockPrinter, MockError> {
+        let pty = Pty::open(&opts.link)?;
+        let journal_file = match &opts.journal {
+            Some(p) => Some(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(p)
+                    .map_err(|e| MockError::Journal { path: p.clone(), detail: e.to_string() })?,
+            ),
+            None => None,
+        };
+        let stop = Arc::new(AtomicBool::new(false));
+        let stats = Arc::new(Mutex::new(MockStats::default()));
+        let journal = Arc::new(Mutex::new(Vec::new()));
+        let mut m = Machine::new(opts.clone(), pty, journal_file, stats.clone(), journal.clone());
+        let stop_t = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("mock-printer".into())
+            .spawn(move || m.run(&stop_t))
+            .map_err(|e| MockError::Pty(e.to_string()))?;
+        Ok(MockPrinter { link: opts.link, stop, stats, journal, thread: Some(thread) })
+    }
+
+    /// The symlink a host opens.
+    pub fn link(&self) -> &Path {
+        &self.link
+    }
+
+    /// A snapshot of the counters.
+    pub fn stats(&self) -> MockStats {
+        self.stats.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// The layers executed so far (the same entries the journal file gets).
+    pub fn journal(&self) -> Vec<JournalEntry> {
+        self.journal.lock().map(|j| j.clone()).unwrap_or_default()
+    }
+
+    /// True while the printer thread runs.
+    pub fn is_running(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+    }
+
+    /// Stop the printer and remove its symlink.
+    pub fn stop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        let _ = std::fs::remove_file(&self.link);
+    }
+}
+
+impl Drop for MockPrinter {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// Read a journal file back.
+pub fn read_journal(path: &Path) -> anyhow::Result<Vec<JournalEntry>> {
+    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| anyhow::anyhow!("{}:{}: {e}", path.display(), i + 1))
+        })
+        .collect()
+}
+
+/// The pty pair and the symlink pointing at its slave.
+struct Pty {
+    master: OwnedFd,
+    _slave: OwnedFd,
+}
+
+impl Pty {
+    fn open(link: &Path) -> Result<Pty, MockError> {
+        use nix::sys::termios;
+        let r = nix::pty::openpty(None, None).map_err(|e| MockError::Pty(e.to_string()))?;
+        // Raw from the start: no echo, no newline translation, 8-bit clean.
+        let mut t = termios::tcgetattr(&r.slave).map_err(|e| MockError::Pty(e.to_string()))?;
+        termios::cfmakeraw(&mut t);
+        termios::tcsetattr(&r.slave, termios::SetArg::TCSANOW, &t)
+            .map_err(|e| MockError::Pty(e.to_string()))?;
+        let flags = nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_GETFL)
+            .map_err(|e| MockError::Pty(e.to_string()))?;
+        let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
+        nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_SETFL(flags))
+            .map_err(|e| MockError::Pty(e.to_string()))?;
+        let slave_path = nix::unistd::ttyname(&r.slave).map_err(|e| MockError::Pty(e.to_string()))?;
+        // Replace the link atomically so a reconnecting host never sees it missing.
+        let tmp = link.with_extension(format!("tmp{}", std::process::id()));
+        let _ = std::fs::remove_file(&tmp);
+        let link_err =
+            |e: std::io::Error| MockError::Link { path: link.to_path_buf(), detail: e.to_string() };
+        std::os::unix::fs::symlink(&slave_path, &tmp).map_err(link_err)?;
+        std::fs::rename(&tmp, link).map_err(link_err)?;
+        Ok(Pty { master: r.master, _slave: r.slave })
+    }
+
+    fn write(&self, bytes: &[u8]) {
+        // Non-blocking: with nobody reading, output is lost as on a real UART.
+        let mut off = 0;
+        let mut spins = 0;
+        while off < bytes.len() {
+            match nix::unistd::write(&self.master, &bytes[off..]) {
+                Ok(n) => off += n,
+                Err(nix::errno::Errno::EAGAIN) if spins < 20 => {
+                    spins += 1;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(_) => return,
+            }
+        }
+    }
+}
+
+struct StoredLayer {
+    ann: LayerAnnounce,
+    crc: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum JobState {
+    Printing,
+    Paused,
+    Fault,
+    Finished,
+    Cancelled,
+}
+
+impl JobState {
+    fn name(self) -> &'static str {
+        match self {
+            JobState::Printing => "printing",
+            JobState::Paused => "paused",
+            JobState::Fault => "fault",
+            JobState::Finished => "finished",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+}
+
+struct Job {
+    id: String,
+    layers: u32,
+    next_rx: u32,
+    last_finished: Option<u32>,
+    slots: VecDeque<StoredLayer>,
+    state: JobState,
+}
+
+struct Rx {
+    ann: LayerAnnounce,
+    data: Vec<u8>,
+    got: Vec<bool>,
+    contiguous: usize,
+    last_activity: Instant,
+}
+
+impl Rx {
+    fn have(&self) -> u32 {
+        ((self.contiguous as u64 * self.ann.frame_payload as u64).min(self.ann.size as u64)) as u32
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    LightOff,
+    Expose,
+    Lift,
+    Retract,
+}
+
+struct Exec {
+    layer: StoredLayer,
+    phase: Phase,
+    phase_end: Instant,
+}
+
+struct Machine {
+    o: MockOptions,
+    pty: Pty,
+    parser: InboundParser,
+    rng: fastrand::Rng,
+    boot_id: u64,
+    last_line: u32,
+    job: Option<Job>,
+    rx: Option<Rx>,
+    exec: Option<Exec>,
+    starving_since: Option<Instant>,
+    journal_file: Option<File>,
+    stats: Arc<Mutex<MockStats>>,
+    journal: Arc<Mutex<Vec<JournalEntry>>>,
+    local: MockStats,
+    credit: f64,
+    credit_t: Instant,
+    bits_to_next_error: u64,
+    last_input: Instant,
+    faults_fired: (bool, bool, bool),
+}
+
+const RX_TIMEOUT: Duration = Duration::from_secs(5);
+
+impl Machine {
+    fn new(
+        o: MockOptions,
+        pty: Pty,
+        journal_file: Option<File>,
+        stats: Arc<Mutex<MockStats>>,
+        journal: Arc<Mutex<Vec<JournalEntry>>>,
+    ) -> Self {
+        let mut rng = fastrand::Rng::with_seed(o.seed);
+        let boot_id = rng.u64(..);
+        let parser = InboundParser::new((o.max_payload as usize).min(MAX_FRAME_PAYLOAD));
+        let mut m = Machine {
+            pty,
+            parser,
+            rng,
+            boot_id,
+            last_line: 0,
+            job: None,
+            rx: None,
+            exec: None,
+            starving_since: None,
+            journal_file,
+            stats,
+            journal,
+            local: MockStats::default(),
+            credit: 0.0,
+            credit_t: Instant::now(),
+            bits_to_next_error: 0,
+            last_input: Instant::now(),
+            faults_fired: (false, false, false),
+            o,
+        };
+        m.bits_to_next_error = m.draw_error_gap();
+        m
+    }
+
+    fn caps(&self) -> Capabilities {
+        Capabilities {
+            proto: PROTOCOL_VERSION,
+            firmware: "lampshade-mock".into(),
+            printer: self.o.model.name.into(),
+            resolution: self.o.model.resolution,
+            pitch_um: self.o.model.pitch_um,
+            z_max_mm: self.o.model.z_max_mm,
+            slots: self.o.slots,
+            max_payload: self.o.max_payload,
+            window: self.o.window,
+            boot_id: self.boot_id,
+        }
+    }
+
+    fn run(&mut self, stop: &AtomicBool) {
+        self.say("start");
+        let caps = self.caps().to_line();
+        self.say(&caps);
+        let mut buf = vec![0u8; 16384];
+        while !stop.load(Ordering::Relaxed) {
+            self.step_exec();
+            self.check_rx_timeout();
+            self.publish();
+            let mut timeout = Duration::from_millis(20);
+            if let Some(e) = &self.exec {
+                timeout = timeout.min(e.phase_end.saturating_duration_since(Instant::now()));
+            }
+            // Throttle: a token bucket at baud/10 bytes per second.
+            let mut allowed = buf.len();
+            if let Some(baud) = self.o.baud_limit {
+                let rate = baud as f64 / 10.0;
+                let now = Instant::now();
+                self.credit = (self.credit + rate * now.duration_since(self.credit_t).as_secs_f64())
+                    .min((rate * 0.02).max(64.0));
+                self.credit_t = now;
+                if self.credit < 1.0 {
+                    let wait =
+                        Duration::from_secs_f64((16.0f64.min(rate * 0.002) - self.credit).max(1.0) / rate);
+                    std::thread::sleep(wait.min(timeout).max(Duration::from_micros(200)));
+                    continue;
+                }
+                allowed = (self.credit as usize).min(buf.len());
+            }
+            let ready = {
+                let mut fds = [PollFd::new(self.pty.master.as_fd(), PollFlags::POLLIN)];
+                let ms = timeout.as_millis().min(u16::MAX as u128) as u16;
+                nix::poll::poll(&mut fds, PollTimeout::from(ms)).unwrap_or(0) > 0
+                    && fds[0].revents().is_some_and(|r| r.contains(PollFlags::POLLIN))
+            };
+            if !ready {
+                if self.o.gcode && self.last_input.elapsed() > Duration::from_secs(1) {
+                    // Marlin says `wait` when its queue ran dry.
+                    self.say("wait");
+                    self.last_input = Instant::now();
+                }
+                continue;
+            }
+            let n = match nix::unistd::read(&self.pty.master, &mut buf[..allowed]) {
+                Ok(n) => n,
+                Err(nix::errno::Errno::EAGAIN) | Err(nix::errno::Errno::EINTR) => continue,
+                // EIO: no slave open right now (cannot happen while we hold it); just wait.
+                Err(_) => {
+                    std::thread::sleep(Duration::from_millis(5));
+                    continue;
+                }
+            };
+            if n == 0 {
+                continue;
+            }
+            if self.o.baud_limit.is_some() {
+                self.credit -= n as f64;
+            }
+            self.last_input = Instant::now();
+            self.local.bytes_in += n as u64;
+            self.inject_bit_errors(&mut buf[..n]);
+            self.parser.push(&buf[..n]);
+            while let Some(item) = self.parser.next_item() {
+                self.handle(item);
+            }
+        }
+        self.publish();
+    }
+
+    fn publish(&self) {
+        if let Ok(mut s) = self.stats.lock() {
+            *s = self.local.clone();
+        }
+    }
+
+    fn draw_error_gap(&mut self) -> u64 {
+        let p = self.o.faults.bit_error;
+        if p <= 0.0 {
+            return u64::MAX;
+        }
+        // Geometric gap between flipped bits.
+        let u = self.rng.f64().max(1e-300);
+        (u.ln() / (1.0 - p).ln()).floor() as u64
+    }
+
+    fn inject_bit_errors(&mut self, data: &mut [u8]) {
+        if self.o.faults.bit_error <= 0.0 {
+            return;
+        }
+        let mut bit = 0u64;
+        let total = data.len() as u64 * 8;
+        loop {
+            let gap = self.bits_to_next_error;
+            if bit + gap >= total {
+                self.bits_to_next_error = gap - (total - bit);
+                return;
+            }
+            bit += gap;
+            data[(bit / 8) as usize] ^= 1 << (bit % 8);
+            self.local.bits_flipped += 1;
+            bit += 1;
+            self.bits_to_next_error = self.draw_error_gap();
+        }
+    }
+
+    fn say(&self, line: &str) {
+        let mut b = Vec::with_capacity(line.len() + 1);
+        b.extend_from_slice(line.as_bytes());
+        b.push(b'\n');
+        self.pty.write(&b);
+    }
+
+    fn ok(&mut self) {
+        if self.o.gcode && self.rng.f64() < self.o.faults.drop_ack {
+            self.local.acks_dropped += 1;
+            return;
+        }
+        self.say("ok");
+    }
+
+    fn handle(&mut self, item: Inbound) {
+        match item {
+            Inbound::Line(l) => self.handle_line(&l),
+            Inbound::Frame(h, payload) => match h.kind {
+                FRAME_DATA => self.handle_data(h.seq, h.offset, &payload),
+                FRAME_ABORT => {
+                    if let Some(rx) = self.rx.take() {
+                        self.say(&format!("layer_abort {}", rx.ann.index));
+                    }
+                    self.parser.binary = false;
+                }
+                _ => {}
+            },
+            Inbound::BadFrame(h) => {
+                self.local.frames_bad += 1;
+                if let Some(rx) = &self.rx {
+                    let have = rx.have();
+                    self.say(&format!("nak {} {}", h.seq, have));
+                }
+            }
+        }
+    }
+
+    fn handle_line(&mut self, line: &str) {
+        let cmd = match parse_command_line(line) {
+            ParsedLine::Corrupt(_) => {
+                self.request_resend("checksum mismatch", true);
+                return;
+            }
+            ParsedLine::Plain(cmd) => cmd.to_string(),
+            ParsedLine::Numbered { n, cmd } => {
+                if let Some(w) = CommandWords::parse(cmd) {
+                    if w.code.eq_ignore_ascii_case("M110") {
+                        self.last_line = w.req('N').unwrap_or(n);
+                        self.ok();
+                        return;
+                    }
+                }
+                if n != self.last_line.wrapping_add(1) {
+                    self.request_resend("Line Number is not Last Line Number+1", true);
+                    return;
+                }
+                if self.o.faults.resend > 0.0 && self.rng.f64() < self.o.faults.resend {
+                    // Pretend the line arrived damaged; half the time without the trailing ok.
+                    let with_ok = self.rng.bool();
+                    self.request_resend("checksum mismatch", with_ok);
+                    return;
+                }
+                self.last_line = n;
+                if self.o.gcode {
+                    self.journal_gcode(n, cmd);
+                }
+                cmd.to_string()
+            }
+        };
+        if self.o.faults.busy > 0.0 && self.rng.f64() < self.o.faults.busy {
+            self.say("echo:busy: processing");
+            std::thread::sleep(Duration::from_millis(20));
+            self.say("echo:busy: processing");
+        }
+        self.execute(&cmd);
+    }
+
+    fn request_resend(&mut self, why: &str, with_ok: bool) {
+        self.local.resends_requested += 1;
+        self.say(&format!("Error:{why}, Last Line: {}", self.last_line));
+        self.say(&format!("Resend: {}", self.last_line.wrapping_add(1)));
+        if with_ok {
+            self.say("ok");
+        }
+    }
+
+    fn journal_gcode(&mut self, line: u32, cmd: &str) {
+        self.local.gcode_lines += 1;
+        if let Some(f) = &mut self.journal_file {
+            let e = GcodeEntry { line, cmd: cmd.to_string() };
+            if let Ok(s) = serde_json::to_string(&e) {
+                let _ = writeln!(f, "{s}");
+            }
+        }
+    }
+
+    fn status(&self) -> PrinterStatus {
+        match &self.job {
+            Some(j) => PrinterStatus {
+                job: Some(j.id.clone()),
+                state: j.state.name().into(),
+                layers: j.layers,
+                last_finished: j.last_finished,
+                next: j.next_rx,
+                free: self.o.slots - j.slots.len() as u32,
+            },
+            None => PrinterStatus {
+                job: None,
+                state: "idle".into(),
+                layers: 0,
+                last_finished: None,
+                next: 0,
+                free: self.o.slots,
+            },
+        }
+    }
+
+    fn execute(&mut self, cmd: &str) {
+        let Some(w) = CommandWords::parse(cmd) else {
+            self.ok();
+            return;
+        };
+        let code = w.code.to_ascii_uppercase();
+        let result: Result<(), String> = match code.as_str() {
+            "M115" => {
+                let c = self.caps().to_line();
+                self.say(&c);
+                Ok(())
+            }
+            "M105" => {
+                self.say("ok T:25.0 /0.0");
+                return;
+            }
+            "M6000" if !self.o.gcode => self.start_job(&w),
+            "M6001" if !self.o.gcode => self.announce_layer(&w),
+            "M6003" if !self.o.gcode => {
+                let s = self.status().to_line();
+                self.say(&s);
+                Ok(())
+            }
+            "M6005" | "M6006" | "M6007" if !self.o.gcode => self.control(&code),
+            c if c.starts_with('G') || c.starts_with('M') || c.starts_with('T') => {
+                if self.o.gcode || matches!(c, "G28" | "G90" | "G91" | "G92" | "M17" | "M18" | "M84") {
+                    Ok(())
+                } else {
+                    self.say(&format!("echo:Unknown command: \"{cmd}\""));
+                    Ok(())
+                }
+            }
+            _ => Err(format!("unknown command \"{cmd}\"")),
+        };
+        if let Err(e) = result {
+            self.say(&format!("Error:{e}"));
+        }
+        self.ok();
+    }
+
+    fn start_job(&mut self, w: &CommandWords<'_>) -> Result<(), String> {
+        let id: String = w.req('J')?;
+        let layers: u32 = w.req('L')?;
+        if layers == 0 {
+            return Err("M6000 L0: a job needs at least one layer".into());
+        }
+        if let Some(j) = &self.job {
+            let active = matches!(j.state, JobState::Printing | JobState::Paused | JobState::Fault);
+            let untouched = j.next_rx == 0 && j.last_finished.is_none();
+            if active && !(j.id == id && untouched) {
+                return Err(format!(
+                    "printer busy with job {} (layer {} of {}); cancel it first (M6007)",
+                    j.id,
+                    j.last_finished.map_or(0, |l| l + 1),
+                    j.layers
+                ));
+            }
+        }
+        self.job = Some(Job {
+            id,
+            layers,
+            next_rx: 0,
+            last_finished: None,
+            slots: VecDeque::new(),
+            state: JobState::Printing,
+        });
+        self.starving_since = None;
+        Ok(())
+    }
+
+    fn announce_layer(&mut self, w: &CommandWords<'_>) -> Result<(), String> {
+        let ann = LayerAnnounce::from_words(w)?;
+        let slots = self.o.slots as usize;
+        let max_payload = self.o.max_payload;
+        let j = self.job.as_mut().ok_or("no job: send M6000 first")?;
+        if matches!(j.state, JobState::Finished | JobState::Cancelled) {
+            return Err(format!("job {} is {}", j.id, j.state.name()));
+        }
+        if ann.index < j.next_rx {
+            return Err(format!("layer {} already stored; next is {}", ann.index, j.next_rx));
+        }
+        if ann.index != j.next_rx {
+            return Err(format!("layer {} out of order; next is {}", ann.index, j.next_rx));
+        }
+        if ann.index >= j.layers {
+            return Err(format!("layer {} beyond the job's {} layers", ann.index, j.layers));
+        }
+        if j.slots.len() >= slots {
+            return Err("no free layer slot".into());
+        }
+        if ann.frame_payload == 0 || ann.frame_payload > max_payload {
+            return Err(format!("frame payload {} outside 1..={max_payload}", ann.frame_payload));
+        }
+        if ann.size > 256 << 20 {
+            return Err(format!("layer of {} bytes is too large", ann.size));
+        }
+        let frames = (ann.size as usize).div_ceil(ann.frame_payload as usize).max(1);
+        self.rx = Some(Rx {
+            data: vec![0; ann.size as usize],
+            got: vec![false; frames],
+            contiguous: 0,
+            last_activity: Instant::now(),
+            ann,
+        });
+        self.parser.binary = true;
+        if self.rx.as_ref().is_some_and(|r| r.ann.size == 0) {
+            // An empty mask needs no frames.
+            self.finish_rx();
+        }
+        Ok(())
+    }
+
+    fn control(&mut self, code: &str) -> Result<(), String> {
+        let j = self.job.as_mut().ok_or("no job")?;
+        match code {
+            "M6005" => {
+                if j.state == JobState::Printing {
+                    j.state = JobState::Paused;
+                }
+            }
+            "M6006" => {
+                if matches!(j.state, JobState::Paused | JobState::Fault) {
+                    j.state = JobState::Printing;
+                }
+            }
+            _ => {
+                if matches!(j.state, JobState::Printing | JobState::Paused | JobState::Fault) {
+                    j.state = JobState::Cancelled;
+                    j.slots.clear();
+                    // Stop at once: the layer exposing now is abandoned (not journaled if unexposed).
+                    self.exec = None;
+                    self.rx = None;
+                    self.parser.binary = false;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn handle_data(&mut self, seq: u16, offset: u32, payload: &[u8]) {
+        self.local.frames_ok += 1;
+        let Some(rx) = &mut self.rx else { return };
+        rx.last_activity = Instant::now();
+        let f = rx.ann.frame_payload as usize;
+        let off = offset as usize;
+        let k = off / f;
+        let want = f.min(rx.data.len().saturating_sub(off));
+        if off % f != 0 || k >= rx.got.len() || payload.len() != want {
+            let have = rx.have();
+            self.say(&format!("nak {seq} {have}"));
+            return;
+        }
+        rx.data[off..off + want].copy_from_slice(payload);
+        rx.got[k] = true;
+        while rx.contiguous < rx.got.len() && rx.got[rx.contiguous] {
+            rx.contiguous += 1;
+        }
+        let have = rx.have();
+        let complete = rx.contiguous == rx.got.len();
+        if !complete && self.rng.f64() < self.o.faults.drop_ack {
+            self.local.acks_dropped += 1;
+        } else {
+            self.say(&format!("ack {seq} {have}"));
+        }
+        if complete {
+            self.finish_rx();
+        }
+    }
+
+    fn finish_rx(&mut self) {
+        let Some(rx) = self.rx.take() else { return };
+        self.parser.binary = false;
+        let crc = crc32fast::hash(&rx.data);
+        if crc != rx.ann.crc {
+            self.say(&format!("layer_bad {} crc={crc:08x}", rx.ann.index));
+            return;
+        }
+        let index = rx.ann.index;
+        if let Some(j) = &mut self.job {
+            j.slots.push_back(StoredLayer { ann: rx.ann, crc });
+            j.next_rx = index + 1;
+        }
+        self.say(&format!("layer_ok {index}"));
+        self.step_exec();
+    }
+
+    fn check_rx_timeout(&mut self) {
+        if self.rx.as_ref().is_some_and(|r| r.last_activity.elapsed() > RX_TIMEOUT) {
+            let rx = self.rx.take().unwrap();
+            self.parser.binary = false;
+            self.say(&format!("layer_abort {}", rx.ann.index));
+            self.say("Error:transfer timeout");
+        }
+    }
+
+    fn scaled(&self, s: f64) -> Duration {
+        Duration::from_secs_f64((s * self.o.time_scale).max(0.0))
+    }
+
+    /// Advance the layer executor as far as the clock allows.
+    fn step_exec(&mut self) {
+        loop {
+            let now = Instant::now();
+            if let Some(e) = &self.exec {
+                if now < e.phase_end {
+                    return;
+                }
+                let ann = &e.layer.ann;
+                let move_s =
+                    |speed: f32| if speed > 0.0 { ann.lift_mm as f64 / speed as f64 * 60.0 } else { 0.0 };
+                let (next, dur) = match e.phase {
+                    Phase::LightOff => (Some(Phase::Expose), ann.exposure_s as f64),
+                    Phase::Expose => (Some(Phase::Lift), move_s(ann.lift_speed_mm_min)),
+                    Phase::Lift => (Some(Phase::Retract), move_s(ann.retract_speed_mm_min)),
+                    Phase::Retract => (None, 0.0),
+                };
+                let (phase, phase_end) = (e.phase, e.phase_end);
+                if phase == Phase::Expose {
+                    self.journal_layer();
+                }
+                match next {
+                    Some(p) => {
+                        let end = phase_end + self.scaled(dur);
+                        if let Some(e) = self.exec.as_mut() {
+                            e.phase = p;
+                            e.phase_end = end;
+                        }
+                    }
+                    None => self.finish_layer(),
+                }
+                continue;
+            }
+            let Some(j) = &mut self.job else { return };
+            if j.state != JobState::Printing {
+                self.starving_since = None;
+                return;
+            }
+            let Some(layer) = j.slots.pop_front() else {
+                let waiting = j.last_finished.is_some() && j.last_finished.map_or(0, |l| l + 1) < j.layers;
+                if waiting && self.starving_since.is_none() {
+                    self.starving_since = Some(now);
+                }
+                return;
+            };
+            let ahead = j.slots.len() as u32;
+            if let Some(t) = self.starving_since.take() {
+                self.local.starved += 1;
+                if self.o.time_scale > 0.0 {
+                    self.local.starved_s += t.elapsed().as_secs_f64() / self.o.time_scale;
+                }
+            }
+            self.local.max_ahead = self.local.max_ahead.max(ahead);
+            self.local.sum_ahead += ahead as u64;
+            let index = layer.ann.index;
+            let end = now + self.scaled(layer.ann.light_off_delay_s as f64);
+            self.exec = Some(Exec { layer, phase: Phase::LightOff, phase_end: end });
+            self.say(&format!("layer_start {index}"));
+        }
+    }
+
+    fn journal_layer(&mut self) {
+        let (Some(e), Some(j)) = (&self.exec, &self.job) else { return };
+        let entry = JournalEntry {
+            job: j.id.clone(),
+            index: e.layer.ann.index,
+            z: e.layer.ann.z_mm,
+            exposure: e.layer.ann.exposure_s,
+            crc: e.layer.crc,
+        };
+        if let Some(f) = &mut self.journal_file {
+            if let Ok(s) = serde_json::to_string(&entry) {
+                let _ = writeln!(f, "{s}");
+            }
+        }
+        if let Ok(mut jl) = self.journal.lock() {
+            jl.push(entry);
+        }
+        self.local.layers_executed += 1;
+    }
+
+    fn finish_layer(&mut self) {
+        let Some(e) = self.exec.take() else { return };
+        let index = e.layer.ann.index;
+        let slots = self.o.slots;
+        let Some(j) = &mut self.job else { return };
+        j.last_finished = Some(index);
+        let free = slots - j.slots.len() as u32 - u32::from(self.rx.is_some());
+        let done = index + 1 >= j.layers;
+        if done {
+            j.state = JobState::Finished;
+        }
+        let id = j.id.clone();
+        self.say(&format!("layer_done {index} free={free}"));
+        if done {
+            self.say(&format!("job_done {id}"));
+        }
+        let f = self.o.faults.clone();
+        if f.error_at == Some(index) && !self.faults_fired.2 {
+            self.faults_fired.2 = true;
+            if let Some(j) = &mut self.job {
+                if j.state == JobState::Printing {
+                    j.state = JobState::Fault;
+                }
+            }
+            self.say("Error:fault resin low");
+        }
+        if f.reboot_at == Some(index) && !self.faults_fired.1 {
+            self.faults_fired.1 = true;
+            self.reboot();
+        } else if f.disconnect_at == Some(index) && !self.faults_fired.0 {
+            self.faults_fired.0 = true;
+            self.disconnect();
+        }
+    }
+
+    fn reboot(&mut self) {
+        self.local.reboots += 1;
+        self.job = None;
+        self.rx = None;
+        self.exec = None;
+        self.starving_since = None;
+        self.parser.reset();
+        self.last_line = 0;
+        self.boot_id = self.rng.u64(..);
+        std::thread::sleep(Duration::from_millis(20));
+        self.say("start");
+        let c = self.caps().to_line();
+        self.say(&c);
+    }
+
+    fn disconnect(&mut self) {
+        self.local.disconnects += 1;
+        // The line is gone: any transfer in progress is lost, the job and slots are kept.
+        self.rx = None;
+        self.parser.reset();
+        match Pty::open(&self.o.link) {
+            Ok(p) => self.pty = p, // the old pair closes here: the host sees a hang-up
+            Err(e) => tracing::error!("mock printer: cannot reopen its pty: {e}"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn faults_parse_and_reject_nonsense() {
+        let f =
+            Faults::parse("bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02").unwrap();
+        assert_eq!(f.bit_error, 1e-5);
+        assert_eq!(f.disconnect_at, Some(120));
+        assert_eq!(f.reboot_at, Some(300));
+        assert!(Faults::parse("drop-ack=2").is_err());
+        assert!(Faults::parse("gremlins=1").is_err());
+        assert!(Faults::parse("reboot-at=x").is_err());
+    }
+}
