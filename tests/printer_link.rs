@@ -120,3 +120,139 @@ fn a_full_job_reaches_the_printer_layer_for_layer() {
     assert_eq!(st.frames_bad, 0);
     eprintln!("clean job: {:?} {st:?}", t.elapsed());
 }
+
+fn faulty_job(
+    faults: &str,
+    seed: u64,
+    layers: u32,
+    id: &str,
+) -> (PrintOutcome, Vec<PrintEvent>, Vec<JournalEntry>, Vec<JournalEntry>, MockPrinter, tempfile::TempDir) {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mock(dir.path(), Faults::parse(faults).unwrap(), seed);
+    let job = synthetic_job(layers, seed);
+    let want = expected_journal(&job, id);
+    let (outcome, events) = run_print(m.link(), job, id, |_| {});
+    let got = read_journal(&dir.path().join("journal.jsonl")).unwrap();
+    (outcome, events, got, want, m, dir)
+}
+
+#[test]
+fn bit_errors_at_1e_5_are_resent_and_the_job_is_intact() {
+    let (outcome, events, got, want, m, _d) = faulty_job("bit-error=1e-5", 11, 50, "bits");
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 50 });
+    assert_eq!(got, want);
+    let st = m.stats();
+    assert!(st.bits_flipped > 20, "the fault fired: {st:?}");
+    assert!(st.frames_bad > 0, "{st:?}");
+    assert!(events.iter().any(|e| matches!(e, PrintEvent::FrameResent { .. })));
+}
+
+#[test]
+fn dropped_acks_at_one_percent_lose_nothing() {
+    let (outcome, _events, got, want, m, _d) = faulty_job("drop-ack=0.01", 12, 50, "acks");
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 50 });
+    assert_eq!(got, want);
+    assert!(m.stats().acks_dropped > 5, "{:?}", m.stats());
+}
+
+#[test]
+fn a_disconnect_mid_job_reconnects_and_resumes_without_repeating_or_skipping() {
+    let at = fastrand::Rng::with_seed(99).u32(5..40);
+    let (outcome, events, got, want, m, _d) = faulty_job(&format!("disconnect-at={at}"), 13, 50, "disc");
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 50 });
+    assert_eq!(m.stats().disconnects, 1);
+    // One for one: no layer exposed twice, none skipped.
+    assert_eq!(got, want);
+    assert!(events.iter().any(|e| matches!(e, PrintEvent::Reconnected { .. })), "disconnect at {at}");
+}
+
+#[test]
+fn a_reboot_mid_job_ends_it_interrupted_at_the_last_finished_layer() {
+    let (outcome, _events, got, want, m, _d) = faulty_job("reboot-at=17", 14, 40, "boot");
+    assert_eq!(m.stats().reboots, 1);
+    match outcome {
+        PrintOutcome::Interrupted { last_finished, .. } => assert_eq!(last_finished, Some(17)),
+        other => panic!("expected interrupted, got {other:?}"),
+    }
+    assert_eq!(got, want[..18].to_vec());
+}
+
+#[test]
+fn a_printer_fault_pauses_the_job_until_resumed() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mock(dir.path(), Faults::parse("error-at=9").unwrap(), 15);
+    let job = synthetic_job(20, 15);
+    let want = expected_journal(&job, "fault");
+    let journal = dir.path().join("journal.jsonl");
+    let j2 = journal.clone();
+    let (outcome, events) = run_print(m.link(), job, "fault", move |c| {
+        // Wait for the fault to hold the printer at layer 9, check it stays there, then resume.
+        let t = Instant::now();
+        while read_journal(&j2).map(|j| j.len()).unwrap_or(0) < 10 && t.elapsed() < Duration::from_secs(20) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(read_journal(&j2).unwrap().len(), 10, "no layer runs while the fault stands");
+        c.resume();
+    });
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 20 });
+    assert!(events.iter().any(|e| matches!(e, PrintEvent::PrinterError(r) if r.contains("resin"))));
+    assert_eq!(read_journal(&journal).unwrap(), want);
+}
+
+#[test]
+fn pause_holds_the_printer_and_resume_finishes_the_job() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = MockOptions::new(dir.path().join("printer0"));
+    o.time_scale = 0.002;
+    o.journal = Some(dir.path().join("journal.jsonl"));
+    let m = MockPrinter::spawn(o).unwrap();
+    let job = synthetic_job(30, 16);
+    let want = expected_journal(&job, "pause");
+    let journal = dir.path().join("journal.jsonl");
+    let j2 = journal.clone();
+    let (outcome, events) = run_print(m.link(), job, "pause", move |c| {
+        let t = Instant::now();
+        while read_journal(&j2).map(|j| j.len()).unwrap_or(0) < 5 && t.elapsed() < Duration::from_secs(20) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        c.pause();
+        // The layer exposing when the pause arrives may finish; then nothing moves.
+        std::thread::sleep(Duration::from_millis(200));
+        let held = read_journal(&j2).unwrap().len();
+        std::thread::sleep(Duration::from_millis(400));
+        assert_eq!(read_journal(&j2).unwrap().len(), held, "paused printer kept exposing");
+        assert!(held < 30);
+        c.resume();
+    });
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 30 });
+    assert!(events.iter().any(|e| matches!(e, PrintEvent::Paused(_))));
+    assert!(events.iter().any(|e| matches!(e, PrintEvent::Resumed)));
+    assert_eq!(read_journal(&journal).unwrap(), want);
+}
+
+#[test]
+fn cancel_stops_the_job_and_reports_the_last_layer() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = MockOptions::new(dir.path().join("printer0"));
+    o.time_scale = 0.002;
+    o.journal = Some(dir.path().join("journal.jsonl"));
+    let m = MockPrinter::spawn(o).unwrap();
+    let job = synthetic_job(40, 17);
+    let want = expected_journal(&job, "cancel");
+    let j2 = dir.path().join("journal.jsonl");
+    let (outcome, _events) = run_print(m.link(), job, "cancel", move |c| {
+        let t = Instant::now();
+        while read_journal(&j2).map(|j| j.len()).unwrap_or(0) < 8 && t.elapsed() < Duration::from_secs(20) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        c.cancel();
+    });
+    let PrintOutcome::Cancelled { last_finished } = outcome else { panic!("{outcome:?}") };
+    std::thread::sleep(Duration::from_millis(300));
+    let got = read_journal(&dir.path().join("journal.jsonl")).unwrap();
+    assert!(got.len() >= 8 && got.len() < 40, "{}", got.len());
+    assert_eq!(got, want[..got.len()].to_vec());
+    // The printer proves where it stopped.
+    assert!(last_finished.is_some_and(|l| l as usize + 1 >= got.len() - 1 && (l as usize) < got.len()));
+}

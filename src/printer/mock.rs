@@ -648,14 +648,20 @@ impl Machine {
                 self.request_resend("checksum mismatch", true);
                 return;
             }
-            ParsedLine::Plain(cmd) => cmd.to_string(),
+            ParsedLine::Plain(cmd) => {
+                if let Some(w) = CommandWords::parse(cmd).filter(|w| w.code.eq_ignore_ascii_case("M110")) {
+                    self.last_line = w.req('N').unwrap_or(0);
+                    self.ok();
+                    return;
+                }
+                cmd.to_string()
+            }
             ParsedLine::Numbered { n, cmd } => {
-                if let Some(w) = CommandWords::parse(cmd) {
-                    if w.code.eq_ignore_ascii_case("M110") {
-                        self.last_line = w.req('N').unwrap_or(n);
-                        self.ok();
-                        return;
-                    }
+                if let Some(w) = CommandWords::parse(cmd).filter(|w| w.code.eq_ignore_ascii_case("M110")) {
+                    // Marlin: `N<n> M110 N<k>` sets the last line to k (to n without N).
+                    self.last_line = w.req('N').unwrap_or(n);
+                    self.ok();
+                    return;
                 }
                 if n != self.last_line.wrapping_add(1) {
                     self.request_resend("Line Number is not Last Line Number+1", true);
