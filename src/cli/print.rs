@@ -1,10 +1,133 @@
-//! `lampshade print`.
+//! `lampshade print`: stream a sliced job to a printer.
+
+use crate::printer::host::{control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start};
+use std::path::PathBuf;
+use std::time::Duration;
 
 /// Arguments of `lampshade print`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Serial port of the printer (/dev/ttyACM0, /dev/ttyUSB0, a mock printer's link).
+    #[arg(long)]
+    pub port: String,
+    /// The sliced job (.goo).
+    #[arg(long)]
+    pub job: PathBuf,
+    /// Line rate (UART); also used to check the link keeps up with the printer.
+    #[arg(long, default_value_t = 115200)]
+    pub baud: u32,
+    /// Continue the job the printer holds from the layer it reports it needs next.
+    #[arg(long)]
+    pub resume: bool,
+}
 
 /// Run `lampshade print`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`lampshade print` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let job = crate::slice::format::goo::open_job(&args.job)?;
+    let job_id = job_id_for(&args.job);
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let mut session = PrintSession::connect(&args.port, args.baud, ConnectOptions::default()).await?;
+        let c = session.capabilities().clone();
+        eprintln!(
+            "printer {} ({}) on {}: {}x{} px at {} µm, {} layer slots, {} B frames",
+            c.printer,
+            c.firmware,
+            args.port,
+            c.resolution.0,
+            c.resolution.1,
+            c.pitch_um,
+            c.slots,
+            c.max_payload
+        );
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (control, control_rx) = control_channel();
+        let ctrl = control.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("cancelling…");
+                ctrl.cancel();
+            }
+        });
+        let printer = tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                report(&e);
+            }
+        });
+        let start = if args.resume { Start::Resume } else { Start::Beginning };
+        let outcome = session.print(&job_id, job, start, tx, control_rx).await;
+        drop(control);
+        let _ = printer.await;
+        match outcome? {
+            PrintOutcome::Finished { layers } => {
+                eprintln!("finished: {layers} layers");
+                Ok(())
+            }
+            PrintOutcome::Interrupted { last_finished, reason } => {
+                anyhow::bail!("interrupted after layer {}: {reason}", fmt_layer(last_finished))
+            }
+            PrintOutcome::Cancelled { last_finished } => {
+                anyhow::bail!("cancelled after layer {}", fmt_layer(last_finished))
+            }
+            PrintOutcome::Failed { reason, last_finished } => {
+                anyhow::bail!("failed after layer {}: {reason}", fmt_layer(last_finished))
+            }
+        }
+    })
+}
+
+/// The job id the printer keeps: the file name (without spaces) and its size, so a resume
+/// refuses a different file under the same name.
+fn job_id_for(path: &std::path::Path) -> String {
+    let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "job".into());
+    let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let stem: String = stem
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' })
+        .collect();
+    format!("{stem}-{size:x}")
+}
+
+fn fmt_layer(l: Option<u32>) -> String {
+    l.map_or("none".into(), |l| l.to_string())
+}
+
+fn fmt_dur(d: Duration) -> String {
+    let s = d.as_secs();
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+fn report(e: &PrintEvent) {
+    match e {
+        PrintEvent::LinkCheck { message, too_slow, .. } => {
+            if *too_slow {
+                eprintln!("warning: {message}");
+            } else {
+                eprintln!("{message}");
+            }
+        }
+        PrintEvent::LayerFinished(p) => eprintln!(
+            "layer {} of {} ({:.1} %), elapsed {}, ETA {}, link {:.1} KB/s, {} ahead",
+            p.layer,
+            p.total,
+            p.percent,
+            fmt_dur(p.elapsed),
+            p.eta.map_or("?".into(), fmt_dur),
+            p.throughput_bps / 1e3,
+            p.ahead
+        ),
+        PrintEvent::Paused(why) => eprintln!("paused: {why}"),
+        PrintEvent::Resumed => eprintln!("resumed"),
+        PrintEvent::PrinterError(why) => eprintln!("printer error: {why}"),
+        PrintEvent::Reconnecting { attempt, reason } => {
+            eprintln!("link lost ({reason}); reconnect attempt {attempt}")
+        }
+        PrintEvent::Reconnected { next, last_finished } => {
+            eprintln!(
+                "reconnected: printer finished layer {}, sending from layer {next}",
+                fmt_layer(*last_finished)
+            )
+        }
+        PrintEvent::LayerSent { .. } | PrintEvent::LayerStarted(_) | PrintEvent::FrameResent { .. } => {}
+    }
 }

@@ -1,0 +1,119 @@
+//! The real binary: `mock-printer` in plain G-code mode with injected resend requests, dropped
+//! oks and busy keep-alives, and `send` streaming a file to it.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
+
+struct Mock(Child);
+
+impl Drop for Mock {
+    fn drop(&mut self) {
+        let _ =
+            nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.0.id() as i32), nix::sys::signal::SIGTERM);
+        let _ = self.0.wait();
+    }
+}
+
+fn start_mock(link: &Path, extra: &[&str]) -> Mock {
+    let child = Command::new(BIN)
+        .arg("mock-printer")
+        .arg("--link")
+        .arg(link)
+        .args(extra)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while !link.exists() {
+        assert!(t.elapsed() < Duration::from_secs(5), "mock printer did not place its link");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Mock(child)
+}
+
+#[test]
+fn send_delivers_every_line_once_in_order_despite_resends_and_lost_oks() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("printer0");
+    let journal = dir.path().join("gcode.jsonl");
+    let _m = start_mock(
+        &link,
+        &[
+            "--gcode",
+            "--journal",
+            journal.to_str().unwrap(),
+            "--faults",
+            "resend=0.05,drop-ack=0.02,busy=0.02",
+            "--seed",
+            "5",
+        ],
+    );
+    let mut text = String::from("; lampshade test file\nG28\nG90\n");
+    let mut want = vec!["G28".to_string(), "G90".to_string()];
+    for i in 0..300 {
+        let c = format!("G1 Z{:.2} F{}", 0.05 * i as f64, 300 + i);
+        text.push_str(&format!("{c} ; layer {i}\n"));
+        want.push(c);
+    }
+    text.push_str("M84\n");
+    want.push("M84".into());
+    let file = dir.path().join("job.gcode");
+    std::fs::write(&file, text).unwrap();
+    let out = Command::new(BIN)
+        .args(["send", "--port", link.to_str().unwrap(), "--ok-timeout-ms", "150"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let got: Vec<(u32, String)> = std::fs::read_to_string(&journal)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["line"].as_u64().unwrap() as u32, v["cmd"].as_str().unwrap().to_string())
+        })
+        .collect();
+    let want: Vec<(u32, String)> = want.into_iter().enumerate().map(|(i, c)| (i as u32 + 1, c)).collect();
+    assert_eq!(got, want);
+    // The faults fired and were handled: the summary names them.
+    let count = |label: &str| -> u32 {
+        let i = stderr.find(label).unwrap_or_else(|| panic!("no `{label}` in {stderr}"));
+        let head = stderr[..i].trim_end();
+        let digits: String = head.chars().rev().take_while(|c| c.is_ascii_digit()).collect();
+        digits.chars().rev().collect::<String>().parse().unwrap()
+    };
+    assert!(count(" resent on request") > 3, "{stderr}");
+    assert!(count(" lost oks recovered") > 1, "{stderr}");
+    assert!(count(" busy)") > 1, "{stderr}");
+}
+
+#[test]
+fn send_to_a_missing_port_fails_fast_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a.gcode");
+    std::fs::write(&file, "G28\n").unwrap();
+    let t = Instant::now();
+    let out = Command::new(BIN).args(["send", "--port", "/dev/no-such-printer"]).arg(&file).output().unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("/dev/no-such-printer") && stderr.contains("no such serial port"), "{stderr}");
+    assert!(t.elapsed() < Duration::from_secs(2));
+}
+
+#[test]
+fn mock_printer_refuses_bad_arguments_clearly() {
+    let out =
+        Command::new(BIN).args(["mock-printer", "--link", "/tmp/x", "--printer", "nope"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown printer `nope`"));
+    let out = Command::new(BIN)
+        .args(["mock-printer", "--link", "/tmp/x", "--faults", "drop-ack=7"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("probability"));
+}
