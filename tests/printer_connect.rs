@@ -57,10 +57,10 @@ fn a_device_that_does_not_speak_the_protocol_is_named_within_seconds() {
         let mut buf = [0u8; 256];
         while !done2.load(std::sync::atomic::Ordering::Relaxed) {
             let mut fds = [nix::poll::PollFd::new(master.as_fd(), nix::poll::PollFlags::POLLIN)];
-            if nix::poll::poll(&mut fds, nix::poll::PollTimeout::from(100u16)).unwrap_or(0) > 0 {
-                if nix::unistd::read(&master, &mut buf).is_ok() {
-                    let _ = nix::unistd::write(&master, b"AT OK\r\nNO CARRIER\r\n");
-                }
+            if nix::poll::poll(&mut fds, nix::poll::PollTimeout::from(100u16)).unwrap_or(0) > 0
+                && nix::unistd::read(&master, &mut buf).is_ok()
+            {
+                let _ = nix::unistd::write(&master, b"AT OK\r\nNO CARRIER\r\n");
             }
         }
     });

@@ -256,3 +256,103 @@ fn cancel_stops_the_job_and_reports_the_last_layer() {
     // The printer proves where it stopped.
     assert!(last_finished.is_some_and(|l| l as usize + 1 >= got.len() - 1 && (l as usize) < got.len()));
 }
+
+/// Connect, retrying while a previous session's port handles are still closing.
+async fn connect_retry(port: &str) -> PrintSession {
+    let t = Instant::now();
+    loop {
+        match PrintSession::connect(port, 921600, fast_opts()).await {
+            Ok(s) => return s,
+            Err(e) if t.elapsed() < Duration::from_secs(3) => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+}
+
+#[test]
+fn a_restarted_host_resumes_only_where_the_printer_proves_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = MockOptions::new(dir.path().join("printer0"));
+    o.time_scale = 0.002;
+    o.journal = Some(dir.path().join("journal.jsonl"));
+    let m = MockPrinter::spawn(o).unwrap();
+    let port = m.link().to_str().unwrap().to_string();
+    let job = synthetic_job(30, 21);
+    let want = expected_journal(&job, "restart");
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        // First host: dies (its future is dropped) somewhere mid-job, mid-transfer or not.
+        let mut s = connect_retry(&port).await;
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        let r = tokio::time::timeout(
+            Duration::from_millis(150),
+            s.print("restart", Box::new(job.clone()), Start::Beginning, tx, crx),
+        )
+        .await;
+        assert!(r.is_err(), "the job should still be running when the host dies");
+        drop(s);
+        // A different job id is refused: the printer holds "restart".
+        let mut s = connect_retry(&port).await;
+        let st = s.status().await.unwrap();
+        assert_eq!(st.job.as_deref(), Some("restart"));
+        assert!(st.next > 0 && st.next < 30, "{st:?}");
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        let e = s.print("other", Box::new(job.clone()), Start::Resume, tx, crx).await.unwrap_err();
+        assert!(e.to_string().contains("cannot resume job other"), "{e}");
+        // The right job resumes from the printer's own record.
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        let out = s.print("restart", Box::new(job.clone()), Start::Resume, tx, crx).await.unwrap();
+        assert_eq!(out, PrintOutcome::Finished { layers: 30 });
+    });
+    assert_eq!(read_journal(&dir.path().join("journal.jsonl")).unwrap(), want);
+}
+
+#[test]
+fn the_mock_answers_garbage_and_bad_commands_with_errors_and_keeps_working() {
+    use std::io::{Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let m = mock(dir.path(), Faults::default(), 3);
+    {
+        let mut p = serialport::new(m.link().to_str().unwrap(), 115200)
+            .timeout(Duration::from_millis(100))
+            .open_native()
+            .unwrap();
+        let mut noise = vec![0u8; 20_000];
+        fastrand::Rng::with_seed(4).fill(&mut noise);
+        p.write_all(&noise).unwrap();
+        p.write_all(b"\nM110 N0\nN1 M6001 L0 S10*1\nN1 M6001 L0 S10*").unwrap();
+        let cs = lampshade::printer::protocol::line_checksum("N1 M6001 L0 S10");
+        p.write_all(
+            format!("{cs}\nN2 M6000 J L0*{}\n", lampshade::printer::protocol::line_checksum("N2 M6000 J L0"))
+                .as_bytes(),
+        )
+        .unwrap();
+        p.write_all(b"FROB 12\nM6001 L0 S10 F4096 C0 Z1 E1 D1 H1 U1 R1 P1\n").unwrap();
+        let mut got = String::new();
+        let t = Instant::now();
+        let mut buf = [0u8; 1024];
+        while t.elapsed() < Duration::from_millis(800) {
+            if let Ok(n) = p.read(&mut buf) {
+                got.push_str(&String::from_utf8_lossy(&buf[..n]));
+            }
+        }
+        assert!(got.contains("Error:checksum mismatch") && got.contains("Resend: 1"), "{got}");
+        assert!(got.contains("Error:M6001 needs C"), "{got}");
+        assert!(got.contains("Error:no job"), "{got}");
+        assert!(got.contains("Error:M6000 L0"), "{got}");
+        assert!(got.contains("Error:unknown command"), "{got}");
+    }
+    assert!(m.is_running());
+    std::thread::sleep(Duration::from_millis(100));
+    let job = synthetic_job(5, 5);
+    let want = expected_journal(&job, "after");
+    let (out, _) = run_print(m.link(), job, "after", |_| {});
+    assert_eq!(out, PrintOutcome::Finished { layers: 5 });
+    assert_eq!(read_journal(&dir.path().join("journal.jsonl")).unwrap(), want);
+}

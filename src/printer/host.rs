@@ -383,7 +383,7 @@ impl PrintSession {
     /// Ask the printer which job it holds and which layer it last finished (daemon restart).
     pub async fn status(&mut self) -> Result<PrinterStatus, HostError> {
         let mut tr = Tracker::detached();
-        self.conn.status(&mut tr).await
+        self.conn.status(&mut tr, &self.opts).await
     }
 
     /// Stream `job` (id `job_id`, no spaces) to the printer and follow it to the end.
@@ -414,7 +414,7 @@ impl PrintSession {
                 tr.next_to_send = 0;
             }
             Start::Resume => {
-                let st = self.conn.status(&mut tr).await?;
+                let st = self.conn.status(&mut tr, &self.opts).await?;
                 if st.job.as_deref() != Some(job_id.as_str()) || st.layers != total {
                     return Err(HostError::ResumeRefused { job: job_id, printer: st.to_line() });
                 }
@@ -424,7 +424,6 @@ impl PrintSession {
                 tr.sync(&st, slots);
             }
         }
-        let mut attempt = 0u32;
         loop {
             let r = self.run_job(job.as_mut(), &mut tr, &mut control).await;
             match r {
@@ -438,13 +437,10 @@ impl PrintSession {
                 Err(HostError::Cancelled) => {
                     return Ok(self.cancel_job(&mut tr).await);
                 }
-                Err(HostError::Lost(why)) => {
-                    attempt += 1;
-                    match self.reconnect(&mut tr, &job_id, why).await {
-                        Ok(()) => {}
-                        Err(outcome) => return Ok(outcome),
-                    }
-                }
+                Err(HostError::Lost(why)) => match self.reconnect(&mut tr, &job_id, why).await {
+                    Ok(()) => {}
+                    Err(outcome) => return Ok(outcome),
+                },
                 Err(e) => {
                     return Ok(PrintOutcome::Failed {
                         reason: e.to_string(),
@@ -452,7 +448,6 @@ impl PrintSession {
                     });
                 }
             }
-            let _ = attempt;
         }
     }
 
@@ -481,7 +476,7 @@ impl PrintSession {
                             reason: "the printer rebooted while the line was down".into(),
                         });
                     }
-                    match self.conn.status(tr).await {
+                    match self.conn.status(tr, &self.opts).await {
                         Ok(st) if st.job.as_deref() == Some(job_id) => {
                             tr.sync(&st, self.conn.caps.slots);
                             tr.emit(PrintEvent::Reconnected {
@@ -584,7 +579,7 @@ impl PrintSession {
             }
             // Reports can be lost with a line; re-sync from the printer after a quiet spell.
             if idle_since.elapsed() > Duration::from_secs(3) && !paused && tr.fault.is_none() {
-                let st = self.conn.status(tr).await?;
+                let st = self.conn.status(tr, &self.opts).await?;
                 tr.sync(&st, slots);
                 idle_since = Instant::now();
             }
@@ -764,8 +759,8 @@ impl Conn {
         }
     }
 
-    async fn status(&mut self, tr: &mut Tracker) -> Result<PrinterStatus, HostError> {
-        let r = self.command("M6003", tr, &ConnectOptions::default()).await?;
+    async fn status(&mut self, tr: &mut Tracker, opts: &ConnectOptions) -> Result<PrinterStatus, HostError> {
+        let r = self.command("M6003", tr, opts).await?;
         r.lines
             .into_iter()
             .rev()
