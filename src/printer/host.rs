@@ -1023,3 +1023,47 @@ impl Conn {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layers(n: u32, bytes: usize) -> Vec<PrintLayer> {
+        (0..n)
+            .map(|i| PrintLayer {
+                index: i,
+                z_mm: 0.05 * (i + 1) as f32,
+                exposure_s: 2.5,
+                light_off_delay_s: 0.5,
+                lift_mm: 6.0,
+                lift_speed_mm_min: 60.0,
+                retract_speed_mm_min: 180.0,
+                pwm: 255,
+                mask: vec![0x55; bytes],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_slow_link_is_called_out_with_numbers_before_starting() {
+        // 11 s per layer; 200 KB per layer needs 18.2 KB/s, 115200 baud carries 11.4 KB/s.
+        let mut job = layers(10, 200_000);
+        let PrintEvent::LinkCheck { too_slow, needed_bps, line_bps, message, .. } = link_check(&mut job, 115200).unwrap()
+        else {
+            panic!()
+        };
+        assert!(too_slow);
+        assert!((needed_bps - 200_000.0 / 11.0).abs() < 1.0, "{needed_bps}");
+        assert!((line_bps - 11_404.8).abs() < 1.0, "{line_bps}");
+        assert!(message.contains("link too slow") && message.contains("18.2 KB/s") && message.contains("115200"), "{message}");
+        let PrintEvent::LinkCheck { too_slow, .. } = link_check(&mut job, 921600).unwrap() else { panic!() };
+        assert!(!too_slow);
+    }
+
+    #[test]
+    fn layer_time_adds_light_off_exposure_lift_and_retract() {
+        let l = &layers(1, 1)[0];
+        // 0.5 + 2.5 + 6 mm at 60 mm/min (6 s) + 6 mm at 180 mm/min (2 s)
+        assert!((layer_seconds(l) - 11.0).abs() < 1e-9);
+    }
+}
