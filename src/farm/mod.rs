@@ -1,3 +1,5 @@
 //! The print-farm daemon: watcher, spool, scheduler, status, systemd integration.
 //!
 //! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.
+
+pub mod config;

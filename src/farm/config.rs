@@ -1,0 +1,567 @@
+//! `lampshade.toml`: the daemon's settings, parsed strictly (unknown keys and bad values are errors
+//! with line and column), and per-job settings (`<stem>.toml` / `job.toml`).
+
+use serde::{Deserialize, Deserializer, Serialize};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Why a config or job-settings file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A syntax error, unknown key or bad value at a place in the file.
+    #[error("{path}:{line}:{column}: {message}")]
+    At {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// What is wrong there.
+        message: String,
+    },
+    /// A problem not tied to one place (e.g. two printers with one name).
+    #[error("{path}: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// 1-based (line, column) of byte offset `at` in `text`.
+pub fn line_column(text: &str, at: usize) -> (usize, usize) {
+    let at = at.min(text.len());
+    let before = &text[..at];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, col)
+}
+
+fn error_at(path: &Path, text: &str, span: Option<Range<usize>>, message: String) -> ConfigError {
+    match span {
+        Some(s) => {
+            let (line, column) = line_column(text, s.start);
+            ConfigError::At { path: path.to_owned(), line, column, message }
+        }
+        None => ConfigError::Invalid { path: path.to_owned(), message },
+    }
+}
+
+/// Parse TOML text into `T`, turning toml's errors into ones with line and column.
+fn parse_toml<T: serde::de::DeserializeOwned>(path: &Path, text: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| error_at(path, text, e.span(), e.message().trim().to_string()))
+}
+
+/// Whole daemon configuration.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Drop folder and timing.
+    pub spool: SpoolConfig,
+    /// Defaults for lithophane generation.
+    #[serde(default)]
+    pub generate: GenerateDefaults,
+    /// Size and resource limits.
+    #[serde(default)]
+    pub limits: Limits,
+    /// Where status is served.
+    #[serde(default)]
+    pub status: StatusConfig,
+    /// What happens when a printer fails mid-job.
+    #[serde(default)]
+    pub on_printer_failure: FailurePolicy,
+    /// Seconds SIGTERM may take (keep below the unit's `TimeoutStopSec`).
+    #[serde(default = "default_stop_timeout", deserialize_with = "positive_secs")]
+    pub stop_timeout_secs: f64,
+    /// The printers this host drives.
+    #[serde(default, rename = "printer")]
+    pub printers: Vec<PrinterConfig>,
+    /// Material overrides/additions, by name; passed through to the slicer's profiles.
+    #[serde(default)]
+    pub materials: toml::Table,
+    /// Printer-profile overrides/additions, by name; passed through to the slicer's profiles.
+    #[serde(default)]
+    pub profiles: toml::Table,
+}
+
+/// The drop folder and its timing.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpoolConfig {
+    /// Root holding inbox/, work/, done/, failed/.
+    pub root: PathBuf,
+    /// A file is complete when its size and mtime are unchanged this long.
+    #[serde(default = "default_settle", deserialize_with = "positive_secs")]
+    pub settle_secs: f64,
+    /// An image or surface without its partner fails after this long.
+    #[serde(default = "default_pair_timeout", deserialize_with = "positive_secs")]
+    pub pair_timeout_secs: f64,
+    /// Poll the folder instead of using filesystem events (network shares).
+    #[serde(default)]
+    pub poll: bool,
+    /// Rescan interval: the only trigger in poll mode, a safety net otherwise.
+    #[serde(default = "default_poll_interval", deserialize_with = "positive_secs")]
+    pub poll_interval_secs: f64,
+}
+
+impl SpoolConfig {
+    /// Settle time.
+    pub fn settle(&self) -> Duration {
+        Duration::from_secs_f64(self.settle_secs)
+    }
+    /// Pair timeout.
+    pub fn pair_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.pair_timeout_secs)
+    }
+    /// Poll interval.
+    pub fn poll_interval(&self) -> Duration {
+        Duration::from_secs_f64(self.poll_interval_secs)
+    }
+}
+
+/// Grey-to-thickness curve names as written in TOML.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CurveName {
+    /// Thickness linear in grey (paper Eq. 3.8).
+    Linear,
+    /// Transmitted light linear in brightness.
+    BeerLambert,
+}
+
+/// Generation defaults, overridable per job.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct GenerateDefaults {
+    /// Thinnest wall, mm.
+    #[serde(deserialize_with = "positive_mm")]
+    pub tmin: f64,
+    /// Thickest wall, mm.
+    #[serde(deserialize_with = "positive_mm")]
+    pub tmax: f64,
+    /// Grey-to-thickness curve.
+    pub curve: CurveName,
+    /// Fraction of light 1 mm of resin lets through (beer-lambert only), in (0, 1).
+    #[serde(deserialize_with = "unit_fraction")]
+    pub transmission_per_mm: f64,
+    /// Vertex spacing in mm; absent = about one vertex per mapped pixel.
+    #[serde(default, deserialize_with = "optional_positive_mm")]
+    pub spacing_mm: Option<f64>,
+}
+
+impl Default for GenerateDefaults {
+    fn default() -> Self {
+        Self { tmin: 1.0, tmax: 2.4, curve: CurveName::Linear, transmission_per_mm: 0.5, spacing_mm: None }
+    }
+}
+
+/// Size and resource limits.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Limits {
+    /// Refuse surfaces (after refinement) with more triangles.
+    #[serde(deserialize_with = "positive_usize")]
+    pub max_triangles: usize,
+    /// Refuse images with more pixels.
+    #[serde(deserialize_with = "positive_u64")]
+    pub max_pixels: u64,
+    /// Generate/slice jobs running at once (at most).
+    #[serde(deserialize_with = "positive_usize")]
+    pub workers: usize,
+    /// Memory the worker pool may use, MiB; jobs start only while their estimate fits.
+    #[serde(deserialize_with = "positive_u64")]
+    pub memory_budget_mb: u64,
+    /// Thinnest wall a job may ask for, mm.
+    #[serde(deserialize_with = "positive_mm")]
+    pub min_wall_mm: f64,
+    /// Thickest wall a job may ask for, mm.
+    #[serde(deserialize_with = "positive_mm")]
+    pub max_wall_mm: f64,
+    /// Most copies one job may ask for.
+    #[serde(deserialize_with = "positive_u32")]
+    pub max_copies: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_triangles: 4_000_000,
+            max_pixels: 50_000_000,
+            workers: 2,
+            memory_budget_mb: 2048,
+            min_wall_mm: 0.5,
+            max_wall_mm: 6.0,
+            max_copies: 20,
+        }
+    }
+}
+
+/// Where `lampshade status` finds the daemon's state.
+#[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatusConfig {
+    /// status.json, rewritten atomically on every change.
+    pub file: Option<PathBuf>,
+    /// A unix socket answering each connection with the status JSON.
+    pub socket: Option<PathBuf>,
+}
+
+/// What a failed print does with its job.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FailurePolicy {
+    /// Put the job back in the queue for the next printer that fits.
+    #[default]
+    Requeue,
+    /// Move the job to failed/.
+    Fail,
+}
+
+/// One printer on this host.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrinterConfig {
+    /// Name used in job settings and status.
+    pub name: String,
+    /// Serial port (a udev symlink such as /dev/lampshade-saturn-1 is best).
+    pub port: PathBuf,
+    /// Line rate.
+    #[serde(default = "default_baud", deserialize_with = "positive_u32")]
+    pub baud: u32,
+    /// Printer profile name (built-in or from `[profiles]`).
+    pub profile: String,
+    /// Resin loaded.
+    pub material: String,
+    /// Per-printer profile overrides, passed through to the slicer.
+    #[serde(default)]
+    pub overrides: toml::Table,
+}
+
+fn default_stop_timeout() -> f64 {
+    60.0
+}
+fn default_settle() -> f64 {
+    2.0
+}
+fn default_pair_timeout() -> f64 {
+    600.0
+}
+fn default_poll_interval() -> f64 {
+    5.0
+}
+fn default_baud() -> u32 {
+    115_200
+}
+
+fn positive_secs<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    let v = f64::deserialize(d)?;
+    if !(v.is_finite() && v > 0.0 && v < 1.0e7) {
+        return Err(serde::de::Error::custom(format!("{v} is not a positive number of seconds")));
+    }
+    Ok(v)
+}
+fn positive_mm<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    let v = f64::deserialize(d)?;
+    if !(v.is_finite() && v > 0.0 && v <= 100.0) {
+        return Err(serde::de::Error::custom(format!("{v} mm is out of range (0, 100]")));
+    }
+    Ok(v)
+}
+fn optional_positive_mm<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    positive_mm(d).map(Some)
+}
+fn unit_fraction<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    let v = f64::deserialize(d)?;
+    if !(v > 0.0 && v < 1.0) {
+        return Err(serde::de::Error::custom(format!("{v} is not a fraction in (0, 1)")));
+    }
+    Ok(v)
+}
+fn positive_usize<'de, D: Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+    let v = i64::deserialize(d)?;
+    if v <= 0 {
+        return Err(serde::de::Error::custom(format!("{v} must be at least 1")));
+    }
+    Ok(v as usize)
+}
+fn positive_u64<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+    positive_usize(d).map(|v| v as u64)
+}
+fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    let v = positive_usize(d)?;
+    u32::try_from(v).map_err(|_| serde::de::Error::custom(format!("{v} is too large")))
+}
+
+impl Config {
+    /// Read and check a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        Self::parse(path, &text)
+    }
+
+    /// Parse and check config text (`path` only names it in errors).
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let cfg: Config = parse_toml(path, text)?;
+        let locate = |needle: &str| text.find(needle).map(|s| s..s + needle.len());
+        let g = &cfg.generate;
+        if g.tmin >= g.tmax {
+            return Err(error_at(
+                path,
+                text,
+                locate("tmax"),
+                format!("generate.tmax ({}) must be greater than generate.tmin ({})", g.tmax, g.tmin),
+            ));
+        }
+        let l = &cfg.limits;
+        if l.min_wall_mm >= l.max_wall_mm {
+            return Err(error_at(
+                path,
+                text,
+                locate("max_wall_mm"),
+                format!("limits.max_wall_mm ({}) must exceed limits.min_wall_mm ({})", l.max_wall_mm, l.min_wall_mm),
+            ));
+        }
+        if g.tmin < l.min_wall_mm || g.tmax > l.max_wall_mm {
+            return Err(error_at(
+                path,
+                text,
+                locate("tmin"),
+                format!(
+                    "generate.tmin..tmax ({}..{}) lies outside limits {}..{} mm",
+                    g.tmin, g.tmax, l.min_wall_mm, l.max_wall_mm
+                ),
+            ));
+        }
+        let mut names = std::collections::HashSet::new();
+        for p in &cfg.printers {
+            if p.name.is_empty() || p.name.contains(['/', ' ']) {
+                return Err(error_at(
+                    path,
+                    text,
+                    locate(&format!("\"{}\"", p.name)),
+                    format!("printer name {:?} must be non-empty without spaces or '/'", p.name),
+                ));
+            }
+            if !names.insert(p.name.to_lowercase()) {
+                return Err(error_at(
+                    path,
+                    text,
+                    text.rfind(&format!("\"{}\"", p.name)).map(|s| s..s + 1),
+                    format!("two printers are named {:?}", p.name),
+                ));
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// The printer named `name` (case-insensitive).
+    pub fn printer(&self, name: &str) -> Option<&PrinterConfig> {
+        self.printers.iter().find(|p| p.name.eq_ignore_ascii_case(name))
+    }
+}
+
+/// Per-job settings from `<stem>.toml` or `job.toml`; every field optional.
+#[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSettings {
+    /// Thinnest wall, mm.
+    pub tmin: Option<f64>,
+    /// Thickest wall, mm.
+    pub tmax: Option<f64>,
+    /// Grey-to-thickness curve.
+    pub curve: Option<CurveName>,
+    /// Print on this printer only.
+    pub printer: Option<String>,
+    /// Print in this material only.
+    pub material: Option<String>,
+    /// How many prints.
+    pub copies: Option<u32>,
+}
+
+/// Job settings resolved against the defaults and checked against the limits and printers.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+pub struct ResolvedJob {
+    /// Thinnest wall, mm.
+    pub tmin: f64,
+    /// Thickest wall, mm.
+    pub tmax: f64,
+    /// Grey-to-thickness curve.
+    pub curve: CurveName,
+    /// Beer–Lambert transmission per mm.
+    pub transmission_per_mm: f64,
+    /// Vertex spacing, mm.
+    pub spacing_mm: Option<f64>,
+    /// Required printer, if any.
+    pub printer: Option<String>,
+    /// Required material, if any.
+    pub material: Option<String>,
+    /// Number of prints.
+    pub copies: u32,
+}
+
+impl ResolvedJob {
+    /// Whether `printer` may print this job (name and material).
+    pub fn fits(&self, printer: &PrinterConfig) -> bool {
+        self.printer.as_ref().is_none_or(|n| n.eq_ignore_ascii_case(&printer.name))
+            && self.material.as_ref().is_none_or(|m| m.eq_ignore_ascii_case(&printer.material))
+    }
+
+    /// The generation parameters for the lithophane stage.
+    pub fn litho_params(&self, limits: &Limits) -> crate::litho::Params {
+        crate::litho::Params {
+            tmin: self.tmin,
+            tmax: self.tmax,
+            curve: match self.curve {
+                CurveName::Linear => crate::litho::Curve::Linear,
+                CurveName::BeerLambert => {
+                    crate::litho::Curve::BeerLambert { transmission_per_mm: self.transmission_per_mm }
+                }
+            },
+            spacing_mm: self.spacing_mm,
+            max_triangles: limits.max_triangles,
+        }
+    }
+}
+
+impl JobSettings {
+    /// Parse a job-settings file's text (`path` names it in errors).
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        parse_toml(path, text)
+    }
+
+    /// Merge with the config's defaults and check limits, printer and material.
+    pub fn resolve(&self, cfg: &Config, path: &Path, text: &str) -> Result<ResolvedJob, ConfigError> {
+        let g = &cfg.generate;
+        let l = &cfg.limits;
+        let at = |key: &str, message: String| {
+            let span = text.find(key).map(|s| s..s + key.len());
+            error_at(path, text, span, message)
+        };
+        let tmin = self.tmin.unwrap_or(g.tmin);
+        let tmax = self.tmax.unwrap_or(g.tmax);
+        for (key, v) in [("tmin", tmin), ("tmax", tmax)] {
+            if !(v.is_finite() && v >= l.min_wall_mm && v <= l.max_wall_mm) {
+                return Err(at(key, format!("{key} = {v} mm is outside {}..{} mm", l.min_wall_mm, l.max_wall_mm)));
+            }
+        }
+        if tmin >= tmax {
+            return Err(at("tmax", format!("tmax ({tmax}) must be greater than tmin ({tmin})")));
+        }
+        let copies = self.copies.unwrap_or(1);
+        if copies == 0 || copies > l.max_copies {
+            return Err(at("copies", format!("copies = {copies} is outside 1..={}", l.max_copies)));
+        }
+        if let Some(name) = &self.printer {
+            let Some(p) = cfg.printer(name) else {
+                let known: Vec<&str> = cfg.printers.iter().map(|p| p.name.as_str()).collect();
+                return Err(at("printer", format!("no printer {name:?} (have: {})", known.join(", "))));
+            };
+            if let Some(m) = &self.material {
+                if !m.eq_ignore_ascii_case(&p.material) {
+                    return Err(at(
+                        "material",
+                        format!("printer {:?} holds {:?}, not {m:?}", p.name, p.material),
+                    ));
+                }
+            }
+        } else if let Some(m) = &self.material {
+            if !cfg.printers.iter().any(|p| p.material.eq_ignore_ascii_case(m)) {
+                let known: Vec<&str> = cfg.printers.iter().map(|p| p.material.as_str()).collect();
+                return Err(at("material", format!("no printer holds material {m:?} (loaded: {})", known.join(", "))));
+            }
+        }
+        Ok(ResolvedJob {
+            tmin,
+            tmax,
+            curve: self.curve.unwrap_or(g.curve),
+            transmission_per_mm: g.transmission_per_mm,
+            spacing_mm: g.spacing_mm,
+            printer: self.printer.clone(),
+            material: self.material.clone(),
+            copies,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MIN: &str = "[spool]\nroot = \"/tmp/x\"\n";
+
+    #[test]
+    fn example_config_parses_with_every_section() {
+        let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/lampshade.toml"));
+        let cfg = Config::load(path).unwrap();
+        assert!(!cfg.printers.is_empty());
+        assert!(cfg.status.file.is_some() && cfg.status.socket.is_some());
+        assert!(!cfg.materials.is_empty() && !cfg.profiles.is_empty());
+        assert!(!cfg.printers[0].overrides.is_empty());
+    }
+
+    #[test]
+    fn unknown_key_names_line_and_column() {
+        let text = format!("{MIN}settle_secs = 1\n\n[limits]\n  workerz = 3\n");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+        assert!(e.starts_with("l.toml:6:3:"), "{e}");
+        assert!(e.contains("workerz"), "{e}");
+    }
+
+    #[test]
+    fn bad_value_names_line_and_column() {
+        let text = format!("{MIN}settle_secs = -1\n");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+        assert!(e.starts_with("l.toml:3:15:"), "{e}");
+        assert!(e.contains("positive"), "{e}");
+        let text = format!("{MIN}[generate]\ntmin = 2.0\ntmax = 1.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\n");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+        assert!(e.starts_with("l.toml:5:1:"), "{e}");
+        let text = format!("{MIN}on_printer_failure = \"explode\"\n");
+        assert!(Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string().starts_with("l.toml:3:"));
+    }
+
+    #[test]
+    fn duplicate_printer_names_are_refused() {
+        let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"m\"\n";
+        let text = format!("{MIN}{p}{p}");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+        assert!(e.contains("two printers"), "{e}");
+    }
+
+    #[test]
+    fn job_settings_resolve_within_limits() {
+        let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"clear\"\n";
+        let cfg = Config::parse(Path::new("l.toml"), &format!("{MIN}{p}")).unwrap();
+        let ok = "tmin = 0.8\ncopies = 2\nprinter = \"A\"\n";
+        let r = JobSettings::parse(Path::new("j.toml"), ok).unwrap().resolve(&cfg, Path::new("j.toml"), ok).unwrap();
+        assert_eq!((r.tmin, r.tmax, r.copies), (0.8, 2.4, 2));
+        assert!(r.fits(&cfg.printers[0]));
+        for (bad, want) in [
+            ("tmax = 60.0\n", "j.toml:1:1: tmax = 60"),
+            ("copies = 99\n", "j.toml:1:1: copies = 99"),
+            ("printer = \"zz\"\n", "no printer \"zz\""),
+            ("material = \"gold\"\n", "no printer holds material"),
+            ("tmin = 2.0\ntmax = 1.5\n", "j.toml:2:1"),
+        ] {
+            let e = JobSettings::parse(Path::new("j.toml"), bad)
+                .and_then(|s| s.resolve(&cfg, Path::new("j.toml"), bad))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{bad:?}: {e}");
+        }
+        let e = JobSettings::parse(Path::new("j.toml"), "colour = 1\n").unwrap_err().to_string();
+        assert!(e.starts_with("j.toml:1:1:") && e.contains("colour"), "{e}");
+    }
+}
