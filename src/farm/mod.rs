@@ -3,3 +3,5 @@
 //! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.
 
 pub mod config;
+pub mod spool;
+pub mod watch;

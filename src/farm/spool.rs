@@ -1,0 +1,653 @@
+//! The spool: claiming jobs out of the inbox exactly once, their crash-safe state, and moving them
+//! to done/ or failed/.
+//!
+//! Layout: `inbox/` (watched), `work/<id>/` (a claimed job: `lock`, `state.json`, `inputs/`, outputs),
+//! `done/<id>/`, `failed/<id>/`. A job directory's `lock` is held with `flock` by the daemon working on
+//! it, so after a crash (even `kill -9`) another or a restarted daemon can tell orphans from jobs that
+//! are alive in a second daemon on the same folder.
+
+use nix::errno::Errno;
+use nix::fcntl::{Flock, FlockArg, RenameFlags, AT_FDCWD};
+use serde::{Deserialize, Serialize};
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use super::config::ResolvedJob;
+
+/// Why a job stopped: which stage, what went wrong, what to do about it (`error.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, thiserror::Error)]
+#[error("{stage}: {reason}")]
+pub struct StageError {
+    /// Stage that failed: pair, settings, read-surface, read-image, generate, slice, print, spool.
+    pub stage: String,
+    /// What went wrong, naming the file.
+    pub reason: String,
+    /// What the operator can do.
+    pub hint: String,
+}
+
+impl StageError {
+    /// A stage error from its parts.
+    pub fn new(stage: &str, reason: impl Into<String>, hint: impl Into<String>) -> Self {
+        Self { stage: stage.into(), reason: reason.into(), hint: hint.into() }
+    }
+}
+
+/// Where a job stands. Written to `state.json` at every change.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JobState {
+    /// Inputs moved into work/; nothing done yet.
+    Claimed,
+    /// Lithophane generation running.
+    Generating,
+    /// Slicing running.
+    Slicing,
+    /// Sliced, waiting for a printer.
+    Queued,
+    /// On a printer (`printer`, `last_finished_layer`).
+    Printing,
+    /// Found mid-print after a restart and the printer could not prove where it stopped: waits for an
+    /// operator (create `work/<id>/retry` to print it again from layer 0).
+    Interrupted,
+    /// Printed (all copies).
+    Done,
+    /// Gave up; see `error`.
+    Failed,
+}
+
+/// The inputs of a job, as names inside `inputs/`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Inputs {
+    /// The photo.
+    pub image: Option<String>,
+    /// The open surface.
+    pub surface: Option<String>,
+    /// `<stem>.toml` or `job.toml`.
+    pub settings: Option<String>,
+}
+
+/// One state change, for the record.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    /// New state.
+    pub state: JobState,
+    /// Unix time, seconds.
+    pub at: f64,
+    /// Why, briefly.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub note: String,
+}
+
+/// Everything `state.json` holds about a job.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    /// Job id (also the directory name).
+    pub id: String,
+    /// The stem it was dropped under.
+    pub stem: String,
+    /// Current state.
+    pub state: JobState,
+    /// Input file names inside `inputs/`.
+    pub inputs: Inputs,
+    /// Settings once resolved.
+    pub settings: Option<ResolvedJob>,
+    /// Printer profile the job was sliced for.
+    pub profile: Option<String>,
+    /// Number of layers once sliced.
+    pub layers: Option<u32>,
+    /// Printer it is on or was last on.
+    pub printer: Option<String>,
+    /// Last layer the printer reported finished in the current copy.
+    pub last_finished_layer: Option<u32>,
+    /// Copies finished.
+    pub copies_done: u32,
+    /// Print attempts started (requeues count).
+    pub attempts: u32,
+    /// Why it failed or was interrupted.
+    pub error: Option<StageError>,
+    /// Every transition.
+    pub history: Vec<Transition>,
+}
+
+impl JobRecord {
+    /// Move to `state`, remembering when and why.
+    pub fn set_state(&mut self, state: JobState, note: impl Into<String>) {
+        self.state = state;
+        self.history.push(Transition { state, at: unix_now(), note: note.into() });
+    }
+}
+
+/// Seconds since the epoch.
+pub fn unix_now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// Why a spool operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SpoolError {
+    /// A filesystem operation failed.
+    #[error("{what} {path}: {source}")]
+    Io {
+        /// What was being done.
+        what: &'static str,
+        /// On which path.
+        path: PathBuf,
+        /// The error.
+        source: io::Error,
+    },
+    /// state.json is unreadable.
+    #[error("{path}: bad state file: {message}")]
+    BadState {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+fn io_err<'a>(what: &'static str, path: &'a Path) -> impl FnOnce(io::Error) -> SpoolError + 'a {
+    move |source| SpoolError::Io { what, path: path.to_owned(), source }
+}
+
+/// Write `bytes` to `path` so that a crash leaves either the old or the new content: write a temp
+/// file, fsync it, rename over, fsync the directory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    {
+        let mut f = File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    fs::rename(&tmp, path)?;
+    fsync_dir(dir)
+}
+
+/// fsync a directory so a rename or create in it survives a crash.
+pub fn fsync_dir(dir: &Path) -> io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+/// Rename that never replaces an existing `to`: `renameat2(RENAME_NOREPLACE)`, or where the
+/// filesystem lacks it, link + unlink for files (only one of two racing unlinks succeeds).
+/// `Ok(false)` means `from` was gone: someone else took it.
+pub fn rename_noreplace(from: &Path, to: &Path) -> io::Result<bool> {
+    match nix::fcntl::renameat2(AT_FDCWD, from, AT_FDCWD, to, RenameFlags::RENAME_NOREPLACE) {
+        Ok(()) => Ok(true),
+        Err(Errno::ENOENT) => Ok(false),
+        Err(Errno::EINVAL) | Err(Errno::ENOSYS) => {
+            if from.is_dir() {
+                if to.exists() {
+                    return Err(io::Error::from(io::ErrorKind::AlreadyExists));
+                }
+                return match fs::rename(from, to) {
+                    Ok(()) => Ok(true),
+                    Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(false),
+                    Err(e) => Err(e),
+                };
+            }
+            match fs::hard_link(from, to) {
+                Ok(()) => {}
+                Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(false),
+                Err(e) => return Err(e),
+            }
+            match fs::remove_file(from) {
+                Ok(()) => Ok(true),
+                Err(e) if e.kind() == io::ErrorKind::NotFound => {
+                    let _ = fs::remove_file(to);
+                    Ok(false)
+                }
+                Err(e) => Err(e),
+            }
+        }
+        Err(e) => Err(io::Error::from(e)),
+    }
+}
+
+/// What the watcher hands over for claiming.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Drop {
+    /// Loose files sharing a stem: `key` first (its rename decides who owns the job).
+    Files {
+        /// The stem, as dropped.
+        stem: String,
+        /// Paths in inbox/, the first one is the key.
+        files: Vec<PathBuf>,
+    },
+    /// A job folder dropped as one.
+    Folder {
+        /// The folder's name.
+        stem: String,
+        /// Its path in inbox/.
+        dir: PathBuf,
+    },
+}
+
+impl Drop {
+    /// The stem the job was dropped under.
+    pub fn stem(&self) -> &str {
+        match self {
+            Drop::Files { stem, .. } | Drop::Folder { stem, .. } => stem,
+        }
+    }
+}
+
+/// The spool directories.
+#[derive(Clone, Debug)]
+pub struct Spool {
+    /// Root.
+    pub root: PathBuf,
+    /// Watched drop folder.
+    pub inbox: PathBuf,
+    /// Claimed jobs.
+    pub work: PathBuf,
+    /// Finished jobs.
+    pub done: PathBuf,
+    /// Failed jobs.
+    pub failed: PathBuf,
+}
+
+/// A job this daemon holds (its `lock` flocked), with its record.
+#[derive(Debug)]
+pub struct ClaimedJob {
+    /// Directory (work/<id>/).
+    pub dir: PathBuf,
+    /// The record as last saved.
+    pub record: JobRecord,
+    _lock: Flock<File>,
+}
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+fn lock_file(path: &Path, create_new: bool) -> io::Result<Option<Flock<File>>> {
+    let f = OpenOptions::new().read(true).write(true).create(!create_new).create_new(create_new).open(path)?;
+    match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
+        Ok(l) => Ok(Some(l)),
+        Err((_, Errno::EWOULDBLOCK)) => Ok(None),
+        Err((_, e)) => Err(io::Error::from(e)),
+    }
+}
+
+/// A filesystem-safe version of a stem for job ids.
+fn id_safe(stem: &str) -> String {
+    let s: String =
+        stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    s.chars().take(48).collect()
+}
+
+impl Spool {
+    /// Open (creating if needed) the spool under `root`.
+    pub fn open(root: &Path) -> Result<Self, SpoolError> {
+        let s = Spool {
+            root: root.to_owned(),
+            inbox: root.join("inbox"),
+            work: root.join("work"),
+            done: root.join("done"),
+            failed: root.join("failed"),
+        };
+        for d in [&s.inbox, &s.work, &s.done, &s.failed] {
+            fs::create_dir_all(d).map_err(io_err("creating", d))?;
+        }
+        Ok(s)
+    }
+
+    /// Claim a drop exactly once: make `work/<id>/` with its lock held, then move the inputs in by
+    /// renames that cannot clobber. `Ok(None)` when another daemon got there first.
+    pub fn claim(&self, drop: &Drop) -> Result<Option<ClaimedJob>, SpoolError> {
+        let (dir, lock) = loop {
+            let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+            let secs = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+            let id = format!("{}-{secs}-{:x}{n:x}", id_safe(drop.stem()), std::process::id());
+            let dir = self.work.join(&id);
+            match fs::create_dir(&dir) {
+                Ok(()) => {}
+                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(io_err("creating", &dir)(e)),
+            }
+            match lock_file(&dir.join("lock"), true) {
+                Ok(Some(l)) => break (dir, l),
+                // Another daemon's recovery locked our fresh, empty directory: let it clean up.
+                Ok(None) => return Ok(None),
+                Err(e) => return Err(io_err("locking", &dir)(e)),
+            }
+        };
+        let id = dir.file_name().unwrap().to_string_lossy().into_owned();
+        let inputs_dir = dir.join("inputs");
+        let abandon = |dir: &Path| {
+            let _ = fs::remove_dir_all(dir);
+        };
+        let mut names = Vec::new();
+        match drop {
+            Drop::Files { files, .. } => {
+                fs::create_dir(&inputs_dir).map_err(io_err("creating", &inputs_dir))?;
+                for (k, f) in files.iter().enumerate() {
+                    let name = f.file_name().unwrap().to_string_lossy().into_owned();
+                    let moved = rename_noreplace(f, &inputs_dir.join(&name)).map_err(io_err("claiming", f))?;
+                    if !moved && k == 0 {
+                        abandon(&dir);
+                        return Ok(None);
+                    }
+                    if moved {
+                        names.push(name);
+                    }
+                }
+            }
+            Drop::Folder { dir: src, .. } => {
+                if !rename_noreplace(src, &inputs_dir).map_err(io_err("claiming", src))? {
+                    abandon(&dir);
+                    return Ok(None);
+                }
+                names = fs::read_dir(&inputs_dir)
+                    .map_err(io_err("reading", &inputs_dir))?
+                    .filter_map(|e| e.ok())
+                    .filter(|e| e.path().is_file())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect();
+                names.sort();
+            }
+        }
+        fsync_dir(&self.inbox).map_err(io_err("syncing", &self.inbox))?;
+        let record = JobRecord {
+            id: id.clone(),
+            stem: drop.stem().to_string(),
+            state: JobState::Claimed,
+            inputs: classify_inputs(&names),
+            settings: None,
+            profile: None,
+            layers: None,
+            printer: None,
+            last_finished_layer: None,
+            copies_done: 0,
+            attempts: 0,
+            error: None,
+            history: vec![Transition { state: JobState::Claimed, at: unix_now(), note: names.join(", ") }],
+        };
+        let mut job = ClaimedJob { dir, record, _lock: lock };
+        job.save()?;
+        fsync_dir(&self.work).map_err(io_err("syncing", &self.work))?;
+        Ok(Some(job))
+    }
+
+    /// Jobs in work/ that no live daemon holds (after a crash or restart), now held by us. Directories
+    /// left half-claimed get a fresh record from their inputs, or are removed when they hold none.
+    pub fn adopt_orphans(&self) -> Result<Vec<ClaimedJob>, SpoolError> {
+        let mut out = Vec::new();
+        let entries = fs::read_dir(&self.work).map_err(io_err("reading", &self.work))?;
+        let mut dirs: Vec<PathBuf> = entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
+        dirs.sort();
+        for dir in dirs {
+            let lock = match lock_file(&dir.join("lock"), false) {
+                Ok(Some(l)) => l,
+                Ok(None) => continue, // alive in another daemon
+                Err(e) if e.kind() == io::ErrorKind::NotFound => continue, // moved away meanwhile
+                Err(e) => return Err(io_err("locking", &dir)(e)),
+            };
+            let state_path = dir.join("state.json");
+            let record = match fs::read(&state_path) {
+                Ok(bytes) => serde_json::from_slice::<JobRecord>(&bytes)
+                    .map_err(|e| SpoolError::BadState { path: state_path.clone(), message: e.to_string() })?,
+                Err(e) if e.kind() == io::ErrorKind::NotFound => {
+                    let inputs_dir = dir.join("inputs");
+                    let names: Vec<String> = fs::read_dir(&inputs_dir)
+                        .map(|rd| {
+                            rd.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()
+                        })
+                        .unwrap_or_default();
+                    if names.is_empty() {
+                        let _ = fs::remove_dir_all(&dir);
+                        continue;
+                    }
+                    let id = dir.file_name().unwrap().to_string_lossy().into_owned();
+                    let stem = id.rsplitn(3, '-').last().unwrap_or(&id).to_string();
+                    JobRecord {
+                        id,
+                        stem,
+                        state: JobState::Claimed,
+                        inputs: classify_inputs(&names),
+                        settings: None,
+                        profile: None,
+                        layers: None,
+                        printer: None,
+                        last_finished_layer: None,
+                        copies_done: 0,
+                        attempts: 0,
+                        error: None,
+                        history: vec![Transition {
+                            state: JobState::Claimed,
+                            at: unix_now(),
+                            note: "claim completed after a restart".into(),
+                        }],
+                    }
+                }
+                Err(e) => return Err(io_err("reading", &state_path)(e)),
+            };
+            let mut job = ClaimedJob { dir, record, _lock: lock };
+            if !job.dir.join("state.json").exists() {
+                job.save()?;
+            }
+            out.push(job);
+        }
+        Ok(out)
+    }
+
+    /// Records of every job in work/ (held by anyone), for status.
+    pub fn work_records(&self) -> Vec<JobRecord> {
+        read_records(&self.work)
+    }
+}
+
+/// Records in `dir/*/state.json`, unreadable ones skipped.
+pub fn read_records(dir: &Path) -> Vec<JobRecord> {
+    let Ok(rd) = fs::read_dir(dir) else { return Vec::new() };
+    let mut v: Vec<JobRecord> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| fs::read(e.path().join("state.json")).ok())
+        .filter_map(|b| serde_json::from_slice(&b).ok())
+        .collect();
+    v.sort_by(|a: &JobRecord, b| a.id.cmp(&b.id));
+    v
+}
+
+/// Sort input names into image, surface and settings by extension (case-insensitive).
+pub fn classify_inputs(names: &[String]) -> Inputs {
+    let mut inputs = Inputs::default();
+    for n in names {
+        match super::watch::kind_of(Path::new(n)) {
+            Some(super::watch::FileKind::Image) if inputs.image.is_none() => inputs.image = Some(n.clone()),
+            Some(super::watch::FileKind::Surface) if inputs.surface.is_none() => inputs.surface = Some(n.clone()),
+            Some(super::watch::FileKind::Settings) if inputs.settings.is_none() => inputs.settings = Some(n.clone()),
+            _ => {}
+        }
+    }
+    inputs
+}
+
+impl ClaimedJob {
+    /// Job id.
+    pub fn id(&self) -> &str {
+        &self.record.id
+    }
+
+    /// Where the inputs are.
+    pub fn inputs_dir(&self) -> PathBuf {
+        self.dir.join("inputs")
+    }
+
+    /// Path of an input by name.
+    pub fn input(&self, name: &Option<String>) -> Option<PathBuf> {
+        name.as_ref().map(|n| self.inputs_dir().join(n))
+    }
+
+    /// Write `state.json` atomically.
+    pub fn save(&mut self) -> Result<(), SpoolError> {
+        let path = self.dir.join("state.json");
+        let bytes = serde_json::to_vec_pretty(&self.record).expect("record serialises");
+        write_atomic(&path, &bytes).map_err(io_err("writing", &path))
+    }
+
+    /// Change state and save.
+    pub fn transition(&mut self, state: JobState, note: impl Into<String>) -> Result<(), SpoolError> {
+        self.record.set_state(state, note);
+        self.save()
+    }
+
+    /// Append a line to the job's print.log.
+    pub fn log(&self, line: &str) {
+        if let Ok(mut f) = OpenOptions::new().create(true).append(true).open(self.dir.join("print.log")) {
+            let _ = writeln!(f, "{:.3} {line}", unix_now());
+        }
+    }
+
+    /// Mark done and move to done/<id>/. Returns the new directory.
+    pub fn finish_done(mut self, spool: &Spool) -> Result<PathBuf, SpoolError> {
+        self.transition(JobState::Done, "")?;
+        self.move_to(&spool.done)
+    }
+
+    /// Mark failed, write error.json, and move to failed/<id>/ with the inputs untouched.
+    pub fn finish_failed(mut self, spool: &Spool, error: StageError) -> Result<PathBuf, SpoolError> {
+        let path = self.dir.join("error.json");
+        write_atomic(&path, &serde_json::to_vec_pretty(&error).expect("error serialises"))
+            .map_err(io_err("writing", &path))?;
+        self.log(&format!("failed: {error}"));
+        self.record.error = Some(error.clone());
+        self.transition(JobState::Failed, error.to_string())?;
+        self.move_to(&spool.failed)
+    }
+
+    fn move_to(self, to_dir: &Path) -> Result<PathBuf, SpoolError> {
+        let to = to_dir.join(&self.record.id);
+        if !rename_noreplace(&self.dir, &to).map_err(io_err("moving", &self.dir))? {
+            return Err(SpoolError::Io {
+                what: "moving",
+                path: self.dir.clone(),
+                source: io::Error::from(io::ErrorKind::NotFound),
+            });
+        }
+        let _ = fsync_dir(to_dir);
+        let _ = fsync_dir(self.dir.parent().unwrap_or(Path::new(".")));
+        // The lock only matters in work/; leave no clutter behind.
+        let _ = fs::remove_file(to.join("lock"));
+        Ok(to)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn touch(p: &Path, s: &str) -> PathBuf {
+        fs::write(p, s).unwrap();
+        p.to_owned()
+    }
+
+    #[test]
+    fn claim_moves_inputs_and_writes_state() {
+        let t = tempfile::tempdir().unwrap();
+        let s = Spool::open(t.path()).unwrap();
+        let img = touch(&s.inbox.join("Anna.JPG"), "i");
+        let stl = touch(&s.inbox.join("anna.stl"), "s");
+        let job = s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img.clone(), stl] }).unwrap().unwrap();
+        assert!(!img.exists());
+        assert_eq!(job.record.inputs.image.as_deref(), Some("Anna.JPG"));
+        assert_eq!(job.record.inputs.surface.as_deref(), Some("anna.stl"));
+        let on_disk: JobRecord = serde_json::from_slice(&fs::read(job.dir.join("state.json")).unwrap()).unwrap();
+        assert_eq!(on_disk, job.record);
+        // A second claim of the same (gone) key file gets nothing and leaves no directory behind.
+        let again = s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img] }).unwrap();
+        assert!(again.is_none());
+        assert_eq!(fs::read_dir(&s.work).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn racing_claims_take_each_job_exactly_once() {
+        let t = tempfile::tempdir().unwrap();
+        let s = Spool::open(t.path()).unwrap();
+        let n = 40;
+        let drops: Vec<Drop> = (0..n)
+            .map(|i| {
+                let a = touch(&s.inbox.join(format!("j{i}.png")), "i");
+                let b = touch(&s.inbox.join(format!("j{i}.stl")), "s");
+                Drop::Files { stem: format!("j{i}"), files: vec![a, b] }
+            })
+            .collect();
+        let won: Vec<usize> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..4)
+                .map(|_| {
+                    sc.spawn(|| {
+                        let mut jobs = Vec::new();
+                        for d in &drops {
+                            if let Some(j) = s.claim(d).unwrap() {
+                                jobs.push(j);
+                            }
+                        }
+                        jobs.len()
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert_eq!(won.iter().sum::<usize>(), n);
+        let recs = s.work_records();
+        assert_eq!(recs.len(), n);
+        for r in &recs {
+            assert!(r.inputs.image.is_some() && r.inputs.surface.is_some(), "{r:?}");
+        }
+    }
+
+    #[test]
+    fn orphans_are_adopted_only_when_unlocked() {
+        let t = tempfile::tempdir().unwrap();
+        let s = Spool::open(t.path()).unwrap();
+        let a = touch(&s.inbox.join("a.png"), "i");
+        let held = s.claim(&Drop::Files { stem: "a".into(), files: vec![a] }).unwrap().unwrap();
+        let id = held.record.id.clone();
+        assert!(s.adopt_orphans().unwrap().is_empty(), "a held job is not an orphan");
+        drop(held); // what a crash does to the lock
+        let orphans = s.adopt_orphans().unwrap();
+        assert_eq!(orphans.len(), 1);
+        assert_eq!(orphans[0].record.id, id);
+        // A half-claimed directory (crash before state.json) is completed from its inputs.
+        let half = s.work.join("b-1-1");
+        fs::create_dir_all(half.join("inputs")).unwrap();
+        touch(&half.join("inputs/b.stl"), "s");
+        let empty = s.work.join("c-1-1");
+        fs::create_dir_all(&empty).unwrap();
+        let more = s.adopt_orphans().unwrap();
+        assert_eq!(more.len(), 1);
+        assert_eq!(more[0].record.stem, "b");
+        assert_eq!(more[0].record.inputs.surface.as_deref(), Some("b.stl"));
+        assert!(!empty.exists());
+    }
+
+    #[test]
+    fn failed_jobs_keep_inputs_and_say_why() {
+        let t = tempfile::tempdir().unwrap();
+        let s = Spool::open(t.path()).unwrap();
+        let d = s.inbox.join("lamp");
+        fs::create_dir(&d).unwrap();
+        touch(&d.join("photo.jpg"), "not really a jpeg");
+        let job = s.claim(&Drop::Folder { stem: "lamp".into(), dir: d }).unwrap().unwrap();
+        let out = job.finish_failed(&s, StageError::new("read-image", "photo.jpg: not an image", "re-export")).unwrap();
+        assert_eq!(fs::read_to_string(out.join("inputs/photo.jpg")).unwrap(), "not really a jpeg");
+        let e: StageError = serde_json::from_slice(&fs::read(out.join("error.json")).unwrap()).unwrap();
+        assert_eq!(e.stage, "read-image");
+        assert!(!out.join("lock").exists());
+        assert!(fs::read_dir(&s.work).unwrap().next().is_none());
+    }
+
+    #[test]
+    fn rename_noreplace_never_clobbers() {
+        let t = tempfile::tempdir().unwrap();
+        let a = touch(&t.path().join("a"), "a");
+        let b = touch(&t.path().join("b"), "b");
+        assert!(rename_noreplace(&a, &b).is_err());
+        assert_eq!(fs::read_to_string(&b).unwrap(), "b");
+        assert!(!rename_noreplace(&t.path().join("zz"), &t.path().join("c")).unwrap());
+    }
+}

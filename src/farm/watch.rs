@@ -1,0 +1,351 @@
+//! Watching the inbox. Filesystem events (notify) only mean "look again": a rescan is the truth, so
+//! lost events, restarts and network shares (poll mode) all work. A file counts once its size and
+//! mtime have not changed for the settle time; files are paired by stem, case-insensitively.
+
+use super::spool::{Drop, StageError};
+use std::collections::{BTreeMap, HashMap};
+use std::fs;
+use std::io;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime};
+
+/// What an inbox file is, by extension (case-insensitive).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileKind {
+    /// PNG, JPEG, WebP, TIFF, BMP.
+    Image,
+    /// STL, OBJ, PLY.
+    Surface,
+    /// Job settings (`.toml`).
+    Settings,
+}
+
+/// The kind of file `path` names, or `None` for files the farm does not use.
+pub fn kind_of(path: &Path) -> Option<FileKind> {
+    let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+    match ext.as_str() {
+        "png" | "jpg" | "jpeg" | "webp" | "tif" | "tiff" | "bmp" => Some(FileKind::Image),
+        "stl" | "obj" | "ply" => Some(FileKind::Surface),
+        "toml" => Some(FileKind::Settings),
+        _ => None,
+    }
+}
+
+/// Names still being written or private to an editor: dotfiles, `~*`, `*.part`, `*.tmp`,
+/// `*.crdownload`, `*.swp`.
+pub fn is_ignored(name: &str) -> bool {
+    let lower = name.to_ascii_lowercase();
+    name.starts_with('.')
+        || name.starts_with('~')
+        || [".part", ".tmp", ".crdownload", ".swp"].iter().any(|s| lower.ends_with(s))
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Seen {
+    size: u64,
+    mtime: Option<SystemTime>,
+    stable_since: Instant,
+}
+
+/// What one rescan found.
+#[derive(Debug, Default)]
+pub struct ScanResult {
+    /// Complete jobs to claim.
+    pub ready: Vec<Drop>,
+    /// Drops that cannot become jobs (unpaired after the timeout, ambiguous): claim and fail them.
+    pub rejected: Vec<(Drop, StageError)>,
+    /// When to look again even without an event (a file about to settle, a pair about to time out).
+    pub next_check: Option<Duration>,
+}
+
+/// Remembers what the inbox looked like, to tell complete files from ones still being written.
+#[derive(Debug)]
+pub struct Scanner {
+    /// Settle time.
+    pub settle: Duration,
+    /// Pair timeout.
+    pub pair_timeout: Duration,
+    seen: HashMap<PathBuf, Seen>,
+    waiting: HashMap<String, Instant>,
+}
+
+struct Group {
+    files: Vec<(PathBuf, FileKind)>,
+    all_stable: bool,
+    folder: Option<PathBuf>,
+    display: String,
+}
+
+impl Scanner {
+    /// A scanner with no history.
+    pub fn new(settle: Duration, pair_timeout: Duration) -> Self {
+        Self { settle, pair_timeout, seen: HashMap::new(), waiting: HashMap::new() }
+    }
+
+    /// Observe `path`; true when it has been unchanged for the settle time. Adds to `wake` the time
+    /// until it would settle.
+    fn observe(&mut self, path: &Path, now: Instant, wake: &mut Option<Duration>) -> bool {
+        let Ok(md) = fs::metadata(path) else { return false };
+        let (size, mtime) = (md.len(), md.modified().ok());
+        let settle = self.settle;
+        let entry = self.seen.entry(path.to_owned()).or_insert_with(|| {
+            // First sight: a file last modified longer than `settle` ago (there before a restart)
+            // counts from its mtime; anything fresher starts its clock now.
+            let age = mtime.and_then(|m| SystemTime::now().duration_since(m).ok()).unwrap_or_default();
+            let since = if age >= settle { now.checked_sub(settle).unwrap_or(now) } else { now };
+            Seen { size, mtime, stable_since: since }
+        });
+        if entry.size != size || entry.mtime != mtime {
+            *entry = Seen { size, mtime, stable_since: now };
+        }
+        let waited = now.saturating_duration_since(entry.stable_since);
+        if waited >= settle {
+            true
+        } else {
+            let left = settle - waited;
+            *wake = Some(wake.map_or(left, |w| w.min(left)));
+            false
+        }
+    }
+
+    /// Rescan `inbox` at `now`.
+    pub fn scan(&mut self, inbox: &Path, now: Instant) -> io::Result<ScanResult> {
+        let mut wake: Option<Duration> = None;
+        let mut groups: BTreeMap<String, Group> = BTreeMap::new();
+        let mut present: Vec<PathBuf> = Vec::new();
+        let mut entries: Vec<_> = fs::read_dir(inbox)?.filter_map(|e| e.ok()).collect();
+        entries.sort_by_key(|e| e.file_name());
+        for e in entries {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if is_ignored(&name) {
+                continue;
+            }
+            let path = e.path();
+            let Ok(ft) = e.file_type() else { continue };
+            if ft.is_dir() {
+                let mut g =
+                    Group { files: Vec::new(), all_stable: true, folder: Some(path.clone()), display: name.clone() };
+                let mut inner: Vec<_> = match fs::read_dir(&path) {
+                    Ok(rd) => rd.filter_map(|e| e.ok()).collect(),
+                    Err(_) => continue,
+                };
+                inner.sort_by_key(|e| e.file_name());
+                for f in inner {
+                    let fname = f.file_name().to_string_lossy().into_owned();
+                    let fp = f.path();
+                    // Private and partial names inside a folder are not part of the job.
+                    if !fp.is_file() || is_ignored(&fname) {
+                        continue;
+                    }
+                    present.push(fp.clone());
+                    // Anything still being written inside the folder holds the whole job back.
+                    let stable = self.observe(&fp, now, &mut wake);
+                    g.all_stable &= stable;
+                    if let Some(k) = kind_of(&fp) {
+                        g.files.push((fp, k));
+                    }
+                }
+                groups.insert(format!("{}/", name.to_lowercase()), g);
+            } else if ft.is_file() {
+                let Some(kind) = kind_of(&path) else { continue };
+                let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                present.push(path.clone());
+                let stable = self.observe(&path, now, &mut wake);
+                let g = groups.entry(stem.to_lowercase()).or_insert_with(|| Group {
+                    files: Vec::new(),
+                    all_stable: true,
+                    folder: None,
+                    display: stem.clone(),
+                });
+                g.all_stable &= stable;
+                g.files.push((path, kind));
+            }
+        }
+        self.seen.retain(|p, _| present.contains(p));
+        let mut out = ScanResult::default();
+        let mut still_waiting = HashMap::new();
+        for (key, g) in groups {
+            if !g.all_stable {
+                if let Some(&t) = self.waiting.get(&key) {
+                    still_waiting.insert(key, t); // a partner is arriving: keep the clock, never time out now
+                }
+                continue;
+            }
+            let of = |k: FileKind| g.files.iter().filter(|f| f.1 == k).map(|f| f.0.clone()).collect::<Vec<_>>();
+            let (images, surfaces, settings) = (of(FileKind::Image), of(FileKind::Surface), of(FileKind::Settings));
+            let drop = match &g.folder {
+                Some(dir) => Drop::Folder { stem: g.display.clone(), dir: dir.clone() },
+                None => {
+                    let mut files = images.clone();
+                    files.extend(surfaces.iter().cloned());
+                    files.extend(settings.iter().cloned());
+                    Drop::Files { stem: g.display.clone(), files }
+                }
+            };
+            let names = |v: &[PathBuf]| {
+                v.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect::<Vec<_>>().join(", ")
+            };
+            let what = if g.folder.is_some() { format!("job folder {}/", g.display) } else { format!("stem {:?}", g.display) };
+            if images.len() > 1 || surfaces.len() > 1 || settings.len() > 1 {
+                let err = StageError::new(
+                    "pair",
+                    format!("{what} has more than one image, surface or settings file: {}", names(&of_all(&g.files))),
+                    "drop exactly one image, one surface (STL/OBJ/PLY) and at most one .toml per job",
+                );
+                out.rejected.push((drop, err));
+                continue;
+            }
+            if let (Some(_), Some(_)) = (images.first(), surfaces.first()) {
+                out.ready.push(drop);
+                continue;
+            }
+            if g.files.is_empty() && g.folder.is_some() {
+                continue; // an empty folder is someone about to copy into it
+            }
+            let since = *self.waiting.get(&key).unwrap_or(&now);
+            let waited = now.saturating_duration_since(since);
+            if waited >= self.pair_timeout {
+                let missing = match (images.is_empty(), surfaces.is_empty()) {
+                    (true, true) => "an image and a surface",
+                    (true, false) => "an image (PNG/JPEG/WebP/TIFF/BMP)",
+                    _ => "a surface (STL/OBJ/PLY)",
+                };
+                let err = StageError::new(
+                    "pair",
+                    format!(
+                        "{what} ({}) is missing {missing} after waiting {:.0} s",
+                        names(&of_all(&g.files)),
+                        self.pair_timeout.as_secs_f64()
+                    ),
+                    format!("drop the missing file with the same stem, or put both in one folder; then drop the job again"),
+                );
+                out.rejected.push((drop, err));
+            } else {
+                let left = self.pair_timeout - waited;
+                wake = Some(wake.map_or(left, |w| w.min(left)));
+                still_waiting.insert(key, since);
+            }
+        }
+        self.waiting = still_waiting;
+        out.next_check = wake;
+        Ok(out)
+    }
+}
+
+fn of_all(files: &[(PathBuf, FileKind)]) -> Vec<PathBuf> {
+    files.iter().map(|f| f.0.clone()).collect()
+}
+
+/// Filesystem events on the inbox, reduced to "look again". `None` in poll mode or where the
+/// filesystem gives no events (then the poll interval alone drives rescans).
+pub fn watch_inbox(inbox: &Path, poll: bool, wake: Arc<tokio::sync::Notify>) -> Option<notify::RecommendedWatcher> {
+    use notify::{RecursiveMode, Watcher};
+    if poll {
+        return None;
+    }
+    let w2 = wake.clone();
+    let mut watcher = match notify::recommended_watcher(move |_res: notify::Result<notify::Event>| {
+        w2.notify_one();
+    }) {
+        Ok(w) => w,
+        Err(e) => {
+            tracing::warn!("no filesystem events ({e}); polling the inbox instead");
+            return None;
+        }
+    };
+    if let Err(e) = watcher.watch(inbox, RecursiveMode::Recursive) {
+        tracing::warn!("cannot watch {} ({e}); polling instead", inbox.display());
+        return None;
+    }
+    Some(watcher)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scanner() -> Scanner {
+        Scanner::new(Duration::from_millis(500), Duration::from_secs(10))
+    }
+
+    #[test]
+    fn ignores_partial_and_private_names() {
+        for n in [".anna.jpg", "~anna.stl", "anna.jpg.part", "a.TMP", "x.crdownload", ".x.swp", "b.swp"] {
+            assert!(is_ignored(n), "{n}");
+        }
+        assert!(!is_ignored("anna.jpg"));
+        assert_eq!(kind_of(Path::new("A.JpEg")), Some(FileKind::Image));
+        assert_eq!(kind_of(Path::new("a.PLY")), Some(FileKind::Surface));
+        assert_eq!(kind_of(Path::new("a.txt")), None);
+    }
+
+    #[test]
+    fn pairs_by_stem_only_once_settled() {
+        let t = tempfile::tempdir().unwrap();
+        let d = t.path();
+        fs::write(d.join("Anna.JPG"), "i").unwrap();
+        fs::write(d.join("anna.stl"), "s").unwrap();
+        fs::write(d.join("anna.stl.part"), "s").unwrap();
+        fs::write(d.join("notes.txt"), "x").unwrap();
+        let mut s = scanner();
+        let t0 = Instant::now();
+        let r = s.scan(d, t0).unwrap();
+        assert!(r.ready.is_empty(), "fresh files are not complete yet");
+        let wait = r.next_check.unwrap();
+        assert!(wait <= Duration::from_millis(500) && wait > Duration::from_millis(400), "{wait:?}");
+        // Still growing: the clock restarts.
+        fs::write(d.join("anna.stl"), "ss").unwrap();
+        assert!(s.scan(d, t0 + Duration::from_millis(400)).unwrap().ready.is_empty());
+        assert!(s.scan(d, t0 + Duration::from_millis(800)).unwrap().ready.is_empty());
+        let r = s.scan(d, t0 + Duration::from_millis(950)).unwrap();
+        assert_eq!(r.ready.len(), 1);
+        let Drop::Files { stem, files } = &r.ready[0] else { panic!() };
+        assert_eq!(stem, "Anna");
+        assert_eq!(files[0].file_name().unwrap(), "Anna.JPG", "the image is the key file");
+        assert_eq!(files.len(), 2);
+    }
+
+    #[test]
+    fn unpaired_fails_after_timeout_saying_what_is_missing() {
+        let t = tempfile::tempdir().unwrap();
+        let d = t.path();
+        fs::write(d.join("lonely.png"), "i").unwrap();
+        let mut s = scanner();
+        let t0 = Instant::now();
+        assert!(s.scan(d, t0).unwrap().rejected.is_empty());
+        let r = s.scan(d, t0 + Duration::from_secs(1)).unwrap();
+        assert!(r.rejected.is_empty() && r.ready.is_empty());
+        assert!(r.next_check.unwrap() <= Duration::from_secs(10));
+        // The clock starts once the file is complete (t0 + 1 s here), not when it first appeared.
+        assert!(s.scan(d, t0 + Duration::from_millis(10_600)).unwrap().rejected.is_empty());
+        let r = s.scan(d, t0 + Duration::from_millis(11_100)).unwrap();
+        assert_eq!(r.rejected.len(), 1);
+        let e = &r.rejected[0].1;
+        assert_eq!(e.stage, "pair");
+        assert!(e.reason.contains("lonely.png") && e.reason.contains("missing a surface"), "{}", e.reason);
+    }
+
+    #[test]
+    fn job_folder_is_one_job_and_waits_for_its_files() {
+        let t = tempfile::tempdir().unwrap();
+        let d = t.path();
+        let job = d.join("Lamp");
+        fs::create_dir(&job).unwrap();
+        fs::write(job.join("photo.webp"), "i").unwrap();
+        fs::write(job.join("shade.obj"), "s").unwrap();
+        fs::write(job.join("job.toml"), "copies = 1").unwrap();
+        fs::write(job.join(".DS_Store"), "junk").unwrap();
+        let mut s = scanner();
+        let t0 = Instant::now();
+        assert!(s.scan(d, t0).unwrap().ready.is_empty());
+        let r = s.scan(d, t0 + Duration::from_millis(600)).unwrap();
+        assert_eq!(r.ready, vec![Drop::Folder { stem: "Lamp".into(), dir: job.clone() }]);
+        // Two images in one folder is ambiguous: rejected with both names.
+        fs::write(job.join("other.png"), "i").unwrap();
+        let _ = s.scan(d, t0 + Duration::from_millis(700)).unwrap();
+        let r = s.scan(d, t0 + Duration::from_millis(1300)).unwrap();
+        assert_eq!(r.rejected.len(), 1);
+        assert!(r.rejected[0].1.reason.contains("other.png"), "{}", r.rejected[0].1.reason);
+    }
+}
