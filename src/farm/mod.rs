@@ -5,3 +5,7 @@
 pub mod config;
 pub mod spool;
 pub mod watch;
+pub mod pipeline;
+pub mod printers;
+pub mod status;
+pub mod systemd;
