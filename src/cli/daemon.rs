@@ -1,10 +1,58 @@
-//! `lampshade daemon`.
+//! `lampshade daemon`: run the print farm on a drop folder until SIGTERM; SIGHUP reloads the config.
+
+use crate::farm::config::Config;
+use crate::farm::pipeline::RealPipeline;
+use crate::farm::scheduler::{Control, Farm};
+use crate::farm::serial::serial_links;
+use anyhow::Context;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
 
 /// Arguments of `lampshade daemon`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// The daemon's configuration.
+    #[arg(long, default_value = "/etc/lampshade/lampshade.toml")]
+    pub config: PathBuf,
+}
 
 /// Run `lampshade daemon`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`lampshade daemon` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let cfg = Config::load(&args.config)?;
+    let text = std::fs::read_to_string(&args.config).ok();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let result = rt.block_on(async {
+        let farm = Farm::new(cfg, Some(args.config.clone()), Arc::new(RealPipeline { config_text: text }), serial_links())
+            .context("starting the farm")?;
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+        spawn_signal_handlers(tx)?;
+        farm.run(rx).await
+    });
+    // Generation/slicing threads still running are abandoned: their jobs' states are on disk and
+    // the next start redoes them.
+    rt.shutdown_timeout(Duration::from_millis(200));
+    result
+}
+
+/// SIGHUP → reload; SIGTERM/SIGINT → stop.
+pub fn spawn_signal_handlers(tx: tokio::sync::mpsc::UnboundedSender<Control>) -> anyhow::Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut hup = signal(SignalKind::hangup())?;
+    let mut term = signal(SignalKind::terminate())?;
+    let mut int = signal(SignalKind::interrupt())?;
+    tokio::spawn(async move {
+        loop {
+            let c = tokio::select! {
+                _ = hup.recv() => Control::Reload,
+                _ = term.recv() => Control::Stop,
+                _ = int.recv() => Control::Stop,
+            };
+            tracing::info!(?c, "signal");
+            if tx.send(c).is_err() {
+                break;
+            }
+        }
+    });
+    Ok(())
 }

@@ -9,3 +9,5 @@ pub mod pipeline;
 pub mod printers;
 pub mod status;
 pub mod systemd;
+pub mod scheduler;
+pub mod serial;

@@ -97,6 +97,9 @@ pub struct JobRecord {
     pub settings: Option<ResolvedJob>,
     /// Printer profile the job was sliced for.
     pub profile: Option<String>,
+    /// Material the job was sliced for.
+    #[serde(default)]
+    pub material: Option<String>,
     /// Number of layers once sliced.
     pub layers: Option<u32>,
     /// Printer it is on or was last on.
@@ -359,6 +362,7 @@ impl Spool {
             inputs: classify_inputs(&names),
             settings: None,
             profile: None,
+            material: None,
             layers: None,
             printer: None,
             last_finished_layer: None,
@@ -411,6 +415,7 @@ impl Spool {
                         inputs: classify_inputs(&names),
                         settings: None,
                         profile: None,
+                        material: None,
                         layers: None,
                         printer: None,
                         last_finished_layer: None,

@@ -216,6 +216,13 @@ impl StatusBoard {
         });
     }
 
+    /// Count drops that failed before they became jobs (unpaired, ambiguous).
+    pub fn count_failed(&self, n: u64) {
+        if n > 0 {
+            self.edit(|i| i.status.failed += n);
+        }
+    }
+
     /// Change one printer's line.
     pub fn printer(&self, name: &str, f: impl FnOnce(&mut PrinterStatus)) {
         self.edit(|i| {

@@ -1,0 +1,791 @@
+//! The daemon's core: recover what a previous run left in work/, claim what the inbox offers,
+//! generate and slice on a bounded pool off the async runtime, and keep one task per printer taking
+//! jobs it fits. Every transition is saved before it is acted on.
+
+use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
+use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget};
+use super::printers::{LinkFactory, PrintEvent, PrintJob, PrintOutcome, PrinterLink};
+use super::spool::{ClaimedJob, JobState, Spool, StageError};
+use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
+use super::systemd::{self, Heartbeats};
+use super::watch::{watch_inbox, Scanner};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::{Duration, Instant};
+use tokio::sync::{mpsc, Notify, Semaphore};
+
+/// What the daemon can be told from outside (signals, the demo).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Control {
+    /// Re-read the config file (SIGHUP).
+    Reload,
+    /// Stop taking jobs, let printers finish their layer, record state, return (SIGTERM).
+    Stop,
+}
+
+/// Print attempts before a requeued job fails anyway.
+const MAX_ATTEMPTS: u32 = 3;
+
+/// The running farm.
+pub struct Farm {
+    cfg: RwLock<Arc<Config>>,
+    config_path: Option<PathBuf>,
+    spool: Spool,
+    pipeline: Arc<dyn JobPipeline>,
+    links: LinkFactory,
+    /// Live status.
+    pub status: Arc<StatusBoard>,
+    beats: Arc<Heartbeats>,
+    queue: Mutex<Vec<ClaimedJob>>,
+    queue_changed: Notify,
+    recovering: Mutex<HashMap<String, Vec<ClaimedJob>>>,
+    interrupted: Mutex<Vec<ClaimedJob>>,
+    stop: Arc<AtomicBool>,
+    workers: Semaphore,
+    memory: Semaphore,
+    sizes: Mutex<(usize, u32)>,
+}
+
+fn budget_permits(mb: u64) -> u32 {
+    mb.clamp(1, u32::MAX as u64 / 2) as u32
+}
+
+impl Farm {
+    /// A farm on `cfg`'s spool using these stages. `config_path` is re-read on [`Control::Reload`].
+    pub fn new(
+        cfg: Config,
+        config_path: Option<PathBuf>,
+        pipeline: Arc<dyn JobPipeline>,
+        links: LinkFactory,
+    ) -> anyhow::Result<Arc<Self>> {
+        let spool = Spool::open(&cfg.spool.root)?;
+        let printers = cfg.printers.iter().map(printer_line).collect();
+        let (w, m) = (cfg.limits.workers, budget_permits(cfg.limits.memory_budget_mb));
+        Ok(Arc::new(Farm {
+            cfg: RwLock::new(Arc::new(cfg)),
+            config_path,
+            spool,
+            pipeline,
+            links,
+            status: Arc::new(StatusBoard::new(printers)),
+            beats: Arc::new(Heartbeats::default()),
+            queue: Mutex::new(Vec::new()),
+            queue_changed: Notify::new(),
+            recovering: Mutex::new(HashMap::new()),
+            interrupted: Mutex::new(Vec::new()),
+            stop: Arc::new(AtomicBool::new(false)),
+            workers: Semaphore::new(w),
+            memory: Semaphore::new(m as usize),
+            sizes: Mutex::new((w, m)),
+        }))
+    }
+
+    /// The current configuration.
+    pub fn config(&self) -> Arc<Config> {
+        self.cfg.read().unwrap().clone()
+    }
+
+    /// The spool.
+    pub fn spool(&self) -> &Spool {
+        &self.spool
+    }
+
+    /// Run until told to stop (or the control channel closes).
+    pub async fn run(self: Arc<Self>, mut control: mpsc::UnboundedReceiver<Control>) -> anyhow::Result<()> {
+        let cfg = self.config();
+        let orphans = {
+            let spool = self.spool.clone();
+            tokio::task::spawn_blocking(move || spool.adopt_orphans()).await??
+        };
+        for job in orphans {
+            self.recover(job);
+        }
+        let mut tasks = tokio::task::JoinSet::new();
+        tasks.spawn(self.clone().status_writer());
+        if let Some(sock) = cfg.status.socket.clone() {
+            tasks.spawn(self.clone().status_socket(sock));
+        }
+        let mut printer_tasks = tokio::task::JoinSet::new();
+        for pc in cfg.printers.clone() {
+            printer_tasks.spawn(self.clone().printer_loop(pc));
+        }
+        tasks.spawn(self.clone().scan_loop());
+        tasks.spawn(self.clone().watchdog());
+        systemd::notify(&[sd_notify::NotifyState::Ready, sd_notify::NotifyState::Status(&self.status.snapshot().summary())]);
+        tracing::info!(root = %cfg.spool.root.display(), printers = cfg.printers.len(), "lampshade daemon ready");
+        loop {
+            match control.recv().await {
+                Some(Control::Reload) => self.reload(),
+                Some(Control::Stop) | None => break,
+            }
+        }
+        tracing::info!("stopping: no new jobs; printers finish their current layer");
+        systemd::notify(&[sd_notify::NotifyState::Stopping]);
+        self.stop.store(true, Ordering::SeqCst);
+        self.status.set_accepting(false);
+        self.queue_changed.notify_waiters();
+        let limit = Duration::from_secs_f64(self.config().stop_timeout_secs);
+        let drained = tokio::time::timeout(limit, async {
+            while printer_tasks.join_next().await.is_some() {}
+        })
+        .await;
+        if drained.is_err() {
+            tracing::warn!("printers did not stop within {:.0} s; exiting anyway", limit.as_secs_f64());
+        }
+        tasks.abort_all();
+        if let Some(f) = &self.config().status.file {
+            let _ = write_status_file(f, &self.status.snapshot());
+        }
+        tracing::info!("stopped; job states recorded in {}", self.spool.work.display());
+        Ok(())
+    }
+
+    /// Decide what to do with a job found in work/ at start.
+    fn recover(self: &Arc<Self>, job: ClaimedJob) {
+        let state = job.record.state;
+        tracing::info!(job = job.id(), ?state, "found after restart");
+        job.log(&format!("found in state {state:?} after a restart"));
+        match state {
+            JobState::Done => {
+                if let Err(e) = job.finish_done(&self.spool) {
+                    tracing::error!("{e}");
+                }
+            }
+            JobState::Failed => {
+                let err = job.record.error.clone().unwrap_or_else(|| StageError::new("spool", "failed", ""));
+                if let Err(e) = job.finish_failed(&self.spool, err) {
+                    tracing::error!("{e}");
+                }
+            }
+            JobState::Claimed | JobState::Generating | JobState::Slicing => self.submit(job),
+            JobState::Queued => {
+                if job.dir.join("job.goo").exists() && job.record.layers.is_some() {
+                    self.enqueue(job);
+                } else {
+                    self.submit(job);
+                }
+            }
+            JobState::Printing => {
+                let printer = job.record.printer.clone().unwrap_or_default();
+                if self.config().printer(&printer).is_some() {
+                    self.status.job(&job.record);
+                    self.recovering.lock().unwrap().entry(printer.to_lowercase()).or_default().push(job);
+                } else {
+                    self.interrupt(job, None, format!("printer {printer:?} is not configured any more"));
+                }
+            }
+            JobState::Interrupted => {
+                self.status.job(&job.record);
+                self.interrupted.lock().unwrap().push(job);
+            }
+        }
+    }
+
+    fn interrupt(&self, mut job: ClaimedJob, last: Option<u32>, reason: String) {
+        tracing::warn!(job = job.id(), "interrupted: {reason}");
+        job.record.last_finished_layer = last;
+        job.record.error = Some(StageError::new(
+            "print",
+            reason.clone(),
+            format!("check the printer and plate; to print it again from layer 0, create {}", job.dir.join("retry").display()),
+        ));
+        job.log(&format!("interrupted: {reason}"));
+        if let Err(e) = job.transition(JobState::Interrupted, reason) {
+            tracing::error!("{e}");
+        }
+        self.status.job(&job.record);
+        self.interrupted.lock().unwrap().push(job);
+    }
+
+    fn reload(&self) {
+        let Some(path) = &self.config_path else { return };
+        let old = self.config();
+        let refused = |why: String| {
+            tracing::error!("config reload refused, keeping the running configuration: {why}");
+            self.status.set_config_error(Some(why));
+        };
+        let new = match Config::load(path) {
+            Ok(c) => c,
+            Err(e) => return refused(e.to_string()),
+        };
+        if new.spool.root != old.spool.root {
+            return refused(format!("{}: spool.root cannot change while running; restart the daemon", path.display()));
+        }
+        if new.printers != old.printers {
+            tracing::warn!("printer list changed; printers are re-read at the next restart");
+        }
+        {
+            let mut sizes = self.sizes.lock().unwrap();
+            let (w, m) = (new.limits.workers, budget_permits(new.limits.memory_budget_mb));
+            resize(&self.workers, sizes.0, w);
+            resize(&self.memory, sizes.1 as usize, m as usize);
+            *sizes = (w, m);
+        }
+        *self.cfg.write().unwrap() = Arc::new(new);
+        self.status.set_config_error(None);
+        tracing::info!("configuration reloaded from {}", path.display());
+    }
+
+    /// Hand a claimed job to the generate/slice pool.
+    fn submit(self: &Arc<Self>, job: ClaimedJob) {
+        self.status.job(&job.record);
+        let me = self.clone();
+        tokio::spawn(async move { me.prepare(job).await });
+    }
+
+    fn enqueue(&self, job: ClaimedJob) {
+        self.status.job(&job.record);
+        self.queue.lock().unwrap().push(job);
+        self.queue_changed.notify_waiters();
+    }
+
+    async fn prepare(self: Arc<Self>, job: ClaimedJob) {
+        let cfg = self.config();
+        let budget = budget_permits(cfg.limits.memory_budget_mb);
+        let estimate = match (job.input(&job.record.inputs.image), job.input(&job.record.inputs.surface)) {
+            (Some(i), Some(s)) => self.pipeline.memory_estimate_mb(&i, &s),
+            _ => 1,
+        };
+        let need = budget_permits(estimate).min(budget);
+        let Ok(_worker) = self.workers.acquire().await else { return };
+        let Ok(_mem) = self.memory.acquire_many(need).await else { return };
+        if self.stop.load(Ordering::SeqCst) {
+            return; // stays in its state on disk; the next start picks it up
+        }
+        let pipeline = self.pipeline.clone();
+        let status = self.status.clone();
+        let outcome = tokio::task::spawn_blocking(move || {
+            let mut job = job;
+            let r = prepare_job(&mut job, &cfg, pipeline.as_ref(), &status);
+            (job, r)
+        })
+        .await;
+        let (job, result) = match outcome {
+            Ok(v) => v,
+            Err(e) => {
+                tracing::error!("pipeline task failed: {e}");
+                return;
+            }
+        };
+        match result {
+            Ok(()) => self.enqueue(job),
+            Err(err) => self.fail(job, err),
+        }
+    }
+
+    fn fail(&self, job: ClaimedJob, err: StageError) {
+        let id = job.id().to_string();
+        tracing::warn!(job = %id, stage = %err.stage, "failed: {}", err.reason);
+        let mut rec = job.record.clone();
+        match job.finish_failed(&self.spool, err) {
+            Ok(dir) => tracing::info!(job = %id, "moved to {}", dir.display()),
+            Err(e) => tracing::error!(job = %id, "{e}"),
+        }
+        rec.state = JobState::Failed;
+        self.status.job(&rec);
+    }
+
+    /// Take the first queued job this printer fits.
+    fn take_job_for(&self, pc: &PrinterConfig) -> Option<ClaimedJob> {
+        let mut q = self.queue.lock().unwrap();
+        let k = q.iter().position(|j| job_fits(j, pc))?;
+        Some(q.remove(k))
+    }
+
+    async fn printer_loop(self: Arc<Self>, pc: PrinterConfig) {
+        let beat = format!("printer:{}", pc.name);
+        self.beats.beat(&beat);
+        let mut link: Option<Box<dyn PrinterLink>> = Some((self.links)(&pc));
+        let found = self.recovering.lock().unwrap().remove(&pc.name.to_lowercase()).unwrap_or_default();
+        for job in found {
+            let last = job.record.last_finished_layer;
+            let print_id = print_id(&job);
+            let mut l = link.take().expect("link present");
+            let (l, proven) = tokio::task::spawn_blocking(move || {
+                let r = l.last_finished_layer(&print_id);
+                (l, r)
+            })
+            .await
+            .expect("recovery task");
+            link = Some(l);
+            match proven {
+                Ok(Some(k)) => {
+                    tracing::info!(job = job.id(), printer = %pc.name, "printer proves layer {k} finished; resuming");
+                    job.log(&format!("{}: printer proves layer {k} finished (state said {last:?}); resuming", pc.name));
+                    self.print_job(&pc, &mut link, job, k + 1).await;
+                }
+                Ok(None) => self.interrupt(job, last, format!("{} cannot prove which layer it finished", pc.name)),
+                Err(e) => self.interrupt(job, last, format!("{}: {e}", pc.name)),
+            }
+        }
+        self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
+        while !self.stop.load(Ordering::SeqCst) {
+            self.beats.beat(&beat);
+            match self.take_job_for(&pc) {
+                Some(job) => self.print_job(&pc, &mut link, job, 0).await,
+                None => {
+                    let _ = tokio::time::timeout(Duration::from_secs(1), self.queue_changed.notified()).await;
+                }
+            }
+        }
+        self.beats.retire(&beat);
+        self.status.printer(&pc.name, |p| p.state = PrinterState::Stopped);
+    }
+
+    /// Print all remaining copies of `job`, the current one from layer `from`.
+    async fn print_job(&self, pc: &PrinterConfig, link: &mut Option<Box<dyn PrinterLink>>, mut job: ClaimedJob, mut from: u32) {
+        let copies = job.record.settings.as_ref().map_or(1, |s| s.copies);
+        let layers = job.record.layers.unwrap_or(0);
+        let beat = format!("printer:{}", pc.name);
+        while job.record.copies_done < copies {
+            if from == 0 {
+                job.record.attempts += 1;
+                job.record.last_finished_layer = None;
+            }
+            job.record.printer = Some(pc.name.clone());
+            let note = format!("{} copy {}/{} from layer {from}", pc.name, job.record.copies_done + 1, copies);
+            job.log(&format!("printing on {note}"));
+            if let Err(e) = job.transition(JobState::Printing, note) {
+                tracing::error!("{e}");
+            }
+            self.status.job(&job.record);
+            let id = job.id().to_string();
+            self.status.printer(&pc.name, |p| {
+                p.state = PrinterState::Printing;
+                p.job = Some(id.clone());
+                p.layers = Some(layers);
+                p.layer = from.checked_sub(1);
+                p.percent = Some(100.0 * from as f64 / layers.max(1) as f64);
+                p.eta_s = None;
+                p.started_at = Some(super::spool::unix_now());
+                p.started_layer = Some(from);
+            });
+            let pj = PrintJob { print_id: print_id(&job), goo: job.dir.join("job.goo"), layers };
+            let mut l = link.take().expect("link present");
+            let (status, beats, stop, name) = (self.status.clone(), self.beats.clone(), self.stop.clone(), pc.name.clone());
+            let beat2 = beat.clone();
+            let mut handle = tokio::task::spawn_blocking(move || {
+                let mut events = |e: PrintEvent| {
+                    beats.beat(&beat2);
+                    match e {
+                        PrintEvent::LayerFinished(k) => {
+                            job.record.last_finished_layer = Some(k);
+                            if let Err(err) = job.save() {
+                                tracing::error!("{err}");
+                            }
+                            status.layer_finished(&name, k, layers);
+                        }
+                        PrintEvent::LayerStarted(_) => {}
+                        PrintEvent::Connected(what) => job.log(&format!("{name}: connected: {what}")),
+                        PrintEvent::Note(what) => job.log(&format!("{name}: {what}")),
+                    }
+                };
+                let r = l.print(&pj, from, &mut events, &stop);
+                (l, job, r)
+            });
+            // Beat while the print runs: the link has its own timeouts, so a live await means a live task.
+            let joined = loop {
+                tokio::select! {
+                    r = &mut handle => break r,
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => self.beats.beat(&beat),
+                }
+            };
+            let (l, j, result) = joined.expect("print task");
+            *link = Some(l);
+            job = j;
+            match result {
+                Ok(PrintOutcome::Finished) => {
+                    job.record.copies_done += 1;
+                    job.record.last_finished_layer = None;
+                    job.log(&format!("{}: copy {} finished", pc.name, job.record.copies_done));
+                    if let Err(e) = job.save() {
+                        tracing::error!("{e}");
+                    }
+                    from = 0;
+                }
+                Ok(PrintOutcome::Stopped { last_finished }) => {
+                    job.record.last_finished_layer = last_finished;
+                    job.log(&format!("{}: stopped for shutdown after layer {last_finished:?}", pc.name));
+                    if let Err(e) = job.save() {
+                        tracing::error!("{e}");
+                    }
+                    self.status.printer(&pc.name, |p| p.state = PrinterState::Stopping);
+                    // The job stays `printing` on disk; the next start asks the printer where it is.
+                    // Keep holding its lock until the process exits.
+                    std::mem::forget(job);
+                    return;
+                }
+                Ok(PrintOutcome::Interrupted { last_finished, reason }) => {
+                    self.status.printer(&pc.name, |p| {
+                        p.state = PrinterState::Error;
+                        p.job = None;
+                        p.last_error = Some(reason.clone());
+                    });
+                    self.interrupt(job, last_finished, format!("{}: {reason}", pc.name));
+                    return;
+                }
+                Err(f) => {
+                    let reason = format!("{}: {}", pc.name, f.reason);
+                    tracing::warn!(job = job.id(), "print failed: {reason}");
+                    job.log(&format!("print failed: {reason}"));
+                    self.status.printer(&pc.name, |p| {
+                        p.state = PrinterState::Error;
+                        p.job = None;
+                        p.last_error = Some(reason.clone());
+                    });
+                    let policy = self.config().on_printer_failure;
+                    if policy == super::config::FailurePolicy::Requeue && job.record.attempts < MAX_ATTEMPTS {
+                        job.record.last_finished_layer = None;
+                        job.record.printer = None;
+                        if let Err(e) = job.transition(JobState::Queued, format!("requeued: {reason}")) {
+                            tracing::error!("{e}");
+                        }
+                        self.enqueue(job);
+                    } else {
+                        let hint = if policy == super::config::FailurePolicy::Requeue {
+                            format!("failed on {MAX_ATTEMPTS} attempts; check the printers, then drop the inputs again")
+                        } else {
+                            "check the printer, then drop the inputs again".to_string()
+                        };
+                        self.fail(job, StageError::new("print", reason, hint));
+                    }
+                    // Give a failing printer a moment before it takes the next job.
+                    tokio::time::sleep(Duration::from_secs(2)).await;
+                    self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
+                    return;
+                }
+            }
+        }
+        let id = job.id().to_string();
+        let mut rec = job.record.clone();
+        match job.finish_done(&self.spool) {
+            Ok(dir) => tracing::info!(job = %id, printer = %pc.name, "printed; outputs in {}", dir.display()),
+            Err(e) => tracing::error!(job = %id, "{e}"),
+        }
+        rec.state = JobState::Done;
+        self.status.job(&rec);
+        self.status.printer(&pc.name, |p| {
+            p.state = PrinterState::Idle;
+            p.job = None;
+            p.last_error = None;
+            p.eta_s = None;
+        });
+    }
+
+    async fn scan_loop(self: Arc<Self>) {
+        let wake = Arc::new(Notify::new());
+        let cfg = self.config();
+        let _watcher = watch_inbox(&self.spool.inbox, cfg.spool.poll, wake.clone());
+        let mut scanner = Some(Scanner::new(cfg.spool.settle(), cfg.spool.pair_timeout()));
+        while !self.stop.load(Ordering::SeqCst) {
+            self.beats.beat("scan");
+            let cfg = self.config();
+            let mut sc = scanner.take().unwrap();
+            sc.settle = cfg.spool.settle();
+            sc.pair_timeout = cfg.spool.pair_timeout();
+            let spool = self.spool.clone();
+            let retry: Vec<ClaimedJob> = {
+                let mut held = self.interrupted.lock().unwrap();
+                let (go, stay): (Vec<_>, Vec<_>) = held.drain(..).partition(|j| j.dir.join("retry").exists());
+                *held = stay;
+                go
+            };
+            for mut job in retry {
+                let _ = std::fs::remove_file(job.dir.join("retry"));
+                job.record.last_finished_layer = None;
+                job.record.error = None;
+                job.log("operator asked for a retry from layer 0");
+                if let Err(e) = job.transition(JobState::Queued, "retry requested by the operator") {
+                    tracing::error!("{e}");
+                }
+                self.enqueue(job);
+            }
+            let r = tokio::task::spawn_blocking(move || {
+                let mut claimed = Vec::new();
+                let mut failed = 0u64;
+                let next = match sc.scan(&spool.inbox, Instant::now()) {
+                    Ok(r) => {
+                        for d in r.ready {
+                            match spool.claim(&d) {
+                                Ok(Some(job)) => claimed.push(job),
+                                Ok(None) => {}
+                                Err(e) => tracing::error!("claiming {}: {e}", d.stem()),
+                            }
+                        }
+                        for (d, err) in r.rejected {
+                            match spool.claim(&d) {
+                                Ok(Some(job)) => {
+                                    tracing::warn!(stem = d.stem(), "{err}");
+                                    if let Err(e) = job.finish_failed(&spool, err) {
+                                        tracing::error!("{e}");
+                                    }
+                                    failed += 1;
+                                }
+                                Ok(None) => {}
+                                Err(e) => tracing::error!("claiming {}: {e}", d.stem()),
+                            }
+                        }
+                        r.next_check
+                    }
+                    Err(e) => {
+                        tracing::error!("scanning {}: {e}", spool.inbox.display());
+                        None
+                    }
+                };
+                (sc, claimed, failed, next)
+            })
+            .await;
+            let Ok((sc, claimed, failed, next)) = r else { return };
+            scanner = Some(sc);
+            self.status.count_failed(failed);
+            for job in claimed {
+                tracing::info!(job = job.id(), "claimed");
+                self.submit(job);
+            }
+            // Wait for an event, the next settle/pair deadline, or the poll interval, beating meanwhile.
+            let mut wait = cfg.spool.poll_interval();
+            if let Some(n) = next {
+                wait = wait.min(n + Duration::from_millis(10));
+            }
+            let deadline = tokio::time::Instant::now() + wait;
+            loop {
+                let now = tokio::time::Instant::now();
+                if now >= deadline || self.stop.load(Ordering::SeqCst) {
+                    break;
+                }
+                let step = (deadline - now).min(Duration::from_secs(1));
+                if tokio::time::timeout(step, wake.notified()).await.is_ok() {
+                    // Let a burst of events (a copy in progress) collapse into one rescan.
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                    break;
+                }
+                self.beats.beat("scan");
+            }
+        }
+        self.beats.retire("scan");
+    }
+
+    async fn watchdog(self: Arc<Self>) {
+        let Some(period) = systemd::watchdog_period() else { return };
+        loop {
+            tokio::time::sleep(period / 3).await;
+            let stale = self.beats.stale(period);
+            if stale.is_empty() {
+                systemd::notify(&[sd_notify::NotifyState::Watchdog]);
+            } else {
+                tracing::error!("no heartbeat from {}: withholding WATCHDOG=1", stale.join(", "));
+            }
+        }
+    }
+
+    async fn status_writer(self: Arc<Self>) {
+        let mut last_summary = String::new();
+        loop {
+            let snap = self.status.snapshot();
+            if let Some(f) = &self.config().status.file {
+                let (f, s) = (f.clone(), snap.clone());
+                let _ = tokio::task::spawn_blocking(move || {
+                    if let Err(e) = write_status_file(&f, &s) {
+                        tracing::warn!("writing {}: {e}", f.display());
+                    }
+                })
+                .await;
+            }
+            let summary = snap.summary();
+            if summary != last_summary {
+                systemd::notify(&[sd_notify::NotifyState::Status(&summary)]);
+                last_summary = summary;
+            }
+            self.status.changed.notified().await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    async fn status_socket(self: Arc<Self>, path: PathBuf) {
+        use tokio::io::AsyncWriteExt;
+        if let Some(d) = path.parent() {
+            let _ = std::fs::create_dir_all(d);
+        }
+        let _ = std::fs::remove_file(&path);
+        let listener = match tokio::net::UnixListener::bind(&path) {
+            Ok(l) => l,
+            Err(e) => {
+                tracing::error!("status socket {}: {e}", path.display());
+                return;
+            }
+        };
+        loop {
+            let Ok((mut s, _)) = listener.accept().await else { continue };
+            let body = serde_json::to_vec_pretty(&self.status.snapshot()).unwrap_or_default();
+            tokio::spawn(async move {
+                let _ = s.write_all(&body).await;
+                let _ = s.shutdown().await;
+            });
+        }
+    }
+}
+
+fn resize(s: &Semaphore, old: usize, new: usize) {
+    if new > old {
+        s.add_permits(new - old);
+    } else if new < old {
+        s.forget_permits(old - new);
+    }
+}
+
+/// The id the printer records for the current copy of a job.
+fn print_id(job: &ClaimedJob) -> String {
+    format!("{}.c{}", job.id(), job.record.copies_done)
+}
+
+fn printer_line(p: &PrinterConfig) -> PrinterStatus {
+    PrinterStatus {
+        name: p.name.clone(),
+        port: p.port.clone(),
+        profile: p.profile.clone(),
+        material: p.material.clone(),
+        state: PrinterState::Starting,
+        job: None,
+        layer: None,
+        layers: None,
+        percent: None,
+        eta_s: None,
+        last_error: None,
+        started_at: None,
+        started_layer: None,
+    }
+}
+
+/// Whether printer `pc` can print sliced job `j`: same profile and material, and the job's own
+/// printer/material settings allow it.
+fn job_fits(j: &ClaimedJob, pc: &PrinterConfig) -> bool {
+    let r = &j.record;
+    r.profile.as_deref() == Some(pc.profile.as_str())
+        && r.material.as_deref().is_some_and(|m| m.eq_ignore_ascii_case(&pc.material))
+        && r.settings.as_ref().is_some_and(|s| s.fits(pc))
+}
+
+/// Resolve settings, generate, slice: everything between claim and queue. Runs on a blocking thread.
+fn prepare_job(job: &mut ClaimedJob, cfg: &Config, pipeline: &dyn JobPipeline, status: &StatusBoard) -> Result<(), StageError> {
+    let (Some(image), Some(surface)) = (job.input(&job.record.inputs.image), job.input(&job.record.inputs.surface))
+    else {
+        return Err(StageError::new(
+            "pair",
+            format!("job {} lacks {}", job.id(), if job.record.inputs.image.is_none() { "an image" } else { "a surface" }),
+            "a job needs one image and one surface with the same stem",
+        ));
+    };
+    let settings = resolve_settings(job, cfg)?;
+    job.record.settings = Some(settings.clone());
+    let targets = slice_targets(cfg, &settings);
+    if targets.is_empty() {
+        return Err(StageError::new(
+            "settings",
+            format!(
+                "no configured printer fits (printer {:?}, material {:?})",
+                settings.printer.as_deref().unwrap_or("any"),
+                settings.material.as_deref().unwrap_or("any")
+            ),
+            "add a [[printer]] to lampshade.toml or change the job's settings",
+        ));
+    }
+    let stl = job.dir.join("lampshade.stl");
+    if !stl.exists() {
+        transition(job, JobState::Generating, "", status)?;
+        let report = job.dir.join("generate.json");
+        pipeline.generate(&GenerateRequest {
+            image: &image,
+            surface: &surface,
+            settings: &settings,
+            limits: &cfg.limits,
+            stl_out: &stl,
+            report_out: &report,
+        })?;
+        job.log("generated lampshade.stl");
+    }
+    transition(job, JobState::Slicing, "", status)?;
+    let goo = job.dir.join("job.goo");
+    let mut errors = Vec::new();
+    let mut sliced = None;
+    for t in &targets {
+        match pipeline.slice(&stl, t, &goo, &job.dir.join("slice.json")) {
+            Ok(s) => {
+                sliced = Some((t.clone(), s));
+                break;
+            }
+            Err(e) => errors.push(format!("{}/{}: {}", t.profile, t.material, e.reason)),
+        }
+    }
+    let Some((target, s)) = sliced else {
+        return Err(StageError::new(
+            "slice",
+            errors.join("; "),
+            "scale the shade to fit a configured printer, or fix the mesh problems named",
+        ));
+    };
+    job.log(&format!("sliced for {}/{}: {} layers", target.profile, target.material, s.layers));
+    job.record.profile = Some(target.profile);
+    job.record.material = Some(target.material);
+    job.record.layers = Some(s.layers);
+    match pipeline.preview(&stl, &image, &job.dir.join("preview.png")) {
+        Ok(_) => {}
+        Err(e) => job.log(&format!("no preview: {e}")),
+    }
+    write_report(job);
+    transition(job, JobState::Queued, "", status)
+}
+
+fn transition(job: &mut ClaimedJob, s: JobState, note: &str, status: &StatusBoard) -> Result<(), StageError> {
+    job.transition(s, note).map_err(|e| StageError::new("spool", e.to_string(), "check the spool's disk"))?;
+    status.job(&job.record);
+    Ok(())
+}
+
+/// report.json: the job's settings and the stage reports gathered in one document.
+fn write_report(job: &ClaimedJob) {
+    let read = |n: &str| {
+        std::fs::read(job.dir.join(n)).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+    };
+    let report = serde_json::json!({
+        "job": job.id(),
+        "inputs": job.record.inputs,
+        "settings": job.record.settings,
+        "profile": job.record.profile,
+        "material": job.record.material,
+        "layers": job.record.layers,
+        "generate": read("generate.json"),
+        "slice": read("slice.json"),
+    });
+    let _ = super::spool::write_atomic(&job.dir.join("report.json"), &serde_json::to_vec_pretty(&report).unwrap_or_default());
+}
+
+fn resolve_settings(job: &ClaimedJob, cfg: &Config) -> Result<ResolvedJob, StageError> {
+    let hint = "settings may be tmin, tmax, curve, printer, material and copies, within [limits]";
+    match job.input(&job.record.inputs.settings) {
+        None => JobSettings::default()
+            .resolve(cfg, Path::new("-"), "")
+            .map_err(|e| StageError::new("settings", e.to_string(), hint)),
+        Some(p) => {
+            let text = std::fs::read_to_string(&p)
+                .map_err(|e| StageError::new("settings", format!("{}: {e}", p.display()), hint))?;
+            let name = PathBuf::from(p.file_name().unwrap_or_default());
+            JobSettings::parse(&name, &text)
+                .and_then(|s| s.resolve(cfg, &name, &text))
+                .map_err(|e| StageError::new("settings", e.to_string(), hint))
+        }
+    }
+}
+
+/// Distinct (profile, material) pairs of the printers this job may use, in config order.
+fn slice_targets(cfg: &Config, s: &ResolvedJob) -> Vec<SliceTarget> {
+    let mut v: Vec<SliceTarget> = Vec::new();
+    for p in cfg.printers.iter().filter(|p| s.fits(p)) {
+        let t = SliceTarget { profile: p.profile.clone(), material: p.material.clone() };
+        if !v.contains(&t) {
+            v.push(t);
+        }
+    }
+    v
+}
