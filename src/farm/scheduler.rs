@@ -42,6 +42,7 @@ pub struct Farm {
     queue_changed: Notify,
     recovering: Mutex<HashMap<String, Vec<ClaimedJob>>>,
     interrupted: Mutex<Vec<ClaimedJob>>,
+    parked: Mutex<Vec<ClaimedJob>>,
     stop: Arc<AtomicBool>,
     workers: Semaphore,
     memory: Semaphore,
@@ -75,6 +76,7 @@ impl Farm {
             queue_changed: Notify::new(),
             recovering: Mutex::new(HashMap::new()),
             interrupted: Mutex::new(Vec::new()),
+            parked: Mutex::new(Vec::new()),
             stop: Arc::new(AtomicBool::new(false)),
             workers: Semaphore::new(w),
             memory: Semaphore::new(m as usize),
@@ -413,8 +415,8 @@ impl Farm {
                     }
                     self.status.printer(&pc.name, |p| p.state = PrinterState::Stopping);
                     // The job stays `printing` on disk; the next start asks the printer where it is.
-                    // Keep holding its lock until the process exits.
-                    std::mem::forget(job);
+                    // Hold its lock for as long as this farm lives.
+                    self.parked.lock().unwrap().push(job);
                     return;
                 }
                 Ok(PrintOutcome::Interrupted { last_finished, reason }) => {
