@@ -22,7 +22,11 @@ impl JobPipeline for FakePipeline {
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError> {
         let text = fs::read_to_string(req.surface).unwrap_or_default();
         if text.contains("broken") {
-            return Err(StageError::new("read-surface", format!("{}: truncated", req.surface.display()), "re-export"));
+            return Err(StageError::new(
+                "read-surface",
+                format!("{}: truncated", req.surface.display()),
+                "re-export",
+            ));
         }
         fs::write(req.stl_out, format!("stl of {text} tmin {}", req.settings.tmin)).unwrap();
         fs::write(req.report_out, "{}").unwrap();
@@ -116,7 +120,10 @@ impl Rig {
     }
 
     /// Start a daemon; `proves` says whether its printers can prove their last layer.
-    fn start(&self, proves: bool) -> (tokio::sync::mpsc::UnboundedSender<Control>, std::thread::JoinHandle<()>) {
+    fn start(
+        &self,
+        proves: bool,
+    ) -> (tokio::sync::mpsc::UnboundedSender<Control>, std::thread::JoinHandle<()>) {
         let (journal, memory, fail) = (self.journal.clone(), self.memory.clone(), self.fail_first.clone());
         let links: lampshade::farm::printers::LinkFactory = Arc::new(move |p| {
             Box::new(FakePrinter {
@@ -130,7 +137,8 @@ impl Rig {
         let farm = Farm::new(self.cfg.clone(), None, Arc::new(FakePipeline), links).unwrap();
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         let h = std::thread::spawn(move || {
-            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+            let rt =
+                tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
             rt.block_on(farm.run(rx)).unwrap();
             rt.shutdown_timeout(Duration::from_millis(100));
         });
@@ -151,7 +159,11 @@ impl Rig {
     fn wait_for(&self, what: &str, secs: f64, cond: impl Fn(&Rig) -> bool) {
         let t0 = Instant::now();
         while !cond(self) {
-            assert!(t0.elapsed().as_secs_f64() < secs, "timed out waiting for {what}; work: {:#?}", self.records("work"));
+            assert!(
+                t0.elapsed().as_secs_f64() < secs,
+                "timed out waiting for {what}; work: {:#?}",
+                self.records("work")
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     }
@@ -174,7 +186,9 @@ fn three_pairs_print_and_a_broken_one_fails_on_two_printers() {
         rig.drop_pair(s, "solid ok");
     }
     rig.drop_pair("bad", "solid broken");
-    rig.wait_for("3 done + 1 failed", 20.0, |r| r.records("done").len() == 3 && r.records("failed").len() == 1);
+    rig.wait_for("3 done + 1 failed", 20.0, |r| {
+        r.records("done").len() == 3 && r.records("failed").len() == 1
+    });
     let failed = &rig.records("failed")[0];
     assert_eq!(failed.stem, "bad");
     let dir = rig.root.join("failed").join(&failed.id);
@@ -193,7 +207,8 @@ fn three_pairs_print_and_a_broken_one_fails_on_two_printers() {
     for (id, layers) in &by {
         assert_eq!(layers, &(0..LAYERS).collect::<Vec<_>>(), "{id}: every layer exactly once, in order");
     }
-    let printers: std::collections::HashSet<String> = rig.journal.lock().unwrap().iter().map(|j| j.0.clone()).collect();
+    let printers: std::collections::HashSet<String> =
+        rig.journal.lock().unwrap().iter().map(|j| j.0.clone()).collect();
     assert_eq!(printers.len(), 2, "both printers took jobs from the shared queue");
     assert!(fs::read_dir(rig.root.join("inbox")).unwrap().next().is_none());
     tx.send(Control::Stop).unwrap();
@@ -219,7 +234,10 @@ fn unpaired_image_fails_after_timeout_and_slow_copies_wait() {
         write!(f, "{i}").unwrap();
         drop(f);
         std::thread::sleep(Duration::from_millis(100));
-        assert!(rig.records("work").is_empty() && rig.records("done").is_empty(), "claimed while still being written");
+        assert!(
+            rig.records("work").is_empty() && rig.records("done").is_empty(),
+            "claimed while still being written"
+        );
     }
     let written = t0.elapsed();
     rig.wait_for("slow pair printed", 10.0, |r| r.records("done").len() == 1);
@@ -228,7 +246,8 @@ fn unpaired_image_fails_after_timeout_and_slow_copies_wait() {
     rig.wait_for("unpaired failed", 10.0, |r| r.records("failed").len() == 1);
     let f = &rig.records("failed")[0];
     let e: StageError =
-        serde_json::from_slice(&fs::read(rig.root.join("failed").join(&f.id).join("error.json")).unwrap()).unwrap();
+        serde_json::from_slice(&fs::read(rig.root.join("failed").join(&f.id).join("error.json")).unwrap())
+            .unwrap();
     assert_eq!(e.stage, "pair");
     assert!(e.reason.contains("alone.jpg") && e.reason.contains("missing a surface"), "{}", e.reason);
     tx.send(Control::Stop).unwrap();
@@ -269,7 +288,9 @@ fn unprovable_print_is_interrupted_until_the_operator_retries() {
     h.join().unwrap();
     let before = rig.journal.lock().unwrap().len();
     let (tx, h) = rig.start(false);
-    rig.wait_for("interrupted", 10.0, |r| r.records("work").first().is_some_and(|j| j.state == JobState::Interrupted));
+    rig.wait_for("interrupted", 10.0, |r| {
+        r.records("work").first().is_some_and(|j| j.state == JobState::Interrupted)
+    });
     std::thread::sleep(Duration::from_millis(300));
     assert_eq!(rig.journal.lock().unwrap().len(), before, "an unprovable job is never continued blind");
     let id = rig.records("work")[0].id.clone();

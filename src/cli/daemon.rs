@@ -23,8 +23,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&args.config).ok();
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {
-        let farm = Farm::new(cfg, Some(args.config.clone()), Arc::new(RealPipeline { config_text: text }), serial_links())
-            .context("starting the farm")?;
+        let farm = Farm::new(
+            cfg,
+            Some(args.config.clone()),
+            Arc::new(RealPipeline { config_text: text }),
+            serial_links(),
+        )
+        .context("starting the farm")?;
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         spawn_signal_handlers(tx)?;
         farm.run(rx).await

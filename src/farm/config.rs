@@ -306,8 +306,8 @@ fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
 impl Config {
     /// Read and check a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.into(), source })?;
         Self::parse(path, &text)
     }
 
@@ -330,7 +330,10 @@ impl Config {
                 path,
                 text,
                 locate("max_wall_mm"),
-                format!("limits.max_wall_mm ({}) must exceed limits.min_wall_mm ({})", l.max_wall_mm, l.min_wall_mm),
+                format!(
+                    "limits.max_wall_mm ({}) must exceed limits.min_wall_mm ({})",
+                    l.max_wall_mm, l.min_wall_mm
+                ),
             ));
         }
         if g.tmin < l.min_wall_mm || g.tmax > l.max_wall_mm {
@@ -453,7 +456,10 @@ impl JobSettings {
         let tmax = self.tmax.unwrap_or(g.tmax);
         for (key, v) in [("tmin", tmin), ("tmax", tmax)] {
             if !(v.is_finite() && v >= l.min_wall_mm && v <= l.max_wall_mm) {
-                return Err(at(key, format!("{key} = {v} mm is outside {}..{} mm", l.min_wall_mm, l.max_wall_mm)));
+                return Err(at(
+                    key,
+                    format!("{key} = {v} mm is outside {}..{} mm", l.min_wall_mm, l.max_wall_mm),
+                ));
             }
         }
         if tmin >= tmax {
@@ -479,7 +485,10 @@ impl JobSettings {
         } else if let Some(m) = &self.material {
             if !cfg.printers.iter().any(|p| p.material.eq_ignore_ascii_case(m)) {
                 let known: Vec<&str> = cfg.printers.iter().map(|p| p.material.as_str()).collect();
-                return Err(at("material", format!("no printer holds material {m:?} (loaded: {})", known.join(", "))));
+                return Err(at(
+                    "material",
+                    format!("no printer holds material {m:?} (loaded: {})", known.join(", ")),
+                ));
             }
         }
         Ok(ResolvedJob {
@@ -525,7 +534,9 @@ mod tests {
         let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
         assert!(e.starts_with("l.toml:3:15:"), "{e}");
         assert!(e.contains("positive"), "{e}");
-        let text = format!("{MIN}[generate]\ntmin = 2.0\ntmax = 1.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\n");
+        let text = format!(
+            "{MIN}[generate]\ntmin = 2.0\ntmax = 1.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\n"
+        );
         let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
         assert!(e.starts_with("l.toml:5:1:"), "{e}");
         let text = format!("{MIN}on_printer_failure = \"explode\"\n");
@@ -545,7 +556,10 @@ mod tests {
         let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"clear\"\n";
         let cfg = Config::parse(Path::new("l.toml"), &format!("{MIN}{p}")).unwrap();
         let ok = "tmin = 0.8\ncopies = 2\nprinter = \"A\"\n";
-        let r = JobSettings::parse(Path::new("j.toml"), ok).unwrap().resolve(&cfg, Path::new("j.toml"), ok).unwrap();
+        let r = JobSettings::parse(Path::new("j.toml"), ok)
+            .unwrap()
+            .resolve(&cfg, Path::new("j.toml"), ok)
+            .unwrap();
         assert_eq!((r.tmin, r.tmax, r.copies), (0.8, 2.4, 2));
         assert!(r.fits(&cfg.printers[0]));
         for (bad, want) in [

@@ -3,11 +3,11 @@
 //! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.
 
 pub mod config;
-pub mod spool;
-pub mod watch;
 pub mod pipeline;
 pub mod printers;
-pub mod status;
-pub mod systemd;
 pub mod scheduler;
 pub mod serial;
+pub mod spool;
+pub mod status;
+pub mod systemd;
+pub mod watch;

@@ -45,7 +45,13 @@ pub trait JobPipeline: Send + Sync + 'static {
     /// Make the closed lampshade from a surface and a photo.
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError>;
     /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`.
-    fn slice(&self, stl: &Path, target: &SliceTarget, goo_out: &Path, report_out: &Path) -> Result<Sliced, StageError>;
+    fn slice(
+        &self,
+        stl: &Path,
+        target: &SliceTarget,
+        goo_out: &Path,
+        report_out: &Path,
+    ) -> Result<Sliced, StageError>;
     /// Render a preview picture of `stl` to `png_out`, if this pipeline can.
     fn preview(&self, _stl: &Path, _image: &Path, _png_out: &Path) -> Result<bool, StageError> {
         Ok(false)
@@ -66,11 +72,12 @@ pub fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
 
 /// Write to a temp name next to `path` via `write`, then rename into place: a crash leaves no
 /// half-written output that a restart would mistake for a finished one.
-pub fn write_then_rename(path: &Path, write: impl FnOnce(&Path) -> Result<(), StageError>) -> Result<(), StageError> {
-    let tmp: PathBuf = path.with_extension(format!(
-        "{}.part",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("out")
-    ));
+pub fn write_then_rename(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), StageError>,
+) -> Result<(), StageError> {
+    let tmp: PathBuf =
+        path.with_extension(format!("{}.part", path.extension().and_then(|e| e.to_str()).unwrap_or("out")));
     write(&tmp)?;
     std::fs::rename(&tmp, path)
         .map_err(|e| StageError::new("spool", format!("{}: {e}", path.display()), "check the spool's disk"))
@@ -87,14 +94,26 @@ impl JobPipeline for RealPipeline {
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError> {
         let t0 = std::time::Instant::now();
         let surface = crate::mesh::io::read_mesh(req.surface).map_err(|e| {
-            StageError::new("read-surface", e.to_string(), "export the shade as STL, OBJ or PLY in millimetres")
+            StageError::new(
+                "read-surface",
+                e.to_string(),
+                "export the shade as STL, OBJ or PLY in millimetres",
+            )
         })?;
         let image = load_image(req.image, req.limits.max_pixels).map_err(|e| {
-            StageError::new("read-image", e, "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels")
+            StageError::new(
+                "read-image",
+                e,
+                "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels",
+            )
         })?;
         let params = req.settings.litho_params(req.limits);
         let litho = crate::litho::generate(&surface, &image, &params).map_err(|e| {
-            StageError::new("generate", e.to_string(), "check the surface is an open shade with a top and bottom rim")
+            StageError::new(
+                "generate",
+                e.to_string(),
+                "check the surface is an open shade with a top and bottom rim",
+            )
         })?;
         write_then_rename(req.stl_out, |tmp| {
             crate::mesh::io::write_stl(tmp, &litho.mesh)
@@ -111,11 +130,18 @@ impl JobPipeline for RealPipeline {
             "tmax": req.settings.tmax,
             "seconds": t0.elapsed().as_secs_f64(),
         });
-        std::fs::write(req.report_out, serde_json::to_vec_pretty(&report).unwrap_or_default())
-            .map_err(|e| StageError::new("spool", format!("{}: {e}", req.report_out.display()), "check the spool's disk"))
+        std::fs::write(req.report_out, serde_json::to_vec_pretty(&report).unwrap_or_default()).map_err(|e| {
+            StageError::new("spool", format!("{}: {e}", req.report_out.display()), "check the spool's disk")
+        })
     }
 
-    fn slice(&self, stl: &Path, target: &SliceTarget, goo_out: &Path, report_out: &Path) -> Result<Sliced, StageError> {
+    fn slice(
+        &self,
+        stl: &Path,
+        target: &SliceTarget,
+        goo_out: &Path,
+        report_out: &Path,
+    ) -> Result<Sliced, StageError> {
         let _ = (stl, goo_out, report_out);
         Err(StageError::new(
             "slice",

@@ -115,7 +115,10 @@ impl Farm {
         }
         tasks.spawn(self.clone().scan_loop());
         tasks.spawn(self.clone().watchdog());
-        systemd::notify(&[sd_notify::NotifyState::Ready, sd_notify::NotifyState::Status(&self.status.snapshot().summary())]);
+        systemd::notify(&[
+            sd_notify::NotifyState::Ready,
+            sd_notify::NotifyState::Status(&self.status.snapshot().summary()),
+        ]);
         tracing::info!(root = %cfg.spool.root.display(), printers = cfg.printers.len(), "lampshade daemon ready");
         loop {
             match control.recv().await {
@@ -129,10 +132,8 @@ impl Farm {
         self.status.set_accepting(false);
         self.queue_changed.notify_waiters();
         let limit = Duration::from_secs_f64(self.config().stop_timeout_secs);
-        let drained = tokio::time::timeout(limit, async {
-            while printer_tasks.join_next().await.is_some() {}
-        })
-        .await;
+        let drained =
+            tokio::time::timeout(limit, async { while printer_tasks.join_next().await.is_some() {} }).await;
         if drained.is_err() {
             tracing::warn!("printers did not stop within {:.0} s; exiting anyway", limit.as_secs_f64());
         }
@@ -191,7 +192,10 @@ impl Farm {
         job.record.error = Some(StageError::new(
             "print",
             reason.clone(),
-            format!("check the printer and plate; to print it again from layer 0, create {}", job.dir.join("retry").display()),
+            format!(
+                "check the printer and plate; to print it again from layer 0, create {}",
+                job.dir.join("retry").display()
+            ),
         ));
         job.log(&format!("interrupted: {reason}"));
         if let Err(e) = job.transition(JobState::Interrupted, reason) {
@@ -213,7 +217,10 @@ impl Farm {
             Err(e) => return refused(e.to_string()),
         };
         if new.spool.root != old.spool.root {
-            return refused(format!("{}: spool.root cannot change while running; restart the daemon", path.display()));
+            return refused(format!(
+                "{}: spool.root cannot change while running; restart the daemon",
+                path.display()
+            ));
         }
         if new.printers != old.printers {
             tracing::warn!("printer list changed; printers are re-read at the next restart");
@@ -315,10 +322,15 @@ impl Farm {
             match proven {
                 Ok(Some(k)) => {
                     tracing::info!(job = job.id(), printer = %pc.name, "printer proves layer {k} finished; resuming");
-                    job.log(&format!("{}: printer proves layer {k} finished (state said {last:?}); resuming", pc.name));
+                    job.log(&format!(
+                        "{}: printer proves layer {k} finished (state said {last:?}); resuming",
+                        pc.name
+                    ));
                     self.print_job(&pc, &mut link, job, k + 1).await;
                 }
-                Ok(None) => self.interrupt(job, last, format!("{} cannot prove which layer it finished", pc.name)),
+                Ok(None) => {
+                    self.interrupt(job, last, format!("{} cannot prove which layer it finished", pc.name))
+                }
                 Err(e) => self.interrupt(job, last, format!("{}: {e}", pc.name)),
             }
         }
@@ -337,7 +349,13 @@ impl Farm {
     }
 
     /// Print all remaining copies of `job`, the current one from layer `from`.
-    async fn print_job(&self, pc: &PrinterConfig, link: &mut Option<Box<dyn PrinterLink>>, mut job: ClaimedJob, mut from: u32) {
+    async fn print_job(
+        &self,
+        pc: &PrinterConfig,
+        link: &mut Option<Box<dyn PrinterLink>>,
+        mut job: ClaimedJob,
+        mut from: u32,
+    ) {
         let copies = job.record.settings.as_ref().map_or(1, |s| s.copies);
         let layers = job.record.layers.unwrap_or(0);
         let beat = format!("printer:{}", pc.name);
@@ -347,7 +365,8 @@ impl Farm {
                 job.record.last_finished_layer = None;
             }
             job.record.printer = Some(pc.name.clone());
-            let note = format!("{} copy {}/{} from layer {from}", pc.name, job.record.copies_done + 1, copies);
+            let note =
+                format!("{} copy {}/{} from layer {from}", pc.name, job.record.copies_done + 1, copies);
             job.log(&format!("printing on {note}"));
             if let Err(e) = job.transition(JobState::Printing, note) {
                 tracing::error!("{e}");
@@ -366,7 +385,8 @@ impl Farm {
             });
             let pj = PrintJob { print_id: print_id(&job), goo: job.dir.join("job.goo"), layers };
             let mut l = link.take().expect("link present");
-            let (status, beats, stop, name) = (self.status.clone(), self.beats.clone(), self.stop.clone(), pc.name.clone());
+            let (status, beats, stop, name) =
+                (self.status.clone(), self.beats.clone(), self.stop.clone(), pc.name.clone());
             let beat2 = beat.clone();
             let mut handle = tokio::task::spawn_blocking(move || {
                 let mut events = |e: PrintEvent| {
@@ -670,12 +690,22 @@ fn job_fits(j: &ClaimedJob, pc: &PrinterConfig) -> bool {
 }
 
 /// Resolve settings, generate, slice: everything between claim and queue. Runs on a blocking thread.
-fn prepare_job(job: &mut ClaimedJob, cfg: &Config, pipeline: &dyn JobPipeline, status: &StatusBoard) -> Result<(), StageError> {
-    let (Some(image), Some(surface)) = (job.input(&job.record.inputs.image), job.input(&job.record.inputs.surface))
+fn prepare_job(
+    job: &mut ClaimedJob,
+    cfg: &Config,
+    pipeline: &dyn JobPipeline,
+    status: &StatusBoard,
+) -> Result<(), StageError> {
+    let (Some(image), Some(surface)) =
+        (job.input(&job.record.inputs.image), job.input(&job.record.inputs.surface))
     else {
         return Err(StageError::new(
             "pair",
-            format!("job {} lacks {}", job.id(), if job.record.inputs.image.is_none() { "an image" } else { "a surface" }),
+            format!(
+                "job {} lacks {}",
+                job.id(),
+                if job.record.inputs.image.is_none() { "an image" } else { "a surface" }
+            ),
             "a job needs one image and one surface with the same stem",
         ));
     };
@@ -760,7 +790,10 @@ fn write_report(job: &ClaimedJob) {
         "generate": read("generate.json"),
         "slice": read("slice.json"),
     });
-    let _ = super::spool::write_atomic(&job.dir.join("report.json"), &serde_json::to_vec_pretty(&report).unwrap_or_default());
+    let _ = super::spool::write_atomic(
+        &job.dir.join("report.json"),
+        &serde_json::to_vec_pretty(&report).unwrap_or_default(),
+    );
 }
 
 fn resolve_settings(job: &ClaimedJob, cfg: &Config) -> Result<ResolvedJob, StageError> {

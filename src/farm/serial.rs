@@ -22,7 +22,10 @@ impl PrinterLink for SerialPrinterLink {
     ) -> Result<PrintOutcome, PrintFailure> {
         let _ = (job, from);
         Err(PrintFailure {
-            reason: format!("{}: the serial printer host is not wired into this build yet", self.printer.port.display()),
+            reason: format!(
+                "{}: the serial printer host is not wired into this build yet",
+                self.printer.port.display()
+            ),
             last_finished: None,
         })
     }

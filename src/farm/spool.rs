@@ -268,7 +268,8 @@ pub struct ClaimedJob {
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 
 fn lock_file(path: &Path, create_new: bool) -> io::Result<Option<Flock<File>>> {
-    let f = OpenOptions::new().read(true).write(true).create(!create_new).create_new(create_new).open(path)?;
+    let f =
+        OpenOptions::new().read(true).write(true).create(!create_new).create_new(create_new).open(path)?;
     match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
         Ok(l) => Ok(Some(l)),
         Err((_, Errno::EWOULDBLOCK)) => Ok(None),
@@ -278,8 +279,10 @@ fn lock_file(path: &Path, create_new: bool) -> io::Result<Option<Flock<File>>> {
 
 /// A filesystem-safe version of a stem for job ids.
 fn id_safe(stem: &str) -> String {
-    let s: String =
-        stem.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    let s: String = stem
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .collect();
     s.chars().take(48).collect()
 }
 
@@ -330,7 +333,8 @@ impl Spool {
                 fs::create_dir(&inputs_dir).map_err(io_err("creating", &inputs_dir))?;
                 for (k, f) in files.iter().enumerate() {
                     let name = f.file_name().unwrap().to_string_lossy().into_owned();
-                    let moved = rename_noreplace(f, &inputs_dir.join(&name)).map_err(io_err("claiming", f))?;
+                    let moved =
+                        rename_noreplace(f, &inputs_dir.join(&name)).map_err(io_err("claiming", f))?;
                     if !moved && k == 0 {
                         abandon(&dir);
                         return Ok(None);
@@ -382,7 +386,8 @@ impl Spool {
     pub fn adopt_orphans(&self) -> Result<Vec<ClaimedJob>, SpoolError> {
         let mut out = Vec::new();
         let entries = fs::read_dir(&self.work).map_err(io_err("reading", &self.work))?;
-        let mut dirs: Vec<PathBuf> = entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
+        let mut dirs: Vec<PathBuf> =
+            entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
         dirs.sort();
         for dir in dirs {
             let lock = match lock_file(&dir.join("lock"), false) {
@@ -399,7 +404,9 @@ impl Spool {
                     let inputs_dir = dir.join("inputs");
                     let names: Vec<String> = fs::read_dir(&inputs_dir)
                         .map(|rd| {
-                            rd.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect()
+                            rd.filter_map(|e| e.ok())
+                                .map(|e| e.file_name().to_string_lossy().into_owned())
+                                .collect()
                         })
                         .unwrap_or_default();
                     if names.is_empty() {
@@ -464,8 +471,12 @@ pub fn classify_inputs(names: &[String]) -> Inputs {
     for n in names {
         match super::watch::kind_of(Path::new(n)) {
             Some(super::watch::FileKind::Image) if inputs.image.is_none() => inputs.image = Some(n.clone()),
-            Some(super::watch::FileKind::Surface) if inputs.surface.is_none() => inputs.surface = Some(n.clone()),
-            Some(super::watch::FileKind::Settings) if inputs.settings.is_none() => inputs.settings = Some(n.clone()),
+            Some(super::watch::FileKind::Surface) if inputs.surface.is_none() => {
+                inputs.surface = Some(n.clone())
+            }
+            Some(super::watch::FileKind::Settings) if inputs.settings.is_none() => {
+                inputs.settings = Some(n.clone())
+            }
             _ => {}
         }
     }
@@ -557,11 +568,13 @@ mod tests {
         let s = Spool::open(t.path()).unwrap();
         let img = touch(&s.inbox.join("Anna.JPG"), "i");
         let stl = touch(&s.inbox.join("anna.stl"), "s");
-        let job = s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img.clone(), stl] }).unwrap().unwrap();
+        let job =
+            s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img.clone(), stl] }).unwrap().unwrap();
         assert!(!img.exists());
         assert_eq!(job.record.inputs.image.as_deref(), Some("Anna.JPG"));
         assert_eq!(job.record.inputs.surface.as_deref(), Some("anna.stl"));
-        let on_disk: JobRecord = serde_json::from_slice(&fs::read(job.dir.join("state.json")).unwrap()).unwrap();
+        let on_disk: JobRecord =
+            serde_json::from_slice(&fs::read(job.dir.join("state.json")).unwrap()).unwrap();
         assert_eq!(on_disk, job.record);
         // A second claim of the same (gone) key file gets nothing and leaves no directory behind.
         let again = s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img] }).unwrap();
@@ -638,7 +651,9 @@ mod tests {
         fs::create_dir(&d).unwrap();
         touch(&d.join("photo.jpg"), "not really a jpeg");
         let job = s.claim(&Drop::Folder { stem: "lamp".into(), dir: d }).unwrap().unwrap();
-        let out = job.finish_failed(&s, StageError::new("read-image", "photo.jpg: not an image", "re-export")).unwrap();
+        let out = job
+            .finish_failed(&s, StageError::new("read-image", "photo.jpg: not an image", "re-export"))
+            .unwrap();
         assert_eq!(fs::read_to_string(out.join("inputs/photo.jpg")).unwrap(), "not really a jpeg");
         let e: StageError = serde_json::from_slice(&fs::read(out.join("error.json")).unwrap()).unwrap();
         assert_eq!(e.stage, "read-image");

@@ -102,7 +102,9 @@ impl FarmStatus {
             .iter()
             .map(|p| match (p.state, p.layer, p.layers) {
                 (PrinterState::Printing, Some(k), Some(n)) => format!("{} {}/{}", p.name, k + 1, n),
-                (s, _, _) => format!("{} {}", p.name, serde_json::to_value(s).unwrap().as_str().unwrap_or("?")),
+                (s, _, _) => {
+                    format!("{} {}", p.name, serde_json::to_value(s).unwrap().as_str().unwrap_or("?"))
+                }
             })
             .collect();
         format!("queue {waiting}, done {}, failed {}; {}", self.done, self.failed, printers.join(", "))
@@ -123,7 +125,14 @@ impl FarmStatus {
         s += "printers:\n";
         for p in &self.printers {
             let state = serde_json::to_value(p.state).unwrap().as_str().unwrap_or("?").to_string();
-            s += &format!("  {:<12} {:<9} {} ({}, {})", p.name, state, p.port.display(), p.profile, p.material);
+            s += &format!(
+                "  {:<12} {:<9} {} ({}, {})",
+                p.name,
+                state,
+                p.port.display(),
+                p.profile,
+                p.material
+            );
             if let (Some(job), Some(n)) = (&p.job, p.layers) {
                 let k = p.layer.map_or(0, |l| l + 1);
                 s += &format!("  {job}: layer {k}/{n}");
@@ -210,7 +219,12 @@ impl StatusBoard {
                 let printer = if state == JobState::Printing { r.printer.clone() } else { None };
                 i.jobs.insert(
                     r.id.clone(),
-                    QueueEntry { id: r.id.clone(), state, printer, copies: format!("{}/{}", r.copies_done, total) },
+                    QueueEntry {
+                        id: r.id.clone(),
+                        state,
+                        printer,
+                        copies: format!("{}/{}", r.copies_done, total),
+                    },
                 );
             }
         });
@@ -286,14 +300,18 @@ pub fn read_status(socket: Option<&Path>, file: Option<&Path>) -> anyhow::Result
                 s.set_read_timeout(Some(std::time::Duration::from_secs(5)))?;
                 let mut buf = Vec::new();
                 s.read_to_end(&mut buf).with_context(|| format!("reading {}", sock.display()))?;
-                return serde_json::from_slice(&buf).with_context(|| format!("{}: not a status document", sock.display()));
+                return serde_json::from_slice(&buf)
+                    .with_context(|| format!("{}: not a status document", sock.display()));
             }
             Err(e) => why.push(format!("{}: {e}", sock.display())),
         }
     }
     if let Some(f) = file {
         match std::fs::read(f) {
-            Ok(b) => return serde_json::from_slice(&b).with_context(|| format!("{}: not a status document", f.display())),
+            Ok(b) => {
+                return serde_json::from_slice(&b)
+                    .with_context(|| format!("{}: not a status document", f.display()))
+            }
             Err(e) => why.push(format!("{}: {e}", f.display())),
         }
     }

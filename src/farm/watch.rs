@@ -124,8 +124,12 @@ impl Scanner {
             let path = e.path();
             let Ok(ft) = e.file_type() else { continue };
             if ft.is_dir() {
-                let mut g =
-                    Group { files: Vec::new(), all_stable: true, folder: Some(path.clone()), display: name.clone() };
+                let mut g = Group {
+                    files: Vec::new(),
+                    all_stable: true,
+                    folder: Some(path.clone()),
+                    display: name.clone(),
+                };
                 let mut inner: Vec<_> = match fs::read_dir(&path) {
                     Ok(rd) => rd.filter_map(|e| e.ok()).collect(),
                     Err(_) => continue,
@@ -172,8 +176,10 @@ impl Scanner {
                 }
                 continue;
             }
-            let of = |k: FileKind| g.files.iter().filter(|f| f.1 == k).map(|f| f.0.clone()).collect::<Vec<_>>();
-            let (images, surfaces, settings) = (of(FileKind::Image), of(FileKind::Surface), of(FileKind::Settings));
+            let of =
+                |k: FileKind| g.files.iter().filter(|f| f.1 == k).map(|f| f.0.clone()).collect::<Vec<_>>();
+            let (images, surfaces, settings) =
+                (of(FileKind::Image), of(FileKind::Surface), of(FileKind::Settings));
             let drop = match &g.folder {
                 Some(dir) => Drop::Folder { stem: g.display.clone(), dir: dir.clone() },
                 None => {
@@ -184,13 +190,23 @@ impl Scanner {
                 }
             };
             let names = |v: &[PathBuf]| {
-                v.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect::<Vec<_>>().join(", ")
+                v.iter()
+                    .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             };
-            let what = if g.folder.is_some() { format!("job folder {}/", g.display) } else { format!("stem {:?}", g.display) };
+            let what = if g.folder.is_some() {
+                format!("job folder {}/", g.display)
+            } else {
+                format!("stem {:?}", g.display)
+            };
             if images.len() > 1 || surfaces.len() > 1 || settings.len() > 1 {
                 let err = StageError::new(
                     "pair",
-                    format!("{what} has more than one image, surface or settings file: {}", names(&of_all(&g.files))),
+                    format!(
+                        "{what} has more than one image, surface or settings file: {}",
+                        names(&of_all(&g.files))
+                    ),
                     "drop exactly one image, one surface (STL/OBJ/PLY) and at most one .toml per job",
                 );
                 out.rejected.push((drop, err));
@@ -239,7 +255,11 @@ fn of_all(files: &[(PathBuf, FileKind)]) -> Vec<PathBuf> {
 
 /// Filesystem events on the inbox, reduced to "look again". `None` in poll mode or where the
 /// filesystem gives no events (then the poll interval alone drives rescans).
-pub fn watch_inbox(inbox: &Path, poll: bool, wake: Arc<tokio::sync::Notify>) -> Option<notify::RecommendedWatcher> {
+pub fn watch_inbox(
+    inbox: &Path,
+    poll: bool,
+    wake: Arc<tokio::sync::Notify>,
+) -> Option<notify::RecommendedWatcher> {
     use notify::{RecursiveMode, Watcher};
     if poll {
         return None;
