@@ -1,3 +1,95 @@
-//! Previews of the lit lampshade and the fidelity score.
+//! Previews of the lit lampshade and the fidelity score (issue 6).
 //!
-//! Owner: preview work (issue 6).
+//! Everything is drawn in software, deterministically: the closed mesh rendered from the front and from
+//! the back seam lit from inside ([`render`]), the wall thickness measured on the final mesh by casting
+//! rays ([`thickness`]), the unrolled wall as the light will show it beside the target image after the
+//! cover-fit crop ([`flatmap`]), SSIM and PSNR between the two ([`fidelity`]), all laid out on one sheet
+//! ([`sheet`]); the same front render fills the `.goo` preview images ([`goo`]).
+
+pub mod bvh;
+pub mod colormap;
+pub mod cylinder_shell;
+pub mod fidelity;
+pub mod flatmap;
+pub mod font;
+pub mod goo;
+pub mod raster;
+pub mod render;
+pub mod sheet;
+pub mod thickness;
+
+pub use fidelity::Fidelity;
+pub use goo::{goo_previews, GooPreviews};
+pub use sheet::{build_preview, Labels, Preview, SheetInput, SHEET_HEIGHT, SHEET_WIDTH};
+
+/// How the wall material passes light: Beer–Lambert, a fraction `transmission_per_mm` per mm, and the
+/// thickness range the lampshade was made for.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Optics {
+    /// Thinnest wall in mm (brightest pixel).
+    pub tmin: f64,
+    /// Thickest wall in mm (darkest pixel).
+    pub tmax: f64,
+    /// Fraction of light one millimetre lets through, in (0, 1).
+    pub transmission_per_mm: f64,
+}
+
+impl Default for Optics {
+    fn default() -> Self {
+        Self { tmin: 1.0, tmax: 2.4, transmission_per_mm: 0.5 }
+    }
+}
+
+impl Optics {
+    /// Light a wall of `d` mm lets through: T^d.
+    pub fn light(&self, d: f64) -> f64 {
+        self.transmission_per_mm.powf(d)
+    }
+
+    /// Light relative to the thinnest wall's: T^d / T^tmin (1 at tmin; what the renders show).
+    pub fn relative_light(&self, d: f64) -> f64 {
+        self.transmission_per_mm.powf(d - self.tmin)
+    }
+
+    /// Light normalised between the light through Tmax (0) and through Tmin (1): what the score
+    /// compares with the target image.
+    pub fn normalised_light(&self, d: f64) -> f64 {
+        let (lo, hi) = (self.light(self.tmax), self.light(self.tmin));
+        (self.light(d) - lo) / (hi - lo)
+    }
+
+    /// The wall thickness whose normalised light is `g` (inverse of [`Optics::normalised_light`]).
+    pub fn thickness_for_light(&self, g: f64) -> f64 {
+        let (lo, hi) = (self.light(self.tmax), self.light(self.tmin));
+        (lo + g * (hi - lo)).ln() / self.transmission_per_mm.ln()
+    }
+
+    /// Check the numbers make sense (0 < tmin < tmax, 0 < T < 1).
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.tmin > 0.0 && self.tmax > self.tmin && self.tmax.is_finite()) {
+            return Err(format!("need 0 < tmin < tmax, got tmin {} tmax {}", self.tmin, self.tmax));
+        }
+        if !(self.transmission_per_mm > 0.0 && self.transmission_per_mm < 1.0) {
+            return Err(format!("transmission per mm must be in (0, 1), got {}", self.transmission_per_mm));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalised_light_spans_zero_to_one_and_inverts() {
+        let o = Optics::default();
+        assert!((o.normalised_light(o.tmin) - 1.0).abs() < 1e-12);
+        assert!(o.normalised_light(o.tmax).abs() < 1e-12);
+        assert!((o.relative_light(o.tmin) - 1.0).abs() < 1e-12);
+        for g in [0.0, 0.25, 0.5, 0.9, 1.0] {
+            assert!((o.normalised_light(o.thickness_for_light(g)) - g).abs() < 1e-12);
+        }
+        assert!(Optics { tmin: 2.0, tmax: 1.0, ..o }.validate().is_err());
+        assert!(Optics { transmission_per_mm: 1.0, ..o }.validate().is_err());
+    }
+}

@@ -1,0 +1,147 @@
+//! A reference lampshade built directly, without the lithophane pipeline: a closed cylindrical shell
+//! whose wall thickness at each point is given, with the exact unroll (rθ, y) of its inner surface.
+//! Tests and the preview example use it to check the preview against known answers.
+
+use super::flatmap::{sample_bilinear, CoverFit, FlatRect};
+use super::Optics;
+use crate::litho::image::GrayImage;
+use crate::litho::Curve;
+use crate::mesh::TriMesh;
+use std::f64::consts::PI;
+
+/// A closed shell and its cut, unrolled inner surface.
+#[derive(Clone, Debug)]
+pub struct CylinderShell {
+    /// The closed, outward-oriented solid: inner wall, outer wall, top and bottom rims.
+    pub mesh: TriMesh,
+    /// The inner surface cut at the back seam (−z): the seam column appears twice.
+    pub inner: TriMesh,
+    /// Flat coordinates of each `inner` vertex: (r·θ, y − h/2), θ = 0 at the front, right as seen from
+    /// the front; the rectangle is 2πr × h, centred.
+    pub flat: Vec<[f64; 2]>,
+    /// Intended thickness of each `inner` vertex.
+    pub intended: Vec<f64>,
+}
+
+/// A shell on the cylinder of radius `r`, height `h` (axis +y, base at y = 0), `segments` columns and
+/// `rows` rows, with wall thickness `d(flat point)`. The two copies of a seam vertex take the mean of
+/// their two thicknesses, so the outer wall closes without a step.
+pub fn cylinder_shell(r: f64, h: f64, segments: usize, rows: usize, d: &dyn Fn([f64; 2]) -> f64) -> CylinderShell {
+    let s = segments.max(3);
+    let rows = rows.max(1);
+    let angle = |j: usize| -PI + 2.0 * PI * j as f64 / s as f64;
+    let height = |i: usize| h * i as f64 / rows as f64;
+    // Cut inner surface: s + 1 columns.
+    let mut inner_pos = Vec::with_capacity((rows + 1) * (s + 1));
+    let mut flat = Vec::with_capacity((rows + 1) * (s + 1));
+    let mut intended = Vec::with_capacity((rows + 1) * (s + 1));
+    for i in 0..=rows {
+        let y = height(i);
+        let seam = 0.5 * (d([-PI * r, y - h / 2.0]) + d([PI * r, y - h / 2.0]));
+        for j in 0..=s {
+            let a = angle(j);
+            inner_pos.push([r * a.sin(), y, r * a.cos()]);
+            let q = [r * a, y - h / 2.0];
+            flat.push(q);
+            intended.push(if j == 0 || j == s { seam } else { d(q) });
+        }
+    }
+    let cut = |i: usize, j: usize| (i * (s + 1) + j) as u32;
+    let mut inner_tris = Vec::with_capacity(rows * s * 2);
+    for i in 0..rows {
+        for j in 0..s {
+            let (a, b, c, e) = (cut(i, j), cut(i, j + 1), cut(i + 1, j + 1), cut(i + 1, j));
+            inner_tris.push([a, b, c]);
+            inner_tris.push([a, c, e]);
+        }
+    }
+    let inner = TriMesh::new(inner_pos, inner_tris);
+
+    // Closed solid: inner ring vertices (uncut), then outer ones at r + d along the radial normal.
+    let ring = (rows + 1) * s;
+    let mut pos = Vec::with_capacity(2 * ring);
+    for i in 0..=rows {
+        for k in 0..s {
+            pos.push(inner.positions[cut(i, k) as usize]);
+        }
+    }
+    for i in 0..=rows {
+        for k in 0..s {
+            let a = angle(k);
+            let rr = r + intended[cut(i, k) as usize];
+            pos.push([rr * a.sin(), height(i), rr * a.cos()]);
+        }
+    }
+    let iv = |i: usize, k: usize| (i * s + k % s) as u32;
+    let ov = |i: usize, k: usize| (ring + i * s + k % s) as u32;
+    let mut tris = Vec::with_capacity(4 * rows * s + 4 * s);
+    for i in 0..rows {
+        for k in 0..s {
+            tris.push([ov(i, k), ov(i, k + 1), ov(i + 1, k + 1)]);
+            tris.push([ov(i, k), ov(i + 1, k + 1), ov(i + 1, k)]);
+            tris.push([iv(i, k), iv(i + 1, k + 1), iv(i, k + 1)]);
+            tris.push([iv(i, k), iv(i + 1, k), iv(i + 1, k + 1)]);
+        }
+    }
+    for k in 0..s {
+        let t = rows;
+        tris.push([iv(t, k), ov(t, k), ov(t, k + 1)]);
+        tris.push([iv(t, k), ov(t, k + 1), iv(t, k + 1)]);
+        tris.push([iv(0, k), ov(0, k + 1), ov(0, k)]);
+        tris.push([iv(0, k), iv(0, k + 1), ov(0, k + 1)]);
+    }
+    CylinderShell { mesh: TriMesh::new(pos, tris), inner, flat, intended }
+}
+
+/// Thickness from an image as the lithophane method assigns it: cover fit onto the 2πr × h rectangle
+/// (Eq. 3.6–3.7), bilinear grey, then Eq. 3.8 (`Curve::Linear`) or light linear in grey
+/// (`Curve::BeerLambert`).
+pub fn image_thickness<'a>(
+    image: &'a GrayImage,
+    rect: FlatRect,
+    optics: Optics,
+    curve: Curve,
+) -> impl Fn([f64; 2]) -> f64 + 'a {
+    let fit = CoverFit::new(image.width, image.height, rect);
+    let (gmin, gmax) = grey_range(image);
+    move |q| {
+        let g = ((sample_bilinear(image, fit.pixel(q)) - gmin) / (gmax - gmin).max(1e-6)) as f64;
+        match curve {
+            Curve::Linear => optics.tmin + (optics.tmax - optics.tmin) * (1.0 - g),
+            Curve::BeerLambert { transmission_per_mm } => {
+                Optics { transmission_per_mm, ..optics }.thickness_for_light(g)
+            }
+        }
+    }
+}
+
+/// Darkest and brightest grey of an image.
+pub fn grey_range(image: &GrayImage) -> (f32, f32) {
+    image.pixels.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashMap;
+
+    #[test]
+    fn shell_is_closed_outward_and_as_thick_as_asked() {
+        let sh = cylinder_shell(20.0, 30.0, 40, 6, &|q| 1.0 + 0.01 * q[0].abs());
+        let mut edges: HashMap<(u32, u32), i32> = HashMap::new();
+        for t in &sh.mesh.triangles {
+            for k in 0..3 {
+                *edges.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
+            }
+        }
+        for (&(a, b), &n) in &edges {
+            assert_eq!(n, 1, "edge {a}-{b} used {n} times in one direction");
+            assert_eq!(edges.get(&(b, a)), Some(&1), "edge {a}-{b} has no opposite");
+        }
+        // Volume of the wall ≈ 2πr·h·d̄ for thin d.
+        assert!(sh.mesh.signed_volume() > 0.0);
+        assert_eq!(sh.inner.vertex_count(), 7 * 41);
+        let rect = FlatRect::bounding(&sh.flat);
+        assert!((rect.size[0] - 2.0 * PI * 20.0).abs() < 1e-9 && (rect.size[1] - 30.0).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,131 @@
+//! Measuring the wall of a finished mesh: how thick it really is where light goes through.
+
+use super::bvh::{dot, Crossing, TriangleBvh};
+use crate::mesh::TriMesh;
+use rayon::prelude::*;
+
+/// Why the wall could not be measured at a point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Unmeasured {
+    /// The point does not lie on the mesh's wall (a foreign mesh, or a different surface).
+    NotOnMesh,
+    /// No outer wall within reach along the normal (a hole, or an open mesh).
+    NoOuterWall,
+}
+
+/// Casts rays through the wall of a closed mesh.
+pub struct WallProbe {
+    bvh: TriangleBvh,
+    /// The ray starts this far before the point, so the wall the point lies on is crossed first.
+    back_off_mm: f64,
+    /// How far from the point that first crossing may be and still count as "on the wall".
+    on_wall_tol_mm: f64,
+    /// Walls thicker than this are reported as missing (the ray left through something else).
+    max_mm: f64,
+}
+
+impl WallProbe {
+    /// Index `mesh` (the final closed solid); walls thicker than `max_mm` count as not measured.
+    pub fn new(mesh: &TriMesh, max_mm: f64) -> Self {
+        Self { bvh: TriangleBvh::new(mesh), back_off_mm: 0.1, on_wall_tol_mm: 0.05, max_mm }
+    }
+
+    /// Wall thickness at `p`, a point on the solid's boundary, measured along `into` (unit, pointing
+    /// into the material): the distance from where the ray enters at `p` to where it next leaves.
+    pub fn thickness(&self, p: [f64; 3], into: [f64; 3]) -> Result<f64, Unmeasured> {
+        let b = self.back_off_mm;
+        let o = [p[0] - b * into[0], p[1] - b * into[1], p[2] - b * into[2]];
+        let reach = b + self.max_mm;
+        let first = self.bvh.closest_hit(o, into, 0.0, reach, Crossing::Any).ok_or(Unmeasured::NotOnMesh)?;
+        if first.exiting || (first.t - b).abs() > self.on_wall_tol_mm {
+            return Err(Unmeasured::NotOnMesh);
+        }
+        let out = self
+            .bvh
+            .closest_hit(o, into, first.t + 1e-6, reach, Crossing::Exiting)
+            .ok_or(Unmeasured::NoOuterWall)?;
+        Ok(out.t - first.t)
+    }
+}
+
+/// Unit vertex normals, area-weighted from the faces (zero vector for an isolated vertex).
+pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
+    let mut n = vec![[0.0f64; 3]; mesh.vertex_count()];
+    for (f, t) in mesh.triangles.iter().enumerate() {
+        let [a, b, c] = mesh.corners(f);
+        let fa = super::bvh::cross(super::bvh::sub(b, a), super::bvh::sub(c, a));
+        for &v in t {
+            let e = &mut n[v as usize];
+            for k in 0..3 {
+                e[k] += fa[k];
+            }
+        }
+    }
+    for e in &mut n {
+        let l = dot(*e, *e).sqrt();
+        if l > 0.0 {
+            *e = [e[0] / l, e[1] / l, e[2] / l];
+        }
+    }
+    n
+}
+
+/// Measured thickness at each vertex of a surface, with what could not be measured.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ThicknessMap {
+    /// Per vertex: thickness in mm, or why it is missing.
+    pub per_vertex: Vec<Result<f64, Unmeasured>>,
+}
+
+impl ThicknessMap {
+    /// Per-vertex thickness, `NaN` where not measured.
+    pub fn values_or_nan(&self) -> Vec<f64> {
+        self.per_vertex.iter().map(|r| r.unwrap_or(f64::NAN)).collect()
+    }
+
+    /// Number of vertices not measured for each reason: (not on the mesh, no outer wall).
+    pub fn unmeasured_counts(&self) -> (usize, usize) {
+        let off = self.per_vertex.iter().filter(|r| **r == Err(Unmeasured::NotOnMesh)).count();
+        let hole = self.per_vertex.iter().filter(|r| **r == Err(Unmeasured::NoOuterWall)).count();
+        (off, hole)
+    }
+
+    /// Smallest and largest measured thickness, `None` if nothing was measured.
+    pub fn range(&self) -> Option<(f64, f64)> {
+        let mut it = self.per_vertex.iter().filter_map(|r| r.ok());
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
+    }
+}
+
+/// For each vertex of `inner` (the lampshade's inner surface, normals pointing out of the shade), the
+/// distance along its normal to the outer wall of the final mesh `probe` was built on.
+pub fn measure_inner(probe: &WallProbe, inner: &TriMesh) -> ThicknessMap {
+    let normals = vertex_normals(inner);
+    let per_vertex = inner
+        .positions
+        .par_iter()
+        .zip(normals.par_iter())
+        .map(|(&p, &n)| if dot(n, n) == 0.0 { Err(Unmeasured::NotOnMesh) } else { probe.thickness(p, n) })
+        .collect();
+    ThicknessMap { per_vertex }
+}
+
+/// For each vertex of the closed solid itself, the wall thickness straight in from that vertex (along
+/// the inward normal): what colours the 3-D renders, on the outer and the inner wall alike.
+pub fn measure_solid(probe: &WallProbe, mesh: &TriMesh) -> ThicknessMap {
+    let normals = vertex_normals(mesh);
+    let per_vertex = mesh
+        .positions
+        .par_iter()
+        .zip(normals.par_iter())
+        .map(|(&p, &n)| {
+            if dot(n, n) == 0.0 {
+                Err(Unmeasured::NotOnMesh)
+            } else {
+                probe.thickness(p, [-n[0], -n[1], -n[2]])
+            }
+        })
+        .collect();
+    ThicknessMap { per_vertex }
+}
