@@ -12,7 +12,9 @@
 //! Run: `CARGO_TARGET_DIR=/work/bench-target cargo bench --bench link`
 //! (`LINK_BENCH_LAYERS=300` shortens part 3).
 
-use lampshade::printer::host::{control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start};
+use lampshade::printer::host::{
+    control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
+};
 use lampshade::printer::job::PrintLayer;
 use lampshade::printer::mock::{MockOptions, MockPrinter};
 use std::time::Instant;
@@ -67,7 +69,10 @@ fn ring_layer(r_in_mm: f64, wall_min_mm: f64, wall_max_mm: f64, phase: f64) -> V
     let r_in = r_in_mm / PITCH_MM;
     let relief = |a: f64| {
         // A photo's worth of variation around the ring: several frequencies.
-        let t = 0.5 + 0.25 * (7.0 * a + phase).sin() + 0.15 * (23.0 * a + 2.0 * phase).sin() + 0.1 * (61.0 * a).sin();
+        let t = 0.5
+            + 0.25 * (7.0 * a + phase).sin()
+            + 0.15 * (23.0 * a + 2.0 * phase).sin()
+            + 0.1 * (61.0 * a).sin();
         (wall_min_mm + (wall_max_mm - wall_min_mm) * t.clamp(0.0, 1.0)) / PITCH_MM
     };
     let mut out = vec![0x55];
@@ -140,7 +145,9 @@ fn run(job: Vec<PrintLayer>, baud_limit: u32, host_baud: u32, time_scale: f64) -
     let bytes: u64 = job.iter().map(|l| l.mask.len() as u64).sum();
     let rt = tokio::runtime::Runtime::new().unwrap();
     let (secs, outcome, ahead) = rt.block_on(async {
-        let mut s = PrintSession::connect(m.link().to_str().unwrap(), host_baud, ConnectOptions::default()).await.unwrap();
+        let mut s = PrintSession::connect(m.link().to_str().unwrap(), host_baud, ConnectOptions::default())
+            .await
+            .unwrap();
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let (_c, crx) = control_channel();
         let t = Instant::now();
@@ -162,10 +169,11 @@ fn main() {
     // 1. Typical layer sizes.
     println!("== typical lampshade layer at 12K (11520x5120, 19 µm), goo-RLE, estimated ==");
     let t = Instant::now();
-    let rings: Vec<Vec<u8>> = [(40.0, 0.8, 3.0, 0.0), (44.0, 0.8, 3.0, 1.0), (36.0, 0.8, 3.0, 2.0), (42.0, 0.6, 2.4, 3.0)]
-        .iter()
-        .map(|&(r, a, b, p)| ring_layer(r, a, b, p))
-        .collect();
+    let rings: Vec<Vec<u8>> =
+        [(40.0, 0.8, 3.0, 0.0), (44.0, 0.8, 3.0, 1.0), (36.0, 0.8, 3.0, 2.0), (42.0, 0.6, 2.4, 3.0)]
+            .iter()
+            .map(|&(r, a, b, p)| ring_layer(r, a, b, p))
+            .collect();
     for (i, r) in rings.iter().enumerate() {
         println!("ring {i}: {:.1} KB", r.len() as f64 / 1e3);
     }

@@ -375,6 +375,11 @@ impl PrintSession {
         Ok(PrintSession { port: port.to_string(), baud, opts, conn })
     }
 
+    /// Close the port and wait until it is released (it is held exclusively).
+    pub async fn close(mut self) {
+        self.conn.link.close().await;
+    }
+
     /// What the printer announced.
     pub fn capabilities(&self) -> &Capabilities {
         &self.conn.caps
@@ -467,6 +472,8 @@ impl PrintSession {
             attempt += 1;
             tr.emit(PrintEvent::Reconnecting { attempt, reason: last_err.clone() });
             tokio::time::sleep(delay).await;
+            // Close the dead link first: the port is opened exclusively.
+            self.conn.link.close().await;
             match Conn::open(&self.port, self.baud, &self.opts).await {
                 Ok(c) => {
                     self.conn = c;
@@ -1048,14 +1055,18 @@ mod tests {
     fn a_slow_link_is_called_out_with_numbers_before_starting() {
         // 11 s per layer; 200 KB per layer needs 18.2 KB/s, 115200 baud carries 11.4 KB/s.
         let mut job = layers(10, 200_000);
-        let PrintEvent::LinkCheck { too_slow, needed_bps, line_bps, message, .. } = link_check(&mut job, 115200).unwrap()
+        let PrintEvent::LinkCheck { too_slow, needed_bps, line_bps, message, .. } =
+            link_check(&mut job, 115200).unwrap()
         else {
             panic!()
         };
         assert!(too_slow);
         assert!((needed_bps - 200_000.0 / 11.0).abs() < 1.0, "{needed_bps}");
         assert!((line_bps - 11_404.8).abs() < 1.0, "{line_bps}");
-        assert!(message.contains("link too slow") && message.contains("18.2 KB/s") && message.contains("115200"), "{message}");
+        assert!(
+            message.contains("link too slow") && message.contains("18.2 KB/s") && message.contains("115200"),
+            "{message}"
+        );
         let PrintEvent::LinkCheck { too_slow, .. } = link_check(&mut job, 921600).unwrap() else { panic!() };
         assert!(!too_slow);
     }

@@ -53,6 +53,32 @@ pub struct SerialLink {
     stop: Arc<AtomicBool>,
     written: Arc<AtomicU64>,
     closed: bool,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+/// Write all of `buf`; a full output buffer (the port's timeout) just means wait and retry.
+fn write_fully(port: &mut serialport::TTYPort, mut buf: &[u8], stop: &AtomicBool) -> std::io::Result<()> {
+    while !buf.is_empty() {
+        if stop.load(Ordering::Relaxed) {
+            return Err(std::io::Error::other("link closed"));
+        }
+        match port.write(buf) {
+            Ok(0) => {
+                return Err(std::io::Error::new(std::io::ErrorKind::WriteZero, "port accepted no bytes"))
+            }
+            Ok(n) => buf = &buf[n..],
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                        | std::io::ErrorKind::WouldBlock
+                ) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    // No flush: tcdrain would wait for the wire and leave gaps between frames.
+    Ok(())
 }
 
 /// Open `port` exclusively at `baud` (ignored by ptys) and start the reader and writer threads.
@@ -74,16 +100,17 @@ pub fn open(port: &str, baud: u32) -> Result<SerialLink, OpenError> {
     let stop_r = stop.clone();
     let ev_tx_r = ev_tx.clone();
     let name = port.to_string();
-    std::thread::Builder::new()
+    let reader = std::thread::Builder::new()
         .name(format!("serial-rx {name}"))
         .spawn(move || read_loop(reader, ev_tx_r, stop_r))
         .map_err(|e| OpenError::Other { port: port.to_string(), detail: e.to_string() })?;
     let written_w = written.clone();
-    std::thread::Builder::new()
+    let stop_w = stop.clone();
+    let writer = std::thread::Builder::new()
         .name(format!("serial-tx {name}"))
         .spawn(move || {
             while let Ok(buf) = wr_rx.recv() {
-                if let Err(e) = writer.write_all(&buf).and_then(|_| writer.flush()) {
+                if let Err(e) = write_fully(&mut writer, &buf, &stop_w) {
                     let _ = ev_tx.send(LinkEvent::Closed(format!("write failed: {e}")));
                     return;
                 }
@@ -91,7 +118,15 @@ pub fn open(port: &str, baud: u32) -> Result<SerialLink, OpenError> {
             }
         })
         .map_err(|e| OpenError::Other { port: port.to_string(), detail: e.to_string() })?;
-    Ok(SerialLink { port_name: port.to_string(), tx: Some(wr_tx), rx: ev_rx, stop, written, closed: false })
+    Ok(SerialLink {
+        port_name: port.to_string(),
+        tx: Some(wr_tx),
+        rx: ev_rx,
+        stop,
+        written,
+        closed: false,
+        threads: vec![reader, writer],
+    })
 }
 
 fn classify_open_error(port: &str, e: serialport::Error) -> OpenError {
@@ -196,6 +231,21 @@ impl SerialLink {
     /// Bytes the writer thread has handed to the OS.
     pub fn bytes_written(&self) -> u64 {
         self.written.load(Ordering::Relaxed)
+    }
+
+    /// Stop both threads and wait until they have closed the port (so it can be reopened at once).
+    /// Idempotent.
+    pub async fn close(&mut self) {
+        self.tx = None;
+        self.stop.store(true, Ordering::Relaxed);
+        let threads = std::mem::take(&mut self.threads);
+        let _ = tokio::task::spawn_blocking(move || {
+            for t in threads {
+                let _ = t.join();
+            }
+        })
+        .await;
+        self.closed = true;
     }
 
     /// True once the link reported a failure.
