@@ -10,7 +10,8 @@
 //!    printer ever waited for data.
 //!
 //! Run: `CARGO_TARGET_DIR=/work/bench-target cargo bench --bench link`
-//! (`LINK_BENCH_LAYERS=300` shortens part 3).
+//! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
+//! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
 
 use lampshade::printer::host::{
     control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
@@ -98,13 +99,28 @@ fn ring_layer(r_in_mm: f64, wall_min_mm: f64, wall_max_mm: f64, phase: f64) -> V
             }
         };
         push(0, x0 as u32);
-        for x in x0..x1 {
+        // Inside the hole every pixel is 0: skip it.
+        let hole = if dy.abs() < r_in - 1.0 { (r_in - 1.0).powi(2) - dy * dy } else { -1.0 };
+        let (h0, h1) = if hole > 0.0 {
+            let h = hole.sqrt();
+            ((cx - h).ceil() as usize, (cx + h).floor() as usize)
+        } else {
+            (x1, x1)
+        };
+        let mut x = x0;
+        while x < x1 {
+            if x == h0 && h1 > h0 {
+                push(0, (h1 - h0) as u32);
+                x = h1;
+                continue;
+            }
             let dx = x as f64 + 0.5 - cx;
             let d = (dx * dx + dy * dy).sqrt();
             let r_out = r_in + relief(dy.atan2(dx));
             // Pixel coverage of the annulus, one-pixel linear ramps at both edges.
             let c = ((r_out - d + 0.5).clamp(0.0, 1.0) - (r_in - d + 0.5).clamp(0.0, 1.0)).max(0.0);
             push((c * 255.0).round() as u8, 1);
+            x += 1;
         }
         push(0, (W - x1) as u32);
     }
@@ -200,16 +216,16 @@ fn main() {
 
     // 3. Lead on a 3000-layer job at the printer's real speed (simulated).
     let n: u32 = std::env::var("LINK_BENCH_LAYERS").ok().and_then(|v| v.parse().ok()).unwrap_or(3000);
-    let s = 0.001;
+    let s: f64 = std::env::var("LINK_BENCH_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.005);
     let layer_s = 0.5 + 2.5 + 6.0 + 2.0;
     println!("\n== lead: {n} layers, {layer_s} s per layer at real speed, simulated with time scale {s} ==");
-    for baud in [921600u32, 115200] {
+    for (baud, n) in [(921600u32, n), (115200, n.min(300))] {
         let job: Vec<_> = (0..n).map(|i| layer(i, rings[i as usize % rings.len()].clone())).collect();
         let r = run(job, (baud as f64 / s) as u32, baud, s);
         let st = &r.stats;
         let mean_ahead = st.sum_ahead as f64 / st.layers_executed.max(1) as f64;
         println!(
-            "{baud:>7} baud: {:?} in {:.1} s wall ({:.1} h printer time); printer layers ahead at each start: mean {:.2}, max {} (= {:.0} s of printing); host-side mean {:.2}; printer waited for data {} times, {:.1} printer-s in all",
+            "{baud:>7} baud, {n} layers: {:?} in {:.1} s wall ({:.1} h printer time); layers stored ahead at each layer start: mean {:.2}, max {} (= {:.0} s of printing); host-side mean {:.2}; printer waited for data {} times, {:.1} printer-s in all, longest {:.1} printer-s",
             r.outcome,
             r.secs,
             r.secs / s / 3600.0,
@@ -218,7 +234,8 @@ fn main() {
             mean_ahead * layer_s,
             r.mean_ahead_host,
             st.starved,
-            st.starved_s
+            st.starved_s,
+            st.starved_max_s
         );
     }
 }

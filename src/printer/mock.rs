@@ -192,6 +192,8 @@ pub struct MockStats {
     pub starved: u32,
     /// Total time spent starving, in printer seconds (wall time divided by time scale).
     pub starved_s: f64,
+    /// Longest single wait for data, printer seconds.
+    pub starved_max_s: f64,
     /// Largest number of layers held in slots when a layer started (how far ahead the host was).
     pub max_ahead: u32,
     /// Sum over started layers of layers held ahead, for a mean.
@@ -976,7 +978,9 @@ impl Machine {
             if let Some(t) = self.starving_since.take() {
                 self.local.starved += 1;
                 if self.o.time_scale > 0.0 {
-                    self.local.starved_s += t.elapsed().as_secs_f64() / self.o.time_scale;
+                    let w = t.elapsed().as_secs_f64() / self.o.time_scale;
+                    self.local.starved_s += w;
+                    self.local.starved_max_s = self.local.starved_max_s.max(w);
                 }
             }
             self.local.max_ahead = self.local.max_ahead.max(ahead);
