@@ -117,3 +117,57 @@ fn mock_printer_refuses_bad_arguments_clearly() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("probability"));
 }
+
+#[test]
+fn the_mock_printer_subcommand_runs_a_job_through_a_disconnect() {
+    use lampshade::printer::host::{control_channel, ConnectOptions, PrintOutcome, PrintSession, Start};
+    use lampshade::printer::job::PrintLayer;
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("printer0");
+    let journal = dir.path().join("journal.jsonl");
+    let _m = start_mock(
+        &link,
+        &[
+            "--time-scale",
+            "0.0005",
+            "--journal",
+            journal.to_str().unwrap(),
+            "--faults",
+            "disconnect-at=7",
+            "--printer",
+            "mars4-ultra",
+        ],
+    );
+    let mut rng = fastrand::Rng::with_seed(8);
+    let job: Vec<PrintLayer> = (0..20)
+        .map(|i| PrintLayer {
+            index: i,
+            z_mm: 0.03 * (i + 1) as f32,
+            exposure_s: 2.0,
+            light_off_delay_s: 0.5,
+            lift_mm: 5.0,
+            lift_speed_mm_min: 90.0,
+            retract_speed_mm_min: 150.0,
+            pwm: 200,
+            mask: (0..rng.usize(20_000..60_000)).map(|_| rng.u8(..)).collect(),
+        })
+        .collect();
+    let crcs: Vec<u32> = job.iter().map(|l| crc32fast::hash(&l.mask)).collect();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (outcome, printer) = rt.block_on(async {
+        let mut s =
+            PrintSession::connect(link.to_str().unwrap(), 115200, ConnectOptions::default()).await.unwrap();
+        let printer = s.capabilities().printer.clone();
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        (s.print("sub", Box::new(job), Start::Beginning, tx, crx).await.unwrap(), printer)
+    });
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 20 });
+    assert_eq!(printer, "mars4-ultra");
+    let got: Vec<(u32, u32)> = lampshade::printer::mock::read_journal(&journal)
+        .unwrap()
+        .into_iter()
+        .map(|e| (e.index, e.crc))
+        .collect();
+    assert_eq!(got, crcs.into_iter().enumerate().map(|(i, c)| (i as u32, c)).collect::<Vec<_>>());
+}
