@@ -52,6 +52,7 @@ fn assert_sound(surface: &TriMesh, lit: &Lithophane, params: &Params) {
         assert!(lit.thickness[c] >= params.tmin - 1e-12 && lit.thickness[c] <= params.tmax + 1e-12);
     }
     assert_eq!(lit.report.flipped_triangles, 0);
+    assert!(lit.report.warnings.iter().all(|w| !w.contains("fixed-boundary")), "{:?}", lit.report.warnings);
     assert_eq!(lit.report.self_intersections, Some(0));
 }
 

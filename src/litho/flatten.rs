@@ -1,7 +1,7 @@
 //! §3.3.2–3.3.3: flatten the opened band onto a rectangle (Eq. 3.1–3.5) and measure the distortion.
 
 use super::cut::Cut;
-use super::laplacian::{cotangent_weights, System, Weights};
+use super::laplacian::{cotangent_weights, dirichlet_rhs, Pattern, System, Weights};
 use super::orient::{axis_point, cross, dot, norm, sub};
 use super::LithoError;
 use crate::mesh::TriMesh;
@@ -182,16 +182,19 @@ fn arg_best(mesh: &TriMesh, chain: &[u32], key: impl Fn([f64; 3]) -> f64) -> u32
         .unwrap_or(chain[0])
 }
 
-/// Flatten `cut` (paper frame). `surface_system` is the uncut surface's Laplacian with its top and
-/// bottom loops constrained (Eq. 3.3 is solved on the uncut band, so the two copies of a seam vertex get
-/// one height); `surface_top`/`surface_bottom` are those loops.
-pub fn flatten(
+/// Flatten `cut` (paper frame). `surface_weights` and `pattern` are the uncut surface's Laplacian
+/// weights and analysed pattern. Both systems live on the uncut band: Eq. 3.1 with the seam vertices
+/// fixed (the cut mesh's couplings give each side its own value), and Eq. 3.3 with the loops fixed, so
+/// the two copies of a seam vertex get one height. The loop-fixed system is returned because the shell
+/// solves with it again.
+pub fn flatten<'w>(
     cut: &Cut,
     surface: &TriMesh,
-    surface_system: &System,
+    surface_weights: &'w Weights,
+    pattern: &'w Pattern,
     surface_bottom: &[u32],
     surface_top: &[u32],
-) -> Result<Flat, LithoError> {
+) -> Result<(Flat, System<'w>), LithoError> {
     let m = &cut.mesh;
     let n = m.positions.len();
     let [sa, sb, sl, sr] = boundary_lengths(cut);
@@ -234,12 +237,25 @@ pub fn flatten(
         }
     }
     let b = x_divergence(m, c0, c1);
-    let xs = System::new(&weights, &fixed)?;
-    let x = xs.solve(&[xval], Some(&[b])).pop().unwrap_or_default();
+    let ns = surface.positions.len();
+    let mut rims = vec![false; ns];
+    for &v in surface_bottom.iter().chain(surface_top) {
+        rims[v as usize] = true;
+    }
+    // Copies come after the surface's vertices, so the first ns flags are the seam + p5..p10 set.
+    let x_fixed: Vec<bool> = fixed[..ns].to_vec();
+    let rhs = dirichlet_rhs(&weights, &x_fixed, &[xval.clone()], Some(&[b]));
+    // Two independent factorisations of one pattern: one per core.
+    let (xs, surface_system) = rayon::join(
+        || System::new(surface_weights, pattern, x_fixed),
+        || System::new(surface_weights, pattern, rims),
+    );
+    let (xs, surface_system) = (xs?, surface_system?);
+    let mut x = xs.solve_rhs(rhs).pop().unwrap_or_default();
     drop(xs);
+    x.extend_from_slice(&xval[ns..]);
 
     // Eq. 3.3–3.5: Δy harmonic, top at +D/2 and bottom at −D/2.
-    let ns = surface.positions.len();
     let mut dy = vec![0.0; ns];
     for &v in surface_top {
         dy[v as usize] = half_d - surface.positions[v as usize][1];
@@ -258,12 +274,12 @@ pub fn flatten(
     let size = [2.0 * half_l, 2.0 * half_d];
     if flipped == 0 && uv.iter().all(|p| p[0].is_finite() && p[1].is_finite()) {
         let distortion = distortion(m, &uv);
-        return Ok(Flat { uv, size, flipped, fallback: false, distortion });
+        return Ok((Flat { uv, size, flipped, fallback: false, distortion }, surface_system));
     }
     let uv = fixed_boundary_map(cut, &weights, half_l, half_d)?;
     let flipped = flipped_count(m, &uv);
     let distortion = distortion(m, &uv);
-    Ok(Flat { uv, size, flipped, fallback: true, distortion })
+    Ok((Flat { uv, size, flipped, fallback: true, distortion }, surface_system))
 }
 
 /// Fallback: the whole boundary pinned to the rectangle by chord length, positive weights inside.
@@ -298,7 +314,8 @@ fn fixed_boundary_map(
     place(&cut.top, [-half_l, half_d], [half_l, half_d]);
     place(&cut.left, [-half_l, -half_d], [-half_l, half_d]);
     place(&cut.right, [half_l, -half_d], [half_l, half_d]);
-    let sys = System::new(weights, &fixed)?;
+    let pattern = Pattern::new(weights, &m.positions)?;
+    let sys = System::new(weights, &pattern, fixed)?;
     let sol = sys.solve(&[xv, yv], None);
     Ok((0..n).map(|i| [sol[0][i], sol[1][i]]).collect())
 }

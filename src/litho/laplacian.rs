@@ -6,10 +6,13 @@
 use super::orient::{cross, dot, norm, sub};
 use super::LithoError;
 use crate::mesh::TriMesh;
-use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::solvers::Llt;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::perm::PermRef;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, LltRef, SymbolicCholesky, SymmetricOrdering,
+};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
-use faer::{Mat, Side};
+use faer::{Conj, Mat, Par, Side};
 
 /// Cotangents are clamped to this magnitude so slivers cannot dominate or overflow.
 const COT_MAX: f64 = 1.0e3;
@@ -93,95 +96,243 @@ pub fn cotangent_weights(mesh: &TriMesh) -> Weights {
     Weights { row, col: out_col, w: out_w }
 }
 
-/// A factored Dirichlet problem on a weighted graph Laplacian.
-pub struct System<'a> {
-    weights: &'a Weights,
-    /// Unknown index of each vertex, `u32::MAX` if constrained.
-    unknown: Vec<u32>,
-    /// Vertex of each unknown.
-    vertex: Vec<u32>,
-    llt: Option<Llt<usize, f64>>,
+/// The symbolic Cholesky analysis of a mesh Laplacian's pattern, shared by every system on that mesh.
+pub struct Pattern {
+    symbolic: SymbolicCholesky<usize>,
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    /// Entry of `weights` behind each stored off-diagonal value (`usize::MAX` for the diagonal).
+    source: Vec<usize>,
 }
 
-impl<'a> System<'a> {
-    /// Factor the Laplacian restricted to the vertices not in `constrained`.
-    pub fn new(weights: &'a Weights, constrained: &[bool]) -> Result<Self, LithoError> {
-        let n = weights.row.len() - 1;
-        let mut unknown = vec![u32::MAX; n];
-        let mut vertex = Vec::with_capacity(n);
-        for i in 0..n {
-            if !constrained[i] {
-                unknown[i] = vertex.len() as u32;
-                vertex.push(i as u32);
+/// Fill-reducing order of the vertices by geometric nested dissection: split at the median of the
+/// widest coordinate, number each half recursively, the separator (the near side's vertices touching
+/// the far side) last. Mesh graphs are near-planar, so separators are O(√n) and fill stays low.
+fn nested_dissection(weights: &Weights, positions: &[[f64; 3]]) -> Vec<usize> {
+    let m = positions.len();
+    let mut ids: Vec<u32> = (0..m as u32).collect();
+    let mut order = Vec::with_capacity(m);
+    let mut tag = vec![0u32; m];
+    let mut counter = 0u32;
+    enum Job {
+        Split(usize, usize),
+        Emit(Vec<u32>),
+    }
+    let mut jobs = vec![Job::Split(0, m)];
+    while let Some(job) = jobs.pop() {
+        let (s, e) = match job {
+            Job::Emit(sep) => {
+                order.extend(sep.iter().map(|&u| u as usize));
+                continue;
+            }
+            Job::Split(s, e) => (s, e),
+        };
+        let part = &mut ids[s..e];
+        if part.len() <= 64 {
+            order.extend(part.iter().map(|&u| u as usize));
+            continue;
+        }
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for &u in part.iter() {
+            let p = positions[u as usize];
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
             }
         }
-        let m = vertex.len();
-        if m == 0 {
-            return Ok(Self { weights, unknown, vertex, llt: None });
+        let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
+        let mid = part.len() / 2;
+        part.select_nth_unstable_by(mid, |&a, &b| {
+            positions[a as usize][axis].total_cmp(&positions[b as usize][axis])
+        });
+        counter += 1;
+        for &u in &part[mid..] {
+            tag[u as usize] = counter;
         }
-        // Lower triangle, column by column: the diagonal, then neighbours with larger unknown index.
-        // Unknowns are numbered in vertex order, so ascending neighbours give ascending rows.
-        let mut col_ptr = Vec::with_capacity(m + 1);
-        let mut row_idx = Vec::with_capacity(weights.col.len() / 2 + m);
-        let mut val = Vec::with_capacity(weights.col.len() / 2 + m);
+        let (left, _) = part.split_at_mut(mid);
+        let mut sep = Vec::new();
+        let mut keep = 0;
+        for i in 0..left.len() {
+            let u = left[i] as usize;
+            if (weights.row[u]..weights.row[u + 1]).any(|k| tag[weights.col[k] as usize] == counter) {
+                sep.push(left[i]);
+            } else {
+                left[keep] = left[i];
+                keep += 1;
+            }
+        }
+        jobs.push(Job::Emit(sep));
+        jobs.push(Job::Split(s + mid, e));
+        jobs.push(Job::Split(s, s + keep));
+    }
+    order
+}
+
+impl Pattern {
+    /// Order and analyse the Laplacian pattern of a mesh with these `weights` and vertex `positions`.
+    pub fn new(weights: &Weights, positions: &[[f64; 3]]) -> Result<Self, LithoError> {
+        let n = weights.row.len() - 1;
+        let mut col_ptr = Vec::with_capacity(n + 1);
+        let mut row_idx = Vec::with_capacity(weights.col.len() / 2 + n);
+        let mut source = Vec::with_capacity(weights.col.len() / 2 + n);
         col_ptr.push(0usize);
-        for (u, &v) in vertex.iter().enumerate() {
-            let (s, e) = (weights.row[v as usize], weights.row[v as usize + 1]);
-            let diag: f64 = weights.w[s..e].iter().sum();
-            row_idx.push(u);
-            val.push(diag);
-            for k in s..e {
-                let j = unknown[weights.col[k] as usize];
-                if j != u32::MAX && j as usize > u {
-                    row_idx.push(j as usize);
-                    val.push(-weights.w[k]);
+        // Lower triangle column by column: the diagonal, then larger neighbours (rows ascend).
+        for v in 0..n {
+            row_idx.push(v);
+            source.push(usize::MAX);
+            for k in weights.row[v]..weights.row[v + 1] {
+                let j = weights.col[k] as usize;
+                if j > v {
+                    row_idx.push(j);
+                    source.push(k);
                 }
             }
             col_ptr.push(row_idx.len());
         }
-        let sym = SymbolicSparseColMatRef::new_checked(m, m, &col_ptr, None, &row_idx);
-        let mat = SparseColMatRef::new(sym, &val);
-        let llt = mat
-            .sp_cholesky(Side::Lower)
-            .map_err(|e| LithoError::Solve(format!("sparse Cholesky failed on {m} unknowns: {e:?}")))?;
-        Ok(Self { weights, unknown, vertex, llt: Some(llt) })
+        let fwd = nested_dissection(weights, positions);
+        let mut inv = vec![0usize; n];
+        for (k, &u) in fwd.iter().enumerate() {
+            inv[u] = k;
+        }
+        let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
+        let perm = PermRef::new_checked(&fwd, &inv, n);
+        let symbolic = factorize_symbolic_cholesky(
+            sym,
+            Side::Lower,
+            SymmetricOrdering::Custom(perm),
+            Default::default(),
+        )
+        .map_err(|e| LithoError::Solve(format!("sparse Cholesky analysis failed on {n} unknowns: {e:?}")))?;
+        Ok(Self { symbolic, col_ptr, row_idx, source })
     }
 
-    /// Number of unknowns.
-    pub fn unknowns(&self) -> usize {
-        self.vertex.len()
+    /// Stored entries of the factor L.
+    pub fn factor_entries(&self) -> usize {
+        self.symbolic.len_val()
+    }
+}
+
+/// A factored Dirichlet problem on a weighted graph Laplacian.
+pub struct System<'a> {
+    weights: &'a Weights,
+    pattern: &'a Pattern,
+    constrained: Vec<bool>,
+    values: Vec<f64>,
+}
+
+impl<'a> System<'a> {
+    /// Factor the Laplacian with the vertices in `constrained` eliminated.
+    pub fn new(
+        weights: &'a Weights,
+        pattern: &'a Pattern,
+        constrained: Vec<bool>,
+    ) -> Result<Self, LithoError> {
+        let n = weights.row.len() - 1;
+        let mut val = Vec::with_capacity(pattern.row_idx.len());
+        for v in 0..n {
+            for e in pattern.col_ptr[v]..pattern.col_ptr[v + 1] {
+                let i = pattern.row_idx[e];
+                val.push(if i == v {
+                    if constrained[v] {
+                        1.0
+                    } else {
+                        weights.w[weights.row[v]..weights.row[v + 1]].iter().sum()
+                    }
+                } else if constrained[v] || constrained[i] {
+                    0.0
+                } else {
+                    -weights.w[pattern.source[e]]
+                });
+            }
+        }
+        let sym = SymbolicSparseColMatRef::new_checked(n, n, &pattern.col_ptr, None, &pattern.row_idx);
+        let mat = SparseColMatRef::new(sym, &val);
+        let fail = |what: &str| LithoError::Solve(format!("sparse Cholesky {what} failed on {n} unknowns"));
+        let symbolic = &pattern.symbolic;
+        let mut values = vec![0.0f64; symbolic.len_val()];
+        let mut mem =
+            MemBuffer::try_new(symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()))
+                .map_err(|_| fail("workspace allocation"))?;
+        symbolic
+            .factorize_numeric_llt(
+                &mut values,
+                mat,
+                Side::Lower,
+                Default::default(),
+                Par::Seq,
+                MemStack::new(&mut mem),
+                Default::default(),
+            )
+            .map_err(|_| fail("factorisation (matrix not positive definite)"))?;
+        Ok(Self { weights, pattern, constrained, values })
+    }
+
+    /// Solve with full right-hand sides: constrained rows hold their values, free rows the source plus
+    /// the couplings to constrained neighbours. Returns every vertex's value per column.
+    pub fn solve_rhs(&self, rhs: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
+        let n = self.constrained.len();
+        let nc = rhs.len();
+        let mut mat = Mat::<f64>::zeros(n, nc);
+        for (c, col) in rhs.iter().enumerate() {
+            for (i, &x) in col.iter().enumerate() {
+                mat[(i, c)] = x;
+            }
+        }
+        let symbolic = &self.pattern.symbolic;
+        let mut mem = MemBuffer::new(symbolic.solve_in_place_scratch::<f64>(nc, Par::Seq));
+        LltRef::new(symbolic, &self.values).solve_in_place_with_conj(
+            Conj::No,
+            mat.as_mut(),
+            Par::Seq,
+            MemStack::new(&mut mem),
+        );
+        let mut out = rhs;
+        for (c, col) in out.iter_mut().enumerate() {
+            for (i, x) in col.iter_mut().enumerate() {
+                *x = mat[(i, c)];
+            }
+        }
+        out
     }
 
     /// Solve L u = source for several columns at once. `values[c][i]` gives the Dirichlet value of
     /// constrained vertex i in column c (ignored elsewhere); `source[c]`, if given, is the right-hand side
     /// (divergence) per vertex. Returns every vertex's value per column.
     pub fn solve(&self, values: &[Vec<f64>], source: Option<&[Vec<f64>]>) -> Vec<Vec<f64>> {
-        let nc = values.len();
-        let m = self.vertex.len();
-        let w = self.weights;
-        let mut rhs = Mat::<f64>::zeros(m, nc);
-        for (u, &v) in self.vertex.iter().enumerate() {
-            let (s, e) = (w.row[v as usize], w.row[v as usize + 1]);
-            for c in 0..nc {
-                let mut r = source.map_or(0.0, |b| b[c][v as usize]);
-                for k in s..e {
-                    let j = w.col[k] as usize;
-                    if self.unknown[j] == u32::MAX {
-                        r += w.w[k] * values[c][j];
+        let rhs = dirichlet_rhs(self.weights, &self.constrained, values, source);
+        self.solve_rhs(rhs)
+    }
+}
+
+/// Right-hand sides for [`System::solve_rhs`] from Dirichlet values and sources, coupling through
+/// `weights` (which may belong to a mesh with extra vertices, e.g. the cut band's seam copies: only the
+/// first `constrained.len()` rows are formed).
+pub fn dirichlet_rhs(
+    weights: &Weights,
+    constrained: &[bool],
+    values: &[Vec<f64>],
+    source: Option<&[Vec<f64>]>,
+) -> Vec<Vec<f64>> {
+    let n = constrained.len();
+    let mut fixed_value_rows = Vec::with_capacity(values.len());
+    for (c, val) in values.iter().enumerate() {
+        let mut rhs = vec![0.0; n];
+        for i in 0..n {
+            rhs[i] = if constrained[i] {
+                val[i]
+            } else {
+                let mut r = source.map_or(0.0, |b| b[c][i]);
+                for k in weights.row[i]..weights.row[i + 1] {
+                    let j = weights.col[k] as usize;
+                    if j >= n || constrained[j] {
+                        r += weights.w[k] * val[j];
                     }
                 }
-                rhs[(u, c)] = r;
-            }
+                r
+            };
         }
-        if let Some(llt) = &self.llt {
-            llt.solve_in_place(rhs.as_mut());
-        }
-        let mut out: Vec<Vec<f64>> = values.to_vec();
-        for (u, &v) in self.vertex.iter().enumerate() {
-            for (c, col) in out.iter_mut().enumerate() {
-                col[v as usize] = rhs[(u, c)];
-            }
-        }
-        out
+        fixed_value_rows.push(rhs);
     }
+    fixed_value_rows
 }

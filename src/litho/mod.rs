@@ -278,14 +278,6 @@ fn bottom_top(mesh: &TriMesh, loops: [Vec<u32>; 2]) -> (Vec<u32>, Vec<u32>) {
     }
 }
 
-fn constrained_rims(n: usize, bottom: &[u32], top: &[u32]) -> Vec<bool> {
-    let mut c = vec![false; n];
-    for &v in bottom.iter().chain(top) {
-        c[v as usize] = true;
-    }
-    c
-}
-
 /// Turn an open lampshade surface and a grey image into a closed lithophane shell.
 pub fn generate(surface: &TriMesh, image: &GrayImage, params: &Params) -> Result<Lithophane, LithoError> {
     generate_with(surface, image, params, &mut |_| {})
@@ -351,8 +343,8 @@ pub fn generate_with(
 
     stage(Stage::Flatten, &mut times, Some(Stage::Cut), &mut clock);
     let weights = laplacian::cotangent_weights(&refined);
-    let system = laplacian::System::new(&weights, &constrained_rims(refined.vertex_count(), &bottom, &top))?;
-    let flat = flatten::flatten(&cut, &refined, &system, &bottom, &top)?;
+    let pattern = laplacian::Pattern::new(&weights, &refined.positions)?;
+    let (flat, system) = flatten::flatten(&cut, &refined, &weights, &pattern, &bottom, &top)?;
     if flat.fallback {
         warnings.push(format!(
             "the paper's flattening inverted triangles; used a fixed-boundary harmonic map ({} inverted)",
@@ -468,11 +460,8 @@ pub fn unroll(surface: &TriMesh) -> Result<Unrolled, LithoError> {
     let path = cut::seam_path(m, &oriented.bottom, &oriented.top)?;
     let cut = cut::cut_along(m, &path)?;
     let weights = laplacian::cotangent_weights(m);
-    let system = laplacian::System::new(
-        &weights,
-        &constrained_rims(m.vertex_count(), &oriented.bottom, &oriented.top),
-    )?;
-    let flat = flatten::flatten(&cut, m, &system, &oriented.bottom, &oriented.top)?;
+    let pattern = laplacian::Pattern::new(&weights, &m.positions)?;
+    let (flat, _) = flatten::flatten(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?;
     if flat.fallback {
         warnings.push("the paper's flattening inverted triangles; used a fixed-boundary harmonic map".into());
     }

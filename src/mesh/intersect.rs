@@ -17,11 +17,6 @@ fn dot(a: P, b: P) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Sign of the volume of tetrahedron (a, b, c, d): > 0 when d is above the plane of (a, b, c).
-fn orient3d(a: P, b: P, c: P, d: P) -> f64 {
-    dot(cross(sub(b, a), sub(c, a)), sub(d, a))
-}
-
 fn orient2d(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> f64 {
     (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 }
@@ -170,7 +165,11 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
             }
         }
     }
+    let dbg_t = std::time::Instant::now();
     entries.par_sort_unstable();
+    if std::env::var_os("LITHO_DEBUG").is_some() {
+        eprintln!("intersect entries {} sort {:.3}", entries.len(), dbg_t.elapsed().as_secs_f64());
+    }
     let mut groups: Vec<(usize, usize)> = Vec::new();
     let mut s = 0;
     for i in 1..=entries.len() {
