@@ -1,6 +1,7 @@
 //! Flattening (paper §3.3): sizes, no inverted triangles, robustness on slivers.
 
-use lampshade::litho::{self, flatten};
+use lampshade::litho::{self, cut, flatten, laplacian};
+use lampshade::mesh::topology;
 use lampshade::mesh::{shapes, TriMesh};
 use std::f64::consts::TAU;
 
@@ -62,6 +63,7 @@ fn shapes_flatten_without_inverted_triangles() {
     for (i, m) in shapes.iter().enumerate() {
         let u = litho::unroll(m).unwrap();
         assert_eq!(u.flipped, 0, "shape {i}");
+        assert!(u.warnings.is_empty(), "shape {i}: {:?}", u.warnings);
         assert_eq!(flatten::flipped_count(&u.cut, &u.flat), 0, "shape {i}");
         assert!(u.flat.iter().all(|p| p[0].is_finite() && p[1].is_finite()), "shape {i}");
         assert!(u.distortion.area_ratio.median > 0.5 && u.distortion.area_ratio.median < 2.0, "shape {i}");
@@ -83,5 +85,22 @@ fn slivers_and_obtuse_triangles_give_a_clean_map() {
         let u = litho::unroll(&m).unwrap();
         assert!(u.flat.iter().all(|p| p[0].is_finite() && p[1].is_finite()));
         assert_eq!(flatten::flipped_count(&u.cut, &u.flat), 0);
+    }
+}
+
+#[test]
+fn fixed_boundary_fallback_fills_the_rectangle_without_folds() {
+    let m = twisted_vase();
+    let [a, b] = topology::check_lampshade(&m).unwrap();
+    let (bottom, top) =
+        if m.positions[a[0] as usize][1] < m.positions[b[0] as usize][1] { (a, b) } else { (b, a) };
+    let c = cut::cut_along(&m, &cut::seam_path(&m, &bottom, &top).unwrap()).unwrap();
+    let uv = flatten::fixed_boundary_map(&c, &laplacian::cotangent_weights(&c.mesh), 150.0, 60.0).unwrap();
+    assert_eq!(flatten::flipped_count(&c.mesh, &uv), 0);
+    for p in &uv {
+        assert!(p[0].abs() <= 150.0 + 1e-9 && p[1].abs() <= 60.0 + 1e-9);
+    }
+    for &v in &c.right {
+        assert!((uv[v as usize][0] - 150.0).abs() < 1e-12);
     }
 }

@@ -28,9 +28,14 @@ impl Stats {
         if values.is_empty() {
             return Self::default();
         }
-        values.sort_unstable_by(f64::total_cmp);
-        let q = |p: f64| values[((values.len() - 1) as f64 * p).round() as usize];
-        Self { min: values[0], p5: q(0.05), median: q(0.5), p95: q(0.95), max: values[values.len() - 1] }
+        let last = values.len() - 1;
+        // Selection, not a sort: five order statistics of 10⁶ values in linear time.
+        let mut at = |p: f64| {
+            let k = (last as f64 * p).round() as usize;
+            *values.select_nth_unstable_by(k, f64::total_cmp).1
+        };
+        let (min, p5, median, p95, max) = (at(0.0), at(0.05), at(0.5), at(0.95), at(1.0));
+        Self { min, p5, median, p95, max }
     }
 }
 
@@ -206,7 +211,6 @@ pub fn flatten<'w>(
     let (c0, c1) = super::cut::loop_centroids(surface, surface_bottom, surface_top);
 
     // Eq. 3.1 with the seam sides and p5..p10 fixed (§3.3.2).
-    let weights = cotangent_weights(m);
     let mut fixed = vec![false; n];
     let mut xval = vec![0.0; n];
     for &v in &cut.left {
@@ -217,12 +221,22 @@ pub fn flatten<'w>(
         fixed[v as usize] = true;
         xval[v as usize] = half_l;
     }
-    let p5 = arg_best(m, &cut.top, |p| -p[0]);
-    let p6 = arg_best(m, &cut.top, |p| p[0]);
-    let p7 = arg_best(m, &cut.bottom, |p| p[0]);
-    let p8 = arg_best(m, &cut.bottom, |p| -p[0]);
-    let p9 = arg_best(m, &cut.top, |p| p[2]);
-    let p10 = arg_best(m, &cut.bottom, |p| p[2]);
+    // p5..p10: the loop vertices leftmost (−x), rightmost (+x) and at the front (+z) as seen from the
+    // axis, i.e. by direction rather than raw coordinate, so a lobed rim cannot pull them off their
+    // quarter of the circumference.
+    let toward = |dir: [f64; 2]| {
+        move |p: [f64; 3]| {
+            let a = axis_point(c0, c1, p[1]);
+            let (rx, rz) = (p[0] - a[0], p[2] - a[2]);
+            (rx * dir[0] + rz * dir[1]) / (rx * rx + rz * rz).sqrt().max(1e-300)
+        }
+    };
+    let p5 = arg_best(m, &cut.top, toward([-1.0, 0.0]));
+    let p6 = arg_best(m, &cut.top, toward([1.0, 0.0]));
+    let p7 = arg_best(m, &cut.bottom, toward([1.0, 0.0]));
+    let p8 = arg_best(m, &cut.bottom, toward([-1.0, 0.0]));
+    let p9 = arg_best(m, &cut.top, toward([0.0, 1.0]));
+    let p10 = arg_best(m, &cut.bottom, toward([0.0, 1.0]));
     for (v, x) in [
         (p5, -half_l / 2.0),
         (p8, -half_l / 2.0),
@@ -244,7 +258,25 @@ pub fn flatten<'w>(
     }
     // Copies come after the surface's vertices, so the first ns flags are the seam + p5..p10 set.
     let x_fixed: Vec<bool> = fixed[..ns].to_vec();
-    let rhs = dirichlet_rhs(&weights, &x_fixed, &[xval.clone()], Some(&[b]));
+    let mut rhs =
+        dirichlet_rhs(surface_weights, &x_fixed, &[xval.clone()], Some(&[b])).pop().unwrap_or_default();
+    // The uncut couplings gave every seam neighbour the left value −L/2; a neighbour that the cut
+    // attached to the copy sees +L/2 instead. Each free vertex touches only one of the two.
+    let mut seen = std::collections::HashSet::new();
+    for t in &m.triangles {
+        for &c in t.iter().filter(|&&c| c as usize >= ns) {
+            let o = cut.original[c as usize];
+            for &i in t.iter().filter(|&&i| (i as usize) < ns && !x_fixed[i as usize]) {
+                if seen.insert((i, o)) {
+                    let (r0, r1) = (surface_weights.row[i as usize], surface_weights.row[i as usize + 1]);
+                    if let Ok(k) = surface_weights.col[r0..r1].binary_search(&o) {
+                        rhs[i as usize] += surface_weights.w[r0 + k] * (xval[c as usize] - xval[o as usize]);
+                    }
+                }
+            }
+        }
+    }
+    let rhs = vec![rhs];
     // Two independent factorisations of one pattern: one per core.
     let (xs, surface_system) = rayon::join(
         || System::new(surface_weights, pattern, x_fixed),
@@ -276,7 +308,7 @@ pub fn flatten<'w>(
         let distortion = distortion(m, &uv);
         return Ok((Flat { uv, size, flipped, fallback: false, distortion }, surface_system));
     }
-    let uv = fixed_boundary_map(cut, &weights, half_l, half_d)?;
+    let uv = fixed_boundary_map(cut, &cotangent_weights(m), half_l, half_d)?;
     let flipped = flipped_count(m, &uv);
     let distortion = distortion(m, &uv);
     Ok((Flat { uv, size, flipped, fallback: true, distortion }, surface_system))
@@ -284,7 +316,7 @@ pub fn flatten<'w>(
 
 /// Fallback: the whole boundary pinned to the rectangle by chord length, positive weights inside.
 /// With a convex boundary and positive weights the map cannot fold (Tutte, Floater).
-fn fixed_boundary_map(
+pub fn fixed_boundary_map(
     cut: &Cut,
     weights: &Weights,
     half_l: f64,

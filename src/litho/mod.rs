@@ -331,14 +331,15 @@ pub fn generate_with(
     let alpha_est = (image.width as f64 / l_est).min(image.height as f64 / d_est);
     let spacing = params.spacing_mm.unwrap_or(1.0 / alpha_est);
     let refined = refine_surface(m0, spacing, params.max_triangles)?;
-    let (bottom, top) = if refined.vertex_count() == m0.vertex_count() && refined.triangles == m0.triangles {
+    let unchanged = refined.vertex_count() == m0.vertex_count() && refined.triangles == m0.triangles;
+    let (bottom, top) = if unchanged {
         (oriented.bottom.clone(), oriented.top.clone())
     } else {
         bottom_top(&refined, topology::check_lampshade(&refined)?)
     };
 
     stage(Stage::Cut, &mut times, Some(Stage::Refine), &mut clock);
-    let path = cut::seam_path(&refined, &bottom, &top)?;
+    let path = if unchanged { seam0 } else { cut::seam_path(&refined, &bottom, &top)? };
     let cut = cut::cut_along(&refined, &path)?;
 
     stage(Stage::Flatten, &mut times, Some(Stage::Cut), &mut clock);
@@ -378,7 +379,11 @@ pub fn generate_with(
             outer.normal_fallbacks
         ));
     }
-    let boundary = topology::edge_report(&refined).boundary_edges;
+    // The loops follow the faces' orientation, so consecutive loop vertices are the boundary edges a→b.
+    let boundary: Vec<[u32; 2]> = [&bottom, &top]
+        .iter()
+        .flat_map(|lp| (0..lp.len()).map(move |i| [lp[i], lp[(i + 1) % lp.len()]]))
+        .collect();
     let mut solid = shell::close(&refined, &outer.positions, &boundary);
     let turn = oriented.turn;
     for p in &mut solid.positions {
@@ -399,7 +404,7 @@ pub fn generate_with(
             edges.misoriented_edges.len()
         ));
     }
-    let euler = topology::euler_characteristic(&solid);
+    let euler = topology::euler_with_report(&solid, &edges);
     let volume = solid.signed_volume();
     let self_intersections = if params.check_self_intersections {
         let k = intersect::self_intersections(&solid, 100).len();

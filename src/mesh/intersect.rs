@@ -115,13 +115,14 @@ pub fn triangles_intersect(t: &[P; 3], u: &[P; 3]) -> bool {
     i1.0.max(i2.0) < i1.1.min(i2.1) - tol * len
 }
 
-/// Up to `limit` pairs of faces (not sharing a vertex) that intersect each other.
+/// Up to `limit` pairs of faces (not sharing a vertex) that intersect each other, ascending.
 pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
     let nf = mesh.triangles.len();
     if nf < 2 || limit == 0 {
         return Vec::new();
     }
     let boxes: Vec<(P, P)> = (0..nf)
+        .into_par_iter()
         .map(|f| {
             let c = mesh.corners(f);
             let mut lo = c[0];
@@ -139,46 +140,53 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
     let mean_extent =
         boxes.iter().map(|(lo, hi)| (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max)).sum::<f64>()
             / nf as f64;
-    let diag = (0..3).map(|k| (ghi[k] - glo[k]).powi(2)).sum::<f64>().sqrt();
-    // Cells about twice a typical face, but never so many that keys overflow 21 bits per axis.
-    let mut h = (2.0 * mean_extent).max(diag / 1.0e6);
+    // Packed sort keys: cell (12 bits per axis) above the face index (28 bits), so one u64 sort groups
+    // faces by cell. Cells are about twice a typical face, coarser if the box needs more than 4095.
+    const AXIS_BITS: u32 = 12;
+    const FACE_BITS: u32 = 64 - 3 * AXIS_BITS;
+    if nf >= 1 << FACE_BITS {
+        return self_intersections_brute(mesh, &boxes, limit);
+    }
+    let span = (0..3).map(|k| ghi[k] - glo[k]).fold(0.0, f64::max);
+    let mut h = (2.0 * mean_extent).max(span / ((1 << AXIS_BITS) - 2) as f64);
     if !(h.is_finite() && h > 0.0) {
         h = 1.0;
     }
-    let cell = |x: f64, k: usize| (((x - glo[k]) / h).floor().max(0.0) as u64).min((1 << 21) - 1);
-    let key = |i: u64, j: u64, k: u64| (i << 42) | (j << 21) | k;
-    let mut entries: Vec<(u64, u32)> = Vec::with_capacity(nf * 2);
-    for (f, (lo, hi)) in boxes.iter().enumerate() {
-        let a = [cell(lo[0], 0), cell(lo[1], 1), cell(lo[2], 2)];
-        let b = [cell(hi[0], 0), cell(hi[1], 1), cell(hi[2], 2)];
-        // A face spanning a huge number of cells is rare (coarse input); cap its footprint.
-        let span = (b[0] - a[0] + 1) * (b[1] - a[1] + 1) * (b[2] - a[2] + 1);
-        if span > 4096 {
-            entries.push((u64::MAX, f as u32));
-            continue;
-        }
-        for i in a[0]..=b[0] {
-            for j in a[1]..=b[1] {
-                for k in a[2]..=b[2] {
-                    entries.push((key(i, j, k), f as u32));
-                }
-            }
-        }
-    }
-    let dbg_t = std::time::Instant::now();
+    let max_cell = (1u64 << AXIS_BITS) - 1;
+    let cell = |x: f64, k: usize| (((x - glo[k]) / h).floor().max(0.0) as u64).min(max_cell);
+    let key = |i: u64, j: u64, k: u64| ((i << (2 * AXIS_BITS)) | (j << AXIS_BITS) | k) << FACE_BITS;
+    let face_mask = (1u64 << FACE_BITS) - 1;
+    // Faces spanning very many cells (coarse input) are tested against everything instead.
+    let huge: Vec<u32> = (0..nf as u32)
+        .filter(|&f| {
+            let (lo, hi) = &boxes[f as usize];
+            (0..3).map(|k| cell(hi[k], k) - cell(lo[k], k) + 1).product::<u64>() > 512
+        })
+        .collect();
+    let mut entries: Vec<u64> = (0..nf)
+        .into_par_iter()
+        .flat_map_iter(|f| {
+            let (lo, hi) = &boxes[f];
+            let a = [cell(lo[0], 0), cell(lo[1], 1), cell(lo[2], 2)];
+            let b = [cell(hi[0], 0), cell(hi[1], 1), cell(hi[2], 2)];
+            let big = (0..3).map(|k| b[k] - a[k] + 1).product::<u64>() > 512;
+            let (a, b) = if big { ([1, 1, 1], [0, 0, 0]) } else { (a, b) };
+            (a[0]..=b[0]).flat_map(move |i| {
+                (a[1]..=b[1]).flat_map(move |j| (a[2]..=b[2]).map(move |k| key(i, j, k) | f as u64))
+            })
+        })
+        .collect();
     entries.par_sort_unstable();
-    if std::env::var_os("LITHO_DEBUG").is_some() {
-        eprintln!("intersect entries {} sort {:.3}", entries.len(), dbg_t.elapsed().as_secs_f64());
-    }
     let mut groups: Vec<(usize, usize)> = Vec::new();
     let mut s = 0;
     for i in 1..=entries.len() {
-        if i == entries.len() || entries[i].0 != entries[s].0 {
-            groups.push((s, i));
+        if i == entries.len() || (entries[i] & !face_mask) != (entries[s] & !face_mask) {
+            if i - s > 1 {
+                groups.push((s, i));
+            }
             s = i;
         }
     }
-    let huge: Vec<u32> = entries.iter().filter(|e| e.0 == u64::MAX).map(|e| e.1).collect();
     let overlap = |f: usize, g: usize| {
         let (a, b) = (&boxes[f], &boxes[g]);
         (0..3).all(|k| a.0[k] <= b.1[k] && b.0[k] <= a.1[k])
@@ -195,13 +203,14 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
         .par_iter()
         .flat_map_iter(|&(s, e)| {
             let mut out = Vec::new();
-            if entries[s].0 == u64::MAX || found.load(std::sync::atomic::Ordering::Relaxed) >= limit {
+            if found.load(std::sync::atomic::Ordering::Relaxed) >= limit {
                 return out;
             }
-            let this = entries[s].0;
+            let this = entries[s] & !face_mask;
             for x in s..e {
+                let f = (entries[x] & face_mask) as usize;
                 for y in x + 1..e {
-                    let (f, g) = (entries[x].1 as usize, entries[y].1 as usize);
+                    let g = (entries[y] & face_mask) as usize;
                     if !overlap(f, g) {
                         continue;
                     }
@@ -210,8 +219,8 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
                     if key(cell(lo[0], 0), cell(lo[1], 1), cell(lo[2], 2)) != this {
                         continue;
                     }
-                    if test(f, g) {
-                        out.push([f as u32, g as u32]);
+                    if !shares_vertex(f, g) && triangles_intersect(&mesh.corners(f), &mesh.corners(g)) {
+                        out.push([f.min(g) as u32, f.max(g) as u32]);
                         found.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     }
                 }
@@ -220,12 +229,9 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
         })
         .collect();
     for &f in &huge {
-        for g in 0..nf {
-            if g as u32 != f
-                && (huge.binary_search(&(g as u32)).is_err() || (g as u32) > f)
-                && test(f as usize, g)
-            {
-                pairs.push([f.min(g as u32), f.max(g as u32)]);
+        for g in 0..nf as u32 {
+            if g != f && (huge.binary_search(&g).is_err() || g > f) && test(f as usize, g as usize) {
+                pairs.push([f.min(g), f.max(g)]);
             }
         }
     }
@@ -233,6 +239,27 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
     pairs.dedup();
     pairs.truncate(limit);
     pairs
+}
+
+/// All pairs by brute force (only for meshes past the packed-key face limit of 268M faces).
+fn self_intersections_brute(mesh: &TriMesh, boxes: &[(P, P)], limit: usize) -> Vec<[u32; 2]> {
+    let nf = mesh.triangles.len();
+    let mut out = Vec::new();
+    for f in 0..nf {
+        for g in f + 1..nf {
+            let (a, b) = (&boxes[f], &boxes[g]);
+            if (0..3).all(|k| a.0[k] <= b.1[k] && b.0[k] <= a.1[k])
+                && !mesh.triangles[f].iter().any(|v| mesh.triangles[g].contains(v))
+                && triangles_intersect(&mesh.corners(f), &mesh.corners(g))
+            {
+                out.push([f as u32, g as u32]);
+                if out.len() >= limit {
+                    return out;
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Whether any two faces not sharing a vertex intersect.

@@ -96,6 +96,29 @@ pub fn edge_count(mesh: &TriMesh) -> usize {
     n
 }
 
+/// Vertices some face uses.
+fn used_vertices(mesh: &TriMesh) -> i64 {
+    let mut used = vec![false; mesh.positions.len()];
+    for t in &mesh.triangles {
+        for &v in t {
+            if let Some(u) = used.get_mut(v as usize) {
+                *u = true;
+            }
+        }
+    }
+    used.iter().filter(|&&u| u).count() as i64
+}
+
+/// Euler characteristic from an [`EdgeReport`] of the same mesh, without another pass over the edges
+/// (exact when no edge is non-manifold: then E = (3F + boundary edges) / 2).
+pub fn euler_with_report(mesh: &TriMesh, report: &EdgeReport) -> i64 {
+    if !report.nonmanifold_edges.is_empty() {
+        return euler_characteristic(mesh);
+    }
+    let e = (3 * mesh.triangles.len() + report.boundary_edges.len()) as i64 / 2;
+    used_vertices(mesh) - e + mesh.triangles.len() as i64
+}
+
 /// Euler characteristic V − E + F, counting only vertices some face uses.
 pub fn euler_characteristic(mesh: &TriMesh) -> i64 {
     let mut used = vec![false; mesh.positions.len()];
@@ -297,7 +320,7 @@ pub fn check_lampshade(mesh: &TriMesh) -> Result<[Vec<u32>; 2], TopologyError> {
     if components != 1 {
         return Err(TopologyError::Disconnected { components });
     }
-    let euler = euler_characteristic(mesh);
+    let euler = euler_with_report(mesh, &report);
     if euler != 0 {
         return Err(TopologyError::NotABand { euler });
     }
