@@ -1,3 +1,13 @@
 //! The print-farm daemon: watcher, spool, scheduler, status, systemd integration.
 //!
 //! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.
+
+pub mod config;
+pub mod pipeline;
+pub mod printers;
+pub mod scheduler;
+pub mod serial;
+pub mod spool;
+pub mod status;
+pub mod systemd;
+pub mod watch;
