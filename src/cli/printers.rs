@@ -1,10 +1,59 @@
 //! `lampshade printers`.
 
+use crate::slice::profile::{load_profiles, DEFAULT_MATERIAL};
+use anyhow::Context;
+use std::path::PathBuf;
+
 /// Arguments of `lampshade printers`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Config whose `[profiles.*]` and `[materials.*]` override and extend the built-ins.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
 
-/// Run `lampshade printers`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`lampshade printers` is not implemented yet")
+/// Run `lampshade printers`: list printer profiles and materials.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let text = match &args.config {
+        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?),
+        None => None,
+    };
+    let profiles = load_profiles(text.as_deref()).with_context(|| match &args.config {
+        Some(p) => format!("{}", p.display()),
+        None => "built-in profiles".into(),
+    })?;
+    println!("Printers:");
+    for (key, p) in &profiles.printers {
+        let [px, py] = p.pitch_mm();
+        println!(
+            "  {key:<18} {:<28} {:>5} × {:<5} px  {:>7.2} × {:<7.2} mm  z {:>5.1} mm  pixel {:.1} × {:.1} µm",
+            p.name,
+            p.resolution_px[0],
+            p.resolution_px[1],
+            p.display_mm[0],
+            p.display_mm[1],
+            p.z_max_mm,
+            px * 1000.0,
+            py * 1000.0
+        );
+    }
+    println!("Materials (default: {DEFAULT_MATERIAL}):");
+    for (key, m) in &profiles.materials {
+        println!(
+            "  {key:<18} {:<28} layer {:.3} mm  exposure {:.1} s  bottom {} × {:.1} s  transition {}  \
+             lift {:.1} mm @ {:.0} mm/min  retract @ {:.0} mm/min  light-off {:.1} s  PWM {}",
+            m.name,
+            m.layer_height_mm,
+            m.exposure_s,
+            m.bottom_layers,
+            m.bottom_exposure_s,
+            m.transition_layers,
+            m.lift_mm,
+            m.lift_speed_mm_min,
+            m.retract_speed_mm_min,
+            m.light_off_delay_s,
+            m.pwm
+        );
+    }
+    Ok(())
 }

@@ -1,10 +1,130 @@
-//! `lampshade slice`.
+//! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
+
+use crate::slice::format::goo::GooWriter;
+use crate::slice::format::png::write_layer_png;
+use crate::slice::profile::{load_profiles, DEFAULT_MATERIAL};
+use crate::slice::{check_closed, goo_header, slice_mesh, SliceOptions};
+use anyhow::Context;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// Arguments of `lampshade slice`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Closed mesh to slice (STL, OBJ or PLY), its axis along +y as `generate` writes it.
+    #[arg(long)]
+    pub mesh: PathBuf,
+    /// Printer profile key (see `lampshade printers`).
+    #[arg(long)]
+    pub printer: String,
+    /// Material key.
+    #[arg(long, default_value = DEFAULT_MATERIAL)]
+    pub material: String,
+    /// The `.goo` file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Layer height in mm (default: the material's).
+    #[arg(long)]
+    pub layer_height: Option<f64>,
+    /// Anti-aliasing steps per edge pixel, 1 (none) to 16.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u8).range(1..=16))]
+    pub aa: u8,
+    /// Also write every layer as an 8-bit grey PNG into this folder.
+    #[arg(long)]
+    pub png_dir: Option<PathBuf>,
+    /// Write a JSON report (layers, time and resin estimates, per-layer lit area, memory, seconds).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Config whose `[profiles.*]` and `[materials.*]` override and extend the built-ins.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
 
 /// Run `lampshade slice`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`lampshade slice` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let text = match &args.config {
+        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?),
+        None => None,
+    };
+    let profiles = load_profiles(text.as_deref()).with_context(|| match &args.config {
+        Some(p) => format!("{}", p.display()),
+        None => "built-in profiles".into(),
+    })?;
+    let printer = profiles.printer(&args.printer)?;
+    let material = profiles.material(&args.material)?;
+    let h = args.layer_height.unwrap_or(material.layer_height_mm);
+
+    let mesh = crate::mesh::io::read_mesh(&args.mesh)?;
+    check_closed(&mesh).with_context(|| format!("{}", args.mesh.display()))?;
+    if let Some(dir) = &args.png_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    }
+    let [w, hp] = printer.resolution_px;
+    let mut writer =
+        GooWriter::create(&args.out, goo_header(printer, &args.material, material, h, args.aa, None))?;
+    let opts = SliceOptions { layer_height_mm: Some(h), aa: args.aa };
+    let summary = slice_mesh(&mesh, printer, material, &opts, |l| {
+        writer.write_print_layer(&l.layer)?;
+        if let Some(dir) = &args.png_dir {
+            write_layer_png(&dir.join(format!("layer_{:05}.png", l.layer.index)), w, hp, &l.layer.mask)?;
+        }
+        if l.layer.index % 500 == 0 {
+            tracing::debug!(layer = l.layer.index, "sliced");
+        }
+        Ok(())
+    })
+    .with_context(|| format!("{}", args.mesh.display()))?;
+    let header = goo_header(printer, &args.material, material, h, args.aa, Some(&summary));
+    writer.finish(header)?;
+    let seconds = started.elapsed().as_secs_f64();
+    let peak = peak_memory_bytes();
+    tracing::info!(
+        layers = summary.layers,
+        print_time_s = summary.print_time_s.round(),
+        resin_ml = format!("{:.1}", summary.resin_volume_mm3 / 1000.0),
+        seconds = format!("{seconds:.2}"),
+        "wrote {}",
+        args.out.display()
+    );
+    if let Some(path) = &args.report {
+        let report = serde_json::json!({
+            "mesh": args.mesh,
+            "out": args.out,
+            "printer": args.printer,
+            "material": args.material,
+            "layer_height_mm": h,
+            "aa": args.aa,
+            "layers": summary.layers,
+            "size_mm": summary.size_mm,
+            "print_time_s": summary.print_time_s,
+            "resin_volume_mm3": summary.resin_volume_mm3,
+            "resin_weight_g": summary.resin_weight_g,
+            "resin_price": summary.resin_price,
+            "mask_bytes": summary.mask_bytes,
+            "lit_area_mm2": summary.lit_area_mm2,
+            "peak_memory_bytes": peak,
+            "seconds": seconds,
+        });
+        write_atomically(path, &serde_json::to_vec_pretty(&report)?)?;
+    }
+    Ok(())
+}
+
+/// Peak resident memory of this process (VmHWM), bytes.
+fn peak_memory_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb = s.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim();
+    kb.parse::<u64>().ok().map(|k| k * 1024)
+}
+
+/// Write `bytes` to `path` via a temporary file and a rename, so a reader never sees half a file.
+fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut tmp =
+        tempfile::NamedTempFile::new_in(dir).with_context(|| format!("{}: cannot write", dir.display()))?;
+    std::io::Write::write_all(&mut tmp, bytes)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    tmp.persist(path).with_context(|| format!("{}: cannot write", path.display()))?;
+    Ok(())
 }

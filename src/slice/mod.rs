@@ -162,7 +162,10 @@ pub fn place(
         return Err(SliceError::TooLarge { printer: printer.name.clone(), size, build, overflow });
     }
     let offset = [-(lo[0] + hi[0]) / 2.0, (lo[2] + hi[2]) / 2.0, -lo[1]];
-    let layers = (size[2] / layer_height_mm - 1e-9).ceil().max(1.0) as u32;
+    // Round to the nearest layer count: every mid-plane then lies inside the part (none sampled in
+    // air above a thin remainder), the printed height is within half a layer, and float noise in
+    // the mesh (an f32 STL's 0.30000001 mm) cannot add a layer.
+    let layers = (size[2] / layer_height_mm).round().max(1.0) as u32;
     Ok(Placement { size_mm: size, offset_mm: offset, layer_height_mm, layers })
 }
 

@@ -93,11 +93,10 @@ impl LayerBuckets {
         }
         let mut fill = starts.clone();
         let mut order = vec![0u32; starts[layers as usize] as usize];
-        for t in 0..n {
-            if first[t] != u32::MAX {
-                let f = first[t] as usize;
-                order[fill[f] as usize] = t as u32;
-                fill[f] += 1;
+        for (t, &f) in first.iter().enumerate() {
+            if f != u32::MAX {
+                order[fill[f as usize] as usize] = t as u32;
+                fill[f as usize] += 1;
             }
         }
         LayerBuckets { order, starts, last, first }

@@ -1,3 +1,4 @@
-//! Printer file formats.
+//! Printer files and layer images.
 
 pub mod goo;
+pub mod png;
