@@ -244,7 +244,7 @@ thread_local! {
     static WORKSPACE: RefCell<Option<Workspace>> = const { RefCell::new(None) };
 }
 
-/// Layers made per parallel batch: enough to keep both cores busy, few enough to keep memory flat.
+/// Layers made per parallel batch: enough to keep the cores busy, few enough to keep memory flat.
 const BATCH: u32 = 32;
 
 /// Slice `mesh` for `printer` and `material`, calling `sink` with each layer in order as it is made.
@@ -338,29 +338,46 @@ pub fn slice_mesh(
         lit_area_mm2: Vec::with_capacity(n as usize),
         mask_bytes: 0,
     };
-    let mut active: Vec<Active> = Vec::new();
-    let mut start = 0;
-    while start < n {
-        let end = (start + BATCH).min(n);
-        active.retain(|a| a.last >= start);
-        active.extend(buckets.starting_in(start..end).iter().map(|&t| {
-            let (first, last) = buckets.span(t);
-            Active { t, first, last }
-        }));
-        let made: Vec<Result<(Vec<u8>, f64), SliceError>> =
-            (start..end).into_par_iter().map(|i| make_layer(i, &active)).collect();
-        for (i, r) in (start..end).zip(made) {
-            let (mask, lit) = r?;
-            let mut layer = layer_settings(material, i, h);
-            summary.print_time_s += layer_seconds(&layer);
-            summary.resin_volume_mm3 += lit * h;
-            summary.lit_area_mm2.push(lit);
-            summary.mask_bytes += mask.len() as u64;
-            layer.mask = mask;
-            sink(SlicedLayer { layer, lit_area_mm2: lit })?;
+    // A producer thread makes batches (each in parallel on rayon's pool) while this thread hands
+    // the previous batch to the sink, so writing overlaps slicing. The channel holds one batch:
+    // at most three batches of layers exist at once, whatever the layer count.
+    type Batch = (u32, Vec<Result<(Vec<u8>, f64), SliceError>>);
+    std::thread::scope(|scope| -> Result<(), SliceError> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(1);
+        let buckets = &buckets;
+        let make_layer = &make_layer;
+        scope.spawn(move || {
+            let mut active: Vec<Active> = Vec::new();
+            let mut start = 0;
+            while start < n {
+                let end = (start + BATCH).min(n);
+                active.retain(|a| a.last >= start);
+                active.extend(buckets.starting_in(start..end).iter().map(|&t| {
+                    let (first, last) = buckets.span(t);
+                    Active { t, first, last }
+                }));
+                let made = (start..end).into_par_iter().map(|i| make_layer(i, &active)).collect();
+                // A closed channel means the consumer stopped on an error: stop too.
+                if tx.send((start, made)).is_err() {
+                    return;
+                }
+                start = end;
+            }
+        });
+        for (start, made) in rx {
+            for (i, r) in (start..).zip(made) {
+                let (mask, lit) = r?;
+                let mut layer = layer_settings(material, i, h);
+                summary.print_time_s += layer_seconds(&layer);
+                summary.resin_volume_mm3 += lit * h;
+                summary.lit_area_mm2.push(lit);
+                summary.mask_bytes += mask.len() as u64;
+                layer.mask = mask;
+                sink(SlicedLayer { layer, lit_area_mm2: lit })?;
+            }
         }
-        start = end;
-    }
+        Ok(())
+    })?;
     summary.resin_weight_g = summary.resin_volume_mm3 / 1000.0 * material.density_g_ml;
     summary.resin_price = summary.resin_volume_mm3 / 1e6 * material.price_per_litre;
     Ok(summary)
@@ -468,6 +485,21 @@ mod tests {
         assert_eq!(layers[0].layer.exposure_s, m.bottom_exposure_s as f32);
         assert_eq!(layers[9].layer.exposure_s, m.exposure_s as f32);
         assert!((layers[9].layer.z_mm - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_failing_sink_stops_the_slice_with_its_error() {
+        let mesh = solids::closed_ring(12.0, 2.0, 10.0, 64);
+        let m = Profiles::builtin().material("standard").unwrap().clone();
+        let mut seen = 0;
+        let e = slice_mesh(&mesh, &small_printer(), &m, &SliceOptions::default(), |l| {
+            seen += 1;
+            anyhow::ensure!(l.layer.index < 40, "disk full at layer {}", l.layer.index);
+            Ok(())
+        })
+        .unwrap_err();
+        assert_eq!(seen, 41);
+        assert!(matches!(e, SliceError::Sink(_)) && e.to_string().contains("disk full at layer 40"), "{e}");
     }
 
     #[test]

@@ -51,7 +51,7 @@ struct Piece {
 /// Accumulates oriented edges of one layer and emits its pixels as runs.
 ///
 /// Edges are stored as per-row pieces (one per edge and row crossed); at emission each row's pieces
-/// are sorted, deposited as cells into a dense scratch row and swept left to right.
+/// are deposited as cells into a dense scratch row, whose touched column spans are swept in order.
 #[derive(Debug)]
 pub struct Rasteriser {
     width: u32,
@@ -59,6 +59,8 @@ pub struct Rasteriser {
     rows: Vec<Vec<Piece>>,
     /// Dense per-column (area, cover) scratch for the row being emitted; all zero between rows.
     cells: Vec<[f32; 2]>,
+    /// Column spans (first << 32 | last) of the row being emitted.
+    spans: Vec<u64>,
 }
 
 impl Rasteriser {
@@ -69,6 +71,7 @@ impl Rasteriser {
             height,
             rows: (0..height).map(|_| Vec::new()).collect(),
             cells: vec![[0.0; 2]; width as usize],
+            spans: Vec::new(),
         }
     }
 
@@ -118,7 +121,6 @@ impl Rasteriser {
     pub fn drain_runs(&mut self, q: &Quantiser, mut run: impl FnMut(u8, u32)) {
         let w = self.width;
         let last = w as usize - 1;
-        let col = |x: f64| (x as usize).min(last);
         let cells = &mut self.cells;
         let mut empty: u32 = 0;
         for pieces in &mut self.rows {
@@ -130,18 +132,24 @@ impl Rasteriser {
                 run(0, empty);
                 empty = 0;
             }
-            pieces.sort_unstable_by(|a, b| a.xl.total_cmp(&b.xl));
+            // Deposit every piece (order does not matter for sums), then sweep the column spans
+            // they touch in order: sorting packed integer spans is cheaper than sorting pieces.
+            let spans = &mut self.spans;
+            spans.clear();
+            for &p in pieces.iter() {
+                let (cl, cr) = deposit(cells, p, last);
+                spans.push(((cl as u64) << 32) | cr as u64);
+            }
+            spans.sort_unstable();
             let mut acc = 0f32;
             let mut pos = 0usize;
             let mut i = 0;
-            while i < pieces.len() {
-                // A cluster: pieces whose columns touch, deposited as cells, then swept.
-                let c0 = col(pieces[i].xl);
+            while i < spans.len() {
+                // A cluster: spans whose columns touch or overlap.
+                let c0 = (spans[i] >> 32) as usize;
                 let mut c1 = c0;
-                while i < pieces.len() && col(pieces[i].xl) <= c1 {
-                    let p = pieces[i];
-                    c1 = c1.max(col(p.xr));
-                    deposit(cells, p, last);
+                while i < spans.len() && (spans[i] >> 32) as usize <= c1 {
+                    c1 = c1.max(spans[i] as u32 as usize);
                     i += 1;
                 }
                 if c0 > pos {
@@ -170,8 +178,9 @@ impl Rasteriser {
 ///
 /// A cell's cover is the signed height of the piece within it; its area is that height times the
 /// part of the cell right of the piece (the piece is straight, so its mean x decides).
+/// Returns the first and last column touched.
 #[inline]
-fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) {
+fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) -> (usize, usize) {
     let cl = (p.xl as usize).min(last);
     let cr = (p.xr as usize).min(last);
     if cl == cr {
@@ -179,7 +188,7 @@ fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) {
         let c = &mut cells[cl];
         c[0] += area as f32;
         c[1] += p.dy as f32;
-        return;
+        return (cl, cr);
     }
     // The piece's dy splits over columns in proportion to its x extent in each.
     let per_x = p.dy / (p.xr - p.xl);
@@ -191,6 +200,7 @@ fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) {
         c[0] += (d * (x + 1.0 - 0.5 * (a + b))) as f32;
         c[1] += d as f32;
     }
+    (cl, cr)
 }
 
 #[cfg(test)]

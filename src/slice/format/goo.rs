@@ -588,7 +588,27 @@ impl RleEncoder {
         self.pixels + self.len
     }
 
+    #[inline]
     fn flush(&mut self) {
+        // Most runs are single edge pixels: one or two bytes.
+        if self.len == 0 {
+            return;
+        }
+        if self.len < 16 {
+            let n = self.len as u8;
+            match self.value {
+                0x00 => self.out.push(n),
+                0xff => self.out.push(0xc0 | n),
+                v => self.out.extend_from_slice(&[0x40 | n, v]),
+            }
+            self.pixels += self.len;
+            self.len = 0;
+            return;
+        }
+        self.flush_long();
+    }
+
+    fn flush_long(&mut self) {
         // A chunk holds at most 28 bits of run length.
         const MAX: u64 = (1 << 28) - 1;
         while self.len > 0 {
@@ -914,6 +934,13 @@ mod tests {
         let d = e.finish();
         assert_eq!(&d[1..d.len() - 1], &[0x55, 0xaa, 0x15, 0xc1, 0x05]);
         assert_eq!(decode(&d), vec![(0xaa, 0x155), (0xff, 1), (0, 5)]);
+    }
+
+    #[test]
+    fn an_empty_layer_has_no_chunks() {
+        let d = RleEncoder::new().finish();
+        assert_eq!(d, vec![0x55, 0xff]);
+        assert_eq!(decode(&d), vec![]);
     }
 
     #[test]
