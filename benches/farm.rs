@@ -1,3 +1,154 @@
+//! Farm throughput: drop N small image+surface pairs at once into a running daemon with two mock
+//! printers and report the time to drain the queue, the daemon's peak memory, and the latency from
+//! a pair being complete (last byte written) to its job being claimed (target: settle + 0.5 s).
+//!
+//! `cargo bench --bench farm` (N = 200; `LAMPSHADE_BENCH_PAIRS=20` for a quick run).
+
+use lampshade::farm::spool::{read_records, JobState};
+use std::fs;
+use std::os::unix::net::UnixDatagram;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const SETTLE: f64 = 1.0;
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
+}
+
+fn mock(bin: &str, link: &Path, journal: &Path) -> Child {
+    let c = Command::new(bin)
+        .args(["mock-printer", "--printer", "generic-4k", "--time-scale", "0", "--link"])
+        .arg(link)
+        .arg("--journal")
+        .arg(journal)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("mock printer");
+    let t0 = Instant::now();
+    while !link.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "mock printer did not come up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    c
+}
+
+fn peak_rss_mb(pid: u32) -> f64 {
+    let s = fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn pct(v: &[f64], p: f64) -> f64 {
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
 fn main() {
-    println!("bench farm: not implemented yet");
+    let n: usize = std::env::var("LAMPSHADE_BENCH_PAIRS").ok().and_then(|v| v.parse().ok()).unwrap_or(200);
+    let bin = env!("CARGO_BIN_EXE_lampshade");
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("spool");
+    let mut printers = Vec::new();
+    let mut cfg = format!(
+        "stop_timeout_secs = 10\n[spool]\nroot = {root:?}\nsettle_secs = {SETTLE}\npair_timeout_secs = 60\npoll_interval_secs = 5\n\
+         [generate]\ntmin = 0.8\ntmax = 2.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 1.0\n\
+         [limits]\nworkers = 2\nmemory_budget_mb = 1024\n\
+         [materials.bench]\nbase = \"standard\"\nlayer_height_mm = 0.1\nbottom_layers = 1\ntransition_layers = 0\n"
+    );
+    for k in 0..2 {
+        let link = t.path().join(format!("printer{k}"));
+        printers.push(mock(bin, &link, &t.path().join(format!("journal{k}.jsonl"))));
+        cfg += &format!(
+            "[[printer]]\nname = \"p{k}\"\nport = {link:?}\nbaud = 921600\nprofile = \"generic-4k\"\nmaterial = \"bench\"\n"
+        );
+    }
+    let cfg_path = t.path().join("lampshade.toml");
+    fs::write(&cfg_path, cfg).unwrap();
+
+    // Inputs: a 30 mm × 6 mm open cylinder and a 32 × 20 grey ramp per pair.
+    let stage = t.path().join("stage");
+    fs::create_dir_all(&stage).unwrap();
+    let shade = lampshade::mesh::shapes::cylinder(15.0, 6.0, 24, 2);
+    lampshade::mesh::io::write_stl(&stage.join("shade.stl"), &shade).expect("write_stl");
+    let img = image::GrayImage::from_fn(32, 20, |x, y| image::Luma([((x * 8 + y * 3) % 256) as u8]));
+    img.save(stage.join("photo.png")).unwrap();
+    let (stl, png) = (fs::read(stage.join("shade.stl")).unwrap(), fs::read(stage.join("photo.png")).unwrap());
+
+    let notify_path = t.path().join("notify.sock");
+    let sock = UnixDatagram::bind(&notify_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let mut daemon = Command::new(bin)
+        .args(["daemon", "--config"])
+        .arg(&cfg_path)
+        .env("NOTIFY_SOCKET", &notify_path)
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    loop {
+        let k = sock.recv(&mut buf).expect("READY=1 from the daemon");
+        if String::from_utf8_lossy(&buf[..k]).contains("READY=1") {
+            break;
+        }
+    }
+
+    let inbox = root.join("inbox");
+    let mut complete_at = std::collections::HashMap::new();
+    let t0 = Instant::now();
+    for i in 0..n {
+        let stem = format!("pair{i:04}");
+        fs::write(inbox.join(format!("{stem}.png")), &png).unwrap();
+        fs::write(inbox.join(format!("{stem}.stl")), &stl).unwrap();
+        complete_at.insert(stem, unix_now());
+    }
+    let dropped = t0.elapsed().as_secs_f64();
+    let deadline = Duration::from_secs(1800);
+    let (done, failed) = loop {
+        let (d, f) = (read_records(&root.join("done")), read_records(&root.join("failed")));
+        if d.len() + f.len() >= n {
+            break (d, f);
+        }
+        assert!(t0.elapsed() < deadline, "queue did not drain: {} done, {} failed", d.len(), f.len());
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let drain = t0.elapsed().as_secs_f64();
+    let peak = peak_rss_mb(daemon.id());
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(daemon.id() as i32), nix::sys::signal::Signal::SIGTERM)
+        .ok();
+    let _ = daemon.wait();
+    for mut p in printers {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
+    let mut lat: Vec<f64> = done
+        .iter()
+        .chain(failed.iter())
+        .filter_map(|r| {
+            let claimed = r.history.iter().find(|h| h.state == JobState::Claimed)?.at;
+            Some(claimed - complete_at.get(&r.stem)?)
+        })
+        .collect();
+    lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let layers: u64 = done.iter().filter_map(|r| r.layers).map(u64::from).sum();
+    println!("farm bench: {n} pairs (30 mm x 6 mm shade, 32x20 photo), 2 mock printers (generic-4k, time scale 0), 2 workers");
+    println!("  dropped in {dropped:.2} s; drained in {drain:.1} s ({:.2} jobs/s); {} done, {} failed; {layers} layers printed", n as f64 / drain, done.len(), failed.len());
+    if let Some(f) = failed.first() {
+        println!("  first failure: {:?}", f.error);
+    }
+    println!("  daemon peak RSS {peak:.0} MB");
+    if !lat.is_empty() {
+        println!(
+            "  claim latency after complete: min {:.3} s, median {:.3} s, p95 {:.3} s, max {:.3} s (target < settle {SETTLE} s + 0.5 s = {:.1} s: {})",
+            lat[0],
+            pct(&lat, 0.5),
+            pct(&lat, 0.95),
+            lat[lat.len() - 1],
+            SETTLE + 0.5,
+            if lat[lat.len() - 1] < SETTLE + 0.5 { "met" } else { "MISSED" }
+        );
+    }
 }

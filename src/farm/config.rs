@@ -243,9 +243,21 @@ pub struct PrinterConfig {
     pub profile: String,
     /// Resin loaded.
     pub material: String,
-    /// Per-printer profile overrides, passed through to the slicer.
+    /// Per-printer profile overrides (fields of a `[profiles.*]` entry), applied to this printer only.
     #[serde(default)]
     pub overrides: toml::Table,
+}
+
+impl PrinterConfig {
+    /// The profile key jobs for this printer are sliced with: the profile itself, or, when this
+    /// printer overrides it, a profile of its own named after the printer.
+    pub fn slice_profile(&self) -> String {
+        if self.overrides.is_empty() {
+            self.profile.clone()
+        } else {
+            format!("{}@{}", self.profile, self.name)
+        }
+    }
 }
 
 fn default_stop_timeout() -> f64 {

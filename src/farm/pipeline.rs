@@ -23,9 +23,9 @@ pub struct GenerateRequest<'a> {
 }
 
 /// A printer profile and material to slice for.
-#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SliceTarget {
-    /// Printer profile key.
+    /// Printer profile key (`profile@printer` for a printer with its own overrides).
     pub profile: String,
     /// Material key.
     pub material: String,

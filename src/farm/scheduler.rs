@@ -684,7 +684,7 @@ fn printer_line(p: &PrinterConfig) -> PrinterStatus {
 /// printer/material settings allow it.
 fn job_fits(j: &ClaimedJob, pc: &PrinterConfig) -> bool {
     let r = &j.record;
-    r.profile.as_deref() == Some(pc.profile.as_str())
+    r.profile.as_deref() == Some(pc.slice_profile().as_str())
         && r.material.as_deref().is_some_and(|m| m.eq_ignore_ascii_case(&pc.material))
         && r.settings.as_ref().is_some_and(|s| s.fits(pc))
 }
@@ -817,7 +817,7 @@ fn resolve_settings(job: &ClaimedJob, cfg: &Config) -> Result<ResolvedJob, Stage
 fn slice_targets(cfg: &Config, s: &ResolvedJob) -> Vec<SliceTarget> {
     let mut v: Vec<SliceTarget> = Vec::new();
     for p in cfg.printers.iter().filter(|p| s.fits(p)) {
-        let t = SliceTarget { profile: p.profile.clone(), material: p.material.clone() };
+        let t = SliceTarget { profile: p.slice_profile(), material: p.material.clone() };
         if !v.contains(&t) {
             v.push(t);
         }
