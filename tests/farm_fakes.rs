@@ -44,11 +44,14 @@ impl JobPipeline for FakePipeline {
 /// What every fake printer executed: (printer, print id, layer).
 type Journal = Arc<Mutex<Vec<(String, String, u32)>>>;
 
+/// What each fake printer remembers across daemon restarts: (print id, last finished layer).
+type PrinterMemory = Arc<Mutex<HashMap<String, (String, Option<u32>)>>>;
+
 /// A printer that "exposes" a layer every few ms and remembers its last job across daemon restarts.
 struct FakePrinter {
     name: String,
     journal: Journal,
-    memory: Arc<Mutex<HashMap<String, (String, Option<u32>)>>>,
+    memory: PrinterMemory,
     proves: bool,
     fail_first: Arc<AtomicBool>,
 }
@@ -92,7 +95,7 @@ struct Rig {
     root: PathBuf,
     cfg: Config,
     journal: Journal,
-    memory: Arc<Mutex<HashMap<String, (String, Option<u32>)>>>,
+    memory: PrinterMemory,
     fail_first: Arc<AtomicBool>,
 }
 

@@ -120,11 +120,8 @@ impl Farm {
             sd_notify::NotifyState::Status(&self.status.snapshot().summary()),
         ]);
         tracing::info!(root = %cfg.spool.root.display(), printers = cfg.printers.len(), "lampshade daemon ready");
-        loop {
-            match control.recv().await {
-                Some(Control::Reload) => self.reload(),
-                Some(Control::Stop) | None => break,
-            }
+        while let Some(Control::Reload) = control.recv().await {
+            self.reload();
         }
         tracing::info!("stopping: no new jobs; printers finish their current layer");
         systemd::notify(&[sd_notify::NotifyState::Stopping]);

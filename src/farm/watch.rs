@@ -234,7 +234,7 @@ impl Scanner {
                         names(&of_all(&g.files)),
                         self.pair_timeout.as_secs_f64()
                     ),
-                    format!("drop the missing file with the same stem, or put both in one folder; then drop the job again"),
+                    "drop the missing file with the same stem, or put both in one folder; then drop the job again",
                 );
                 out.rejected.push((drop, err));
             } else {
