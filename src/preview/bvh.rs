@@ -1,6 +1,7 @@
 //! A bounding-volume hierarchy over a mesh's triangles, for casting rays through the wall.
 
 use crate::mesh::TriMesh;
+use rayon::prelude::*;
 
 /// Leaves hold at most this many triangles.
 const LEAF_SIZE: usize = 4;
@@ -37,7 +38,7 @@ struct Node {
     count: u32,
 }
 
-/// A median-split BVH; triangles are copied in leaf order so a query touches contiguous memory.
+/// A binned-SAH BVH; triangles are copied in leaf order so a query touches contiguous memory.
 pub struct TriangleBvh {
     nodes: Vec<Node>,
     /// Face index of each triangle in leaf order.
@@ -50,107 +51,333 @@ impl TriangleBvh {
     /// Build over every face of `mesh` (degenerate faces are kept; rays never hit them).
     pub fn new(mesh: &TriMesh) -> Self {
         let n = mesh.face_count();
-        let mut order: Vec<u32> = (0..n as u32).collect();
-        let centroids: Vec<[f64; 3]> = (0..n)
+        let mut items: Vec<Item> = (0..n)
+            .into_par_iter()
             .map(|f| {
-                let [a, b, c] = mesh.corners(f);
-                [(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0]
+                let c = mesh.corners(f);
+                let mut lo = c[0];
+                let mut hi = c[0];
+                for p in &c[1..] {
+                    for k in 0..3 {
+                        lo[k] = lo[k].min(p[k]);
+                        hi[k] = hi[k].max(p[k]);
+                    }
+                }
+                Item {
+                    lo,
+                    hi,
+                    centre: [0, 1, 2].map(|k| (c[0][k] + c[1][k] + c[2][k]) / 3.0),
+                    face: f as u32,
+                }
             })
             .collect();
-        let mut nodes = Vec::with_capacity(2 * n / LEAF_SIZE + 1);
-        if n > 0 {
-            build(mesh, &centroids, &mut order, 0, &mut nodes);
-        }
-        let tris = order.iter().map(|&f| mesh.corners(f as usize)).collect();
+        // Items are partitioned in place (not through an index), so building reads memory in order.
+        let nodes = if n > 0 { build_parallel(&mut items, 0, 0) } else { Vec::new() };
+        let order: Vec<u32> = items.iter().map(|it| it.face).collect();
+        let tris = order.par_iter().map(|&f| mesh.corners(f as usize)).collect();
         Self { nodes, order, tris }
     }
 
     /// Nearest face crossed by the ray `origin + t·dir` (dir of unit length) with `t_min < t ≤ t_max`
     /// whose crossing matches `want`.
-    pub fn closest_hit(&self, origin: [f64; 3], dir: [f64; 3], t_min: f64, t_max: f64, want: Crossing) -> Option<Hit> {
+    pub fn closest_hit(
+        &self,
+        origin: [f64; 3],
+        dir: [f64; 3],
+        t_min: f64,
+        t_max: f64,
+        want: Crossing,
+    ) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        self.traverse(origin, dir, t_min, t_max, |hit, limit| {
+            let ok = match want {
+                Crossing::Any => true,
+                Crossing::Entering => !hit.exiting,
+                Crossing::Exiting => hit.exiting,
+            };
+            if ok {
+                best = Some(hit);
+                hit.t
+            } else {
+                limit
+            }
+        });
+        best
+    }
+
+    /// In one pass: the nearest face crossed (any way) and the nearest face left (exiting) beyond
+    /// `exit_after`, both within `(t_min, t_max]`.
+    pub fn first_and_exit(
+        &self,
+        origin: [f64; 3],
+        dir: [f64; 3],
+        t_min: f64,
+        exit_after: f64,
+        t_max: f64,
+    ) -> (Option<Hit>, Option<Hit>) {
+        let (mut first, mut exit): (Option<Hit>, Option<Hit>) = (None, None);
+        self.traverse(origin, dir, t_min, t_max, |hit, _| {
+            if first.is_none_or(|f| hit.t < f.t) {
+                first = Some(hit);
+            }
+            if hit.exiting && hit.t > exit_after && exit.is_none_or(|e| hit.t < e.t) {
+                exit = Some(hit);
+            }
+            // The first hit is never beyond the nearest exit, so only the exit bounds the search.
+            exit.map_or(t_max, |e| e.t)
+        });
+        (first, exit)
+    }
+
+    /// Visit every face the ray crosses within `(t_min, limit]`, nearer boxes first; `on_hit` gets the
+    /// hit and the current limit and returns the new limit (farther crossings are skipped).
+    fn traverse(
+        &self,
+        origin: [f64; 3],
+        dir: [f64; 3],
+        t_min: f64,
+        t_max: f64,
+        mut on_hit: impl FnMut(Hit, f64) -> f64,
+    ) {
         if self.nodes.is_empty() {
-            return None;
+            return;
         }
         let inv = [1.0 / dir[0], 1.0 / dir[1], 1.0 / dir[2]];
-        let mut best: Option<Hit> = None;
         let mut limit = t_max;
-        let mut stack: Vec<u32> = Vec::with_capacity(64);
-        stack.push(0);
-        while let Some(ni) = stack.pop() {
-            let node = &self.nodes[ni as usize];
-            if !slab_hit(&node.lo, &node.hi, origin, inv, t_min, limit) {
+        let Some(entry0) = slab_entry(&self.nodes[0].lo, &self.nodes[0].hi, origin, inv, t_min, limit) else {
+            return;
+        };
+        // Depth is about log2(faces / LEAF_SIZE) and each level leaves at most one entry behind.
+        let mut stack = [(0u32, 0.0f64); 128];
+        let mut top = 1;
+        stack[0] = (0, entry0);
+        while top > 0 {
+            top -= 1;
+            let (ni, entry) = stack[top];
+            if entry > limit {
                 continue;
             }
+            let node = &self.nodes[ni as usize];
             if node.count > 0 {
                 let s = node.start as usize;
                 for k in s..s + node.count as usize {
                     if let Some((t, exiting)) = ray_triangle(origin, dir, &self.tris[k]) {
-                        let ok = match want {
-                            Crossing::Any => true,
-                            Crossing::Entering => !exiting,
-                            Crossing::Exiting => exiting,
-                        };
-                        if ok && t > t_min && t <= limit {
-                            limit = t;
-                            best = Some(Hit { t, face: self.order[k], exiting });
+                        if t > t_min && t <= limit {
+                            limit = on_hit(Hit { t, face: self.order[k], exiting }, limit);
                         }
                     }
                 }
             } else {
-                stack.push(node.start);
-                stack.push(ni + 1);
+                let (a, b) = (ni + 1, node.start);
+                let ea = slab_entry(
+                    &self.nodes[a as usize].lo,
+                    &self.nodes[a as usize].hi,
+                    origin,
+                    inv,
+                    t_min,
+                    limit,
+                );
+                let eb = slab_entry(
+                    &self.nodes[b as usize].lo,
+                    &self.nodes[b as usize].hi,
+                    origin,
+                    inv,
+                    t_min,
+                    limit,
+                );
+                // Nearer child on top of the stack, so the limit shrinks early.
+                match (ea, eb) {
+                    (Some(x), Some(y)) if x <= y => {
+                        stack[top] = (b, y);
+                        stack[top + 1] = (a, x);
+                        top += 2;
+                    }
+                    (Some(x), Some(y)) => {
+                        stack[top] = (a, x);
+                        stack[top + 1] = (b, y);
+                        top += 2;
+                    }
+                    (Some(x), None) => {
+                        stack[top] = (a, x);
+                        top += 1;
+                    }
+                    (None, Some(y)) => {
+                        stack[top] = (b, y);
+                        top += 1;
+                    }
+                    (None, None) => {}
+                }
             }
         }
-        best
     }
 }
 
-/// Build the subtree over `order[offset..offset + len]` (len = order.len() here), depth first.
-fn build(mesh: &TriMesh, centroids: &[[f64; 3]], order: &mut [u32], offset: usize, nodes: &mut Vec<Node>) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    let mut clo = [f64::INFINITY; 3];
-    let mut chi = [f64::NEG_INFINITY; 3];
-    for &f in order.iter() {
-        for p in mesh.corners(f as usize) {
-            for k in 0..3 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        let c = centroids[f as usize];
-        for k in 0..3 {
-            clo[k] = clo[k].min(c[k]);
-            chi[k] = chi[k].max(c[k]);
-        }
+/// A face's bounding box and centroid, for building.
+#[derive(Clone, Copy)]
+struct Item {
+    lo: [f64; 3],
+    hi: [f64; 3],
+    centre: [f64; 3],
+    face: u32,
+}
+
+/// Top levels are built in parallel, each half into its own node list; below that, one list.
+const PARALLEL_DEPTH: usize = 3;
+/// Candidate split planes per node (binned surface-area heuristic).
+const BINS: usize = 16;
+
+/// Build the subtree over `order` (which starts at `offset` in the full order); node indices in the
+/// returned list are local to it.
+fn build_parallel(order: &mut [Item], offset: usize, depth: usize) -> Vec<Node> {
+    if depth >= PARALLEL_DEPTH || order.len() < 4096 {
+        let mut nodes = Vec::with_capacity(2 * order.len() / LEAF_SIZE + 1);
+        build(order, offset, &mut nodes);
+        return nodes;
     }
+    let (lo, hi) = bounds(order);
+    let mid = split(order);
+    let (left, right) = order.split_at_mut(mid);
+    let (l, r) = rayon::join(
+        || build_parallel(left, offset, depth + 1),
+        || build_parallel(right, offset + mid, depth + 1),
+    );
+    let mut nodes = Vec::with_capacity(1 + l.len() + r.len());
+    nodes.push(Node { lo, hi, start: (1 + l.len()) as u32, count: 0 });
+    let shift =
+        |n: &Node, by: usize| if n.count == 0 { Node { start: n.start + by as u32, ..*n } } else { *n };
+    nodes.extend(l.iter().map(|n| shift(n, 1)));
+    nodes.extend(r.iter().map(|n| shift(n, 1 + l.len())));
+    nodes
+}
+
+/// Build the subtree over `order` (starting at `offset` in the full order) depth first into `nodes`;
+/// child indices are relative to the start of `nodes`.
+fn build(order: &mut [Item], offset: usize, nodes: &mut Vec<Node>) {
+    let (lo, hi) = bounds(order);
     let me = nodes.len();
     nodes.push(Node { lo, hi, start: offset as u32, count: order.len() as u32 });
     if order.len() <= LEAF_SIZE {
         return;
     }
-    let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
-    let mid = order.len() / 2;
-    order.select_nth_unstable_by(mid, |&a, &b| {
-        centroids[a as usize][axis].total_cmp(&centroids[b as usize][axis]).then(a.cmp(&b))
-    });
+    let mid = split(order);
     let (left, right) = order.split_at_mut(mid);
-    build(mesh, centroids, left, offset, nodes);
+    build(left, offset, nodes);
     let second = nodes.len() as u32;
-    build(mesh, centroids, right, offset + mid, nodes);
+    build(right, offset + mid, nodes);
     nodes[me].start = second;
     nodes[me].count = 0;
 }
 
-/// Slab test: does the ray meet the box within (t_min, t_max]?
-fn slab_hit(lo: &[f64; 3], hi: &[f64; 3], o: [f64; 3], inv: [f64; 3], t_min: f64, t_max: f64) -> bool {
+fn bounds(order: &[Item]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for it in order {
+        for k in 0..3 {
+            lo[k] = lo[k].min(it.lo[k]);
+            hi[k] = hi[k].max(it.hi[k]);
+        }
+    }
+    (lo, hi)
+}
+
+fn half_area(lo: [f64; 3], hi: [f64; 3]) -> f64 {
+    let d = [0, 1, 2].map(|k| (hi[k] - lo[k]).max(0.0));
+    d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
+}
+
+/// Reorder `order` into two non-empty halves and return the size of the first: the cheapest of
+/// `BINS` planes along the longest centroid axis by the surface-area heuristic, or the median.
+fn split(order: &mut [Item]) -> usize {
+    let mut clo = [f64::INFINITY; 3];
+    let mut chi = [f64::NEG_INFINITY; 3];
+    for it in order.iter() {
+        let c = it.centre;
+        for k in 0..3 {
+            clo[k] = clo[k].min(c[k]);
+            chi[k] = chi[k].max(c[k]);
+        }
+    }
+    let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
+    let extent = chi[axis] - clo[axis];
+    let mid = order.len() / 2;
+    let median = |order: &mut [Item]| {
+        order.select_nth_unstable_by(mid, |a, b| {
+            a.centre[axis].total_cmp(&b.centre[axis]).then(a.face.cmp(&b.face))
+        });
+        mid
+    };
+    if !(extent > 0.0) {
+        return median(order);
+    }
+    let bin_of = |it: &Item| (((it.centre[axis] - clo[axis]) / extent * BINS as f64) as usize).min(BINS - 1);
+    let mut count = [0usize; BINS];
+    let mut blo = [[f64::INFINITY; 3]; BINS];
+    let mut bhi = [[f64::NEG_INFINITY; 3]; BINS];
+    for it in order.iter() {
+        let b = bin_of(it);
+        count[b] += 1;
+        for k in 0..3 {
+            blo[b][k] = blo[b][k].min(it.lo[k]);
+            bhi[b][k] = bhi[b][k].max(it.hi[k]);
+        }
+    }
+    // Sweep from the right to get the cost of every "bins < s | bins ≥ s" split.
+    let mut right_cost = [0.0f64; BINS];
+    let (mut lo, mut hi, mut n) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], 0usize);
+    for s in (1..BINS).rev() {
+        for k in 0..3 {
+            lo[k] = lo[k].min(blo[s][k]);
+            hi[k] = hi[k].max(bhi[s][k]);
+        }
+        n += count[s];
+        right_cost[s] = half_area(lo, hi) * n as f64;
+    }
+    let (mut best, mut best_cost) = (0, f64::INFINITY);
+    let (mut lo, mut hi, mut n) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], 0usize);
+    for s in 1..BINS {
+        for k in 0..3 {
+            lo[k] = lo[k].min(blo[s - 1][k]);
+            hi[k] = hi[k].max(bhi[s - 1][k]);
+        }
+        n += count[s - 1];
+        if n == 0 || n == order.len() {
+            continue;
+        }
+        let cost = half_area(lo, hi) * n as f64 + right_cost[s];
+        if cost < best_cost {
+            (best, best_cost) = (s, cost);
+        }
+    }
+    if best == 0 {
+        return median(order);
+    }
+    // Stable-enough partition: deterministic, as the input order is.
+    let mut i = 0;
+    for j in 0..order.len() {
+        if bin_of(&order[j]) < best {
+            order.swap(i, j);
+            i += 1;
+        }
+    }
+    i
+}
+
+/// Slab test: where the ray enters the box, if it meets it within (t_min, t_max].
+fn slab_entry(
+    lo: &[f64; 3],
+    hi: &[f64; 3],
+    o: [f64; 3],
+    inv: [f64; 3],
+    t_min: f64,
+    t_max: f64,
+) -> Option<f64> {
     let mut t0 = t_min;
     let mut t1 = t_max;
     for k in 0..3 {
         if inv[k].is_infinite() {
             // Parallel to this slab: inside it or never.
             if o[k] < lo[k] || o[k] > hi[k] {
-                return false;
+                return None;
             }
             continue;
         }
@@ -164,10 +391,10 @@ fn slab_hit(lo: &[f64; 3], hi: &[f64; 3], o: [f64; 3], inv: [f64; 3], t_min: f64
             t1 = b;
         }
         if t0 > t1 + 1e-9 {
-            return false;
+            return None;
         }
     }
-    true
+    Some(t0)
 }
 
 /// Möller–Trumbore with slightly inclusive edges, so a ray through a shared edge or a vertex (common
@@ -229,13 +456,16 @@ mod tests {
         assert!(!h.exiting && (h.t - 20.0).abs() < 0.02);
         let far = bvh.closest_hit([0.0, 5.0, 30.0], [0.0, 0.0, -1.0], 0.0, 100.0, Crossing::Exiting).unwrap();
         assert!((far.t - 40.0).abs() < 0.02);
+        let (first, exit) = bvh.first_and_exit([0.0, 5.0, 30.0], [0.0, 0.0, -1.0], 0.0, 20.5, 100.0);
+        assert!(!first.unwrap().exiting && (first.unwrap().t - 20.0).abs() < 0.02);
+        assert!((exit.unwrap().t - 40.0).abs() < 0.02);
         // Above the cylinder: nothing.
         assert!(bvh.closest_hit([0.0, 25.0, 30.0], [0.0, 0.0, -1.0], 0.0, 100.0, Crossing::Any).is_none());
     }
 
     #[test]
     fn brute_force_agrees_on_random_rays() {
-        let m = shapes::vase(20.0, 40.0, 40, 30);
+        let m = shapes::vase(20.0, 40.0, 100, 30);
         let bvh = TriangleBvh::new(&m);
         let mut seed = 12345u64;
         let mut rnd = || {

@@ -26,7 +26,13 @@ pub struct CylinderShell {
 /// A shell on the cylinder of radius `r`, height `h` (axis +y, base at y = 0), `segments` columns and
 /// `rows` rows, with wall thickness `d(flat point)`. The two copies of a seam vertex take the mean of
 /// their two thicknesses, so the outer wall closes without a step.
-pub fn cylinder_shell(r: f64, h: f64, segments: usize, rows: usize, d: &dyn Fn([f64; 2]) -> f64) -> CylinderShell {
+pub fn cylinder_shell(
+    r: f64,
+    h: f64,
+    segments: usize,
+    rows: usize,
+    d: &dyn Fn([f64; 2]) -> f64,
+) -> CylinderShell {
     let s = segments.max(3);
     let rows = rows.max(1);
     let angle = |j: usize| -PI + 2.0 * PI * j as f64 / s as f64;
@@ -40,7 +46,9 @@ pub fn cylinder_shell(r: f64, h: f64, segments: usize, rows: usize, d: &dyn Fn([
         let seam = 0.5 * (d([-PI * r, y - h / 2.0]) + d([PI * r, y - h / 2.0]));
         for j in 0..=s {
             let a = angle(j);
-            inner_pos.push([r * a.sin(), y, r * a.cos()]);
+            // The seam's second copy is the same point, bit for bit, as a cut makes it.
+            let a_pos = if j == s { angle(0) } else { a };
+            inner_pos.push([r * a_pos.sin(), y, r * a_pos.cos()]);
             let q = [r * a, y - h / 2.0];
             flat.push(q);
             intended.push(if j == 0 || j == s { seam } else { d(q) });

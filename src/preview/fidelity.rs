@@ -69,8 +69,9 @@ pub fn compare(a: &[f32], b: &[f32], width: usize, height: usize) -> Option<Fide
 
 /// The normalised 1-D Gaussian of the SSIM window.
 fn gaussian() -> Vec<f64> {
-    let k: Vec<f64> =
-        (0..=2 * RADIUS).map(|i| (-((i as f64 - RADIUS as f64).powi(2)) / (2.0 * SIGMA * SIGMA)).exp()).collect();
+    let k: Vec<f64> = (0..=2 * RADIUS)
+        .map(|i| (-((i as f64 - RADIUS as f64).powi(2)) / (2.0 * SIGMA * SIGMA)).exp())
+        .collect();
     let s: f64 = k.iter().sum();
     k.into_iter().map(|v| v / s).collect()
 }

@@ -170,7 +170,12 @@ impl FlatGrid {
 
 /// Measured wall thickness (mm) at each grid pixel's point on the inner surface, along the surface
 /// normal there (interpolated vertex normals); `NaN` off the flat map or where not measured.
-pub fn measured_thickness(grid: &FlatGrid, inner: &TriMesh, flat: &[[f64; 2]], probe: &WallProbe) -> Vec<f32> {
+pub fn measured_thickness(
+    grid: &FlatGrid,
+    inner: &TriMesh,
+    flat: &[[f64; 2]],
+    probe: &WallProbe,
+) -> Vec<f32> {
     let vb = grid.rasterize(inner, flat);
     let normals = vertex_normals(inner);
     (0..grid.width * grid.height)

@@ -40,14 +40,24 @@ impl VisBuffer {
 /// Draw `tris` (indices into `verts`) into a `width × height` buffer. Pixel centres sit at
 /// (x + 0.5, y + 0.5). With `cull_back`, faces wound clockwise on screen are skipped. Triangles with a
 /// non-finite vertex or one behind the camera (1/w ≤ 0) are skipped.
-pub fn rasterize(width: usize, height: usize, verts: &[ScreenVertex], tris: &[[u32; 3]], cull_back: bool) -> VisBuffer {
+pub fn rasterize(
+    width: usize,
+    height: usize,
+    verts: &[ScreenVertex],
+    tris: &[[u32; 3]],
+    cull_back: bool,
+) -> VisBuffer {
     let bands = height.div_ceil(BAND_ROWS).max(1);
     // Per face: the band range it touches (empty range for skipped faces); parallel, then binned.
     let ranges: Vec<(u32, u32)> = tris
         .par_iter()
         .map(|t| {
             let [a, b, c] = t.map(|i| verts[i as usize]);
-            if !(a.iter().chain(&b).chain(&c)).all(|x| x.is_finite()) || a[3] <= 0.0 || b[3] <= 0.0 || c[3] <= 0.0 {
+            if !(a.iter().chain(&b).chain(&c)).all(|x| x.is_finite())
+                || a[3] <= 0.0
+                || b[3] <= 0.0
+                || c[3] <= 0.0
+            {
                 return (0, 0);
             }
             let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);

@@ -61,7 +61,8 @@ impl Camera {
         let up = cross(right, fwd);
         let mut cam = Self { eye, right, up, fwd, focal: 1.0, cx: 0.0, cy: 0.0 };
         // Fit the projected extent of the vertices into 92 % of the image, centred.
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut x0, mut x1, mut y0, mut y1) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
         for &p in &mesh.positions {
             let (x, y, z) = cam.view(p);
             if z > 1e-9 {
@@ -91,14 +92,26 @@ impl Camera {
         if z <= 1e-9 {
             return [f32::NAN; 4];
         }
-        [(self.cx + self.focal * x / z) as f32, (self.cy - self.focal * y / z) as f32, z as f32, (1.0 / z) as f32]
+        [
+            (self.cx + self.focal * x / z) as f32,
+            (self.cy - self.focal * y / z) as f32,
+            z as f32,
+            (1.0 / z) as f32,
+        ]
     }
 }
 
 /// Render `mesh` from `view` at `width × height`, each vertex glowing with `light[v]` (light let through
 /// relative to the thinnest wall, 0..1; `NaN` where the wall was not measured, drawn in
 /// [`UNMEASURED`]). `supersample` × `supersample` samples per pixel smooth the edges.
-pub fn render_lit(mesh: &TriMesh, light: &[f32], view: View, width: usize, height: usize, supersample: usize) -> RgbImage {
+pub fn render_lit(
+    mesh: &TriMesh,
+    light: &[f32],
+    view: View,
+    width: usize,
+    height: usize,
+    supersample: usize,
+) -> RgbImage {
     let s = supersample.max(1);
     let (w, h) = (width * s, height * s);
     let cam = Camera::framing(mesh, view, w, h);
@@ -131,7 +144,8 @@ pub fn render_lit(mesh: &TriMesh, light: &[f32], view: View, width: usize, heigh
             }
             let t = mesh.triangles[f as usize];
             let wts = vb.weights(i);
-            let v = wts[0] * light[t[0] as usize] + wts[1] * light[t[1] as usize] + wts[2] * light[t[2] as usize];
+            let v =
+                wts[0] * light[t[0] as usize] + wts[1] * light[t[1] as usize] + wts[2] * light[t[2] as usize];
             if !v.is_finite() {
                 return UNMEASURED.map(|c| c as f32);
             }
@@ -188,7 +202,8 @@ mod tests {
     #[test]
     fn renders_are_deterministic_and_nan_shows_as_unmeasured() {
         let m = shapes::cylinder(30.0, 60.0, 48, 6);
-        let light: Vec<f32> = (0..m.vertex_count()).map(|v| if v % 7 == 0 { f32::NAN } else { 0.7 }).collect();
+        let light: Vec<f32> =
+            (0..m.vertex_count()).map(|v| if v % 7 == 0 { f32::NAN } else { 0.7 }).collect();
         let a = render_lit(&m, &light, View::BackSeam, 90, 70, 2);
         let b = render_lit(&m, &light, View::BackSeam, 90, 70, 2);
         assert_eq!(a, b);

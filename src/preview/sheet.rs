@@ -3,7 +3,9 @@
 
 use super::colormap::{diverging, sequential};
 use super::fidelity::{compare, Fidelity};
-use super::flatmap::{area_ratios, measured_thickness, per_face_grid, resample_area, CoverFit, FlatGrid, FlatRect};
+use super::flatmap::{
+    area_ratios, measured_thickness, per_face_grid, resample_area, CoverFit, FlatGrid, FlatRect,
+};
 use super::font::{draw_text, text_width, CELL};
 use super::render::{render_lit, View, BACKGROUND, UNMEASURED};
 use super::thickness::{measure_inner, measure_solid, ThicknessMap, WallProbe};
@@ -72,9 +74,23 @@ pub struct Preview {
     pub size_mm: [f64; 3],
     /// The flat rectangle's width L and height D in mm.
     pub flat_size_mm: [f64; 2],
+    /// Columns and rows of the comparison grid laid over the flat rectangle.
+    pub grid_size: [usize; 2],
+    /// Per grid pixel: light through the measured wall, normalised between Tmax (0) and Tmin (1);
+    /// `NaN` off the flat map or where not measured.
+    pub unrolled_light: Vec<f32>,
+    /// Per grid pixel: the target image's cover-fit crop, normalised grey (with an image only).
+    pub target: Option<Vec<f32>>,
+    /// Per grid pixel: measured wall thickness in mm (`NaN` where not measured).
+    pub thickness_grid: Vec<f32>,
 }
 
 impl Preview {
+    /// The `.goo` preview images of `mesh` (the mesh this preview was built from), lit as here.
+    pub fn goo_previews(&self, mesh: &TriMesh) -> super::GooPreviews {
+        super::goo::goo_previews_with_light(mesh, &self.vertex_light)
+    }
+
     /// One line saying which inner-surface vertices could not be measured, `None` if all were.
     pub fn unmeasured_summary(&self) -> Option<String> {
         let (off, hole) = self.inner_thickness.unmeasured_counts();
@@ -89,7 +105,11 @@ impl Preview {
         if hole > 0 {
             parts.push(format!("{hole} with no outer wall along the normal"));
         }
-        Some(format!("thickness not measured at {} of {n} inner-surface vertices ({})", off + hole, parts.join(", ")))
+        Some(format!(
+            "thickness not measured at {} of {n} inner-surface vertices ({})",
+            off + hole,
+            parts.join(", ")
+        ))
     }
 }
 
@@ -109,15 +129,21 @@ pub fn build_preview(input: &SheetInput) -> Preview {
     let rect = FlatRect::bounding(input.flat);
     let grid = FlatGrid::new(rect, grid_long_side(rect, mesh, input.image));
     let thick = measured_thickness(&grid, input.inner, input.flat, &probe);
-    let light: Vec<f32> =
-        thick.iter().map(|&d| if d.is_finite() { optics.normalised_light(d as f64) as f32 } else { f32::NAN }).collect();
+    let light: Vec<f32> = thick
+        .iter()
+        .map(|&d| if d.is_finite() { optics.normalised_light(d as f64) as f32 } else { f32::NAN })
+        .collect();
     let target = input.image.map(|img| target_grid(img, rect, &grid));
     // A score needs most of the wall: with less, it would describe only the part that is there.
-    let fidelity = target.as_ref().and_then(|t| compare(&light, t, grid.width, grid.height)).filter(|f| f.coverage > 0.5);
+    let fidelity = target
+        .as_ref()
+        .and_then(|t| compare(&light, t, grid.width, grid.height))
+        .filter(|f| f.coverage > 0.5);
     let ratios = area_ratios(input.inner, input.flat);
     let distortion = per_face_grid(&grid, input.inner, input.flat, &ratios);
 
-    let size_mm = mesh.bounds().map(|(lo, hi)| [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]]).unwrap_or([0.0; 3]);
+    let size_mm =
+        mesh.bounds().map(|(lo, hi)| [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]]).unwrap_or([0.0; 3]);
     let mut preview = Preview {
         sheet: RgbImage::from_pixel(SHEET_WIDTH, SHEET_HEIGHT, Rgb(BACKGROUND)),
         fidelity,
@@ -125,12 +151,17 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         vertex_light,
         size_mm,
         flat_size_mm: rect.size,
+        grid_size: [grid.width, grid.height],
+        unrolled_light: Vec::new(),
+        target: None,
+        thickness_grid: Vec::new(),
     };
     let mut sheet = std::mem::take(&mut preview.sheet);
     draw_caption(&mut sheet, input, &preview, &thick);
-    for (k, (view, title)) in [(View::Front, "Front (+z), lit from inside"), (View::BackSeam, "Back seam (-z)")]
-        .into_iter()
-        .enumerate()
+    for (k, (view, title)) in
+        [(View::Front, "Front (+z), lit from inside"), (View::BackSeam, "Back seam (-z)")]
+            .into_iter()
+            .enumerate()
     {
         let (x, y, w, h) = (k as u32 * 800, 130, 800, 520);
         let (ax, ay, aw, ah) = panel(&mut sheet, x, y, w, h, title);
@@ -145,7 +176,8 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         }
     };
     let unrolled = grid_image(&light, &grid, grey);
-    let (ax, ay, aw, ah) = panel(&mut sheet, 0, 650, 800, 310, "Unrolled wall, light through measured thickness");
+    let (ax, ay, aw, ah) =
+        panel(&mut sheet, 0, 650, 800, 310, "Unrolled wall, light through measured thickness");
     blit_fit(&mut sheet, &unrolled, ax, ay, aw, ah);
     let (ax, ay, aw, ah) = panel(&mut sheet, 800, 650, 800, 310, "Target image, cover-fit crop");
     match &target {
@@ -158,17 +190,31 @@ pub fn build_preview(input: &SheetInput) -> Preview {
     logs.sort_by(f64::total_cmp);
     let pct = |p: f64| if logs.is_empty() { 0.0 } else { logs[((logs.len() - 1) as f64 * p) as usize] };
     let range = pct(0.01).abs().max(pct(0.99).abs()).max(0.02);
-    let dist_img =
-        grid_image(&distortion, &grid, |v| if v.is_finite() { diverging((v as f64).log2() as f32 / range as f32) } else { PANEL });
-    let (ax, ay, aw, ah) = panel(&mut sheet, 0, 960, 800, 320, "Flattening area distortion (flat / 3-D area)");
+    let dist_img = grid_image(&distortion, &grid, |v| {
+        if v.is_finite() {
+            diverging((v as f64).log2() as f32 / range as f32)
+        } else {
+            PANEL
+        }
+    });
+    let (ax, ay, aw, ah) =
+        panel(&mut sheet, 0, 960, 800, 320, "Flattening area distortion (flat / 3-D area)");
     blit_fit(&mut sheet, &dist_img, ax, ay, aw - 150, ah);
-    let ticks: Vec<(f32, String)> =
-        [-1.0f32, -0.5, 0.0, 0.5, 1.0].iter().map(|&t| (t, format!("x{:.3}", 2f64.powf(t as f64 * range)))).collect();
+    let ticks: Vec<(f32, String)> = [-1.0f32, -0.5, 0.0, 0.5, 1.0]
+        .iter()
+        .map(|&t| (t, format!("x{:.3}", 2f64.powf(t as f64 * range))))
+        .collect();
     scale_bar(&mut sheet, ax + aw - 140, ay, ah, |t| diverging(2.0 * t - 1.0), &ticks, -1.0, 1.0);
 
     let (tlo, thi) = finite_range(&thick).unwrap_or((optics.tmin as f32, optics.tmax as f32));
     let (tlo, thi) = if thi - tlo < 0.02 { (tlo - 0.01, thi + 0.01) } else { (tlo, thi) };
-    let thick_img = grid_image(&thick, &grid, |v| if v.is_finite() { sequential((v - tlo) / (thi - tlo)) } else { UNMEASURED });
+    let thick_img = grid_image(&thick, &grid, |v| {
+        if v.is_finite() {
+            sequential((v - tlo) / (thi - tlo))
+        } else {
+            UNMEASURED
+        }
+    });
     let (ax, ay, aw, ah) = panel(&mut sheet, 800, 960, 800, 320, "Measured wall thickness");
     blit_fit(&mut sheet, &thick_img, ax, ay, aw - 150, ah);
     let ticks: Vec<(f32, String)> = (0..=4)
@@ -179,6 +225,9 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         .collect();
     scale_bar(&mut sheet, ax + aw - 140, ay, ah, sequential, &ticks, 0.0, 1.0);
     preview.sheet = sheet;
+    preview.unrolled_light = light;
+    preview.target = target;
+    preview.thickness_grid = thick;
     preview
 }
 

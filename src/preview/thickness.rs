@@ -36,30 +36,64 @@ impl WallProbe {
         let b = self.back_off_mm;
         let o = [p[0] - b * into[0], p[1] - b * into[1], p[2] - b * into[2]];
         let reach = b + self.max_mm;
-        let first = self.bvh.closest_hit(o, into, 0.0, reach, Crossing::Any).ok_or(Unmeasured::NotOnMesh)?;
+        // The wall the point lies on is crossed within the tolerance of `b`; the far side beyond it.
+        let (first, out) = self.bvh.first_and_exit(o, into, 0.0, b + self.on_wall_tol_mm, reach);
+        let first = first.ok_or(Unmeasured::NotOnMesh)?;
         if first.exiting || (first.t - b).abs() > self.on_wall_tol_mm {
             return Err(Unmeasured::NotOnMesh);
         }
-        let out = self
-            .bvh
-            .closest_hit(o, into, first.t + 1e-6, reach, Crossing::Exiting)
-            .ok_or(Unmeasured::NoOuterWall)?;
+        let out = out.ok_or(Unmeasured::NoOuterWall)?;
         Ok(out.t - first.t)
     }
 }
 
-/// Unit vertex normals, area-weighted from the faces (zero vector for an isolated vertex).
+/// Unit vertex normals, angle-weighted from the faces, shared by vertices at the same point (zero
+/// vector for an isolated vertex).
 pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
     let mut n = vec![[0.0f64; 3]; mesh.vertex_count()];
     for (f, t) in mesh.triangles.iter().enumerate() {
-        let [a, b, c] = mesh.corners(f);
-        let fa = super::bvh::cross(super::bvh::sub(b, a), super::bvh::sub(c, a));
-        for &v in t {
-            let e = &mut n[v as usize];
-            for k in 0..3 {
-                e[k] += fa[k];
+        let c = mesh.corners(f);
+        let fa = super::bvh::cross(super::bvh::sub(c[1], c[0]), super::bvh::sub(c[2], c[0]));
+        let l = dot(fa, fa).sqrt();
+        if l == 0.0 {
+            continue;
+        }
+        for k in 0..3 {
+            // Weighted by the corner angle, so a vertex's normal does not lean towards the side
+            // where a regular grid happens to put more (thinner) triangles, e.g. along a rim.
+            let u = super::bvh::sub(c[(k + 1) % 3], c[k]);
+            let v = super::bvh::sub(c[(k + 2) % 3], c[k]);
+            let cosang = dot(u, v) / (dot(u, u) * dot(v, v)).sqrt();
+            let w = cosang.clamp(-1.0, 1.0).acos() / l;
+            let e = &mut n[t[k] as usize];
+            for j in 0..3 {
+                e[j] += w * fa[j];
             }
         }
+    }
+    // Copies of one point (a surface cut open at its seam) share one normal, from both sides:
+    // sort by position, then sum each run of equal positions.
+    let mut idx: Vec<u32> = (0..mesh.vertex_count() as u32).collect();
+    let key = |v: u32| mesh.positions[v as usize].map(f64::to_bits);
+    idx.par_sort_unstable_by_key(|&v| (key(v), v));
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i + 1;
+        while j < idx.len() && key(idx[j]) == key(idx[i]) {
+            j += 1;
+        }
+        if j - i > 1 {
+            let mut sum = [0.0; 3];
+            for &v in &idx[i..j] {
+                for k in 0..3 {
+                    sum[k] += n[v as usize][k];
+                }
+            }
+            for &v in &idx[i..j] {
+                n[v as usize] = sum;
+            }
+        }
+        i = j;
     }
     for e in &mut n {
         let l = dot(*e, *e).sqrt();
