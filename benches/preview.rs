@@ -84,6 +84,7 @@ fn main() {
         mesh,
         inner: &shell.inner,
         flat: &shell.flat,
+        rect: None,
         image: Some(&img),
         optics,
         labels: &labels,

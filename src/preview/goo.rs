@@ -36,8 +36,14 @@ pub fn encode_rgb565(img: &RgbImage) -> Vec<u8> {
 /// The `.goo` previews of `mesh` lit from inside, given the light at each vertex (as in
 /// [`super::Preview::vertex_light`]).
 pub fn goo_previews_with_light(mesh: &TriMesh, vertex_light: &[f32]) -> GooPreviews {
+    let (small, big) = goo_preview_images(mesh, vertex_light);
+    GooPreviews { small: encode_rgb565(&small), big: encode_rgb565(&big) }
+}
+
+/// The two preview pictures before encoding: (116 × 116, 290 × 290) front renders.
+pub fn goo_preview_images(mesh: &TriMesh, vertex_light: &[f32]) -> (RgbImage, RgbImage) {
     let side = |n: u32| render_lit(mesh, vertex_light, View::Front, n as usize, n as usize, 3);
-    GooPreviews { small: encode_rgb565(&side(SMALL_SIDE)), big: encode_rgb565(&side(BIG_SIDE)) }
+    (side(SMALL_SIDE), side(BIG_SIDE))
 }
 
 /// The `.goo` previews of a closed lampshade: measures its wall (ray casting, about a second for a

@@ -49,6 +49,8 @@ pub struct SheetInput<'a> {
     pub inner: &'a TriMesh,
     /// Flat coordinates (mm) of each `inner` vertex.
     pub flat: &'a [[f64; 2]],
+    /// The flat rectangle the image was fitted to (`None`: the bounding box of `flat`).
+    pub rect: Option<FlatRect>,
     /// The target image (grey 0..1), if known.
     pub image: Option<&'a GrayImage>,
     /// Material and thickness range.
@@ -86,6 +88,23 @@ pub struct Preview {
 }
 
 impl Preview {
+    /// Write the sheet as PNG: to a temporary file beside `path`, then renamed over it, so an
+    /// interrupted write never leaves a half-written preview.
+    pub fn write_png(&self, path: &std::path::Path) -> Result<(), image::ImageError> {
+        let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+        let tmp = tempfile::Builder::new().prefix(".preview-").suffix(".png.tmp").tempfile_in(dir)?;
+        self.sheet.write_to(&mut std::io::BufWriter::new(tmp.as_file()), image::ImageFormat::Png)?;
+        tmp.as_file().sync_all()?;
+        // A temporary file is private (0600); a preview is an ordinary file for whoever looks at it.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            tmp.as_file().set_permissions(std::fs::Permissions::from_mode(0o644))?;
+        }
+        tmp.persist(path).map_err(|e| image::ImageError::IoError(e.error))?;
+        Ok(())
+    }
+
     /// The `.goo` preview images of `mesh` (the mesh this preview was built from), lit as here.
     pub fn goo_previews(&self, mesh: &TriMesh) -> super::GooPreviews {
         super::goo::goo_previews_with_light(mesh, &self.vertex_light)
@@ -126,7 +145,7 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         .collect();
     let inner_thickness = measure_inner(&probe, input.inner);
 
-    let rect = FlatRect::bounding(input.flat);
+    let rect = input.rect.unwrap_or_else(|| FlatRect::bounding(input.flat));
     let grid = FlatGrid::new(rect, grid_long_side(rect, mesh, input.image));
     let thick = measured_thickness(&grid, input.inner, input.flat, &probe);
     let light: Vec<f32> = thick

@@ -1,6 +1,6 @@
 //! Measuring the wall of a finished mesh: how thick it really is where light goes through.
 
-use super::bvh::{dot, Crossing, TriangleBvh};
+use super::bvh::{dot, TriangleBvh};
 use crate::mesh::TriMesh;
 use rayon::prelude::*;
 
