@@ -45,7 +45,14 @@ impl Rig {
             let link = t.path().join(format!("printer{k}"));
             let journal = t.path().join(format!("journal{k}.jsonl"));
             let child = Command::new(BIN)
-                .args(["mock-printer", "--printer", "generic-4k", "--time-scale", &time_scale.to_string(), "--link"])
+                .args([
+                    "mock-printer",
+                    "--printer",
+                    "generic-4k",
+                    "--time-scale",
+                    &time_scale.to_string(),
+                    "--link",
+                ])
                 .arg(&link)
                 .arg("--journal")
                 .arg(&journal)
@@ -102,7 +109,9 @@ impl Rig {
             lampshade::mesh::io::write_stl(&stl, &shade).unwrap();
         }
         let png = stage.join(format!("{stem}.png"));
-        image::GrayImage::from_fn(40, 30, |x, y| image::Luma([((x * 6 + y * 2) % 256) as u8])).save(&png).unwrap();
+        image::GrayImage::from_fn(40, 30, |x, y| image::Luma([((x * 6 + y * 2) % 256) as u8]))
+            .save(&png)
+            .unwrap();
         let inbox = self.root.join("inbox");
         fs::create_dir_all(&inbox).unwrap();
         fs::rename(&png, inbox.join(format!("{stem}.png"))).unwrap();
@@ -118,7 +127,11 @@ impl Rig {
         while !cond(self) {
             if t0.elapsed().as_secs_f64() > secs {
                 let log = fs::read_to_string(self.t.path().join("daemon.log")).unwrap_or_default();
-                panic!("timed out waiting for {what}\nwork: {:#?}\nfailed: {:#?}\nlog:\n{log}", self.records("work"), self.records("failed"));
+                panic!(
+                    "timed out waiting for {what}\nwork: {:#?}\nfailed: {:#?}\nlog:\n{log}",
+                    self.records("work"),
+                    self.records("failed")
+                );
             }
             std::thread::sleep(Duration::from_millis(50));
         }
@@ -161,7 +174,8 @@ impl Rig {
 }
 
 fn kill9(p: &mut Proc) {
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(p.0.id() as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(p.0.id() as i32), nix::sys::signal::Signal::SIGKILL)
+        .unwrap();
     let _ = p.0.wait();
 }
 
@@ -181,12 +195,20 @@ fn three_pairs_print_on_two_printers_a_broken_one_and_an_unpaired_one_fail() {
     image::GrayImage::new(8, 8).save(inbox.join("slow.png")).unwrap();
     for i in 0..8 {
         use std::io::Write;
-        fs::OpenOptions::new().create(true).append(true).open(&slow).unwrap().write_all(format!("{i}").as_bytes()).unwrap();
+        fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&slow)
+            .unwrap()
+            .write_all(format!("{i}").as_bytes())
+            .unwrap();
         std::thread::sleep(Duration::from_millis(150));
         let taken = rig.records("work").iter().chain(rig.records("failed").iter()).any(|r| r.stem == "slow");
         assert!(!taken, "slow.stl was claimed while still being written");
     }
-    rig.wait_for("3 done, 3 failed", 60.0, |r| r.records("done").len() == 3 && r.records("failed").len() == 3);
+    rig.wait_for("3 done, 3 failed", 60.0, |r| {
+        r.records("done").len() == 3 && r.records("failed").len() == 3
+    });
     let failed: BTreeMap<String, StageError> = rig
         .records("failed")
         .into_iter()
@@ -199,7 +221,10 @@ fn three_pairs_print_on_two_printers_a_broken_one_and_an_unpaired_one_fail() {
     assert!(failed["broken"].reason.contains("broken.stl"), "{:?}", failed["broken"]);
     assert_eq!(failed["lonely"].stage, "pair");
     assert!(failed["lonely"].reason.contains("missing a surface"), "{:?}", failed["lonely"]);
-    assert_eq!(failed["slow"].stage, "read-surface", "the slow file was garbage, but only judged once complete");
+    assert_eq!(
+        failed["slow"].stage, "read-surface",
+        "the slow file was garbage, but only judged once complete"
+    );
     for r in rig.records("done") {
         let d = rig.root.join("done").join(&r.id);
         for f in ["lampshade.stl", "job.goo", "report.json", "print.log"] {

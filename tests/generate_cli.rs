@@ -360,8 +360,13 @@ fn surface_then_generate_makes_a_closed_lampshade() {
     assert!(m.signed_volume() > 0.0);
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert_eq!(json["surface"].as_str().unwrap(), shade.to_str().unwrap());
-    assert_eq!(json["faces_written"].as_u64().unwrap() as usize, m.face_count());
+    assert_eq!(json["faces_out"].as_u64().unwrap() as usize, m.face_count());
+    assert_eq!(json["faces_in"].as_u64().unwrap(), 48);
     assert!(json["write_seconds"].as_f64().unwrap() >= 0.0);
+    assert!(json["read_surface_seconds"].as_f64().unwrap() >= 0.0);
+    let stages: Vec<&str> =
+        json["stage_seconds"].as_array().unwrap().iter().map(|s| s["stage"].as_str().unwrap()).collect();
+    assert!(stages.contains(&"flatten") && stages.contains(&"shell"), "{stages:?}");
 }
 
 #[test]

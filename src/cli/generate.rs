@@ -1,6 +1,6 @@
 //! `lampshade generate`: an open lampshade surface and a photo become a closed, printable STL.
 
-use crate::litho::{self, image, Curve, Params};
+use crate::litho::{self, image, Curve, LithoError, Params};
 use crate::mesh::io::{self, ReadOptions};
 use anyhow::{bail, Context};
 use std::io::IsTerminal;
@@ -57,7 +57,8 @@ pub struct Args {
     pub report: Option<PathBuf>,
 }
 
-/// What `generate` measured, written with `--report`.
+/// What `generate` measured, written with `--report`: the pipeline's report plus file names and
+/// the read and write times.
 #[derive(Debug, serde::Serialize)]
 pub struct Report {
     /// The surface file read.
@@ -68,22 +69,15 @@ pub struct Report {
     pub out: PathBuf,
     /// Image size in pixels.
     pub image_size: [u32; 2],
-    /// Vertices of the surface as read (after welding).
-    pub vertices_read: usize,
-    /// Faces of the surface as read (after dropping degenerate faces).
-    pub faces_read: usize,
-    /// Vertices written.
-    pub vertices_written: usize,
-    /// Faces written.
-    pub faces_written: usize,
     /// Seconds reading the surface.
     pub read_surface_seconds: f64,
     /// Seconds reading and converting the image.
     pub read_image_seconds: f64,
-    /// Seconds in the lithophane pipeline.
-    pub generate_seconds: f64,
     /// Seconds writing the STL.
     pub write_seconds: f64,
+    /// Counts, distortion, thickness range, warnings and seconds per pipeline stage.
+    #[serde(flatten)]
+    pub litho: litho::GenerateReport,
 }
 
 /// Run `lampshade generate`.
@@ -103,13 +97,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let photo = image::load_gray(&args.image, args.max_pixels)?;
     let read_image_seconds = t.elapsed().as_secs_f64();
 
-    progress.stage("generate");
-    let t = Instant::now();
-    // Surface problems (topology, size, seam) are the surface file's; name it. The message is
-    // formatted once here so a wrapped source error is not printed twice.
-    let lithophane = litho::generate(&surface, &photo, &params)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", args.surface.display()))?;
-    let generate_seconds = t.elapsed().as_secs_f64();
+    let lithophane = litho::generate_with(&surface, &photo, &params, &mut |s| progress.stage(s.name()))
+        .map_err(|e| {
+            // Name the file the problem is in. Formatted once here, so a wrapped source error is
+            // not printed twice by the error chain.
+            match e {
+                LithoError::InvalidParams(_) => anyhow::anyhow!("{e}"),
+                LithoError::InvalidImage(_) => anyhow::anyhow!("{}: {e}", args.image.display()),
+                _ => anyhow::anyhow!("{}: {e}", args.surface.display()),
+            }
+        })?;
 
     progress.stage("write");
     let t = Instant::now();
@@ -122,25 +119,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         image: args.image.clone(),
         out: args.out.clone(),
         image_size: [photo.width, photo.height],
-        vertices_read: surface.vertex_count(),
-        faces_read: surface.face_count(),
-        vertices_written: lithophane.mesh.vertex_count(),
-        faces_written: lithophane.mesh.face_count(),
         read_surface_seconds,
         read_image_seconds,
-        generate_seconds,
         write_seconds,
+        litho: lithophane.report,
     };
     if let Some(path) = &args.report {
         write_json(path, &report)?;
     }
+    for w in &report.litho.warnings {
+        eprintln!("warning: {w}");
+    }
+    let total: f64 = report.litho.stage_seconds.iter().map(|s| s.seconds).sum::<f64>()
+        + read_surface_seconds
+        + read_image_seconds
+        + write_seconds;
     eprintln!(
-        "{}: {} triangles ({} read from {}), {:.2} s",
+        "{}: {} triangles ({} read from {}, refined to {}), {:.2} s",
         args.out.display(),
-        report.faces_written,
-        report.faces_read,
+        report.litho.faces_out,
+        report.litho.faces_in,
         args.surface.display(),
-        read_surface_seconds + read_image_seconds + generate_seconds + write_seconds
+        report.litho.faces_refined,
+        total
     );
     Ok(())
 }
@@ -167,7 +168,6 @@ fn params_from(args: &Args) -> anyhow::Result<Params> {
         }
     }
     // `..Default` keeps fields this CLI does not set (they grow with the pipeline).
-    #[allow(clippy::needless_update)]
     let params = Params {
         tmin: args.tmin,
         tmax: args.tmax,
