@@ -38,15 +38,16 @@ fn assert_sound(surface: &TriMesh, lit: &Lithophane, params: &Params) {
     assert_eq!(topology::euler_characteristic(m), 0);
     assert!(m.signed_volume() > 0.0);
     assert!(intersect::self_intersections(m, 10).is_empty(), "self-intersecting");
-    assert_eq!(m.vertex_count(), 2 * n);
-    // Inner wall is the input surface (no refinement needed at these sizes).
+    let nr = lit.report.vertices_refined;
+    assert_eq!(m.vertex_count(), 2 * nr);
+    // The inner wall is the input surface: its vertices come first (refinement only adds points on it).
     for i in 0..n {
         let (p, q) = (m.positions[i], surface.positions[i]);
         assert!((0..3).all(|k| (p[k] - q[k]).abs() < 1e-9));
     }
     // Every outer vertex is exactly d_i from its inner vertex; seam copies agree.
     for (c, &v) in lit.inner_to_mesh.iter().enumerate() {
-        let (a, b) = (m.positions[v as usize], m.positions[v as usize + n]);
+        let (a, b) = (m.positions[v as usize], m.positions[v as usize + nr]);
         let d = ((0..3).map(|k| (b[k] - a[k]).powi(2)).sum::<f64>()).sqrt();
         assert!((d - lit.thickness[c]).abs() < 1e-6, "vertex {v}: {d} vs {}", lit.thickness[c]);
         assert!(lit.thickness[c] >= params.tmin - 1e-12 && lit.thickness[c] <= params.tmax + 1e-12);
@@ -56,10 +57,15 @@ fn assert_sound(surface: &TriMesh, lit: &Lithophane, params: &Params) {
     assert_eq!(lit.report.self_intersections, Some(0));
 }
 
+/// Vertex spacing coarser than any edge here: the tests see the input mesh unrefined.
+fn unrefined() -> Params {
+    Params { spacing_mm: Some(100.0), ..Params::default() }
+}
+
 #[test]
 fn shapes_become_closed_genus_one_solids() {
     let image = photo(120, 160);
-    let params = Params::default();
+    let params = unrefined();
     for (name, s) in [
         ("cylinder", shapes::cylinder(40.0, 90.0, 96, 30)),
         ("cone", shapes::cone(50.0, 25.0, 80.0, 96, 24)),
@@ -67,6 +73,7 @@ fn shapes_become_closed_genus_one_solids() {
         ("twisted vase", twisted_vase()),
     ] {
         let lit = litho::generate(&s, &image, &params).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(lit.report.vertices_refined, s.vertex_count());
         assert_sound(&s, &lit, &params);
         let [lo, hi] = lit.report.thickness_range_mm;
         assert!(hi - lo > 0.5, "{name}: thickness barely varies ({lo}..{hi})");
@@ -76,7 +83,7 @@ fn shapes_become_closed_genus_one_solids() {
 #[test]
 fn beer_lambert_stays_in_range() {
     let s = shapes::cylinder(30.0, 60.0, 64, 20);
-    let params = Params { curve: Curve::BeerLambert { transmission_per_mm: 0.5 }, ..Params::default() };
+    let params = Params { curve: Curve::BeerLambert { transmission_per_mm: 0.5 }, ..unrefined() };
     let lit = litho::generate(&s, &photo(64, 64), &params).unwrap();
     assert_sound(&s, &lit, &params);
 }
@@ -92,7 +99,7 @@ fn photo_reads_right_way_round_from_the_front() {
         }
     }
     let s = shapes::cylinder(40.0, 100.0, 96, 30);
-    let params = Params::default();
+    let params = unrefined();
     let lit = litho::generate(&s, &GrayImage { width: w, height: h, pixels }, &params).unwrap();
     let m = &lit.mesh;
     let n = s.vertex_count();
@@ -175,6 +182,9 @@ fn bad_surfaces_and_settings_are_errors_not_panics() {
     assert!(litho::generate(&s, &image, &bad).is_err());
     let small = Params { max_triangles: 10, ..Params::default() };
     assert!(litho::generate(&s, &image, &small).unwrap_err().to_string().contains("over the limit"));
+    // Refining a sound input past the limit is refused too.
+    let fine = Params { max_triangles: 1000, spacing_mm: Some(0.2), ..Params::default() };
+    assert!(litho::generate(&s, &image, &fine).unwrap_err().to_string().contains("limit"));
     let empty = GrayImage { width: 0, height: 0, pixels: vec![] };
     assert!(litho::generate(&s, &empty, &p).is_err());
     // Degenerate: all vertices on one point.
@@ -183,4 +193,27 @@ fn bad_surfaces_and_settings_are_errors_not_panics() {
         *q = [1.0, 1.0, 1.0];
     }
     assert!(litho::generate(&flat, &image, &p).is_err());
+}
+
+#[test]
+fn coarse_cad_cylinder_is_refined_to_the_mapped_pixel_size() {
+    // 200 long slivers, as CAD exports a cylinder.
+    let (r, h) = (40.0, 120.0);
+    let s = shapes::cylinder(r, h, 100, 1);
+    let image = photo(90, 60);
+    let params = Params::default();
+    let lit = litho::generate(&s, &image, &params).unwrap();
+    assert_sound(&s, &lit, &params);
+    // About one vertex per mapped pixel (§3.2), never far finer.
+    let [l, d] = lit.flat_size;
+    let alpha = lit.cover.alpha;
+    let mapped = (l * alpha) * (d * alpha);
+    let nv = lit.report.vertices_refined as f64;
+    assert!(nv >= 0.8 * mapped && nv <= 3.0 * mapped, "{nv} vertices for {mapped} mapped pixels");
+    // New vertices lie on the input faces: between the polygon's inradius and its circumradius.
+    let inr = r * (std::f64::consts::PI / 100.0).cos();
+    for p in &lit.mesh.positions[..lit.report.vertices_refined] {
+        let rr = (p[0] * p[0] + p[2] * p[2]).sqrt();
+        assert!(rr >= inr - 1e-9 && rr <= r + 1e-9 && p[1] >= -1e-9 && p[1] <= h + 1e-9);
+    }
 }

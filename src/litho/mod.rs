@@ -89,9 +89,9 @@ pub enum LithoError {
     /// A linear solve failed.
     #[error("linear solve failed: {0}")]
     Solve(String),
-    /// Refinement failed.
-    #[error("refinement failed: {0}")]
-    Refine(String),
+    /// Refinement failed (too many triangles for the spacing, or a bad spacing).
+    #[error("{0}")]
+    Refine(#[from] crate::mesh::refine::RefineError),
     /// Anything else.
     #[error("{0}")]
     Other(String),
@@ -257,14 +257,9 @@ fn loop_length_xz(mesh: &TriMesh, lp: &[u32]) -> f64 {
         .sum()
 }
 
-/// The refined surface (swap point for `mesh::refine::refine_to_spacing`, owned by the refinement work,
-/// which is not in this branch yet: until then the surface is used as it is).
+/// §3.2 done here instead of in a remesher: split edges longer than the spacing, staying on the surface.
 fn refine_surface(mesh: &TriMesh, spacing_mm: f64, max_triangles: usize) -> Result<TriMesh, LithoError> {
-    let _ = spacing_mm;
-    if mesh.face_count() > max_triangles {
-        return Err(LithoError::TooLarge { triangles: mesh.face_count(), limit: max_triangles });
-    }
-    Ok(mesh.clone())
+    Ok(crate::mesh::refine::refine_to_spacing(mesh, spacing_mm, max_triangles)?)
 }
 
 /// Loops of a checked band ordered (bottom, top) by centroid height.
