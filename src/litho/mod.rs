@@ -64,7 +64,7 @@ impl Default for Params {
 #[derive(Debug, thiserror::Error)]
 pub enum LithoError {
     /// The surface is not an open band (the message names the problem).
-    #[error("{0}")]
+    #[error(transparent)]
     Topology(#[from] topology::TopologyError),
     /// Bad thickness, curve or spacing settings.
     #[error("invalid settings: {0}")]
@@ -90,7 +90,7 @@ pub enum LithoError {
     #[error("linear solve failed: {0}")]
     Solve(String),
     /// Refinement failed (too many triangles for the spacing, or a bad spacing).
-    #[error("{0}")]
+    #[error(transparent)]
     Refine(#[from] crate::mesh::refine::RefineError),
     /// Anything else.
     #[error("{0}")]
