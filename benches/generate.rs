@@ -80,6 +80,10 @@ fn main() {
         println!("load average: {}", l.trim());
     }
     println!(
+        "refined: {} vertices, {} faces at {:.3} mm spacing",
+        lit.report.vertices_refined, lit.report.faces_refined, lit.report.spacing_mm
+    );
+    println!(
         "output: {} vertices, {} faces, flat {:.1} × {:.1} mm, thickness {:.2}..{:.2} mm, χ = {}, \
          self-intersections {:?}, warnings {:?}",
         lit.mesh.vertex_count(),

@@ -39,16 +39,7 @@ fn off_back(p: [f64; 3], c0: [f64; 3], c1: [f64; 3]) -> f64 {
 
 /// Loop centroids (bottom, top).
 pub fn loop_centroids(mesh: &TriMesh, bottom: &[u32], top: &[u32]) -> ([f64; 3], [f64; 3]) {
-    let c = |lp: &[u32]| {
-        let mut c = [0.0; 3];
-        for &v in lp {
-            for k in 0..3 {
-                c[k] += mesh.positions[v as usize][k];
-            }
-        }
-        c.map(|x| x / lp.len().max(1) as f64)
-    };
-    (c(bottom), c(top))
+    (super::orient::centroid(mesh, bottom), super::orient::centroid(mesh, top))
 }
 
 /// Vertex → incident faces, compressed.

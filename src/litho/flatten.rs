@@ -96,7 +96,7 @@ fn flat_area(uv: &[[f64; 2]], t: [u32; 3]) -> f64 {
 
 /// Count flat triangles with non-positive area (the map keeps counter-clockwise faces CCW).
 pub fn flipped_count(mesh: &TriMesh, uv: &[[f64; 2]]) -> usize {
-    mesh.triangles.iter().filter(|&&t| !(flat_area(uv, t) > 0.0)).count()
+    mesh.triangles.iter().filter(|&&t| flat_area(uv, t).is_nan() || flat_area(uv, t) <= 0.0).count()
 }
 
 /// Per-triangle area ratio and singular values of the surface → flat map.
@@ -153,7 +153,7 @@ fn x_divergence(mesh: &TriMesh, c0: [f64; 3], c1: [f64; 3]) -> Vec<f64> {
         let p = mesh.corners(f);
         let n = cross(sub(p[1], p[0]), sub(p[2], p[0]));
         let a2 = norm(n);
-        if !(a2 > 1e-300) {
+        if a2.is_nan() || a2 <= 1e-300 {
             continue;
         }
         let nh = n.map(|c| c / a2);
@@ -164,7 +164,7 @@ fn x_divergence(mesh: &TriMesh, c0: [f64; 3], c1: [f64; 3]) -> Vec<f64> {
         let tang = [r[2], 0.0, -r[0]];
         let mut g = sub(tang, nh.map(|c| c * dot(tang, nh)));
         let gl = norm(g);
-        if !(gl > 1e-12 * norm(tang).max(1e-300)) {
+        if gl.is_nan() || gl <= 1e-12 * norm(tang).max(1e-300) {
             continue;
         }
         g = g.map(|c| c / gl);

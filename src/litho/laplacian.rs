@@ -35,7 +35,7 @@ pub struct Weights {
 fn cot(u: [f64; 3], v: [f64; 3]) -> f64 {
     let c = norm(cross(u, v));
     let d = dot(u, v);
-    if !(c > 1e-300) || !c.is_finite() {
+    if !c.is_finite() || c <= 1e-300 {
         return 0.0;
     }
     (d / c).clamp(-COT_MAX, COT_MAX)

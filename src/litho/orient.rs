@@ -62,11 +62,12 @@ pub struct Oriented {
     pub top: Vec<u32>,
 }
 
-fn centroid(mesh: &TriMesh, lp: &[u32]) -> [f64; 3] {
+/// Mean position of a loop's vertices.
+pub(crate) fn centroid(mesh: &TriMesh, lp: &[u32]) -> [f64; 3] {
     let mut c = [0.0; 3];
     for &v in lp {
-        for k in 0..3 {
-            c[k] += mesh.positions[v as usize][k];
+        for (ck, pk) in c.iter_mut().zip(mesh.positions[v as usize]) {
+            *ck += pk;
         }
     }
     c.map(|x| x / lp.len().max(1) as f64)

@@ -60,7 +60,7 @@ fn coplanar_overlap(t: &[P; 3], u: &[P; 3]) -> bool {
 fn plane_distances(t: &[P; 3], u: &[P; 3], tol: f64) -> Option<[f64; 3]> {
     let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));
     let l = dot(n, n).sqrt();
-    if !(l > 0.0) {
+    if l.is_nan() || l <= 0.0 {
         return None;
     }
     Some(u.map(|p| {
@@ -209,8 +209,8 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
             let this = entries[s] & !face_mask;
             for x in s..e {
                 let f = (entries[x] & face_mask) as usize;
-                for y in x + 1..e {
-                    let g = (entries[y] & face_mask) as usize;
+                for &ey in &entries[x + 1..e] {
+                    let g = (ey & face_mask) as usize;
                     if !overlap(f, g) {
                         continue;
                     }
