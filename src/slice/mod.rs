@@ -10,6 +10,7 @@ pub mod profile;
 pub mod raster;
 pub mod section;
 pub mod solids;
+pub mod thumbnail;
 
 use crate::mesh::TriMesh;
 use crate::printer::job::PrintLayer;
