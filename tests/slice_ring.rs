@@ -4,7 +4,9 @@
 use lampshade::printer::job::PrintLayer;
 use lampshade::slice::format::goo::{decode_runs, open_job, GooReader, GooWriter};
 use lampshade::slice::profile::{Material, Profiles};
-use lampshade::slice::{goo_header, layer_settings, slice_mesh, solids, SliceError, SliceOptions};
+use lampshade::slice::{
+    goo_header, layer_settings, slice_mesh, slice_to_goo, solids, SliceError, SliceOptions,
+};
 use std::f64::consts::PI;
 
 fn annulus() -> f64 {
@@ -159,4 +161,37 @@ fn a_part_too_large_fails_naming_the_overflow() {
     assert!((overflow[2] - 10.0).abs() < 1e-9, "{overflow:?}");
     let msg = e.to_string();
     assert!(msg.contains("17.1") && msg.contains("in y") && msg.contains("10.00 mm in z"), "{msg}");
+}
+
+#[test]
+fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
+    let p = Profiles::builtin();
+    let (printer, m) = (p.printer("saturn3-ultra").unwrap(), p.material("standard").unwrap());
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ring.goo");
+    let mesh = solids::closed_ring(50.0, 2.0, 0.2, 1024);
+    let mut passed = Vec::new();
+    let s = slice_to_goo(&mesh, printer, "standard", m, &SliceOptions::default(), &out, |l| {
+        passed.push(l.layer.clone());
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(s.layers, 4);
+    let mut r = GooReader::open(&out).unwrap();
+    let h = r.header().clone();
+    assert_eq!(h.total_layers, 4);
+    assert!(h.printing_time_s > 0 && h.file_time.len() == 19);
+    // The previews show the part: not one flat colour.
+    for preview in [&h.small_preview, &h.big_preview] {
+        assert!(preview.iter().any(|&c| c != preview[0]));
+    }
+    for l in &passed {
+        assert_eq!(r.read_layer(l.index).unwrap().1, l.mask);
+    }
+    let big = solids::closed_ring(70.0, 2.0, 1.0, 64);
+    let out2 = dir.path().join("big.goo");
+    let e =
+        slice_to_goo(&big, printer, "standard", m, &SliceOptions::default(), &out2, |_| Ok(())).unwrap_err();
+    assert!(matches!(e, SliceError::TooLarge { .. }));
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "only ring.goo: no partial files");
 }

@@ -1,10 +1,8 @@
 //! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
 
-use crate::slice::format::goo::{GooHeader, GooWriter, BIG_PREVIEW, SMALL_PREVIEW};
 use crate::slice::format::png::write_layer_png;
 use crate::slice::profile::{load_profiles, DEFAULT_MATERIAL};
-use crate::slice::thumbnail::render_rgb565;
-use crate::slice::{check_closed, goo_header, slice_mesh, SliceOptions};
+use crate::slice::{check_closed, slice_to_goo, SliceOptions};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -62,18 +60,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     }
     let [w, hp] = printer.resolution_px;
-    let small = render_rgb565(&mesh, SMALL_PREVIEW);
-    let big = render_rgb565(&mesh, BIG_PREVIEW);
-    let header = |summary| GooHeader {
-        file_time: utc_timestamp(),
-        small_preview: small.clone(),
-        big_preview: big.clone(),
-        ..goo_header(printer, &args.material, material, h, args.aa, summary)
-    };
-    let mut writer = GooWriter::create(&args.out, header(None))?;
     let opts = SliceOptions { layer_height_mm: Some(h), aa: args.aa };
-    let summary = slice_mesh(&mesh, printer, material, &opts, |l| {
-        writer.write_print_layer(&l.layer)?;
+    let summary = slice_to_goo(&mesh, printer, &args.material, material, &opts, &args.out, |l| {
         if let Some(dir) = &args.png_dir {
             write_layer_png(&dir.join(format!("layer_{:05}.png", l.layer.index)), w, hp, &l.layer.mask)?;
         }
@@ -83,7 +71,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(())
     })
     .with_context(|| format!("{}", args.mesh.display()))?;
-    writer.finish(header(Some(&summary)))?;
     let seconds = started.elapsed().as_secs_f64();
     let peak = peak_memory_bytes();
     tracing::info!(
@@ -134,32 +121,4 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot write", path.display()))?;
     tmp.persist(path).with_context(|| format!("{}: cannot write", path.display()))?;
     Ok(())
-}
-
-/// Now in UTC as `YYYY-MM-DD HH:MM:SS` (the `.goo` file time).
-fn utc_timestamp() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
-    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + (month <= 2) as i64;
-    format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem / 60 % 60, rem % 60)
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn timestamp_is_a_plausible_utc_date() {
-        let t = super::utc_timestamp();
-        assert_eq!(t.len(), 19, "{t}");
-        let year: i32 = t[..4].parse().unwrap();
-        assert!((2024..2200).contains(&year), "{t}");
-    }
 }

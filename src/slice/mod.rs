@@ -27,6 +27,14 @@ pub enum SliceError {
     /// Nothing to slice.
     #[error("the mesh has no triangles")]
     EmptyMesh,
+    /// A vertex has a NaN or infinite coordinate.
+    #[error("vertex {vertex} has a non-finite coordinate {position:?}")]
+    NonFinite {
+        /// Vertex index.
+        vertex: usize,
+        /// Its position.
+        position: [f64; 3],
+    },
     /// A setting is out of range.
     #[error("{0}")]
     Settings(String),
@@ -153,6 +161,12 @@ pub fn place(
 ) -> Result<Placement, SliceError> {
     if mesh.triangles.is_empty() {
         return Err(SliceError::EmptyMesh);
+    }
+    if let Some(v) = mesh.positions.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
+        return Err(SliceError::Settings(format!(
+            "vertex {v} has a non-finite coordinate {:?}",
+            mesh.positions[v]
+        )));
     }
     let (lo, hi) = mesh.bounds().ok_or(SliceError::EmptyMesh)?;
     // Plate (X, Y, Z) = mesh (x, −z, y): a proper rotation, so faces keep their orientation.
@@ -381,6 +395,38 @@ pub fn slice_mesh(
     })?;
     summary.resin_weight_g = summary.resin_volume_mm3 / 1000.0 * material.density_g_ml;
     summary.resin_price = summary.resin_volume_mm3 / 1e6 * material.price_per_litre;
+    Ok(summary)
+}
+
+/// Slice `mesh` into the `.goo` file `out` (with previews), passing each layer to `also` as well
+/// (the printer link, layer images). The file appears under its name only when complete.
+pub fn slice_to_goo(
+    mesh: &TriMesh,
+    printer: &PrinterProfile,
+    material_key: &str,
+    material: &Material,
+    opts: &SliceOptions,
+    out: &std::path::Path,
+    mut also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+) -> Result<SliceSummary, SliceError> {
+    use format::goo::{file_time_now, GooWriter, BIG_PREVIEW, SMALL_PREVIEW};
+    let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
+    // Fail on size before creating any file.
+    place(mesh, printer, h)?;
+    let small = thumbnail::render_rgb565(mesh, SMALL_PREVIEW);
+    let big = thumbnail::render_rgb565(mesh, BIG_PREVIEW);
+    let header = |summary| GooHeader {
+        file_time: file_time_now(),
+        small_preview: small.clone(),
+        big_preview: big.clone(),
+        ..goo_header(printer, material_key, material, h, opts.aa, summary)
+    };
+    let mut writer = GooWriter::create(out, header(None)).map_err(anyhow::Error::from)?;
+    let summary = slice_mesh(mesh, printer, material, opts, |l| {
+        writer.write_print_layer(&l.layer)?;
+        also(&l)
+    })?;
+    writer.finish(header(Some(&summary))).map_err(anyhow::Error::from)?;
     Ok(summary)
 }
 

@@ -899,6 +899,23 @@ impl LayerSource for GooReader {
     }
 }
 
+/// Now in UTC as `YYYY-MM-DD HH:MM:SS` (the `.goo` file time).
+pub fn file_time_now() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + (month <= 2) as i64;
+    format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem / 60 % 60, rem % 60)
+}
+
 /// Open a `.goo` file as a job the printer link can stream, layers read on demand.
 pub fn open_job(path: &Path) -> anyhow::Result<Box<dyn LayerSource>> {
     Ok(Box::new(GooReader::open(path)?))
@@ -954,6 +971,15 @@ mod tests {
         let last = d.len() - 1;
         d[last] ^= 1;
         assert!(matches!(decode_runs(&d, |_, _| {}), Err(RleError::Checksum { .. })));
+    }
+
+    #[test]
+    fn file_time_is_a_plausible_utc_date() {
+        let t = file_time_now();
+        assert_eq!(t.len(), 19, "{t}");
+        let year: i32 = t[..4].parse().unwrap();
+        assert!((2024..2200).contains(&year), "{t}");
+        assert_eq!((&t[4..5], &t[13..14]), ("-", ":"));
     }
 
     #[test]
