@@ -14,7 +14,7 @@
 //! self-intersecting meshes would be under-counted where windings of opposite sign meet inside one
 //! pixel; such meshes are rejected before slicing.
 //!
-//! Only per-row edge pieces are stored (one per edge and row crossed) plus one dense scratch row,
+//! Only edge pieces are stored (one per edge and row crossed) plus one dense scratch row,
 //! never a full-resolution bitmap; spans between edge pixels are emitted as runs.
 
 /// Coverage → grey, quantised to `aa` steps (1 = threshold at one half, no anti-aliasing).
@@ -40,23 +40,31 @@ impl Quantiser {
     }
 }
 
-/// The part of one edge inside one pixel-row strip: x from `xl` to `xr` (xl ≤ xr), signed height `dy`.
-#[derive(Clone, Copy, Debug)]
+/// The part of one edge inside pixel-row strip `row`: x from `xl` to `xr` (xl ≤ xr), signed
+/// height `dy`. f32 keeps a layer's pieces compact (x to ~0.001 px at 11520 px, far below what
+/// 8-bit greys resolve).
+#[derive(Clone, Copy, Debug, Default)]
 struct Piece {
-    xl: f64,
-    xr: f64,
-    dy: f64,
+    row: u32,
+    xl: f32,
+    xr: f32,
+    dy: f32,
 }
 
 /// Accumulates oriented edges of one layer and emits its pixels as runs.
 ///
-/// Edges are stored as per-row pieces (one per edge and row crossed); at emission each row's pieces
-/// are deposited as cells into a dense scratch row, whose touched column spans are swept in order.
+/// Edges are stored as pieces (one per edge and row crossed) in one flat buffer, counting-sorted
+/// by row at emission; each row's pieces are deposited as cells into a dense scratch row, whose
+/// touched column spans are swept in order.
 #[derive(Debug)]
 pub struct Rasteriser {
     width: u32,
     height: u32,
-    rows: Vec<Vec<Piece>>,
+    pieces: Vec<Piece>,
+    /// `pieces` grouped by row (scratch for the counting sort).
+    by_row: Vec<Piece>,
+    /// Start of each row's pieces in `by_row` (height + 1 entries).
+    row_start: Vec<u32>,
     /// Dense per-column (area, cover) scratch for the row being emitted; all zero between rows.
     cells: Vec<[f32; 2]>,
     /// Column spans (first << 32 | last) of the row being emitted.
@@ -69,7 +77,9 @@ impl Rasteriser {
         Rasteriser {
             width,
             height,
-            rows: (0..height).map(|_| Vec::new()).collect(),
+            pieces: Vec::new(),
+            by_row: Vec::new(),
+            row_start: vec![0; height as usize + 1],
             cells: vec![[0.0; 2]; width as usize],
             spans: Vec::new(),
         }
@@ -113,7 +123,12 @@ impl Rasteriser {
             let sx0 = (xa + (sy0 - ya) * dxdy).clamp(0.0, w);
             let sx1 = (xa + (sy1 - ya) * dxdy).clamp(0.0, w);
             let (xl, xr) = if sx0 <= sx1 { (sx0, sx1) } else { (sx1, sx0) };
-            self.rows[r].push(Piece { xl, xr, dy: sign * (sy1 - sy0) });
+            self.pieces.push(Piece {
+                row: r as u32,
+                xl: xl as f32,
+                xr: xr as f32,
+                dy: (sign * (sy1 - sy0)) as f32,
+            });
         }
     }
 
@@ -121,9 +136,29 @@ impl Rasteriser {
     pub fn drain_runs(&mut self, q: &Quantiser, mut run: impl FnMut(u8, u32)) {
         let w = self.width;
         let last = w as usize - 1;
+        // Counting sort by row: two sequential passes over a compact buffer.
+        let start = &mut self.row_start;
+        start.fill(0);
+        for p in &self.pieces {
+            start[p.row as usize + 1] += 1;
+        }
+        for r in 0..self.height as usize {
+            start[r + 1] += start[r];
+        }
+        self.by_row.resize(self.pieces.len(), Piece::default());
+        for p in &self.pieces {
+            let at = &mut start[p.row as usize];
+            self.by_row[*at as usize] = *p;
+            *at += 1;
+        }
+        // `start[r]` now holds the end of row r, which is where row r + 1 begins.
         let cells = &mut self.cells;
         let mut empty: u32 = 0;
-        for pieces in &mut self.rows {
+        let mut begin = 0usize;
+        for &end in &start[..self.height as usize] {
+            let end = end as usize;
+            let pieces = &self.by_row[begin..end];
+            begin = end;
             if pieces.is_empty() {
                 empty += w;
                 continue;
@@ -136,7 +171,7 @@ impl Rasteriser {
             // they touch in order: sorting packed integer spans is cheaper than sorting pieces.
             let spans = &mut self.spans;
             spans.clear();
-            for &p in pieces.iter() {
+            for &p in pieces {
                 let (cl, cr) = deposit(cells, p, last);
                 spans.push(((cl as u64) << 32) | cr as u64);
             }
@@ -166,11 +201,11 @@ impl Rasteriser {
             if pos < w as usize {
                 run(q.grey(acc), (w as usize - pos) as u32);
             }
-            pieces.clear();
         }
         if empty > 0 {
             run(0, empty);
         }
+        self.pieces.clear();
     }
 }
 
@@ -181,21 +216,22 @@ impl Rasteriser {
 /// Returns the first and last column touched.
 #[inline]
 fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) -> (usize, usize) {
-    let cl = (p.xl as usize).min(last);
-    let cr = (p.xr as usize).min(last);
+    let (xl, xr, dy) = (p.xl as f64, p.xr as f64, p.dy as f64);
+    let cl = (xl as usize).min(last);
+    let cr = (xr as usize).min(last);
     if cl == cr {
-        let area = p.dy * ((cl + 1) as f64 - 0.5 * (p.xl + p.xr));
+        let area = dy * ((cl + 1) as f64 - 0.5 * (xl + xr));
         let c = &mut cells[cl];
         c[0] += area as f32;
-        c[1] += p.dy as f32;
+        c[1] += p.dy;
         return (cl, cr);
     }
     // The piece's dy splits over columns in proportion to its x extent in each.
-    let per_x = p.dy / (p.xr - p.xl);
+    let per_x = dy / (xr - xl);
     for (k, c) in cells[cl..=cr].iter_mut().enumerate() {
         let x = (cl + k) as f64;
-        let a = p.xl.max(x);
-        let b = p.xr.min(x + 1.0);
+        let a = xl.max(x);
+        let b = xr.min(x + 1.0);
         let d = (b - a) * per_x;
         c[0] += (d * (x + 1.0 - 0.5 * (a + b))) as f32;
         c[1] += d as f32;

@@ -816,7 +816,9 @@ impl GooReader {
         })?;
         let header = GooHeader::from_bytes(&head).map_err(fmt)?;
         let mut at = header.layer_content_offset as u64;
-        let mut offsets = Vec::with_capacity(header.total_layers as usize);
+        // Trust the layer count only as far as the file could hold that many layers.
+        let room = file_len / (LAYER_DEF_SIZE as u64 + 4 + 2 + 2);
+        let mut offsets = Vec::with_capacity((header.total_layers as u64).min(room) as usize);
         for i in 0..header.total_layers {
             if at + LAYER_DEF_SIZE as u64 + 4 > file_len {
                 return Err(fmt(format!("layer {i} at byte {at} runs past the end of the file")));
@@ -980,6 +982,19 @@ mod tests {
         let year: i32 = t[..4].parse().unwrap();
         assert!((2024..2200).contains(&year), "{t}");
         assert_eq!((&t[4..5], &t[13..14]), ("-", ":"));
+    }
+
+    #[test]
+    fn a_header_claiming_too_many_layers_is_an_error_not_an_abort() {
+        let h =
+            GooHeader { total_layers: u32::MAX, x_resolution: 10, y_resolution: 10, ..GooHeader::default() };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lying.goo");
+        let mut bytes = h.to_bytes();
+        bytes.extend_from_slice(&ENDING);
+        std::fs::write(&path, bytes).unwrap();
+        let e = GooReader::open(&path).err().expect("must fail").to_string();
+        assert!(e.contains("lying.goo") && e.contains("layer 0"), "{e}");
     }
 
     #[test]
