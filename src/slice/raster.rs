@@ -36,7 +36,8 @@ impl Quantiser {
     #[inline]
     pub fn grey(&self, coverage: f32) -> u8 {
         let c = coverage.abs().min(1.0);
-        self.grey[(c * self.steps + 0.5) as usize]
+        // Via i32: x86 converts floats to signed integers in one instruction, to usize in several.
+        self.grey[(c * self.steps + 0.5) as i32 as usize]
     }
 }
 
