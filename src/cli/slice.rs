@@ -1,9 +1,8 @@
 //! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
 
-use crate::slice::format::goo::GooWriter;
 use crate::slice::format::png::write_layer_png;
 use crate::slice::profile::{load_profiles, DEFAULT_MATERIAL};
-use crate::slice::{check_closed, goo_header, slice_mesh, SliceOptions};
+use crate::slice::{check_closed, slice_to_goo, SliceOptions};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -61,11 +60,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     }
     let [w, hp] = printer.resolution_px;
-    let mut writer =
-        GooWriter::create(&args.out, goo_header(printer, &args.material, material, h, args.aa, None))?;
     let opts = SliceOptions { layer_height_mm: Some(h), aa: args.aa };
-    let summary = slice_mesh(&mesh, printer, material, &opts, |l| {
-        writer.write_print_layer(&l.layer)?;
+    let summary = slice_to_goo(&mesh, printer, &args.material, material, &opts, &args.out, |l| {
         if let Some(dir) = &args.png_dir {
             write_layer_png(&dir.join(format!("layer_{:05}.png", l.layer.index)), w, hp, &l.layer.mask)?;
         }
@@ -75,8 +71,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(())
     })
     .with_context(|| format!("{}", args.mesh.display()))?;
-    let header = goo_header(printer, &args.material, material, h, args.aa, Some(&summary));
-    writer.finish(header)?;
     let seconds = started.elapsed().as_secs_f64();
     let peak = peak_memory_bytes();
     tracing::info!(

@@ -816,7 +816,9 @@ impl GooReader {
         })?;
         let header = GooHeader::from_bytes(&head).map_err(fmt)?;
         let mut at = header.layer_content_offset as u64;
-        let mut offsets = Vec::with_capacity(header.total_layers as usize);
+        // Trust the layer count only as far as the file could hold that many layers.
+        let room = file_len / (LAYER_DEF_SIZE as u64 + 4 + 2 + 2);
+        let mut offsets = Vec::with_capacity((header.total_layers as u64).min(room) as usize);
         for i in 0..header.total_layers {
             if at + LAYER_DEF_SIZE as u64 + 4 > file_len {
                 return Err(fmt(format!("layer {i} at byte {at} runs past the end of the file")));
@@ -899,6 +901,23 @@ impl LayerSource for GooReader {
     }
 }
 
+/// Now in UTC as `YYYY-MM-DD HH:MM:SS` (the `.goo` file time).
+pub fn file_time_now() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + (month <= 2) as i64;
+    format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rem / 3600, rem / 60 % 60, rem % 60)
+}
+
 /// Open a `.goo` file as a job the printer link can stream, layers read on demand.
 pub fn open_job(path: &Path) -> anyhow::Result<Box<dyn LayerSource>> {
     Ok(Box::new(GooReader::open(path)?))
@@ -954,6 +973,28 @@ mod tests {
         let last = d.len() - 1;
         d[last] ^= 1;
         assert!(matches!(decode_runs(&d, |_, _| {}), Err(RleError::Checksum { .. })));
+    }
+
+    #[test]
+    fn file_time_is_a_plausible_utc_date() {
+        let t = file_time_now();
+        assert_eq!(t.len(), 19, "{t}");
+        let year: i32 = t[..4].parse().unwrap();
+        assert!((2024..2200).contains(&year), "{t}");
+        assert_eq!((&t[4..5], &t[13..14]), ("-", ":"));
+    }
+
+    #[test]
+    fn a_header_claiming_too_many_layers_is_an_error_not_an_abort() {
+        let h =
+            GooHeader { total_layers: u32::MAX, x_resolution: 10, y_resolution: 10, ..GooHeader::default() };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lying.goo");
+        let mut bytes = h.to_bytes();
+        bytes.extend_from_slice(&ENDING);
+        std::fs::write(&path, bytes).unwrap();
+        let e = GooReader::open(&path).err().expect("must fail").to_string();
+        assert!(e.contains("lying.goo") && e.contains("layer 0"), "{e}");
     }
 
     #[test]
