@@ -105,9 +105,9 @@ impl TriangleBvh {
         best
     }
 
-    /// In one pass: the nearest face crossed (any way) and the nearest face left (exiting) beyond
+    /// In one pass: the nearest face entered, and the nearest face left (exiting) beyond
     /// `exit_after`, both within `(t_min, t_max]`.
-    pub fn first_and_exit(
+    pub fn entry_and_exit(
         &self,
         origin: [f64; 3],
         dir: [f64; 3],
@@ -115,18 +115,18 @@ impl TriangleBvh {
         exit_after: f64,
         t_max: f64,
     ) -> (Option<Hit>, Option<Hit>) {
-        let (mut first, mut exit): (Option<Hit>, Option<Hit>) = (None, None);
+        let (mut entry, mut exit): (Option<Hit>, Option<Hit>) = (None, None);
         self.traverse(origin, dir, t_min, t_max, |hit, _| {
-            if first.is_none_or(|f| hit.t < f.t) {
-                first = Some(hit);
+            if !hit.exiting && entry.is_none_or(|f| hit.t < f.t) {
+                entry = Some(hit);
             }
             if hit.exiting && hit.t > exit_after && exit.is_none_or(|e| hit.t < e.t) {
                 exit = Some(hit);
             }
-            // The first hit is never beyond the nearest exit, so only the exit bounds the search.
+            // An entry farther than the nearest exit cannot be the wall the point is on.
             exit.map_or(t_max, |e| e.t)
         });
-        (first, exit)
+        (entry, exit)
     }
 
     /// Visit every face the ray crosses within `(t_min, limit]`, nearer boxes first; `on_hit` gets the
@@ -306,7 +306,7 @@ fn split(order: &mut [Item]) -> usize {
         });
         mid
     };
-    if !(extent > 0.0) {
+    if extent.is_nan() || extent <= 0.0 {
         return median(order);
     }
     let bin_of = |it: &Item| (((it.centre[axis] - clo[axis]) / extent * BINS as f64) as usize).min(BINS - 1);
@@ -456,8 +456,8 @@ mod tests {
         assert!(!h.exiting && (h.t - 20.0).abs() < 0.02);
         let far = bvh.closest_hit([0.0, 5.0, 30.0], [0.0, 0.0, -1.0], 0.0, 100.0, Crossing::Exiting).unwrap();
         assert!((far.t - 40.0).abs() < 0.02);
-        let (first, exit) = bvh.first_and_exit([0.0, 5.0, 30.0], [0.0, 0.0, -1.0], 0.0, 20.5, 100.0);
-        assert!(!first.unwrap().exiting && (first.unwrap().t - 20.0).abs() < 0.02);
+        let (entry, exit) = bvh.entry_and_exit([0.0, 5.0, 30.0], [0.0, 0.0, -1.0], 0.0, 20.5, 100.0);
+        assert!(!entry.unwrap().exiting && (entry.unwrap().t - 20.0).abs() < 0.02);
         assert!((exit.unwrap().t - 40.0).abs() < 0.02);
         // Above the cylinder: nothing.
         assert!(bvh.closest_hit([0.0, 25.0, 30.0], [0.0, 0.0, -1.0], 0.0, 100.0, Crossing::Any).is_none());

@@ -22,6 +22,32 @@ pub use fidelity::Fidelity;
 pub use goo::{goo_previews, GooPreviews};
 pub use sheet::{build_preview, Labels, Preview, SheetInput, SHEET_HEIGHT, SHEET_WIDTH};
 
+/// The preview of a lampshade just generated: its refined inner surface and flat map come from the
+/// pipeline, the views are taken in the paper's frame (axis +y, front +z) whatever the input's axis.
+pub fn preview_lithophane(
+    lith: &crate::litho::Lithophane,
+    image: Option<&crate::litho::image::GrayImage>,
+    optics: Optics,
+    labels: &Labels,
+) -> Preview {
+    let turned = |m: &crate::mesh::TriMesh| {
+        crate::mesh::TriMesh::new(
+            m.positions.iter().map(|&p| lith.turn.apply(p)).collect(),
+            m.triangles.clone(),
+        )
+    };
+    let (mesh, inner) = (turned(&lith.mesh), turned(&lith.inner));
+    build_preview(&SheetInput {
+        mesh: &mesh,
+        inner: &inner,
+        flat: &lith.flat,
+        rect: Some(flatmap::FlatRect { size: lith.flat_size, centre: [0.0, 0.0] }),
+        image,
+        optics,
+        labels,
+    })
+}
+
 /// How the wall material passes light: Beer–Lambert, a fraction `transmission_per_mm` per mm, and the
 /// thickness range the lampshade was made for.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]

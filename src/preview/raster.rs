@@ -184,7 +184,7 @@ mod tests {
         assert_eq!(covered, 100);
         assert_eq!(vb.face[3 * 20 + 3], 2);
         assert!(vb.face[11 * 20 + 4] == 0 || vb.face[11 * 20 + 4] == 1);
-        assert_eq!(vb.face[1 * 20 + 1], NO_FACE);
+        assert_eq!(vb.face[20 + 1], NO_FACE);
         // The same faces wound the other way are culled.
         let flipped: Vec<[u32; 3]> = tris.iter().map(|t| [t[0], t[2], t[1]]).collect();
         let vb = rasterize(20, 40, &verts, &flipped, true);

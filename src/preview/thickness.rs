@@ -36,12 +36,10 @@ impl WallProbe {
         let b = self.back_off_mm;
         let o = [p[0] - b * into[0], p[1] - b * into[1], p[2] - b * into[2]];
         let reach = b + self.max_mm;
-        // The wall the point lies on is crossed within the tolerance of `b`; the far side beyond it.
-        let (first, out) = self.bvh.first_and_exit(o, into, 0.0, b + self.on_wall_tol_mm, reach);
-        let first = first.ok_or(Unmeasured::NotOnMesh)?;
-        if first.exiting || (first.t - b).abs() > self.on_wall_tol_mm {
-            return Err(Unmeasured::NotOnMesh);
-        }
+        // The ray enters the wall the point lies on within the tolerance of `b` (where faces meet at
+        // the point, e.g. a rim, the entering one counts), and leaves it beyond.
+        let (entry, out) = self.bvh.entry_and_exit(o, into, 0.0, b + self.on_wall_tol_mm, reach);
+        let first = entry.filter(|e| (e.t - b).abs() <= self.on_wall_tol_mm).ok_or(Unmeasured::NotOnMesh)?;
         let out = out.ok_or(Unmeasured::NoOuterWall)?;
         Ok(out.t - first.t)
     }
