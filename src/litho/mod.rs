@@ -278,14 +278,6 @@ fn bottom_top(mesh: &TriMesh, loops: [Vec<u32>; 2]) -> (Vec<u32>, Vec<u32>) {
     }
 }
 
-fn constrained_rims(n: usize, bottom: &[u32], top: &[u32]) -> Vec<bool> {
-    let mut c = vec![false; n];
-    for &v in bottom.iter().chain(top) {
-        c[v as usize] = true;
-    }
-    c
-}
-
 /// Turn an open lampshade surface and a grey image into a closed lithophane shell.
 pub fn generate(surface: &TriMesh, image: &GrayImage, params: &Params) -> Result<Lithophane, LithoError> {
     generate_with(surface, image, params, &mut |_| {})
@@ -339,20 +331,21 @@ pub fn generate_with(
     let alpha_est = (image.width as f64 / l_est).min(image.height as f64 / d_est);
     let spacing = params.spacing_mm.unwrap_or(1.0 / alpha_est);
     let refined = refine_surface(m0, spacing, params.max_triangles)?;
-    let (bottom, top) = if refined.vertex_count() == m0.vertex_count() && refined.triangles == m0.triangles {
+    let unchanged = refined.vertex_count() == m0.vertex_count() && refined.triangles == m0.triangles;
+    let (bottom, top) = if unchanged {
         (oriented.bottom.clone(), oriented.top.clone())
     } else {
         bottom_top(&refined, topology::check_lampshade(&refined)?)
     };
 
     stage(Stage::Cut, &mut times, Some(Stage::Refine), &mut clock);
-    let path = cut::seam_path(&refined, &bottom, &top)?;
+    let path = if unchanged { seam0 } else { cut::seam_path(&refined, &bottom, &top)? };
     let cut = cut::cut_along(&refined, &path)?;
 
     stage(Stage::Flatten, &mut times, Some(Stage::Cut), &mut clock);
     let weights = laplacian::cotangent_weights(&refined);
-    let system = laplacian::System::new(&weights, &constrained_rims(refined.vertex_count(), &bottom, &top))?;
-    let flat = flatten::flatten(&cut, &refined, &system, &bottom, &top)?;
+    let pattern = laplacian::Pattern::new(&weights, &refined.positions)?;
+    let (flat, system) = flatten::flatten(&cut, &refined, &weights, &pattern, &bottom, &top)?;
     if flat.fallback {
         warnings.push(format!(
             "the paper's flattening inverted triangles; used a fixed-boundary harmonic map ({} inverted)",
@@ -386,7 +379,11 @@ pub fn generate_with(
             outer.normal_fallbacks
         ));
     }
-    let boundary = topology::edge_report(&refined).boundary_edges;
+    // The loops follow the faces' orientation, so consecutive loop vertices are the boundary edges a→b.
+    let boundary: Vec<[u32; 2]> = [&bottom, &top]
+        .iter()
+        .flat_map(|lp| (0..lp.len()).map(move |i| [lp[i], lp[(i + 1) % lp.len()]]))
+        .collect();
     let mut solid = shell::close(&refined, &outer.positions, &boundary);
     let turn = oriented.turn;
     for p in &mut solid.positions {
@@ -407,7 +404,7 @@ pub fn generate_with(
             edges.misoriented_edges.len()
         ));
     }
-    let euler = topology::euler_characteristic(&solid);
+    let euler = topology::euler_with_report(&solid, &edges);
     let volume = solid.signed_volume();
     let self_intersections = if params.check_self_intersections {
         let k = intersect::self_intersections(&solid, 100).len();
@@ -468,11 +465,8 @@ pub fn unroll(surface: &TriMesh) -> Result<Unrolled, LithoError> {
     let path = cut::seam_path(m, &oriented.bottom, &oriented.top)?;
     let cut = cut::cut_along(m, &path)?;
     let weights = laplacian::cotangent_weights(m);
-    let system = laplacian::System::new(
-        &weights,
-        &constrained_rims(m.vertex_count(), &oriented.bottom, &oriented.top),
-    )?;
-    let flat = flatten::flatten(&cut, m, &system, &oriented.bottom, &oriented.top)?;
+    let pattern = laplacian::Pattern::new(&weights, &m.positions)?;
+    let (flat, _) = flatten::flatten(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?;
     if flat.fallback {
         warnings.push("the paper's flattening inverted triangles; used a fixed-boundary harmonic map".into());
     }
