@@ -22,15 +22,31 @@ pub struct GooPreviews {
     pub big: Vec<u8>,
 }
 
+impl GooPreviews {
+    /// The small image as RGB565 values, one per pixel (for a header that writes u16 big-endian).
+    pub fn small_words(&self) -> Vec<u16> {
+        words(&self.small)
+    }
+
+    /// The big image as RGB565 values, one per pixel.
+    pub fn big_words(&self) -> Vec<u16> {
+        words(&self.big)
+    }
+}
+
+fn words(bytes: &[u8]) -> Vec<u16> {
+    bytes.chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])).collect()
+}
+
+/// One pixel as RGB565: red in the top 5 bits, green the middle 6, blue the low 5.
+pub fn rgb565(rgb: [u8; 3]) -> u16 {
+    let [r, g, b] = rgb;
+    (u16::from(r >> 3) << 11) | (u16::from(g >> 2) << 5) | u16::from(b >> 3)
+}
+
 /// Pack an RGB image as big-endian RGB565, rows top first.
 pub fn encode_rgb565(img: &RgbImage) -> Vec<u8> {
-    let mut out = Vec::with_capacity(2 * img.width() as usize * img.height() as usize);
-    for p in img.pixels() {
-        let [r, g, b] = p.0;
-        let v = (u16::from(r >> 3) << 11) | (u16::from(g >> 2) << 5) | u16::from(b >> 3);
-        out.extend_from_slice(&v.to_be_bytes());
-    }
-    out
+    img.pixels().flat_map(|p| rgb565(p.0).to_be_bytes()).collect()
 }
 
 /// The `.goo` previews of `mesh` lit from inside, given the light at each vertex (as in
@@ -68,5 +84,7 @@ mod tests {
         let img = RgbImage::from_fn(2, 1, |x, _| if x == 0 { Rgb([255, 0, 0]) } else { Rgb([8, 4, 255]) });
         let b = encode_rgb565(&img);
         assert_eq!(b, vec![0xF8, 0x00, 0b0000_1000, 0b0010_0000 | 0b1_1111]);
+        let g = GooPreviews { small: b.clone(), big: b };
+        assert_eq!(g.small_words(), vec![0xF800, 0x083F]);
     }
 }
