@@ -20,13 +20,13 @@ pub struct Args {
 /// Run `lampshade daemon`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = Config::load(&args.config)?;
-    let text = std::fs::read_to_string(&args.config).ok();
+    let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {
         let farm = Farm::new(
             cfg,
             Some(args.config.clone()),
-            Arc::new(RealPipeline { config_text: text }),
+            Arc::new(pipeline),
             serial_links(),
         )
         .context("starting the farm")?;

@@ -1,10 +1,138 @@
-//! `lampshade demo`.
+//! `lampshade demo`: the whole farm in one command. A temporary spool, a mock printer on a pty, the
+//! sample photo and a generated shade dropped into the inbox; the daemon claims, generates, slices
+//! and prints it, then says where everything is.
+
+use crate::farm::config::Config;
+use crate::farm::pipeline::RealPipeline;
+use crate::farm::scheduler::{Control, Farm};
+use crate::farm::serial::serial_links;
+use crate::farm::spool::{read_records, JobState};
+use crate::printer::mock::{mock_model, MockOptions, MockPrinter};
+use anyhow::Context;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The sample photo (public domain, see assets/README.md).
+const SAMPLE_PHOTO: &[u8] = include_bytes!("../../assets/astronaut.jpg");
 
 /// Arguments of `lampshade demo`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Where to make the spool (default: a new temporary directory, kept afterwards).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// Mock printer time scale (1 = real speed).
+    #[arg(long, default_value_t = 0.002)]
+    pub time_scale: f64,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 300)]
+    pub timeout: u64,
+}
 
 /// Run `lampshade demo`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`lampshade demo` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let dir = match args.dir {
+        Some(d) => {
+            std::fs::create_dir_all(&d).with_context(|| format!("{}: cannot create", d.display()))?;
+            d
+        }
+        None => tempfile::Builder::new().prefix("lampshade-demo-").tempdir()?.keep(),
+    };
+    let root = dir.join("spool");
+    let link = dir.join("printer0");
+    let journal = dir.join("printer0-journal.jsonl");
+    let mut opts = MockOptions::new(&link);
+    opts.model = mock_model("generic-4k").context("mock model generic-4k")?;
+    opts.time_scale = args.time_scale;
+    opts.journal = Some(journal.clone());
+    let mut printer = MockPrinter::spawn(opts).context("starting the mock printer")?;
+    println!("mock printer (generic-4k, time scale {}) on {}", args.time_scale, link.display());
+
+    let cfg_path = dir.join("lampshade.toml");
+    let cfg_text = format!(
+        "# Written by `lampshade demo`; `lampshade daemon --config {cfg}` runs the same farm.\n\
+         stop_timeout_secs = 20\n\
+         [spool]\nroot = {root:?}\nsettle_secs = 0.5\npair_timeout_secs = 60\npoll_interval_secs = 2\n\
+         [generate]\ntmin = 0.8\ntmax = 2.2\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 0.6\n\
+         [limits]\nworkers = 2\n\
+         [status]\nfile = {status:?}\n\
+         [materials.demo]\nbase = \"standard\"\nlayer_height_mm = 0.1\n\
+         [[printer]]\nname = \"mock-0\"\nport = {link:?}\nbaud = 921600\nprofile = \"generic-4k\"\nmaterial = \"demo\"\n",
+        cfg = cfg_path.display(),
+        status = dir.join("status.json"),
+    );
+    std::fs::write(&cfg_path, &cfg_text)?;
+    let cfg = Config::parse(&cfg_path, &cfg_text)?;
+    let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+
+    // The sample pair, written beside the inbox and moved in, as a user's file manager would.
+    let stage = dir.join("staging");
+    std::fs::create_dir_all(&stage)?;
+    std::fs::write(stage.join("astronaut.jpg"), SAMPLE_PHOTO)?;
+    let shade = crate::mesh::shapes::cone(32.0, 24.0, 40.0, 96, 12);
+    crate::mesh::io::write_stl(&stage.join("astronaut.stl"), &shade)?;
+
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let result = rt.block_on(async {
+        let farm = Farm::new(cfg, Some(cfg_path.clone()), Arc::new(pipeline), serial_links())?;
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+        let inbox = farm.spool().inbox.clone();
+        let done_dir = farm.spool().done.clone();
+        let failed_dir = farm.spool().failed.clone();
+        let running = tokio::spawn(farm.clone().run(rx));
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        std::fs::rename(stage.join("astronaut.jpg"), inbox.join("astronaut.jpg"))?;
+        std::fs::rename(stage.join("astronaut.stl"), inbox.join("astronaut.stl"))?;
+        println!("dropped astronaut.jpg + astronaut.stl into {}", inbox.display());
+        let mut last = String::new();
+        let outcome = loop {
+            if let Some(r) = read_records(&done_dir).into_iter().next() {
+                break Ok(r);
+            }
+            if let Some(r) = read_records(&failed_dir).into_iter().next() {
+                break Err(anyhow::anyhow!("the demo job failed: {:?}", r.error));
+            }
+            if t0.elapsed() > Duration::from_secs(args.timeout) {
+                break Err(anyhow::anyhow!("the demo did not finish within {} s", args.timeout));
+            }
+            // One line per stage, and one per tenth of the print.
+            let s = farm.status.snapshot();
+            let line = match (s.queue.first(), s.printers.first()) {
+                (_, Some(p)) if p.job.is_some() && p.layers.is_some() => {
+                    let (k, n) = (p.layer.map_or(0, |l| l + 1), p.layers.unwrap_or(0));
+                    (format!("printing {}", 10 * k / n.max(1)), format!("printing on {}: layer {k}/{n}", p.name))
+                }
+                (Some(q), _) => {
+                    let st = serde_json::to_value(q.state)?.as_str().unwrap_or("?").to_string();
+                    (st.clone(), format!("{}: {st}", q.id))
+                }
+                _ => ("waiting".into(), "waiting for the pair to settle".into()),
+            };
+            if line.0 != last {
+                println!("  [{:5.1} s] {}", t0.elapsed().as_secs_f64(), line.1);
+                last = line.0;
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        };
+        let _ = tx.send(Control::Stop);
+        let _ = running.await;
+        outcome
+    });
+    rt.shutdown_timeout(Duration::from_millis(200));
+    let rec = result?;
+    anyhow::ensure!(rec.state == JobState::Done, "job ended {:?}", rec.state);
+    let out = root.join("done").join(&rec.id);
+    let executed = printer.journal().len();
+    printer.stop();
+    println!("printed {} layers on the mock printer in {:.1} s in all", executed, t0.elapsed().as_secs_f64());
+    println!("outputs in {}:", out.display());
+    let mut names: Vec<_> = std::fs::read_dir(&out)?.filter_map(|e| e.ok()).map(|e| e.file_name()).collect();
+    names.sort();
+    for n in names {
+        println!("  {}", n.to_string_lossy());
+    }
+    println!("printer journal: {}", journal.display());
+    Ok(())
 }

@@ -446,6 +446,7 @@ impl ResolvedJob {
             },
             spacing_mm: self.spacing_mm,
             max_triangles: limits.max_triangles,
+            ..Default::default()
         }
     }
 }

@@ -20,6 +20,8 @@ pub struct GenerateRequest<'a> {
     pub stl_out: &'a Path,
     /// Where to write the generation report (JSON).
     pub report_out: &'a Path,
+    /// Where to write a preview picture, if wanted.
+    pub preview_out: Option<&'a Path>,
 }
 
 /// A printer profile and material to slice for.
@@ -52,10 +54,6 @@ pub trait JobPipeline: Send + Sync + 'static {
         goo_out: &Path,
         report_out: &Path,
     ) -> Result<Sliced, StageError>;
-    /// Render a preview picture of `stl` to `png_out`, if this pipeline can.
-    fn preview(&self, _stl: &Path, _image: &Path, _png_out: &Path) -> Result<bool, StageError> {
-        Ok(false)
-    }
     /// Rough peak memory of generating and slicing these inputs, MiB (gates the worker pool).
     fn memory_estimate_mb(&self, image: &Path, surface: &Path) -> u64 {
         estimate_from_inputs(image, surface)
@@ -84,75 +82,125 @@ pub fn write_then_rename(
 }
 
 /// The real stages: `mesh::io`, `litho::image`, `litho::generate`, `slice`, `preview`.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct RealPipeline {
-    /// The config file's text, for `[profiles]` and `[materials]` overrides.
-    pub config_text: Option<String>,
+    profiles: crate::slice::profile::Profiles,
+    /// Anti-aliasing levels per edge pixel.
+    pub aa: u8,
+}
+
+impl RealPipeline {
+    /// Built-in printer profiles and materials, overridden by the config's `[profiles]`,
+    /// `[materials]` and each printer's `overrides` (which become a profile `profile@printer`).
+    pub fn new(cfg: &super::config::Config) -> Result<Self, String> {
+        let mut profiles = cfg.profiles.clone();
+        for p in cfg.printers.iter().filter(|p| !p.overrides.is_empty()) {
+            let mut t = p.overrides.clone();
+            t.insert("base".into(), toml::Value::String(p.profile.clone()));
+            profiles.insert(p.slice_profile(), toml::Value::Table(t));
+        }
+        let mut doc = toml::Table::new();
+        doc.insert("profiles".into(), toml::Value::Table(profiles));
+        doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
+        let text = toml::to_string(&doc).map_err(|e| e.to_string())?;
+        let profiles = crate::slice::profile::load_profiles(Some(&text)).map_err(|e| format!("[profiles]/[materials]: {e}"))?;
+        for p in &cfg.printers {
+            profiles.printer(&p.slice_profile()).map_err(|e| format!("printer {:?}: {e}", p.name))?;
+            profiles.material(&p.material).map_err(|e| format!("printer {:?}: {e}", p.name))?;
+        }
+        Ok(Self { profiles, aa: 16 })
+    }
+}
+
+fn spool_err(path: &Path, e: impl std::fmt::Display) -> StageError {
+    StageError::new("spool", format!("{}: {e}", path.display()), "check the spool's disk")
 }
 
 impl JobPipeline for RealPipeline {
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError> {
-        let t0 = std::time::Instant::now();
         let surface = crate::mesh::io::read_mesh(req.surface).map_err(|e| {
-            StageError::new(
-                "read-surface",
-                e.to_string(),
-                "export the shade as STL, OBJ or PLY in millimetres",
-            )
+            StageError::new("read-surface", e.to_string(), "export the shade as STL, OBJ or PLY in millimetres")
         })?;
-        let image = load_image(req.image, req.limits.max_pixels).map_err(|e| {
-            StageError::new(
-                "read-image",
-                e,
-                "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels",
-            )
+        let image = crate::litho::image::load_gray(req.image, req.limits.max_pixels).map_err(|e| {
+            StageError::new("read-image", e.to_string(), "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels")
         })?;
         let params = req.settings.litho_params(req.limits);
         let litho = crate::litho::generate(&surface, &image, &params).map_err(|e| {
             StageError::new(
                 "generate",
-                e.to_string(),
-                "check the surface is an open shade with a top and bottom rim",
+                format!("{}: {e}", req.surface.display()),
+                "the surface must be an open shade (a top and a bottom rim); settings must be in range",
             )
         })?;
         write_then_rename(req.stl_out, |tmp| {
-            crate::mesh::io::write_stl(tmp, &litho.mesh)
-                .map_err(|e| StageError::new("generate", e.to_string(), "check the spool's disk"))
+            crate::mesh::io::write_stl(tmp, &litho.mesh).map_err(|e| spool_err(tmp, e))
         })?;
+        let bytes = serde_json::to_vec_pretty(&litho.report).unwrap_or_default();
+        std::fs::write(req.report_out, bytes).map_err(|e| spool_err(req.report_out, e))?;
+        if let Some(png) = req.preview_out {
+            // The front of the shade lit from inside: light through each wall point by Beer–Lambert.
+            let optics = crate::preview::Optics {
+                tmin: req.settings.tmin,
+                tmax: req.settings.tmax,
+                transmission_per_mm: req.settings.transmission_per_mm,
+            };
+            let n = litho.mesh.vertex_count() / 2;
+            let mut light = vec![f32::NAN; litho.mesh.vertex_count()];
+            for (i, &m) in litho.inner_to_mesh.iter().enumerate() {
+                let l = optics.relative_light(litho.thickness[i]) as f32;
+                let m = m as usize;
+                light[m] = l;
+                if m + n < light.len() {
+                    light[m + n] = l;
+                }
+            }
+            let img = crate::preview::render::render_lit(&litho.mesh, &light, crate::preview::render::View::Front, 480, 480, 2);
+            write_then_rename(png, |tmp| {
+                img.save_with_format(tmp, ::image::ImageFormat::Png).map_err(|e| spool_err(tmp, e))
+            })?;
+        }
+        Ok(())
+    }
+
+    fn slice(&self, stl: &Path, target: &SliceTarget, goo_out: &Path, report_out: &Path) -> Result<Sliced, StageError> {
+        use crate::slice::format::goo::GooWriter;
+        let hint = "scale the shade to the printer's build volume, or fix the mesh problem named";
+        let printer = self.profiles.printer(&target.profile).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let material =
+            self.profiles.material(&target.material).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let mesh = crate::mesh::io::read_mesh(stl).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let h = material.layer_height_mm;
+        let t0 = std::time::Instant::now();
+        let mut summary = None;
+        write_then_rename(goo_out, |tmp| {
+            let header = crate::slice::goo_header(printer, &target.material, material, h, self.aa, None);
+            let mut w = GooWriter::create(tmp, header).map_err(|e| spool_err(tmp, e))?;
+            let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
+            let s = crate::slice::slice_mesh(&mesh, printer, material, &opts, |l| {
+                w.write_print_layer(&l.layer)?;
+                Ok(())
+            })
+            .map_err(|e| StageError::new("slice", format!("{}: {e}", stl.display()), hint))?;
+            let header = crate::slice::goo_header(printer, &target.material, material, h, self.aa, Some(&s));
+            w.finish(header).map_err(|e| spool_err(tmp, e))?;
+            summary = Some(s);
+            Ok(())
+        })?;
+        let s = summary.expect("slice summary");
         let report = serde_json::json!({
-            "surface": req.surface.file_name().map(|n| n.to_string_lossy()),
-            "image": req.image.file_name().map(|n| n.to_string_lossy()),
-            "vertices_in": surface.vertex_count(),
-            "faces_in": surface.face_count(),
-            "vertices_out": litho.mesh.vertex_count(),
-            "faces_out": litho.mesh.face_count(),
-            "tmin": req.settings.tmin,
-            "tmax": req.settings.tmax,
+            "profile": target.profile,
+            "material": target.material,
+            "layers": s.layers,
+            "layer_height_mm": s.layer_height_mm,
+            "size_mm": s.size_mm,
+            "print_time_s": s.print_time_s,
+            "resin_volume_mm3": s.resin_volume_mm3,
+            "resin_weight_g": s.resin_weight_g,
+            "mask_bytes": s.mask_bytes,
             "seconds": t0.elapsed().as_secs_f64(),
         });
-        std::fs::write(req.report_out, serde_json::to_vec_pretty(&report).unwrap_or_default()).map_err(|e| {
-            StageError::new("spool", format!("{}: {e}", req.report_out.display()), "check the spool's disk")
-        })
+        std::fs::write(report_out, serde_json::to_vec_pretty(&report).unwrap_or_default())
+            .map_err(|e| spool_err(report_out, e))?;
+        Ok(Sliced { layers: s.layers, print_time_s: s.print_time_s })
     }
-
-    fn slice(
-        &self,
-        stl: &Path,
-        target: &SliceTarget,
-        goo_out: &Path,
-        report_out: &Path,
-    ) -> Result<Sliced, StageError> {
-        let _ = (stl, goo_out, report_out);
-        Err(StageError::new(
-            "slice",
-            format!("slicing for {}/{} is not wired in this build yet", target.profile, target.material),
-            "this build lacks the slicer",
-        ))
-    }
-}
-
-/// The photo as a grey image (until `litho::image::load_gray` is merged in, this build cannot).
-fn load_image(path: &Path, max_pixels: u64) -> Result<crate::litho::image::GrayImage, String> {
-    let _ = max_pixels;
-    Err(format!("{}: image loading is not wired in this build yet", path.display()))
 }

@@ -731,6 +731,7 @@ fn prepare_job(
             limits: &cfg.limits,
             stl_out: &stl,
             report_out: &report,
+            preview_out: Some(&job.dir.join("preview.png")),
         })?;
         job.log("generated lampshade.stl");
     }
@@ -758,10 +759,6 @@ fn prepare_job(
     job.record.profile = Some(target.profile);
     job.record.material = Some(target.material);
     job.record.layers = Some(s.layers);
-    match pipeline.preview(&stl, &image, &job.dir.join("preview.png")) {
-        Ok(_) => {}
-        Err(e) => job.log(&format!("no preview: {e}")),
-    }
     write_report(job);
     transition(job, JobState::Queued, "", status)
 }

@@ -1,15 +1,35 @@
-//! [`PrinterLink`] over a serial line, through `crate::printer`'s host.
+//! [`PrinterLink`] over a serial line, through `crate::printer::host`.
 
 use super::config::PrinterConfig;
 use super::printers::{LinkFactory, PrintEvent, PrintFailure, PrintJob, PrintOutcome, PrinterLink};
-use std::sync::atomic::AtomicBool;
+use crate::printer::host::{self, ConnectOptions, PrintSession, Start};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
-/// A printer on a serial port.
-#[derive(Debug)]
+/// A printer on a serial port. Calls block on the daemon's runtime (they run on blocking threads).
 pub struct SerialPrinterLink {
-    /// The printer's config.
-    pub printer: PrinterConfig,
+    printer: PrinterConfig,
+    rt: tokio::runtime::Handle,
+    session: Option<PrintSession>,
+}
+
+impl SerialPrinterLink {
+    fn port(&self) -> String {
+        self.printer.port.to_string_lossy().into_owned()
+    }
+
+    fn session(&mut self) -> Result<&mut PrintSession, PrintFailure> {
+        if self.session.is_none() {
+            let port = self.port();
+            let s = self
+                .rt
+                .block_on(PrintSession::connect(&port, self.printer.baud, ConnectOptions::default()))
+                .map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
+            self.session = Some(s);
+        }
+        Ok(self.session.as_mut().expect("session"))
+    }
 }
 
 impl PrinterLink for SerialPrinterLink {
@@ -17,25 +37,128 @@ impl PrinterLink for SerialPrinterLink {
         &mut self,
         job: &PrintJob,
         from: u32,
-        _events: &mut dyn FnMut(PrintEvent),
-        _stop: &AtomicBool,
+        events: &mut dyn FnMut(PrintEvent),
+        stop: &AtomicBool,
     ) -> Result<PrintOutcome, PrintFailure> {
-        let _ = (job, from);
-        Err(PrintFailure {
-            reason: format!(
-                "{}: the serial printer host is not wired into this build yet",
-                self.printer.port.display()
-            ),
-            last_finished: None,
-        })
+        let source = crate::slice::format::goo::open_job(&job.goo)
+            .map_err(|e| PrintFailure { reason: format!("{e:#}"), last_finished: None })?;
+        let rt = self.rt.clone();
+        let port = self.port();
+        let session = self.session()?;
+        events(PrintEvent::Connected(format!("{port}: {}", session.capabilities().to_line())));
+        let start = if from > 0 { Start::Resume } else { Start::Beginning };
+        let (control, control_rx) = host::control_channel();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let mut last = from.checked_sub(1);
+        let result = rt.block_on(async {
+            let print = session.print(&job.print_id, source, start, tx, control_rx);
+            tokio::pin!(print);
+            let mut started: Option<u32> = None;
+            let mut pausing = false;
+            let mut paused = false;
+            let mut tick = tokio::time::interval(Duration::from_millis(100));
+            loop {
+                tokio::select! {
+                    r = &mut print => {
+                        while let Ok(e) = rx.try_recv() {
+                            forward(e, &mut last, &mut started, events);
+                        }
+                        return Some(r);
+                    }
+                    Some(e) = rx.recv() => {
+                        if matches!(e, host::PrintEvent::Paused(_)) && pausing {
+                            paused = true;
+                        }
+                        forward(e, &mut last, &mut started, events);
+                    }
+                    _ = tick.tick() => {
+                        if !pausing && stop.load(Ordering::SeqCst) {
+                            // The printer pauses after the layer exposing now (and lifts).
+                            control.pause();
+                            pausing = true;
+                        }
+                    }
+                }
+                // Stopped once paused and the layer that was exposing has finished.
+                if paused && started.is_none_or(|s| last.is_some_and(|l| l >= s)) {
+                    return None;
+                }
+            }
+        });
+        match result {
+            None => {
+                // Leave the printer paused, holding the job, for the next start to resume.
+                self.session = None;
+                Ok(PrintOutcome::Stopped { last_finished: last })
+            }
+            Some(Ok(host::PrintOutcome::Finished { .. })) => Ok(PrintOutcome::Finished),
+            Some(Ok(host::PrintOutcome::Interrupted { last_finished, reason })) => {
+                self.session = None;
+                Ok(PrintOutcome::Interrupted { last_finished: last_finished.or(last), reason })
+            }
+            Some(Ok(host::PrintOutcome::Cancelled { last_finished })) => {
+                Err(PrintFailure { reason: "cancelled".into(), last_finished: last_finished.or(last) })
+            }
+            Some(Ok(host::PrintOutcome::Failed { reason, last_finished })) => {
+                self.session = None;
+                Err(PrintFailure { reason, last_finished: last_finished.or(last) })
+            }
+            Some(Err(host::HostError::ResumeRefused { job, printer })) => {
+                self.session = None;
+                Ok(PrintOutcome::Interrupted {
+                    last_finished: last,
+                    reason: format!("the printer no longer holds {job} ({printer})"),
+                })
+            }
+            Some(Err(e)) => {
+                self.session = None;
+                Err(PrintFailure { reason: e.to_string(), last_finished: last })
+            }
+        }
     }
 
-    fn last_finished_layer(&mut self, _print_id: &str) -> Result<Option<u32>, PrintFailure> {
-        Ok(None)
+    fn last_finished_layer(&mut self, print_id: &str) -> Result<Option<u32>, PrintFailure> {
+        let rt = self.rt.clone();
+        let session = self.session()?;
+        let st = rt.block_on(session.status()).map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
+        tracing::info!(printer = %self.printer.name, "after restart the printer reports: {}", st.to_line());
+        // Only the printer's own record of this very print counts as proof.
+        Ok(if st.job.as_deref() == Some(print_id) { st.last_finished } else { None })
     }
 }
 
-/// Links for configured printers over their serial ports.
+fn forward(e: host::PrintEvent, last: &mut Option<u32>, started: &mut Option<u32>, events: &mut dyn FnMut(PrintEvent)) {
+    match e {
+        host::PrintEvent::LayerFinished(p) => {
+            let k = p.layer.saturating_sub(1);
+            *last = Some(k);
+            events(PrintEvent::LayerFinished(k));
+        }
+        host::PrintEvent::LayerStarted(k) => {
+            *started = Some(k);
+            events(PrintEvent::LayerStarted(k));
+        }
+        host::PrintEvent::LinkCheck { message, .. } => events(PrintEvent::Note(message)),
+        host::PrintEvent::PrinterError(m) => events(PrintEvent::Note(format!("printer error: {m}"))),
+        host::PrintEvent::Paused(m) => events(PrintEvent::Note(format!("paused: {m}"))),
+        host::PrintEvent::Resumed => events(PrintEvent::Note("resumed".into())),
+        host::PrintEvent::Reconnecting { attempt, reason } => {
+            events(PrintEvent::Note(format!("reconnecting (attempt {attempt}): {reason}")))
+        }
+        host::PrintEvent::Reconnected { next, last_finished } => {
+            events(PrintEvent::Note(format!("reconnected: next layer {next}, printer finished {last_finished:?}")))
+        }
+        host::PrintEvent::FrameResent { layer, offset } => {
+            events(PrintEvent::Note(format!("frame resent: layer {layer} offset {offset}")))
+        }
+        host::PrintEvent::LayerSent { .. } => {}
+    }
+}
+
+/// Links for configured printers over their serial ports, driven on the current runtime.
 pub fn serial_links() -> LinkFactory {
-    Arc::new(|p: &PrinterConfig| Box::new(SerialPrinterLink { printer: p.clone() }) as Box<dyn PrinterLink>)
+    Arc::new(|p: &PrinterConfig| {
+        Box::new(SerialPrinterLink { printer: p.clone(), rt: tokio::runtime::Handle::current(), session: None })
+            as Box<dyn PrinterLink>
+    })
 }
