@@ -71,7 +71,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stage = dir.join("staging");
     std::fs::create_dir_all(&stage)?;
     std::fs::write(stage.join("astronaut.jpg"), SAMPLE_PHOTO)?;
-    let shade = crate::mesh::shapes::cone(32.0, 24.0, 40.0, 96, 12);
+    let shade = crate::mesh::shapes::cone(32.0, 24.0, 40.0, 256, 80);
     crate::mesh::io::write_stl(&stage.join("astronaut.stl"), &shade)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;

@@ -32,6 +32,25 @@ impl SerialPrinterLink {
     }
 }
 
+impl SerialPrinterLink {
+    /// A print stopped for shutdown left the printer paused holding the job; the host's resume does
+    /// not unpause, so send `M6006` (resume) as a plain command first.
+    fn unpause_if_paused(&mut self, print_id: &str) -> Result<(), PrintFailure> {
+        let rt = self.rt.clone();
+        let session = self.session()?;
+        let st = rt.block_on(session.status()).map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
+        if st.job.as_deref() != Some(print_id) || st.state != "paused" {
+            return Ok(());
+        }
+        self.session = None; // the port is exclusive: close it for the command sender
+        let port = self.port();
+        let opts = crate::printer::gcode::SendOptions::default();
+        rt.block_on(crate::printer::gcode::send_gcode(&port, self.printer.baud, &["M6006".to_string()], &opts, |_, _| {}))
+            .map_err(|e| PrintFailure { reason: format!("unpausing: {e}"), last_finished: st.last_finished })?;
+        Ok(())
+    }
+}
+
 impl PrinterLink for SerialPrinterLink {
     fn print(
         &mut self,
@@ -44,6 +63,9 @@ impl PrinterLink for SerialPrinterLink {
             .map_err(|e| PrintFailure { reason: format!("{e:#}"), last_finished: None })?;
         let rt = self.rt.clone();
         let port = self.port();
+        if from > 0 {
+            self.unpause_if_paused(&job.print_id)?;
+        }
         let session = self.session()?;
         events(PrintEvent::Connected(format!("{port}: {}", session.capabilities().to_line())));
         let start = if from > 0 { Start::Resume } else { Start::Beginning };
@@ -91,7 +113,22 @@ impl PrinterLink for SerialPrinterLink {
                 self.session = None;
                 Ok(PrintOutcome::Stopped { last_finished: last })
             }
-            Some(Ok(host::PrintOutcome::Finished { .. })) => Ok(PrintOutcome::Finished),
+            Some(Ok(host::PrintOutcome::Finished { .. })) => {
+                // A new connection per job: a session reused after a finished job was seen to
+                // report the next job finished at once.
+                self.session = None;
+                // Done means every layer reported finished, not just the host's word.
+                match last {
+                    Some(l) if l + 1 == job.layers => Ok(PrintOutcome::Finished),
+                    _ => Err(PrintFailure {
+                        reason: format!(
+                            "the printer reported {} finished after layer {last:?} of {}",
+                            job.print_id, job.layers
+                        ),
+                        last_finished: last,
+                    }),
+                }
+            }
             Some(Ok(host::PrintOutcome::Interrupted { last_finished, reason })) => {
                 self.session = None;
                 Ok(PrintOutcome::Interrupted { last_finished: last_finished.or(last), reason })
