@@ -204,3 +204,23 @@ impl JobPipeline for RealPipeline {
         Ok(Sliced { layers: s.layers, print_time_s: s.print_time_s })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn example_config_profiles_materials_and_overrides_resolve() {
+        let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/lampshade.toml"));
+        let cfg = crate::farm::config::Config::load(path).unwrap();
+        let p = RealPipeline::new(&cfg).unwrap();
+        let saturn = &cfg.printers[0];
+        assert_eq!(saturn.slice_profile(), "saturn3-ultra@saturn-1");
+        assert_eq!(p.profiles.printer(&saturn.slice_profile()).unwrap().z_max_mm, 240.0);
+        assert_eq!(p.profiles.printer("mars4-ultra").unwrap().z_max_mm, 160.0);
+        assert_eq!(p.profiles.material("clear").unwrap().exposure_s, 2.8);
+        let mut bad = cfg.clone();
+        bad.printers[1].material = "unobtainium".into();
+        assert!(RealPipeline::new(&bad).unwrap_err().contains("mars-1"));
+    }
+}

@@ -22,10 +22,24 @@ impl SerialPrinterLink {
     fn session(&mut self) -> Result<&mut PrintSession, PrintFailure> {
         if self.session.is_none() {
             let port = self.port();
-            let s = self
-                .rt
-                .block_on(PrintSession::connect(&port, self.printer.baud, ConnectOptions::default()))
-                .map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
+            // A session just dropped releases the port from its own threads: wait briefly for it.
+            let t0 = std::time::Instant::now();
+            let s = loop {
+                match self.rt.block_on(PrintSession::connect(&port, self.printer.baud, ConnectOptions::default())) {
+                    Ok(s) => break s,
+                    Err(host::HostError::Open(crate::printer::link::OpenError::Busy { .. }))
+                        if t0.elapsed() < Duration::from_secs(5) =>
+                    {
+                        std::thread::sleep(Duration::from_millis(100))
+                    }
+                    // A host that died mid-frame (daemon killed) leaves the printer parsing a
+                    // partial frame; later attempts find it back in sync.
+                    Err(host::HostError::NoProtocol { .. }) if t0.elapsed() < Duration::from_secs(10) => {
+                        std::thread::sleep(Duration::from_millis(500))
+                    }
+                    Err(e) => return Err(PrintFailure { reason: e.to_string(), last_finished: None }),
+                }
+            };
             self.session = Some(s);
         }
         Ok(self.session.as_mut().expect("session"))
