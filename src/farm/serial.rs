@@ -32,10 +32,11 @@ impl SerialPrinterLink {
                     {
                         std::thread::sleep(Duration::from_millis(100))
                     }
-                    // A host that died mid-frame (daemon killed) leaves the printer parsing a
-                    // partial frame; later attempts find it back in sync.
-                    Err(host::HostError::NoProtocol { .. }) if t0.elapsed() < Duration::from_secs(10) => {
-                        std::thread::sleep(Duration::from_millis(500))
+                    // A host that died mid-frame (daemon killed) leaves the printer inside a
+                    // partial frame until its transfer timeout (5 s of silence); stay quiet that
+                    // long, then try again.
+                    Err(host::HostError::NoProtocol { .. }) if t0.elapsed() < Duration::from_secs(15) => {
+                        std::thread::sleep(Duration::from_secs(6))
                     }
                     Err(e) => return Err(PrintFailure { reason: e.to_string(), last_finished: None }),
                 }
@@ -47,6 +48,13 @@ impl SerialPrinterLink {
 }
 
 impl SerialPrinterLink {
+    /// Close the session, waiting until the (exclusively held) port is released.
+    fn close_session(&mut self) {
+        if let Some(s) = self.session.take() {
+            self.rt.block_on(s.close());
+        }
+    }
+
     /// A print stopped for shutdown left the printer paused holding the job; the host's resume does
     /// not unpause, so send `M6006` (resume) as a plain command first.
     fn unpause_if_paused(&mut self, print_id: &str) -> Result<(), PrintFailure> {
@@ -56,7 +64,7 @@ impl SerialPrinterLink {
         if st.job.as_deref() != Some(print_id) || st.state != "paused" {
             return Ok(());
         }
-        self.session = None; // the port is exclusive: close it for the command sender
+        self.close_session(); // the port is exclusive: close it for the command sender
         let port = self.port();
         let opts = crate::printer::gcode::SendOptions::default();
         rt.block_on(crate::printer::gcode::send_gcode(&port, self.printer.baud, &["M6006".to_string()], &opts, |_, _| {}))
@@ -124,13 +132,13 @@ impl PrinterLink for SerialPrinterLink {
         match result {
             None => {
                 // Leave the printer paused, holding the job, for the next start to resume.
-                self.session = None;
+                self.close_session();
                 Ok(PrintOutcome::Stopped { last_finished: last })
             }
             Some(Ok(host::PrintOutcome::Finished { .. })) => {
                 // A new connection per job: a session reused after a finished job was seen to
                 // report the next job finished at once.
-                self.session = None;
+                self.close_session();
                 // Done means every layer reported finished, not just the host's word.
                 match last {
                     Some(l) if l + 1 == job.layers => Ok(PrintOutcome::Finished),
@@ -144,25 +152,25 @@ impl PrinterLink for SerialPrinterLink {
                 }
             }
             Some(Ok(host::PrintOutcome::Interrupted { last_finished, reason })) => {
-                self.session = None;
+                self.close_session();
                 Ok(PrintOutcome::Interrupted { last_finished: last_finished.or(last), reason })
             }
             Some(Ok(host::PrintOutcome::Cancelled { last_finished })) => {
                 Err(PrintFailure { reason: "cancelled".into(), last_finished: last_finished.or(last) })
             }
             Some(Ok(host::PrintOutcome::Failed { reason, last_finished })) => {
-                self.session = None;
+                self.close_session();
                 Err(PrintFailure { reason, last_finished: last_finished.or(last) })
             }
             Some(Err(host::HostError::ResumeRefused { job, printer })) => {
-                self.session = None;
+                self.close_session();
                 Ok(PrintOutcome::Interrupted {
                     last_finished: last,
                     reason: format!("the printer no longer holds {job} ({printer})"),
                 })
             }
             Some(Err(e)) => {
-                self.session = None;
+                self.close_session();
                 Err(PrintFailure { reason: e.to_string(), last_finished: last })
             }
         }
