@@ -109,7 +109,7 @@ fn mock_printer_refuses_bad_arguments_clearly() {
     let out =
         Command::new(BIN).args(["mock-printer", "--link", "/tmp/x", "--printer", "nope"]).output().unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown printer `nope`"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no printer named `nope`"));
     let out = Command::new(BIN)
         .args(["mock-printer", "--link", "/tmp/x", "--faults", "drop-ack=7"])
         .output()

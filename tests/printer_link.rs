@@ -167,6 +167,24 @@ fn a_disconnect_mid_job_reconnects_and_resumes_without_repeating_or_skipping() {
 }
 
 #[test]
+fn a_printer_that_stalls_is_reported_silent_and_the_job_goes_on_intact() {
+    // 3 s of silence: longer than the host's 2 s command timeout, so it must notice and say so.
+    let (outcome, events, got, want, m, _d) = faulty_job("stall-at=8,stall-s=3", 14, 24, "stall");
+    assert_eq!(outcome, PrintOutcome::Finished { layers: 24 });
+    assert_eq!(m.stats().stalls, 1);
+    assert_eq!(got, want, "no layer exposed twice or skipped");
+    let silent = events.iter().position(|e| matches!(e, PrintEvent::NotAnswering { .. }));
+    let back = events
+        .iter()
+        .rposition(|e| matches!(e, PrintEvent::Answering { .. } | PrintEvent::Reconnected { .. }));
+    let (Some(silent), Some(back)) = (silent, back) else { panic!("stall not reported: {events:?}") };
+    assert!(silent < back, "{events:?}");
+    if let PrintEvent::NotAnswering { silent, .. } = &events[silent] {
+        assert!(*silent >= Duration::from_secs(2), "{silent:?}");
+    }
+}
+
+#[test]
 fn a_reboot_mid_job_ends_it_interrupted_at_the_last_finished_layer() {
     let (outcome, _events, got, want, m, _d) = faulty_job("reboot-at=17", 14, 40, "boot");
     assert_eq!(m.stats().reboots, 1);

@@ -1,6 +1,7 @@
 //! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal.
 
-use crate::printer::mock::{mock_model, Faults, MockOptions, MockPrinter, MOCK_MODELS};
+use crate::printer::mock::{Faults, MockModel, MockOptions, MockPrinter};
+use crate::slice::profile::{load_profiles, PrinterProfile};
 use anyhow::Context;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -13,9 +14,12 @@ pub struct Args {
     /// Where to place the symlink to the pty the host opens (e.g. /tmp/printer0).
     #[arg(long)]
     pub link: PathBuf,
-    /// Printer model to announce (saturn3-ultra, mars4-ultra, photon-mono-m5s, generic-4k).
+    /// Printer profile to pretend to be (see `lampshade printers`): resolution, pitch and Z announced.
     #[arg(long, default_value = "saturn3-ultra")]
     pub printer: String,
+    /// Config whose `[profiles.*]` override and extend the built-in printer profiles.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Multiply every motion and exposure time by this (1 = real speed, 0 = instant).
     #[arg(long, default_value_t = 1.0)]
     pub time_scale: f64,
@@ -44,10 +48,15 @@ pub struct Args {
 
 /// Run `lampshade mock-printer` until SIGINT or SIGTERM.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let model = mock_model(&args.printer).with_context(|| {
-        let names: Vec<_> = MOCK_MODELS.iter().map(|m| m.name).collect();
-        format!("unknown printer `{}` (known: {})", args.printer, names.join(", "))
+    let text = match &args.config {
+        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        None => None,
+    };
+    let profiles = load_profiles(text.as_deref()).with_context(|| match &args.config {
+        Some(p) => format!("printer profiles in {}", p.display()),
+        None => "built-in profiles".into(),
     })?;
+    let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);
     }
@@ -59,7 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let faults = Faults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
     let mut o = MockOptions::new(&args.link);
-    o.model = model;
+    o.model = model.clone();
     o.time_scale = args.time_scale;
     o.journal = args.journal;
     o.baud_limit = args.baud_limit;
@@ -74,11 +83,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut m = MockPrinter::spawn(o)?;
     let target = std::fs::read_link(&args.link).map(|p| p.display().to_string()).unwrap_or_default();
     eprintln!(
-        "mock printer {} ({}x{} px, {} µm) on {} → {target}",
+        "mock printer {} ({}x{} px, {}x{} µm, Z {} mm) on {} → {target}",
         model.name,
         model.resolution.0,
         model.resolution.1,
-        model.pitch_um,
+        model.pitch_um.0,
+        model.pitch_um.1,
+        model.z_max_mm,
         args.link.display()
     );
     while !stop.load(Ordering::Relaxed) && m.is_running() {
@@ -91,4 +102,40 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         s.layers_executed, s.gcode_lines, s.bytes_in, s.frames_bad, s.starved
     );
     Ok(())
+}
+
+/// What the mock announces for the slicer profile `key`: the same display and Z the slicer used.
+fn mock_model(key: &str, p: &PrinterProfile) -> MockModel {
+    let [px, py] = p.pitch_mm();
+    // Round to 0.001 µm so a pitch like 153.36 mm / 8520 px prints as 18, not 17.999999.
+    let um = |mm: f64| ((mm * 1e6).round() / 1e3) as f32;
+    MockModel {
+        // The key, not the display name: the `cap:` line is space-separated.
+        name: key.chars().map(|c| if c.is_ascii_graphic() { c } else { '_' }).collect(),
+        resolution: (p.resolution_px[0], p.resolution_px[1]),
+        pitch_um: (um(px), um(py)),
+        z_max_mm: p.z_max_mm as f32,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slice::profile::Profiles;
+
+    #[test]
+    fn the_mock_announces_the_slicer_profile() {
+        let p = Profiles::builtin();
+        for (key, prof) in &p.printers {
+            let m = mock_model(key, prof);
+            assert_eq!(m.name, *key);
+            assert_eq!([m.resolution.0, m.resolution.1], prof.resolution_px);
+            let [px, py] = prof.pitch_mm();
+            assert!((m.pitch_um.0 as f64 - px * 1e3).abs() < 1e-3, "{key}: {m:?}");
+            assert!((m.pitch_um.1 as f64 - py * 1e3).abs() < 1e-3, "{key}: {m:?}");
+            assert_eq!(m.z_max_mm as f64, prof.z_max_mm);
+        }
+        let s = mock_model("saturn3-ultra", p.printer("saturn3-ultra").unwrap());
+        assert_eq!(s.pitch_um, (19.0, 24.0));
+    }
 }

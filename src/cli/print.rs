@@ -23,23 +23,40 @@ pub struct Args {
 
 /// Run `lampshade print`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let job = crate::slice::format::goo::open_job(&args.job)?;
+    let reader = crate::slice::format::goo::GooReader::open(&args.job)?;
+    let job_res = (reader.header().x_resolution as u32, reader.header().y_resolution as u32);
+    let job: Box<dyn crate::printer::job::LayerSource> = Box::new(reader);
     let job_id = job_id_for(&args.job);
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
         let mut session = PrintSession::connect(&args.port, args.baud, ConnectOptions::default()).await?;
         let c = session.capabilities().clone();
         eprintln!(
-            "printer {} ({}) on {}: {}x{} px at {} µm, {} layer slots, {} B frames",
+            "printer {} ({}) on {}: {}x{} px at {}x{} µm, {} layer slots, {} B frames",
             c.printer,
             c.firmware,
             args.port,
             c.resolution.0,
             c.resolution.1,
-            c.pitch_um,
+            c.pitch_um.0,
+            c.pitch_um.1,
             c.slots,
             c.max_payload
         );
+        // A mask for another display would print garbage: refuse before sending anything.
+        if c.resolution != job_res {
+            session.close().await;
+            anyhow::bail!(
+                "{}: sliced for a {}x{} display, but the printer on {} has {}x{} (printer {}); slice it for this printer",
+                args.job.display(),
+                job_res.0,
+                job_res.1,
+                args.port,
+                c.resolution.0,
+                c.resolution.1,
+                c.printer
+            );
+        }
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let (control, control_rx) = control_channel();
         let ctrl = control.clone();
@@ -127,6 +144,12 @@ fn report(e: &PrintEvent) {
                 "reconnected: printer finished layer {}, sending from layer {next}",
                 fmt_layer(*last_finished)
             )
+        }
+        PrintEvent::NotAnswering { waiting_for, silent } => {
+            eprintln!("printer not answering for {:.1} s (waiting for {waiting_for})", silent.as_secs_f64())
+        }
+        PrintEvent::Answering { silent } => {
+            eprintln!("printer answering again after {:.1} s of silence", silent.as_secs_f64())
         }
         PrintEvent::LayerSent { .. } | PrintEvent::LayerStarted(_) | PrintEvent::FrameResent { .. } => {}
     }

@@ -90,6 +90,14 @@ pub enum HostError {
     /// The printer stopped answering a command.
     #[error("no answer to `{0}` after re-syncing")]
     NoAnswer(String),
+    /// The printer went silent: no line at all for this long while a command waited.
+    #[error("printer silent for {waited_ms} ms (no answer to `{cmd}`)")]
+    Silent {
+        /// The command left unanswered.
+        cmd: String,
+        /// How long nothing was heard.
+        waited_ms: u128,
+    },
     /// A resume was asked for but the printer does not hold this job.
     #[error("cannot resume job {job}: the printer holds {printer}")]
     ResumeRefused {
@@ -235,6 +243,18 @@ pub enum PrintEvent {
     Resumed,
     /// The printer reported a fault; the job is paused until resumed.
     PrinterError(String),
+    /// The printer stopped answering (a hung firmware, a stalled line); the host keeps trying.
+    NotAnswering {
+        /// What the host was waiting for.
+        waiting_for: String,
+        /// How long it has heard nothing.
+        silent: Duration,
+    },
+    /// The printer answers again after [`PrintEvent::NotAnswering`].
+    Answering {
+        /// How long it was silent.
+        silent: Duration,
+    },
     /// The line was lost; retrying.
     Reconnecting {
         /// Attempt number.
@@ -275,6 +295,10 @@ struct Conn {
     next_line: u32,
     seq: u16,
     caps: Capabilities,
+    /// When the printer last said anything.
+    last_heard: Instant,
+    /// Whether [`PrintEvent::NotAnswering`] went out and no line came since.
+    silent_reported: bool,
 }
 
 /// Job state as the reports tell it.
@@ -289,6 +313,10 @@ struct Tracker {
     t0: std::time::Instant,
     finished_this_session: u32,
     first_finish: Option<std::time::Instant>,
+    /// Printer seconds of each layer (0 until sent), for the ETA.
+    layer_s: Vec<f64>,
+    /// Printer seconds of the layers finished after `first_finish`.
+    nominal_since_first: f64,
     bytes_sent: u64,
     link_busy: Duration,
     events: EventSender,
@@ -313,14 +341,12 @@ impl Tracker {
                     self.started = self.started.max(index + 1);
                     self.finished_this_session += 1;
                     let now = std::time::Instant::now();
+                    if self.first_finish.is_some() {
+                        self.nominal_since_first += self.layer_s.get(*index as usize).copied().unwrap_or(0.0);
+                    }
                     let first = *self.first_finish.get_or_insert(now);
                     let done = index + 1;
-                    let remaining = self.total.saturating_sub(done);
-                    let eta = (self.finished_this_session > 1).then(|| {
-                        let per =
-                            now.duration_since(first).as_secs_f64() / (self.finished_this_session - 1) as f64;
-                        Duration::from_secs_f64(per * remaining as f64)
-                    });
+                    let eta = self.eta(*index, now.duration_since(first));
                     let busy = self.link_busy.as_secs_f64();
                     self.emit(PrintEvent::LayerFinished(Progress {
                         layer: done,
@@ -344,6 +370,35 @@ impl Tracker {
             _ => return false,
         }
         true
+    }
+
+    /// Time left after layer `done_index` finished, `wall` after the first finish this session.
+    ///
+    /// The printer's own layer times (bottom layers are several times longer) scaled by how fast
+    /// it really went (a time-scaled mock, waits for data); layers not yet read count as the last
+    /// one sent (after the bottom and transition layers, a job's layers take the same time).
+    fn eta(&self, done_index: u32, wall: Duration) -> Option<Duration> {
+        if self.finished_this_session < 2 {
+            return None;
+        }
+        let remaining = self.total.saturating_sub(done_index + 1) as f64;
+        if self.nominal_since_first <= 0.0 {
+            // No layer times known (all finished layers were sent by an earlier session).
+            let per = wall.as_secs_f64() / (self.finished_this_session - 1) as f64;
+            return Some(Duration::from_secs_f64(per * remaining));
+        }
+        let last_known = self.layer_s[..self.next_to_send.min(self.total) as usize]
+            .iter()
+            .rev()
+            .find(|&&s| s > 0.0)
+            .copied()
+            .unwrap_or(0.0);
+        let left: f64 = self.layer_s[(done_index + 1).min(self.total) as usize..]
+            .iter()
+            .map(|&s| if s > 0.0 { s } else { last_known })
+            .sum();
+        let rate = wall.as_secs_f64() / self.nominal_since_first;
+        Some(Duration::from_secs_f64((left * rate).max(0.0)))
     }
 
     fn sync(&mut self, st: &PrinterStatus, slots: u32) {
@@ -410,7 +465,9 @@ impl PrintSession {
             return Err(HostError::Job("the job has no layers".into()));
         }
         let mut tr = Tracker::new(total, events);
-        tr.emit(link_check(job.as_mut(), self.baud)?);
+        let payload =
+            self.opts.frame_payload.min(self.conn.caps.max_payload).clamp(64, MAX_FRAME_PAYLOAD as u32);
+        tr.emit(link_check(job.as_mut(), self.baud, payload)?);
         let slots = self.conn.caps.slots;
         match start {
             Start::Beginning => {
@@ -441,6 +498,14 @@ impl PrintSession {
                 }
                 Err(HostError::Cancelled) => {
                     return Ok(self.cancel_job(&mut tr).await);
+                }
+                // A silent printer is treated like a lost line: reopen, re-sync from its status and
+                // go on; a printer that never answers again fails the job when reconnecting gives up.
+                Err(e @ HostError::Silent { .. }) => {
+                    match self.reconnect(&mut tr, &job_id, e.to_string()).await {
+                        Ok(()) => {}
+                        Err(outcome) => return Ok(outcome),
+                    }
                 }
                 Err(HostError::Lost(why)) => match self.reconnect(&mut tr, &job_id, why).await {
                     Ok(()) => {}
@@ -567,6 +632,9 @@ impl PrintSession {
                 self.conn.send_layer(&layer, tr, control, &self.opts).await?;
                 tr.link_busy += t.elapsed();
                 tr.bytes_sent += layer.mask.len() as u64;
+                if let Some(s) = tr.layer_s.get_mut(index as usize) {
+                    *s = layer_seconds(&layer);
+                }
                 tr.next_to_send = index + 1;
                 tr.emit(PrintEvent::LayerSent { index, bytes: layer.mask.len() });
                 idle_since = Instant::now();
@@ -574,11 +642,12 @@ impl PrintSession {
             }
             // Nothing to send: wait for a report or a control request.
             let deadline = Instant::now() + Duration::from_millis(500);
+            let events = tr.events.clone();
             tokio::select! {
                 c = control.recv() => {
                     if let Some(c) = c { tr.pending.push_back(c); }
                 }
-                m = self.conn.next_msg(deadline) => {
+                m = self.conn.next_msg(deadline, &events) => {
                     if let Some(m) = m? {
                         tr.on_report(&m, self.conn.caps.boot_id);
                     }
@@ -607,6 +676,8 @@ impl Tracker {
             t0: std::time::Instant::now(),
             finished_this_session: 0,
             first_finish: None,
+            layer_s: vec![0.0; total as usize],
+            nominal_since_first: 0.0,
             bytes_sent: 0,
             link_busy: Duration::ZERO,
             events,
@@ -620,26 +691,35 @@ impl Tracker {
     }
 }
 
-/// Compare what the job needs with what the line carries, from a sample of layers.
-fn link_check(job: &mut dyn LayerSource, baud: u32) -> Result<PrintEvent, HostError> {
+/// Bytes a layer announcement (`M6001 …` with number and checksum) and its `ok` cost on the line.
+const ANNOUNCE_BYTES: f64 = 120.0;
+
+/// Compare what the job needs with what the line carries, from a sample of the job's own layers
+/// (every layer of a job up to 64 layers): their mask sizes, framed at `payload` bytes a frame,
+/// against the time the printer spends on each.
+fn link_check(job: &mut dyn LayerSource, baud: u32, payload: u32) -> Result<PrintEvent, HostError> {
     let total = job.layer_count();
-    let samples = total.min(32);
-    let (mut bytes, mut secs, mut worst) = (0f64, 0f64, 0f64);
+    let samples = total.min(64);
+    let payload = payload.max(1) as f64;
+    let (mut bytes, mut wire, mut secs, mut worst) = (0f64, 0f64, 0f64, 0f64);
     for s in 0..samples {
         let i = (s as u64 * total as u64 / samples as u64) as u32;
         let l = job.layer(i).map_err(|e| HostError::Job(format!("layer {i}: {e:#}")))?;
         let d = layer_seconds(&l).max(0.05);
-        bytes += l.mask.len() as f64;
+        let m = l.mask.len() as f64;
+        bytes += m;
+        wire += m + (m / payload).ceil() * (FRAME_HEADER_LEN + FRAME_TRAILER_LEN) as f64 + ANNOUNCE_BYTES;
         secs += d;
-        worst = f64::max(worst, l.mask.len() as f64 / d);
+        worst = f64::max(worst, m / d);
     }
     let needed = if secs > 0.0 { bytes / secs } else { 0.0 };
-    // 8N1 is 10 bits a byte; frames and acks cost about 1 % more.
-    let line = baud as f64 / 10.0 * 0.99;
+    // 8N1 is 10 bits a byte; of those, the share that is mask (frame headers, CRCs, announcements
+    // cost the rest; acks travel the other way).
+    let line = baud as f64 / 10.0 * if wire > 0.0 { bytes / wire } else { 1.0 };
     let too_slow = needed > line;
     let mean_layer = bytes / samples.max(1) as f64;
     let mean_time = secs / samples.max(1) as f64;
-    let message = if too_slow {
+    let mut message = if too_slow {
         format!(
             "link too slow: layers average {:.1} KB every {:.1} s, needing {:.1} KB/s; {} baud carries {:.1} KB/s, so the printer will wait about {:.1} s per layer",
             mean_layer / 1e3,
@@ -660,6 +740,12 @@ fn link_check(job: &mut dyn LayerSource, baud: u32) -> Result<PrintEvent, HostEr
             100.0 * needed / line
         )
     };
+    if !too_slow && worst > line {
+        message.push_str(&format!(
+            "; the busiest layer needs {:.1} KB/s, more than the line, so the printer may wait where such layers run longer than its slots hold",
+            worst / 1e3
+        ));
+    }
     Ok(PrintEvent::LinkCheck { needed_bps: needed, worst_bps: worst, line_bps: line, too_slow, message })
 }
 
@@ -695,13 +781,15 @@ impl Conn {
                 firmware: String::new(),
                 printer: String::new(),
                 resolution: (0, 0),
-                pitch_um: 0.0,
+                pitch_um: (0.0, 0.0),
                 z_max_mm: 0.0,
                 slots: 0,
                 max_payload: 0,
                 window: 0,
                 boot_id: 0,
             },
+            last_heard: Instant::now(),
+            silent_reported: false,
         };
         c.handshake(port, opts).await?;
         Ok(c)
@@ -755,14 +843,31 @@ impl Conn {
         Err(HostError::NoProtocol { port: port.to_string(), waited_ms: t0.elapsed().as_millis(), heard })
     }
 
-    async fn next_msg(&mut self, deadline: Instant) -> Result<Option<PrinterMsg>, HostError> {
+    async fn next_msg(
+        &mut self,
+        deadline: Instant,
+        events: &EventSender,
+    ) -> Result<Option<PrinterMsg>, HostError> {
         match self.link.recv_until(deadline).await {
             None => Ok(None),
             Some(LinkEvent::Closed(why)) => Err(HostError::Lost(why)),
             Some(LinkEvent::Line(l)) => {
                 tracing::trace!(line = %l, "printer");
+                if std::mem::take(&mut self.silent_reported) {
+                    let _ = events.send(PrintEvent::Answering { silent: self.last_heard.elapsed() });
+                }
+                self.last_heard = Instant::now();
                 Ok(Some(PrinterMsg::parse(&l)))
             }
+        }
+    }
+
+    /// Report once that the printer has said nothing for `threshold` although we wait for it.
+    fn note_silence(&mut self, tr: &Tracker, waiting_for: &str, threshold: Duration) {
+        let silent = self.last_heard.elapsed();
+        if !self.silent_reported && silent >= threshold {
+            self.silent_reported = true;
+            tr.emit(PrintEvent::NotAnswering { waiting_for: waiting_for.to_string(), silent });
         }
     }
 
@@ -791,9 +896,14 @@ impl Conn {
         self.link.send_line(&numbered_line(n, cmd));
         let mut deadline = Instant::now() + opts.command_timeout;
         loop {
-            let Some(m) = self.next_msg(deadline).await? else {
+            let Some(m) = self.next_msg(deadline, &tr.events).await? else {
                 timeouts += 1;
+                self.note_silence(tr, cmd, opts.command_timeout);
                 if timeouts > 3 {
+                    let waited_ms = self.last_heard.elapsed().as_millis();
+                    if waited_ms >= opts.command_timeout.as_millis() {
+                        return Err(HostError::Silent { cmd: cmd.to_string(), waited_ms });
+                    }
                     return Err(HostError::NoAnswer(cmd.to_string()));
                 }
                 // Lost ok: bring the printer back to command mode at our line number and resend.
@@ -854,7 +964,7 @@ impl Conn {
     /// Wait up to `grace` for an `ok` that belongs to a resend request.
     async fn swallow_ok(&mut self, tr: &mut Tracker, grace: Duration) -> Result<(), HostError> {
         let deadline = Instant::now() + grace;
-        while let Some(m) = self.next_msg(deadline).await? {
+        while let Some(m) = self.next_msg(deadline, &tr.events).await? {
             if tr.on_report(&m, self.caps.boot_id) {
                 continue;
             }
@@ -866,7 +976,7 @@ impl Conn {
     }
 
     async fn drain_until_quiet(&mut self, tr: &mut Tracker, quiet: Duration) -> Result<(), HostError> {
-        while let Some(m) = self.next_msg(Instant::now() + quiet).await? {
+        while let Some(m) = self.next_msg(Instant::now() + quiet, &tr.events).await? {
             tr.on_report(&m, self.caps.boot_id);
         }
         Ok(())
@@ -970,7 +1080,14 @@ impl Conn {
                     self.link.send(std::mem::take(&mut buf));
                 }
                 let deadline = flight.front().map_or(Instant::now() + backstop, |(_, _, t)| *t + backstop);
-                let Some(m) = self.next_msg(deadline).await? else {
+                let Some(m) = self.next_msg(deadline, &tr.events).await? else {
+                    let waiting_for = format!("acks for layer {}", layer.index);
+                    self.note_silence(tr, &waiting_for, opts.command_timeout);
+                    // As long as a command would wait for its ok through all its re-syncs.
+                    let waited_ms = self.last_heard.elapsed().as_millis();
+                    if waited_ms > 4 * opts.command_timeout.as_millis() {
+                        return Err(HostError::Silent { cmd: waiting_for, waited_ms });
+                    }
                     // Backstop: the oldest frame (or its ack) vanished; resend it.
                     if let Some((_, k, _)) = flight.pop_front() {
                         frames[k].in_flight = None;
@@ -1056,19 +1173,51 @@ mod tests {
         // 11 s per layer; 200 KB per layer needs 18.2 KB/s, 115200 baud carries 11.4 KB/s.
         let mut job = layers(10, 200_000);
         let PrintEvent::LinkCheck { too_slow, needed_bps, line_bps, message, .. } =
-            link_check(&mut job, 115200).unwrap()
+            link_check(&mut job, 115200, 4096).unwrap()
         else {
             panic!()
         };
         assert!(too_slow);
         assert!((needed_bps - 200_000.0 / 11.0).abs() < 1.0, "{needed_bps}");
-        assert!((line_bps - 11_404.8).abs() < 1.0, "{line_bps}");
+        // 49 frames of 18 bytes' framing and one announcement per 200 KB layer.
+        let wire = 200_000.0 + 49.0 * 18.0 + ANNOUNCE_BYTES;
+        assert!((line_bps - 11_520.0 * 200_000.0 / wire).abs() < 1.0, "{line_bps}");
         assert!(
             message.contains("link too slow") && message.contains("18.2 KB/s") && message.contains("115200"),
             "{message}"
         );
-        let PrintEvent::LinkCheck { too_slow, .. } = link_check(&mut job, 921600).unwrap() else { panic!() };
+        let PrintEvent::LinkCheck { too_slow, .. } = link_check(&mut job, 921600, 4096).unwrap() else {
+            panic!()
+        };
         assert!(!too_slow);
+        // Framing counts: 230400 baud carries the 18.2 KB/s in 4 KiB frames, not in 64-byte ones
+        // (18 bytes of framing each: 78 % of the line is mask).
+        let PrintEvent::LinkCheck { too_slow, .. } = link_check(&mut job, 230400, 4096).unwrap() else {
+            panic!()
+        };
+        assert!(!too_slow);
+        let PrintEvent::LinkCheck { too_slow, line_bps, .. } = link_check(&mut job, 230400, 64).unwrap()
+        else {
+            panic!()
+        };
+        assert!(too_slow && line_bps < 23_040.0 * 0.8, "{line_bps}");
+    }
+
+    #[test]
+    fn eta_weighs_the_remaining_layers_by_their_own_times() {
+        // 2 bottom layers of 40 s, then 8 normal ones of 10 s; the printer runs at 1/100 speed.
+        let (tx, _rx) = mpsc::unbounded_channel();
+        let mut tr = Tracker::new(10, tx);
+        tr.layer_s[..2].fill(40.0);
+        tr.layer_s[2..4].fill(10.0);
+        tr.next_to_send = 4;
+        let boot = 0;
+        tr.on_report(&PrinterMsg::LayerDone { index: 0, free: 3 }, boot);
+        tr.on_report(&PrinterMsg::LayerDone { index: 1, free: 3 }, boot);
+        // After layer 1 (40 s nominal) in 0.4 s wall: 8 layers of 10 s left (unsent ones count as
+        // the last sent), so 80 s nominal = 0.8 s wall, not 8 × 0.4 s.
+        let eta = tr.eta(1, Duration::from_millis(400)).unwrap().as_secs_f64();
+        assert!((eta - 0.8).abs() < 1e-9, "{eta}");
     }
 
     #[test]

@@ -21,32 +21,27 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// A printer model the mock can pretend to be.
+/// The printer the mock pretends to be: what it announces in its `cap:` line.
 ///
-/// Private lookup until the slicer's printer profiles are merged; the lead may point this at them.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Plain data: the CLI fills it from the slicer's printer profiles (one source of truth), so the
+/// printer link itself knows no profiles.
+#[derive(Debug, Clone, PartialEq)]
 pub struct MockModel {
-    /// Profile name.
-    pub name: &'static str,
+    /// Model name (one word: it goes into the space-separated `cap:` line).
+    pub name: String,
     /// Display pixels (x, y).
     pub resolution: (u32, u32),
-    /// Pixel pitch, µm.
-    pub pitch_um: f32,
+    /// Pixel pitch (x, y), µm.
+    pub pitch_um: (f32, f32),
     /// Z travel, mm.
     pub z_max_mm: f32,
 }
 
-/// The models `--printer` knows.
-pub const MOCK_MODELS: &[MockModel] = &[
-    MockModel { name: "saturn3-ultra", resolution: (11520, 5120), pitch_um: 19.0, z_max_mm: 260.0 },
-    MockModel { name: "mars4-ultra", resolution: (8520, 4320), pitch_um: 18.0, z_max_mm: 175.0 },
-    MockModel { name: "photon-mono-m5s", resolution: (11520, 5120), pitch_um: 19.0, z_max_mm: 200.0 },
-    MockModel { name: "generic-4k", resolution: (3840, 2400), pitch_um: 50.0, z_max_mm: 150.0 },
-];
-
-/// Look a model up by name.
-pub fn mock_model(name: &str) -> Option<MockModel> {
-    MOCK_MODELS.iter().copied().find(|m| m.name == name)
+impl Default for MockModel {
+    /// A plainly fictitious test device, so library users who do not care get something valid.
+    fn default() -> Self {
+        MockModel { name: "mock".into(), resolution: (1920, 1080), pitch_um: (50.0, 50.0), z_max_mm: 100.0 }
+    }
 }
 
 /// Faults to inject. Every layer-triggered fault fires once.
@@ -62,6 +57,10 @@ pub struct Faults {
     pub reboot_at: Option<u32>,
     /// Raise a printer fault (`Error:fault resin low`) after this layer finished.
     pub error_at: Option<u32>,
+    /// Stall (read nothing, say nothing, execute nothing) after this layer finished.
+    pub stall_at: Option<u32>,
+    /// How long a stall lasts, real seconds (not scaled: the host's timeouts are real).
+    pub stall_s: f64,
     /// Probability of `busy:` keep-alives (with a short delay) before a command's `ok`.
     pub busy: f64,
     /// Probability that a good command line is answered with a resend request instead.
@@ -69,9 +68,10 @@ pub struct Faults {
 }
 
 impl Faults {
-    /// Parse `bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02,...`.
+    /// Parse `bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02,...`
+    /// (`stall-at=K` stalls 5 s unless `stall-s=S` says otherwise).
     pub fn parse(s: &str) -> Result<Faults, String> {
-        let mut f = Faults::default();
+        let mut f = Faults { stall_s: 5.0, ..Faults::default() };
         for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
             let (k, v) =
                 item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
@@ -92,9 +92,17 @@ impl Faults {
                 "disconnect-at" => f.disconnect_at = Some(layer(v)?),
                 "reboot-at" => f.reboot_at = Some(layer(v)?),
                 "error-at" => f.error_at = Some(layer(v)?),
+                "stall-at" => f.stall_at = Some(layer(v)?),
+                "stall-s" => {
+                    f.stall_s = v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|s| s.is_finite() && (0.0..=3600.0).contains(s))
+                        .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?
+                }
                 _ => {
                     return Err(format!(
-                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at)"
+                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, stall-at, stall-s)"
                     ))
                 }
             }
@@ -131,11 +139,11 @@ pub struct MockOptions {
 }
 
 impl MockOptions {
-    /// Defaults: saturn3-ultra, time scale 0.001, 4 slots, 4 KiB frames, window 8, no faults.
+    /// Defaults: the fictitious `mock` model, time scale 0.001, 4 slots, 4 KiB frames, window 8, no faults.
     pub fn new(link: impl Into<PathBuf>) -> Self {
         MockOptions {
             link: link.into(),
-            model: MOCK_MODELS[0],
+            model: MockModel::default(),
             time_scale: 0.001,
             journal: None,
             baud_limit: None,
@@ -194,6 +202,8 @@ pub struct MockStats {
     pub starved_s: f64,
     /// Longest single wait for data, printer seconds.
     pub starved_max_s: f64,
+    /// Stalls injected.
+    pub stalls: u32,
     /// Largest number of layers held in slots when a layer started (how far ahead the host was).
     pub max_ahead: u32,
     /// Sum over started layers of layers held ahead, for a mean.
@@ -446,6 +456,9 @@ struct Machine {
     bits_to_next_error: u64,
     last_input: Instant,
     faults_fired: (bool, bool, bool),
+    stall_fired: bool,
+    /// While stalled: until when.
+    stalled_until: Option<Instant>,
 }
 
 const RX_TIMEOUT: Duration = Duration::from_secs(5);
@@ -480,6 +493,8 @@ impl Machine {
             bits_to_next_error: 0,
             last_input: Instant::now(),
             faults_fired: (false, false, false),
+            stall_fired: false,
+            stalled_until: None,
             o,
         };
         m.bits_to_next_error = m.draw_error_gap();
@@ -490,7 +505,7 @@ impl Machine {
         Capabilities {
             proto: PROTOCOL_VERSION,
             firmware: "lampshade-mock".into(),
-            printer: self.o.model.name.into(),
+            printer: self.o.model.name.clone(),
             resolution: self.o.model.resolution,
             pitch_um: self.o.model.pitch_um,
             z_max_mm: self.o.model.z_max_mm,
@@ -507,6 +522,21 @@ impl Machine {
         self.say(&caps);
         let mut buf = vec![0u8; 16384];
         while !stop.load(Ordering::Relaxed) {
+            if let Some(until) = self.stalled_until {
+                // A hung firmware: input piles up in the pty, nothing is answered or exposed.
+                let now = Instant::now();
+                if now < until {
+                    std::thread::sleep((until - now).min(Duration::from_millis(20)));
+                    continue;
+                }
+                self.stalled_until = None;
+                // Its own timers stood still too: no transfer timed out, no starving counted.
+                if let Some(rx) = &mut self.rx {
+                    rx.last_activity = now;
+                }
+                self.starving_since = None;
+                self.last_input = now;
+            }
             self.step_exec();
             self.check_rx_timeout();
             self.publish();
@@ -1037,6 +1067,11 @@ impl Machine {
                 }
             }
             self.say("Error:fault resin low");
+        }
+        if f.stall_at == Some(index) && !self.stall_fired {
+            self.stall_fired = true;
+            self.local.stalls += 1;
+            self.stalled_until = Some(Instant::now() + Duration::from_secs_f64(f.stall_s));
         }
         if f.reboot_at == Some(index) && !self.faults_fired.1 {
             self.faults_fired.1 = true;

@@ -114,8 +114,8 @@ pub struct Capabilities {
     pub printer: String,
     /// Display resolution in pixels (x, y).
     pub resolution: (u32, u32),
-    /// Pixel pitch, micrometres.
-    pub pitch_um: f32,
+    /// Pixel pitch (x, y), micrometres.
+    pub pitch_um: (f32, f32),
     /// Z travel, mm.
     pub z_max_mm: f32,
     /// Number of layer slots (layers the printer can hold ahead of the one exposing).
@@ -132,13 +132,14 @@ impl Capabilities {
     /// The `cap:` line.
     pub fn to_line(&self) -> String {
         format!(
-            "cap: proto={} fw={} printer={} res={}x{} pitch_um={} z_mm={} slots={} max_payload={} window={} boot={:016x}",
+            "cap: proto={} fw={} printer={} res={}x{} pitch_um={}x{} z_mm={} slots={} max_payload={} window={} boot={:016x}",
             self.proto,
             self.firmware,
             self.printer,
             self.resolution.0,
             self.resolution.1,
-            self.pitch_um,
+            self.pitch_um.0,
+            self.pitch_um.1,
             self.z_max_mm,
             self.slots,
             self.max_payload,
@@ -154,12 +155,15 @@ impl Capabilities {
             rest.split_ascii_whitespace().find_map(|w| w.strip_prefix(key).and_then(|v| v.strip_prefix('=')))
         };
         let (rx, ry) = kv("res")?.split_once('x')?;
+        // `<x>x<y>`, or one number for square pixels.
+        let pitch = kv("pitch_um")?;
+        let (px, py) = pitch.split_once('x').unwrap_or((pitch, pitch));
         Some(Capabilities {
             proto: kv("proto")?.parse().ok()?,
             firmware: kv("fw").unwrap_or("?").to_string(),
             printer: kv("printer").unwrap_or("?").to_string(),
             resolution: (rx.parse().ok()?, ry.parse().ok()?),
-            pitch_um: kv("pitch_um")?.parse().ok()?,
+            pitch_um: (px.parse().ok()?, py.parse().ok()?),
             z_max_mm: kv("z_mm")?.parse().ok()?,
             slots: kv("slots")?.parse().ok()?,
             max_payload: kv("max_payload")?.parse().ok()?,
@@ -680,14 +684,17 @@ mod tests {
             firmware: "x".into(),
             printer: "p".into(),
             resolution: (11520, 5120),
-            pitch_um: 19.0,
+            pitch_um: (19.0, 24.0),
             z_max_mm: 260.0,
             slots: 4,
             max_payload: 4096,
             window: 8,
             boot_id: 0xdead,
         };
-        assert_eq!(PrinterMsg::parse(&caps.to_line()), PrinterMsg::Caps(caps));
+        assert_eq!(PrinterMsg::parse(&caps.to_line()), PrinterMsg::Caps(caps.clone()));
+        let square = caps.to_line().replace("pitch_um=19x24", "pitch_um=50");
+        let PrinterMsg::Caps(sq) = PrinterMsg::parse(&square) else { panic!("{square}") };
+        assert_eq!(sq.pitch_um, (50.0, 50.0));
         let st = PrinterStatus {
             job: Some("j1".into()),
             state: "printing".into(),

@@ -1,0 +1,129 @@
+//! End to end over real pseudo-terminals with the real binary: a ring solid is sliced by
+//! `lampshade slice`, `lampshade mock-printer` pretends to be the same printer profile, and
+//! `lampshade print` streams the `.goo` to it. The printer's journal must match the file's layers
+//! one for one.
+
+use lampshade::printer::mock::read_journal;
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
+
+/// A running `mock-printer`, stopped (SIGTERM) on drop.
+struct Mock(Child);
+
+impl Drop for Mock {
+    fn drop(&mut self) {
+        let _ =
+            nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.0.id() as i32), nix::sys::signal::SIGTERM);
+        let _ = self.0.wait();
+    }
+}
+
+fn start_mock(link: &Path, extra: &[&str]) -> Mock {
+    let child = Command::new(BIN)
+        .arg("mock-printer")
+        .arg("--link")
+        .arg(link)
+        .args(extra)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while !link.exists() {
+        assert!(t.elapsed() < Duration::from_secs(5), "mock printer did not place its link");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Mock(child)
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).output().unwrap()
+}
+
+/// Slice a small closed ring (20 mm radius, 2 mm wall, 0.6 mm tall) at 0.1 mm for `printer`.
+fn sliced_ring(dir: &Path, printer: &str) -> std::path::PathBuf {
+    let stl = dir.join("ring.stl");
+    lampshade::mesh::io::write_stl(&stl, &lampshade::slice::solids::closed_ring(20.0, 2.0, 0.6, 256))
+        .unwrap();
+    let goo = dir.join("job.goo");
+    let out = run(&[
+        "slice",
+        "--mesh",
+        stl.to_str().unwrap(),
+        "--printer",
+        printer,
+        "--layer-height",
+        "0.1",
+        "--out",
+        goo.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "slice: {}", String::from_utf8_lossy(&out.stderr));
+    goo
+}
+
+#[test]
+fn a_sliced_job_reaches_the_mock_printer_layer_for_layer() {
+    let dir = tempfile::tempdir().unwrap();
+    let goo = sliced_ring(dir.path(), "generic-4k");
+    let link = dir.path().join("p0");
+    let journal = dir.path().join("j.jsonl");
+    let _m = start_mock(
+        &link,
+        &["--printer", "generic-4k", "--time-scale", "0.002", "--journal", journal.to_str().unwrap()],
+    );
+    let out = run(&["print", "--port", link.to_str().unwrap(), "--job", goo.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+
+    // What the file holds, read back through the slicer's reader.
+    let mut job = lampshade::slice::format::goo::open_job(&goo).unwrap();
+    let n = job.layer_count();
+    assert_eq!(n, 6, "0.6 mm at 0.1 mm");
+    let want: Vec<(u32, f32, f32, u32)> = (0..n)
+        .map(|i| {
+            let l = job.layer(i).unwrap();
+            (l.index, l.z_mm, l.exposure_s, crc32fast::hash(&l.mask))
+        })
+        .collect();
+    // Bottom layers expose longer than normal ones: the journal must carry each layer's own.
+    assert!(want[0].2 > want[5].2, "{want:?}");
+    let got: Vec<(u32, f32, f32, u32)> =
+        read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.z, e.exposure, e.crc)).collect();
+    assert_eq!(got, want);
+
+    // Progress: layer k of N with percent, elapsed, ETA and throughput; the link check up front.
+    assert!(stderr.contains("printer generic-4k"), "{stderr}");
+    assert!(stderr.contains("link ok: layers average"), "{stderr}");
+    for k in 1..=n {
+        assert!(stderr.contains(&format!("layer {k} of {n} (")), "no layer {k} in {stderr}");
+    }
+    let last = stderr.lines().find(|l| l.starts_with(&format!("layer {n} of {n}"))).unwrap();
+    assert!(
+        last.contains("(100.0 %)") && last.contains("elapsed 0:00:") && last.contains("ETA 0:00:00"),
+        "{last}"
+    );
+    assert!(last.contains("KB/s") && !last.contains("link 0.0 KB/s"), "{last}");
+    assert!(stderr.contains(&format!("finished: {n} layers")), "{stderr}");
+}
+
+#[test]
+fn a_job_sliced_for_another_display_is_refused_before_sending() {
+    let dir = tempfile::tempdir().unwrap();
+    let goo = sliced_ring(dir.path(), "generic-4k");
+    let link = dir.path().join("p0");
+    let journal = dir.path().join("j.jsonl");
+    let _m = start_mock(
+        &link,
+        &["--printer", "saturn3-ultra", "--time-scale", "0", "--journal", journal.to_str().unwrap()],
+    );
+    let out = run(&["print", "--port", link.to_str().unwrap(), "--job", goo.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("job.goo") && stderr.contains("3840x2400") && stderr.contains("11520x5120"),
+        "{stderr}"
+    );
+    assert!(read_journal(&journal).map_or(true, |j| j.is_empty()), "nothing may be exposed");
+}
