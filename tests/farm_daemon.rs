@@ -78,20 +78,23 @@ impl Rig {
 
     /// Start the daemon and wait for READY=1.
     fn start(&self) -> Proc {
-        let child = Command::new(BIN)
-            .args(["daemon", "--config"])
-            .arg(&self.cfg)
-            .env("NOTIFY_SOCKET", self.t.path().join("notify.sock"))
-            .env("RUST_LOG", "info")
-            .stderr(fs::File::create(self.t.path().join("daemon.log")).unwrap())
-            .spawn()
-            .unwrap();
+        // Wrapped in `Proc` at once: its Drop kills and waits, also when an assert fails.
+        let child = Proc(
+            Command::new(BIN)
+                .args(["daemon", "--config"])
+                .arg(&self.cfg)
+                .env("NOTIFY_SOCKET", self.t.path().join("notify.sock"))
+                .env("RUST_LOG", "info")
+                .stderr(fs::File::create(self.t.path().join("daemon.log")).unwrap())
+                .spawn()
+                .unwrap(),
+        );
         let t0 = Instant::now();
         let mut buf = [0u8; 4096];
         loop {
             if let Ok(n) = self.notify.recv(&mut buf) {
                 if String::from_utf8_lossy(&buf[..n]).contains("READY=1") {
-                    return Proc(child);
+                    return child;
                 }
             }
             assert!(t0.elapsed() < Duration::from_secs(15), "daemon never sent READY=1");

@@ -393,3 +393,38 @@ fn coarse_cad_surface_is_refined_to_the_spacing() {
     let per_wall = (2.0 * std::f64::consts::PI * 30.0 * 45.0) / (1.5 * 1.5);
     assert!(m.face_count() as f64 > 2.0 * per_wall, "{} faces: the surface was not refined", m.face_count());
 }
+
+#[test]
+fn preview_sheet_and_score_come_with_generate() {
+    let d = tempfile::tempdir().unwrap();
+    let shade = good_surface(d.path());
+    let out = d.path().join("lampshade.stl");
+    let report = d.path().join("report.json");
+    let preview = d.path().join("preview.png");
+    let o = bin()
+        .arg("generate")
+        .arg("--surface")
+        .arg(&shade)
+        .arg("--image")
+        .arg(asset("coffee.jpg"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--spacing", "0.8"])
+        .arg("--report")
+        .arg(&report)
+        .arg("--preview")
+        .arg(&preview)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let img = image::open(&preview).unwrap();
+    assert_eq!(
+        (img.width(), img.height()),
+        (lampshade::preview::SHEET_WIDTH, lampshade::preview::SHEET_HEIGHT)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let ssim = json["fidelity"]["ssim"].as_f64().expect("report carries the score");
+    // A shell made from this very photo must reproduce it well.
+    assert!(ssim > 0.8, "ssim {ssim}");
+    assert!(stderr(&o).contains("ssim "), "{}", stderr(&o));
+}

@@ -93,7 +93,6 @@ fn bad_config_unknown_printer_and_missing_mesh_are_clear_errors() {
 }
 
 #[test]
-#[ignore = "needs mesh::io::read_mesh (geom) and mesh::topology::edge_report (litho) merged"]
 fn slice_writes_goo_pngs_and_report() {
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
@@ -132,7 +131,6 @@ fn slice_writes_goo_pngs_and_report() {
 }
 
 #[test]
-#[ignore = "needs mesh::io::read_mesh (geom) and mesh::topology::edge_report (litho) merged"]
 fn slice_refuses_a_part_too_large_and_an_open_mesh() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("big.goo");

@@ -171,7 +171,7 @@ fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
     let out = dir.path().join("ring.goo");
     let mesh = solids::closed_ring(50.0, 2.0, 0.2, 1024);
     let mut passed = Vec::new();
-    let s = slice_to_goo(&mesh, printer, "standard", m, &SliceOptions::default(), &out, |l| {
+    let s = slice_to_goo(&mesh, printer, "standard", m, &SliceOptions::default(), None, &out, |l| {
         passed.push(l.layer.clone());
         Ok(())
     })
@@ -190,8 +190,8 @@ fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
     }
     let big = solids::closed_ring(70.0, 2.0, 1.0, 64);
     let out2 = dir.path().join("big.goo");
-    let e =
-        slice_to_goo(&big, printer, "standard", m, &SliceOptions::default(), &out2, |_| Ok(())).unwrap_err();
+    let e = slice_to_goo(&big, printer, "standard", m, &SliceOptions::default(), None, &out2, |_| Ok(()))
+        .unwrap_err();
     assert!(matches!(e, SliceError::TooLarge { .. }));
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "only ring.goo: no partial files");
 }

@@ -23,13 +23,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {
-        let farm = Farm::new(
-            cfg,
-            Some(args.config.clone()),
-            Arc::new(pipeline),
-            serial_links(),
-        )
-        .context("starting the farm")?;
+        let farm = Farm::new(cfg, Some(args.config.clone()), Arc::new(pipeline), serial_links())
+            .context("starting the farm")?;
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         spawn_signal_handlers(tx)?;
         farm.run(rx).await

@@ -2,12 +2,13 @@
 //! sample photo and a generated shade dropped into the inbox; the daemon claims, generates, slices
 //! and prints it, then says where everything is.
 
+use crate::cli::mock_printer::mock_model;
 use crate::farm::config::Config;
 use crate::farm::pipeline::RealPipeline;
 use crate::farm::scheduler::{Control, Farm};
 use crate::farm::serial::serial_links;
 use crate::farm::spool::{read_records, JobState};
-use crate::printer::mock::{mock_model, MockOptions, MockPrinter};
+use crate::printer::mock::{MockOptions, MockPrinter};
 use anyhow::Context;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -44,7 +45,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let link = dir.join("printer0");
     let journal = dir.join("printer0-journal.jsonl");
     let mut opts = MockOptions::new(&link);
-    opts.model = mock_model("generic-4k").context("mock model generic-4k")?;
+    let profiles = crate::slice::profile::Profiles::builtin();
+    opts.model = mock_model("generic-4k", profiles.printer("generic-4k")?);
     opts.time_scale = args.time_scale;
     opts.journal = Some(journal.clone());
     let mut printer = MockPrinter::spawn(opts).context("starting the mock printer")?;
@@ -102,7 +104,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let line = match (s.queue.first(), s.printers.first()) {
                 (_, Some(p)) if p.job.is_some() && p.layers.is_some() => {
                     let (k, n) = (p.layer.map_or(0, |l| l + 1), p.layers.unwrap_or(0));
-                    (format!("printing {}", 10 * k / n.max(1)), format!("printing on {}: layer {k}/{n}", p.name))
+                    (
+                        format!("printing {}", 10 * k / n.max(1)),
+                        format!("printing on {}: layer {k}/{n}", p.name),
+                    )
                 }
                 (Some(q), _) => {
                     let st = serde_json::to_value(q.state)?.as_str().unwrap_or("?").to_string();

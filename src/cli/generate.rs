@@ -55,6 +55,9 @@ pub struct Args {
     /// Write a JSON report here.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Write a preview sheet (PNG): the shade lit from inside, the unrolled wall, the maps, the score.
+    #[arg(long)]
+    pub preview: Option<PathBuf>,
 }
 
 /// What `generate` measured, written with `--report`: the pipeline's report plus file names and
@@ -78,6 +81,12 @@ pub struct Report {
     /// Counts, distortion, thickness range, warnings and seconds per pipeline stage.
     #[serde(flatten)]
     pub litho: litho::GenerateReport,
+    /// SSIM/PSNR of the light through the measured wall against the photo (with `--preview`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fidelity: Option<crate::preview::Fidelity>,
+    /// Seconds measuring and drawing the preview (with `--preview`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preview_seconds: Option<f64>,
 }
 
 /// Run `lampshade generate`.
@@ -112,6 +121,34 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let t = Instant::now();
     io::write_stl(&args.out, &lithophane.mesh)?;
     let write_seconds = t.elapsed().as_secs_f64();
+
+    let mut fidelity = None;
+    let mut preview_seconds = None;
+    if let Some(path) = &args.preview {
+        progress.stage("preview");
+        let t = Instant::now();
+        let optics = crate::preview::Optics {
+            tmin: args.tmin,
+            tmax: args.tmax,
+            transmission_per_mm: args
+                .transmission_per_mm
+                .unwrap_or(crate::preview::Optics::default().transmission_per_mm),
+        };
+        let labels = crate::preview::Labels {
+            mesh: file_name(&args.out),
+            surface: file_name(&args.surface),
+            image: Some(file_name(&args.image)),
+            printer: None,
+            material: None,
+        };
+        let p = crate::preview::preview_lithophane(&lithophane, Some(&photo), optics, &labels);
+        p.write_png(path).with_context(|| format!("{}: cannot write the preview", path.display()))?;
+        if let Some(s) = p.unmeasured_summary() {
+            eprintln!("warning: preview: {s}");
+        }
+        fidelity = p.fidelity;
+        preview_seconds = Some(t.elapsed().as_secs_f64());
+    }
     progress.finish();
 
     let report = Report {
@@ -123,6 +160,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         read_image_seconds,
         write_seconds,
         litho: lithophane.report,
+        fidelity,
+        preview_seconds,
     };
     if let Some(path) = &args.report {
         write_json(path, &report)?;
@@ -143,7 +182,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         report.litho.faces_refined,
         total
     );
+    if let Some(f) = &report.fidelity {
+        eprintln!("ssim {:.2} psnr {:.1} dB", f.ssim, f.psnr_db);
+    }
     Ok(())
+}
+
+/// The last component of `path`, for captions.
+fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| path.display().to_string())
 }
 
 /// Generation settings from the command line, checked.
@@ -186,7 +233,7 @@ fn refuse_overwriting_inputs(args: &Args) -> anyhow::Result<()> {
         _ => a == b,
     };
     for input in [&args.surface, &args.image] {
-        for output in std::iter::once(&args.out).chain(args.report.as_ref()) {
+        for output in std::iter::once(&args.out).chain(args.report.as_ref()).chain(args.preview.as_ref()) {
             if same(input, output) {
                 bail!("{}: refusing to overwrite an input file with an output", output.display());
             }

@@ -105,7 +105,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// What the mock announces for the slicer profile `key`: the same display and Z the slicer used.
-fn mock_model(key: &str, p: &PrinterProfile) -> MockModel {
+pub fn mock_model(key: &str, p: &PrinterProfile) -> MockModel {
     let [px, py] = p.pitch_mm();
     // Round to 0.001 µm so a pitch like 153.36 mm / 8520 px prints as 18, not 17.999999.
     let um = |mm: f64| ((mm * 1e6).round() / 1e3) as f32;

@@ -10,7 +10,7 @@ use std::time::Instant;
 /// Arguments of `lampshade slice`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Closed mesh to slice (STL, OBJ or PLY), its axis along +y as `generate` writes it.
+    /// Closed mesh to slice (STL, OBJ or PLY); the axis through its hole (y, z or x) goes along the printer's z.
     #[arg(long)]
     pub mesh: PathBuf,
     /// Printer profile key (see `lampshade printers`).
@@ -54,14 +54,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let material = profiles.material(&args.material)?;
     let h = args.layer_height.unwrap_or(material.layer_height_mm);
 
-    let mesh = crate::mesh::io::read_mesh(&args.mesh)?;
+    let mut mesh = crate::mesh::io::read_mesh(&args.mesh)?;
+    if let Some(note) = crate::slice::upright::stand_upright(&mut mesh) {
+        eprintln!("{}: {note}", args.mesh.display());
+    }
     check_closed(&mesh).with_context(|| format!("{}", args.mesh.display()))?;
     if let Some(dir) = &args.png_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     }
     let [w, hp] = printer.resolution_px;
     let opts = SliceOptions { layer_height_mm: Some(h), aa: args.aa };
-    let summary = slice_to_goo(&mesh, printer, &args.material, material, &opts, &args.out, |l| {
+    let summary = slice_to_goo(&mesh, printer, &args.material, material, &opts, None, &args.out, |l| {
         if let Some(dir) = &args.png_dir {
             write_layer_png(&dir.join(format!("layer_{:05}.png", l.layer.index)), w, hp, &l.layer.mask)?;
         }

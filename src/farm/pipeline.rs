@@ -103,13 +103,32 @@ impl RealPipeline {
         doc.insert("profiles".into(), toml::Value::Table(profiles));
         doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
         let text = toml::to_string(&doc).map_err(|e| e.to_string())?;
-        let profiles = crate::slice::profile::load_profiles(Some(&text)).map_err(|e| format!("[profiles]/[materials]: {e}"))?;
+        let profiles = crate::slice::profile::load_profiles(Some(&text))
+            .map_err(|e| format!("[profiles]/[materials]: {e}"))?;
         for p in &cfg.printers {
             profiles.printer(&p.slice_profile()).map_err(|e| format!("printer {:?}: {e}", p.name))?;
             profiles.material(&p.material).map_err(|e| format!("printer {:?}: {e}", p.name))?;
         }
         Ok(Self { profiles, aa: 16 })
     }
+}
+
+/// Where the generate stage leaves the `.goo` thumbnails for the slice stage.
+fn thumbnails_path(stl: &Path) -> PathBuf {
+    stl.with_file_name("goo-thumbnails.rgb565")
+}
+
+/// The thumbnails file: small then big image, RGB565 big-endian; `None` if it is not that size.
+fn thumbnails_from_bytes(b: &[u8]) -> Option<crate::slice::GooThumbnails> {
+    use crate::slice::format::goo::{BIG_PREVIEW, SMALL_PREVIEW};
+    let words: Vec<u16> = b.chunks_exact(2).map(|w| u16::from_be_bytes([w[0], w[1]])).collect();
+    let n = SMALL_PREVIEW * SMALL_PREVIEW;
+    (b.len() == 2 * (n + BIG_PREVIEW * BIG_PREVIEW))
+        .then(|| crate::slice::GooThumbnails { small: words[..n].to_vec(), big: words[n..].to_vec() })
+}
+
+fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| path.display().to_string())
 }
 
 fn spool_err(path: &Path, e: impl std::fmt::Display) -> StageError {
@@ -119,10 +138,18 @@ fn spool_err(path: &Path, e: impl std::fmt::Display) -> StageError {
 impl JobPipeline for RealPipeline {
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError> {
         let surface = crate::mesh::io::read_mesh(req.surface).map_err(|e| {
-            StageError::new("read-surface", e.to_string(), "export the shade as STL, OBJ or PLY in millimetres")
+            StageError::new(
+                "read-surface",
+                e.to_string(),
+                "export the shade as STL, OBJ or PLY in millimetres",
+            )
         })?;
         let image = crate::litho::image::load_gray(req.image, req.limits.max_pixels).map_err(|e| {
-            StageError::new("read-image", e.to_string(), "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels")
+            StageError::new(
+                "read-image",
+                e.to_string(),
+                "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels",
+            )
         })?;
         let params = req.settings.litho_params(req.limits);
         let litho = crate::litho::generate(&surface, &image, &params).map_err(|e| {
@@ -135,54 +162,82 @@ impl JobPipeline for RealPipeline {
         write_then_rename(req.stl_out, |tmp| {
             crate::mesh::io::write_stl(tmp, &litho.mesh).map_err(|e| spool_err(tmp, e))
         })?;
-        let bytes = serde_json::to_vec_pretty(&litho.report).unwrap_or_default();
-        std::fs::write(req.report_out, bytes).map_err(|e| spool_err(req.report_out, e))?;
+        // The preview sheet (issue 6) measures the finished wall; its lit front view also becomes the
+        // `.goo` thumbnails, kept beside the STL for the slice stage.
+        let optics = crate::preview::Optics {
+            tmin: req.settings.tmin,
+            tmax: req.settings.tmax,
+            transmission_per_mm: req.settings.transmission_per_mm,
+        };
+        let labels = crate::preview::Labels {
+            mesh: "lampshade.stl".into(),
+            surface: file_name(req.surface),
+            image: Some(file_name(req.image)),
+            printer: req.settings.printer.clone(),
+            material: req.settings.material.clone(),
+        };
+        let preview = crate::preview::preview_lithophane(&litho, Some(&image), optics, &labels);
+        let turned = crate::mesh::TriMesh::new(
+            litho.mesh.positions.iter().map(|&p| litho.turn.apply(p)).collect(),
+            litho.mesh.triangles.clone(),
+        );
+        let thumbs = preview.goo_previews(&turned);
+        let thumbs_path = thumbnails_path(req.stl_out);
+        write_then_rename(&thumbs_path, |tmp| {
+            std::fs::write(tmp, [thumbs.small, thumbs.big].concat()).map_err(|e| spool_err(tmp, e))
+        })?;
         if let Some(png) = req.preview_out {
-            // The front of the shade lit from inside: light through each wall point by Beer–Lambert.
-            let optics = crate::preview::Optics {
-                tmin: req.settings.tmin,
-                tmax: req.settings.tmax,
-                transmission_per_mm: req.settings.transmission_per_mm,
-            };
-            let n = litho.mesh.vertex_count() / 2;
-            let mut light = vec![f32::NAN; litho.mesh.vertex_count()];
-            for (i, &m) in litho.inner_to_mesh.iter().enumerate() {
-                let l = optics.relative_light(litho.thickness[i]) as f32;
-                let m = m as usize;
-                light[m] = l;
-                if m + n < light.len() {
-                    light[m + n] = l;
-                }
-            }
-            let img = crate::preview::render::render_lit(&litho.mesh, &light, crate::preview::render::View::Front, 480, 480, 2);
-            write_then_rename(png, |tmp| {
-                img.save_with_format(tmp, ::image::ImageFormat::Png).map_err(|e| spool_err(tmp, e))
-            })?;
+            write_then_rename(png, |tmp| preview.write_png(tmp).map_err(|e| spool_err(tmp, e)))?;
         }
+        let mut report = serde_json::to_value(&litho.report).unwrap_or_default();
+        if let Some(obj) = report.as_object_mut() {
+            obj.insert("fidelity".into(), serde_json::to_value(preview.fidelity).unwrap_or_default());
+            if let Some(s) = preview.unmeasured_summary() {
+                obj.insert("preview_warning".into(), s.into());
+            }
+        }
+        let bytes = serde_json::to_vec_pretty(&report).unwrap_or_default();
+        std::fs::write(req.report_out, bytes).map_err(|e| spool_err(req.report_out, e))?;
         Ok(())
     }
 
-    fn slice(&self, stl: &Path, target: &SliceTarget, goo_out: &Path, report_out: &Path) -> Result<Sliced, StageError> {
-        use crate::slice::format::goo::GooWriter;
+    fn slice(
+        &self,
+        stl: &Path,
+        target: &SliceTarget,
+        goo_out: &Path,
+        report_out: &Path,
+    ) -> Result<Sliced, StageError> {
         let hint = "scale the shade to the printer's build volume, or fix the mesh problem named";
-        let printer = self.profiles.printer(&target.profile).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
-        let material =
-            self.profiles.material(&target.material).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
-        let mesh = crate::mesh::io::read_mesh(stl).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let printer = self
+            .profiles
+            .printer(&target.profile)
+            .map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let material = self
+            .profiles
+            .material(&target.material)
+            .map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let mut mesh =
+            crate::mesh::io::read_mesh(stl).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        // `lampshade.stl` keeps the input's frame; a CAD shade standing on z is printed upright too.
+        crate::slice::upright::stand_upright(&mut mesh);
+        let thumbnails = std::fs::read(thumbnails_path(stl)).ok().and_then(|b| thumbnails_from_bytes(&b));
         let h = material.layer_height_mm;
         let t0 = std::time::Instant::now();
         let mut summary = None;
         write_then_rename(goo_out, |tmp| {
-            let header = crate::slice::goo_header(printer, &target.material, material, h, self.aa, None);
-            let mut w = GooWriter::create(tmp, header).map_err(|e| spool_err(tmp, e))?;
             let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
-            let s = crate::slice::slice_mesh(&mesh, printer, material, &opts, |l| {
-                w.write_print_layer(&l.layer)?;
-                Ok(())
-            })
+            let s = crate::slice::slice_to_goo(
+                &mesh,
+                printer,
+                &target.material,
+                material,
+                &opts,
+                thumbnails,
+                tmp,
+                |_| Ok(()),
+            )
             .map_err(|e| StageError::new("slice", format!("{}: {e}", stl.display()), hint))?;
-            let header = crate::slice::goo_header(printer, &target.material, material, h, self.aa, Some(&s));
-            w.finish(header).map_err(|e| spool_err(tmp, e))?;
             summary = Some(s);
             Ok(())
         })?;

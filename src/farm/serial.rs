@@ -25,7 +25,11 @@ impl SerialPrinterLink {
             // A session just dropped releases the port from its own threads: wait briefly for it.
             let t0 = std::time::Instant::now();
             let s = loop {
-                match self.rt.block_on(PrintSession::connect(&port, self.printer.baud, ConnectOptions::default())) {
+                match self.rt.block_on(PrintSession::connect(
+                    &port,
+                    self.printer.baud,
+                    ConnectOptions::default(),
+                )) {
                     Ok(s) => break s,
                     Err(host::HostError::Open(crate::printer::link::OpenError::Busy { .. }))
                         if t0.elapsed() < Duration::from_secs(5) =>
@@ -60,15 +64,23 @@ impl SerialPrinterLink {
     fn unpause_if_paused(&mut self, print_id: &str) -> Result<(), PrintFailure> {
         let rt = self.rt.clone();
         let session = self.session()?;
-        let st = rt.block_on(session.status()).map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
+        let st = rt
+            .block_on(session.status())
+            .map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
         if st.job.as_deref() != Some(print_id) || st.state != "paused" {
             return Ok(());
         }
         self.close_session(); // the port is exclusive: close it for the command sender
         let port = self.port();
         let opts = crate::printer::gcode::SendOptions::default();
-        rt.block_on(crate::printer::gcode::send_gcode(&port, self.printer.baud, &["M6006".to_string()], &opts, |_, _| {}))
-            .map_err(|e| PrintFailure { reason: format!("unpausing: {e}"), last_finished: st.last_finished })?;
+        rt.block_on(crate::printer::gcode::send_gcode(
+            &port,
+            self.printer.baud,
+            &["M6006".to_string()],
+            &opts,
+            |_, _| {},
+        ))
+        .map_err(|e| PrintFailure { reason: format!("unpausing: {e}"), last_finished: st.last_finished })?;
         Ok(())
     }
 }
@@ -179,14 +191,21 @@ impl PrinterLink for SerialPrinterLink {
     fn last_finished_layer(&mut self, print_id: &str) -> Result<Option<u32>, PrintFailure> {
         let rt = self.rt.clone();
         let session = self.session()?;
-        let st = rt.block_on(session.status()).map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
+        let st = rt
+            .block_on(session.status())
+            .map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
         tracing::info!(printer = %self.printer.name, "after restart the printer reports: {}", st.to_line());
         // Only the printer's own record of this very print counts as proof.
         Ok(if st.job.as_deref() == Some(print_id) { st.last_finished } else { None })
     }
 }
 
-fn forward(e: host::PrintEvent, last: &mut Option<u32>, started: &mut Option<u32>, events: &mut dyn FnMut(PrintEvent)) {
+fn forward(
+    e: host::PrintEvent,
+    last: &mut Option<u32>,
+    started: &mut Option<u32>,
+    events: &mut dyn FnMut(PrintEvent),
+) {
     match e {
         host::PrintEvent::LayerFinished(p) => {
             let k = p.layer.saturating_sub(1);
@@ -204,11 +223,18 @@ fn forward(e: host::PrintEvent, last: &mut Option<u32>, started: &mut Option<u32
         host::PrintEvent::Reconnecting { attempt, reason } => {
             events(PrintEvent::Note(format!("reconnecting (attempt {attempt}): {reason}")))
         }
-        host::PrintEvent::Reconnected { next, last_finished } => {
-            events(PrintEvent::Note(format!("reconnected: next layer {next}, printer finished {last_finished:?}")))
-        }
+        host::PrintEvent::Reconnected { next, last_finished } => events(PrintEvent::Note(format!(
+            "reconnected: next layer {next}, printer finished {last_finished:?}"
+        ))),
         host::PrintEvent::FrameResent { layer, offset } => {
             events(PrintEvent::Note(format!("frame resent: layer {layer} offset {offset}")))
+        }
+        host::PrintEvent::NotAnswering { waiting_for, silent } => events(PrintEvent::Note(format!(
+            "printer not answering for {:.1} s (waiting for {waiting_for})",
+            silent.as_secs_f64()
+        ))),
+        host::PrintEvent::Answering { silent } => {
+            events(PrintEvent::Note(format!("printer answers again after {:.1} s", silent.as_secs_f64())))
         }
         host::PrintEvent::LayerSent { .. } => {}
     }
@@ -217,7 +243,10 @@ fn forward(e: host::PrintEvent, last: &mut Option<u32>, started: &mut Option<u32
 /// Links for configured printers over their serial ports, driven on the current runtime.
 pub fn serial_links() -> LinkFactory {
     Arc::new(|p: &PrinterConfig| {
-        Box::new(SerialPrinterLink { printer: p.clone(), rt: tokio::runtime::Handle::current(), session: None })
-            as Box<dyn PrinterLink>
+        Box::new(SerialPrinterLink {
+            printer: p.clone(),
+            rt: tokio::runtime::Handle::current(),
+            session: None,
+        }) as Box<dyn PrinterLink>
     })
 }

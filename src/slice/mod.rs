@@ -11,6 +11,7 @@ pub mod raster;
 pub mod section;
 pub mod solids;
 pub mod thumbnail;
+pub mod upright;
 
 use crate::mesh::TriMesh;
 use crate::printer::job::PrintLayer;
@@ -398,14 +399,26 @@ pub fn slice_mesh(
     Ok(summary)
 }
 
-/// Slice `mesh` into the `.goo` file `out` (with previews), passing each layer to `also` as well
-/// (the printer link, layer images). The file appears under its name only when complete.
+/// The `.goo` header's two preview images as RGB565, rows top first.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GooThumbnails {
+    /// 116 × 116.
+    pub small: Vec<u16>,
+    /// 290 × 290.
+    pub big: Vec<u16>,
+}
+
+/// Slice `mesh` into the `.goo` file `out`, passing each layer to `also` as well (the printer link,
+/// layer images). The previews are `thumbnails` (a lit render from `preview`) or, without them, a
+/// shaded view of the part. The file appears under its name only when complete.
+#[allow(clippy::too_many_arguments)]
 pub fn slice_to_goo(
     mesh: &TriMesh,
     printer: &PrinterProfile,
     material_key: &str,
     material: &Material,
     opts: &SliceOptions,
+    thumbnails: Option<GooThumbnails>,
     out: &std::path::Path,
     mut also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
 ) -> Result<SliceSummary, SliceError> {
@@ -413,8 +426,17 @@ pub fn slice_to_goo(
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     // Fail on size before creating any file.
     place(mesh, printer, h)?;
-    let small = thumbnail::render_rgb565(mesh, SMALL_PREVIEW);
-    let big = thumbnail::render_rgb565(mesh, BIG_PREVIEW);
+    let GooThumbnails { small, big } = match thumbnails {
+        Some(t)
+            if t.small.len() == SMALL_PREVIEW * SMALL_PREVIEW && t.big.len() == BIG_PREVIEW * BIG_PREVIEW =>
+        {
+            t
+        }
+        _ => GooThumbnails {
+            small: thumbnail::render_rgb565(mesh, SMALL_PREVIEW),
+            big: thumbnail::render_rgb565(mesh, BIG_PREVIEW),
+        },
+    };
     let header = |summary| GooHeader {
         file_time: file_time_now(),
         small_preview: small.clone(),
