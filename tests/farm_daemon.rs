@@ -230,9 +230,14 @@ fn three_pairs_print_on_two_printers_a_broken_one_and_an_unpaired_one_fail() {
     );
     for r in rig.records("done") {
         let d = rig.root.join("done").join(&r.id);
-        for f in ["lampshade.stl", "job.goo", "report.json", "print.log"] {
+        for f in ["lampshade.stl", "job.goo", "report.json", "print.log", "preview.png"] {
             assert!(d.join(f).exists(), "{}: no {f}", r.id);
         }
+        let sheet = image::open(d.join("preview.png")).unwrap();
+        assert_eq!(
+            (sheet.width(), sheet.height()),
+            (lampshade::preview::SHEET_WIDTH, lampshade::preview::SHEET_HEIGHT)
+        );
         rig.assert_printed_once(&r);
     }
     let printers: std::collections::BTreeSet<usize> = rig.journal().iter().map(|j| j.0).collect();
