@@ -14,6 +14,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// The printer profile the demo's mock printer and slicer use.
+const DEMO_PRINTER: &str = "saturn3-ultra";
+
 /// The sample photo (public domain, see assets/README.md).
 const SAMPLE_PHOTO: &[u8] = include_bytes!("../../assets/astronaut.jpg");
 
@@ -24,7 +27,7 @@ pub struct Args {
     #[arg(long)]
     pub dir: Option<PathBuf>,
     /// Mock printer time scale (1 = real speed).
-    #[arg(long, default_value_t = 0.002)]
+    #[arg(long, default_value_t = 0.001)]
     pub time_scale: f64,
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 300)]
@@ -46,22 +49,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let journal = dir.join("printer0-journal.jsonl");
     let mut opts = MockOptions::new(&link);
     let profiles = crate::slice::profile::Profiles::builtin();
-    opts.model = mock_model("generic-4k", profiles.printer("generic-4k")?);
+    opts.model = mock_model(DEMO_PRINTER, profiles.printer(DEMO_PRINTER)?);
     opts.time_scale = args.time_scale;
     opts.journal = Some(journal.clone());
     let mut printer = MockPrinter::spawn(opts).context("starting the mock printer")?;
-    println!("mock printer (generic-4k, time scale {}) on {}", args.time_scale, link.display());
+    println!("mock printer ({DEMO_PRINTER}, time scale {}) on {}", args.time_scale, link.display());
 
     let cfg_path = dir.join("lampshade.toml");
     let cfg_text = format!(
         "# Written by `lampshade demo`; `lampshade daemon --config {cfg}` runs the same farm.\n\
          stop_timeout_secs = 20\n\
          [spool]\nroot = {root:?}\nsettle_secs = 0.5\npair_timeout_secs = 60\npoll_interval_secs = 2\n\
-         [generate]\ntmin = 0.8\ntmax = 2.2\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 0.6\n\
+         [generate]\ntmin = 0.8\ntmax = 2.2\ncurve = \"linear\"\ntransmission_per_mm = 0.5\n\
          [limits]\nworkers = 2\n\
          [status]\nfile = {status:?}\n\
-         [materials.demo]\nbase = \"standard\"\nlayer_height_mm = 0.1\n\
-         [[printer]]\nname = \"mock-0\"\nport = {link:?}\nbaud = 921600\nprofile = \"generic-4k\"\nmaterial = \"demo\"\n",
+         \
+         [[printer]]\nname = \"mock-0\"\nport = {link:?}\nbaud = 921600\nprofile = \"{DEMO_PRINTER}\"\nmaterial = \"standard\"\n",
         cfg = cfg_path.display(),
         status = dir.join("status.json"),
     );
@@ -73,7 +76,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stage = dir.join("staging");
     std::fs::create_dir_all(&stage)?;
     std::fs::write(stage.join("astronaut.jpg"), SAMPLE_PHOTO)?;
-    let shade = crate::mesh::shapes::cone(32.0, 24.0, 40.0, 256, 80);
+    // A real size: 90 mm across, 80 mm tall, 0.05 mm layers on a 12K printer.
+    let shade = crate::mesh::shapes::cone(45.0, 35.0, 80.0, 256, 80);
     crate::mesh::io::write_stl(&stage.join("astronaut.stl"), &shade)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
