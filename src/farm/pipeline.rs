@@ -22,6 +22,8 @@ pub struct GenerateRequest<'a> {
     pub report_out: &'a Path,
     /// Where to write a preview picture, if wanted.
     pub preview_out: Option<&'a Path>,
+    /// The printer profile and material the job will most likely be sliced for (for the caption).
+    pub first_target: Option<&'a SliceTarget>,
 }
 
 /// A printer profile and material to slice for.
@@ -173,8 +175,8 @@ impl JobPipeline for RealPipeline {
             mesh: "lampshade.stl".into(),
             surface: file_name(req.surface),
             image: Some(file_name(req.image)),
-            printer: req.settings.printer.clone(),
-            material: req.settings.material.clone(),
+            printer: req.first_target.map(|t| t.profile.clone()).or_else(|| req.settings.printer.clone()),
+            material: req.first_target.map(|t| t.material.clone()).or_else(|| req.settings.material.clone()),
         };
         let preview = crate::preview::preview_lithophane(&litho, Some(&image), optics, &labels);
         let turned = crate::mesh::TriMesh::new(

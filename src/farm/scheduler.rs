@@ -732,6 +732,7 @@ fn prepare_job(
             stl_out: &stl,
             report_out: &report,
             preview_out: Some(&job.dir.join("preview.png")),
+            first_target: targets.first(),
         })?;
         job.log("generated lampshade.stl");
     }
