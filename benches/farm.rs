@@ -85,7 +85,7 @@ fn main() {
         .args(["daemon", "--config"])
         .arg(&cfg_path)
         .env("NOTIFY_SOCKET", &notify_path)
-        .env("RUST_LOG", "warn")
+        .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
         .spawn()
         .unwrap();
     let mut buf = [0u8; 4096];

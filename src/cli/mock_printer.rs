@@ -1,8 +1,7 @@
 //! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal.
 
 use crate::printer::mock::{Faults, MockModel, MockOptions, MockPrinter};
-use crate::slice::profile::{load_profiles, PrinterProfile};
-use anyhow::Context;
+use crate::slice::profile::PrinterProfile;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -48,14 +47,7 @@ pub struct Args {
 
 /// Run `lampshade mock-printer` until SIGINT or SIGTERM.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let text = match &args.config {
-        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
-        None => None,
-    };
-    let profiles = load_profiles(text.as_deref()).with_context(|| match &args.config {
-        Some(p) => format!("printer profiles in {}", p.display()),
-        None => "built-in profiles".into(),
-    })?;
+    let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);

@@ -1,8 +1,8 @@
 //! `lampshade printers`.
 
-use crate::slice::profile::{load_profiles, DEFAULT_MATERIAL};
+use crate::slice::profile::{load_profiles, Profiles, DEFAULT_MATERIAL};
 use anyhow::Context;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `lampshade printers`.
 #[derive(clap::Args, Debug)]
@@ -12,16 +12,22 @@ pub struct Args {
     pub config: Option<PathBuf>,
 }
 
-/// Run `lampshade printers`: list printer profiles and materials.
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let text = match &args.config {
+/// The built-in printer profiles and materials, overridden and extended by `config`'s
+/// `[profiles.*]` and `[materials.*]` (for every subcommand that takes `--config`).
+pub fn profiles_with(config: Option<&Path>) -> anyhow::Result<Profiles> {
+    let text = match config {
         Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?),
         None => None,
     };
-    let profiles = load_profiles(text.as_deref()).with_context(|| match &args.config {
+    load_profiles(text.as_deref()).with_context(|| match config {
         Some(p) => format!("{}", p.display()),
         None => "built-in profiles".into(),
-    })?;
+    })
+}
+
+/// Run `lampshade printers`: list printer profiles and materials.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let profiles = profiles_with(args.config.as_deref())?;
     println!("Printers:");
     for (key, p) in &profiles.printers {
         let [px, py] = p.pitch_mm();

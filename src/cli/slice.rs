@@ -1,7 +1,7 @@
 //! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
 
 use crate::slice::format::png::write_layer_png;
-use crate::slice::profile::{load_profiles, DEFAULT_MATERIAL};
+use crate::slice::profile::DEFAULT_MATERIAL;
 use crate::slice::{check_closed, slice_to_goo, SliceOptions};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
@@ -42,14 +42,7 @@ pub struct Args {
 /// Run `lampshade slice`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let started = Instant::now();
-    let text = match &args.config {
-        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?),
-        None => None,
-    };
-    let profiles = load_profiles(text.as_deref()).with_context(|| match &args.config {
-        Some(p) => format!("{}", p.display()),
-        None => "built-in profiles".into(),
-    })?;
+    let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let printer = profiles.printer(&args.printer)?;
     let material = profiles.material(&args.material)?;
     let h = args.layer_height.unwrap_or(material.layer_height_mm);

@@ -6,10 +6,36 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 /// Send a notification to the service manager (a no-op without `NOTIFY_SOCKET`).
+///
+/// Never blocks: `sd_notify::notify` sends on a blocking socket, and a manager that stops reading
+/// (a full receive queue) would then freeze the runtime thread that reports, shutdown included.
+/// A message that finds the queue full is dropped; the next status or heartbeat follows soon.
 pub fn notify(states: &[sd_notify::NotifyState<'_>]) {
-    if let Err(e) = sd_notify::notify(states) {
+    let Some(path) = std::env::var_os("NOTIFY_SOCKET") else {
+        return;
+    };
+    let msg: String = states.iter().map(|s| format!("{s}\n")).collect();
+    if let Err(e) = send_nonblocking(&path, msg.as_bytes()) {
         tracing::debug!("sd_notify: {e}");
     }
+}
+
+fn send_nonblocking(path: &std::ffi::OsStr, msg: &[u8]) -> std::io::Result<()> {
+    use std::os::unix::ffi::OsStrExt;
+    use std::os::unix::net::{SocketAddr, UnixDatagram};
+    let sock = UnixDatagram::unbound()?;
+    sock.set_nonblocking(true)?;
+    let bytes = path.as_bytes();
+    let addr = match bytes.strip_prefix(b"@") {
+        // An abstract socket, as systemd may pass in containers.
+        Some(name) => {
+            use std::os::linux::net::SocketAddrExt;
+            SocketAddr::from_abstract_name(name)?
+        }
+        None => SocketAddr::from_pathname(std::path::Path::new(path))?,
+    };
+    sock.send_to_addr(msg, &addr)?;
+    Ok(())
 }
 
 /// Heartbeats of the working loops. WATCHDOG=1 goes out only when every registered loop beat within
@@ -65,5 +91,27 @@ mod tests {
         assert_eq!(h.stale(Duration::from_millis(20)), vec!["printer:a".to_string()]);
         h.retire("printer:a");
         assert!(h.stale(Duration::from_millis(20)).is_empty());
+    }
+
+    #[test]
+    fn a_manager_that_stops_reading_never_blocks_the_sender() {
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("notify.sock");
+        let reader = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+        // Far more than a datagram queue holds; a blocking send would hang here.
+        let t = Instant::now();
+        for _ in 0..10_000 {
+            send_nonblocking(path.as_os_str(), b"STATUS=a fairly long status line for the queue\n").ok();
+        }
+        assert!(t.elapsed() < Duration::from_secs(5));
+        let mut buf = [0u8; 128];
+        let n = reader.recv(&mut buf).unwrap();
+        assert!(buf[..n].starts_with(b"STATUS="));
+        // The message format systemd expects.
+        let msg: String = [sd_notify::NotifyState::Ready, sd_notify::NotifyState::Status("x")]
+            .iter()
+            .map(|s| format!("{s}\n"))
+            .collect();
+        assert_eq!(msg, "READY=1\nSTATUS=x\n");
     }
 }
