@@ -270,3 +270,28 @@ fn kill_9_mid_slice_and_mid_print_loses_nothing_and_prints_nothing_twice() {
         rig.assert_printed_once(&r);
     }
 }
+
+#[test]
+fn kill_9_just_after_a_print_starts_goes_on_from_the_printers_own_record() {
+    // A slow printer (time scale 0.05: bottom layers take a second or more), so the kill lands
+    // while the first layer is still exposing and the printer has finished none.
+    let rig = Rig::new(1, 0.05);
+    let mut d = rig.start();
+    rig.drop_pair("early", 8.0, false);
+    rig.wait_for("the print started", 60.0, |r| {
+        r.records("work").iter().any(|j| j.state == JobState::Printing)
+    });
+    let none_finished = rig.journal().is_empty();
+    eprintln!("killed with no layer finished: {none_finished}");
+    kill9(&mut d);
+    let _d = rig.start();
+    rig.wait_for("the job done", 120.0, |r| r.records("done").len() == 1);
+    assert!(rig.records("failed").is_empty(), "{:?}", rig.records("failed"));
+    assert!(rig.records("work").is_empty(), "{:?}", rig.records("work"));
+    let r = &rig.records("done")[0];
+    rig.assert_printed_once(r);
+    if none_finished {
+        let log = fs::read_to_string(rig.root.join("done").join(&r.id).join("print.log")).unwrap();
+        assert!(log.contains("no layer finished"), "{log}");
+    }
+}

@@ -3,7 +3,7 @@
 
 use lampshade::farm::config::Config;
 use lampshade::farm::pipeline::{GenerateRequest, JobPipeline, SliceTarget, Sliced};
-use lampshade::farm::printers::{PrintEvent, PrintFailure, PrintJob, PrintOutcome, PrinterLink};
+use lampshade::farm::printers::{PrintEvent, PrintFailure, PrintJob, PrintOutcome, PrinterLink, Proof};
 use lampshade::farm::scheduler::{Control, Farm};
 use lampshade::farm::spool::{read_records, JobRecord, JobState, StageError};
 use std::collections::HashMap;
@@ -81,11 +81,11 @@ impl PrinterLink for FakePrinter {
         }
         Ok(PrintOutcome::Finished)
     }
-    fn last_finished_layer(&mut self, print_id: &str) -> Result<Option<u32>, PrintFailure> {
+    fn proof_of(&mut self, print_id: &str) -> Result<Proof, PrintFailure> {
         let m = self.memory.lock().unwrap();
         Ok(match m.get(&self.name) {
-            Some((id, last)) if self.proves && id == print_id => *last,
-            _ => None,
+            Some((id, last)) if self.proves && id == print_id => Proof::Holds(*last),
+            _ => Proof::Nothing,
         })
     }
 }

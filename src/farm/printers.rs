@@ -60,6 +60,16 @@ pub struct PrintFailure {
     pub last_finished: Option<u32>,
 }
 
+/// What a printer proves about a print after the daemon restarted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Proof {
+    /// It holds the print and says which layer it finished last (`None`: none yet). Going on from
+    /// the printer's own record exposes no layer twice.
+    Holds(Option<u32>),
+    /// It does not hold the print (another job loaded, rebooted since, unknown).
+    Nothing,
+}
+
 /// One printer, as the farm drives it. Calls block; the scheduler runs them off the async runtime.
 pub trait PrinterLink: Send {
     /// Print `job` from layer `from` on. `stop` set means: finish the current layer, lift, return
@@ -72,9 +82,8 @@ pub trait PrinterLink: Send {
         stop: &AtomicBool,
     ) -> Result<PrintOutcome, PrintFailure>;
 
-    /// The last layer of print `print_id` the printer itself proves finished: `Ok(None)` when it
-    /// cannot (another job loaded, rebooted since, unknown).
-    fn last_finished_layer(&mut self, print_id: &str) -> Result<Option<u32>, PrintFailure>;
+    /// What the printer itself proves about print `print_id` after a restart.
+    fn proof_of(&mut self, print_id: &str) -> Result<Proof, PrintFailure>;
 }
 
 /// Makes the link for a configured printer.

@@ -4,7 +4,7 @@
 
 use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
 use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget};
-use super::printers::{LinkFactory, PrintEvent, PrintJob, PrintOutcome, PrinterLink};
+use super::printers::{LinkFactory, PrintEvent, PrintJob, PrintOutcome, PrinterLink, Proof};
 use super::spool::{ClaimedJob, JobState, Spool, StageError};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
@@ -310,14 +310,14 @@ impl Farm {
             let print_id = print_id(&job);
             let mut l = link.take().expect("link present");
             let (l, proven) = tokio::task::spawn_blocking(move || {
-                let r = l.last_finished_layer(&print_id);
+                let r = l.proof_of(&print_id);
                 (l, r)
             })
             .await
             .expect("recovery task");
             link = Some(l);
             match proven {
-                Ok(Some(k)) => {
+                Ok(Proof::Holds(Some(k))) => {
                     tracing::info!(job = job.id(), printer = %pc.name, "printer proves layer {k} finished; resuming");
                     job.log(&format!(
                         "{}: printer proves layer {k} finished (state said {last:?}); resuming",
@@ -325,7 +325,15 @@ impl Farm {
                     ));
                     self.print_job(&pc, &mut link, job, k + 1).await;
                 }
-                Ok(None) => {
+                Ok(Proof::Holds(None)) => {
+                    tracing::info!(job = job.id(), printer = %pc.name, "printer holds the print, no layer finished yet; going on");
+                    job.log(&format!(
+                        "{}: printer holds the print with no layer finished; going on from its record",
+                        pc.name
+                    ));
+                    self.print_job(&pc, &mut link, job, 0).await;
+                }
+                Ok(Proof::Nothing) => {
                     self.interrupt(job, last, format!("{} cannot prove which layer it finished", pc.name))
                 }
                 Err(e) => self.interrupt(job, last, format!("{}: {e}", pc.name)),

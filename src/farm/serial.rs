@@ -1,7 +1,7 @@
 //! [`PrinterLink`] over a serial line, through `crate::printer::host`.
 
 use super::config::PrinterConfig;
-use super::printers::{LinkFactory, PrintEvent, PrintFailure, PrintJob, PrintOutcome, PrinterLink};
+use super::printers::{LinkFactory, PrintEvent, PrintFailure, PrintJob, PrintOutcome, PrinterLink, Proof};
 use crate::printer::host::{self, ConnectOptions, PrintSession, Start};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -100,9 +100,12 @@ impl PrinterLink for SerialPrinterLink {
         if from > 0 {
             self.unpause_if_paused(&job.print_id)?;
         }
+        // From layer 0 too, a printer that already holds this very print (the daemon died right
+        // after starting it) is resumed from its own record, not started again.
+        let holds = from == 0 && matches!(self.proof_of(&job.print_id), Ok(Proof::Holds(_)));
         let session = self.session()?;
         events(PrintEvent::Connected(format!("{port}: {}", session.capabilities().to_line())));
-        let start = if from > 0 { Start::Resume } else { Start::Beginning };
+        let start = if from > 0 || holds { Start::Resume } else { Start::Beginning };
         let (control, control_rx) = host::control_channel();
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let mut last = from.checked_sub(1);
@@ -188,7 +191,7 @@ impl PrinterLink for SerialPrinterLink {
         }
     }
 
-    fn last_finished_layer(&mut self, print_id: &str) -> Result<Option<u32>, PrintFailure> {
+    fn proof_of(&mut self, print_id: &str) -> Result<Proof, PrintFailure> {
         let rt = self.rt.clone();
         let session = self.session()?;
         let st = rt
@@ -196,7 +199,7 @@ impl PrinterLink for SerialPrinterLink {
             .map_err(|e| PrintFailure { reason: e.to_string(), last_finished: None })?;
         tracing::info!(printer = %self.printer.name, "after restart the printer reports: {}", st.to_line());
         // Only the printer's own record of this very print counts as proof.
-        Ok(if st.job.as_deref() == Some(print_id) { st.last_finished } else { None })
+        Ok(if st.job.as_deref() == Some(print_id) { Proof::Holds(st.last_finished) } else { Proof::Nothing })
     }
 }
 

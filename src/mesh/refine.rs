@@ -10,6 +10,7 @@
 //! edge no longer than the spacing is never split. Cost is linear in the output size.
 
 use super::TriMesh;
+use rayon::prelude::*;
 
 /// Why a mesh could not be refined.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -43,6 +44,19 @@ pub fn refine_to_spacing(
 ) -> Result<TriMesh, RefineError> {
     if !(spacing_mm.is_finite() && spacing_mm > 0.0) {
         return Err(RefineError::BadSpacing(spacing_mm));
+    }
+    // The common case for a fine export: no edge longer than the spacing, nothing to cut; one pass
+    // over the faces instead of building the edge table.
+    let s2 = spacing_mm * spacing_mm;
+    let fine = mesh.triangles.par_iter().all(|t| {
+        let c = t.map(|i| mesh.positions[i as usize]);
+        (0..3).all(|k| {
+            let (p, q) = (c[k], c[(k + 1) % 3]);
+            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) <= s2
+        })
+    });
+    if fine {
+        return Ok(mesh.clone());
     }
     let needed = min_triangles_for_spacing(mesh, spacing_mm);
     if needed > max_triangles as u64 {
