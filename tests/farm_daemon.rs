@@ -285,13 +285,24 @@ fn kill_9_just_after_a_print_starts_goes_on_from_the_printers_own_record() {
     eprintln!("killed with no layer finished: {none_finished}");
     kill9(&mut d);
     let _d = rig.start();
+    // Either the printer had accepted the print (it holds it: the daemon goes on from its record),
+    // or the kill came before the start reached it (it holds nothing: the job waits for the
+    // operator, since an idle printer cannot prove a layer was not exposed before a reboot).
+    rig.wait_for("the job done or interrupted", 120.0, |r| {
+        r.records("done").len() == 1 || r.records("work").iter().any(|j| j.state == JobState::Interrupted)
+    });
+    if let Some(j) = rig.records("work").into_iter().find(|j| j.state == JobState::Interrupted) {
+        assert!(rig.journal().is_empty(), "interrupted, yet layers were printed");
+        eprintln!("the printer had not taken the print; retrying as the operator would");
+        fs::write(rig.root.join("work").join(&j.id).join("retry"), b"").unwrap();
+    } else if none_finished {
+        let r = &rig.records("done")[0];
+        let log = fs::read_to_string(rig.root.join("done").join(&r.id).join("print.log")).unwrap();
+        // The printer may have finished a layer while the daemon was down.
+        assert!(log.contains("no layer finished") || log.contains("printer proves layer"), "{log}");
+    }
     rig.wait_for("the job done", 120.0, |r| r.records("done").len() == 1);
     assert!(rig.records("failed").is_empty(), "{:?}", rig.records("failed"));
     assert!(rig.records("work").is_empty(), "{:?}", rig.records("work"));
-    let r = &rig.records("done")[0];
-    rig.assert_printed_once(r);
-    if none_finished {
-        let log = fs::read_to_string(rig.root.join("done").join(&r.id).join("print.log")).unwrap();
-        assert!(log.contains("no layer finished"), "{log}");
-    }
+    rig.assert_printed_once(&rig.records("done")[0]);
 }
