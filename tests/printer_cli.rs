@@ -1,38 +1,11 @@
 //! The real binary: `mock-printer` in plain G-code mode with injected resend requests, dropped
 //! oks and busy keep-alives, and `send` streaming a file to it.
 
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
-
-struct Mock(Child);
-
-impl Drop for Mock {
-    fn drop(&mut self) {
-        let _ =
-            nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.0.id() as i32), nix::sys::signal::SIGTERM);
-        let _ = self.0.wait();
-    }
-}
-
-fn start_mock(link: &Path, extra: &[&str]) -> Mock {
-    let child = Command::new(BIN)
-        .arg("mock-printer")
-        .arg("--link")
-        .arg(link)
-        .args(extra)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t = Instant::now();
-    while !link.exists() {
-        assert!(t.elapsed() < Duration::from_secs(5), "mock printer did not place its link");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    Mock(child)
-}
+mod common;
+use common::{start_mock, BIN};
 
 #[test]
 fn send_delivers_every_line_once_in_order_despite_resends_and_lost_oks() {

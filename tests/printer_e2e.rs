@@ -5,38 +5,10 @@
 
 use lampshade::printer::mock::read_journal;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Output};
 
-const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
-
-/// A running `mock-printer`, stopped (SIGTERM) on drop.
-struct Mock(Child);
-
-impl Drop for Mock {
-    fn drop(&mut self) {
-        let _ =
-            nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.0.id() as i32), nix::sys::signal::SIGTERM);
-        let _ = self.0.wait();
-    }
-}
-
-fn start_mock(link: &Path, extra: &[&str]) -> Mock {
-    let child = Command::new(BIN)
-        .arg("mock-printer")
-        .arg("--link")
-        .arg(link)
-        .args(extra)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t = Instant::now();
-    while !link.exists() {
-        assert!(t.elapsed() < Duration::from_secs(5), "mock printer did not place its link");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    Mock(child)
-}
+mod common;
+use common::{start_mock, BIN};
 
 fn run(args: &[&str]) -> Output {
     Command::new(BIN).args(args).output().unwrap()

@@ -179,11 +179,7 @@ impl JobPipeline for RealPipeline {
             material: req.first_target.map(|t| t.material.clone()).or_else(|| req.settings.material.clone()),
         };
         let preview = crate::preview::preview_lithophane(&litho, Some(&image), optics, &labels);
-        let turned = crate::mesh::TriMesh::new(
-            litho.mesh.positions.iter().map(|&p| litho.turn.apply(p)).collect(),
-            litho.mesh.triangles.clone(),
-        );
-        let thumbs = preview.goo_previews(&turned);
+        let thumbs = preview.goo_previews(&crate::preview::in_paper_frame(&litho, &litho.mesh));
         let thumbs_path = thumbnails_path(req.stl_out);
         write_then_rename(&thumbs_path, |tmp| {
             std::fs::write(tmp, [thumbs.small, thumbs.big].concat()).map_err(|e| spool_err(tmp, e))

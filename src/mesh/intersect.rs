@@ -121,21 +121,7 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
     if nf < 2 || limit == 0 {
         return Vec::new();
     }
-    let boxes: Vec<(P, P)> = (0..nf)
-        .into_par_iter()
-        .map(|f| {
-            let c = mesh.corners(f);
-            let mut lo = c[0];
-            let mut hi = c[0];
-            for p in &c[1..] {
-                for k in 0..3 {
-                    lo[k] = lo[k].min(p[k]);
-                    hi[k] = hi[k].max(p[k]);
-                }
-            }
-            (lo, hi)
-        })
-        .collect();
+    let boxes: Vec<(P, P)> = (0..nf).into_par_iter().map(|f| mesh.face_bounds(f)).collect();
     let Some((glo, ghi)) = mesh.bounds() else { return Vec::new() };
     let mean_extent =
         boxes.iter().map(|(lo, hi)| (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max)).sum::<f64>()

@@ -37,6 +37,14 @@ impl TriMesh {
         [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
     }
 
+    /// The axis-aligned bounding box (min corner, max corner) of face `f`.
+    pub fn face_bounds(&self, f: usize) -> ([f64; 3], [f64; 3]) {
+        let c = self.corners(f);
+        let lo = [0, 1, 2].map(|k| c[0][k].min(c[1][k]).min(c[2][k]));
+        let hi = [0, 1, 2].map(|k| c[0][k].max(c[1][k]).max(c[2][k]));
+        (lo, hi)
+    }
+
     /// Signed volume enclosed (positive for a closed, outward-oriented mesh).
     pub fn signed_volume(&self) -> f64 {
         (0..self.triangles.len())

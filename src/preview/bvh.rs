@@ -55,14 +55,7 @@ impl TriangleBvh {
             .into_par_iter()
             .map(|f| {
                 let c = mesh.corners(f);
-                let mut lo = c[0];
-                let mut hi = c[0];
-                for p in &c[1..] {
-                    for k in 0..3 {
-                        lo[k] = lo[k].min(p[k]);
-                        hi[k] = hi[k].max(p[k]);
-                    }
-                }
+                let (lo, hi) = mesh.face_bounds(f);
                 Item {
                     lo,
                     hi,

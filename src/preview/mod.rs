@@ -30,13 +30,7 @@ pub fn preview_lithophane(
     optics: Optics,
     labels: &Labels,
 ) -> Preview {
-    let turned = |m: &crate::mesh::TriMesh| {
-        crate::mesh::TriMesh::new(
-            m.positions.iter().map(|&p| lith.turn.apply(p)).collect(),
-            m.triangles.clone(),
-        )
-    };
-    let (mesh, inner) = (turned(&lith.mesh), turned(&lith.inner));
+    let (mesh, inner) = (in_paper_frame(lith, &lith.mesh), in_paper_frame(lith, &lith.inner));
     build_preview(&SheetInput {
         mesh: &mesh,
         inner: &inner,
@@ -46,6 +40,12 @@ pub fn preview_lithophane(
         optics,
         labels,
     })
+}
+
+/// `m` (the lithophane's solid or inner surface) turned into the paper's frame, as the previews see
+/// it: render or fill `.goo` previews from this mesh.
+pub fn in_paper_frame(lith: &crate::litho::Lithophane, m: &crate::mesh::TriMesh) -> crate::mesh::TriMesh {
+    crate::mesh::TriMesh::new(m.positions.iter().map(|&p| lith.turn.apply(p)).collect(), m.triangles.clone())
 }
 
 /// How the wall material passes light: Beer–Lambert, a fraction `transmission_per_mm` per mm, and the
