@@ -105,5 +105,12 @@ fn main() {
         lit.report.distortion.sigma_ratio.p95,
         lit.report.distortion.sigma_ratio.max
     );
+    let t = Instant::now();
+    let pairs = lampshade::mesh::intersect::self_intersections(&lit.mesh, 100).len();
+    println!(
+        "self-intersection check alone: {:.3} s ({pairs} pairs) on {} faces",
+        t.elapsed().as_secs_f64(),
+        lit.mesh.face_count()
+    );
     println!("peak memory (VmHWM): {:.0} MB", peak_memory_mb().unwrap_or(f64::NAN));
 }

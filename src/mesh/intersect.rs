@@ -144,6 +144,7 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
     let face_mask = (1u64 << FACE_BITS) - 1;
     // Faces spanning very many cells (coarse input) are tested against everything instead.
     let huge: Vec<u32> = (0..nf as u32)
+        .into_par_iter()
         .filter(|&f| {
             let (lo, hi) = &boxes[f as usize];
             (0..3).map(|k| cell(hi[k], k) - cell(lo[k], k) + 1).product::<u64>() > 512
@@ -193,19 +194,29 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
                 return out;
             }
             let this = entries[s] & !face_mask;
-            for x in s..e {
-                let f = (entries[x] & face_mask) as usize;
-                for &ey in &entries[x + 1..e] {
-                    let g = (ey & face_mask) as usize;
-                    if !overlap(f, g) {
+            // The cell's faces and boxes side by side, so the all-pairs loop reads cached memory.
+            let cell_faces: Vec<(usize, (P, P))> = entries[s..e]
+                .iter()
+                .map(|&k| {
+                    let f = (k & face_mask) as usize;
+                    (f, boxes[f])
+                })
+                .collect();
+            for (x, &(f, bf)) in cell_faces.iter().enumerate() {
+                for &(g, bg) in &cell_faces[x + 1..] {
+                    if !(0..3).all(|k| bf.0[k] <= bg.1[k] && bg.0[k] <= bf.1[k]) {
+                        continue;
+                    }
+                    // Neighbours (most overlapping pairs) are skipped before any float work.
+                    if shares_vertex(f, g) {
                         continue;
                     }
                     // Test a pair only in the cell holding the low corner of its boxes' overlap.
-                    let lo = [0, 1, 2].map(|k| boxes[f].0[k].max(boxes[g].0[k]));
+                    let lo = [0, 1, 2].map(|k| bf.0[k].max(bg.0[k]));
                     if key(cell(lo[0], 0), cell(lo[1], 1), cell(lo[2], 2)) != this {
                         continue;
                     }
-                    if !shares_vertex(f, g) && triangles_intersect(&mesh.corners(f), &mesh.corners(g)) {
+                    if triangles_intersect(&mesh.corners(f), &mesh.corners(g)) {
                         out.push([f.min(g) as u32, f.max(g) as u32]);
                         found.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     }
