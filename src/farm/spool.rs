@@ -563,6 +563,17 @@ mod tests {
     }
 
     #[test]
+    fn state_times_read_back_exactly() {
+        // serde_json's default float parser can be one ulp off; job records compare times exactly.
+        let mut rng = fastrand::Rng::with_seed(7);
+        for _ in 0..100_000 {
+            let at = 1.7973e9 + rng.f64() * 1e6; // unix times with µs-and-finer fractions
+            let back: f64 = serde_json::from_str(&serde_json::to_string(&at).unwrap()).unwrap();
+            assert_eq!(back.to_bits(), at.to_bits(), "{at}");
+        }
+    }
+
+    #[test]
     fn claim_moves_inputs_and_writes_state() {
         let t = tempfile::tempdir().unwrap();
         let s = Spool::open(t.path()).unwrap();
