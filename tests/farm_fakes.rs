@@ -3,9 +3,13 @@
 
 use lampshade::farm::config::Config;
 use lampshade::farm::pipeline::{GenerateRequest, JobPipeline, SliceTarget, Sliced};
-use lampshade::farm::printers::{PrintEvent, PrintFailure, PrintJob, PrintOutcome, PrinterLink, Proof};
+use lampshade::farm::printers::{
+    CancellationToken, ControlReceiver, DriverError, DriverEvent, DriverFactory, DriverKind, ErrorKind,
+    EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+};
 use lampshade::farm::scheduler::{Control, Farm};
 use lampshade::farm::spool::{read_records, JobRecord, JobState, StageError};
+use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
 use std::collections::HashMap;
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -33,7 +37,22 @@ impl JobPipeline for FakePipeline {
         Ok(())
     }
     fn slice(&self, stl: &Path, t: &SliceTarget, goo: &Path, _r: &Path) -> Result<Sliced, StageError> {
-        fs::write(goo, format!("goo for {} of {}", t.profile, fs::read_to_string(stl).unwrap())).unwrap();
+        assert!(fs::read_to_string(stl).unwrap().starts_with("stl of"));
+        // A real (tiny) .goo: the printer side reads its header like any job file.
+        let header = GooHeader {
+            printer_name: format!("goo for {}", t.profile),
+            x_resolution: 8,
+            y_resolution: 4,
+            ..GooHeader::default()
+        };
+        let mut w = GooWriter::create(goo, header.clone()).unwrap();
+        for k in 0..LAYERS {
+            let mut e = RleEncoder::new();
+            e.run(0, 32);
+            w.write_layer(&LayerDef { z_mm: 0.05 * (k + 1) as f32, ..LayerDef::default() }, &e.finish())
+                .unwrap();
+        }
+        w.finish(header).unwrap();
         Ok(Sliced { layers: LAYERS, print_time_s: 1.0 })
     }
     fn memory_estimate_mb(&self, _: &Path, _: &Path) -> u64 {
@@ -56,38 +75,62 @@ struct FakePrinter {
     fail_first: Arc<AtomicBool>,
 }
 
-impl PrinterLink for FakePrinter {
-    fn print(
+#[async_trait::async_trait]
+impl PrinterDriver for FakePrinter {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn kind(&self) -> DriverKind {
+        DriverKind::Lampshade
+    }
+    async fn connect(&mut self) -> Result<PrinterInfo, DriverError> {
+        Ok(PrinterInfo::default())
+    }
+    async fn check(&mut self, _job: &JobFile) -> Result<(), DriverError> {
+        Ok(())
+    }
+    async fn print(
         &mut self,
-        job: &PrintJob,
-        from: u32,
-        events: &mut dyn FnMut(PrintEvent),
-        stop: &AtomicBool,
-    ) -> Result<PrintOutcome, PrintFailure> {
-        assert!(fs::read_to_string(&job.goo).unwrap().starts_with("goo for"));
+        job: &JobFile,
+        start: Start,
+        events: EventSender,
+        _control: ControlReceiver,
+        shutdown: CancellationToken,
+    ) -> Result<Outcome, DriverError> {
+        assert!(job.machine.starts_with("goo for"), "{job:?}");
+        let from = match start {
+            Start::Beginning => 0,
+            Start::Resume { next } => next,
+        };
         let mut last = from.checked_sub(1);
         for k in from..job.layers {
-            if stop.load(Ordering::SeqCst) {
-                return Ok(PrintOutcome::Stopped { last_finished: last });
+            if shutdown.is_cancelled() {
+                return Ok(Outcome::Detached { last_finished: last });
             }
             if k == 3 && self.fail_first.swap(false, Ordering::SeqCst) {
-                return Err(PrintFailure { reason: "resin low".into(), last_finished: last });
+                return Err(DriverError::new(&self.name, ErrorKind::Link, "resin low").after(last));
             }
-            std::thread::sleep(Duration::from_millis(15));
+            tokio::time::sleep(Duration::from_millis(15)).await;
             self.journal.lock().unwrap().push((self.name.clone(), job.print_id.clone(), k));
             self.memory.lock().unwrap().insert(self.name.clone(), (job.print_id.clone(), Some(k)));
             last = Some(k);
-            events(PrintEvent::LayerFinished(k));
+            let _ = events.send(DriverEvent::LayerFinished(Progress {
+                layer: k + 1,
+                total: job.layers,
+                elapsed: Duration::ZERO,
+                eta: None,
+            }));
         }
-        Ok(PrintOutcome::Finished)
+        Ok(Outcome::Finished)
     }
-    fn proof_of(&mut self, print_id: &str) -> Result<Proof, PrintFailure> {
+    async fn proof_of(&mut self, print_id: &str, _recorded: Option<u32>) -> Result<Proof, DriverError> {
         let m = self.memory.lock().unwrap();
         Ok(match m.get(&self.name) {
             Some((id, last)) if self.proves && id == print_id => Proof::Holds(*last),
             _ => Proof::Nothing,
         })
     }
+    async fn close(&mut self) {}
 }
 
 struct Rig {
@@ -128,14 +171,14 @@ impl Rig {
         proves: bool,
     ) -> (tokio::sync::mpsc::UnboundedSender<Control>, std::thread::JoinHandle<()>) {
         let (journal, memory, fail) = (self.journal.clone(), self.memory.clone(), self.fail_first.clone());
-        let links: lampshade::farm::printers::LinkFactory = Arc::new(move |p| {
-            Box::new(FakePrinter {
+        let links: DriverFactory = Arc::new(move |p| {
+            Ok(Box::new(FakePrinter {
                 name: p.name.clone(),
                 journal: journal.clone(),
                 memory: memory.clone(),
                 proves,
                 fail_first: fail.clone(),
-            }) as Box<dyn PrinterLink>
+            }) as Box<dyn PrinterDriver>)
         });
         let farm = Farm::new(self.cfg.clone(), None, Arc::new(FakePipeline), links).unwrap();
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();

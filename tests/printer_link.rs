@@ -362,9 +362,12 @@ fn the_mock_answers_garbage_and_bad_commands_with_errors_and_keeps_working() {
         }
         assert!(got.contains("Error:checksum mismatch") && got.contains("Resend: 1"), "{got}");
         assert!(got.contains("Error:M6001 needs C"), "{got}");
-        assert!(got.contains("Error:no job"), "{got}");
         assert!(got.contains("Error:M6000 L0"), "{got}");
-        assert!(got.contains("Error:unknown command"), "{got}");
+        // Unnumbered lines (noise, the tail of a line a flipped bit split) answer nothing a host
+        // could take for the answer to its command: no Error, no ok.
+        assert!(got.contains("echo:ignored unnumbered line \"FROB 12\""), "{got}");
+        assert!(got.contains("echo:ignored unnumbered line \"M6001 L0 S10"), "{got}");
+        assert!(!got.contains("unknown command"), "{got}");
     }
     assert!(m.is_running());
     std::thread::sleep(Duration::from_millis(100));

@@ -2,8 +2,8 @@
 
 use crate::farm::config::Config;
 use crate::farm::pipeline::RealPipeline;
+use crate::farm::printers::real_drivers;
 use crate::farm::scheduler::{Control, Farm};
-use crate::farm::serial::serial_links;
 use anyhow::Context;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -23,7 +23,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {
-        let farm = Farm::new(cfg, Some(args.config.clone()), Arc::new(pipeline), serial_links())
+        let farm = Farm::new(cfg, Some(args.config.clone()), Arc::new(pipeline), real_drivers())
             .context("starting the farm")?;
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         spawn_signal_handlers(tx)?;

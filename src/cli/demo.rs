@@ -5,8 +5,8 @@
 use crate::cli::mock_printer::mock_model;
 use crate::farm::config::Config;
 use crate::farm::pipeline::RealPipeline;
+use crate::farm::printers::real_drivers;
 use crate::farm::scheduler::{Control, Farm};
-use crate::farm::serial::serial_links;
 use crate::farm::spool::{read_records, JobState};
 use crate::printer::mock::{MockOptions, MockPrinter};
 use anyhow::Context;
@@ -82,7 +82,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {
-        let farm = Farm::new(cfg, Some(cfg_path.clone()), Arc::new(pipeline), serial_links())?;
+        let farm = Farm::new(cfg, Some(cfg_path.clone()), Arc::new(pipeline), real_drivers())?;
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         let inbox = farm.spool().inbox.clone();
         let done_dir = farm.spool().done.clone();

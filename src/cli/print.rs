@@ -1,5 +1,6 @@
 //! `lampshade print`: stream a sliced job to a printer.
 
+use crate::printer::driver::{self, DriverEvent, DriverKind, DriverSpec, JobFile, Outcome};
 use crate::printer::host::{control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -19,10 +20,45 @@ pub struct Args {
     /// Continue the job the printer holds from the layer it reports it needs next.
     #[arg(long)]
     pub resume: bool,
+    /// Back end: lampshade (framed protocol), chitu-serial (ChiTu UART + USB storage), direct
+    /// (framebuffer + G-code board). See `lampshade printers`.
+    #[arg(long, default_value = "lampshade", value_parser = parse_driver)]
+    pub driver: DriverKind,
+    /// chitu-serial: the directory the printer sees as its USB drive.
+    #[arg(long)]
+    pub storage: Option<PathBuf>,
+    /// chitu-serial: command run (sh -c) after the storage changed, e.g. re-binding the gadget.
+    #[arg(long)]
+    pub storage_reattach: Option<String>,
+    /// direct: the framebuffer (/dev/fb0, or a file standing in for one).
+    #[arg(long)]
+    pub framebuffer: Option<PathBuf>,
+    /// direct: framebuffer geometry WxHxBPP (read from the device; needed for a plain file).
+    #[arg(long)]
+    pub fb_geometry: Option<String>,
+    /// direct: multiply the host's exposure clock (1 = real time; tests run faster).
+    #[arg(long, default_value_t = 1.0)]
+    pub time_scale: f64,
+    /// Printer profile the printer must match (resolution), for back ends that cannot report it.
+    #[arg(long)]
+    pub printer: Option<String>,
+    /// Config whose `[profiles.*]` extend the built-in printer profiles (for --printer).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+fn parse_driver(s: &str) -> Result<DriverKind, String> {
+    DriverKind::parse(s).ok_or_else(|| {
+        let known: Vec<_> = DriverKind::ALL.iter().map(|k| k.as_str()).collect();
+        format!("unknown driver `{s}` (known: {})", known.join(", "))
+    })
 }
 
 /// Run `lampshade print`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.driver != DriverKind::Lampshade {
+        return run_driver(args);
+    }
     let reader = crate::slice::format::goo::GooReader::open(&args.job)?;
     let job_res = (reader.header().x_resolution as u32, reader.header().y_resolution as u32);
     let job: Box<dyn crate::printer::job::LayerSource> = Box::new(reader);
@@ -152,5 +188,101 @@ fn report(e: &PrintEvent) {
             eprintln!("printer answering again after {:.1} s of silence", silent.as_secs_f64())
         }
         PrintEvent::LayerSent { .. } | PrintEvent::LayerStarted(_) | PrintEvent::FrameResent { .. } => {}
+    }
+}
+
+/// `lampshade print --driver …` through the one driver interface: connect, check, print.
+fn run_driver(args: Args) -> anyhow::Result<()> {
+    if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
+        anyhow::bail!("--time-scale {}: must be a finite number > 0", args.time_scale);
+    }
+    let mut spec = DriverSpec::new(&args.port, args.driver, &args.port);
+    spec.baud = args.baud;
+    spec.storage = args.storage.clone();
+    spec.storage_reattach = args.storage_reattach.clone();
+    spec.framebuffer = args.framebuffer.clone();
+    spec.fb_geometry = args.fb_geometry.clone();
+    spec.time_scale = args.time_scale;
+    if let Some(key) = &args.printer {
+        let profiles = super::printers::profiles_with(args.config.as_deref())?;
+        let p = profiles.printer(key)?;
+        spec.expected_model = Some(key.clone());
+        spec.expected_resolution = Some((p.resolution_px[0], p.resolution_px[1]));
+    }
+    let job = JobFile::open(&job_id_for(&args.job), &args.job)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let mut d = crate::printer::open_driver(spec)?;
+        let info = d.connect().await?;
+        eprintln!(
+            "{} printer {} (firmware {}) on {}{}",
+            d.kind(),
+            if info.model.is_empty() { "?" } else { &info.model },
+            if info.firmware.is_empty() { "?" } else { &info.firmware },
+            args.port,
+            info.resolution.map_or(String::new(), |(x, y)| format!(": {x}x{y} px"))
+        );
+        // A job for another printer would print garbage: refuse before anything is sent.
+        if let Err(e) = d.check(&job).await {
+            d.close().await;
+            return Err(e.into());
+        }
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (control, control_rx) = driver::control_channel();
+        let shutdown = driver::CancellationToken::new();
+        let ctrl = control.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("stopping the print…");
+                let _ = ctrl.send(driver::Control::Stop);
+            }
+        });
+        let reporter = tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                report_driver(&e);
+            }
+        });
+        let start = if args.resume { driver::Start::Resume { next: 0 } } else { driver::Start::Beginning };
+        let outcome = d.print(&job, start, tx, control_rx, shutdown).await;
+        drop(control);
+        d.close().await;
+        let _ = reporter.await;
+        match outcome? {
+            Outcome::Finished => {
+                eprintln!("finished: {} layers", job.layers);
+                Ok(())
+            }
+            Outcome::Detached { last_finished } => {
+                anyhow::bail!("let go of the print after layer {}", fmt_layer(last_finished))
+            }
+            Outcome::Stopped { last_finished } => {
+                anyhow::bail!("stopped after layer {}", fmt_layer(last_finished))
+            }
+            Outcome::Interrupted { last_finished, reason } => {
+                anyhow::bail!("interrupted after layer {}: {reason}", fmt_layer(last_finished))
+            }
+        }
+    })
+}
+
+fn report_driver(e: &DriverEvent) {
+    match e {
+        DriverEvent::LayerFinished(p) => eprintln!(
+            "layer {} of {} ({:.1} %), elapsed {}, ETA {}",
+            p.layer,
+            p.total,
+            100.0 * p.layer as f64 / p.total.max(1) as f64,
+            fmt_dur(p.elapsed),
+            p.eta.map_or("?".into(), fmt_dur)
+        ),
+        DriverEvent::Paused { reason, printer_error: true } => eprintln!("printer error, paused: {reason}"),
+        DriverEvent::Paused { reason, .. } => eprintln!("paused: {reason}"),
+        DriverEvent::Resumed => eprintln!("resumed"),
+        DriverEvent::LinkLost { attempt, reason } => {
+            eprintln!("link lost ({reason}); reconnect attempt {attempt}")
+        }
+        DriverEvent::Reconnected => eprintln!("reconnected"),
+        DriverEvent::Note(what) => eprintln!("{what}"),
+        DriverEvent::Connected(_) | DriverEvent::LayerStarted(_) => {}
     }
 }

@@ -43,6 +43,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             py * 1000.0
         );
     }
+    println!("Drivers ([[printer]] driver = …, lampshade print --driver …):");
+    for k in crate::printer::driver::DriverKind::ALL {
+        println!("  {:<18} {}", k.as_str(), k.describe());
+    }
     println!("Materials (default: {DEFAULT_MATERIAL}):");
     for (key, m) in &profiles.materials {
         println!(

@@ -234,8 +234,33 @@ pub enum FailurePolicy {
 pub struct PrinterConfig {
     /// Name used in job settings and status.
     pub name: String,
-    /// Serial port (a udev symlink such as /dev/lampshade-saturn-1 is best).
+    /// Back end: `lampshade` (framed protocol, default), `chitu-serial` or `direct`.
+    #[serde(default)]
+    pub driver: crate::printer::driver::DriverKind,
+    /// Serial port: the printer's link, a ChiTu board's UART, or a direct-drive motion board
+    /// (a udev symlink such as /dev/lampshade-saturn-1 is best).
     pub port: PathBuf,
+    /// `chitu-serial`: the directory the printer sees as its USB drive.
+    #[serde(default)]
+    pub storage: Option<PathBuf>,
+    /// `chitu-serial`: command run (by `sh -c`) after the storage changed, e.g. re-binding the gadget.
+    #[serde(default)]
+    pub storage_reattach: Option<String>,
+    /// `direct`: the framebuffer the masks are shown on (`/dev/fb0`).
+    #[serde(default)]
+    pub framebuffer: Option<PathBuf>,
+    /// `direct`: framebuffer geometry `WxHxBPP`, only for a file standing in for a device.
+    #[serde(default)]
+    pub fb_geometry: Option<String>,
+    /// `direct`: G-code that turns the UV light on (default `M106 S255`).
+    #[serde(default)]
+    pub light_on: Option<String>,
+    /// `direct`: G-code that turns the UV light off (default `M107`).
+    #[serde(default)]
+    pub light_off: Option<String>,
+    /// `direct`: multiplies the host's exposure clock (1 = real time; the demo and tests run faster).
+    #[serde(default = "one")]
+    pub time_scale: f64,
     /// Line rate.
     #[serde(default = "default_baud", deserialize_with = "positive_u32")]
     pub baud: u32,
@@ -260,6 +285,9 @@ impl PrinterConfig {
     }
 }
 
+fn one() -> f64 {
+    1.0
+}
 fn default_stop_timeout() -> f64 {
     60.0
 }

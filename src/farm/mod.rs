@@ -6,7 +6,6 @@ pub mod config;
 pub mod pipeline;
 pub mod printers;
 pub mod scheduler;
-pub mod serial;
 pub mod spool;
 pub mod status;
 pub mod systemd;

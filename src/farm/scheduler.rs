@@ -4,17 +4,20 @@
 
 use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
 use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget};
-use super::printers::{LinkFactory, PrintEvent, PrintJob, PrintOutcome, PrinterLink, Proof};
+use super::printers::{
+    control_channel, Control as PrintControl, DriverEvent, DriverFactory, ErrorKind, JobFile, Outcome,
+    PrinterDriver, Proof, Start,
+};
 use super::spool::{ClaimedJob, JobState, Spool, StageError};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
 use super::watch::{watch_inbox, Scanner};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, Notify, Semaphore};
+use tokio_util::sync::CancellationToken;
 
 /// What the daemon can be told from outside (signals, the demo).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -34,7 +37,7 @@ pub struct Farm {
     config_path: Option<PathBuf>,
     spool: Spool,
     pipeline: Arc<dyn JobPipeline>,
-    links: LinkFactory,
+    drivers: DriverFactory,
     /// Live status.
     pub status: Arc<StatusBoard>,
     beats: Arc<Heartbeats>,
@@ -43,7 +46,7 @@ pub struct Farm {
     recovering: Mutex<HashMap<String, Vec<ClaimedJob>>>,
     interrupted: Mutex<Vec<ClaimedJob>>,
     parked: Mutex<Vec<ClaimedJob>>,
-    stop: Arc<AtomicBool>,
+    shutdown: CancellationToken,
     workers: Semaphore,
     memory: Semaphore,
     sizes: Mutex<(usize, u32)>,
@@ -59,7 +62,7 @@ impl Farm {
         cfg: Config,
         config_path: Option<PathBuf>,
         pipeline: Arc<dyn JobPipeline>,
-        links: LinkFactory,
+        drivers: DriverFactory,
     ) -> anyhow::Result<Arc<Self>> {
         let spool = Spool::open(&cfg.spool.root)?;
         let printers = cfg.printers.iter().map(printer_line).collect();
@@ -69,7 +72,7 @@ impl Farm {
             config_path,
             spool,
             pipeline,
-            links,
+            drivers,
             status: Arc::new(StatusBoard::new(printers)),
             beats: Arc::new(Heartbeats::default()),
             queue: Mutex::new(Vec::new()),
@@ -77,7 +80,7 @@ impl Farm {
             recovering: Mutex::new(HashMap::new()),
             interrupted: Mutex::new(Vec::new()),
             parked: Mutex::new(Vec::new()),
-            stop: Arc::new(AtomicBool::new(false)),
+            shutdown: CancellationToken::new(),
             workers: Semaphore::new(w),
             memory: Semaphore::new(m as usize),
             sizes: Mutex::new((w, m)),
@@ -125,7 +128,7 @@ impl Farm {
         }
         tracing::info!("stopping: no new jobs; printers finish their current layer");
         systemd::notify(&[sd_notify::NotifyState::Stopping]);
-        self.stop.store(true, Ordering::SeqCst);
+        self.shutdown.cancel();
         self.status.set_accepting(false);
         self.queue_changed.notify_waiters();
         let limit = Duration::from_secs_f64(self.config().stop_timeout_secs);
@@ -167,7 +170,7 @@ impl Farm {
                     self.submit(job);
                 }
             }
-            JobState::Printing => {
+            JobState::Printing | JobState::Paused => {
                 let printer = job.record.printer.clone().unwrap_or_default();
                 if self.config().printer(&printer).is_some() {
                     self.status.job(&job.record);
@@ -257,7 +260,7 @@ impl Farm {
         let need = budget_permits(estimate).min(budget);
         let Ok(_worker) = self.workers.acquire().await else { return };
         let Ok(_mem) = self.memory.acquire_many(need).await else { return };
-        if self.stop.load(Ordering::SeqCst) {
+        if self.shutdown.is_cancelled() {
             return; // stays in its state on disk; the next start picks it up
         }
         let pipeline = self.pipeline.clone();
@@ -303,27 +306,33 @@ impl Farm {
     async fn printer_loop(self: Arc<Self>, pc: PrinterConfig) {
         let beat = format!("printer:{}", pc.name);
         self.beats.beat(&beat);
-        let mut link: Option<Box<dyn PrinterLink>> = Some((self.links)(&pc));
         let found = self.recovering.lock().unwrap().remove(&pc.name.to_lowercase()).unwrap_or_default();
+        let mut driver = match (self.drivers)(&pc) {
+            Ok(d) => d,
+            Err(e) => {
+                tracing::error!(printer = %pc.name, "{e}");
+                self.status.printer(&pc.name, |p| {
+                    p.state = PrinterState::Error;
+                    p.last_error = Some(e.to_string());
+                });
+                for job in found {
+                    let last = job.record.last_finished_layer;
+                    self.interrupt(job, last, e.to_string());
+                }
+                self.beats.retire(&beat);
+                return;
+            }
+        };
         for job in found {
             let last = job.record.last_finished_layer;
-            let print_id = print_id(&job);
-            let mut l = link.take().expect("link present");
-            let (l, proven) = tokio::task::spawn_blocking(move || {
-                let r = l.proof_of(&print_id);
-                (l, r)
-            })
-            .await
-            .expect("recovery task");
-            link = Some(l);
-            match proven {
+            match driver.proof_of(&print_id(&job), last).await {
                 Ok(Proof::Holds(Some(k))) => {
                     tracing::info!(job = job.id(), printer = %pc.name, "printer proves layer {k} finished; resuming");
                     job.log(&format!(
                         "{}: printer proves layer {k} finished (state said {last:?}); resuming",
                         pc.name
                     ));
-                    self.print_job(&pc, &mut link, job, k + 1).await;
+                    self.print_job(&pc, driver.as_mut(), job, Start::Resume { next: k + 1 }).await;
                 }
                 Ok(Proof::Holds(None)) => {
                     tracing::info!(job = job.id(), printer = %pc.name, "printer holds the print, no layer finished yet; going on");
@@ -331,41 +340,49 @@ impl Farm {
                         "{}: printer holds the print with no layer finished; going on from its record",
                         pc.name
                     ));
-                    self.print_job(&pc, &mut link, job, 0).await;
+                    self.print_job(&pc, driver.as_mut(), job, Start::Resume { next: 0 }).await;
                 }
                 Ok(Proof::Nothing) => {
                     self.interrupt(job, last, format!("{} cannot prove which layer it finished", pc.name))
                 }
-                Err(e) => self.interrupt(job, last, format!("{}: {e}", pc.name)),
+                Err(e) => self.interrupt(job, last, e.to_string()),
             }
         }
         self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
-        while !self.stop.load(Ordering::SeqCst) {
+        while !self.shutdown.is_cancelled() {
             self.beats.beat(&beat);
             match self.take_job_for(&pc) {
-                Some(job) => self.print_job(&pc, &mut link, job, 0).await,
+                Some(job) => self.print_job(&pc, driver.as_mut(), job, Start::Beginning).await,
                 None => {
-                    let _ = tokio::time::timeout(Duration::from_secs(1), self.queue_changed.notified()).await;
+                    tokio::select! {
+                        _ = tokio::time::timeout(Duration::from_secs(1), self.queue_changed.notified()) => {}
+                        _ = self.shutdown.cancelled() => {}
+                    }
                 }
             }
         }
+        driver.close().await;
         self.beats.retire(&beat);
         self.status.printer(&pc.name, |p| p.state = PrinterState::Stopped);
     }
 
-    /// Print all remaining copies of `job`, the current one from layer `from`.
+    /// Print all remaining copies of `job`, the current one from `start`.
     async fn print_job(
         &self,
         pc: &PrinterConfig,
-        link: &mut Option<Box<dyn PrinterLink>>,
+        driver: &mut dyn PrinterDriver,
         mut job: ClaimedJob,
-        mut from: u32,
+        mut start: Start,
     ) {
         let copies = job.record.settings.as_ref().map_or(1, |s| s.copies);
         let layers = job.record.layers.unwrap_or(0);
         let beat = format!("printer:{}", pc.name);
         while job.record.copies_done < copies {
-            if from == 0 {
+            let from = match start {
+                Start::Beginning => 0,
+                Start::Resume { next } => next,
+            };
+            if start == Start::Beginning {
                 job.record.attempts += 1;
                 job.record.last_finished_layer = None;
             }
@@ -385,55 +402,78 @@ impl Farm {
                 p.layer = from.checked_sub(1);
                 p.percent = Some(100.0 * from as f64 / layers.max(1) as f64);
                 p.eta_s = None;
+                p.last_error = None;
                 p.started_at = Some(super::spool::unix_now());
                 p.started_layer = Some(from);
             });
-            let pj = PrintJob { print_id: print_id(&job), goo: job.dir.join("job.goo"), layers };
-            let mut l = link.take().expect("link present");
-            let (status, beats, stop, name) =
-                (self.status.clone(), self.beats.clone(), self.stop.clone(), pc.name.clone());
-            let beat2 = beat.clone();
-            let mut handle = tokio::task::spawn_blocking(move || {
-                let mut events = |e: PrintEvent| {
-                    beats.beat(&beat2);
-                    match e {
-                        PrintEvent::LayerFinished(k) => {
-                            job.record.last_finished_layer = Some(k);
-                            if let Err(err) = job.save() {
-                                tracing::error!("{err}");
-                            }
-                            status.layer_finished(&name, k, layers);
-                        }
-                        PrintEvent::LayerStarted(_) => {}
-                        PrintEvent::Connected(what) => job.log(&format!("{name}: connected: {what}")),
-                        PrintEvent::Note(what) => job.log(&format!("{name}: {what}")),
-                    }
-                };
-                let r = l.print(&pj, from, &mut events, &stop);
-                (l, job, r)
-            });
-            // Beat while the print runs: the link has its own timeouts, so a live await means a live task.
-            let joined = loop {
-                tokio::select! {
-                    r = &mut handle => break r,
-                    _ = tokio::time::sleep(Duration::from_secs(1)) => self.beats.beat(&beat),
+            let jf = match JobFile::open(&print_id(&job), &job.dir.join("job.goo")) {
+                Ok(jf) => jf,
+                Err(e) => {
+                    let reason = format!("{}: {}", pc.name, e.message);
+                    self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
+                    self.fail(
+                        job,
+                        StageError::new(
+                            "print",
+                            reason,
+                            "the sliced file is unreadable: drop the inputs again",
+                        ),
+                    );
+                    return;
                 }
             };
-            let (l, j, result) = joined.expect("print task");
-            *link = Some(l);
-            job = j;
+            let mut operator_cancel = false;
+            let checked = if start == Start::Beginning { driver.check(&jf).await } else { Ok(()) };
+            let result = match checked {
+                Err(e) => Err(e),
+                Ok(()) => {
+                    let (ev_tx, mut ev_rx) = mpsc::unbounded_channel();
+                    let (ctl_tx, ctl_rx) = control_channel();
+                    let r = {
+                        let print = driver.print(&jf, start, ev_tx, ctl_rx, self.shutdown.child_token());
+                        tokio::pin!(print);
+                        let mut tick = tokio::time::interval(Duration::from_secs(1));
+                        loop {
+                            tokio::select! {
+                                r = &mut print => break r,
+                                Some(e) = ev_rx.recv() => self.on_print_event(pc, &mut job, e, layers),
+                                _ = tick.tick() => {
+                                    // A live await means a live task: the drivers have their own timeouts.
+                                    self.beats.beat(&beat);
+                                    // Operator requests (`lampshade cancel|pause|resume ID`) arrive as marker files.
+                                    if take_marker(&job.dir, "cancel") {
+                                        operator_cancel = true;
+                                        let _ = ctl_tx.send(PrintControl::Stop);
+                                    }
+                                    if take_marker(&job.dir, "pause") {
+                                        let _ = ctl_tx.send(PrintControl::Pause);
+                                    }
+                                    // The part is on the plate: a retry of a paused print goes on with it.
+                                    if take_marker(&job.dir, "resume") || take_marker(&job.dir, "retry") {
+                                        let _ = ctl_tx.send(PrintControl::Resume);
+                                    }
+                                }
+                            }
+                        }
+                    };
+                    while let Ok(e) = ev_rx.try_recv() {
+                        self.on_print_event(pc, &mut job, e, layers);
+                    }
+                    r
+                }
+            };
             match result {
-                Ok(PrintOutcome::Finished) => {
+                Ok(Outcome::Finished) => {
                     job.record.copies_done += 1;
                     job.record.last_finished_layer = None;
                     job.log(&format!("{}: copy {} finished", pc.name, job.record.copies_done));
                     if let Err(e) = job.save() {
                         tracing::error!("{e}");
                     }
-                    from = 0;
+                    start = Start::Beginning;
                 }
-                Ok(PrintOutcome::Stopped { last_finished }) => {
-                    job.record.last_finished_layer = last_finished;
+                Ok(Outcome::Detached { last_finished }) => {
+                    job.record.last_finished_layer = last_finished.or(job.record.last_finished_layer);
                     job.log(&format!("{}: stopped for shutdown after layer {last_finished:?}", pc.name));
                     if let Err(e) = job.save() {
                         tracing::error!("{e}");
@@ -444,17 +484,41 @@ impl Farm {
                     self.parked.lock().unwrap().push(job);
                     return;
                 }
-                Ok(PrintOutcome::Interrupted { last_finished, reason }) => {
+                Ok(Outcome::Stopped { last_finished }) => {
+                    let who = if operator_cancel { "the operator" } else { "request" };
+                    let reason = format!(
+                        "{}: print stopped by {who} after layer {}",
+                        pc.name,
+                        last_finished.map_or("none".into(), |l| l.to_string())
+                    );
+                    job.log(&reason);
+                    self.status.printer(&pc.name, |p| {
+                        p.state = PrinterState::Idle;
+                        p.job = None;
+                        p.last_error = None;
+                    });
+                    self.fail(
+                        job,
+                        StageError::new(
+                            "print",
+                            reason,
+                            "clear the plate; drop the inputs again to print it",
+                        ),
+                    );
+                    return;
+                }
+                Ok(Outcome::Interrupted { last_finished, reason }) => {
+                    let reason = format!("{}: {reason}", pc.name);
                     self.status.printer(&pc.name, |p| {
                         p.state = PrinterState::Error;
                         p.job = None;
                         p.last_error = Some(reason.clone());
                     });
-                    self.interrupt(job, last_finished, format!("{}: {reason}", pc.name));
+                    self.interrupt(job, last_finished, reason);
                     return;
                 }
-                Err(f) => {
-                    let reason = format!("{}: {}", pc.name, f.reason);
+                Err(e) => {
+                    let reason = e.to_string();
                     tracing::warn!(job = job.id(), "print failed: {reason}");
                     job.log(&format!("print failed: {reason}"));
                     self.status.printer(&pc.name, |p| {
@@ -463,7 +527,14 @@ impl Farm {
                         p.last_error = Some(reason.clone());
                     });
                     let policy = self.config().on_printer_failure;
-                    if policy == super::config::FailurePolicy::Requeue && job.record.attempts < MAX_ATTEMPTS {
+                    // A printer that is not the one the job was sliced for, or whose storage or display
+                    // is unusable, fails the same way on every attempt: no point requeueing on it.
+                    let fixable_here =
+                        matches!(e.kind, ErrorKind::Mismatch | ErrorKind::Storage | ErrorKind::Display);
+                    if policy == super::config::FailurePolicy::Requeue
+                        && job.record.attempts < MAX_ATTEMPTS
+                        && !fixable_here
+                    {
                         job.record.last_finished_layer = None;
                         job.record.printer = None;
                         if let Err(e) = job.transition(JobState::Queued, format!("requeued: {reason}")) {
@@ -471,7 +542,9 @@ impl Farm {
                         }
                         self.enqueue(job);
                     } else {
-                        let hint = if policy == super::config::FailurePolicy::Requeue {
+                        let hint = if fixable_here {
+                            format!("fix {} as the reason says, then drop the inputs again", pc.name)
+                        } else if policy == super::config::FailurePolicy::Requeue {
                             format!("failed on {MAX_ATTEMPTS} attempts; check the printers, then drop the inputs again")
                         } else {
                             "check the printer, then drop the inputs again".to_string()
@@ -479,7 +552,10 @@ impl Farm {
                         self.fail(job, StageError::new("print", reason, hint));
                     }
                     // Give a failing printer a moment before it takes the next job.
-                    tokio::time::sleep(Duration::from_secs(2)).await;
+                    tokio::select! {
+                        _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+                        _ = self.shutdown.cancelled() => {}
+                    }
                     self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
                     return;
                 }
@@ -501,12 +577,68 @@ impl Farm {
         });
     }
 
+    /// Record what a running print reported.
+    fn on_print_event(&self, pc: &PrinterConfig, job: &mut ClaimedJob, e: DriverEvent, layers: u32) {
+        let name = &pc.name;
+        match e {
+            DriverEvent::LayerFinished(p) => {
+                let k = p.index();
+                job.record.last_finished_layer = Some(k);
+                if let Err(err) = job.save() {
+                    tracing::error!("{err}");
+                }
+                self.status.layer_finished(name, k, layers);
+                if let Some(eta) = p.eta {
+                    self.status.printer(name, |s| s.eta_s = Some(eta.as_secs_f64()));
+                }
+            }
+            DriverEvent::LayerStarted(_) => {}
+            DriverEvent::Connected(info) => job.log(&format!("{name}: connected: {}", info.detail)),
+            DriverEvent::Paused { reason, printer_error } => {
+                if printer_error {
+                    tracing::warn!(job = job.id(), printer = %name, "paused by the printer: {reason}");
+                    job.log(&format!(
+                        "{name}: printer error: {reason}; paused until it clears or is resumed"
+                    ));
+                } else {
+                    tracing::info!(job = job.id(), printer = %name, "paused: {reason}");
+                    job.log(&format!("{name}: paused: {reason}"));
+                }
+                if let Err(e) = job.transition(JobState::Paused, reason.clone()) {
+                    tracing::error!("{e}");
+                }
+                self.status.job(&job.record);
+                self.status.printer(name, |p| {
+                    p.state = PrinterState::Paused;
+                    p.last_error = Some(reason);
+                });
+            }
+            DriverEvent::Resumed => {
+                job.log(&format!("{name}: resumed"));
+                if let Err(e) = job.transition(JobState::Printing, "resumed") {
+                    tracing::error!("{e}");
+                }
+                self.status.job(&job.record);
+                self.status.printer(name, |p| {
+                    p.state = PrinterState::Printing;
+                    p.last_error = None;
+                });
+            }
+            DriverEvent::LinkLost { attempt, reason } => {
+                tracing::warn!(printer = %name, "link lost (attempt {attempt}): {reason}");
+                job.log(&format!("{name}: reconnecting (attempt {attempt}): {reason}"));
+            }
+            DriverEvent::Reconnected => job.log(&format!("{name}: reconnected")),
+            DriverEvent::Note(what) => job.log(&format!("{name}: {what}")),
+        }
+    }
+
     async fn scan_loop(self: Arc<Self>) {
         let wake = Arc::new(Notify::new());
         let cfg = self.config();
         let _watcher = watch_inbox(&self.spool.inbox, cfg.spool.poll, wake.clone());
         let mut scanner = Some(Scanner::new(cfg.spool.settle(), cfg.spool.pair_timeout()));
-        while !self.stop.load(Ordering::SeqCst) {
+        while !self.shutdown.is_cancelled() {
             self.beats.beat("scan");
             let cfg = self.config();
             let mut sc = scanner.take().unwrap();
@@ -579,7 +711,7 @@ impl Farm {
             let deadline = tokio::time::Instant::now() + wait;
             loop {
                 let now = tokio::time::Instant::now();
-                if now >= deadline || self.stop.load(Ordering::SeqCst) {
+                if now >= deadline || self.shutdown.is_cancelled() {
                     break;
                 }
                 let step = (deadline - now).min(Duration::from_secs(1));
@@ -660,6 +792,11 @@ fn resize(s: &Semaphore, old: usize, new: usize) {
     } else if new < old {
         s.forget_permits(old - new);
     }
+}
+
+/// Remove the operator's marker file `name` from a job folder; true if it was there.
+fn take_marker(dir: &Path, name: &str) -> bool {
+    std::fs::remove_file(dir.join(name)).is_ok()
 }
 
 /// The id the printer records for the current copy of a job.

@@ -50,6 +50,9 @@ pub enum JobState {
     Queued,
     /// On a printer (`printer`, `last_finished_layer`).
     Printing,
+    /// On a printer that paused (a printer error in its own words, or an operator's pause): resumes
+    /// when the printer clears or on `lampshade resume ID`; `lampshade cancel ID` ends it.
+    Paused,
     /// Found mid-print after a restart and the printer could not prove where it stopped: waits for an
     /// operator (create `work/<id>/retry` to print it again from layer 0).
     Interrupted,

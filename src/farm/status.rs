@@ -18,6 +18,8 @@ pub enum PrinterState {
     Idle,
     /// Printing.
     Printing,
+    /// Paused on a printer error (`last_error` holds the printer's words) or by the operator.
+    Paused,
     /// Finishing its current layer before shutdown.
     Stopping,
     /// Last attempt failed; see `last_error`.
@@ -216,7 +218,11 @@ impl StatusBoard {
             }
             state => {
                 let total = r.settings.as_ref().map_or(1, |s| s.copies);
-                let printer = if state == JobState::Printing { r.printer.clone() } else { None };
+                let printer = if matches!(state, JobState::Printing | JobState::Paused) {
+                    r.printer.clone()
+                } else {
+                    None
+                };
                 i.jobs.insert(
                     r.id.clone(),
                     QueueEntry {

@@ -446,6 +446,12 @@ impl PrintSession {
         self.conn.status(&mut tr, &self.opts).await
     }
 
+    /// Send one command outside a print (for example `M6006` to unpause a held job).
+    pub async fn command(&mut self, cmd: &str) -> Result<(), HostError> {
+        let mut tr = Tracker::detached();
+        self.conn.command(cmd, &mut tr, &self.opts).await.map(|_| ())
+    }
+
     /// Stream `job` (id `job_id`, no spaces) to the printer and follow it to the end.
     ///
     /// `Err` only when the job could not start (refused, resume not provable); once it runs,

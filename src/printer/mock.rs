@@ -10,12 +10,13 @@ use crate::printer::protocol::{
     parse_command_line, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce, ParsedLine,
     PrinterStatus, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
 };
+use crate::printer::pty::Pty;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::fs::File;
 use std::io::Write;
-use std::os::fd::{AsFd, OwnedFd};
+use std::os::fd::AsFd;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -323,54 +324,6 @@ pub fn read_journal(path: &Path) -> anyhow::Result<Vec<JournalEntry>> {
             serde_json::from_str(l).map_err(|e| anyhow::anyhow!("{}:{}: {e}", path.display(), i + 1))
         })
         .collect()
-}
-
-/// The pty pair and the symlink pointing at its slave.
-struct Pty {
-    master: OwnedFd,
-    _slave: OwnedFd,
-}
-
-impl Pty {
-    fn open(link: &Path) -> Result<Pty, MockError> {
-        use nix::sys::termios;
-        let r = nix::pty::openpty(None, None).map_err(|e| MockError::Pty(e.to_string()))?;
-        // Raw from the start: no echo, no newline translation, 8-bit clean.
-        let mut t = termios::tcgetattr(&r.slave).map_err(|e| MockError::Pty(e.to_string()))?;
-        termios::cfmakeraw(&mut t);
-        termios::tcsetattr(&r.slave, termios::SetArg::TCSANOW, &t)
-            .map_err(|e| MockError::Pty(e.to_string()))?;
-        let flags = nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_GETFL)
-            .map_err(|e| MockError::Pty(e.to_string()))?;
-        let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
-        nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_SETFL(flags))
-            .map_err(|e| MockError::Pty(e.to_string()))?;
-        let slave_path = nix::unistd::ttyname(&r.slave).map_err(|e| MockError::Pty(e.to_string()))?;
-        // Replace the link atomically so a reconnecting host never sees it missing.
-        let tmp = link.with_extension(format!("tmp{}", std::process::id()));
-        let _ = std::fs::remove_file(&tmp);
-        let link_err =
-            |e: std::io::Error| MockError::Link { path: link.to_path_buf(), detail: e.to_string() };
-        std::os::unix::fs::symlink(&slave_path, &tmp).map_err(link_err)?;
-        std::fs::rename(&tmp, link).map_err(link_err)?;
-        Ok(Pty { master: r.master, _slave: r.slave })
-    }
-
-    fn write(&self, bytes: &[u8]) {
-        // Non-blocking: with nobody reading, output is lost as on a real UART.
-        let mut off = 0;
-        let mut spins = 0;
-        while off < bytes.len() {
-            match nix::unistd::write(&self.master, &bytes[off..]) {
-                Ok(n) => off += n,
-                Err(nix::errno::Errno::EAGAIN) if spins < 20 => {
-                    spins += 1;
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                Err(_) => return,
-            }
-        }
-    }
 }
 
 struct StoredLayer {
@@ -684,6 +637,15 @@ impl Machine {
                 if let Some(w) = CommandWords::parse(cmd).filter(|w| w.code.eq_ignore_ascii_case("M110")) {
                     self.last_line = w.req('N').unwrap_or(0);
                     self.ok();
+                    return;
+                }
+                if !self.o.gcode {
+                    // The host numbers every command but M110: an unnumbered line is line noise, or
+                    // what is left of a line a flipped bit split (a `*` turned into a newline). Its
+                    // numbered part is already being resent; an `Error` or `ok` here would be taken
+                    // as the answer to that resend, so say nothing that answers.
+                    let shown: String = cmd.chars().take(40).filter(|c| !c.is_control()).collect();
+                    self.say(&format!("echo:ignored unnumbered line \"{shown}\""));
                     return;
                 }
                 cmd.to_string()

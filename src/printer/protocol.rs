@@ -40,25 +40,33 @@ pub enum ParsedLine<'a> {
         /// The command without line number and checksum.
         cmd: &'a str,
     },
-    /// A plain command without line number (accepted as Marlin does, never checked).
+    /// A plain command without line number (Marlin accepts them; the lampshade dialect only M110).
     Plain(&'a str),
     /// `N…*…` whose checksum or shape is wrong; holds the line number if it could be read.
     Corrupt(Option<u32>),
 }
 
 /// Parse one received command line (no trailing newline).
+///
+/// A line carrying a `*` checksum is checked before anything else is read, so a flipped bit
+/// anywhere in it, even in the `N`, makes it [`ParsedLine::Corrupt`] (a resend), never a command.
 pub fn parse_command_line(line: &str) -> ParsedLine<'_> {
     let line = line.trim();
-    let Some(rest) = line.strip_prefix('N') else {
-        return ParsedLine::Plain(line);
+    let number = |body: &str| -> (Option<u32>, usize) {
+        let Some(rest) = body.strip_prefix('N') else { return (None, 0) };
+        let digits = rest.bytes().take_while(|b| b.is_ascii_digit()).count();
+        (rest[..digits].parse().ok(), digits)
     };
-    let digits = rest.bytes().take_while(|b| b.is_ascii_digit()).count();
-    let n: Option<u32> = rest[..digits].parse().ok();
     let Some(star) = line.rfind('*') else {
-        return ParsedLine::Corrupt(n);
+        return match line.strip_prefix('N') {
+            // Numbered but its checksum is gone: damaged on the way.
+            Some(_) => ParsedLine::Corrupt(number(line).0),
+            None => ParsedLine::Plain(line),
+        };
     };
     let (body, cs) = (&line[..star], &line[star + 1..]);
-    match (n, cs.parse::<u8>()) {
+    let (n, digits) = number(body);
+    match (n, cs.trim().parse::<u8>()) {
         (Some(n), Ok(cs)) if line_checksum(body) == cs => {
             ParsedLine::Numbered { n, cmd: body[1 + digits..].trim() }
         }
@@ -633,6 +641,36 @@ mod tests {
         let bad = String::from_utf8(b).unwrap();
         assert!(matches!(parse_command_line(&bad), ParsedLine::Corrupt(_)));
         assert_eq!(parse_command_line("G28"), ParsedLine::Plain("G28"));
+    }
+
+    #[test]
+    fn every_single_bit_flip_of_a_numbered_line_is_caught() {
+        // The held-out run's failure: `N1303` became `O1303` and was run as a plain command.
+        let l = numbered_line(1303, "M6001 L1303 S73211 P4096 C3735928559 Z65.150 E2.500");
+        for i in 0..l.len() {
+            for bit in 0..8 {
+                let mut b = l.clone().into_bytes();
+                b[i] ^= 1 << bit;
+                let Ok(bad) = String::from_utf8(b) else { continue };
+                if !bad.contains('\n') {
+                    let p = parse_command_line(&bad);
+                    assert!(
+                        matches!(p, ParsedLine::Corrupt(_)),
+                        "byte {i} bit {bit}: {bad:?} parsed as {p:?}"
+                    );
+                    continue;
+                }
+                // A newline splits the line in two: the numbered part lost its checksum (corrupt),
+                // the rest is unnumbered noise the printer asks again for.
+                for part in bad.split('\n').filter(|p| !p.trim().is_empty()) {
+                    let p = parse_command_line(part);
+                    assert!(
+                        matches!(p, ParsedLine::Corrupt(_) | ParsedLine::Plain(_)),
+                        "byte {i} bit {bit}: {part:?} parsed as {p:?}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
