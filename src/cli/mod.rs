@@ -6,6 +6,7 @@ use std::process::ExitCode;
 pub mod daemon;
 pub mod demo;
 pub mod generate;
+pub mod job;
 pub mod mock_printer;
 pub mod preview;
 pub mod print;
@@ -47,6 +48,14 @@ pub enum Command {
     Daemon(daemon::Args),
     /// Show the daemon's queue and printers.
     Status(status::Args),
+    /// Print an interrupted job again from layer 0, or go on with a paused one.
+    Retry(job::Args),
+    /// Cancel a job: stop its print or take it out of the queue (it goes to failed/).
+    Cancel(job::Args),
+    /// Pause a job's print after the layer exposing now.
+    Pause(job::Args),
+    /// Resume a paused print (after a printer error was cleared).
+    Resume(job::Args),
     /// End-to-end demo: temp spool, mock printer, sample pair, printed.
     Demo(demo::Args),
 }
@@ -66,6 +75,10 @@ pub fn main() -> ExitCode {
         Command::Send(a) => send::run(a),
         Command::Daemon(a) => daemon::run(a),
         Command::Status(a) => status::run(a),
+        Command::Retry(a) => job::run(a, crate::farm::operator::Request::Retry),
+        Command::Cancel(a) => job::run(a, crate::farm::operator::Request::Cancel),
+        Command::Pause(a) => job::run(a, crate::farm::operator::Request::Pause),
+        Command::Resume(a) => job::run(a, crate::farm::operator::Request::Resume),
         Command::Demo(a) => demo::run(a),
     };
     match result {

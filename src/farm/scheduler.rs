@@ -3,6 +3,7 @@
 //! jobs it fits. Every transition is saved before it is acted on.
 
 use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
+use super::operator::{self, Request};
 use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget};
 use super::printers::{
     control_channel, Control as PrintControl, DriverEvent, DriverFactory, ErrorKind, JobFile, Outcome,
@@ -279,6 +280,15 @@ impl Farm {
             }
         };
         match result {
+            // Cancelled while it was being generated or sliced: nothing to print.
+            Ok(()) if operator::take(&job.dir, Request::Cancel) => self.fail(
+                job,
+                StageError::new(
+                    "cancel",
+                    "cancelled by the operator before printing",
+                    "drop the inputs again to print it",
+                ),
+            ),
             Ok(()) => self.enqueue(job),
             Err(err) => self.fail(job, err),
         }
@@ -441,15 +451,15 @@ impl Farm {
                                     // A live await means a live task: the drivers have their own timeouts.
                                     self.beats.beat(&beat);
                                     // Operator requests (`lampshade cancel|pause|resume ID`) arrive as marker files.
-                                    if take_marker(&job.dir, "cancel") {
+                                    if operator::take(&job.dir, Request::Cancel) {
                                         operator_cancel = true;
                                         let _ = ctl_tx.send(PrintControl::Stop);
                                     }
-                                    if take_marker(&job.dir, "pause") {
+                                    if operator::take(&job.dir, Request::Pause) {
                                         let _ = ctl_tx.send(PrintControl::Pause);
                                     }
                                     // The part is on the plate: a retry of a paused print goes on with it.
-                                    if take_marker(&job.dir, "resume") || take_marker(&job.dir, "retry") {
+                                    if operator::take(&job.dir, Request::Resume) || operator::take(&job.dir, Request::Retry) {
                                         let _ = ctl_tx.send(PrintControl::Resume);
                                     }
                                 }
@@ -645,6 +655,7 @@ impl Farm {
             sc.settle = cfg.spool.settle();
             sc.pair_timeout = cfg.spool.pair_timeout();
             let spool = self.spool.clone();
+            self.take_cancelled();
             let retry: Vec<ClaimedJob> = {
                 let mut held = self.interrupted.lock().unwrap();
                 let (go, stay): (Vec<_>, Vec<_>) = held.drain(..).partition(|j| j.dir.join("retry").exists());
@@ -726,6 +737,30 @@ impl Farm {
         self.beats.retire("scan");
     }
 
+    /// Fail the queued and interrupted jobs an operator cancelled (`lampshade cancel ID`).
+    fn take_cancelled(&self) {
+        let pick = |v: &mut Vec<ClaimedJob>| {
+            let (go, stay): (Vec<_>, Vec<_>) =
+                v.drain(..).partition(|j| operator::take(&j.dir, Request::Cancel));
+            *v = stay;
+            go
+        };
+        let mut gone = pick(&mut self.queue.lock().unwrap());
+        gone.extend(pick(&mut self.interrupted.lock().unwrap()));
+        for job in gone {
+            let state = format!("{:?}", job.record.state).to_lowercase();
+            job.log(&format!("cancelled by the operator while {state}"));
+            self.fail(
+                job,
+                StageError::new(
+                    "cancel",
+                    format!("cancelled by the operator while {state}"),
+                    "drop the inputs again to print it",
+                ),
+            );
+        }
+    }
+
     async fn watchdog(self: Arc<Self>) {
         let Some(period) = systemd::watchdog_period() else { return };
         loop {
@@ -792,11 +827,6 @@ fn resize(s: &Semaphore, old: usize, new: usize) {
     } else if new < old {
         s.forget_permits(old - new);
     }
-}
-
-/// Remove the operator's marker file `name` from a job folder; true if it was there.
-fn take_marker(dir: &Path, name: &str) -> bool {
-    std::fs::remove_file(dir.join(name)).is_ok()
 }
 
 /// The id the printer records for the current copy of a job.

@@ -490,6 +490,10 @@ impl PrintSession {
                     return Err(HostError::ResumeRefused { job: job_id, printer: st.to_line() });
                 }
                 tr.sync(&st, slots);
+                // Found in a fault after a restart: say so, and wait for it to clear.
+                if let Some(f) = tr.fault.clone() {
+                    tr.emit(PrintEvent::PrinterError(f));
+                }
             }
         }
         loop {
@@ -664,6 +668,16 @@ impl PrintSession {
                 let st = self.conn.status(tr, &self.opts).await?;
                 tr.sync(&st, slots);
                 idle_since = Instant::now();
+            }
+            // A fault cleared at the printer itself (its operator pressed resume there): go on.
+            if tr.fault.is_some() && !paused && idle_since.elapsed() > Duration::from_secs(1) {
+                let st = self.conn.status(tr, &self.opts).await?;
+                idle_since = Instant::now();
+                if st.state == "printing" {
+                    tr.fault = None;
+                    tr.sync(&st, slots);
+                    tr.emit(PrintEvent::Resumed);
+                }
             }
         }
     }

@@ -58,6 +58,9 @@ pub struct Faults {
     pub reboot_at: Option<u32>,
     /// Raise a printer fault (`Error:fault resin low`) after this layer finished.
     pub error_at: Option<u32>,
+    /// Clear that fault by itself after this many real seconds, as an operator pressing resume on
+    /// the printer's own screen would (without it only the host's `M6006` clears it).
+    pub error_clear_s: Option<f64>,
     /// Stall (read nothing, say nothing, execute nothing) after this layer finished.
     pub stall_at: Option<u32>,
     /// How long a stall lasts, real seconds (not scaled: the host's timeouts are real).
@@ -94,6 +97,14 @@ impl Faults {
                 "reboot-at" => f.reboot_at = Some(layer(v)?),
                 "error-at" => f.error_at = Some(layer(v)?),
                 "stall-at" => f.stall_at = Some(layer(v)?),
+                "error-clear-s" => {
+                    f.error_clear_s = Some(
+                        v.parse::<f64>()
+                            .ok()
+                            .filter(|s| s.is_finite() && (0.0..=3600.0).contains(s))
+                            .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?,
+                    )
+                }
                 "stall-s" => {
                     f.stall_s = v
                         .parse::<f64>()
@@ -103,7 +114,7 @@ impl Faults {
                 }
                 _ => {
                     return Err(format!(
-                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, stall-at, stall-s)"
+                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, error-clear-s, stall-at, stall-s)"
                     ))
                 }
             }
@@ -412,6 +423,8 @@ struct Machine {
     stall_fired: bool,
     /// While stalled: until when.
     stalled_until: Option<Instant>,
+    /// A raised fault clears by itself then (`error-clear-s`).
+    fault_clears_at: Option<Instant>,
 }
 
 const RX_TIMEOUT: Duration = Duration::from_secs(5);
@@ -448,6 +461,7 @@ impl Machine {
             faults_fired: (false, false, false),
             stall_fired: false,
             stalled_until: None,
+            fault_clears_at: None,
             o,
         };
         m.bits_to_next_error = m.draw_error_gap();
@@ -489,6 +503,13 @@ impl Machine {
                 }
                 self.starving_since = None;
                 self.last_input = now;
+            }
+            if self.fault_clears_at.is_some_and(|t| Instant::now() >= t) {
+                self.fault_clears_at = None;
+                if let Some(j) = self.job.as_mut().filter(|j| j.state == JobState::Fault) {
+                    j.state = JobState::Printing;
+                    self.say("echo:fault cleared at the printer");
+                }
             }
             self.step_exec();
             self.check_rx_timeout();
@@ -1029,6 +1050,7 @@ impl Machine {
                 }
             }
             self.say("Error:fault resin low");
+            self.fault_clears_at = f.error_clear_s.map(|s| Instant::now() + Duration::from_secs_f64(s));
         }
         if f.stall_at == Some(index) && !self.stall_fired {
             self.stall_fired = true;

@@ -1,0 +1,129 @@
+//! What an operator asks of a job from outside the daemon (`lampshade retry|cancel|pause|resume ID`).
+//!
+//! Requests are marker files in the job's folder under `work/`: they survive a restart, need no
+//! socket the daemon must be up to answer, and the daemon takes each one once (it removes it).
+
+use super::spool::{read_records, JobRecord, JobState};
+use std::path::{Path, PathBuf};
+
+/// An operator's request for one job.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Request {
+    /// Print an interrupted job again from layer 0, or go on with a paused one.
+    Retry,
+    /// End the job: stop its print, take it out of the queue; it goes to `failed/`.
+    Cancel,
+    /// Pause a print after the layer exposing now.
+    Pause,
+    /// Resume a paused print (after a printer error has been cleared).
+    Resume,
+}
+
+impl Request {
+    /// The marker file's name (and the subcommand's).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Request::Retry => "retry",
+            Request::Cancel => "cancel",
+            Request::Pause => "pause",
+            Request::Resume => "resume",
+        }
+    }
+
+    /// The states the request makes sense in.
+    fn allowed(self, s: JobState) -> bool {
+        use JobState::*;
+        match self {
+            Request::Retry => matches!(s, Interrupted | Paused),
+            Request::Cancel => !matches!(s, Done | Failed),
+            Request::Pause => s == Printing,
+            Request::Resume => s == Paused,
+        }
+    }
+}
+
+/// Why a request was not recorded.
+#[derive(Debug, thiserror::Error)]
+pub enum RequestError {
+    /// No job in `work/` has that id (or prefix).
+    #[error("no job {id} in {work} (finished and failed jobs are in done/ and failed/)")]
+    NoSuchJob {
+        /// What was asked for.
+        id: String,
+        /// The work folder searched.
+        work: PathBuf,
+    },
+    /// The prefix names several jobs.
+    #[error("{id} names {n} jobs ({names}); give more of the id")]
+    Ambiguous {
+        /// What was asked for.
+        id: String,
+        /// How many matched.
+        n: usize,
+        /// Their ids.
+        names: String,
+    },
+    /// The job is in a state the request does not apply to.
+    #[error("job {id} is {state}; `{request}` applies to {applies}")]
+    WrongState {
+        /// The job.
+        id: String,
+        /// Its state.
+        state: String,
+        /// The request.
+        request: &'static str,
+        /// The states it applies to.
+        applies: &'static str,
+    },
+    /// The marker could not be written.
+    #[error("{path}: cannot record the request: {source}")]
+    Io {
+        /// The marker.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// Record `request` for the job in `spool_root/work/` whose id is `id` (or starts with it); returns
+/// the job as it stood.
+pub fn request(spool_root: &Path, id: &str, request: Request) -> Result<JobRecord, RequestError> {
+    let work = spool_root.join("work");
+    let records = read_records(&work);
+    let exact: Vec<&JobRecord> = records.iter().filter(|r| r.id == id).collect();
+    let found: Vec<&JobRecord> =
+        if exact.is_empty() { records.iter().filter(|r| r.id.starts_with(id)).collect() } else { exact };
+    let rec = match found.as_slice() {
+        [] => return Err(RequestError::NoSuchJob { id: id.into(), work }),
+        [one] => (*one).clone(),
+        many => {
+            return Err(RequestError::Ambiguous {
+                id: id.into(),
+                n: many.len(),
+                names: many.iter().map(|r| r.id.as_str()).collect::<Vec<_>>().join(", "),
+            })
+        }
+    };
+    if !request.allowed(rec.state) {
+        let applies = match request {
+            Request::Retry => "interrupted or paused jobs",
+            Request::Cancel => "jobs not yet done or failed",
+            Request::Pause => "printing jobs",
+            Request::Resume => "paused jobs",
+        };
+        return Err(RequestError::WrongState {
+            id: rec.id.clone(),
+            state: format!("{:?}", rec.state).to_lowercase(),
+            request: request.as_str(),
+            applies,
+        });
+    }
+    let path = work.join(&rec.id).join(request.as_str());
+    std::fs::write(&path, b"").map_err(|source| RequestError::Io { path, source })?;
+    Ok(rec)
+}
+
+/// Remove the operator's marker `r` from a job folder; true if it was there.
+pub fn take(dir: &Path, r: Request) -> bool {
+    std::fs::remove_file(dir.join(r.as_str())).is_ok()
+}
