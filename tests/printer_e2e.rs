@@ -99,3 +99,56 @@ fn a_job_sliced_for_another_display_is_refused_before_sending() {
     );
     assert!(read_journal(&journal).map_or(true, |j| j.is_empty()), "nothing may be exposed");
 }
+
+#[test]
+fn ten_prints_in_a_row_on_a_noisy_line_expose_every_layer_once() {
+    // The held-out run: with bit-error=1e-5 and drop-ack=0.01, a flipped bit turned `N1303` into
+    // `O1303`, the printer answered `unknown command` and 5 of 9 prints failed.
+    let dir = tempfile::tempdir().unwrap();
+    let stl = dir.path().join("ring.stl");
+    lampshade::mesh::io::write_stl(&stl, &lampshade::slice::solids::closed_ring(20.0, 2.0, 6.0, 256))
+        .unwrap();
+    let goo = dir.path().join("job.goo");
+    let out = run(&[
+        "slice",
+        "--mesh",
+        stl.to_str().unwrap(),
+        "--printer",
+        "generic-4k",
+        "--layer-height",
+        "0.025",
+        "--out",
+        goo.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "slice: {}", String::from_utf8_lossy(&out.stderr));
+    let mut job = lampshade::slice::format::goo::open_job(&goo).unwrap();
+    let want: Vec<(u32, u32)> =
+        (0..job.layer_count()).map(|i| (i, crc32fast::hash(&job.layer(i).unwrap().mask))).collect();
+    assert_eq!(want.len(), 240);
+    for run_no in 0..10 {
+        let link = dir.path().join(format!("p{run_no}"));
+        let journal = dir.path().join(format!("j{run_no}.jsonl"));
+        let seed = (run_no + 11).to_string();
+        let _m = start_mock(
+            &link,
+            &[
+                "--printer",
+                "generic-4k",
+                "--time-scale",
+                "0",
+                "--faults",
+                "bit-error=1e-5,drop-ack=0.01",
+                "--seed",
+                &seed,
+                "--journal",
+                journal.to_str().unwrap(),
+            ],
+        );
+        let out = run(&["print", "--port", link.to_str().unwrap(), "--job", goo.to_str().unwrap()]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "print {run_no}: {stderr}");
+        let got: Vec<(u32, u32)> =
+            read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
+        assert_eq!(got, want, "print {run_no}: every layer exactly once, intact");
+    }
+}
