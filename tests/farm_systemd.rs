@@ -131,6 +131,12 @@ fn unit_file_is_hardened_and_verifies() {
         "DevicePolicy=closed",
         "DeviceAllow=char-ttyACM rw",
         "DeviceAllow=char-ttyUSB rw",
+        // The drivers' devices: board UARTs for ChiTu boards, framebuffers for direct drive.
+        "DeviceAllow=char-ttyAMA rw",
+        "DeviceAllow=char-ttyS rw",
+        "DeviceAllow=char-fb rw",
+        "SupplementaryGroups=dialout video",
+        "ReadWritePaths=-/srv/lampshade/usb",
         "TimeoutStopSec=",
     ] {
         assert!(unit.lines().any(|l| l.starts_with(d)), "unit lacks {d}");
