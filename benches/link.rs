@@ -14,11 +14,11 @@
 //! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
 //! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
 
-use lampshade::printer::host::{
+use lampshade::printer::job::PrintLayer;
+use lampshade::printer::lampshade::mock::{MockModel, MockOptions, MockPrinter};
+use lampshade::printer::lampshade::session::{
     control_channel, layer_seconds, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
 };
-use lampshade::printer::job::PrintLayer;
-use lampshade::printer::mock::{MockModel, MockOptions, MockPrinter};
 use lampshade::slice::profile::Profiles;
 use lampshade::slice::{slice_mesh, solids, SliceOptions};
 use std::time::Instant;
@@ -57,7 +57,7 @@ struct Run {
     secs: f64,
     bytes: u64,
     outcome: PrintOutcome,
-    stats: lampshade::printer::mock::MockStats,
+    stats: lampshade::printer::lampshade::mock::MockStats,
     mean_ahead_host: f64,
 }
 

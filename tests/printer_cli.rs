@@ -93,8 +93,10 @@ fn mock_printer_refuses_bad_arguments_clearly() {
 
 #[test]
 fn the_mock_printer_subcommand_runs_a_job_through_a_disconnect() {
-    use lampshade::printer::host::{control_channel, ConnectOptions, PrintOutcome, PrintSession, Start};
     use lampshade::printer::job::PrintLayer;
+    use lampshade::printer::lampshade::session::{
+        control_channel, ConnectOptions, PrintOutcome, PrintSession, Start,
+    };
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("printer0");
     let journal = dir.path().join("journal.jsonl");
@@ -137,7 +139,7 @@ fn the_mock_printer_subcommand_runs_a_job_through_a_disconnect() {
     });
     assert_eq!(outcome, PrintOutcome::Finished { layers: 20 });
     assert_eq!(printer, "mars4-ultra");
-    let got: Vec<(u32, u32)> = lampshade::printer::mock::read_journal(&journal)
+    let got: Vec<(u32, u32)> = lampshade::printer::journal::read_journal(&journal)
         .unwrap()
         .into_iter()
         .map(|e| (e.index, e.crc))

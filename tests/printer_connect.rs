@@ -1,9 +1,9 @@
 //! Connecting fails clearly and quickly for a missing port, a port held by another process,
 //! and a device that does not speak the protocol.
 
-use lampshade::printer::host::{ConnectOptions, HostError, PrintSession};
+use lampshade::printer::lampshade::mock::{MockOptions, MockPrinter};
+use lampshade::printer::lampshade::session::{ConnectOptions, HostError, PrintSession};
 use lampshade::printer::link::OpenError;
-use lampshade::printer::mock::{MockOptions, MockPrinter};
 use std::os::fd::AsFd;
 use std::time::{Duration, Instant};
 

@@ -3,7 +3,7 @@
 //! `lampshade print` streams the `.goo` to it. The printer's journal must match the file's layers
 //! one for one.
 
-use lampshade::printer::mock::read_journal;
+use lampshade::printer::journal::read_journal;
 use std::path::Path;
 use std::process::{Command, Output};
 

@@ -1,11 +1,12 @@
 //! The host streams whole jobs to the mock printer over real pseudo-terminals, with and without
 //! line faults; the mock's journal must match the job layer for layer.
 
-use lampshade::printer::host::{
+use lampshade::printer::job::PrintLayer;
+use lampshade::printer::journal::{read_journal, JournalEntry};
+use lampshade::printer::lampshade::mock::{Faults, MockOptions, MockPrinter};
+use lampshade::printer::lampshade::session::{
     control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
 };
-use lampshade::printer::job::PrintLayer;
-use lampshade::printer::mock::{read_journal, Faults, JournalEntry, MockOptions, MockPrinter};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -69,7 +70,7 @@ fn run_print(
     port: &Path,
     job: Vec<PrintLayer>,
     id: &str,
-    control_script: impl FnOnce(lampshade::printer::host::PrintControl) + Send + 'static,
+    control_script: impl FnOnce(lampshade::printer::lampshade::session::PrintControl) + Send + 'static,
 ) -> (PrintOutcome, Vec<PrintEvent>) {
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
@@ -345,10 +346,13 @@ fn the_mock_answers_garbage_and_bad_commands_with_errors_and_keeps_working() {
         fastrand::Rng::with_seed(4).fill(&mut noise);
         p.write_all(&noise).unwrap();
         p.write_all(b"\nM110 N0\nN1 M6001 L0 S10*1\nN1 M6001 L0 S10*").unwrap();
-        let cs = lampshade::printer::protocol::line_checksum("N1 M6001 L0 S10");
+        let cs = lampshade::printer::lampshade::protocol::line_checksum("N1 M6001 L0 S10");
         p.write_all(
-            format!("{cs}\nN2 M6000 J L0*{}\n", lampshade::printer::protocol::line_checksum("N2 M6000 J L0"))
-                .as_bytes(),
+            format!(
+                "{cs}\nN2 M6000 J L0*{}\n",
+                lampshade::printer::lampshade::protocol::line_checksum("N2 M6000 J L0")
+            )
+            .as_bytes(),
         )
         .unwrap();
         p.write_all(b"FROB 12\nM6001 L0 S10 F4096 C0 Z1 E1 D1 H1 U1 R1 P1\n").unwrap();

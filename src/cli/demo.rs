@@ -8,7 +8,7 @@ use crate::farm::pipeline::RealPipeline;
 use crate::farm::printers::real_drivers;
 use crate::farm::scheduler::{Control, Farm};
 use crate::farm::spool::{read_records, JobState};
-use crate::printer::mock::{MockOptions, MockPrinter};
+use crate::printer::lampshade::mock::{MockOptions, MockPrinter};
 use anyhow::Context;
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -1,6 +1,6 @@
 //! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal.
 
-use crate::printer::mock::{Faults, MockModel, MockOptions, MockPrinter};
+use crate::printer::lampshade::mock::{Faults, MockModel, MockOptions, MockPrinter};
 use crate::slice::profile::PrinterProfile;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -1,7 +1,9 @@
 //! `lampshade print`: stream a sliced job to a printer.
 
 use crate::printer::driver::{self, DriverEvent, DriverKind, DriverSpec, JobFile, Outcome};
-use crate::printer::host::{control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start};
+use crate::printer::lampshade::session::{
+    control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
+};
 use std::path::PathBuf;
 use std::time::Duration;
 

@@ -5,8 +5,8 @@
 //! timeout the same numbered line is sent again, and Marlin's answer to a duplicate
 //! (`Resend: n+1`) tells us it had been consumed, so no line runs twice.
 
+use crate::printer::lampshade::protocol::{numbered_line, PrinterMsg};
 use crate::printer::link::{self, LinkEvent, OpenError};
-use crate::printer::protocol::{numbered_line, PrinterMsg};
 use std::time::Duration;
 use tokio::time::Instant;
 

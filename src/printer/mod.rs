@@ -1,18 +1,18 @@
-//! The printer link: protocol, host side, and a mock printer behind a pseudo-terminal.
+//! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
+//! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
+//! [`chitu`] (ChiTu boards: UART + USB storage) and [`direct`] (framebuffer + G-code board).
 //!
-//! Owner: printer-link work (issue 4). Knows layers and masks, never meshes.
-//! The wire protocol is written down in docs/printer-protocol.md.
+//! Architecture invariant: this module knows job files, layers and masks, never meshes, and never
+//! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
 
 pub mod chitu;
 pub mod direct;
 pub mod driver;
 pub mod gcode;
-pub mod host;
 pub mod job;
+pub mod journal;
 pub mod lampshade;
 pub mod link;
-pub mod mock;
-pub mod protocol;
 pub mod pty;
 
 use driver::{DriverError, DriverKind, DriverSpec, PrinterDriver};

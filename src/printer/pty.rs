@@ -1,10 +1,26 @@
 //! A pseudo-terminal for mock printers: the mock holds the master, the host opens the slave
 //! through a symlink, as it would open `/dev/ttyUSB0`.
 
-use crate::printer::mock::MockError;
 use std::os::fd::OwnedFd;
 use std::path::Path;
+use std::path::PathBuf;
 use std::time::Duration;
+
+/// Why a mock's pty could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum PtyError {
+    /// The pty pair could not be made.
+    #[error("cannot open a pseudo-terminal: {0}")]
+    Pty(String),
+    /// The symlink could not be placed.
+    #[error("{path}: cannot place the link to the pseudo-terminal: {detail}")]
+    Link {
+        /// Link path.
+        path: PathBuf,
+        /// OS detail.
+        detail: String,
+    },
+}
 
 /// The pty pair and the symlink pointing at its slave.
 pub struct Pty {
@@ -15,25 +31,24 @@ pub struct Pty {
 
 impl Pty {
     /// Make a raw, non-blocking pty pair and point `link` at its slave (replaced atomically).
-    pub fn open(link: &Path) -> Result<Pty, MockError> {
+    pub fn open(link: &Path) -> Result<Pty, PtyError> {
         use nix::sys::termios;
-        let r = nix::pty::openpty(None, None).map_err(|e| MockError::Pty(e.to_string()))?;
+        let r = nix::pty::openpty(None, None).map_err(|e| PtyError::Pty(e.to_string()))?;
         // Raw from the start: no echo, no newline translation, 8-bit clean.
-        let mut t = termios::tcgetattr(&r.slave).map_err(|e| MockError::Pty(e.to_string()))?;
+        let mut t = termios::tcgetattr(&r.slave).map_err(|e| PtyError::Pty(e.to_string()))?;
         termios::cfmakeraw(&mut t);
         termios::tcsetattr(&r.slave, termios::SetArg::TCSANOW, &t)
-            .map_err(|e| MockError::Pty(e.to_string()))?;
+            .map_err(|e| PtyError::Pty(e.to_string()))?;
         let flags = nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_GETFL)
-            .map_err(|e| MockError::Pty(e.to_string()))?;
+            .map_err(|e| PtyError::Pty(e.to_string()))?;
         let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
         nix::fcntl::fcntl(&r.master, nix::fcntl::FcntlArg::F_SETFL(flags))
-            .map_err(|e| MockError::Pty(e.to_string()))?;
-        let slave_path = nix::unistd::ttyname(&r.slave).map_err(|e| MockError::Pty(e.to_string()))?;
+            .map_err(|e| PtyError::Pty(e.to_string()))?;
+        let slave_path = nix::unistd::ttyname(&r.slave).map_err(|e| PtyError::Pty(e.to_string()))?;
         // Replace the link atomically so a reconnecting host never sees it missing.
         let tmp = link.with_extension(format!("tmp{}", std::process::id()));
         let _ = std::fs::remove_file(&tmp);
-        let link_err =
-            |e: std::io::Error| MockError::Link { path: link.to_path_buf(), detail: e.to_string() };
+        let link_err = |e: std::io::Error| PtyError::Link { path: link.to_path_buf(), detail: e.to_string() };
         std::os::unix::fs::symlink(&slave_path, &tmp).map_err(link_err)?;
         std::fs::rename(&tmp, link).map_err(link_err)?;
         Ok(Pty { master: r.master, _slave: r.slave })

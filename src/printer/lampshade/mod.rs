@@ -6,8 +6,14 @@ use crate::printer::driver::{
     check_resolution, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind,
     DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
-use crate::printer::host::{self, ConnectOptions, HostError, PrintSession};
+pub mod connection;
+pub mod mock;
+pub mod protocol;
+pub mod session;
+pub mod tracker;
+
 use crate::printer::link::OpenError;
+use session::{self as host, ConnectOptions, HostError, PrintSession};
 use std::time::Duration;
 
 /// The `lampshade` driver for `spec`.

@@ -1,341 +1,21 @@
-//! A mock resin printer behind a pseudo-terminal, following docs/printer-protocol.md.
-//!
-//! One thread owns the pty master and does everything: reads (throttled to `baud_limit`),
-//! parses, answers, and runs the layer executor on its own clock (scaled by `time_scale`).
-//! The mock keeps the slave end open itself, so a host closing and reopening the port is
-//! invisible to it; a `disconnect-at` fault closes the whole pair and makes a new one behind
-//! the same symlink, so the host sees a hang-up and must reopen.
+//! The mock lampshade printer's one thread: reads (throttled), parses, answers, and runs the layer
+//! executor on its own clock.
 
-use crate::printer::protocol::{
+use super::{GcodeEntry, MockOptions, MockStats};
+use crate::printer::journal::JournalEntry;
+use crate::printer::lampshade::protocol::{
     parse_command_line, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce, ParsedLine,
     PrinterStatus, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
 };
 use crate::printer::pty::Pty;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
-use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::fs::File;
 use std::io::Write;
 use std::os::fd::AsFd;
-use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-
-/// The printer the mock pretends to be: what it announces in its `cap:` line.
-///
-/// Plain data: the CLI fills it from the slicer's printer profiles (one source of truth), so the
-/// printer link itself knows no profiles.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MockModel {
-    /// Model name (one word: it goes into the space-separated `cap:` line).
-    pub name: String,
-    /// Display pixels (x, y).
-    pub resolution: (u32, u32),
-    /// Pixel pitch (x, y), µm.
-    pub pitch_um: (f32, f32),
-    /// Z travel, mm.
-    pub z_max_mm: f32,
-}
-
-impl Default for MockModel {
-    /// A plainly fictitious test device, so library users who do not care get something valid.
-    fn default() -> Self {
-        MockModel { name: "mock".into(), resolution: (1920, 1080), pitch_um: (50.0, 50.0), z_max_mm: 100.0 }
-    }
-}
-
-/// Faults to inject. Every layer-triggered fault fires once.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Faults {
-    /// Probability that a received bit is flipped.
-    pub bit_error: f64,
-    /// Probability that a frame `ack` (in G-code mode: an `ok`) is not sent.
-    pub drop_ack: f64,
-    /// Close the pty after this layer finished and make a new one (host sees a hang-up).
-    pub disconnect_at: Option<u32>,
-    /// Reboot (forget everything, announce `start`) after this layer finished.
-    pub reboot_at: Option<u32>,
-    /// Raise a printer fault (`Error:fault resin low`) after this layer finished.
-    pub error_at: Option<u32>,
-    /// Clear that fault by itself after this many real seconds, as an operator pressing resume on
-    /// the printer's own screen would (without it only the host's `M6006` clears it).
-    pub error_clear_s: Option<f64>,
-    /// Stall (read nothing, say nothing, execute nothing) after this layer finished.
-    pub stall_at: Option<u32>,
-    /// How long a stall lasts, real seconds (not scaled: the host's timeouts are real).
-    pub stall_s: f64,
-    /// Probability of `busy:` keep-alives (with a short delay) before a command's `ok`.
-    pub busy: f64,
-    /// Probability that a good command line is answered with a resend request instead.
-    pub resend: f64,
-}
-
-impl Faults {
-    /// Parse `bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02,...`
-    /// (`stall-at=K` stalls 5 s unless `stall-s=S` says otherwise).
-    pub fn parse(s: &str) -> Result<Faults, String> {
-        let mut f = Faults { stall_s: 5.0, ..Faults::default() };
-        for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-            let (k, v) =
-                item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
-            let prob = |v: &str| -> Result<f64, String> {
-                let p: f64 = v.parse().map_err(|_| format!("fault {k}={v}: not a number"))?;
-                if (0.0..=1.0).contains(&p) {
-                    Ok(p)
-                } else {
-                    Err(format!("fault {k}={v}: a probability must lie in 0..=1"))
-                }
-            };
-            let layer = |v: &str| v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a layer index"));
-            match k {
-                "bit-error" => f.bit_error = prob(v)?,
-                "drop-ack" => f.drop_ack = prob(v)?,
-                "busy" => f.busy = prob(v)?,
-                "resend" => f.resend = prob(v)?,
-                "disconnect-at" => f.disconnect_at = Some(layer(v)?),
-                "reboot-at" => f.reboot_at = Some(layer(v)?),
-                "error-at" => f.error_at = Some(layer(v)?),
-                "stall-at" => f.stall_at = Some(layer(v)?),
-                "error-clear-s" => {
-                    f.error_clear_s = Some(
-                        v.parse::<f64>()
-                            .ok()
-                            .filter(|s| s.is_finite() && (0.0..=3600.0).contains(s))
-                            .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?,
-                    )
-                }
-                "stall-s" => {
-                    f.stall_s = v
-                        .parse::<f64>()
-                        .ok()
-                        .filter(|s| s.is_finite() && (0.0..=3600.0).contains(s))
-                        .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?
-                }
-                _ => {
-                    return Err(format!(
-                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, error-clear-s, stall-at, stall-s)"
-                    ))
-                }
-            }
-        }
-        Ok(f)
-    }
-}
-
-/// How to run a mock printer.
-#[derive(Debug, Clone)]
-pub struct MockOptions {
-    /// Where to put the symlink to the pty slave.
-    pub link: PathBuf,
-    /// Model (resolution and pitch announced).
-    pub model: MockModel,
-    /// Multiplies every motion and exposure time (0 = instant).
-    pub time_scale: f64,
-    /// One JSON line per executed layer (or G-code line) is appended here.
-    pub journal: Option<PathBuf>,
-    /// Throttle received bytes to this line rate (8N1: 10 bits per byte).
-    pub baud_limit: Option<u32>,
-    /// Faults to inject.
-    pub faults: Faults,
-    /// Plain G-code mode (for `send`): no layer protocol, every executed line is journaled.
-    pub gcode: bool,
-    /// Seed of the fault RNG (deterministic faults).
-    pub seed: u64,
-    /// Layer slots.
-    pub slots: u32,
-    /// Largest frame payload accepted.
-    pub max_payload: u32,
-    /// Frames the printer can buffer in flight (announced).
-    pub window: u32,
-}
-
-impl MockOptions {
-    /// Defaults: the fictitious `mock` model, time scale 0.001, 4 slots, 4 KiB frames, window 8, no faults.
-    pub fn new(link: impl Into<PathBuf>) -> Self {
-        MockOptions {
-            link: link.into(),
-            model: MockModel::default(),
-            time_scale: 0.001,
-            journal: None,
-            baud_limit: None,
-            faults: Faults::default(),
-            gcode: false,
-            seed: 1,
-            slots: 4,
-            max_payload: 4096,
-            window: 8,
-        }
-    }
-}
-
-/// One executed layer, as journaled.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct JournalEntry {
-    /// Job id.
-    pub job: String,
-    /// Layer index.
-    pub index: u32,
-    /// Layer top, mm.
-    pub z: f32,
-    /// Exposure, s.
-    pub exposure: f32,
-    /// CRC-32 of the mask bytes.
-    pub crc: u32,
-}
-
-/// One executed G-code line (G-code mode), as journaled.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct GcodeEntry {
-    /// Line number it arrived with.
-    pub line: u32,
-    /// The command.
-    pub cmd: String,
-}
-
-/// Counters a running mock keeps.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct MockStats {
-    /// Bytes read from the line.
-    pub bytes_in: u64,
-    /// Good frames received.
-    pub frames_ok: u64,
-    /// Frames that failed their CRC.
-    pub frames_bad: u64,
-    /// Bits flipped by the bit-error fault.
-    pub bits_flipped: u64,
-    /// Acks dropped by the drop-ack fault.
-    pub acks_dropped: u64,
-    /// Layers executed (journaled).
-    pub layers_executed: u32,
-    /// Times the executor was ready for the next layer but its slot was empty (after the first layer).
-    pub starved: u32,
-    /// Total time spent starving, in printer seconds (wall time divided by time scale).
-    pub starved_s: f64,
-    /// Longest single wait for data, printer seconds.
-    pub starved_max_s: f64,
-    /// Stalls injected.
-    pub stalls: u32,
-    /// Largest number of layers held in slots when a layer started (how far ahead the host was).
-    pub max_ahead: u32,
-    /// Sum over started layers of layers held ahead, for a mean.
-    pub sum_ahead: u64,
-    /// Disconnects performed.
-    pub disconnects: u32,
-    /// Reboots performed.
-    pub reboots: u32,
-    /// Command lines answered with a resend request.
-    pub resends_requested: u32,
-    /// Executed G-code lines (G-code mode).
-    pub gcode_lines: u32,
-}
-
-/// A running mock printer; stops when dropped.
-pub struct MockPrinter {
-    link: PathBuf,
-    stop: Arc<AtomicBool>,
-    stats: Arc<Mutex<MockStats>>,
-    journal: Arc<Mutex<Vec<JournalEntry>>>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-/// Why a mock could not start.
-#[derive(Debug, thiserror::Error)]
-pub enum MockError {
-    /// The pty pair could not be made.
-    #[error("cannot open a pseudo-terminal: {0}")]
-    Pty(String),
-    /// The symlink could not be placed.
-    #[error("{path}: cannot place the link to the pseudo-terminal: {detail}")]
-    Link {
-        /// Link path.
-        path: PathBuf,
-        /// OS detail.
-        detail: String,
-    },
-    /// The journal could not be opened.
-    #[error("{path}: cannot open the journal: {detail}")]
-    Journal {
-        /// Journal path.
-        path: PathBuf,
-        /// OS detail.
-        detail: String,
-    },
-}
-
-impl MockPrinter {
-    /// Make the pty, place the symlink and start the printer thread.
-    pub fn spawn(opts: MockOptions) -> Result<MockPrinter, MockError> {
-        let pty = Pty::open(&opts.link)?;
-        let journal_file = match &opts.journal {
-            Some(p) => Some(
-                std::fs::OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(p)
-                    .map_err(|e| MockError::Journal { path: p.clone(), detail: e.to_string() })?,
-            ),
-            None => None,
-        };
-        let stop = Arc::new(AtomicBool::new(false));
-        let stats = Arc::new(Mutex::new(MockStats::default()));
-        let journal = Arc::new(Mutex::new(Vec::new()));
-        let mut m = Machine::new(opts.clone(), pty, journal_file, stats.clone(), journal.clone());
-        let stop_t = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("mock-printer".into())
-            .spawn(move || m.run(&stop_t))
-            .map_err(|e| MockError::Pty(e.to_string()))?;
-        Ok(MockPrinter { link: opts.link, stop, stats, journal, thread: Some(thread) })
-    }
-
-    /// The symlink a host opens.
-    pub fn link(&self) -> &Path {
-        &self.link
-    }
-
-    /// A snapshot of the counters.
-    pub fn stats(&self) -> MockStats {
-        self.stats.lock().map(|s| s.clone()).unwrap_or_default()
-    }
-
-    /// The layers executed so far (the same entries the journal file gets).
-    pub fn journal(&self) -> Vec<JournalEntry> {
-        self.journal.lock().map(|j| j.clone()).unwrap_or_default()
-    }
-
-    /// True while the printer thread runs.
-    pub fn is_running(&self) -> bool {
-        self.thread.as_ref().is_some_and(|t| !t.is_finished())
-    }
-
-    /// Stop the printer and remove its symlink.
-    pub fn stop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let _ = std::fs::remove_file(&self.link);
-    }
-}
-
-impl Drop for MockPrinter {
-    fn drop(&mut self) {
-        self.stop();
-    }
-}
-
-/// Read a journal file back.
-pub fn read_journal(path: &Path) -> anyhow::Result<Vec<JournalEntry>> {
-    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| anyhow::anyhow!("{}:{}: {e}", path.display(), i + 1))
-        })
-        .collect()
-}
 
 struct StoredLayer {
     ann: LayerAnnounce,
@@ -400,7 +80,7 @@ struct Exec {
     phase_end: Instant,
 }
 
-struct Machine {
+pub(super) struct Machine {
     o: MockOptions,
     pty: Pty,
     parser: InboundParser,
@@ -430,7 +110,7 @@ struct Machine {
 const RX_TIMEOUT: Duration = Duration::from_secs(5);
 
 impl Machine {
-    fn new(
+    pub(super) fn new(
         o: MockOptions,
         pty: Pty,
         journal_file: Option<File>,
@@ -483,7 +163,7 @@ impl Machine {
         }
     }
 
-    fn run(&mut self, stop: &AtomicBool) {
+    pub(super) fn run(&mut self, stop: &AtomicBool) {
         self.say("start");
         let caps = self.caps().to_line();
         self.say(&caps);
@@ -1090,22 +770,5 @@ impl Machine {
             Ok(p) => self.pty = p, // the old pair closes here: the host sees a hang-up
             Err(e) => tracing::error!("mock printer: cannot reopen its pty: {e}"),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn faults_parse_and_reject_nonsense() {
-        let f =
-            Faults::parse("bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02").unwrap();
-        assert_eq!(f.bit_error, 1e-5);
-        assert_eq!(f.disconnect_at, Some(120));
-        assert_eq!(f.reboot_at, Some(300));
-        assert!(Faults::parse("drop-ack=2").is_err());
-        assert!(Faults::parse("gremlins=1").is_err());
-        assert!(Faults::parse("reboot-at=x").is_err());
     }
 }
