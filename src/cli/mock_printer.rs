@@ -43,12 +43,31 @@ pub struct Args {
     /// Largest frame payload accepted, bytes.
     #[arg(long, default_value_t = 4096)]
     pub max_payload: u32,
+    /// Which printer to be: lampshade (framed protocol), chitu (ChiTu board), direct (a Marlin
+    /// motion board for host-driven printing).
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct"])]
+    pub dialect: String,
+    /// direct: the file-backed framebuffer read at each light-on (made when missing).
+    #[arg(long)]
+    pub framebuffer: Option<PathBuf>,
+    /// direct: framebuffer geometry WxHxBPP, e.g. 3840x5120x24 for a 12K mono panel.
+    #[arg(long)]
+    pub fb_geometry: Option<String>,
+    /// direct: the command that turns the UV light on.
+    #[arg(long, default_value = "M106 S255")]
+    pub light_on: String,
+    /// direct: the command that turns the UV light off.
+    #[arg(long, default_value = "M107")]
+    pub light_off: String,
 }
 
 /// Run `lampshade mock-printer` until SIGINT or SIGTERM.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
+    if args.dialect == "direct" {
+        return run_direct(args, &model);
+    }
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);
     }
@@ -92,6 +111,53 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     eprintln!(
         "mock printer stopped: {} layers executed, {} G-code lines, {} bytes in, {} bad frames, starved {} times",
         s.layers_executed, s.gcode_lines, s.bytes_in, s.frames_bad, s.starved
+    );
+    Ok(())
+}
+
+/// `--dialect direct`: a Marlin motion board with a file-backed framebuffer, until SIGINT or SIGTERM.
+fn run_direct(args: Args, model: &MockModel) -> anyhow::Result<()> {
+    use crate::printer::direct::framebuffer::FbGeometry;
+    use crate::printer::direct::mock::{BoardFaults, BoardOptions, MockBoard};
+    if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
+        anyhow::bail!("--time-scale {}: the direct board needs a finite number > 0", args.time_scale);
+    }
+    let mut o = BoardOptions::new(&args.link);
+    o.time_scale = args.time_scale;
+    o.journal = args.journal;
+    o.framebuffer = args.framebuffer;
+    o.fb_geometry = args
+        .fb_geometry
+        .as_deref()
+        .map(FbGeometry::parse)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--fb-geometry: {e}"))?;
+    o.panel = model.resolution;
+    o.light_on = args.light_on;
+    o.light_off = args.light_off;
+    o.faults = BoardFaults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    o.seed = args.seed;
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let fb = o.framebuffer.as_ref().map_or("none".to_string(), |p| p.display().to_string());
+    let mut b = MockBoard::spawn(o)?;
+    let target = std::fs::read_link(&args.link).map(|p| p.display().to_string()).unwrap_or_default();
+    eprintln!(
+        "mock direct-drive board for {} ({}x{} px panel, framebuffer {fb}) on {} → {target}",
+        model.name,
+        model.resolution.0,
+        model.resolution.1,
+        args.link.display()
+    );
+    while !stop.load(Ordering::Relaxed) && b.is_running() {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let s = b.stats();
+    b.stop();
+    eprintln!(
+        "mock board stopped: {} exposures, {} resends requested, {} oks dropped, {} hang-ups, {} changed while lit",
+        s.exposures, s.resends_requested, s.oks_dropped, s.disconnects, s.changed_while_lit
     );
     Ok(())
 }

@@ -1,81 +1,13 @@
-//! Stream a plain G-code file over the Marlin host protocol (`lampshade send`).
-//!
-//! One line in flight (ping-pong), each as `N<n> <cmd>*<xor>`. Handles `ok`, `Resend:` with and
-//! without a following `ok`, `busy:` keep-alives, `wait`, `Error:` and lost `ok`s: after a
-//! timeout the same numbered line is sent again, and Marlin's answer to a duplicate
-//! (`Resend: n+1`) tells us it had been consumed, so no line runs twice.
+//! Stream a plain G-code file over the Marlin host protocol (`lampshade send`), through the one
+//! line client in [`crate::printer::marlin`] (numbered lines, checksums, resends, lost `ok`s).
 
-use crate::printer::link::{self, LinkEvent, OpenError};
-use crate::printer::protocol::{numbered_line, PrinterMsg};
+pub use crate::printer::marlin::MarlinError as SendError;
+use crate::printer::marlin::{MarlinClient, MarlinOptions};
 use std::time::Duration;
 use tokio::time::Instant;
 
 /// How `send` behaves.
-#[derive(Debug, Clone)]
-pub struct SendOptions {
-    /// Wait this long for an `ok` (each `busy:` restarts it) before sending the line again.
-    pub ok_timeout: Duration,
-    /// Give up on a line after this many timeouts or resend requests.
-    pub max_retries: u32,
-    /// Give up if the printer does not answer `M110` within this long.
-    pub handshake_timeout: Duration,
-}
-
-impl Default for SendOptions {
-    fn default() -> Self {
-        SendOptions {
-            ok_timeout: Duration::from_secs(2),
-            max_retries: 20,
-            handshake_timeout: Duration::from_secs(4),
-        }
-    }
-}
-
-/// Why sending stopped.
-#[derive(Debug, thiserror::Error)]
-pub enum SendError {
-    /// The port could not be opened.
-    #[error(transparent)]
-    Open(#[from] OpenError),
-    /// Nothing answered like Marlin.
-    #[error("{port}: no Marlin-style `ok` to M110 within {waited_ms} ms ({heard})")]
-    NoProtocol {
-        /// Port.
-        port: String,
-        /// How long we waited.
-        waited_ms: u128,
-        /// What we heard.
-        heard: String,
-    },
-    /// The line went away.
-    #[error("{port}: link lost at line {line}: {why}")]
-    Lost {
-        /// Port.
-        port: String,
-        /// Line number in flight.
-        line: u32,
-        /// Why.
-        why: String,
-    },
-    /// A line could not be delivered.
-    #[error("line {line} (`{cmd}`) not accepted after {retries} tries")]
-    GaveUp {
-        /// Line number.
-        line: u32,
-        /// The command.
-        cmd: String,
-        /// Tries.
-        retries: u32,
-    },
-    /// The printer halted.
-    #[error("printer halted at line {line}: {msg}")]
-    Halted {
-        /// Line number.
-        line: u32,
-        /// Its message.
-        msg: String,
-    },
-}
+pub type SendOptions = MarlinOptions;
 
 /// What a finished send did.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -122,118 +54,27 @@ pub async fn send_gcode(
     mut progress: impl FnMut(u32, u32),
 ) -> Result<SendReport, SendError> {
     let t0 = Instant::now();
-    let mut link = link::open(port, baud)?;
-    let lost = |line: u32, why: String| SendError::Lost { port: port.to_string(), line, why };
-    // Handshake: reset line numbers, expect an ok.
-    let hs_deadline = t0 + opts.handshake_timeout;
-    let mut heard = Vec::new();
-    'hs: loop {
-        link.send_line("M110 N0");
-        let attempt = (Instant::now() + Duration::from_millis(800)).min(hs_deadline);
-        loop {
-            match link.recv_until(attempt).await {
-                Some(LinkEvent::Line(l)) => {
-                    if PrinterMsg::parse(&l) == PrinterMsg::Ok {
-                        break 'hs;
-                    }
-                    if heard.len() < 4 {
-                        heard.push(l.chars().take(60).collect::<String>());
-                    }
-                }
-                Some(LinkEvent::Closed(why)) => return Err(lost(0, why)),
-                None => break,
-            }
-        }
-        if Instant::now() >= hs_deadline {
-            let heard = if heard.is_empty() {
-                "heard nothing".into()
-            } else {
-                format!("heard {:?}", heard.join(" | "))
-            };
-            return Err(SendError::NoProtocol {
-                port: port.to_string(),
-                waited_ms: t0.elapsed().as_millis(),
-                heard,
-            });
-        }
-    }
-    // Let any trailing chatter (a second ok, `start` banner) pass.
-    while let Some(LinkEvent::Line(_)) = link.recv_until(Instant::now() + Duration::from_millis(100)).await {}
-
+    let mut client = MarlinClient::connect(port, baud, opts.clone()).await?;
     let total = commands.len() as u32;
     let mut report = SendReport::default();
-    let mut n: u32 = 1; // line number == index + 1
-    let mut tries = 0u32;
-    let mut errors: Vec<String> = Vec::new();
-    while n <= total {
-        let cmd = &commands[(n - 1) as usize];
-        link.send_line(&numbered_line(n, cmd));
-        let mut deadline = Instant::now() + opts.ok_timeout;
-        let next = loop {
-            let ev = link.recv_until(deadline).await;
-            let msg = match ev {
-                None => {
-                    report.timeouts += 1;
-                    break n; // lost ok: send the same line again
-                }
-                Some(LinkEvent::Closed(why)) => return Err(lost(n, why)),
-                Some(LinkEvent::Line(l)) => PrinterMsg::parse(&l),
-            };
-            match msg {
-                PrinterMsg::Ok => {
-                    report.command_errors.append(&mut errors);
-                    break n + 1;
-                }
-                PrinterMsg::Resend(r) => {
-                    errors.clear();
-                    // A following ok belongs to the resend request; give it a moment.
-                    let grace = Instant::now() + Duration::from_millis(100);
-                    loop {
-                        match link.recv_until(grace).await {
-                            Some(LinkEvent::Line(l)) if PrinterMsg::parse(&l) == PrinterMsg::Ok => break,
-                            Some(LinkEvent::Line(_)) => {}
-                            Some(LinkEvent::Closed(why)) => return Err(lost(n, why)),
-                            None => break,
-                        }
-                    }
-                    if r == n + 1 {
-                        // Our line had been consumed; only its ok was lost.
-                        break n + 1;
-                    }
-                    report.resends += 1;
-                    if (1..=n).contains(&r) {
-                        break r;
-                    }
-                    // A number we never sent: tell the printer where we are.
-                    link.send_line(&format!("M110 N{}", n - 1));
-                    break n;
-                }
-                PrinterMsg::Busy => {
-                    report.busy += 1;
-                    deadline = Instant::now() + opts.ok_timeout;
-                }
-                PrinterMsg::Error(e) => {
-                    let lower = e.to_lowercase();
-                    if lower.contains("halted") || lower.contains("kill") || lower.contains("stopped") {
-                        return Err(SendError::Halted { line: n, msg: e });
-                    }
-                    errors.push(format!("line {n}: {e}"));
-                }
-                _ => {}
+    for (i, cmd) in commands.iter().enumerate() {
+        let reply = match client.command(cmd).await {
+            Ok(r) => r,
+            Err(e) => {
+                client.close().await;
+                return Err(e);
             }
         };
-        if next > n {
-            report.lines += next - n;
-            tries = 0;
-            progress(next - 1, total);
-        } else {
-            tries += 1;
-            if tries > opts.max_retries {
-                return Err(SendError::GaveUp { line: n, cmd: cmd.clone(), retries: tries });
-            }
-        }
-        n = next;
+        let n = client.last_line();
+        report.command_errors.extend(reply.errors.into_iter().map(|e| format!("line {n}: {e}")));
+        report.lines += 1;
+        progress(i as u32 + 1, total);
     }
+    let st = client.stats();
+    report.resends = st.resends;
+    report.timeouts = st.timeouts;
+    report.busy = st.busy;
+    client.close().await;
     report.elapsed = t0.elapsed();
     Ok(report)
 }

@@ -11,6 +11,7 @@ pub mod host;
 pub mod job;
 pub mod lampshade;
 pub mod link;
+pub mod marlin;
 pub mod mock;
 pub mod protocol;
 pub mod pty;

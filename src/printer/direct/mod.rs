@@ -1,9 +1,628 @@
 //! `direct`: the host is the controller (NanoDLP, Odyssey): masks on a Linux framebuffer, Z and
 //! light by G-code to a Marlin / Klipper board (`../shared/specs/real-printers.md` §2).
+//!
+//! Per layer: `G1 Z… F…` lift and retract as the layer definition says, `M400` and its `ok` (the
+//! moves are done), the light-off delay, light on (`spec.light_on`), the exposure on the host's
+//! clock × `spec.time_scale`, light off (`spec.light_off`). While a layer exposes, the next mask is
+//! decoded from the `.goo` into the one host-side frame; when the board has acknowledged light-off,
+//! that frame replaces the exposed mask on the framebuffer at once (with the UV light off the panel
+//! shows nothing to the resin, so this is the blank between layers). With `light_on` empty the panel
+//! itself is the light: it is blanked when the exposure ends and the mask shown only after the moves.
+//!
+//! Only plain Marlin answers are needed (`ok`, `Resend:`, `busy:`, `Error:`): any board that
+//! answers `ok` to numbered lines will do. A layer is *proven* once the board acknowledged its
+//! light-off; after a lost link the driver reconnects, homes (`G28`, which must home away from the
+//! vat) and goes on with the first unproven layer, so no layer is exposed twice and none skipped.
 
-use crate::printer::driver::{DriverError, DriverSpec, ErrorKind, PrinterDriver};
+pub mod framebuffer;
+pub mod mock;
+
+use crate::printer::driver::{
+    CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind,
+    EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+};
+use crate::printer::link::OpenError;
+use crate::printer::marlin::{MarlinClient, MarlinError, MarlinOptions, Reply};
+use crate::slice::format::goo::{GooReader, LayerDef};
+use framebuffer::{FbError, FrameLayout, Framebuffer};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::time::Instant;
 
 /// The `direct` driver for `spec`.
 pub fn driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverError> {
-    Err(DriverError::new(spec.name, ErrorKind::Connect, "the direct driver is not built yet"))
+    Ok(Box::new(DirectDriver::new(spec)))
+}
+
+/// What the host measured about its own promptness, for the bench.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Timings {
+    /// Per layer with a successor: from the board's `ok` to light-off until the next mask was
+    /// written to the framebuffer.
+    pub mask_after_light_off: Vec<Duration>,
+}
+
+/// A host-driven printer: a framebuffer and a Marlin-style motion board.
+pub struct DirectDriver {
+    spec: DriverSpec,
+    client: Option<MarlinClient>,
+    timings: Arc<Mutex<Timings>>,
+}
+
+/// The framebuffer, the job it shows and the one frame masks are decoded into.
+struct Panel {
+    fb: Framebuffer,
+    layout: FrameLayout,
+    reader: GooReader,
+    frame: Vec<u8>,
+    /// Layer whose mask the frame holds, with its definition.
+    holds: Option<(u32, LayerDef)>,
+    /// Layer whose mask is on the screen.
+    shown: Option<u32>,
+}
+
+impl Panel {
+    /// Decode layer `k` into the frame; its definition.
+    fn prepare(&mut self, k: u32) -> Result<LayerDef, String> {
+        let (def, rle) = self.reader.read_layer(k).map_err(|e| e.to_string())?;
+        self.holds = None;
+        self.layout.write_mask(&rle, &mut self.frame).map_err(|e| format!("layer {k}: {e}"))?;
+        self.holds = Some((k, def.clone()));
+        Ok(def)
+    }
+
+    /// Layer `k`'s definition, its mask in the frame (decoded unless it is there already).
+    fn layer(&mut self, k: u32) -> Result<LayerDef, String> {
+        match &self.holds {
+            Some((h, def)) if *h == k => Ok(def.clone()),
+            _ => self.prepare(k),
+        }
+    }
+
+    /// Put layer `k` on the screen.
+    fn show(&mut self, k: u32) -> Result<(), String> {
+        if self.shown == Some(k) {
+            return Ok(());
+        }
+        self.layer(k)?;
+        self.fb.show(&self.frame).map_err(|e| e.to_string())?;
+        self.shown = Some(k);
+        Ok(())
+    }
+
+    /// Black screen.
+    fn blank(&mut self) -> Result<(), String> {
+        self.shown = None;
+        self.fb.blank().map_err(|e| e.to_string())
+    }
+}
+
+type SharedPanel = Arc<Mutex<Panel>>;
+
+/// Run `f` on the panel off the async threads (decoding and writing a 12K frame takes tens of ms).
+async fn on_panel<T: Send + 'static>(
+    panel: &SharedPanel,
+    f: impl FnOnce(&mut Panel) -> T + Send + 'static,
+) -> T {
+    let p = panel.clone();
+    tokio::task::spawn_blocking(move || {
+        let mut guard = p.lock().unwrap_or_else(|e| e.into_inner());
+        f(&mut guard)
+    })
+    .await
+    .expect("panel task panicked")
+}
+
+/// Why a layer did not finish.
+enum Fail {
+    /// The link is gone: reconnect and go on.
+    Link(String),
+    /// The board reported an error: pause with its words.
+    Board(String),
+    /// Stop requested while exposing.
+    Stopped,
+    /// Anything else ends the print.
+    Fatal(DriverError),
+}
+
+/// What to do after a pause.
+enum AfterPause {
+    Resume,
+    Stop,
+    Detach,
+}
+
+impl DirectDriver {
+    /// A driver for `spec` (nothing is opened yet).
+    pub fn new(spec: DriverSpec) -> DirectDriver {
+        DirectDriver { spec, client: None, timings: Arc::new(Mutex::new(Timings::default())) }
+    }
+
+    /// What the host measured so far.
+    pub fn timings(&self) -> Timings {
+        self.timings.lock().map(|t| t.clone()).unwrap_or_default()
+    }
+
+    fn err(&self, kind: ErrorKind, msg: impl Into<String>) -> DriverError {
+        DriverError::new(&self.spec.name, kind, msg)
+    }
+
+    fn port(&self) -> String {
+        self.spec.port.to_string_lossy().into_owned()
+    }
+
+    fn scaled(&self, s: f32) -> Duration {
+        Duration::from_secs_f64((s as f64 * self.spec.time_scale).max(0.0))
+    }
+
+    /// Open the framebuffer and fit the job onto it; a `Display` error naming the device otherwise.
+    fn open_panel(&self, job: &JobFile) -> Result<Panel, DriverError> {
+        let Some(path) = &self.spec.framebuffer else {
+            return Err(self.err(
+                ErrorKind::Display,
+                "no framebuffer configured (`framebuffer = \"/dev/fb0\"`, --framebuffer)",
+            ));
+        };
+        let fb = Framebuffer::open(path, self.spec.fb_geometry.as_deref())
+            .map_err(|e| self.err(ErrorKind::Display, e.to_string()))?;
+        let layout = FrameLayout::new(job.resolution, fb.geometry()).map_err(|e| {
+            self.err(ErrorKind::Display, FbError::Geometry { path: path.clone(), detail: e }.to_string())
+        })?;
+        let reader = GooReader::open(&job.path).map_err(|e| self.err(ErrorKind::Job, e.to_string()))?;
+        let frame = vec![0; fb.geometry().frame_len()];
+        Ok(Panel { fb, layout, reader, frame, holds: None, shown: None })
+    }
+
+    async fn open_client(&self) -> Result<MarlinClient, MarlinError> {
+        let t0 = Instant::now();
+        loop {
+            match MarlinClient::connect(&self.port(), self.spec.baud, MarlinOptions::default()).await {
+                // A client just closed releases the port from its own threads: wait briefly.
+                Err(MarlinError::Open(OpenError::Busy { .. })) if t0.elapsed() < Duration::from_secs(3) => {
+                    tokio::time::sleep(Duration::from_millis(100)).await
+                }
+                r => return r,
+            }
+        }
+    }
+
+    async fn ensure_client(&mut self) -> Result<&mut MarlinClient, DriverError> {
+        if self.client.is_none() {
+            let c = self.open_client().await.map_err(|e| self.err(ErrorKind::Connect, e.to_string()))?;
+            self.client = Some(c);
+        }
+        Ok(self.client.as_mut().expect("client just opened"))
+    }
+
+    async fn drop_client(&mut self) {
+        if let Some(c) = self.client.take() {
+            c.close().await;
+        }
+    }
+
+    /// Send one command; link loss, a halt or an `Error:` about it become a [`Fail`].
+    async fn cmd(&mut self, c: &str, timeout: Option<Duration>) -> Result<Reply, Fail> {
+        let client = self.client.as_mut().ok_or_else(|| Fail::Link("not connected".into()))?;
+        let r = match timeout {
+            Some(t) => client.command_within(c, t).await,
+            None => client.command(c).await,
+        };
+        match r {
+            Ok(reply) if reply.errors.is_empty() => Ok(reply),
+            Ok(reply) => Err(Fail::Board(format!("{c}: {}", reply.errors.join("; ")))),
+            Err(MarlinError::Halted { msg, .. }) => Err(Fail::Board(msg)),
+            Err(e) => Err(Fail::Link(e.to_string())),
+        }
+    }
+
+    /// Wait for a motion the board reports done with its `ok`, allowing for busy-less boards.
+    fn motion_timeout(&self, move_s: f64) -> Duration {
+        Duration::from_secs_f64(5.0 + 3.0 * move_s * self.spec.time_scale.max(0.0))
+    }
+
+    /// Reconnect with back-off until `spec.reconnect_for` runs out (`Ok(false)`: shutdown came).
+    async fn reconnect(
+        &mut self,
+        reason: String,
+        events: &EventSender,
+        shutdown: &CancellationToken,
+    ) -> Result<bool, DriverError> {
+        self.drop_client().await;
+        let t0 = Instant::now();
+        let mut delay = Duration::from_millis(100);
+        let mut why = reason;
+        for attempt in 1.. {
+            let _ = events.send(DriverEvent::LinkLost { attempt, reason: why.clone() });
+            tokio::select! {
+                _ = tokio::time::sleep(delay) => {}
+                _ = shutdown.cancelled() => return Ok(false),
+            }
+            match self.open_client().await {
+                Ok(c) => {
+                    self.client = Some(c);
+                    let _ = events.send(DriverEvent::Reconnected);
+                    return Ok(true);
+                }
+                Err(e) if t0.elapsed() < self.spec.reconnect_for => why = e.to_string(),
+                Err(e) => {
+                    return Err(self.err(
+                        ErrorKind::Link,
+                        format!(
+                            "lost the board on {} and could not reconnect within {:.0} s: {e}",
+                            self.port(),
+                            self.spec.reconnect_for.as_secs_f64()
+                        ),
+                    ))
+                }
+            }
+            delay = (delay * 2).min(Duration::from_secs(2));
+        }
+        unreachable!("the attempt counter never ends")
+    }
+
+    /// Home, then go to layer `k`'s height: lift and retract as its definition says, `M400`.
+    async fn move_to_layer(&mut self, def: &LayerDef, home: bool) -> Result<(), Fail> {
+        if home {
+            self.cmd("G90", None).await?;
+            let t = self.motion_timeout(120.0);
+            self.cmd("G28", Some(t)).await?;
+        }
+        let speed = |v: f32| if v > 0.0 { format!(" F{v}") } else { String::new() };
+        let secs = |mm: f32, v: f32| if v > 0.0 { (mm.abs() / v * 60.0) as f64 } else { 0.0 };
+        let mut move_s = 0.0;
+        if def.lift_mm > 0.0 {
+            let up = def.z_mm + def.lift_mm;
+            self.cmd(&format!("G1 Z{up:.3}{}", speed(def.lift_speed)), None).await?;
+            move_s += secs(def.lift_mm, def.lift_speed);
+        }
+        self.cmd(&format!("G1 Z{:.3}{}", def.z_mm, speed(def.retract_speed)), None).await?;
+        move_s += secs(def.lift_mm.max(def.retract_mm), def.retract_speed);
+        let t = self.motion_timeout(move_s + if home { 120.0 } else { 0.0 });
+        self.cmd("M400", Some(t)).await?;
+        Ok(())
+    }
+
+    /// Wait `d` on the host clock, listening to the board and for a stop.
+    async fn wait_listening(
+        &mut self,
+        d: Duration,
+        control: &mut ControlReceiver,
+        pause: &mut bool,
+        open: &mut bool,
+    ) -> Result<(), Fail> {
+        let deadline = Instant::now() + d;
+        loop {
+            let client = self.client.as_mut().ok_or_else(|| Fail::Link("not connected".into()))?;
+            tokio::select! {
+                r = client.listen_until(deadline) => return match r {
+                    Ok(None) => Ok(()),
+                    Ok(Some(words)) => Err(Fail::Board(words)),
+                    Err(e) => Err(Fail::Link(e.to_string())),
+                },
+                c = control.recv(), if *open => match c {
+                    Some(Control::Stop) => return Err(Fail::Stopped),
+                    Some(Control::Pause) => *pause = true,
+                    Some(Control::Resume) => *pause = false,
+                    None => *open = false,
+                },
+            }
+        }
+    }
+
+    /// Expose layer `k` (its mask shown unless the panel is the light); the next mask is prepared
+    /// meanwhile and shown once the light is off.
+    #[allow(clippy::too_many_arguments)]
+    async fn expose(
+        &mut self,
+        panel: &SharedPanel,
+        k: u32,
+        def: &LayerDef,
+        layers: u32,
+        control: &mut ControlReceiver,
+        pause: &mut bool,
+        open: &mut bool,
+        events: &EventSender,
+    ) -> Result<(), Fail> {
+        let panel_light = self.spec.light_on.trim().is_empty();
+        let fatal = |name: &str, e: String| Fail::Fatal(DriverError::new(name, ErrorKind::Display, e));
+        if panel_light {
+            on_panel(panel, move |p| p.show(k)).await.map_err(|e| fatal(&self.spec.name, e))?;
+        }
+        let off_delay = self.scaled(def.off_time_s);
+        self.wait_listening(off_delay, control, pause, open).await?;
+        if !panel_light {
+            let on = self.spec.light_on.clone();
+            self.cmd(&on, None).await?;
+        }
+        let lit = Instant::now();
+        let _ = events.send(DriverEvent::LayerStarted(k));
+        let next = (k + 1 < layers).then_some(k + 1);
+        let prepare = next.map(|n| {
+            let p = panel.clone();
+            tokio::task::spawn_blocking(move || p.lock().unwrap_or_else(|e| e.into_inner()).prepare(n))
+        });
+        let exposure = self.scaled(def.exposure_s);
+        let waited = self.wait_listening(exposure.saturating_sub(lit.elapsed()), control, pause, open).await;
+        if panel_light {
+            let r = on_panel(panel, |p| p.blank()).await;
+            waited?;
+            r.map_err(|e| fatal(&self.spec.name, e))?;
+        } else {
+            let off = self.spec.light_off.clone();
+            // Light off before anything else, whatever ended the exposure.
+            let r = self.cmd(&off, None).await;
+            waited?;
+            r?;
+        }
+        let off_at = Instant::now();
+        if let (Some(n), Some(prep)) = (next, prepare) {
+            let r = prep.await.map_err(|e| fatal(&self.spec.name, e.to_string()))?;
+            r.map_err(|e| fatal(&self.spec.name, e))?;
+            if !panel_light {
+                on_panel(panel, move |p| p.show(n)).await.map_err(|e| fatal(&self.spec.name, e))?;
+                if let Ok(mut t) = self.timings.lock() {
+                    t.mask_after_light_off.push(off_at.elapsed());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Light off and a black screen, as far as the board and panel let us (stop, pause, error).
+    async fn go_dark(&mut self, panel: &SharedPanel) {
+        if !self.spec.light_on.trim().is_empty() && self.client.is_some() {
+            let off = self.spec.light_off.clone();
+            let _ = self.cmd(&off, None).await;
+        }
+        let _ = on_panel(panel, |p| p.blank()).await;
+    }
+
+    /// Lift the plate clear after the last layer, a stop or a shutdown (best effort).
+    async fn lift(&mut self, def: Option<&LayerDef>) {
+        let Some(def) = def else { return };
+        if self.client.is_none() {
+            return;
+        }
+        let up = def.z_mm + def.lift_mm.max(1.0);
+        let speed = if def.lift_speed > 0.0 { format!(" F{}", def.lift_speed) } else { String::new() };
+        if self.cmd(&format!("G1 Z{up:.3}{speed}"), None).await.is_ok() {
+            let t = self.motion_timeout((def.lift_mm.max(1.0) / def.lift_speed.max(1.0) * 60.0) as f64);
+            let _ = self.cmd("M400", Some(t)).await;
+        }
+    }
+
+    /// Wait in a pause for resume, stop or shutdown.
+    async fn paused(
+        &mut self,
+        control: &mut ControlReceiver,
+        open: &mut bool,
+        shutdown: &CancellationToken,
+    ) -> AfterPause {
+        loop {
+            tokio::select! {
+                c = control.recv(), if *open => match c {
+                    Some(Control::Resume) => return AfterPause::Resume,
+                    Some(Control::Stop) => return AfterPause::Stop,
+                    Some(Control::Pause) => {}
+                    None => *open = false,
+                },
+                _ = shutdown.cancelled() => return AfterPause::Detach,
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    async fn run(
+        &mut self,
+        job: &JobFile,
+        start: Start,
+        events: EventSender,
+        mut control: ControlReceiver,
+        shutdown: CancellationToken,
+    ) -> Result<Outcome, DriverError> {
+        // The framebuffer first: a missing or too small one refuses the job before the board moves.
+        let panel: SharedPanel = Arc::new(Mutex::new(self.open_panel(job)?));
+        let info = self.connect().await?;
+        let _ = events.send(DriverEvent::Connected(info));
+        let n = job.layers;
+        let mut next = match start {
+            Start::Beginning => 0,
+            Start::Resume { next } => next.min(n),
+        };
+        let mut last = next.checked_sub(1);
+        let t0 = Instant::now();
+        let first = next;
+        let mut home = true;
+        let mut pause = false;
+        let mut open = true;
+        let mut current: Option<LayerDef> = None;
+        let label: String =
+            job.print_id.chars().filter(|c| c.is_ascii_graphic() && !matches!(c, '*' | ';')).collect();
+        // Marlin shows it on its screen; the mock names its journal entries after it.
+        let _ = self.cmd(&format!("M117 {label}"), None).await;
+        while next < n {
+            if shutdown.is_cancelled() {
+                self.lift(current.as_ref()).await;
+                self.go_dark(&panel).await;
+                return Ok(Outcome::Detached { last_finished: last });
+            }
+            while let Ok(c) = control.try_recv() {
+                match c {
+                    Control::Pause => pause = true,
+                    Control::Resume => pause = false,
+                    Control::Stop => {
+                        self.lift(current.as_ref()).await;
+                        self.go_dark(&panel).await;
+                        return Ok(Outcome::Stopped { last_finished: last });
+                    }
+                }
+            }
+            if pause {
+                self.go_dark(&panel).await;
+                let _ = events
+                    .send(DriverEvent::Paused { reason: "paused on request".into(), printer_error: false });
+                match self.paused(&mut control, &mut open, &shutdown).await {
+                    AfterPause::Resume => {
+                        pause = false;
+                        let _ = events.send(DriverEvent::Resumed);
+                    }
+                    AfterPause::Stop => return Ok(Outcome::Stopped { last_finished: last }),
+                    AfterPause::Detach => return Ok(Outcome::Detached { last_finished: last }),
+                }
+            }
+            let k = next;
+            let res = async {
+                if self.client.is_none() {
+                    return Err(Fail::Link("not connected".into()));
+                }
+                let def = on_panel(&panel, move |p| p.layer(k))
+                    .await
+                    .map_err(|e| Fail::Fatal(DriverError::new(&self.spec.name, ErrorKind::Job, e)))?;
+                if !self.spec.light_on.trim().is_empty() {
+                    // With the light off the mask may go up before the moves.
+                    let name = self.spec.name.clone();
+                    on_panel(&panel, move |p| p.show(k))
+                        .await
+                        .map_err(|e| Fail::Fatal(DriverError::new(&name, ErrorKind::Display, e)))?;
+                }
+                self.move_to_layer(&def, home).await?;
+                home = false;
+                self.expose(&panel, k, &def, n, &mut control, &mut pause, &mut open, &events).await?;
+                Ok(def)
+            }
+            .await;
+            match res {
+                Ok(def) => {
+                    current = Some(def);
+                    last = Some(k);
+                    next = k + 1;
+                    let done = next - first;
+                    let elapsed = t0.elapsed();
+                    let eta = (done > 0).then(|| elapsed.mul_f64((n - next) as f64 / done as f64));
+                    let _ = events.send(DriverEvent::LayerFinished(Progress {
+                        layer: next,
+                        total: n,
+                        elapsed,
+                        eta,
+                    }));
+                }
+                Err(Fail::Stopped) => {
+                    self.lift(current.as_ref()).await;
+                    self.go_dark(&panel).await;
+                    return Ok(Outcome::Stopped { last_finished: last });
+                }
+                Err(Fail::Fatal(e)) => {
+                    self.go_dark(&panel).await;
+                    return Err(e.after(last));
+                }
+                Err(Fail::Link(reason)) => {
+                    if !self.reconnect(reason, &events, &shutdown).await.map_err(|e| e.after(last))? {
+                        return Ok(Outcome::Detached { last_finished: last });
+                    }
+                    home = true;
+                }
+                Err(Fail::Board(words)) => {
+                    self.go_dark(&panel).await;
+                    let _ = events.send(DriverEvent::Paused { reason: words, printer_error: true });
+                    match self.paused(&mut control, &mut open, &shutdown).await {
+                        AfterPause::Resume => {
+                            // Marlin leaves its stopped state on M999; then home and go on.
+                            let _ = self.cmd("M999", None).await;
+                            home = true;
+                            pause = false;
+                            let _ = events.send(DriverEvent::Resumed);
+                        }
+                        AfterPause::Stop => return Ok(Outcome::Stopped { last_finished: last }),
+                        AfterPause::Detach => return Ok(Outcome::Detached { last_finished: last }),
+                    }
+                }
+            }
+        }
+        self.lift(current.as_ref()).await;
+        self.go_dark(&panel).await;
+        Ok(Outcome::Finished)
+    }
+}
+
+#[async_trait::async_trait]
+impl PrinterDriver for DirectDriver {
+    fn name(&self) -> &str {
+        &self.spec.name
+    }
+
+    fn kind(&self) -> DriverKind {
+        DriverKind::Direct
+    }
+
+    async fn connect(&mut self) -> Result<PrinterInfo, DriverError> {
+        let fb = self.spec.framebuffer.as_ref().map(|p| p.display().to_string()).unwrap_or_default();
+        let client = self.ensure_client().await?;
+        // Marlin and Klipper name themselves in M115; a board that does not still drives fine.
+        let lines = client.command("M115").await.map(|r| r.lines).unwrap_or_default();
+        let field = |key: &str| {
+            lines.iter().find_map(|l| {
+                let at = l.find(key)? + key.len();
+                let rest = &l[at..];
+                let end = rest
+                    .find(" SOURCE_CODE_URL")
+                    .or_else(|| rest.find(" PROTOCOL_VERSION"))
+                    .unwrap_or(rest.len());
+                let v = rest[..end].split(" MACHINE_TYPE:").next().unwrap_or("").trim();
+                Some(v.to_string())
+            })
+        };
+        Ok(PrinterInfo {
+            model: field("MACHINE_TYPE:").unwrap_or_default(),
+            firmware: field("FIRMWARE_NAME:").unwrap_or_default(),
+            resolution: None,
+            detail: format!("motion board on {}, framebuffer {fb}", self.port()),
+        })
+    }
+
+    /// The framebuffer must hold the job's panel (one or three panel pixels per framebuffer pixel)
+    /// and the configured display must be the job's. A G-code board knows nothing of the panel, so
+    /// `expected_model` (a profile key) is taken as configured and not asked of the board.
+    async fn check(&mut self, job: &JobFile) -> Result<(), DriverError> {
+        if let Some(r) = self.spec.expected_resolution {
+            if r != job.resolution {
+                return Err(self.err(
+                    ErrorKind::Mismatch,
+                    format!(
+                        "{} is sliced for {}x{} px but the printer ({}) has {}x{} px",
+                        job.path.display(),
+                        job.resolution.0,
+                        job.resolution.1,
+                        self.spec.expected_model.as_deref().unwrap_or("configured display"),
+                        r.0,
+                        r.1
+                    ),
+                ));
+            }
+        }
+        self.open_panel(job).map(|_| ())
+    }
+
+    async fn print(
+        &mut self,
+        job: &JobFile,
+        start: Start,
+        events: EventSender,
+        control: ControlReceiver,
+        shutdown: CancellationToken,
+    ) -> Result<Outcome, DriverError> {
+        let out = self.run(job, start, events, control, shutdown).await;
+        self.drop_client().await;
+        out
+    }
+
+    /// The host is the controller here: its own record of the last layer it saw the board finish
+    /// is the proof, once the board answers at all.
+    async fn proof_of(&mut self, _print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
+        self.ensure_client().await?;
+        Ok(Proof::Holds(recorded))
+    }
+
+    async fn close(&mut self) {
+        self.drop_client().await;
+    }
 }
