@@ -10,6 +10,12 @@
 //!    rate ÷ s, so every ratio is the real one). Reports how many layers (and printer seconds) the
 //!    host keeps ahead of the exposing layer and whether the printer ever waited for data.
 //!
+//! 4. Direct drive: a 12K-like mono panel (11520×5120 panel pixels on a 3840×5120×24 file-backed
+//!    framebuffer) driven by the `direct` driver against the mock Marlin board, both clocks scaled by
+//!    `LINK_BENCH_DIRECT_SCALE` (default 0.2). Reports how long after the board's light-off `ok` the
+//!    next mask was on the framebuffer (max and p99, real ms; the target is 50 ms) and how long the
+//!    board ever waited for the host. `LINK_BENCH_ONLY=direct` runs this part alone.
+//!
 //! Run: `CARGO_TARGET_DIR=/work/bench-target cargo bench --bench link`
 //! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
 //! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
@@ -99,8 +105,151 @@ fn run(job: Vec<PrintLayer>, baud_limit: u32, host_baud: u32, time_scale: f64) -
     Run { secs, bytes, outcome, stats: m.stats(), mean_ahead_host: ahead }
 }
 
+/// A 12K-like job: a ring whose radius grows with the layer, anti-aliased edges, 16 grey steps.
+fn write_direct_job(path: &std::path::Path, layers: u32) {
+    use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
+    let (w, h) = (11520u32, 5120u32);
+    let header = GooHeader {
+        printer_name: "12K-like mono".into(),
+        x_resolution: w as u16,
+        y_resolution: h as u16,
+        total_layers: layers,
+        ..GooHeader::default()
+    };
+    let mut gw = GooWriter::create(path, header.clone()).unwrap();
+    for k in 0..layers {
+        let mut e = RleEncoder::new();
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let (r_out, r_in) = (2000.0 + 10.0 * k as f64, 1900.0 + 10.0 * k as f64);
+        for y in 0..h {
+            let dy = (y as f64 - cy).abs();
+            let mut x = 0u32;
+            // Per row: black, an edge ramp, white, an edge ramp, black inside, mirrored.
+            let half = |r: f64| if dy < r { (r * r - dy * dy).sqrt() } else { 0.0 };
+            let (o, i) = (half(r_out), half(r_in));
+            let mut edges: Vec<(u32, u8, u32)> = Vec::new();
+            if o > 0.0 {
+                let xo0 = (cx - o) as u32;
+                let xo1 = (cx + o) as u32;
+                if i > 0.0 {
+                    let xi0 = (cx - i) as u32;
+                    let xi1 = (cx + i) as u32;
+                    edges.extend([(xo0, 255, xi0), (xi1, 255, xo1)]);
+                } else {
+                    edges.push((xo0, 255, xo1));
+                }
+            }
+            for (a, v, b) in edges {
+                if b < a + 8 {
+                    continue;
+                }
+                e.run(0, a - x);
+                for s in 0..4u32 {
+                    e.run((64 * s + 48) as u8, 1);
+                }
+                e.run(v, b.saturating_sub(a + 8));
+                for s in 0..4u32 {
+                    e.run((255 - 64 * s) as u8, 1);
+                }
+                x = b;
+            }
+            e.run(0, w - x);
+        }
+        let def = LayerDef {
+            z_mm: 0.05 * (k + 1) as f32,
+            exposure_s: 2.5,
+            off_time_s: 0.5,
+            lift_mm: 5.0,
+            lift_speed: 180.0,
+            retract_mm: 5.0,
+            retract_speed: 240.0,
+            pwm: 255,
+            ..LayerDef::default()
+        };
+        gw.write_layer(&def, &e.finish()).unwrap();
+    }
+    gw.finish(header).unwrap();
+}
+
+/// Part 4: direct drive on a 12K-like framebuffer.
+fn bench_direct() {
+    use lampshade::printer::direct::framebuffer::FbGeometry;
+    use lampshade::printer::direct::mock::{BoardOptions, MockBoard};
+    use lampshade::printer::direct::DirectDriver;
+    use lampshade::printer::driver::{
+        control_channel, CancellationToken, DriverKind, DriverSpec, JobFile, PrinterDriver, Start,
+    };
+    let layers: u32 =
+        std::env::var("LINK_BENCH_DIRECT_LAYERS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+    let scale: f64 =
+        std::env::var("LINK_BENCH_DIRECT_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.2);
+    println!(
+        "== direct drive: {layers} layers, 11520x5120 mono panel on a 3840x5120x24 file framebuffer, clocks × {scale} (load {}) ==",
+        load()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let job_path = dir.path().join("ring.goo");
+    let t = Instant::now();
+    write_direct_job(&job_path, layers);
+    println!(
+        "job written in {:.1} s ({:.1} MB)",
+        t.elapsed().as_secs_f64(),
+        std::fs::metadata(&job_path).unwrap().len() as f64 / 1e6
+    );
+    let fb = dir.path().join("fb0");
+    let geometry = "3840x5120x24";
+    let mut o = BoardOptions::new(dir.path().join("board0"));
+    o.time_scale = scale;
+    o.framebuffer = Some(fb.clone());
+    o.fb_geometry = Some(FbGeometry::parse(geometry).unwrap());
+    o.panel = (11520, 5120);
+    let board = MockBoard::spawn(o).unwrap();
+    let mut spec = DriverSpec::new("bench-12k", DriverKind::Direct, board.link());
+    spec.framebuffer = Some(fb);
+    spec.fb_geometry = Some(geometry.into());
+    spec.time_scale = scale;
+    let job = JobFile::open("bench", &job_path).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let t = Instant::now();
+    let (outcome, timings) = rt.block_on(async {
+        let mut d = DirectDriver::new(spec);
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        let out = d.print(&job, Start::Beginning, tx, crx, CancellationToken::new()).await;
+        (out, d.timings())
+    });
+    let secs = t.elapsed().as_secs_f64();
+    let st = board.stats();
+    let mut ms: Vec<f64> = timings.mask_after_light_off.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+    ms.sort_by(f64::total_cmp);
+    let pct =
+        |p: f64| ms.get(((ms.len().max(1) - 1) as f64 * p).round() as usize).copied().unwrap_or(f64::NAN);
+    println!(
+        "{outcome:?} in {secs:.1} s wall; {} exposures journaled, {} with the framebuffer changed while lit",
+        st.exposures, st.changed_while_lit
+    );
+    println!(
+        "next mask on the framebuffer after light-off: max {:.1} ms, p99 {:.1} ms, median {:.1} ms over {} layers (target 50 ms)",
+        pct(1.0),
+        pct(0.99),
+        pct(0.5),
+        ms.len()
+    );
+    println!(
+        "board waited for the host: after a light-off ok at most {:.1} ms real until the next command; \
+         after M400's ok at most {:.1} ms real until light-on, of which the layer's light-off delay is {:.1} ms",
+        st.max_wait_after_light_off_s * scale * 1e3,
+        st.max_wait_move_to_light_s * scale * 1e3,
+        0.5 * scale * 1e3
+    );
+}
+
 fn main() {
     println!("load average at start: {}", load());
+    bench_direct();
+    if std::env::var("LINK_BENCH_ONLY").is_ok_and(|v| v == "direct") {
+        return;
+    }
     // 1. Typical layer sizes, from the slicer itself.
     println!("== lampshade layers at 12K (11520x5120, 19x24 µm, aa16), goo-RLE from slice_mesh ==");
     let t = Instant::now();

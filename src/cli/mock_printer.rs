@@ -65,8 +65,10 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
-    if args.dialect == "direct" {
-        return run_direct(args, &model);
+    match args.dialect.as_str() {
+        "direct" => return run_direct(args, &model),
+        "chitu" => anyhow::bail!("--dialect chitu: the ChiTu board mock is not in this build"),
+        _ => {}
     }
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);

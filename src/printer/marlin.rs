@@ -325,10 +325,8 @@ impl MarlinClient {
                     }
                     errors.push(e);
                 }
-                (PrinterMsg::Other(_), l) | (PrinterMsg::Echo(_), l) => {
-                    if reply.lines.len() < 64 {
-                        reply.lines.push(l);
-                    }
+                (PrinterMsg::Other(_), l) | (PrinterMsg::Echo(_), l) if reply.lines.len() < 64 => {
+                    reply.lines.push(l);
                 }
                 _ => {}
             }

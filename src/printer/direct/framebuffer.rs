@@ -494,7 +494,8 @@ mod tests {
         let l = layout((6, 2), "6x2x16");
         let f = frame(&l, &rle);
         // 10 = 0b00001010: R = B = 1 (5 bits), G = 2 (6 bits) → 0b00001_000010_00001.
-        assert_eq!(u16::from_le_bytes([f[2], f[3]]), 0b00001_000010_00001);
+        // R = B = 1 at bits 11 and 0, G = 2 at bit 5.
+        assert_eq!(u16::from_le_bytes([f[2], f[3]]), (1 << 11) | (2 << 5) | 1);
         assert_eq!(u16::from_le_bytes([f[12], f[13]]), 0xffff);
         assert_eq!(&f[0..2], &[0, 0]);
         let mut back = Vec::new();
