@@ -13,6 +13,7 @@ pub mod job;
 pub mod journal;
 pub mod lampshade;
 pub mod link;
+pub mod marlin;
 pub mod pty;
 
 use driver::{DriverError, DriverKind, DriverSpec, PrinterDriver};
