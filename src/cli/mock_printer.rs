@@ -43,10 +43,26 @@ pub struct Args {
     /// Largest frame payload accepted, bytes.
     #[arg(long, default_value_t = 4096)]
     pub max_payload: u32,
+    /// What the printer speaks: lampshade (the framed protocol), chitu (a ChiTu board's M-codes,
+    /// printing from --storage), direct (a Marlin board behind a framebuffer).
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct"])]
+    pub dialect: String,
+    /// chitu: the directory the board sees as its USB drive (re-read on SIGUSR1, the re-attach).
+    #[arg(long)]
+    pub storage: Option<PathBuf>,
+    /// chitu: reproduce known firmware: bytes-remaining (M4000 counts down) or broken-m4000.
+    #[arg(long)]
+    pub firmware_quirk: Option<String>,
+    /// chitu: append every line the board receives to this file.
+    #[arg(long)]
+    pub command_log: Option<PathBuf>,
 }
 
 /// Run `lampshade mock-printer` until SIGINT or SIGTERM.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.dialect == "chitu" {
+        return run_chitu(args);
+    }
     let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
@@ -93,6 +109,57 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "mock printer stopped: {} layers executed, {} G-code lines, {} bytes in, {} bad frames, starved {} times",
         s.layers_executed, s.gcode_lines, s.bytes_in, s.frames_bad, s.starved
     );
+    Ok(())
+}
+
+/// `lampshade mock-printer --dialect chitu`: a mock ChiTu board printing from `--storage`, until
+/// SIGINT or SIGTERM; SIGUSR1 re-attaches its drive (it re-reads the directory).
+fn run_chitu(args: Args) -> anyhow::Result<()> {
+    use crate::printer::chitu::mock::{ChituMock, ChituMockOptions, Quirk};
+    let storage = args.storage.ok_or_else(|| anyhow::anyhow!("--dialect chitu needs --storage DIR"))?;
+    if !storage.is_dir() {
+        anyhow::bail!("--storage {}: not a directory", storage.display());
+    }
+    if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
+        anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);
+    }
+    let faults = Faults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    let honoured = Faults {
+        disconnect_at: faults.disconnect_at,
+        reboot_at: faults.reboot_at,
+        error_at: faults.error_at,
+        stall_s: faults.stall_s,
+        ..Faults::default()
+    };
+    if faults != honoured {
+        anyhow::bail!(
+            "--faults {}: the chitu dialect knows disconnect-at, reboot-at and error-at only",
+            args.faults
+        );
+    }
+    let mut o = ChituMockOptions::new(&args.link, &storage);
+    o.time_scale = args.time_scale;
+    o.journal = args.journal;
+    o.command_log = args.command_log;
+    o.quirk = Quirk::parse(args.firmware_quirk.as_deref().unwrap_or("none"))
+        .map_err(|e| anyhow::anyhow!("--firmware-quirk: {e}"))?;
+    o.faults = faults;
+    let stop = Arc::new(AtomicBool::new(false));
+    let reattach = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGUSR1, reattach.clone())?;
+    let mut m = ChituMock::spawn(o)?;
+    eprintln!("mock ChiTu board on {} printing from {}", args.link.display(), storage.display());
+    while !stop.load(Ordering::Relaxed) && m.is_running() {
+        if reattach.swap(false, Ordering::Relaxed) {
+            m.reattach();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let layers = m.journal().len();
+    m.stop();
+    eprintln!("mock ChiTu board stopped: {layers} layers exposed");
     Ok(())
 }
 

@@ -796,6 +796,8 @@ pub struct GooReader {
     header: GooHeader,
     /// Offset of each layer's definition.
     offsets: Vec<u64>,
+    /// Offset just past the last layer (where the ending starts).
+    layers_end: u64,
 }
 
 impl GooReader {
@@ -841,7 +843,7 @@ impl GooReader {
         if end != ENDING {
             return Err(fmt(format!("the ending at byte {at} is not 00 00 00 07 00 00 00 44 4C 50 00")));
         }
-        Ok(GooReader { file, path: path.to_path_buf(), header, offsets })
+        Ok(GooReader { file, path: path.to_path_buf(), header, offsets, layers_end: at })
     }
 
     /// The parsed header.
@@ -852,6 +854,26 @@ impl GooReader {
     /// Number of layers.
     pub fn layer_count(&self) -> u32 {
         self.offsets.len() as u32
+    }
+
+    /// Byte span of each layer in the file (definition, image data and delimiters), in order.
+    pub fn layer_spans(&self) -> Vec<std::ops::Range<u64>> {
+        let ends = self.offsets.iter().skip(1).copied().chain(std::iter::once(self.layers_end));
+        self.offsets.iter().zip(ends).map(|(&a, b)| a..b).collect()
+    }
+
+    /// Layer `index`'s definition alone (its image data is not read).
+    pub fn layer_def(&mut self, index: u32) -> Result<LayerDef, GooError> {
+        let fmt = |what: String| GooError::Format { path: self.path.clone(), what };
+        let Some(&at) = self.offsets.get(index as usize) else {
+            return Err(fmt(format!("no layer {index} (the file has {})", self.offsets.len())));
+        };
+        let io = |source| GooError::Io { path: self.path.clone(), source };
+        self.file.seek(SeekFrom::Start(at)).map_err(io)?;
+        let mut def = [0u8; LAYER_DEF_SIZE];
+        self.file.read_exact(&mut def).map_err(io)?;
+        LayerDef::from_bytes(&def)
+            .ok_or_else(|| fmt(format!("layer {index}: no 0d 0a after its definition (byte {at})")))
     }
 
     /// Layer `index`: its definition and image data, every check done (delimiters, checksum, pixels).
