@@ -1,0 +1,402 @@
+//! `chitu-serial` end to end: the real binary's `print --driver chitu-serial` against
+//! `mock-printer --dialect chitu` (a mock ChiTu board printing from a storage directory on its own
+//! clock), and the driver in-process where the test must answer a printer error with a resume.
+
+use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions, ERROR_WORDS};
+use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, DriverKind};
+use lampshade::printer::driver::{DriverSpec, JobFile, Outcome, Start};
+use lampshade::printer::mock::{read_journal, Faults, JournalEntry};
+use lampshade::slice::format::goo::{GooHeader, GooReader, GooWriter, LayerDef, RleEncoder};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+mod common;
+use common::{start_mock, BIN};
+
+const LAYERS: u32 = 12;
+/// The mock's clock and the host's poll both run at this scale: a layer (5 printer s) is 100 ms.
+const SCALE: &str = "0.02";
+
+/// A small job whose layers differ (so their CRCs do): 16x8 px, 5 printer seconds a layer.
+fn small_job(dir: &Path) -> PathBuf {
+    let path = dir.join("ring.goo");
+    let header = GooHeader {
+        printer_name: "test board".into(),
+        x_resolution: 16,
+        y_resolution: 8,
+        ..GooHeader::default()
+    };
+    let mut w = GooWriter::create(&path, header.clone()).unwrap();
+    for k in 0..LAYERS {
+        let mut e = RleEncoder::new();
+        let lit = 1 + (k * 7) % 120;
+        e.run(0, 128 - lit);
+        e.run(255, lit);
+        let def = LayerDef {
+            z_mm: 0.05 * (k + 1) as f32,
+            exposure_s: 3.0,
+            lift_mm: 2.0,
+            lift_speed: 120.0,
+            retract_mm: 2.0,
+            retract_speed: 120.0,
+            ..LayerDef::default()
+        };
+        w.write_layer(&def, &e.finish()).unwrap();
+    }
+    w.finish(header).unwrap();
+    path
+}
+
+/// What the printer must have exposed: every layer of `job` once, in order.
+fn expected_journal(job: &Path, name: &str) -> Vec<JournalEntry> {
+    let mut r = GooReader::open(job).unwrap();
+    (0..r.layer_count())
+        .map(|i| {
+            let (def, data) = r.read_layer(i).unwrap();
+            JournalEntry {
+                job: name.into(),
+                index: i,
+                z: def.z_mm,
+                exposure: def.exposure_s,
+                crc: crc32fast::hash(&data),
+            }
+        })
+        .collect()
+}
+
+struct Rig {
+    dir: tempfile::TempDir,
+    link: PathBuf,
+    storage: PathBuf,
+    /// Copies of the storage taken at every re-attach (what the printer was shown).
+    seen: PathBuf,
+    journal: PathBuf,
+    log: PathBuf,
+    job: PathBuf,
+    mock: Option<common::Mock>,
+}
+
+impl Rig {
+    fn new(mock_args: &[&str]) -> Rig {
+        let dir = tempfile::tempdir().unwrap();
+        let storage = dir.path().join("usb");
+        let seen = dir.path().join("seen");
+        std::fs::create_dir(&storage).unwrap();
+        std::fs::create_dir(&seen).unwrap();
+        let job = small_job(dir.path());
+        let mut r = Rig {
+            link: dir.path().join("chitu0"),
+            journal: dir.path().join("journal.jsonl"),
+            log: dir.path().join("commands.log"),
+            storage,
+            seen,
+            job,
+            dir,
+            mock: None,
+        };
+        r.start(mock_args);
+        r
+    }
+
+    fn start(&mut self, extra: &[&str]) {
+        let mut args = vec![
+            "--dialect",
+            "chitu",
+            "--storage",
+            self.storage.to_str().unwrap(),
+            "--time-scale",
+            SCALE,
+            "--journal",
+            self.journal.to_str().unwrap(),
+            "--command-log",
+            self.log.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        self.mock = Some(start_mock(&self.link, &args));
+    }
+
+    fn print(&self, extra: &[&str]) -> Output {
+        let pid = self.mock.as_ref().unwrap().0.id();
+        // The re-attach shows the printer the drive as it is now: keep a copy of what it saw.
+        let reattach = format!(
+            "cp {s}/lampshade-* {seen}/ 2>/dev/null; kill -USR1 {pid}",
+            s = self.storage.display(),
+            seen = self.seen.display()
+        );
+        Command::new(BIN)
+            .args(["print", "--driver", "chitu-serial", "--port", self.link.to_str().unwrap()])
+            .arg("--job")
+            .arg(&self.job)
+            .arg("--storage")
+            .arg(&self.storage)
+            .args(["--storage-reattach", &reattach, "--time-scale", SCALE])
+            .args(extra)
+            .output()
+            .unwrap()
+    }
+
+    fn our_files(&self, dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains("lampshade-"))
+            .collect();
+        v.sort();
+        v
+    }
+
+    fn commands(&self) -> Vec<String> {
+        std::fs::read_to_string(&self.log).unwrap_or_default().lines().map(str::to_string).collect()
+    }
+}
+
+/// A finished print: the printer was shown the job byte for byte, started it with M6030, exposed
+/// every layer once, progress reached N of N, and the drive is empty of our files afterwards.
+fn assert_printed_whole(r: &Rig, out: &Output) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("layer {LAYERS} of {LAYERS}")), "{stderr}");
+    let seen = r.our_files(&r.seen);
+    assert_eq!(seen.len(), 1, "{seen:?}");
+    let name = &seen[0];
+    assert_eq!(
+        std::fs::read(r.seen.join(name)).unwrap(),
+        std::fs::read(&r.job).unwrap(),
+        "copy differs from the job"
+    );
+    let cmds = r.commands();
+    let m23 = cmds.iter().position(|c| *c == format!("M23 /{name}")).expect("M23 selects the file");
+    let m6030 = cmds.iter().position(|c| *c == format!("M6030 '{name}'")).expect("M6030 starts the job");
+    assert!(m23 < m6030, "{cmds:?}");
+    assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, name));
+    assert!(r.our_files(&r.storage).is_empty(), "the ended job's file stays on the drive");
+}
+
+#[test]
+fn a_job_prints_through_chitu_serial_from_storage_to_the_last_layer() {
+    let r = Rig::new(&[]);
+    // A file of an earlier print of ours is cleared; a user's own file is not touched.
+    std::fs::write(r.storage.join("lampshade-old-1.goo"), b"ended print").unwrap();
+    std::fs::write(r.storage.join("benchy.ctb"), b"the user's file").unwrap();
+    let out = r.print(&[]);
+    assert_printed_whole(&r, &out);
+    assert!(r.storage.join("benchy.ctb").exists());
+}
+
+#[test]
+fn bytes_remaining_firmware_is_followed_to_the_end() {
+    let r = Rig::new(&["--firmware-quirk", "bytes-remaining"]);
+    let out = r.print(&[]);
+    assert_printed_whole(&r, &out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // Every layer reported once, in order, though the counter ran backwards.
+    let reported: Vec<u32> = stderr
+        .lines()
+        .filter_map(|l| l.strip_prefix("layer ")?.split_whitespace().next()?.parse().ok())
+        .collect();
+    assert_eq!(reported, (1..=LAYERS).collect::<Vec<_>>(), "{stderr}");
+}
+
+#[test]
+fn broken_m4000_is_said_plainly_and_does_not_hang() {
+    let r = Rig::new(&["--firmware-quirk", "broken-m4000"]);
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("M4000 replies carry no D: byte progress"), "{stderr}");
+    assert!(stderr.contains("estimated"), "{stderr}");
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("layer {LAYERS} of {LAYERS}")), "{stderr}");
+}
+
+#[test]
+fn a_lost_link_is_reconnected_and_the_print_watched_to_the_end() {
+    let r = Rig::new(&["--faults", "disconnect-at=4"]);
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("link lost"), "{stderr}");
+    assert!(stderr.contains("reconnected"), "{stderr}");
+    assert_printed_whole(&r, &out);
+}
+
+#[test]
+fn a_board_that_rebooted_mid_print_is_interrupted() {
+    let r = Rig::new(&["--faults", "reboot-at=5"]);
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("interrupted after layer"), "{stderr}");
+    assert!(stderr.contains("went idle"), "{stderr}");
+    let j = read_journal(&r.journal).unwrap();
+    assert_eq!(j.len(), 6, "the board exposed layers 0..=5 before it rebooted");
+    assert!(r.our_files(&r.storage).is_empty(), "the ended print's file stays on the drive");
+}
+
+#[test]
+fn a_job_for_another_display_is_refused_and_nothing_copied() {
+    let r = Rig::new(&[]);
+    let out = r.print(&["--printer", "saturn3-ultra"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains(r.link.to_str().unwrap()), "names the printer: {stderr}");
+    assert!(stderr.contains("sliced for 16x8 px") && stderr.contains("11520x5120"), "{stderr}");
+    assert!(r.our_files(&r.storage).is_empty());
+    assert!(!r.commands().iter().any(|c| c.starts_with("M23") || c.starts_with("M6030")));
+    assert!(r.job.exists(), "the job is kept");
+}
+
+#[test]
+fn missing_storage_is_a_clear_error_naming_printer_and_path() {
+    let mut r = Rig::new(&[]);
+    r.storage = r.dir.path().join("no-such-usb");
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains(r.link.to_str().unwrap()), "{stderr}");
+    assert!(stderr.contains(r.storage.to_str().unwrap()) && stderr.contains("does not exist"), "{stderr}");
+    assert!(!r.commands().iter().any(|c| c.starts_with("M6030")));
+    assert!(r.job.exists());
+}
+
+/// Mount a tmpfs with `opts` at `at`; `false` (with the reason printed) where mounting is refused.
+fn mount_tmpfs(at: &Path, opts: &str) -> bool {
+    let out = Command::new("mount").args(["-t", "tmpfs", "-o", opts, "tmpfs"]).arg(at).output();
+    match out {
+        Ok(o) if o.status.success() => true,
+        Ok(o) => {
+            eprintln!("skipped: mount -t tmpfs refused: {}", String::from_utf8_lossy(&o.stderr).trim());
+            false
+        }
+        Err(e) => {
+            eprintln!("skipped: cannot run mount: {e}");
+            false
+        }
+    }
+}
+
+struct Mounted(PathBuf);
+
+impl Drop for Mounted {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn full_storage_is_a_clear_error_and_the_drive_keeps_what_it_had() {
+    let mut r = Rig::new(&[]);
+    let usb = r.dir.path().join("small-usb");
+    std::fs::create_dir(&usb).unwrap();
+    if !mount_tmpfs(&usb, "size=1m") {
+        return;
+    }
+    let _m = Mounted(usb.clone());
+    // Fill the drive with a user's file so less than the job is left.
+    let job_len = std::fs::metadata(&r.job).unwrap().len();
+    let filler = vec![7u8; 1024 * 1024 - job_len as usize / 2];
+    let _ = std::fs::write(usb.join("user.ctb"), &filler);
+    r.storage = usb.clone();
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains(r.link.to_str().unwrap()), "{stderr}");
+    assert!(stderr.contains(usb.to_str().unwrap()) && stderr.contains("is full"), "{stderr}");
+    assert!(r.our_files(&usb).is_empty(), "no partial copy is left");
+    assert!(usb.join("user.ctb").exists());
+    assert!(!r.commands().iter().any(|c| c.starts_with("M6030")));
+}
+
+#[test]
+fn read_only_storage_is_a_clear_error() {
+    let mut r = Rig::new(&[]);
+    let usb = r.dir.path().join("ro-usb");
+    std::fs::create_dir(&usb).unwrap();
+    if !mount_tmpfs(&usb, "ro,size=1m") {
+        return;
+    }
+    let _m = Mounted(usb.clone());
+    r.storage = usb.clone();
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains(r.link.to_str().unwrap()), "{stderr}");
+    assert!(stderr.contains(usb.to_str().unwrap()) && stderr.contains("read-only"), "{stderr}");
+    assert!(!r.commands().iter().any(|c| c.starts_with("M6030")));
+}
+
+#[test]
+fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let storage = dir.path().join("usb");
+    std::fs::create_dir(&storage).unwrap();
+    let job_path = small_job(dir.path());
+    let link = dir.path().join("chitu0");
+    let mut o = ChituMockOptions::new(&link, &storage);
+    o.time_scale = 0.02;
+    o.faults = Faults { error_at: Some(3), ..Faults::default() };
+    let mock = std::sync::Arc::new(ChituMock::spawn(o).unwrap());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let mut spec = DriverSpec::new("chitu-a", DriverKind::ChituSerial, &link);
+    spec.storage = Some(storage.clone());
+    spec.time_scale = 0.02;
+    // The in-process re-attach: the mock re-reads its drive.
+    let m = mock.clone();
+    let flag = dir.path().join("reattach");
+    spec.storage_reattach = Some(format!("touch {}", flag.display()));
+    let job_in = job_path.clone();
+    let (outcome, events) = rt.block_on(async move {
+        let watcher = tokio::spawn({
+            let flag = flag.clone();
+            async move {
+                loop {
+                    if std::fs::remove_file(&flag).is_ok() {
+                        m.reattach();
+                    }
+                    tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+                }
+            }
+        });
+        let mut d = lampshade::printer::open_driver(spec).unwrap();
+        let job = JobFile::open("job-7", &job_in).unwrap();
+        d.connect().await.unwrap();
+        d.check(&job).await.unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (ctl, ctl_rx) = control_channel();
+        let collector = tokio::spawn(async move {
+            let mut seen = Vec::new();
+            while let Some(e) = rx.recv().await {
+                if matches!(e, DriverEvent::Paused { printer_error: true, .. }) {
+                    let _ = ctl.send(Control::Resume);
+                }
+                seen.push(e);
+            }
+            seen
+        });
+        let outcome = d.print(&job, Start::Beginning, tx, ctl_rx, CancellationToken::new()).await;
+        d.close().await;
+        watcher.abort();
+        (outcome, collector.await.unwrap())
+    });
+    assert_eq!(outcome.unwrap(), Outcome::Finished);
+    let paused: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            DriverEvent::Paused { reason, printer_error } => Some((reason.clone(), *printer_error)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(paused, vec![(ERROR_WORDS.to_string(), true)], "{events:?}");
+    let resumed = events.iter().position(|e| *e == DriverEvent::Resumed).expect("resumed");
+    let at_pause = events.iter().position(|e| matches!(e, DriverEvent::Paused { .. })).unwrap();
+    assert!(resumed > at_pause);
+    let finished: Vec<u32> = events
+        .iter()
+        .filter_map(|e| match e {
+            DriverEvent::LayerFinished(p) => Some(p.layer),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(finished, (1..=LAYERS).collect::<Vec<_>>());
+    let name = lampshade::printer::chitu::storage::file_name_for("job-7");
+    assert_eq!(mock.journal(), expected_journal(&job_path, &name));
+    assert!(mock.commands().iter().any(|c| c == "M24"), "resumed with M24");
+}
