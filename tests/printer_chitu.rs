@@ -400,3 +400,78 @@ fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     assert!(mock.commands().iter().any(|c| c == "M24"), "resumed with M24");
 }
+
+#[test]
+fn shutdown_lets_go_at_once_and_a_new_driver_proves_and_follows_the_print() {
+    let dir = tempfile::tempdir().unwrap();
+    let storage = dir.path().join("usb");
+    std::fs::create_dir(&storage).unwrap();
+    let job_path = small_job(dir.path());
+    let link = dir.path().join("chitu0");
+    let mut o = ChituMockOptions::new(&link, &storage);
+    o.time_scale = 0.02;
+    let mock = std::sync::Arc::new(ChituMock::spawn(o).unwrap());
+    let mut spec = DriverSpec::new("chitu-b", DriverKind::ChituSerial, &link);
+    spec.storage = Some(storage.clone());
+    spec.time_scale = 0.02;
+    let flag = dir.path().join("reattach");
+    spec.storage_reattach = Some(format!("touch {}", flag.display()));
+    let m = mock.clone();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let job_in = job_path.clone();
+    let (detached, proof, resumed, late) = rt.block_on(async move {
+        let watcher = tokio::spawn(async move {
+            loop {
+                if std::fs::remove_file(&flag).is_ok() {
+                    m.reattach();
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+            }
+        });
+        let job = JobFile::open("job-8", &job_in).unwrap();
+        let mut d = lampshade::printer::open_driver(spec.clone()).unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_ctl, ctl_rx) = control_channel();
+        let shutdown = CancellationToken::new();
+        let stop = shutdown.clone();
+        tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                if matches!(&e, DriverEvent::LayerFinished(p) if p.layer == 3) {
+                    stop.cancel();
+                }
+            }
+        });
+        let detached = d.print(&job, Start::Beginning, tx, ctl_rx, shutdown).await.unwrap();
+        d.close().await;
+        // The daemon comes back: a new driver asks the board what it holds.
+        let mut d = lampshade::printer::open_driver(spec).unwrap();
+        let proof = d.proof_of("job-8", None).await.unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_ctl, ctl_rx) = control_channel();
+        let next = match proof {
+            lampshade::printer::driver::Proof::Holds(l) => l.map_or(0, |l| l + 1),
+            _ => 0,
+        };
+        let resumed = d.print(&job, Start::Resume { next }, tx, ctl_rx, CancellationToken::new()).await;
+        d.close().await;
+        watcher.abort();
+        let mut late = Vec::new();
+        while let Ok(e) = rx.try_recv() {
+            if let DriverEvent::LayerFinished(p) = e {
+                late.push(p.layer);
+            }
+        }
+        (detached, proof, resumed, late)
+    });
+    let Outcome::Detached { last_finished: Some(k) } = detached else { panic!("{detached:?}") };
+    assert!(k >= 2, "let go after layer 3 of {LAYERS} finished: {k}");
+    let lampshade::printer::driver::Proof::Holds(Some(held)) = proof else { panic!("{proof:?}") };
+    assert!(held >= k && held < LAYERS - 1, "{held}");
+    assert_eq!(resumed.unwrap(), Outcome::Finished);
+    assert_eq!(late.last(), Some(&LAYERS), "{late:?}");
+    assert!(late.windows(2).all(|w| w[1] == w[0] + 1), "each layer once, in order: {late:?}");
+    // The printer printed on its own meanwhile: every layer exposed once, and started once.
+    let name = lampshade::printer::chitu::storage::file_name_for("job-8");
+    assert_eq!(mock.journal(), expected_journal(&job_path, &name));
+    assert_eq!(mock.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1);
+}

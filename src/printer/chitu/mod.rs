@@ -594,7 +594,7 @@ impl PrinterDriver for ChituDriver {
         let mut f = Follow {
             name: name.clone(),
             table,
-            sense: CounterSense::new_print(),
+            sense: if holds { CounterSense::known(self.counting) } else { CounterSense::new_print() },
             done: 0,
             seen_printing: false,
             host_paused: false,
@@ -643,16 +643,20 @@ impl PrinterDriver for ChituDriver {
             return Ok(Proof::Nothing);
         }
         // The layer needs the file's table (its copy on the drive) and the firmware's counting.
-        let read = match self.counting {
+        let Some(table) = self.spec.storage.as_ref().and_then(|d| LayerTable::open(&d.join(&name)).ok())
+        else {
+            return Ok(Proof::Holds(None));
+        };
+        if self.counting == Counting::Unknown {
+            self.counting = table.counting_of(counter, total);
+        }
+        let counting = self.counting;
+        let read = match counting {
             Counting::Read => Some(counter),
             Counting::Remaining => Some(total.saturating_sub(counter)),
             Counting::Unknown => None,
         };
-        let table = self.spec.storage.as_ref().and_then(|d| LayerTable::open(&d.join(&name)).ok());
-        let layer = match (read, table) {
-            (Some(read), Some(t)) => t.layer_at(read).and_then(|l| l.checked_sub(1)),
-            _ => None,
-        };
+        let layer = read.and_then(|r| table.layer_at(r)).and_then(|l| l.checked_sub(1));
         Ok(Proof::Holds(layer))
     }
 

@@ -82,6 +82,11 @@ impl CounterSense {
         CounterSense { counting: Counting::Unknown, last: None }
     }
 
+    /// For a print met mid-way whose firmware's counting is already known (`Unknown`: learn it).
+    pub fn known(counting: Counting) -> CounterSense {
+        CounterSense { counting, last: None }
+    }
+
     /// How the firmware counts, as far as the samples so far tell.
     pub fn counting(&self) -> Counting {
         self.counting
@@ -156,6 +161,17 @@ impl LayerTable {
         }
     }
 
+    /// How a lone counter sample counts, when it falls exactly on a layer's end one way and not the
+    /// other (boards report the offset after the layer they read, as mariner's lookup relies on).
+    pub fn counting_of(&self, counter: u64, total: u64) -> Counting {
+        let at_end = |b: u64| self.spans.binary_search_by_key(&b, |s| s.end).is_ok();
+        match (at_end(counter), at_end(total.saturating_sub(counter))) {
+            (true, false) => Counting::Read,
+            (false, true) => Counting::Remaining,
+            _ => Counting::Unknown,
+        }
+    }
+
     /// Printer seconds of layers `from..to`.
     pub fn seconds(&self, from: u32, to: u32) -> f64 {
         let to = (to as usize).min(self.seconds.len());
@@ -222,6 +238,9 @@ mod tests {
         assert_eq!(t.layer_at(135), Some(2));
         assert_eq!(t.layer_at(146), Some(2), "the ending belongs to no layer: still the last");
         assert_eq!(t.seconds(1, 3), 5.0);
+        assert_eq!(t.counting_of(130, 146), Counting::Read);
+        assert_eq!(t.counting_of(16, 146), Counting::Remaining);
+        assert_eq!(t.counting_of(120, 146), Counting::Unknown);
         assert_eq!(t.seconds(0, 99), 6.0);
     }
 
