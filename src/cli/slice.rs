@@ -67,6 +67,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(())
     })
     .with_context(|| format!("{}", args.mesh.display()))?;
+    if summary.turn != crate::slice::PlateTurn::None {
+        eprintln!(
+            "{}: turned {}° about the printer's z to fit {}'s plate",
+            args.mesh.display(),
+            summary.turn.degrees(),
+            printer.name
+        );
+    }
     let seconds = started.elapsed().as_secs_f64();
     let peak = peak_memory_bytes();
     tracing::info!(
@@ -87,6 +95,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "aa": args.aa,
             "layers": summary.layers,
             "size_mm": summary.size_mm,
+            "turn_deg": summary.turn.degrees(),
             "print_time_s": summary.print_time_s,
             "resin_volume_mm3": summary.resin_volume_mm3,
             "resin_weight_g": summary.resin_weight_g,

@@ -1,7 +1,7 @@
 //! Resin slicing: sections, anti-aliased rasteriser, printer file formats, printer profiles.
 //!
-//! [`slice_mesh`] places a closed mesh on the plate (its +y axis along the printer's z, centred,
-//! bottom rim at z = 0), cuts each layer's mid-plane, rasterises the contours with exact-area
+//! [`slice_mesh`] places a closed mesh on the plate (its +y axis along the printer's z, turned a
+//! quarter about z when only that fits, centred, bottom rim at z = 0), cuts each layer's mid-plane, rasterises the contours with exact-area
 //! anti-aliasing straight into `.goo` run-length data, and hands each finished layer to a sink in
 //! order. Layers are made in parallel in small batches, so memory stays flat however many layers.
 
@@ -41,14 +41,16 @@ pub enum SliceError {
     Settings(String),
     /// The placed part exceeds the build volume.
     #[error(
-        "the part is {:.2} × {:.2} × {:.2} mm (x × y × z) but {} builds {:.2} × {:.2} × {:.2} mm: too large by {}",
-        size[0], size[1], size[2], printer, build[0], build[1], build[2], overflow_text(.overflow)
+        "the part is {:.2} × {:.2} × {:.2} mm (x × y × z{}) but {} builds {:.2} × {:.2} × {:.2} mm: too large by {}",
+        size[0], size[1], size[2], turn.note(), printer, build[0], build[1], build[2], overflow_text(.overflow)
     )]
     TooLarge {
         /// Printer model name.
         printer: String,
-        /// Part size on the plate, mm.
+        /// Part size on the plate in the turn that overflows least, mm.
         size: [f64; 3],
+        /// That turn about the vertical axis.
+        turn: PlateTurn,
         /// Build volume, mm.
         build: [f64; 3],
         /// How far each axis overflows (0 where it fits), mm.
@@ -109,12 +111,69 @@ impl Default for SliceOptions {
     }
 }
 
-/// Where the part sits: plate coordinates are mesh (x, −z, y) shifted by `offset_mm`.
+/// How the part is turned about the printer's vertical axis to fit the plate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum PlateTurn {
+    /// Plate (x, y, z) = mesh (x, −z, y): the mesh's +y up, its x along the plate's x.
+    None,
+    /// A further quarter turn: plate (x, y, z) = mesh (z, x, y).
+    Quarter,
+}
+
+impl PlateTurn {
+    /// The turn in degrees (0 or 90).
+    pub fn degrees(self) -> u32 {
+        match self {
+            PlateTurn::None => 0,
+            PlateTurn::Quarter => 90,
+        }
+    }
+
+    /// Mesh coordinates in the plate's frame before centring. Both are proper rotations (an axis
+    /// permutation with determinant +1), so faces keep their orientation and the part its handedness.
+    pub fn to_plate(self, p: [f64; 3]) -> [f64; 3] {
+        match self {
+            PlateTurn::None => [p[0], -p[2], p[1]],
+            PlateTurn::Quarter => [p[2], p[0], p[1]],
+        }
+    }
+
+    fn note(self) -> &'static str {
+        match self {
+            PlateTurn::None => "",
+            PlateTurn::Quarter => ", turned 90° about z",
+        }
+    }
+}
+
+/// The turn that fits the part of unturned plate size `size` into `build`, preferring no turn.
+///
+/// `Err` carries the turn that overflows least (by total mm; no turn on a tie), its size and the
+/// overflow per axis.
+pub fn plate_fit(size: [f64; 3], build: [f64; 3]) -> Result<PlateTurn, (PlateTurn, [f64; 3], [f64; 3])> {
+    let turned = [size[1], size[0], size[2]];
+    let over = |s: [f64; 3]| [0, 1, 2].map(|k| (s[k] - build[k]).max(0.0));
+    let (o0, o1) = (over(size), over(turned));
+    let fits = |o: &[f64; 3]| o.iter().all(|&v| v == 0.0);
+    if fits(&o0) {
+        Ok(PlateTurn::None)
+    } else if fits(&o1) {
+        Ok(PlateTurn::Quarter)
+    } else if o1.iter().sum::<f64>() < o0.iter().sum::<f64>() {
+        Err((PlateTurn::Quarter, turned, o1))
+    } else {
+        Err((PlateTurn::None, size, o0))
+    }
+}
+
+/// Where the part sits: plate coordinates are `turn.to_plate(mesh)` shifted by `offset_mm`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Placement {
     /// Size on the plate (x, y, z), mm.
     pub size_mm: [f64; 3],
-    /// Added to the rotated mesh coordinates to centre it and put its bottom at z = 0, mm.
+    /// How the part is turned about the vertical axis.
+    pub turn: PlateTurn,
+    /// Added to the turned mesh coordinates to centre it and put its bottom at z = 0, mm.
     pub offset_mm: [f64; 3],
     /// Layer height, mm.
     pub layer_height_mm: f64,
@@ -140,6 +199,8 @@ pub struct SliceSummary {
     pub layer_height_mm: f64,
     /// Part size on the plate (x, y, z), mm.
     pub size_mm: [f64; 3],
+    /// How the part was turned about the vertical axis to fit the plate.
+    pub turn: PlateTurn,
     /// Estimated print time (exposure, light-off delays, lift and retract moves), s.
     pub print_time_s: f64,
     /// Resin volume from the exposed (grey-weighted) areas, mm³.
@@ -170,19 +231,25 @@ pub fn place(
         )));
     }
     let (lo, hi) = mesh.bounds().ok_or(SliceError::EmptyMesh)?;
-    // Plate (X, Y, Z) = mesh (x, −z, y): a proper rotation, so faces keep their orientation.
-    let size = [hi[0] - lo[0], hi[2] - lo[2], hi[1] - lo[1]];
     let build = [printer.display_mm[0], printer.display_mm[1], printer.z_max_mm];
-    let overflow = [0, 1, 2].map(|k| (size[k] - build[k]).max(0.0));
-    if overflow.iter().any(|&o| o > 0.0) {
-        return Err(SliceError::TooLarge { printer: printer.name.clone(), size, build, overflow });
-    }
-    let offset = [-(lo[0] + hi[0]) / 2.0, (lo[2] + hi[2]) / 2.0, -lo[1]];
+    let size = [hi[0] - lo[0], hi[2] - lo[2], hi[1] - lo[1]];
+    let turn = plate_fit(size, build).map_err(|(turn, size, overflow)| SliceError::TooLarge {
+        printer: printer.name.clone(),
+        size,
+        turn,
+        build,
+        overflow,
+    })?;
+    // The turns permute axes with signs, so the turned box is spanned by the turned corners.
+    let (a, b) = (turn.to_plate(lo), turn.to_plate(hi));
+    let (min, max) = ([0, 1, 2].map(|k| a[k].min(b[k])), [0, 1, 2].map(|k| a[k].max(b[k])));
+    let size = [0, 1, 2].map(|k| max[k] - min[k]);
+    let offset = [-(min[0] + max[0]) / 2.0, -(min[1] + max[1]) / 2.0, -min[2]];
     // Round to the nearest layer count: every mid-plane then lies inside the part (none sampled in
     // air above a thin remainder), the printed height is within half a layer, and float noise in
     // the mesh (an f32 STL's 0.30000001 mm) cannot add a layer.
     let layers = (size[2] / layer_height_mm).round().max(1.0) as u32;
-    Ok(Placement { size_mm: size, offset_mm: offset, layer_height_mm, layers })
+    Ok(Placement { size_mm: size, turn, offset_mm: offset, layer_height_mm, layers })
 }
 
 /// What one layer prints with (everything but the mask), per the material's bottom/transition rules.
@@ -287,11 +354,14 @@ pub fn slice_mesh(
     let (dw, dh) = (printer.display_mm[0], printer.display_mm[1]);
     let off = placement.offset_mm;
     // Positions in raster units: x in pixels from the left, y in pixel rows from the top, z in mm.
+    // Unmirrored, the image is the section seen from above (plate +y at row 0); the profile's
+    // mirror flags turn it into what the printer's panel must show (see `PrinterProfile::mirror_x`).
     let positions: Vec<[f64; 3]> = mesh
         .positions
         .iter()
-        .map(|p| {
-            let (x, y, z) = (p[0] + off[0], -p[2] + off[1], p[1] + off[2]);
+        .map(|&p| {
+            let q = placement.turn.to_plate(p);
+            let (x, y, z) = (q[0] + off[0], q[1] + off[1], q[2] + off[2]);
             let mut u = (x + dw / 2.0) / px;
             let mut v = (dh / 2.0 - y) / py;
             if printer.mirror_x {
@@ -347,6 +417,7 @@ pub fn slice_mesh(
         layers: n,
         layer_height_mm: h,
         size_mm: placement.size_mm,
+        turn: placement.turn,
         print_time_s: 0.0,
         resin_volume_mm3: 0.0,
         resin_weight_g: 0.0,
@@ -597,6 +668,41 @@ mod tests {
             msg.contains("10.00 mm in y") && msg.contains("5.00 mm in z") && !msg.contains("in x"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn plate_fit_prefers_no_turn_turns_when_only_that_fits_and_names_the_least_overflow() {
+        let plate = [218.88, 122.88, 260.0];
+        assert_eq!(plate_fit([100.0, 100.0, 50.0], plate), Ok(PlateTurn::None));
+        // The shade: 118 × 127 fits only turned.
+        assert_eq!(plate_fit([118.0, 127.0, 200.0], plate), Ok(PlateTurn::Quarter));
+        assert_eq!(plate_fit([127.0, 118.0, 200.0], plate), Ok(PlateTurn::None));
+        // Too tall either way: no turn (a tie), overflow only in z.
+        let (turn, _, o) = plate_fit([118.0, 100.0, 300.0], plate).unwrap_err();
+        assert_eq!((turn, o), (PlateTurn::None, [0.0, 0.0, 40.0]));
+        // Too wide both ways: the turn that overflows less (2 + 0 mm turned, 1.12 + 7.12 unturned).
+        let (turn, size, o) = plate_fit([130.0, 220.0, 10.0], plate).unwrap_err();
+        assert_eq!((turn, size), (PlateTurn::Quarter, [220.0, 130.0, 10.0]));
+        assert!((o[0] - 1.12).abs() < 1e-9 && (o[1] - 7.12).abs() < 1e-9 && o[2] == 0.0, "{o:?}");
+    }
+
+    #[test]
+    fn a_part_that_fits_only_turned_is_sliced_turned_with_its_area() {
+        // 24 × 36 mm box (plate x × y unturned) on a 40 × 30 mm plate: only the quarter turn fits.
+        let mesh = solids::block([24.0, 1.0, 36.0]);
+        let p = small_printer();
+        let placed = place(&mesh, &p, 0.1).unwrap();
+        assert_eq!(placed.turn, PlateTurn::Quarter);
+        assert!((placed.size_mm[0] - 36.0).abs() < 1e-9 && (placed.size_mm[1] - 24.0).abs() < 1e-9);
+        let m = Profiles::builtin().material("standard").unwrap().clone();
+        let mut areas = Vec::new();
+        let s = slice_mesh(&mesh, &p, &m, &SliceOptions { layer_height_mm: Some(0.1), aa: 16 }, |l| {
+            areas.push(l.lit_area_mm2);
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!((s.turn, s.layers), (PlateTurn::Quarter, 10));
+        assert!(areas.iter().all(|a| (a - 24.0 * 36.0).abs() < 1e-6), "{areas:?}");
     }
 
     #[test]

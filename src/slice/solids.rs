@@ -1,8 +1,10 @@
-//! Closed solids of revolution about +y built in code: a ring and a lithophane-like lampshade shell.
+//! Closed solids built in code: solids of revolution about +y (a ring, a lithophane-like lampshade
+//! shell) and blocks made of voxels (boxes, lettering for orientation tests).
 //!
 //! Tests and benchmarks slice these instead of files, so they do not depend on mesh I/O.
 
 use crate::mesh::TriMesh;
+use std::collections::{HashMap, HashSet};
 use std::f64::consts::{PI, TAU};
 
 /// A closed solid from a loop of rings of `segments` points each: ring `i` joins ring `i + 1` and
@@ -71,9 +73,72 @@ pub fn lampshade_shell(height: f64, rows: usize, segments: usize) -> TriMesh {
     })
 }
 
+/// The closed, outward-facing surface of a set of voxels: cell `[i, j, k]` spans
+/// `[i, i + 1] × [j, j + 1] × [k, k + 1]` times `voxel_mm` in the mesh's (x, y, z). Only faces
+/// between a filled and an empty cell are kept and corners are shared, so face-connected cells
+/// that never touch along an edge alone make a closed 2-manifold.
+pub fn voxels(cells: &[[i32; 3]], voxel_mm: [f64; 3]) -> TriMesh {
+    let filled: HashSet<[i32; 3]> = cells.iter().copied().collect();
+    let mut index: HashMap<[i32; 3], u32> = HashMap::new();
+    let mut positions = Vec::new();
+    let mut triangles = Vec::new();
+    let mut corner = |c: [i32; 3]| {
+        *index.entry(c).or_insert_with(|| {
+            positions.push([0, 1, 2].map(|k| c[k] as f64 * voxel_mm[k]));
+            (positions.len() - 1) as u32
+        })
+    };
+    let mut sorted: Vec<[i32; 3]> = filled.iter().copied().collect();
+    sorted.sort_unstable();
+    for c in sorted {
+        for d in 0..3 {
+            let (u, v) = ((d + 1) % 3, (d + 2) % 3);
+            for side in [1, -1] {
+                let mut n = c;
+                n[d] += side;
+                if filled.contains(&n) {
+                    continue;
+                }
+                // Corners 0, e_u, e_u + e_v, e_v of the face plane: e_u × e_v = e_d points out on +.
+                let mut base = c;
+                base[d] += (side + 1) / 2;
+                let step = |du: i32, dv: i32| {
+                    let mut p = base;
+                    p[u] += du;
+                    p[v] += dv;
+                    p
+                };
+                let mut q = [step(0, 0), step(1, 0), step(1, 1), step(0, 1)].map(&mut corner);
+                if side < 0 {
+                    q.reverse();
+                }
+                triangles.push([q[0], q[1], q[2]]);
+                triangles.push([q[0], q[2], q[3]]);
+            }
+        }
+    }
+    TriMesh::new(positions, triangles)
+}
+
+/// A closed box from the origin to `size_mm`.
+pub fn block(size_mm: [f64; 3]) -> TriMesh {
+    voxels(&[[0, 0, 0]], size_mm)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn voxel_blocks_are_closed_outward_and_have_their_volume() {
+        let b = block([2.0, 3.0, 4.0]);
+        assert_eq!(b.face_count(), 12);
+        assert!((b.signed_volume() - 24.0).abs() < 1e-9);
+        // An L of three cells: closed, 2-manifold, volume 3 cells.
+        let l = voxels(&[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [1.0, 2.0, 0.5]);
+        assert!(crate::mesh::topology::edge_report(&l).is_closed_manifold());
+        assert!((l.signed_volume() - 3.0).abs() < 1e-9);
+    }
 
     #[test]
     fn ring_volume_is_the_annulus_times_height() {
