@@ -32,7 +32,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for (key, p) in &profiles.printers {
         let [px, py] = p.pitch_mm();
         println!(
-            "  {key:<18} {:<28} {:>5} × {:<5} px  {:>7.2} × {:<7.2} mm  z {:>5.1} mm  pixel {:.1} × {:.1} µm",
+            "  {key:<18} {:<28} {:>5} × {:<5} px  {:>7.2} × {:<7.2} mm  z {:>5.1} mm  pixel {:.1} × {:.1} µm  {}",
             p.name,
             p.resolution_px[0],
             p.resolution_px[1],
@@ -40,7 +40,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             p.display_mm[1],
             p.z_max_mm,
             px * 1000.0,
-            py * 1000.0
+            py * 1000.0,
+            match (p.mirror_x, p.mirror_y) {
+                (false, false) => "image not mirrored",
+                (true, false) => "image mirrored in x",
+                (false, true) => "image mirrored in y",
+                (true, true) => "image mirrored in x and y",
+            }
         );
     }
     println!("Drivers ([[printer]] driver = …, lampshade print --driver …):");

@@ -110,9 +110,12 @@ patchable! {
         display_mm: [f64; 2],
         /// Usable build height, mm.
         z_max_mm: f64,
-        /// Whether the printer expects the image mirrored in x.
+        /// Mirror each layer image left to right. Unmirrored, an image is the layer's section seen
+        /// from above (plate +x to the right, +y at the top row); a panel that shows the image as it
+        /// reads from above prints that mirrored, because the part grows downwards from the plate and
+        /// is turned over when taken off. Written to the `.goo` header's X mirror flag.
         mirror_x: bool,
-        /// Whether the printer expects the image mirrored in y.
+        /// Mirror each layer image top to bottom (written to the `.goo` header's Y mirror flag).
         mirror_y: bool,
     }
 }
@@ -253,12 +256,17 @@ pub const DEFAULT_MATERIAL: &str = "standard";
 impl Profiles {
     /// The built-in printers and materials.
     pub fn builtin() -> Self {
+        // Every built-in printer's panel shows an image as it reads from above the panel, so each
+        // needs one mirror: UVtools' printer table (UVtools.Core/Printer/Machine.cs) marks all of
+        // them `FlipDirection.Horizontally`, from the `display_mirror_x = 1, display_mirror_y = 0`
+        // of the PrusaSlicer profiles it ships (PrusaSlicer/printer/Elegoo Saturn 3 Ultra.ini, …),
+        // and UVtools writes that as the `.goo` X mirror flag. See the README, slice section.
         let printer = |name: &str, res: [u32; 2], mm: [f64; 2], z: f64| PrinterProfile {
             name: name.into(),
             resolution_px: res,
             display_mm: mm,
             z_max_mm: z,
-            mirror_x: false,
+            mirror_x: true,
             mirror_y: false,
         };
         let mut printers = BTreeMap::new();
@@ -274,7 +282,18 @@ impl Profiles {
             "photon-mono-m5s".into(),
             printer("Anycubic Photon Mono M5s", [11520, 5120], [218.88, 122.88], 200.0),
         );
-        // A 4K class machine: 3840 × 2400 at a 50 µm pitch.
+        // Elegoo's 6K Jupiter panel: 5448 × 3064 pixels at a 51 µm pitch, 277.848 × 156.264 mm,
+        // Z 300 mm. Sources: Elegoo's open hardware repository for the Jupiter (github.com/
+        // elegooofficial/Jupiter, "ELEGOO Jupiter 6k mono LCD"), UVtools' table (Machine.cs, "Elegoo
+        // Jupiter", 5448, 3064, 277.848, 156.264, 300) and its PrusaSlicer profile "Elegoo
+        // Jupiter.ini" (display_pixels_x/y, display_width/height). The Jupiter SE is sold with the
+        // same 6K panel and build volume; Elegoo's own product page was not among the stored sources.
+        printers.insert(
+            "jupiter-se".into(),
+            printer("Elegoo Jupiter SE", [5448, 3064], [277.848, 156.264], 300.0),
+        );
+        // A 4K class machine: 3840 × 2400 at a 50 µm pitch (the panel of UVtools' "Elegoo Saturn",
+        // also mirrored in x, as nearly every ChiTu-board printer in that table is).
         printers.insert("generic-4k".into(), printer("Generic 4K MSLA", [3840, 2400], [192.0, 120.0], 200.0));
 
         let standard = Material {
@@ -447,10 +466,24 @@ mod tests {
         assert!((s.pitch_mm()[0] - 0.019).abs() < 1e-12 && (s.pitch_mm()[1] - 0.024).abs() < 1e-12);
         assert_eq!(p.printer("mars4-ultra").unwrap().display_mm, [153.36, 77.76]);
         assert_eq!(p.printer("photon-mono-m5s").unwrap().z_max_mm, 200.0);
+        assert!(p.printers.values().all(|q| q.mirror_x && !q.mirror_y), "every built-in panel mirrors x");
         for (k, m) in &p.materials {
             m.validate(k).unwrap();
         }
         assert!(p.material(DEFAULT_MATERIAL).is_ok());
+    }
+
+    #[test]
+    fn jupiter_se_resolution_and_pitch_multiply_out_to_its_plate() {
+        let j = Profiles::builtin().printer("jupiter-se").unwrap().clone();
+        // The maker's figures: 5448 × 3064 pixels of 51 µm on a 277.85 × 156.26 mm plate, Z 300.
+        assert_eq!(j.resolution_px, [5448, 3064]);
+        for k in 0..2 {
+            assert!((j.pitch_mm()[k] - 0.051).abs() < 1e-12, "pitch {:?}", j.pitch_mm());
+            assert!((j.resolution_px[k] as f64 * 0.051 - j.display_mm[k]).abs() < 1e-9);
+        }
+        assert!((j.display_mm[0] - 277.85).abs() < 0.005 && (j.display_mm[1] - 156.26).abs() < 0.005);
+        assert_eq!(j.z_max_mm, 300.0);
     }
 
     #[test]
@@ -461,6 +494,8 @@ root = "/srv/farm"
 
 [profiles.saturn3-ultra]
 z_max_mm = 250.0
+mirror_x = false
+mirror_y = true
 
 [profiles.big]
 base = "saturn3-ultra"
@@ -477,6 +512,9 @@ bottom_layers = 8
         let p = load_profiles(Some(text)).unwrap();
         assert_eq!(p.printer("saturn3-ultra").unwrap().z_max_mm, 250.0);
         assert_eq!(p.printer("saturn3-ultra").unwrap().resolution_px, [11520, 5120]);
+        let s = p.printer("saturn3-ultra").unwrap();
+        assert!(!s.mirror_x && s.mirror_y, "the panel orientation is overridable");
+        assert!(p.printer("big").unwrap().mirror_x, "a new entry inherits its base's orientation");
         assert_eq!(p.printer("big").unwrap().display_mm, [300.0, 200.0]);
         assert_eq!(p.material("standard").unwrap().exposure_s, 2.0);
         let mine = p.material("mine").unwrap();
