@@ -32,10 +32,13 @@ fn write_stl(path: &Path, mesh: &lampshade::mesh::TriMesh) {
 fn printers_lists_builtins_and_config_additions() {
     let (ok, out, err) = lampshade(&["printers"]);
     assert!(ok, "{err}");
-    for key in ["saturn3-ultra", "mars4-ultra", "photon-mono-m5s", "generic-4k", "standard"] {
+    for key in ["saturn3-ultra", "mars4-ultra", "photon-mono-m5s", "jupiter-se", "generic-4k", "standard"] {
         assert!(out.contains(key), "{key} missing from:\n{out}");
     }
-    assert!(out.contains("11520 × 5120"), "{out}");
+    assert!(
+        out.contains("11520 × 5120") && out.contains("5448 × 3064") && out.contains("mirrored in x"),
+        "{out}"
+    );
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("lampshade.toml");
     std::fs::write(&cfg, "[materials.mine]\nbase = \"standard\"\nname = \"My grey\"\n").unwrap();
@@ -160,4 +163,39 @@ fn slice_refuses_a_part_too_large_and_an_open_mesh() {
         out.to_str().unwrap(),
     ]);
     assert!(!ok && err.contains("big.stl") && err.contains("open edges"), "{err}");
+}
+
+#[test]
+fn a_118_by_127_mm_part_fits_the_saturn_turned_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let stl = dir.path().join("shade.stl");
+    // Mesh (x, y, z) = 118 × 0.1 × 127: on the plate 118 (x) × 127 (y) × 0.1 (z), deeper than the
+    // Saturn's 122.88 mm y, so it fits only turned a quarter.
+    write_stl(&stl, &lampshade::slice::solids::block([118.0, 0.1, 127.0]));
+    let out = dir.path().join("shade.goo");
+    let report = dir.path().join("slice.json");
+    let (ok, _, err) = lampshade(&[
+        "slice",
+        "--mesh",
+        stl.to_str().unwrap(),
+        "--printer",
+        "saturn3-ultra",
+        "--out",
+        out.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--aa",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("turned 90°"), "{err}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["turn_deg"], 90);
+    let size: Vec<f64> = r["size_mm"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!((size[0] - 127.0).abs() < 1e-3 && (size[1] - 118.0).abs() < 1e-3, "{size:?}");
+    // Every layer is the whole block, 118 × 127 mm (edges fall between pixels, so allow a row/column).
+    for a in r["lit_area_mm2"].as_array().unwrap() {
+        let a = a.as_f64().unwrap();
+        assert!((a - 118.0 * 127.0).abs() < 127.0 * 0.024 + 118.0 * 0.019, "{a}");
+    }
 }
