@@ -44,10 +44,32 @@ pub struct Sliced {
     pub print_time_s: f64,
 }
 
+/// Whether a job's part fits one slice target's build volume.
+#[derive(Clone, Debug, PartialEq)]
+pub enum TargetFit {
+    /// It fits, turned this many degrees (0 or 90) about the vertical axis.
+    Fits {
+        /// 0 or 90.
+        turn_deg: u32,
+    },
+    /// It does not fit in either turn.
+    TooLarge {
+        /// The target's build volume (x, y, z), mm.
+        build_mm: [f64; 3],
+        /// Part and build sizes and the overflow per axis, in words.
+        reason: String,
+    },
+}
+
 /// The generate and slice stages as the farm sees them.
 pub trait JobPipeline: Send + Sync + 'static {
     /// Make the closed lampshade from a surface and a photo.
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError>;
+    /// Whether the part in `stl` fits each of `targets` (same order). The default says every one
+    /// does, for pipelines whose slice stage checks the size itself.
+    fn fit(&self, _stl: &Path, targets: &[SliceTarget]) -> Result<Vec<TargetFit>, StageError> {
+        Ok(targets.iter().map(|_| TargetFit::Fits { turn_deg: 0 }).collect())
+    }
     /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`.
     fn slice(
         &self,
@@ -199,6 +221,42 @@ impl JobPipeline for RealPipeline {
         Ok(())
     }
 
+    fn fit(&self, stl: &Path, targets: &[SliceTarget]) -> Result<Vec<TargetFit>, StageError> {
+        let hint = "scale the shade to the printer's build volume, or fix the mesh problem named";
+        let mut mesh =
+            crate::mesh::io::read_mesh(stl).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        crate::slice::upright::stand_upright(&mut mesh);
+        let Some((lo, hi)) = mesh.bounds() else {
+            return Err(StageError::new("slice", format!("{}: the mesh is empty", stl.display()), hint));
+        };
+        // The slicer's plate frame before any turn: mesh (x, −z, y).
+        let size = [hi[0] - lo[0], hi[2] - lo[2], hi[1] - lo[1]];
+        targets
+            .iter()
+            .map(|t| {
+                let p = self
+                    .profiles
+                    .printer(&t.profile)
+                    .map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+                let build = [p.display_mm[0], p.display_mm[1], p.z_max_mm];
+                Ok(match crate::slice::plate_fit(size, build) {
+                    Ok(turn) => TargetFit::Fits { turn_deg: turn.degrees() },
+                    Err((turn, size, overflow)) => TargetFit::TooLarge {
+                        build_mm: build,
+                        reason: crate::slice::SliceError::TooLarge {
+                            printer: p.name.clone(),
+                            size,
+                            turn,
+                            build,
+                            overflow,
+                        }
+                        .to_string(),
+                    },
+                })
+            })
+            .collect()
+    }
+
     fn slice(
         &self,
         stl: &Path,
@@ -246,6 +304,7 @@ impl JobPipeline for RealPipeline {
             "layers": s.layers,
             "layer_height_mm": s.layer_height_mm,
             "size_mm": s.size_mm,
+            "turn_deg": s.turn.degrees(),
             "print_time_s": s.print_time_s,
             "resin_volume_mm3": s.resin_volume_mm3,
             "resin_weight_g": s.resin_weight_g,

@@ -3,7 +3,7 @@
 //! jobs it fits. Every transition is saved before it is acted on.
 
 use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
-use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget};
+use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget, TargetFit};
 use super::printers::{
     control_channel, Control as PrintControl, DriverEvent, DriverFactory, ErrorKind, JobFile, Outcome,
     PrinterDriver, Proof, Start,
@@ -882,6 +882,8 @@ fn prepare_job(
         job.log("generated lampshade.stl");
     }
     transition(job, JobState::Slicing, "", status)?;
+    let fits = pipeline.fit(&stl, &targets)?;
+    let targets = fitting_targets(&targets, &fits)?;
     let goo = job.dir.join("job.goo");
     let mut errors = Vec::new();
     let mut sliced = None;
@@ -951,6 +953,36 @@ fn resolve_settings(job: &ClaimedJob, cfg: &Config) -> Result<ResolvedJob, Stage
                 .map_err(|e| StageError::new("settings", e.to_string(), hint))
         }
     }
+}
+
+/// The targets the part fits, in order; none is an error saying by how much the part is too large
+/// for the largest target (by build volume), per axis.
+fn fitting_targets(targets: &[SliceTarget], fits: &[TargetFit]) -> Result<Vec<SliceTarget>, StageError> {
+    let fitting: Vec<SliceTarget> = targets
+        .iter()
+        .zip(fits)
+        .filter(|(_, f)| matches!(f, TargetFit::Fits { .. }))
+        .map(|(t, _)| t.clone())
+        .collect();
+    if !fitting.is_empty() {
+        return Ok(fitting);
+    }
+    let volume = |b: &[f64; 3]| b[0] * b[1] * b[2];
+    let largest = targets
+        .iter()
+        .zip(fits)
+        .filter_map(|(t, f)| match f {
+            TargetFit::TooLarge { build_mm, reason } => Some((t, build_mm, reason)),
+            TargetFit::Fits { .. } => None,
+        })
+        .max_by(|a, b| volume(a.1).total_cmp(&volume(b.1)));
+    let reason = match largest {
+        Some((t, _, reason)) => {
+            format!("the part fits no configured printer; the largest is {} ({reason})", t.profile)
+        }
+        None => "no configured printer to fit the part to".into(),
+    };
+    Err(StageError::new("slice", reason, "scale the shade down or add a larger printer to lampshade.toml"))
 }
 
 /// Distinct (profile, material) pairs of the printers this job may use, in config order.

@@ -1,0 +1,80 @@
+//! The daemon (real binary, real stages) sends a shade that fits no configured printer to `failed/`
+//! saying by how much, per axis, it is too large for the largest printer.
+
+use lampshade::farm::spool::{read_records, StageError};
+use std::fs;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A child process killed when dropped.
+struct Proc(Child);
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn a_shade_too_tall_for_every_printer_fails_naming_the_overflow_of_the_largest() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("spool");
+    // Two printers that are never reached (the job fails before printing): a 4K one and the
+    // Jupiter SE, the largest (277.848 × 156.264 × 300 mm).
+    let cfg = format!(
+        "[spool]\nroot = {root:?}\nsettle_secs = 0.2\npair_timeout_secs = 5.0\npoll_interval_secs = 0.5\n\
+         [generate]\ntmin = 0.8\ntmax = 2.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 2.0\n\
+         [materials.fast]\nbase = \"standard\"\nlayer_height_mm = 0.1\n\
+         [[printer]]\nname = \"small\"\nport = {:?}\nprofile = \"generic-4k\"\nmaterial = \"fast\"\n\
+         [[printer]]\nname = \"big\"\nport = {:?}\nprofile = \"jupiter-se\"\nmaterial = \"fast\"\n",
+        t.path().join("no-printer-0"),
+        t.path().join("no-printer-1"),
+    );
+    let cfg_path = t.path().join("lampshade.toml");
+    fs::write(&cfg_path, cfg).unwrap();
+    let stage = t.path().join("stage");
+    fs::create_dir_all(&stage).unwrap();
+    // 320 mm tall: 20 mm over the Jupiter's Z, far over the 4K printer's 200 mm.
+    let shade = lampshade::mesh::shapes::cylinder(15.0, 320.0, 24, 8);
+    lampshade::mesh::io::write_stl(&stage.join("tall.stl"), &shade).unwrap();
+    image::GrayImage::from_fn(24, 32, |x, y| image::Luma([((x * 9 + y * 5) % 256) as u8]))
+        .save(stage.join("tall.png"))
+        .unwrap();
+    let inbox = root.join("inbox");
+    fs::create_dir_all(&inbox).unwrap();
+
+    let mut daemon = Proc(
+        Command::new(env!("CARGO_BIN_EXE_lampshade"))
+            .args(["daemon", "--config"])
+            .arg(&cfg_path)
+            .env_remove("NOTIFY_SOCKET")
+            .stderr(fs::File::create(t.path().join("daemon.log")).unwrap())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    fs::rename(stage.join("tall.png"), inbox.join("tall.png")).unwrap();
+    fs::rename(stage.join("tall.stl"), inbox.join("tall.stl")).unwrap();
+
+    let t0 = Instant::now();
+    let failed = loop {
+        let f = read_records(&root.join("failed"));
+        if !f.is_empty() {
+            break f;
+        }
+        let log = fs::read_to_string(t.path().join("daemon.log")).unwrap_or_default();
+        assert!(daemon.0.try_wait().unwrap().is_none(), "the daemon exited; its log:\n{log}");
+        assert!(t0.elapsed() < Duration::from_secs(120), "the job never failed; daemon log:\n{log}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(failed.len(), 1);
+    let dir = root.join("failed").join(&failed[0].id);
+    let e: StageError = serde_json::from_slice(&fs::read(dir.join("error.json")).unwrap()).unwrap();
+    assert_eq!(e.stage, "slice", "{e:?}");
+    for want in ["fits no configured printer", "jupiter-se", "Elegoo Jupiter SE", "20.00 mm in z"] {
+        assert!(e.reason.contains(want), "{want:?} missing from {:?}", e.reason);
+    }
+    assert!(!e.reason.contains("in x") && !e.reason.contains("in y"), "{:?}", e.reason);
+    assert!(dir.join("inputs").join("tall.stl").exists(), "inputs kept");
+    assert!(!dir.join("job.goo").exists(), "nothing sliced");
+}
