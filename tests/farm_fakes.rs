@@ -147,7 +147,7 @@ impl Rig {
         let tmp = tempfile::tempdir().unwrap();
         let root = tmp.path().join("spool");
         let mut text = format!(
-            "on_printer_failure = \"requeue\"\n{extra}\n[spool]\nroot = {:?}\nsettle_secs = 0.2\npair_timeout_secs = 1.0\npoll_interval_secs = 0.5\n[status]\nfile = {:?}\n",
+            "on_printer_failure = \"requeue\"\n{extra}\n[spool]\nroot = {:?}\nsettle_secs = 0.2\npair_timeout_secs = 3.0\npoll_interval_secs = 0.5\n[status]\nfile = {:?}\n",
             root,
             tmp.path().join("status.json")
         );
@@ -195,7 +195,8 @@ impl Rig {
         let inbox = self.root.join("inbox");
         fs::create_dir_all(&inbox).unwrap();
         fs::write(inbox.join(format!("{stem}.png")), "png").unwrap();
-        fs::write(inbox.join(format!("{stem}.stl")), surface).unwrap();
+        // Whole by its format (ASCII STL ends with endsolid), so only stillness holds it back.
+        fs::write(inbox.join(format!("{stem}.stl")), format!("{surface}\nendsolid\n")).unwrap();
     }
 
     fn records(&self, sub: &str) -> Vec<JobRecord> {
@@ -240,7 +241,11 @@ fn three_pairs_print_and_a_broken_one_fails_on_two_printers() {
     let dir = rig.root.join("failed").join(&failed.id);
     let e: StageError = serde_json::from_slice(&fs::read(dir.join("error.json")).unwrap()).unwrap();
     assert_eq!(e.stage, "read-surface");
-    assert_eq!(fs::read_to_string(dir.join("inputs/bad.stl")).unwrap(), "solid broken", "inputs untouched");
+    assert_eq!(
+        fs::read_to_string(dir.join("inputs/bad.stl")).unwrap(),
+        "solid broken\nendsolid\n",
+        "inputs untouched"
+    );
     for r in rig.records("done") {
         let d = rig.root.join("done").join(&r.id);
         for f in ["inputs", "lampshade.stl", "job.goo", "report.json", "print.log", "state.json"] {
@@ -271,20 +276,29 @@ fn unpaired_image_fails_after_timeout_and_slow_copies_wait() {
     let inbox = rig.root.join("inbox");
     fs::create_dir_all(&inbox).unwrap();
     fs::write(inbox.join("alone.jpg"), "jpg").unwrap();
-    // A surface copied in slowly: a byte every 100 ms (less than the 0.2 s settle time).
+    // A binary STL copied in slowly, with pauses 2.5 times the 0.2 s settle time: it is incomplete
+    // by its format (fewer triangles than its header promises) until the last byte. (Only a pause
+    // past the 3 s pair timeout, 6 times these, would take it as it is.)
     fs::write(inbox.join("slow.png"), "png").unwrap();
+    let mut stl = vec![0u8; 80];
+    stl.extend(4u32.to_le_bytes());
+    stl.extend([1u8; 200]);
     let t0 = Instant::now();
-    for i in 0..12 {
+    let mut f = fs::File::create(inbox.join("slow.stl")).unwrap();
+    for part in [&stl[..40], &stl[40..84], &stl[84..134], &stl[134..283]] {
         use std::io::Write;
-        let mut f = fs::OpenOptions::new().create(true).append(true).open(inbox.join("slow.stl")).unwrap();
-        write!(f, "{i}").unwrap();
-        drop(f);
-        std::thread::sleep(Duration::from_millis(100));
+        f.write_all(part).unwrap();
+        std::thread::sleep(Duration::from_millis(500));
         assert!(
             rig.records("work").is_empty() && rig.records("done").is_empty(),
             "claimed while still being written"
         );
     }
+    {
+        use std::io::Write;
+        f.write_all(&stl[283..]).unwrap();
+    }
+    drop(f);
     let written = t0.elapsed();
     rig.wait_for("slow pair printed", 10.0, |r| r.records("done").len() == 1);
     assert!(written > Duration::from_secs(1));

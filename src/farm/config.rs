@@ -191,6 +191,17 @@ pub struct Limits {
     /// Most copies one job may ask for.
     #[serde(deserialize_with = "positive_u32")]
     pub max_copies: u32,
+    /// Largest job-settings file (`<stem>.toml`, `job.toml`), bytes.
+    #[serde(deserialize_with = "positive_u64")]
+    pub max_settings_bytes: u64,
+    /// Largest surface file, bytes; absent = a binary STL of `max_triangles` (84 + 50·n).
+    pub max_surface_bytes: Option<u64>,
+    /// Largest image file, bytes (pixels are capped by `max_pixels` as well).
+    #[serde(deserialize_with = "positive_u64")]
+    pub max_image_bytes: u64,
+    /// A job is admitted to generation only while the spool's disk has this much free, MiB (0: never
+    /// wait).
+    pub min_free_mb: u64,
 }
 
 impl Default for Limits {
@@ -203,6 +214,10 @@ impl Default for Limits {
             min_wall_mm: 0.5,
             max_wall_mm: 6.0,
             max_copies: 20,
+            max_settings_bytes: 8192,
+            max_surface_bytes: None,
+            max_image_bytes: 256 << 20,
+            min_free_mb: 256,
         }
     }
 }

@@ -2,6 +2,7 @@
 //! lost events, restarts and network shares (poll mode) all work. A file counts once its size and
 //! mtime have not changed for the settle time; files are paired by stem, case-insensitively.
 
+use super::intake::{completeness, Completeness, SizeCaps};
 use super::spool::{Drop, StageError};
 use std::collections::{BTreeMap, HashMap};
 use std::fs;
@@ -41,11 +42,25 @@ pub fn is_ignored(name: &str) -> bool {
         || [".part", ".tmp", ".crdownload", ".swp"].iter().any(|s| lower.ends_with(s))
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 struct Seen {
     size: u64,
     mtime: Option<SystemTime>,
     stable_since: Instant,
+    /// The format's verdict on this size and mtime, once judged.
+    verdict: Option<Completeness>,
+}
+
+/// Where one inbox file stands.
+enum FileState {
+    /// Changed within the settle time.
+    Settling,
+    /// Still, but its format says more is to come.
+    Incomplete,
+    /// Still and complete (or still for the pair timeout while incomplete: taken as it is).
+    Ready,
+    /// Refused without reading further: why.
+    Refused(String),
 }
 
 /// What one rescan found.
@@ -53,8 +68,11 @@ struct Seen {
 pub struct ScanResult {
     /// Complete jobs to claim.
     pub ready: Vec<Drop>,
-    /// Drops that cannot become jobs (unpaired after the timeout, ambiguous): claim and fail them.
+    /// Drops that cannot become jobs (unpaired after the timeout, ambiguous, links, too large):
+    /// claim and fail them.
     pub rejected: Vec<(Drop, StageError)>,
+    /// Top-level names the farm does not take, each with why ("notes.txt: not an image, …").
+    pub ignored: Vec<String>,
     /// When to look again even without an event (a file about to settle, a pair about to time out).
     pub next_check: Option<Duration>,
 }
@@ -64,8 +82,10 @@ pub struct ScanResult {
 pub struct Scanner {
     /// Settle time.
     pub settle: Duration,
-    /// Pair timeout.
+    /// Pair timeout; also how long a still but incomplete file waits before it is taken as it is.
     pub pair_timeout: Duration,
+    /// Byte caps, checked before a file is read.
+    pub caps: SizeCaps,
     seen: HashMap<PathBuf, Seen>,
     waiting: HashMap<String, Instant>,
 }
@@ -75,37 +95,123 @@ struct Group {
     all_stable: bool,
     folder: Option<PathBuf>,
     display: String,
+    refused: Vec<String>,
+}
+
+impl Group {
+    fn new(display: &str, folder: Option<PathBuf>) -> Self {
+        Self {
+            files: Vec::new(),
+            all_stable: true,
+            folder,
+            display: display.to_string(),
+            refused: Vec::new(),
+        }
+    }
+}
+
+/// Symbolic links anywhere under `dir` (at most a few levels deep), as paths relative to `base`.
+fn links_under(dir: &Path, base: &Path, depth: usize, out: &mut Vec<String>) {
+    let Ok(rd) = fs::read_dir(dir) else { return };
+    for e in rd.filter_map(|e| e.ok()) {
+        let Ok(ft) = e.file_type() else { continue };
+        let rel = e.path().strip_prefix(base).unwrap_or(&e.path()).display().to_string();
+        if ft.is_symlink() {
+            out.push(rel);
+        } else if ft.is_dir() && depth > 0 {
+            links_under(&e.path(), base, depth - 1, out);
+        }
+    }
+}
+
+fn link_refusal(shown: &str, path: &Path) -> String {
+    let to = fs::read_link(path).map(|t| t.display().to_string()).unwrap_or_else(|_| "?".into());
+    format!("{shown} is a symbolic link (to {to}); the farm reads only regular files")
 }
 
 impl Scanner {
     /// A scanner with no history.
     pub fn new(settle: Duration, pair_timeout: Duration) -> Self {
-        Self { settle, pair_timeout, seen: HashMap::new(), waiting: HashMap::new() }
+        Self {
+            settle,
+            pair_timeout,
+            caps: SizeCaps::default(),
+            seen: HashMap::new(),
+            waiting: HashMap::new(),
+        }
     }
 
-    /// Observe `path`; true when it has been unchanged for the settle time. Adds to `wake` the time
-    /// until it would settle.
-    fn observe(&mut self, path: &Path, now: Instant, wake: &mut Option<Duration>) -> bool {
-        let Ok(md) = fs::metadata(path) else { return false };
+    /// Observe `path` (a regular file, `kind` by extension). Adds to `wake` the time until its
+    /// state may change without an event.
+    fn observe(
+        &mut self,
+        path: &Path,
+        shown: &str,
+        kind: Option<FileKind>,
+        now: Instant,
+        wake: &mut Option<Duration>,
+    ) -> FileState {
+        let Ok(md) = fs::symlink_metadata(path) else { return FileState::Settling };
         let (size, mtime) = (md.len(), md.modified().ok());
-        let settle = self.settle;
+        let (settle, pair_timeout) = (self.settle, self.pair_timeout);
         let entry = self.seen.entry(path.to_owned()).or_insert_with(|| {
             // First sight: a file last modified longer than `settle` ago (there before a restart)
             // counts from its mtime; anything fresher starts its clock now.
             let age = mtime.and_then(|m| SystemTime::now().duration_since(m).ok()).unwrap_or_default();
             let since = if age >= settle { now.checked_sub(settle).unwrap_or(now) } else { now };
-            Seen { size, mtime, stable_since: since }
+            Seen { size, mtime, stable_since: since, verdict: None }
         });
         if entry.size != size || entry.mtime != mtime {
-            *entry = Seen { size, mtime, stable_since: now };
+            *entry = Seen { size, mtime, stable_since: now, verdict: None };
         }
         let waited = now.saturating_duration_since(entry.stable_since);
-        if waited >= settle {
-            true
-        } else {
-            let left = settle - waited;
-            *wake = Some(wake.map_or(left, |w| w.min(left)));
-            false
+        let mut soon = |d: Duration| *wake = Some(wake.map_or(d, |w| w.min(d)));
+        if waited < settle {
+            soon(settle - waited);
+            return FileState::Settling;
+        }
+        let Some(kind) = kind else { return FileState::Ready };
+        // Sizes first: nothing over its cap is read, not even to judge it.
+        if let Some(why) = self.caps.refusal(shown, kind, size) {
+            return FileState::Refused(why);
+        }
+        let verdict = entry
+            .verdict
+            .get_or_insert_with(|| completeness(path, kind).unwrap_or(Completeness::Complete))
+            .clone();
+        match verdict {
+            Completeness::Complete => FileState::Ready,
+            Completeness::Incomplete(why) if waited >= pair_timeout => {
+                tracing::warn!(
+                    "{shown}: still incomplete after {:.0} s ({why}); taking it as it is",
+                    pair_timeout.as_secs_f64()
+                );
+                FileState::Ready
+            }
+            Completeness::Incomplete(_) => {
+                soon(pair_timeout - waited);
+                FileState::Incomplete
+            }
+        }
+    }
+
+    /// Add what `observe` says about a file to its group.
+    fn add(
+        &mut self,
+        g: &mut Group,
+        path: PathBuf,
+        shown: &str,
+        kind: Option<FileKind>,
+        now: Instant,
+        wake: &mut Option<Duration>,
+    ) {
+        match self.observe(&path, shown, kind, now, wake) {
+            FileState::Ready => {}
+            FileState::Settling | FileState::Incomplete => g.all_stable = false,
+            FileState::Refused(why) => g.refused.push(why),
+        }
+        if let Some(k) = kind {
+            g.files.push((path, k));
         }
     }
 
@@ -114,22 +220,25 @@ impl Scanner {
         let mut wake: Option<Duration> = None;
         let mut groups: BTreeMap<String, Group> = BTreeMap::new();
         let mut present: Vec<PathBuf> = Vec::new();
+        let mut ignored = Vec::new();
         let mut entries: Vec<_> = fs::read_dir(inbox)?.filter_map(|e| e.ok()).collect();
         entries.sort_by_key(|e| e.file_name());
         for e in entries {
             let name = e.file_name().to_string_lossy().into_owned();
             if is_ignored(&name) {
+                ignored.push(format!("{name}: a hidden, partial or editor file"));
                 continue;
             }
             let path = e.path();
+            // The entry's own type: a link is never followed.
             let Ok(ft) = e.file_type() else { continue };
             if ft.is_dir() {
-                let mut g = Group {
-                    files: Vec::new(),
-                    all_stable: true,
-                    folder: Some(path.clone()),
-                    display: name.clone(),
-                };
+                let mut g = Group::new(&name, Some(path.clone()));
+                let mut links = Vec::new();
+                links_under(&path, inbox, 4, &mut links);
+                for l in links {
+                    g.refused.push(link_refusal(&l, &inbox.join(&l)));
+                }
                 let mut inner: Vec<_> = match fs::read_dir(&path) {
                     Ok(rd) => rd.filter_map(|e| e.ok()).collect(),
                     Err(_) => continue,
@@ -139,56 +248,70 @@ impl Scanner {
                     let fname = f.file_name().to_string_lossy().into_owned();
                     let fp = f.path();
                     // Private and partial names inside a folder are not part of the job.
-                    if !fp.is_file() || is_ignored(&fname) {
+                    if !f.file_type().is_ok_and(|t| t.is_file()) || is_ignored(&fname) {
                         continue;
                     }
                     present.push(fp.clone());
                     // Anything still being written inside the folder holds the whole job back.
-                    let stable = self.observe(&fp, now, &mut wake);
-                    g.all_stable &= stable;
-                    if let Some(k) = kind_of(&fp) {
-                        g.files.push((fp, k));
-                    }
+                    let shown = format!("{name}/{fname}");
+                    let kind = kind_of(&fp);
+                    self.add(&mut g, fp, &shown, kind, now, &mut wake);
                 }
                 groups.insert(format!("{}/", name.to_lowercase()), g);
-            } else if ft.is_file() {
-                let Some(kind) = kind_of(&path) else { continue };
+            } else if ft.is_file() || ft.is_symlink() {
+                let Some(kind) = kind_of(&path) else {
+                    let why =
+                        if ft.is_symlink() { "a symbolic link" } else { "not an image, surface or .toml" };
+                    ignored.push(format!("{name}: {why}"));
+                    continue;
+                };
                 let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                let g = groups.entry(stem.to_lowercase()).or_insert_with(|| Group::new(&stem, None));
+                if ft.is_symlink() {
+                    g.refused.push(link_refusal(&name, &path));
+                    g.files.push((path, kind));
+                    continue;
+                }
                 present.push(path.clone());
-                let stable = self.observe(&path, now, &mut wake);
-                let g = groups.entry(stem.to_lowercase()).or_insert_with(|| Group {
-                    files: Vec::new(),
-                    all_stable: true,
-                    folder: None,
-                    display: stem.clone(),
-                });
-                g.all_stable &= stable;
-                g.files.push((path, kind));
+                let mut g = std::mem::replace(g, Group::new(&stem, None));
+                self.add(&mut g, path, &name, Some(kind), now, &mut wake);
+                groups.insert(stem.to_lowercase(), g);
+            } else {
+                ignored.push(format!("{name}: not a regular file"));
             }
         }
         self.seen.retain(|p, _| present.contains(p));
-        let mut out = ScanResult::default();
+        let mut out = ScanResult { ignored, ..ScanResult::default() };
         let mut still_waiting = HashMap::new();
         for (key, g) in groups {
+            let drop = match &g.folder {
+                Some(dir) => Drop::Folder { stem: g.display.clone(), dir: dir.clone() },
+                None => {
+                    // The image first: it is the key file whose rename decides who owns the job.
+                    let mut files = g.files.clone();
+                    files.sort_by_key(|f| (f.1 != FileKind::Image, f.1 != FileKind::Surface));
+                    Drop::Files { stem: g.display.clone(), files: of_all(&files) }
+                }
+            };
             if !g.all_stable {
                 if let Some(&t) = self.waiting.get(&key) {
                     still_waiting.insert(key, t); // a partner is arriving: keep the clock, never time out now
                 }
                 continue;
             }
+            if !g.refused.is_empty() {
+                let err = StageError::new(
+                    "intake",
+                    g.refused.join("; "),
+                    "drop regular files (not links) within the sizes [limits] allows; the inputs are kept",
+                );
+                out.rejected.push((drop, err));
+                continue;
+            }
             let of =
                 |k: FileKind| g.files.iter().filter(|f| f.1 == k).map(|f| f.0.clone()).collect::<Vec<_>>();
             let (images, surfaces, settings) =
                 (of(FileKind::Image), of(FileKind::Surface), of(FileKind::Settings));
-            let drop = match &g.folder {
-                Some(dir) => Drop::Folder { stem: g.display.clone(), dir: dir.clone() },
-                None => {
-                    let mut files = images.clone();
-                    files.extend(surfaces.iter().cloned());
-                    files.extend(settings.iter().cloned());
-                    Drop::Files { stem: g.display.clone(), files }
-                }
-            };
             let names = |v: &[PathBuf]| {
                 v.iter()
                     .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
@@ -254,20 +377,36 @@ fn of_all(files: &[(PathBuf, FileKind)]) -> Vec<PathBuf> {
 }
 
 /// Filesystem events on the inbox, reduced to "look again". `None` in poll mode or where the
-/// filesystem gives no events (then the poll interval alone drives rescans).
+/// filesystem gives no events (then the poll interval alone drives rescans). Only changes count:
+/// opening and reading (the daemon's own rescans among them) are not asked for, so a rescan never
+/// triggers the next one.
 pub fn watch_inbox(
     inbox: &Path,
     poll: bool,
     wake: Arc<tokio::sync::Notify>,
 ) -> Option<notify::RecommendedWatcher> {
+    use notify::event::{AccessKind, AccessMode, EventKind, EventKindMask};
     use notify::{RecursiveMode, Watcher};
     if poll {
         return None;
     }
     let w2 = wake.clone();
-    let mut watcher = match notify::recommended_watcher(move |_res: notify::Result<notify::Event>| {
-        w2.notify_one();
-    }) {
+    let handler = move |res: notify::Result<notify::Event>| {
+        let change = match res {
+            Ok(e) => match e.kind {
+                EventKind::Access(AccessKind::Close(AccessMode::Write)) => true,
+                EventKind::Access(_) => false,
+                _ => true,
+            },
+            Err(_) => true, // an overflowed queue: look again
+        };
+        if change {
+            w2.notify_one();
+        }
+    };
+    let config =
+        notify::Config::default().with_event_kinds(EventKindMask::CORE | EventKindMask::ACCESS_CLOSE);
+    let mut watcher = match notify::RecommendedWatcher::new(handler, config) {
         Ok(w) => w,
         Err(e) => {
             tracing::warn!("no filesystem events ({e}); polling the inbox instead");
@@ -305,7 +444,7 @@ mod tests {
         let t = tempfile::tempdir().unwrap();
         let d = t.path();
         fs::write(d.join("Anna.JPG"), "i").unwrap();
-        fs::write(d.join("anna.stl"), "s").unwrap();
+        fs::write(d.join("anna.stl"), "solid a\nendsolid a\n").unwrap();
         fs::write(d.join("anna.stl.part"), "s").unwrap();
         fs::write(d.join("notes.txt"), "x").unwrap();
         let mut s = scanner();
@@ -315,7 +454,7 @@ mod tests {
         let wait = r.next_check.unwrap();
         assert!(wait <= Duration::from_millis(500) && wait > Duration::from_millis(400), "{wait:?}");
         // Still growing: the clock restarts.
-        fs::write(d.join("anna.stl"), "ss").unwrap();
+        fs::write(d.join("anna.stl"), "solid aa\nendsolid aa\n").unwrap();
         assert!(s.scan(d, t0 + Duration::from_millis(400)).unwrap().ready.is_empty());
         assert!(s.scan(d, t0 + Duration::from_millis(800)).unwrap().ready.is_empty());
         let r = s.scan(d, t0 + Duration::from_millis(950)).unwrap();
