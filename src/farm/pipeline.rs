@@ -62,12 +62,14 @@ pub trait JobPipeline: Send + Sync + 'static {
     }
 }
 
-/// Memory estimate from the image's pixel count and the surface file's size: the refined mesh has
-/// about one vertex per mapped pixel, and the solver and shell need a few hundred bytes per vertex.
+/// Memory estimate from the image's pixel count and the input files' sizes: the refined mesh has
+/// about one vertex per mapped pixel, and the solver and shell need a few hundred bytes per vertex;
+/// the surface is held as read (about 20 bytes per file byte) and the image file once while decoded.
 pub fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
     let pixels = ::image::image_dimensions(image).map_or(4_000_000, |(w, h)| w as u64 * h as u64);
     let surface_bytes = std::fs::metadata(surface).map_or(0, |m| m.len());
-    64 + (pixels * 600 + surface_bytes * 20) / (1 << 20)
+    let image_bytes = std::fs::metadata(image).map_or(0, |m| m.len());
+    64 + (pixels * 600 + surface_bytes * 20 + image_bytes) / (1 << 20)
 }
 
 /// Write to a temp name next to `path` via `write`, then rename into place: a crash leaves no

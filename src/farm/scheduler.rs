@@ -3,12 +3,13 @@
 //! jobs it fits. Every transition is saved before it is acted on.
 
 use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
+use super::intake::{open_no_follow, read_capped, SizeCaps};
 use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget};
 use super::printers::{
     control_channel, Control as PrintControl, DriverEvent, DriverFactory, ErrorKind, JobFile, Outcome,
     PrinterDriver, Proof, Start,
 };
-use super::spool::{ClaimedJob, JobState, Spool, StageError};
+use super::spool::{ClaimedJob, JobState, Spool, StageError, Unfinished};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
 use super::watch::{watch_inbox, Scanner};
@@ -46,6 +47,11 @@ pub struct Farm {
     recovering: Mutex<HashMap<String, Vec<ClaimedJob>>>,
     interrupted: Mutex<Vec<ClaimedJob>>,
     parked: Mutex<Vec<ClaimedJob>>,
+    /// Failed jobs whose move to failed/ could not be completed yet (a full disk): retried on every
+    /// rescan, so freeing space recovers them without a restart.
+    unfinished: Mutex<Vec<(ClaimedJob, StageError)>>,
+    /// The status socket this daemon bound (device, inode), removed at exit if still the same.
+    socket_id: Mutex<Option<(u64, u64)>>,
     shutdown: CancellationToken,
     workers: Semaphore,
     memory: Semaphore,
@@ -80,6 +86,8 @@ impl Farm {
             recovering: Mutex::new(HashMap::new()),
             interrupted: Mutex::new(Vec::new()),
             parked: Mutex::new(Vec::new()),
+            unfinished: Mutex::new(Vec::new()),
+            socket_id: Mutex::new(None),
             shutdown: CancellationToken::new(),
             workers: Semaphore::new(w),
             memory: Semaphore::new(m as usize),
@@ -100,6 +108,8 @@ impl Farm {
     /// Run until told to stop (or the control channel closes).
     pub async fn run(self: Arc<Self>, mut control: mpsc::UnboundedReceiver<Control>) -> anyhow::Result<()> {
         let cfg = self.config();
+        // One daemon per spool: a second one refuses here, before it touches jobs or the socket.
+        let _held = self.spool.lock_daemon()?;
         let orphans = {
             let spool = self.spool.clone();
             tokio::task::spawn_blocking(move || spool.adopt_orphans()).await??
@@ -138,6 +148,7 @@ impl Farm {
             tracing::warn!("printers did not stop within {:.0} s; exiting anyway", limit.as_secs_f64());
         }
         tasks.abort_all();
+        self.remove_own_socket();
         if let Some(f) = &self.config().status.file {
             let _ = write_status_file(f, &self.status.snapshot());
         }
@@ -158,8 +169,8 @@ impl Farm {
             }
             JobState::Failed => {
                 let err = job.record.error.clone().unwrap_or_else(|| StageError::new("spool", "failed", ""));
-                if let Err(e) = job.finish_failed(&self.spool, err) {
-                    tracing::error!("{e}");
+                if let Err(u) = job.finish_failed(&self.spool, err) {
+                    self.hold_unfinished(*u);
                 }
             }
             JobState::Claimed | JobState::Generating | JobState::Slicing => self.submit(job),
@@ -257,9 +268,18 @@ impl Farm {
             (Some(i), Some(s)) => self.pipeline.memory_estimate_mb(&i, &s),
             _ => 1,
         };
-        let need = budget_permits(estimate).min(budget);
+        // The settings file is read whole too (capped, but counted).
+        let settings_mb = job
+            .input(&job.record.inputs.settings)
+            .and_then(|p| std::fs::metadata(p).ok())
+            .map_or(0, |m| m.len().div_ceil(1 << 20));
+        let need = budget_permits(estimate + settings_mb).min(budget);
         let Ok(_worker) = self.workers.acquire().await else { return };
         let Ok(_mem) = self.memory.acquire_many(need).await else { return };
+        // Admission: a job that would fill the disk halfway through waits for space instead.
+        if !self.wait_for_disk_space().await {
+            return;
+        }
         if self.shutdown.is_cancelled() {
             return; // stays in its state on disk; the next start picks it up
         }
@@ -289,11 +309,85 @@ impl Farm {
         tracing::warn!(job = %id, stage = %err.stage, "failed: {}", err.reason);
         let mut rec = job.record.clone();
         match job.finish_failed(&self.spool, err) {
-            Ok(dir) => tracing::info!(job = %id, "moved to {}", dir.display()),
-            Err(e) => tracing::error!(job = %id, "{e}"),
+            Ok(dir) => {
+                tracing::info!(job = %id, "moved to {}", dir.display());
+                rec.state = JobState::Failed;
+                self.status.job(&rec);
+            }
+            Err(u) => self.hold_unfinished(*u),
         }
-        rec.state = JobState::Failed;
-        self.status.job(&rec);
+    }
+
+    /// Keep a failed job that could not be moved to failed/ (its lock held) until it can be.
+    fn hold_unfinished(&self, u: Unfinished) {
+        tracing::error!(
+            job = u.job.id(),
+            "cannot finish the failed job yet ({}); it stays in work/ and is retried at every rescan",
+            u.cause
+        );
+        self.status.job(&u.job.record);
+        self.unfinished.lock().unwrap().push((u.job, u.error));
+    }
+
+    /// Try again to move the failed jobs that could not be moved (space may have been freed).
+    fn retry_unfinished(&self) {
+        let held: Vec<_> = std::mem::take(&mut *self.unfinished.lock().unwrap());
+        for (job, err) in held {
+            let id = job.id().to_string();
+            let mut rec = job.record.clone();
+            match job.finish_failed(&self.spool, err) {
+                Ok(dir) => {
+                    tracing::info!(job = %id, "failed job finished at last: moved to {}", dir.display());
+                    rec.state = JobState::Failed;
+                    self.status.job(&rec);
+                }
+                Err(u) => self.unfinished.lock().unwrap().push((u.job, u.error)),
+            }
+        }
+    }
+
+    /// Remove the status socket at exit if it is still the one this daemon bound.
+    fn remove_own_socket(&self) {
+        use std::os::unix::fs::MetadataExt;
+        let (Some(path), Some(id)) = (self.config().status.socket.clone(), *self.socket_id.lock().unwrap())
+        else {
+            return;
+        };
+        if std::fs::symlink_metadata(&path).is_ok_and(|m| (m.dev(), m.ino()) == id) {
+            let _ = std::fs::remove_file(&path);
+        }
+    }
+
+    /// Wait until the spool's disk has `limits.min_free_mb` free; false if shutting down meanwhile.
+    async fn wait_for_disk_space(&self) -> bool {
+        let mut warned = false;
+        loop {
+            let cfg = self.config();
+            let min = cfg.limits.min_free_mb;
+            let free = free_mb(&self.spool.root);
+            match free {
+                Some(free) if min > 0 && free < min => {
+                    let why = format!(
+                        "{free} MiB free on {}, below limits.min_free_mb ({min} MiB): jobs wait for space",
+                        self.spool.root.display()
+                    );
+                    if !warned {
+                        tracing::warn!("{why}");
+                        warned = true;
+                    }
+                    self.status.set_disk(Some(why));
+                }
+                _ => {
+                    self.status.set_disk(None);
+                    return true;
+                }
+            }
+            let wait = cfg.spool.poll_interval().min(Duration::from_secs(5));
+            tokio::select! {
+                _ = tokio::time::sleep(wait) => {}
+                _ = self.shutdown.cancelled() => return false,
+            }
+        }
     }
 
     /// Take the first queued job this printer fits.
@@ -638,6 +732,7 @@ impl Farm {
         let cfg = self.config();
         let _watcher = watch_inbox(&self.spool.inbox, cfg.spool.poll, wake.clone());
         let mut scanner = Some(Scanner::new(cfg.spool.settle(), cfg.spool.pair_timeout()));
+        let mut reported = std::collections::HashSet::<String>::new();
         while !self.shutdown.is_cancelled() {
             self.beats.beat("scan");
             let cfg = self.config();
@@ -653,19 +748,31 @@ impl Farm {
             };
             for mut job in retry {
                 let _ = std::fs::remove_file(job.dir.join("retry"));
+                let before = job.record.clone();
                 job.record.last_finished_layer = None;
                 job.record.error = None;
-                job.log("operator asked for a retry from layer 0");
                 if let Err(e) = job.transition(JobState::Queued, "retry requested by the operator") {
-                    tracing::error!("{e}");
+                    // Unsaved, a retry would print with a record that says otherwise: not yet.
+                    tracing::error!(job = job.id(), "retry postponed: {e}");
+                    job.record = before;
+                    let _ = std::fs::write(job.dir.join("retry"), b"");
+                    self.interrupted.lock().unwrap().push(job);
+                    continue;
                 }
+                job.log("operator asked for a retry from layer 0");
                 self.enqueue(job);
             }
+            self.retry_unfinished();
+            sc.caps = SizeCaps::from_limits(&cfg.limits);
+            self.status.count_rescan();
             let r = tokio::task::spawn_blocking(move || {
                 let mut claimed = Vec::new();
+                let mut unfinished = Vec::new();
                 let mut failed = 0u64;
+                let mut ignored = Vec::new();
                 let next = match sc.scan(&spool.inbox, Instant::now()) {
                     Ok(r) => {
+                        ignored = r.ignored;
                         for d in r.ready {
                             match spool.claim(&d) {
                                 Ok(Some(job)) => claimed.push(job),
@@ -677,10 +784,10 @@ impl Farm {
                             match spool.claim(&d) {
                                 Ok(Some(job)) => {
                                     tracing::warn!(stem = d.stem(), "{err}");
-                                    if let Err(e) = job.finish_failed(&spool, err) {
-                                        tracing::error!("{e}");
+                                    match job.finish_failed(&spool, err) {
+                                        Ok(_) => failed += 1,
+                                        Err(u) => unfinished.push(*u),
                                     }
-                                    failed += 1;
                                 }
                                 Ok(None) => {}
                                 Err(e) => tracing::error!("claiming {}: {e}", d.stem()),
@@ -693,12 +800,21 @@ impl Farm {
                         None
                     }
                 };
-                (sc, claimed, failed, next)
+                (sc, claimed, failed, unfinished, ignored, next)
             })
             .await;
-            let Ok((sc, claimed, failed, next)) = r else { return };
+            let Ok((sc, claimed, failed, unfinished, ignored, next)) = r else { return };
             scanner = Some(sc);
             self.status.count_failed(failed);
+            for u in unfinished {
+                self.hold_unfinished(u);
+            }
+            // Each ignored name is reported once while it stays (again if it comes back).
+            for name in ignored.iter().filter(|n| !reported.contains(*n)) {
+                tracing::warn!("inbox/{name}: ignored");
+            }
+            reported = ignored.iter().cloned().collect();
+            self.status.set_ignored(ignored);
             for job in claimed {
                 tracing::info!(job = job.id(), "claimed");
                 self.submit(job);
@@ -716,8 +832,16 @@ impl Farm {
                 }
                 let step = (deadline - now).min(Duration::from_secs(1));
                 if tokio::time::timeout(step, wake.notified()).await.is_ok() {
-                    // Let a burst of events (a copy in progress) collapse into one rescan.
-                    tokio::time::sleep(Duration::from_millis(20)).await;
+                    // Let a burst of events (a copy in progress) collapse into one rescan: wait for
+                    // a quiet 50 ms, at most half a second.
+                    let burst = tokio::time::Instant::now() + Duration::from_millis(500);
+                    while tokio::time::timeout_at(
+                        burst.min(tokio::time::Instant::now() + Duration::from_millis(50)),
+                        wake.notified(),
+                    )
+                    .await
+                    .is_ok()
+                    {}
                     break;
                 }
                 self.beats.beat("scan");
@@ -767,6 +891,14 @@ impl Farm {
         if let Some(d) = path.parent() {
             let _ = std::fs::create_dir_all(d);
         }
+        // A socket someone still answers on is not ours to take over; a dead one is left by a crash.
+        if std::os::unix::net::UnixStream::connect(&path).is_ok() {
+            tracing::error!(
+                "status socket {} is served by another process; not taking it over",
+                path.display()
+            );
+            return;
+        }
         let _ = std::fs::remove_file(&path);
         let listener = match tokio::net::UnixListener::bind(&path) {
             Ok(l) => l,
@@ -775,6 +907,16 @@ impl Farm {
                 return;
             }
         };
+        {
+            use std::os::unix::fs::{MetadataExt, PermissionsExt};
+            // Owner and group (the unit's group) may read the status; nobody else.
+            if let Err(e) = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o660)) {
+                tracing::warn!("status socket {}: setting its mode: {e}", path.display());
+            }
+            if let Ok(m) = std::fs::symlink_metadata(&path) {
+                *self.socket_id.lock().unwrap() = Some((m.dev(), m.ino()));
+            }
+        }
         loop {
             let Ok((mut s, _)) = listener.accept().await else { continue };
             let body = serde_json::to_vec_pretty(&self.status.snapshot()).unwrap_or_default();
@@ -851,6 +993,7 @@ fn prepare_job(
             "a job needs one image and one surface with the same stem",
         ));
     };
+    check_inputs(job, cfg)?;
     let settings = resolve_settings(job, cfg)?;
     job.record.settings = Some(settings.clone());
     let targets = slice_targets(cfg, &settings);
@@ -943,14 +1086,47 @@ fn resolve_settings(job: &ClaimedJob, cfg: &Config) -> Result<ResolvedJob, Stage
             .resolve(cfg, Path::new("-"), "")
             .map_err(|e| StageError::new("settings", e.to_string(), hint)),
         Some(p) => {
-            let text = std::fs::read_to_string(&p)
+            let bytes = read_capped(&p, cfg.limits.max_settings_bytes, "limits.max_settings_bytes")
                 .map_err(|e| StageError::new("settings", format!("{}: {e}", p.display()), hint))?;
+            let text = String::from_utf8(bytes)
+                .map_err(|_| StageError::new("settings", format!("{}: not UTF-8 text", p.display()), hint))?;
             let name = PathBuf::from(p.file_name().unwrap_or_default());
             JobSettings::parse(&name, &text)
                 .and_then(|s| s.resolve(cfg, &name, &text))
                 .map_err(|e| StageError::new("settings", e.to_string(), hint))
         }
     }
+}
+
+/// Every input a regular file (opened without following links) within its size cap: the scanner
+/// checked the inbox, this checks what a restart adopted too, right before anything is read.
+fn check_inputs(job: &ClaimedJob, cfg: &Config) -> Result<(), StageError> {
+    let caps = SizeCaps::from_limits(&cfg.limits);
+    let i = &job.record.inputs;
+    for name in [&i.image, &i.surface, &i.settings].into_iter().flatten() {
+        let path = job.inputs_dir().join(name);
+        let refused = |reason: String| {
+            StageError::new(
+                "intake",
+                reason,
+                "drop regular files (not links) within the sizes [limits] allows",
+            )
+        };
+        let f = open_no_follow(&path).map_err(|e| refused(format!("{}: {e}", path.display())))?;
+        let len = f.metadata().map_or(0, |m| m.len());
+        if let Some(kind) = super::watch::kind_of(&path) {
+            if let Some(why) = caps.refusal(&path.display().to_string(), kind, len) {
+                return Err(refused(why));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Free space on the filesystem holding `root`, MiB.
+fn free_mb(root: &Path) -> Option<u64> {
+    let s = nix::sys::statvfs::statvfs(root).ok()?;
+    Some((s.blocks_available() as u64 * s.fragment_size() as u64) >> 20)
 }
 
 /// Distinct (profile, material) pairs of the printers this job may use, in config order.

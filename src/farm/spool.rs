@@ -145,6 +145,14 @@ pub enum SpoolError {
         /// The error.
         source: io::Error,
     },
+    /// Another daemon holds the spool.
+    #[error("{path}: the spool is in use by another lampshade daemon (pid {pid}); stop that one first, or give this one its own spool.root")]
+    Held {
+        /// The spool's lock file.
+        path: PathBuf,
+        /// The holder's pid, as it wrote it ("unknown" if unreadable).
+        pid: String,
+    },
     /// state.json is unreadable.
     #[error("{path}: bad state file: {message}")]
     BadState {
@@ -258,6 +266,44 @@ pub struct Spool {
     pub failed: PathBuf,
 }
 
+/// The spool's `daemon.lock`, flocked for as long as one daemon runs on it (released by the
+/// kernel when the process dies, even by `kill -9`).
+#[derive(Debug)]
+pub struct DaemonLock {
+    _lock: Flock<File>,
+}
+
+/// A failed job whose move to failed/ could not be completed (a full disk, say): still held, to be
+/// finished again later, never left behind in work/ unaccounted for.
+#[derive(Debug)]
+pub struct Unfinished {
+    /// The job, lock still held.
+    pub job: ClaimedJob,
+    /// Why it failed.
+    pub error: StageError,
+    /// Why finishing it failed.
+    pub cause: SpoolError,
+}
+
+/// Names in a failed job's directory that stay: the inputs and the reasons.
+const KEPT_WHEN_FAILED: [&str; 5] = ["inputs", "error.json", "state.json", "print.log", "lock"];
+
+/// Remove the temp files a `write_atomic` interrupted by a crash leaves (`.<name>.<pid>.tmp`).
+fn remove_stale_temps(dir: &Path) {
+    let Ok(rd) = fs::read_dir(dir) else { return };
+    for e in rd.filter_map(|e| e.ok()) {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if n.starts_with('.') && n.ends_with(".tmp") {
+            let _ = fs::remove_file(e.path());
+        }
+    }
+}
+
+/// Whether an error's text says the disk is full (ENOSPC, whichever layer reported it).
+fn says_disk_full(text: &str) -> bool {
+    text.contains("os error 28") || text.contains("No space left")
+}
+
 /// A job this daemon holds (its `lock` flocked), with its record.
 #[derive(Debug)]
 pub struct ClaimedJob {
@@ -303,6 +349,36 @@ impl Spool {
             fs::create_dir_all(d).map_err(io_err("creating", d))?;
         }
         Ok(s)
+    }
+
+    /// Hold the spool for this daemon: one daemon per spool, so two never share the status socket
+    /// or the printers. Refused, naming the holder's pid, while another daemon runs on it.
+    pub fn lock_daemon(&self) -> Result<DaemonLock, SpoolError> {
+        use std::io::{Read, Seek};
+        let path = self.root.join("daemon.lock");
+        let f = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io_err("opening", &path))?;
+        match Flock::lock(f, FlockArg::LockExclusiveNonblock) {
+            Ok(mut l) => {
+                let pid = std::process::id().to_string();
+                l.set_len(0).map_err(io_err("writing", &path))?;
+                l.rewind().map_err(io_err("writing", &path))?;
+                l.write_all(pid.as_bytes()).map_err(io_err("writing", &path))?;
+                Ok(DaemonLock { _lock: l })
+            }
+            Err((mut f, Errno::EWOULDBLOCK)) => {
+                let mut pid = String::new();
+                let _ = f.read_to_string(&mut pid);
+                let pid = if pid.trim().is_empty() { "unknown".into() } else { pid.trim().to_string() };
+                Err(SpoolError::Held { path, pid })
+            }
+            Err((_, e)) => Err(io_err("locking", &path)(io::Error::from(e))),
+        }
     }
 
     /// Claim a drop exactly once: make `work/<id>/` with its lock held, then move the inputs in by
@@ -399,6 +475,7 @@ impl Spool {
                 Err(e) if e.kind() == io::ErrorKind::NotFound => continue, // moved away meanwhile
                 Err(e) => return Err(io_err("locking", &dir)(e)),
             };
+            remove_stale_temps(&dir); // a write the previous daemon did not finish
             let state_path = dir.join("state.json");
             let record = match fs::read(&state_path) {
                 Ok(bytes) => serde_json::from_slice::<JobRecord>(&bytes)
@@ -528,19 +605,57 @@ impl ClaimedJob {
         self.move_to(&spool.done)
     }
 
-    /// Mark failed, write error.json, and move to failed/<id>/ with the inputs untouched.
-    pub fn finish_failed(mut self, spool: &Spool, error: StageError) -> Result<PathBuf, SpoolError> {
+    /// Mark failed and move to failed/<id>/ with the inputs untouched and `error.json`; outputs are
+    /// removed first (they are what fills a disk). Paths in the error name the job where it ends up,
+    /// and a full disk says so. If it cannot be finished, the job comes back still held.
+    pub fn finish_failed(mut self, spool: &Spool, error: StageError) -> Result<PathBuf, Box<Unfinished>> {
+        if let Ok(rd) = fs::read_dir(&self.dir) {
+            for e in rd.filter_map(|e| e.ok()) {
+                if KEPT_WHEN_FAILED.contains(&e.file_name().to_string_lossy().as_ref()) {
+                    continue;
+                }
+                let p = e.path();
+                let _ = if p.is_dir() { fs::remove_dir_all(&p) } else { fs::remove_file(&p) };
+            }
+        }
+        let to = spool.failed.join(&self.record.id);
+        let (here, there) = (self.dir.display().to_string(), to.display().to_string());
+        let mut error = StageError {
+            stage: error.stage,
+            reason: error.reason.replace(&here, &there),
+            hint: error.hint.replace(&here, &there),
+        };
+        if says_disk_full(&error.reason) {
+            error.hint = format!(
+                "no space left on {}: free some space there, then drop the inputs again (kept in {there}/inputs)",
+                spool.root.display()
+            );
+        }
         let path = self.dir.join("error.json");
-        write_atomic(&path, &serde_json::to_vec_pretty(&error).expect("error serialises"))
-            .map_err(io_err("writing", &path))?;
+        let bytes = serde_json::to_vec_pretty(&error).expect("error serialises");
+        if let Err(e) = write_atomic(&path, &bytes) {
+            let cause = io_err("writing", &path)(e);
+            return Err(Box::new(Unfinished { job: self, error, cause }));
+        }
         self.log(&format!("failed: {error}"));
         self.record.error = Some(error.clone());
-        self.transition(JobState::Failed, error.to_string())?;
-        self.move_to(&spool.failed)
+        if let Err(cause) = self.transition(JobState::Failed, error.to_string()) {
+            return Err(Box::new(Unfinished { job: self, error, cause }));
+        }
+        match self.rename_into(&spool.failed) {
+            Ok(p) => Ok(p),
+            Err(cause) => Err(Box::new(Unfinished { job: self, error, cause })),
+        }
     }
 
     fn move_to(self, to_dir: &Path) -> Result<PathBuf, SpoolError> {
+        self.rename_into(to_dir)
+    }
+
+    /// Rename the job's directory into `to_dir`; on an error nothing has moved.
+    fn rename_into(&self, to_dir: &Path) -> Result<PathBuf, SpoolError> {
         let to = to_dir.join(&self.record.id);
+        remove_stale_temps(&self.dir);
         if !rename_noreplace(&self.dir, &to).map_err(io_err("moving", &self.dir))? {
             return Err(SpoolError::Io {
                 what: "moving",
@@ -667,6 +782,7 @@ mod tests {
         let job = s.claim(&Drop::Folder { stem: "lamp".into(), dir: d }).unwrap().unwrap();
         let out = job
             .finish_failed(&s, StageError::new("read-image", "photo.jpg: not an image", "re-export"))
+            .map_err(|u| u.cause)
             .unwrap();
         assert_eq!(fs::read_to_string(out.join("inputs/photo.jpg")).unwrap(), "not really a jpeg");
         let e: StageError = serde_json::from_slice(&fs::read(out.join("error.json")).unwrap()).unwrap();

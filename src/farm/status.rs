@@ -93,6 +93,15 @@ pub struct FarmStatus {
     pub failed: u64,
     /// Why the last config reload was refused, if it was.
     pub config_error: Option<String>,
+    /// Top-level inbox names the farm does not take, each with why.
+    #[serde(default)]
+    pub ignored: Vec<String>,
+    /// Why jobs are not being admitted for lack of disk space, while that is so.
+    #[serde(default)]
+    pub disk: Option<String>,
+    /// Inbox rescans since start (an idle inbox is rescanned only every poll interval).
+    #[serde(default)]
+    pub rescans: u64,
 }
 
 impl FarmStatus {
@@ -123,6 +132,12 @@ impl FarmStatus {
         );
         if let Some(e) = &self.config_error {
             s += &format!("config reload refused: {e}\n");
+        }
+        if let Some(d) = &self.disk {
+            s += &format!("not admitting jobs: {d}\n");
+        }
+        for i in &self.ignored {
+            s += &format!("inbox ignores {i}\n");
         }
         s += "printers:\n";
         for p in &self.printers {
@@ -278,6 +293,25 @@ impl StatusBoard {
         self.edit(|i| i.status.config_error = e);
     }
 
+    /// Record the inbox names ignored at the last rescan.
+    pub fn set_ignored(&self, names: Vec<String>) {
+        if self.inner.lock().unwrap().status.ignored != names {
+            self.edit(|i| i.status.ignored = names);
+        }
+    }
+
+    /// Record (or clear) why jobs wait for disk space.
+    pub fn set_disk(&self, why: Option<String>) {
+        if self.inner.lock().unwrap().status.disk != why {
+            self.edit(|i| i.status.disk = why);
+        }
+    }
+
+    /// Count one rescan (not a change worth rewriting status.json for).
+    pub fn count_rescan(&self) {
+        self.inner.lock().unwrap().status.rescans += 1;
+    }
+
     /// A consistent copy of the status.
     pub fn snapshot(&self) -> FarmStatus {
         let i = self.inner.lock().unwrap();
@@ -309,6 +343,9 @@ pub fn read_status(socket: Option<&Path>, file: Option<&Path>) -> anyhow::Result
                 return serde_json::from_slice(&buf)
                     .with_context(|| format!("{}: not a status document", sock.display()));
             }
+            Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {
+                anyhow::bail!("{}: permission denied: {}", sock.display(), socket_access_hint(sock))
+            }
             Err(e) => why.push(format!("{}: {e}", sock.display())),
         }
     }
@@ -325,6 +362,25 @@ pub fn read_status(socket: Option<&Path>, file: Option<&Path>) -> anyhow::Result
         anyhow::bail!("the config names no status file or socket ([status] file/socket)");
     }
     anyhow::bail!("daemon status unavailable ({}); is `lampshade daemon` running?", why.join("; "))
+}
+
+/// Who may read the status socket: its group (the unit's group), named.
+fn socket_access_hint(sock: &Path) -> String {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(md) = std::fs::metadata(sock) else {
+        return format!(
+            "a directory above it is closed to you; the socket is for the daemon's group (see {})",
+            sock.parent().map_or("/".into(), |p| p.display().to_string())
+        );
+    };
+    let group = nix::unistd::Group::from_gid(nix::unistd::Gid::from_raw(md.gid()))
+        .ok()
+        .flatten()
+        .map_or_else(|| md.gid().to_string(), |g| g.name);
+    format!(
+        "only members of group {group} (the daemon's group) may read it; add yourself \
+         (usermod -aG {group} $USER, then log in again) or read the status file with --file"
+    )
 }
 
 #[cfg(test)]
