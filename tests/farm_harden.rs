@@ -345,8 +345,16 @@ fn low_free_space_holds_jobs_back_until_space_is_freed() {
     let Some(fs_) = Tmpfs::mount(&t.path().join("spool"), "8m") else { return };
     let rig = Rig::new(Some(fs_.0.clone()), "", "min_free_mb = 2\n");
     let _d = rig.start();
+    // Staged on the spool's own disk (a rename cannot cross filesystems), then the disk filled.
+    let staged = fs_.0.join("staged");
+    fs::create_dir_all(&staged).unwrap();
+    fs::create_dir_all(rig.inbox()).unwrap();
+    fs::write(staged.join("later.png"), png_bytes()).unwrap();
+    fs::write(staged.join("later.stl"), stl_bytes(&rig.stage())).unwrap();
     let ballast = fs_.fill(1 << 20);
-    drop_files(&rig, &[("later.png", &png_bytes()), ("later.stl", &stl_bytes(&rig.stage()))]);
+    for n in ["later.png", "later.stl"] {
+        fs::rename(staged.join(n), rig.inbox().join(n)).unwrap();
+    }
     rig.wait_for("claimed", 15.0, |r| !r.records("work").is_empty());
     rig.wait_for("a disk warning in status", 15.0, |r| {
         r.status()["disk"].as_str().is_some_and(|s| s.contains("min_free_mb"))
@@ -418,8 +426,9 @@ fn half_written_files_wait_however_long_the_writer_pauses() {
     fs::create_dir_all(rig.inbox()).unwrap();
     let taken =
         |r: &Rig| r.records("work").iter().chain(r.records("failed").iter()).any(|j| j.stem == "slow");
-    // Each pause is 4 settle times long: stillness alone would take the file half written.
-    let pause = Duration::from_millis(800);
+    // Each pause is 2.5 settle times long: stillness alone would take the file half written.
+    // (Only a pause past the 3 s pair timeout, 6 times this one, would take it as it is.)
+    let pause = Duration::from_millis(500);
     let mut img = fs::File::create(rig.inbox().join("slow.png")).unwrap();
     img.write_all(&png[..png.len() / 2]).unwrap();
     let mut f = fs::File::create(rig.inbox().join("slow.stl")).unwrap();

@@ -137,7 +137,9 @@ fn image_completeness(head: &[u8], tail: &[u8], len: u64) -> Completeness {
             incomplete("PNG without its IEND chunk")
         };
     }
-    if head.starts_with(&[0xFF, 0xD8]) {
+    const SOI: &[u8] = &[0xFF, 0xD8];
+    let n = head.len().min(SOI.len());
+    if head[..n] == SOI[..n] {
         // Some writers pad after EOI; zeros and whitespace after it do not count.
         let end = tail.iter().rposition(|&b| b != 0 && !b.is_ascii_whitespace()).map_or(0, |k| k + 1);
         return if tail[..end].ends_with(&[0xFF, 0xD9]) {
@@ -199,7 +201,7 @@ fn toml_completeness(f: &mut File, len: u64) -> io::Result<Completeness> {
     let Ok(text) = String::from_utf8(bytes) else { return Ok(Completeness::Complete) };
     Ok(match toml::from_str::<toml::Table>(&text) {
         Ok(_) => Completeness::Complete,
-        Err(e) if e.span().is_some_and(|s| s.start >= text.trim_end().len().saturating_sub(1)) => {
+        Err(e) if e.span().is_some_and(|s| s.end >= text.trim_end().len()) => {
             incomplete("TOML cut off inside its last statement")
         }
         Err(_) => Completeness::Complete,
@@ -370,6 +372,8 @@ mod tests {
             let cuts: Vec<usize> = match name {
                 "a.obj" => vec![20, bytes.len() - 3],
                 "a.toml" => vec![5, 15, bytes.len() - 4],
+                // "…endsolid" without its name is a whole ASCII STL.
+                "b.stl" => (1..bytes.len() - 3).collect(),
                 _ => (1..bytes.len()).collect(),
             };
             for cut in cuts {
