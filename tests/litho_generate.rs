@@ -28,38 +28,125 @@ fn twisted_vase() -> TriMesh {
     m
 }
 
-/// Everything issue 2 asks of the result.
+/// Distance from `p` to triangle `t` (Ericson's closest-point regions).
+fn point_triangle_distance(p: [f64; 3], t: [[f64; 3]; 3]) -> f64 {
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let [a, b, c] = t;
+    let (ab, ac, ap) = (sub(b, a), sub(c, a), sub(p, a));
+    let (d1, d2) = (dot(ab, ap), dot(ac, ap));
+    let at = |q: [f64; 3]| dot(sub(p, q), sub(p, q)).sqrt();
+    let lerp = |x: [f64; 3], y: [f64; 3], s: f64| [x[0] + s * y[0], x[1] + s * y[1], x[2] + s * y[2]];
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return at(a);
+    }
+    let bp = sub(p, b);
+    let (d3, d4) = (dot(ab, bp), dot(ac, bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return at(b);
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return at(lerp(a, ab, d1 / (d1 - d3)));
+    }
+    let cp = sub(p, c);
+    let (d5, d6) = (dot(ab, cp), dot(ac, cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return at(c);
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return at(lerp(a, ac, d2 / (d2 - d6)));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return at(lerp(b, sub(c, b), (d4 - d3) / ((d4 - d3) + (d5 - d6))));
+    }
+    let den = 1.0 / (va + vb + vc);
+    let (v, w) = (vb * den, vc * den);
+    at([a[0] + ab[0] * v + ac[0] * w, a[1] + ab[1] * v + ac[1] * w, a[2] + ab[2] * v + ac[2] * w])
+}
+
+/// Largest distance from a spread of `points` (up to 400) to the surface `mesh`.
+fn max_distance_to(points: &[[f64; 3]], mesh: &TriMesh) -> f64 {
+    let step = (points.len() / 400).max(1);
+    points
+        .iter()
+        .step_by(step)
+        .map(|&p| {
+            (0..mesh.face_count())
+                .map(|f| point_triangle_distance(p, mesh.corners(f)))
+                .fold(f64::MAX, f64::min)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Unit normals of the inner-wall vertices (0..n of the solid), from the inner wall's faces turned
+/// to face away from the axis: into the material.
+fn inner_normals(m: &TriMesh, n: usize) -> Vec<[f64; 3]> {
+    let mut acc = vec![[0.0f64; 3]; n];
+    for t in m.triangles.iter().filter(|t| t.iter().all(|&v| (v as usize) < n)) {
+        let [a, b, c] = t.map(|v| m.positions[v as usize]);
+        let (u, w) = ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
+        // The inner wall faces the axis; its reverse points into the wall.
+        let f = [-(u[1] * w[2] - u[2] * w[1]), -(u[2] * w[0] - u[0] * w[2]), -(u[0] * w[1] - u[1] * w[0])];
+        for &v in t {
+            for k in 0..3 {
+                acc[v as usize][k] += f[k];
+            }
+        }
+    }
+    acc.iter()
+        .map(|v| {
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            v.map(|c| c / l)
+        })
+        .collect()
+}
+
+/// Everything issues 2 and 10 ask of the result.
 fn assert_sound(surface: &TriMesh, lit: &Lithophane, params: &Params) {
     let m = &lit.mesh;
-    let n = surface.vertex_count();
     let edges = topology::edge_report(m);
     assert!(edges.boundary_edges.is_empty(), "{} boundary edges", edges.boundary_edges.len());
     assert!(edges.nonmanifold_edges.is_empty() && edges.misoriented_edges.is_empty());
     assert_eq!(topology::euler_characteristic(m), 0);
     assert!(m.signed_volume() > 0.0);
     assert!(intersect::self_intersections(m, 10).is_empty(), "self-intersecting");
-    let nr = lit.report.vertices_refined;
-    assert_eq!(m.vertex_count(), 2 * nr);
-    // The inner wall is the input surface: its vertices come first (refinement only adds points on it).
-    for i in 0..n {
-        let (p, q) = (m.positions[i], surface.positions[i]);
-        assert!((0..3).all(|k| (p[k] - q[k]).abs() < 1e-9));
-    }
-    // Every outer vertex is exactly d_i from its inner vertex; seam copies agree.
+    let nw = lit.report.vertices_wall;
+    assert_eq!(nw, lit.report.grid.cols * lit.report.grid.rows);
+    assert_eq!(m.vertex_count(), 2 * nw);
+    // The inner wall lies on the input surface.
+    let off = max_distance_to(&m.positions[..nw], surface);
+    assert!(off <= 0.01, "inner wall is {off} mm off the input surface");
+    // Each outer vertex is its mapped thickness from its inner vertex along the inner normal.
+    let normals = inner_normals(m, nw);
+    let mut along = vec![f64::NAN; nw];
     for (c, &v) in lit.inner_to_mesh.iter().enumerate() {
-        let (a, b) = (m.positions[v as usize], m.positions[v as usize + nr]);
-        let d = ((0..3).map(|k| (b[k] - a[k]).powi(2)).sum::<f64>()).sqrt();
-        assert!((d - lit.thickness[c]).abs() < 1e-6, "vertex {v}: {d} vs {}", lit.thickness[c]);
+        let v = v as usize;
+        let (a, b, n) = (m.positions[v], m.positions[v + nw], normals[v]);
+        along[v] = (0..3).map(|k| (b[k] - a[k]) * n[k]).sum::<f64>();
         assert!(lit.thickness[c] >= params.tmin - 1e-12 && lit.thickness[c] <= params.tmax + 1e-12);
+        if lit.report.poisson_vertices == 0 {
+            assert!(
+                (along[v] - lit.thickness[c]).abs() <= 0.02 * lit.thickness[c],
+                "vertex {v}: {} along the normal vs {}",
+                along[v],
+                lit.thickness[c]
+            );
+        }
     }
+    let w = &lit.report.wall_error;
+    assert!(w.samples > nw / 2 && w.unmeasured == 0, "{w:?}");
+    assert!(w.worst_relative <= w.bound_relative && w.bound_relative <= 0.02, "{w:?}");
     assert_eq!(lit.report.flipped_triangles, 0);
     assert!(lit.report.warnings.iter().all(|w| !w.contains("fixed-boundary")), "{:?}", lit.report.warnings);
     assert_eq!(lit.report.self_intersections, Some(0));
 }
 
-/// Vertex spacing coarser than any edge here: the tests see the input mesh unrefined.
+/// A coarse grid (2 mm) keeps these tests quick; the grid's size does not change what they check.
 fn unrefined() -> Params {
-    Params { spacing_mm: Some(100.0), ..Params::default() }
+    Params { spacing_mm: Some(2.0), ..Params::default() }
 }
 
 #[test]
@@ -73,7 +160,6 @@ fn shapes_become_closed_genus_one_solids() {
         ("twisted vase", twisted_vase()),
     ] {
         let lit = litho::generate(&s, &image, &params).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(lit.report.vertices_refined, s.vertex_count());
         assert_sound(&s, &lit, &params);
         let [lo, hi] = lit.report.thickness_range_mm;
         assert!(hi - lo > 0.5, "{name}: thickness barely varies ({lo}..{hi})");
@@ -102,14 +188,14 @@ fn photo_reads_right_way_round_from_the_front() {
     let params = unrefined();
     let lit = litho::generate(&s, &GrayImage { width: w, height: h, pixels }, &params).unwrap();
     let m = &lit.mesh;
-    let n = s.vertex_count();
+    let n = lit.report.vertices_wall;
     let thick = |v: usize| {
         let (a, b) = (m.positions[v], m.positions[v + n]);
         ((0..3).map(|k| (b[k] - a[k]).powi(2)).sum::<f64>()).sqrt()
     };
     let (mut left, mut right) = (0, 0);
     for v in 0..n {
-        let p = s.positions[v];
+        let p = m.positions[v];
         // Seen from +z, the viewer's left is −x.
         if p[2] > 20.0 && p[0] < -10.0 {
             assert!((thick(v) - params.tmin).abs() < 1e-6, "front-left vertex {v} is {} thick", thick(v));
@@ -130,8 +216,8 @@ fn photo_reads_right_way_round_from_the_front() {
         }
     }
     let lit = litho::generate(&s, &GrayImage { width: w, height: h, pixels }, &params).unwrap();
-    for (c, &v) in lit.inner_to_mesh.iter().enumerate() {
-        let y = s.positions[v as usize][1];
+    for (c, p) in lit.inner.positions.iter().enumerate() {
+        let y = p[1];
         if y > 70.0 {
             assert!((lit.thickness[c] - params.tmin).abs() < 1e-9);
         } else if y < 30.0 {
@@ -208,11 +294,11 @@ fn coarse_cad_cylinder_is_refined_to_the_mapped_pixel_size() {
     let [l, d] = lit.flat_size;
     let alpha = lit.cover.alpha;
     let mapped = (l * alpha) * (d * alpha);
-    let nv = lit.report.vertices_refined as f64;
-    assert!(nv >= 0.8 * mapped && nv <= 3.0 * mapped, "{nv} vertices for {mapped} mapped pixels");
+    let nv = lit.report.vertices_wall as f64;
+    assert!(nv >= 0.75 * mapped && nv <= 1.25 * mapped, "{nv} vertices for {mapped} mapped pixels");
     // New vertices lie on the input faces: between the polygon's inradius and its circumradius.
     let inr = r * (std::f64::consts::PI / 100.0).cos();
-    for p in &lit.mesh.positions[..lit.report.vertices_refined] {
+    for p in &lit.mesh.positions[..lit.report.vertices_wall] {
         let rr = (p[0] * p[0] + p[2] * p[2]).sqrt();
         assert!(rr >= inr - 1e-9 && rr <= r + 1e-9 && p[1] >= -1e-9 && p[1] <= h + 1e-9);
     }

@@ -40,10 +40,14 @@ pub struct Args {
     /// Fraction of light 1 mm of the material lets through, in (0, 1) (for beer-lambert).
     #[arg(long)]
     pub transmission_per_mm: Option<f64>,
-    /// Target vertex spacing in mm (default: about one vertex per mapped image pixel).
+    /// Target vertex spacing in mm (default: one vertex per mapped image pixel, no closer than
+    /// --min-spacing).
     #[arg(long)]
     pub spacing: Option<f64>,
-    /// Refuse surfaces (as read and after refinement) with more triangles than this.
+    /// Floor of the vertex spacing in mm: a photo with more pixels is area-averaged down to it.
+    #[arg(long, default_value_t = litho::DEFAULT_MIN_SPACING_MM)]
+    pub min_spacing: f64,
+    /// Refuse surfaces (as read, and output walls) with more triangles than this.
     #[arg(long, default_value_t = 4_000_000)]
     pub max_triangles: usize,
     /// Refuse images with more pixels than this (checked from the header, before decoding).
@@ -173,13 +177,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         + read_surface_seconds
         + read_image_seconds
         + write_seconds;
+    let w = &report.litho.wall_error;
     eprintln!(
-        "{}: {} triangles ({} read from {}, refined to {}), {:.2} s",
+        "{}: {} triangles ({} read from {}; grid {} × {} at {:.3} mm), wall error {:+.3}..{:+.3} mm \
+         (worst {:.2} %, bound {:.0} %), {:.2} s",
         args.out.display(),
         report.litho.faces_out,
         report.litho.faces_in,
         args.surface.display(),
-        report.litho.faces_refined,
+        report.litho.grid.cols,
+        report.litho.grid.rows,
+        report.litho.spacing_mm,
+        w.min_mm,
+        w.max_mm,
+        w.worst_relative * 100.0,
+        w.bound_relative * 100.0,
         total
     );
     if let Some(f) = &report.fidelity {
@@ -214,12 +226,16 @@ fn params_from(args: &Args) -> anyhow::Result<Params> {
             bail!("--spacing must be a positive length in mm, got {s}");
         }
     }
+    if !(args.min_spacing.is_finite() && args.min_spacing > 0.0) {
+        bail!("--min-spacing must be a positive length in mm, got {}", args.min_spacing);
+    }
     // `..Default` keeps fields this CLI does not set (they grow with the pipeline).
     let params = Params {
         tmin: args.tmin,
         tmax: args.tmax,
         curve,
         spacing_mm: args.spacing,
+        min_spacing_mm: args.min_spacing,
         max_triangles: args.max_triangles,
         ..Params::default()
     };

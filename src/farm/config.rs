@@ -155,14 +155,28 @@ pub struct GenerateDefaults {
     /// Fraction of light 1 mm of resin lets through (beer-lambert only), in (0, 1).
     #[serde(deserialize_with = "unit_fraction")]
     pub transmission_per_mm: f64,
-    /// Vertex spacing in mm; absent = about one vertex per mapped pixel.
+    /// Vertex spacing in mm; absent = one vertex per mapped pixel, no closer than `min_spacing_mm`.
     #[serde(default, deserialize_with = "optional_positive_mm")]
     pub spacing_mm: Option<f64>,
+    /// Floor of the vertex spacing in mm (finer photos are area-averaged down to it).
+    #[serde(default = "default_min_spacing_mm", deserialize_with = "positive_mm")]
+    pub min_spacing_mm: f64,
+}
+
+fn default_min_spacing_mm() -> f64 {
+    crate::litho::DEFAULT_MIN_SPACING_MM
 }
 
 impl Default for GenerateDefaults {
     fn default() -> Self {
-        Self { tmin: 1.0, tmax: 2.4, curve: CurveName::Linear, transmission_per_mm: 0.5, spacing_mm: None }
+        Self {
+            tmin: 1.0,
+            tmax: 2.4,
+            curve: CurveName::Linear,
+            transmission_per_mm: 0.5,
+            spacing_mm: None,
+            min_spacing_mm: default_min_spacing_mm(),
+        }
     }
 }
 
@@ -446,6 +460,8 @@ pub struct ResolvedJob {
     pub transmission_per_mm: f64,
     /// Vertex spacing, mm.
     pub spacing_mm: Option<f64>,
+    /// Floor of the vertex spacing, mm.
+    pub min_spacing_mm: f64,
     /// Required printer, if any.
     pub printer: Option<String>,
     /// Required material, if any.
@@ -473,6 +489,7 @@ impl ResolvedJob {
                 }
             },
             spacing_mm: self.spacing_mm,
+            min_spacing_mm: self.min_spacing_mm,
             max_triangles: limits.max_triangles,
             ..Default::default()
         }
@@ -538,6 +555,7 @@ impl JobSettings {
             curve: self.curve.unwrap_or(g.curve),
             transmission_per_mm: g.transmission_per_mm,
             spacing_mm: g.spacing_mm,
+            min_spacing_mm: g.min_spacing_mm,
             printer: self.printer.clone(),
             material: self.material.clone(),
             copies,

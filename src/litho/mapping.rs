@@ -48,6 +48,62 @@ pub fn sample_bilinear(image: &GrayImage, at: [f64; 2]) -> f64 {
     top * (1.0 - fy) + bottom * fy
 }
 
+/// Summed-area table of a grey image: box means over any pixel-space rectangle in O(1).
+///
+/// The table is bilinear between its knots, which is exact for an image constant on each pixel, so a
+/// box with fractional corners gets its exact area average.
+pub struct AreaMean {
+    width: usize,
+    height: usize,
+    /// (width + 1) × (height + 1) prefix sums, row-major.
+    sums: Vec<f64>,
+}
+
+impl AreaMean {
+    /// The table of `image`.
+    pub fn new(image: &GrayImage) -> Self {
+        let (w, h) = (image.width as usize, image.height as usize);
+        let mut sums = vec![0.0f64; (w + 1) * (h + 1)];
+        for y in 0..h {
+            let mut row = 0.0;
+            for x in 0..w {
+                row += image.pixels[y * w + x] as f64;
+                sums[(y + 1) * (w + 1) + x + 1] = sums[y * (w + 1) + x + 1] + row;
+            }
+        }
+        Self { width: w, height: h, sums }
+    }
+
+    /// Integral of the image over [0, x] × [0, y] (pixel units, clamped to the image).
+    fn integral(&self, x: f64, y: f64) -> f64 {
+        let x = x.clamp(0.0, self.width as f64);
+        let y = y.clamp(0.0, self.height as f64);
+        let (x0, y0) = (
+            (x.floor() as usize).min(self.width.saturating_sub(1)),
+            (y.floor() as usize).min(self.height.saturating_sub(1)),
+        );
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let s = |i: usize, j: usize| self.sums[j * (self.width + 1) + i];
+        let top = s(x0, y0) * (1.0 - fx) + s(x0 + 1, y0) * fx;
+        let bottom = s(x0, y0 + 1) * (1.0 - fx) + s(x0 + 1, y0 + 1) * fx;
+        top * (1.0 - fy) + bottom * fy
+    }
+
+    /// Mean grey over the box centred at `at` (pixel coordinates) with sides `size` pixels, the part
+    /// outside the image moved inside (a box is never averaged with nothing).
+    pub fn box_mean(&self, at: [f64; 2], size: [f64; 2]) -> f64 {
+        let (w, h) = (self.width as f64, self.height as f64);
+        let sx = size[0].clamp(1e-9, w);
+        let sy = size[1].clamp(1e-9, h);
+        let x0 = (at[0] - sx / 2.0).clamp(0.0, w - sx);
+        let y0 = (at[1] - sy / 2.0).clamp(0.0, h - sy);
+        let (x1, y1) = (x0 + sx, y0 + sy);
+        let sum =
+            self.integral(x1, y1) - self.integral(x0, y1) - self.integral(x1, y0) + self.integral(x0, y0);
+        sum / (sx * sy)
+    }
+}
+
 /// Grey → thickness with the image's grey range (`gmin`, `gmax`).
 #[derive(Clone, Copy, Debug)]
 pub struct ThicknessCurve {
@@ -138,6 +194,18 @@ mod tests {
         assert_eq!(sample_bilinear(&img, [1.0, 0.5]), 0.5);
         assert_eq!(sample_bilinear(&img, [1.25, 0.5]), 0.75);
         assert_eq!(sample_bilinear(&img, [9.0, 0.5]), 1.0);
+    }
+
+    #[test]
+    fn area_mean_is_the_exact_box_average() {
+        let img = GrayImage { width: 4, height: 2, pixels: vec![0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0] };
+        let a = AreaMean::new(&img);
+        // One whole pixel, then half of two pixels side by side, then everything.
+        assert!((a.box_mean([1.5, 0.5], [1.0, 1.0]) - 1.0).abs() < 1e-12);
+        assert!((a.box_mean([1.0, 0.5], [1.0, 1.0]) - 0.5).abs() < 1e-12);
+        assert!((a.box_mean([2.0, 1.0], [4.0, 2.0]) - 0.5).abs() < 1e-12);
+        // A box hanging over the left edge is moved inside: the left 2 × 2 block.
+        assert!((a.box_mean([0.0, 1.0], [2.0, 2.0]) - 0.75).abs() < 1e-12);
     }
 
     #[test]

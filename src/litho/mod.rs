@@ -4,6 +4,7 @@
 
 pub mod cut;
 pub mod flatten;
+pub mod grid;
 pub mod image;
 pub mod laplacian;
 pub mod mapping;
@@ -30,6 +31,9 @@ pub enum Curve {
     },
 }
 
+/// Default floor of the vertex spacing, mm.
+pub const DEFAULT_MIN_SPACING_MM: f64 = 0.2;
+
 /// Generation settings.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Params {
@@ -39,9 +43,13 @@ pub struct Params {
     pub tmax: f64,
     /// Grey-to-thickness curve.
     pub curve: Curve,
-    /// Target vertex spacing in mm; `None` means about one vertex per mapped image pixel.
+    /// Target vertex spacing in mm; `None` means one vertex per mapped image pixel, but no closer
+    /// than `min_spacing_mm`.
     pub spacing_mm: Option<f64>,
-    /// Refuse surfaces (after refinement) with more triangles than this.
+    /// Physical floor of the vertex spacing in mm: light scatters in a 1–2.4 mm wall, so finer
+    /// detail cannot show; a photo with more pixels is area-averaged down to this grid.
+    pub min_spacing_mm: f64,
+    /// Refuse surfaces (as read, and the output's walls) with more triangles than this.
     pub max_triangles: usize,
     /// Run the self-intersection test on the result (adds a `verify` stage).
     pub check_self_intersections: bool,
@@ -54,6 +62,7 @@ impl Default for Params {
             tmax: 2.4,
             curve: Curve::Linear,
             spacing_mm: None,
+            min_spacing_mm: DEFAULT_MIN_SPACING_MM,
             max_triangles: 4_000_000,
             check_self_intersections: true,
         }
@@ -89,9 +98,12 @@ pub enum LithoError {
     /// A linear solve failed.
     #[error("linear solve failed: {0}")]
     Solve(String),
-    /// Refinement failed (too many triangles for the spacing, or a bad spacing).
-    #[error(transparent)]
-    Refine(#[from] crate::mesh::refine::RefineError),
+    /// The built wall is not as thick as mapped, measured along the inner wall's normal.
+    #[error(
+        "the wall misses its mapped thickness by up to {:.1} % ({} of {} samples unmeasured), more than the bound of {:.1} %",
+        .0.worst_relative * 100.0, .0.unmeasured, .0.samples, .0.bound_relative * 100.0
+    )]
+    WallError(shell::WallError),
     /// Anything else.
     #[error("{0}")]
     Other(String),
@@ -103,13 +115,13 @@ pub enum LithoError {
 pub enum Stage {
     /// Topology check and axis orientation.
     Check,
-    /// Refinement to the mapped pixel spacing (§3.2).
-    Refine,
+    /// A coarser copy of a dense surface to flatten (§3.2 in reverse: the grid sets the output's size).
+    Simplify,
     /// Seam at the back (§3.3.1).
     Cut,
     /// Flattening (Eq. 3.1–3.5).
     Flatten,
-    /// Image mapping (Eq. 3.6–3.8).
+    /// The output grid lifted onto the surface, and image mapping (Eq. 3.6–3.8).
     Map,
     /// Outer wall and closing (Eq. 3.9–3.12).
     Shell,
@@ -122,7 +134,7 @@ impl Stage {
     pub fn name(self) -> &'static str {
         match self {
             Stage::Check => "check",
-            Stage::Refine => "refine",
+            Stage::Simplify => "simplify",
             Stage::Cut => "cut",
             Stage::Flatten => "flatten",
             Stage::Map => "map",
@@ -148,16 +160,28 @@ pub struct GenerateReport {
     pub vertices_in: usize,
     /// Faces of the input surface.
     pub faces_in: usize,
-    /// Vertices after refinement.
-    pub vertices_refined: usize,
-    /// Faces after refinement.
-    pub faces_refined: usize,
+    /// Vertices of the surface copy that was flattened (the input, or a simplified copy if dense).
+    pub vertices_flattened: usize,
+    /// Faces of the surface copy that was flattened.
+    pub faces_flattened: usize,
+    /// The output grid: vertices around and up one wall, and its flat cell.
+    pub grid: grid::GridSize,
+    /// Vertices of one wall (the grid lifted onto the surface).
+    pub vertices_wall: usize,
+    /// Faces of one wall.
+    pub faces_wall: usize,
     /// Vertices of the closed solid.
     pub vertices_out: usize,
     /// Faces of the closed solid.
     pub faces_out: usize,
-    /// Target vertex spacing used for refinement, mm.
+    /// Vertex spacing asked of the grid, mm: the mapped pixel, the floor, or `--spacing`.
     pub spacing_mm: f64,
+    /// Size of one mapped image pixel on the flat rectangle, mm.
+    pub pixel_mm: f64,
+    /// The spacing floor in force, mm.
+    pub min_spacing_mm: f64,
+    /// Image pixels averaged into one grid cell (1 when the photo is no finer than the grid).
+    pub pixels_per_cell: f64,
     /// Flat rectangle (L, D) in mm.
     pub flat_size_mm: [f64; 2],
     /// Mapped pixels per mm (Eq. 3.6).
@@ -170,6 +194,10 @@ pub struct GenerateReport {
     pub flipped_triangles: usize,
     /// Thickness range used, (min, max) in mm.
     pub thickness_range_mm: [f64; 2],
+    /// Outer vertices placed along the Poisson direction (Eq. 3.11) where the normal offset folded.
+    pub poisson_vertices: usize,
+    /// The wall measured along the inner normal against the mapped thickness.
+    pub wall_error: shell::WallError,
     /// Enclosed volume of the solid, mm³.
     pub volume_mm3: f64,
     /// Euler characteristic of the solid (0 for a lampshade).
@@ -186,9 +214,9 @@ pub struct GenerateReport {
 #[derive(Clone, Debug)]
 pub struct Lithophane {
     /// The closed outward-oriented solid, in the input's frame. Vertices 0..n are the inner wall
-    /// (the refined surface), n..2n the outer wall.
+    /// (the grid lifted onto the input surface), n..2n the outer wall.
     pub mesh: TriMesh,
-    /// The refined surface cut open at the seam (seam vertices duplicated), in the input's frame.
+    /// The inner wall cut open at the seam (seam column duplicated), in the input's frame.
     pub inner: TriMesh,
     /// Flat 2-D coordinates of each `inner` vertex (rectangle centred at 0, +x right, +y up), mm.
     pub flat: Vec<[f64; 2]>,
@@ -238,28 +266,18 @@ fn validate(params: &Params) -> Result<(), LithoError> {
             return bad(format!("transmission per mm must be between 0 and 1 (exclusive), got {t}"));
         }
     }
+    if !(params.min_spacing_mm.is_finite() && params.min_spacing_mm > 0.0) {
+        return bad(format!(
+            "the spacing floor must be a positive number of mm, got {}",
+            params.min_spacing_mm
+        ));
+    }
     if let Some(s) = params.spacing_mm {
         if !(s.is_finite() && s > 0.0) {
             return bad(format!("spacing must be a positive number of mm, got {s}"));
         }
     }
     Ok(())
-}
-
-/// Length of a closed loop in x–z (Eq. 3.2 on a whole loop).
-fn loop_length_xz(mesh: &TriMesh, lp: &[u32]) -> f64 {
-    (0..lp.len())
-        .map(|i| {
-            let a = mesh.positions[lp[i] as usize];
-            let b = mesh.positions[lp[(i + 1) % lp.len()] as usize];
-            ((b[0] - a[0]).powi(2) + (b[2] - a[2]).powi(2)).sqrt()
-        })
-        .sum()
-}
-
-/// §3.2 done here instead of in a remesher: split edges longer than the spacing, staying on the surface.
-fn refine_surface(mesh: &TriMesh, spacing_mm: f64, max_triangles: usize) -> Result<TriMesh, LithoError> {
-    Ok(crate::mesh::refine::refine_to_spacing(mesh, spacing_mm, max_triangles)?)
 }
 
 /// Loops of a checked band ordered (bottom, top) by centroid height.
@@ -272,6 +290,10 @@ fn bottom_top(mesh: &TriMesh, loops: [Vec<u32>; 2]) -> (Vec<u32>, Vec<u32>) {
         (b, a)
     }
 }
+
+/// Surfaces with more faces than this are flattened through a simplified copy: the flat map only
+/// has to be accurate at the grid's scale, and the paper's solves grow faster than linearly.
+pub const FLATTEN_MAX_FACES: usize = 150_000;
 
 /// Turn an open lampshade surface and a grey image into a closed lithophane shell.
 pub fn generate(surface: &TriMesh, image: &GrayImage, params: &Params) -> Result<Lithophane, LithoError> {
@@ -308,39 +330,33 @@ pub fn generate_with(
         warnings.push("surface normals pointed toward the axis; faces were flipped".into());
     }
 
-    stage(Stage::Refine, &mut times, Some(Stage::Check), &mut clock);
-    // Eq. 3.6 with L, D estimated before flattening: mean loop length, and the back seam's length.
-    let m0 = &oriented.mesh;
-    let l_est = (loop_length_xz(m0, &oriented.bottom) + loop_length_xz(m0, &oriented.top)) / 2.0;
-    let seam0 = cut::seam_path(m0, &oriented.bottom, &oriented.top)?;
-    let d_est: f64 = seam0
-        .windows(2)
-        .map(|w| {
-            let (a, b) = (m0.positions[w[0] as usize], m0.positions[w[1] as usize]);
-            ((b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt()
-        })
-        .sum();
-    if !(l_est > 0.0 && d_est > 0.0) {
-        return Err(LithoError::Degenerate("the surface has zero width or height".into()));
-    }
-    let alpha_est = (image.width as f64 / l_est).min(image.height as f64 / d_est);
-    let spacing = params.spacing_mm.unwrap_or(1.0 / alpha_est);
-    let refined = refine_surface(m0, spacing, params.max_triangles)?;
-    let unchanged = refined.vertex_count() == m0.vertex_count() && refined.triangles == m0.triangles;
-    let (bottom, top) = if unchanged {
-        (oriented.bottom.clone(), oriented.top.clone())
+    stage(Stage::Simplify, &mut times, Some(Stage::Check), &mut clock);
+    let simplified = if oriented.mesh.face_count() > FLATTEN_MAX_FACES {
+        crate::mesh::simplify::simplify_band(
+            &oriented.mesh,
+            [&oriented.bottom, &oriented.top],
+            FLATTEN_MAX_FACES,
+        )
     } else {
-        bottom_top(&refined, topology::check_lampshade(&refined)?)
+        None
+    };
+    let (m0, bottom, top) = match &simplified {
+        Some(s) => {
+            let (b, t) = bottom_top(&s.mesh, topology::check_lampshade(&s.mesh)?);
+            (&s.mesh, b, t)
+        }
+        None => (&oriented.mesh, oriented.bottom.clone(), oriented.top.clone()),
     };
 
-    stage(Stage::Cut, &mut times, Some(Stage::Refine), &mut clock);
-    let path = if unchanged { seam0 } else { cut::seam_path(&refined, &bottom, &top)? };
-    let cut = cut::cut_along(&refined, &path)?;
+    stage(Stage::Cut, &mut times, Some(Stage::Simplify), &mut clock);
+    let path = cut::seam_path(m0, &bottom, &top)?;
+    let cut = cut::cut_along(m0, &path)?;
 
     stage(Stage::Flatten, &mut times, Some(Stage::Cut), &mut clock);
-    let weights = laplacian::cotangent_weights(&refined);
-    let pattern = laplacian::Pattern::new(&weights, &refined.positions)?;
-    let (flat, system) = flatten::flatten(&cut, &refined, &weights, &pattern, &bottom, &top)?;
+    let weights = laplacian::cotangent_weights(m0);
+    let pattern = laplacian::Pattern::new(&weights, &m0.positions)?;
+    let (flat, system) = flatten::flatten(&cut, m0, &weights, &pattern, &bottom, &top)?;
+    drop(system);
     if flat.fallback {
         warnings.push(format!(
             "the paper's flattening inverted triangles; used a fixed-boundary harmonic map ({} inverted)",
@@ -351,43 +367,63 @@ pub fn generate_with(
     }
 
     stage(Stage::Map, &mut times, Some(Stage::Flatten), &mut clock);
+    // Eq. 3.6 on the flat rectangle; the grid follows the mapped pixels down to the physical floor.
     let cover = Cover::fit(image.width, image.height, flat.size);
+    let pixel_mm = cover.pixel_mm();
+    let spacing = params.spacing_mm.unwrap_or(pixel_mm.max(params.min_spacing_mm));
+    let grid = grid::GridSize::for_spacing(flat.size, spacing);
+    if grid.triangles() > params.max_triangles {
+        return Err(LithoError::TooLarge { triangles: grid.triangles(), limit: params.max_triangles });
+    }
+    let band = grid::lift(&cut.mesh, &flat.uv, flat.size, &grid)?;
+    drop(cut);
     let curve = mapping::ThicknessCurve::new(params, gmin, gmax);
-    let mut thickness = mapping::thickness_map(&flat.uv, image, &cover, &curve);
-    // The two copies of a seam vertex take one thickness, so the outer wall closes without a step.
-    for (&l, &r) in cut.left.iter().zip(&cut.right) {
-        let t = 0.5 * (thickness[l as usize] + thickness[r as usize]);
-        thickness[l as usize] = t;
-        thickness[r as usize] = t;
-    }
-    let mut surface_thickness = vec![0.0; refined.vertex_count()];
-    for (c, &o) in cut.original.iter().enumerate() {
-        surface_thickness[o as usize] = thickness[c];
-    }
+    let means = mapping::AreaMean::new(image);
+    // Each vertex takes the mean grey of its own cell (Eq. 3.7 over an area, then Eq. 3.8).
+    let cell_px = grid.cell_mm.map(|c| c * cover.alpha);
+    let thickness: Vec<f64> = (0..grid.vertices())
+        .map(|k| {
+            let (i, j) = (k % grid.cols, k / grid.cols);
+            curve.thickness(means.box_mean(cover.pixel(grid.flat(flat.size, i, j)), cell_px))
+        })
+        .collect();
+    drop(means);
 
     stage(Stage::Shell, &mut times, Some(Stage::Map), &mut clock);
-    let outer = shell::outer_wall(&refined, &surface_thickness, &system, &[&bottom, &top]);
-    drop(system);
-    if outer.normal_fallbacks > 0 {
+    let band_weights = laplacian::cotangent_weights(&band.mesh);
+    let band_pattern = laplacian::Pattern::new(&band_weights, &band.mesh.positions)?;
+    let mut rims = vec![false; band.mesh.vertex_count()];
+    for &v in band.bottom.iter().chain(&band.top) {
+        rims[v as usize] = true;
+    }
+    let band_system = laplacian::System::new(&band_weights, &band_pattern, rims)?;
+    let outer = shell::outer_wall(&band.mesh, &thickness, &band_system, &[&band.bottom, &band.top]);
+    drop(band_system);
+    if outer.poisson_vertices > 0 {
         warnings.push(format!(
-            "{} outer vertices used the surface normal because the reconstructed direction leaned inward",
-            outer.normal_fallbacks
+            "{} outer vertices follow the Poisson direction (Eq. 3.11) where the normal offset would fold",
+            outer.poisson_vertices
         ));
     }
+    let wall_error = shell::wall_error(&band.mesh, &outer, &thickness, &grid);
+    if wall_error.unmeasured > 0 || wall_error.worst_relative > wall_error.bound_relative {
+        return Err(LithoError::WallError(wall_error));
+    }
     // The loops follow the faces' orientation, so consecutive loop vertices are the boundary edges a→b.
-    let boundary: Vec<[u32; 2]> = [&bottom, &top]
+    let boundary: Vec<[u32; 2]> = [&band.bottom, &band.top]
         .iter()
         .flat_map(|lp| (0..lp.len()).map(move |i| [lp[i], lp[(i + 1) % lp.len()]]))
         .collect();
-    let mut solid = shell::close(&refined, &outer.positions, &boundary);
+    let mut solid = shell::close(&band.mesh, &outer.positions, &boundary);
     let turn = oriented.turn;
     for p in &mut solid.positions {
         *p = turn.invert(*p);
     }
-    let mut inner = cut.mesh.clone();
+    let (mut inner, flat_uv, inner_to_mesh) = grid::opened(&band.mesh, flat.size, &grid);
     for p in &mut inner.positions {
         *p = turn.invert(*p);
     }
+    let inner_thickness: Vec<f64> = inner_to_mesh.iter().map(|&v| thickness[v as usize]).collect();
 
     stage(Stage::Verify, &mut times, Some(Stage::Shell), &mut clock);
     let edges = topology::edge_report(&solid);
@@ -420,29 +456,36 @@ pub fn generate_with(
     let report = GenerateReport {
         vertices_in: surface.vertex_count(),
         faces_in: surface.face_count(),
-        vertices_refined: refined.vertex_count(),
-        faces_refined: refined.face_count(),
+        vertices_flattened: m0.vertex_count(),
+        faces_flattened: m0.face_count(),
+        grid,
+        vertices_wall: band.mesh.vertex_count(),
+        faces_wall: band.mesh.face_count(),
         vertices_out: solid.vertex_count(),
         faces_out: solid.face_count(),
         spacing_mm: spacing,
+        pixel_mm,
+        min_spacing_mm: params.min_spacing_mm,
+        pixels_per_cell: (cell_px[0] * cell_px[1]).max(1.0),
         flat_size_mm: flat.size,
         pixels_per_mm: cover.alpha,
-        seam_vertices: cut.left.len(),
+        seam_vertices: grid.rows,
         distortion: flat.distortion,
         flipped_triangles: flat.flipped,
         thickness_range_mm: [tlo, thi],
+        poisson_vertices: outer.poisson_vertices,
+        wall_error,
         volume_mm3: volume,
         euler_characteristic: euler,
         self_intersections,
         warnings,
         stage_seconds: times,
     };
-    let inner_to_mesh = cut.original.clone();
     Ok(Lithophane {
         mesh: solid,
         inner,
-        flat: flat.uv,
-        thickness,
+        flat: flat_uv,
+        thickness: inner_thickness,
         inner_to_mesh,
         flat_size: flat.size,
         cover,

@@ -24,52 +24,197 @@ pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
     n
 }
 
-/// The outer wall's positions and how many offset directions needed the normal instead of Eq. 3.11.
+/// The outer wall's positions and how they were placed.
 #[derive(Clone, Debug)]
 pub struct OuterWall {
-    /// One outer vertex per surface vertex, exactly `thickness[i]` from it.
+    /// One outer vertex per surface vertex, `thickness[i]` from it along its normal.
     pub positions: Vec<[f64; 3]>,
-    /// Vertices whose reconstructed direction e pointed too far from the normal (replaced by it).
-    pub normal_fallbacks: usize,
+    /// Offset direction of each vertex (unit, or scaled so its normal component is 1).
+    pub directions: Vec<[f64; 3]>,
+    /// Vertices placed along the Poisson direction of Eq. 3.11 because the straight normal offset
+    /// folded a face there.
+    pub poisson_vertices: usize,
 }
+
+/// The reconstructed direction may lean at most this far from the normal (cos 60°): past it, the
+/// 1/(e·n) stretch that keeps the wall's normal thickness would grow without bound.
+const MIN_LEAN_COS: f64 = 0.5;
+/// An outer face whose area (projected on the inner face's normal) shrinks below this fraction of
+/// the inner face's, or turns over, counts as folded.
+const FOLD_AREA_RATIO: f64 = 0.05;
 
 /// Eq. 3.9–3.12 on the uncut `surface`. `system` is its Laplacian with the top and bottom loops fixed.
 ///
-/// Offsetting each triangle along its normal keeps its gradients (a translation), so the Poisson
-/// right-hand side of Eq. 3.9 is L·x0 and the unknown displacement u = x − x0 solves L u = 0 with the
-/// rim values of Eq. 3.10 (here every rim vertex, not only odd ones, so one factorisation also serves
-/// the flattening). Eq. 3.12 then places each vertex at d_i along e = u normalised.
+/// The wall is measured along the inner wall's normal, so each outer vertex goes `thickness[i]` along
+/// its vertex normal. That straight offset can only cross itself where the surface curves tighter
+/// than the wall is thick; there (the faces it would fold, and their corners) the direction is the
+/// paper's Poisson one instead: offsetting each triangle along its normal keeps its gradients (a
+/// translation), so the right-hand side of Eq. 3.9 is L·x0 and u = x − x0 solves L u = 0 with the rim
+/// values of Eq. 3.10, a smooth field that cannot fold. Its unit direction ê (Eq. 3.11) is stretched
+/// by 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
 pub fn outer_wall(surface: &TriMesh, thickness: &[f64], system: &System, rims: &[&[u32]]) -> OuterWall {
     let n = surface.positions.len();
     let normals = vertex_normals(surface);
-    let mut cols = vec![vec![0.0; n]; 3];
-    for rim in rims {
-        for &v in *rim {
-            for (k, col) in cols.iter_mut().enumerate() {
-                col[v as usize] = normals[v as usize][k] * thickness[v as usize];
-                // Eq. 3.10
+    let offset = |dirs: &[[f64; 3]]| -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|i| {
+                let p = surface.positions[i];
+                [0, 1, 2].map(|k| p[k] + dirs[i][k] * thickness[i])
+            })
+            .collect()
+    };
+    let mut directions = normals.clone();
+    let straight = offset(&directions);
+    let mut folded = vec![false; n];
+    for t in &surface.triangles {
+        let [a, b, c] = t.map(|v| surface.positions[v as usize]);
+        let [p, q, r] = t.map(|v| straight[v as usize]);
+        let inner = cross(sub(b, a), sub(c, a));
+        let outer = cross(sub(q, p), sub(r, p));
+        if dot(inner, outer) <= FOLD_AREA_RATIO * dot(inner, inner) {
+            for &v in t {
+                folded[v as usize] = true;
             }
         }
     }
-    let u = system.solve(&cols, None);
-    let mut normal_fallbacks = 0;
-    let positions = (0..n)
-        .map(|i| {
+    let mut poisson_vertices = 0;
+    if folded.iter().any(|&f| f) {
+        let mut cols = vec![vec![0.0; n]; 3];
+        for rim in rims {
+            for &v in *rim {
+                for (k, col) in cols.iter_mut().enumerate() {
+                    col[v as usize] = normals[v as usize][k] * thickness[v as usize];
+                    // Eq. 3.10
+                }
+            }
+        }
+        let u = system.solve(&cols, None);
+        for i in (0..n).filter(|&i| folded[i]) {
             let e = [u[0][i], u[1][i], u[2][i]]; // Eq. 3.11
-            let nn = normals[i];
             let el = norm(e);
-            // The reconstructed direction must lean outward; else fall back to the normal.
-            let dir = if el > 1e-12 && dot(e, nn) > 0.5 * el {
-                e.map(|c| c / el)
-            } else {
-                normal_fallbacks += 1;
-                nn
-            };
-            let p = surface.positions[i];
-            [0, 1, 2].map(|k| p[k] + dir[k] * thickness[i]) // Eq. 3.12 with e normalised
+            let lean = if el > 1e-12 { dot(e, normals[i]) / el } else { 0.0 };
+            if lean >= MIN_LEAN_COS {
+                directions[i] = e.map(|c| c / el / lean);
+                poisson_vertices += 1;
+            }
+        }
+    }
+    let positions = if poisson_vertices > 0 { offset(&directions) } else { straight };
+    OuterWall { positions, directions, poisson_vertices }
+}
+
+/// The ray x + t·d (t ≥ 0) against triangle (a, b, c): the t of the hit, with a little slack at the
+/// edges so a ray through a shared vertex or edge is not lost between two faces.
+fn ray_hit(x: [f64; 3], d: [f64; 3], tri: [[f64; 3]; 3]) -> Option<f64> {
+    let [a, b, c] = tri;
+    let (e1, e2) = (sub(b, a), sub(c, a));
+    let pv = cross(d, e2);
+    let det = dot(e1, pv);
+    if det.abs() < 1e-300 {
+        return None;
+    }
+    let tv = sub(x, a);
+    let u = dot(tv, pv) / det;
+    let qv = cross(tv, e1);
+    let v = dot(d, qv) / det;
+    const SLACK: f64 = 1e-9;
+    if u < -SLACK || v < -SLACK || u + v > 1.0 + SLACK {
+        return None;
+    }
+    let t = dot(e2, qv) / det;
+    (t >= 0.0).then_some(t)
+}
+
+/// How far the built wall, measured along the inner wall's normal, is from the mapped thickness.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct WallError {
+    /// Inner-wall vertices measured (those more than `rim_margin_mm` from both rims).
+    pub samples: usize,
+    /// Samples whose normal ray found no outer wall nearby.
+    pub unmeasured: usize,
+    /// Measured minus target, mm: smallest.
+    pub min_mm: f64,
+    /// Measured minus target, mm: 1st percentile.
+    pub p1_mm: f64,
+    /// Measured minus target, mm: 99th percentile.
+    pub p99_mm: f64,
+    /// Measured minus target, mm: largest.
+    pub max_mm: f64,
+    /// Largest |measured − target| / target.
+    pub worst_relative: f64,
+    /// The build fails when `worst_relative` exceeds this (or a sample is unmeasured).
+    pub bound_relative: f64,
+    /// Samples closer than this to a rim are not counted (the rim strip closes the wall there).
+    pub rim_margin_mm: f64,
+}
+
+/// The wall error bound: 2 % of the mapped thickness.
+pub const WALL_ERROR_BOUND: f64 = 0.02;
+/// Rim margin of the wall measurement, mm.
+pub const RIM_MARGIN_MM: f64 = 1.0;
+
+/// Measure the wall of a grid band: from each inner vertex along its normal to the first outer face
+/// in the grid cells around it (enough cells to reach as far as its offset leans).
+pub fn wall_error(
+    band: &TriMesh,
+    outer: &OuterWall,
+    thickness: &[f64],
+    grid: &super::grid::GridSize,
+) -> WallError {
+    use rayon::prelude::*;
+    let normals = vertex_normals(band);
+    let (cols, rows) = (grid.cols, grid.rows);
+    let margin_rows = (RIM_MARGIN_MM / grid.cell_mm[1]).floor() as usize + 1;
+    let cell = grid.cell_mm[0].min(grid.cell_mm[1]);
+    let measured: Vec<Option<(f64, f64)>> = (margin_rows..rows.saturating_sub(margin_rows))
+        .into_par_iter()
+        .flat_map_iter(|j| (0..cols).map(move |i| (i, j)))
+        .map(|(i, j)| {
+            let v = grid.index(i, j) as usize;
+            let (x, nv, d) = (band.positions[v], normals[v], thickness[v]);
+            let dir = outer.directions[v];
+            let along = dot(dir, nv);
+            let lateral = norm(sub(dir, nv.map(|c| c * along))) * d;
+            let r = ((lateral / cell).ceil() as usize + 1).min(cols / 2).min(12);
+            let mut best: Option<f64> = None;
+            for jj in j.saturating_sub(r)..(j + r).min(rows - 1) {
+                for di in 0..=2 * r {
+                    let ii = (i + cols * 2 + di - r) % cols;
+                    let f0 = 2 * (jj * cols + ii);
+                    for f in [f0, f0 + 1] {
+                        let tri = band.triangles[f].map(|w| outer.positions[w as usize]);
+                        if let Some(t) = ray_hit(x, nv, tri) {
+                            best = Some(best.map_or(t, |b: f64| b.min(t)));
+                        }
+                    }
+                }
+            }
+            best.map(|t| (t - d, (t - d).abs() / d))
         })
         .collect();
-    OuterWall { positions, normal_fallbacks }
+    let samples = measured.len();
+    let unmeasured = measured.iter().filter(|m| m.is_none()).count();
+    let mut err: Vec<f64> = measured.iter().flatten().map(|m| m.0).collect();
+    let worst_relative = measured.iter().flatten().map(|m| m.1).fold(0.0, f64::max);
+    let mut at = |p: f64| {
+        if err.is_empty() {
+            return 0.0;
+        }
+        let k = ((err.len() - 1) as f64 * p).round() as usize;
+        *err.select_nth_unstable_by(k, f64::total_cmp).1
+    };
+    let (min_mm, p1_mm, p99_mm, max_mm) = (at(0.0), at(0.01), at(0.99), at(1.0));
+    WallError {
+        samples,
+        unmeasured,
+        min_mm,
+        p1_mm,
+        p99_mm,
+        max_mm,
+        worst_relative,
+        bound_relative: WALL_ERROR_BOUND,
+        rim_margin_mm: RIM_MARGIN_MM,
+    }
 }
 
 /// The closed solid: inner wall (surface reversed, facing the axis), outer wall, and rim strips joining

@@ -4,6 +4,7 @@ pub mod intersect;
 pub mod io;
 pub mod refine;
 pub mod shapes;
+pub mod simplify;
 pub mod topology;
 
 /// An indexed triangle mesh in millimetres, f64 positions, counter-clockwise faces.

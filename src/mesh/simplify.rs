@@ -1,0 +1,158 @@
+//! A coarser copy of a dense open band, for flattening: vertex clustering that keeps both rims.
+//!
+//! Interior vertices are grouped by a cubic grid, rim vertices by arc length along their own loop
+//! (so a rim stays a rim), and each group is replaced by one of its own vertices: the copy's
+//! vertices are input vertices and its faces chords of the input, close to it where the surface is
+//! smooth at the cell's scale. A copy that is not a clean band (clustering can pinch a thin part) is
+//! refused and a finer cell tried.
+
+use super::{topology, TriMesh};
+use rayon::prelude::*;
+
+/// The simplified copy.
+#[derive(Clone, Debug)]
+pub struct Simplified {
+    /// The copy: an oriented band with two boundary loops.
+    pub mesh: TriMesh,
+    /// Cluster cell size used, mm.
+    pub cell_mm: f64,
+}
+
+/// Rim clusters have this bit set, interior ones not.
+const RIM: u64 = 1 << 63;
+
+fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<TriMesh> {
+    let n = mesh.vertex_count();
+    let (lo, _) = mesh.bounds()?;
+    let mut key = vec![0u64; n];
+    key.par_iter_mut().zip(&mesh.positions).for_each(|(k, p)| {
+        let c = [0, 1, 2].map(|d| (((p[d] - lo[d]) / cell).floor().max(0.0) as u64).min((1 << 20) - 1));
+        *k = (c[0] << 40) | (c[1] << 20) | c[2];
+    });
+    for (l, rim) in rims.iter().enumerate() {
+        let mut run = 0.0;
+        let mut chunk = 0u64;
+        for (i, &v) in rim.iter().enumerate() {
+            if i > 0 {
+                let (a, b) = (mesh.positions[rim[i - 1] as usize], mesh.positions[v as usize]);
+                run += ((0..3).map(|d| (a[d] - b[d]).powi(2)).sum::<f64>()).sqrt();
+                if run >= cell {
+                    run = 0.0;
+                    chunk += 1;
+                }
+            }
+            key[v as usize] = RIM | ((l as u64) << 62) | chunk;
+        }
+    }
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    order.par_sort_unstable_by_key(|&v| key[v as usize]);
+    // Cluster id per vertex, and one representative per cluster: the member nearest the mean
+    // (interior), or the first along the loop (rim, any member lies on the rim).
+    let mut cluster = vec![0u32; n];
+    let mut rep: Vec<u32> = Vec::new();
+    let mut s = 0;
+    while s < n {
+        let mut e = s + 1;
+        while e < n && key[order[e] as usize] == key[order[s] as usize] {
+            e += 1;
+        }
+        let members = &order[s..e];
+        let id = rep.len() as u32;
+        let mut mean = [0.0; 3];
+        for &v in members {
+            cluster[v as usize] = id;
+            for d in 0..3 {
+                mean[d] += mesh.positions[v as usize][d] / members.len() as f64;
+            }
+        }
+        let best = if key[members[0] as usize] & RIM != 0 {
+            members[0]
+        } else {
+            let d2 = |v: u32| (0..3).map(|d| (mesh.positions[v as usize][d] - mean[d]).powi(2)).sum::<f64>();
+            members.iter().copied().min_by(|&a, &b| d2(a).total_cmp(&d2(b))).unwrap_or(members[0])
+        };
+        rep.push(best);
+        s = e;
+    }
+    let mut faces: Vec<[u32; 3]> = mesh
+        .triangles
+        .par_iter()
+        .map(|t| t.map(|v| cluster[v as usize]))
+        .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
+        .collect();
+    // A face collapsed onto another one (same three clusters) is dropped: keep one of each set.
+    let canon = |t: &[u32; 3]| {
+        let mut s = *t;
+        s.sort_unstable();
+        s
+    };
+    faces.par_sort_unstable_by_key(canon);
+    faces.dedup_by(|a, b| canon(a) == canon(b));
+    // Compact to the clusters still used.
+    let mut new_id = vec![u32::MAX; rep.len()];
+    let mut positions = Vec::new();
+    for t in &mut faces {
+        for c in t.iter_mut() {
+            if new_id[*c as usize] == u32::MAX {
+                new_id[*c as usize] = positions.len() as u32;
+                positions.push(mesh.positions[rep[*c as usize] as usize]);
+            }
+            *c = new_id[*c as usize];
+        }
+    }
+    let copy = TriMesh::new(positions, faces);
+    let sound = topology::check_lampshade(&copy).is_ok()
+        && topology::euler_characteristic(&copy) == 0
+        && topology::face_components(&copy) == 1;
+    sound.then_some(copy)
+}
+
+/// A copy of the band `mesh` (rims `rims`) with about `target_faces` faces, or `None` when it has
+/// no more than that already or no clustering down to a quarter of the first cell gave a clean band.
+pub fn simplify_band(mesh: &TriMesh, rims: [&[u32]; 2], target_faces: usize) -> Option<Simplified> {
+    if mesh.face_count() <= target_faces || target_faces < 8 {
+        return None;
+    }
+    let area: f64 = (0..mesh.face_count())
+        .into_par_iter()
+        .map(|f| {
+            let [a, b, c] = mesh.corners(f);
+            let (u, v) = ([0, 1, 2].map(|d| b[d] - a[d]), [0, 1, 2].map(|d| c[d] - a[d]));
+            let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+        })
+        .sum();
+    // About one cluster per cell² of surface, two faces per cluster.
+    let first = (2.0 * area / target_faces as f64).sqrt();
+    [1.0, 0.5, 0.25].iter().find_map(|&f| {
+        let cell = first * f;
+        cluster_once(mesh, rims, cell).map(|mesh| Simplified { mesh, cell_mm: cell })
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::shapes;
+
+    #[test]
+    fn a_dense_cylinder_becomes_a_coarser_band_on_its_own_vertices() {
+        let m = shapes::cylinder(30.0, 40.0, 400, 150);
+        let [a, b] = topology::check_lampshade(&m).unwrap();
+        let s = simplify_band(&m, [&a, &b], 20_000).expect("a clean band");
+        let f = s.mesh.face_count();
+        assert!(f < m.face_count() / 2 && f > 5_000, "{f} faces");
+        assert_eq!(topology::euler_characteristic(&s.mesh), 0);
+        // Every vertex of the copy is an input vertex: on the cylinder.
+        for p in &s.mesh.positions {
+            assert!(((p[0] * p[0] + p[2] * p[2]).sqrt() - 30.0).abs() < 1e-9);
+        }
+        // The rims stay at the rims' heights.
+        let [ra, rb] = topology::check_lampshade(&s.mesh).unwrap();
+        for lp in [ra, rb] {
+            let y = s.mesh.positions[lp[0] as usize][1];
+            assert!(y.abs() < 1e-9 || (y - 40.0).abs() < 1e-9);
+            assert!(lp.iter().all(|&v| (s.mesh.positions[v as usize][1] - y).abs() < 1e-9));
+        }
+    }
+}
