@@ -4,6 +4,10 @@ use lampshade::litho::image::GrayImage;
 use lampshade::litho::{self, Curve, Lithophane, Params};
 use lampshade::mesh::{intersect, shapes, topology, TriMesh};
 
+#[path = "geometry/mod.rs"]
+mod geometry;
+use geometry::max_distance_to;
+
 /// A smooth synthetic photo: a radial blob plus a diagonal ramp.
 fn photo(w: u32, h: u32) -> GrayImage {
     let mut pixels = Vec::with_capacity((w * h) as usize);
@@ -26,59 +30,6 @@ fn twisted_vase() -> TriMesh {
         p[2] *= s;
     }
     m
-}
-
-/// Distance from `p` to triangle `t` (Ericson's closest-point regions).
-fn point_triangle_distance(p: [f64; 3], t: [[f64; 3]; 3]) -> f64 {
-    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let [a, b, c] = t;
-    let (ab, ac, ap) = (sub(b, a), sub(c, a), sub(p, a));
-    let (d1, d2) = (dot(ab, ap), dot(ac, ap));
-    let at = |q: [f64; 3]| dot(sub(p, q), sub(p, q)).sqrt();
-    let lerp = |x: [f64; 3], y: [f64; 3], s: f64| [x[0] + s * y[0], x[1] + s * y[1], x[2] + s * y[2]];
-    if d1 <= 0.0 && d2 <= 0.0 {
-        return at(a);
-    }
-    let bp = sub(p, b);
-    let (d3, d4) = (dot(ab, bp), dot(ac, bp));
-    if d3 >= 0.0 && d4 <= d3 {
-        return at(b);
-    }
-    let vc = d1 * d4 - d3 * d2;
-    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
-        return at(lerp(a, ab, d1 / (d1 - d3)));
-    }
-    let cp = sub(p, c);
-    let (d5, d6) = (dot(ab, cp), dot(ac, cp));
-    if d6 >= 0.0 && d5 <= d6 {
-        return at(c);
-    }
-    let vb = d5 * d2 - d1 * d6;
-    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
-        return at(lerp(a, ac, d2 / (d2 - d6)));
-    }
-    let va = d3 * d6 - d5 * d4;
-    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
-        return at(lerp(b, sub(c, b), (d4 - d3) / ((d4 - d3) + (d5 - d6))));
-    }
-    let den = 1.0 / (va + vb + vc);
-    let (v, w) = (vb * den, vc * den);
-    at([a[0] + ab[0] * v + ac[0] * w, a[1] + ab[1] * v + ac[1] * w, a[2] + ab[2] * v + ac[2] * w])
-}
-
-/// Largest distance from a spread of `points` (up to 400) to the surface `mesh`.
-fn max_distance_to(points: &[[f64; 3]], mesh: &TriMesh) -> f64 {
-    let step = (points.len() / 400).max(1);
-    points
-        .iter()
-        .step_by(step)
-        .map(|&p| {
-            (0..mesh.face_count())
-                .map(|f| point_triangle_distance(p, mesh.corners(f)))
-                .fold(f64::MAX, f64::min)
-        })
-        .fold(0.0, f64::max)
 }
 
 /// Unit normals of the inner-wall vertices (0..n of the solid), from the inner wall's faces turned
