@@ -275,7 +275,7 @@ fn the_twisted_shade_previews_about_as_well_as_the_cylinder() {
         );
         let out = d.path().join(format!("{shape}-out.stl"));
         let preview = d.path().join(format!("{shape}.png"));
-        let report = generate(&shade, &photo, &out, &["--preview".as_ref(), preview.to_str().unwrap()]);
+        let report = generate(&shade, &photo, &out, &["--preview", preview.to_str().unwrap()]);
         ssim.push(report["fidelity"]["ssim"].as_f64().expect("the report carries the score"));
     }
     assert!(ssim[1] >= ssim[0] - 0.03, "freeform ssim {} vs cylinder {}", ssim[1], ssim[0]);

@@ -72,7 +72,7 @@ pub fn lift(cut: &TriMesh, uv: &[[f64; 2]], size: [f64; 2], grid: &GridSize) -> 
     for (f, t) in cut.triangles.iter().enumerate() {
         let [a, b, c] = t.map(|v| uv[v as usize]);
         let det = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
-        if !(det.abs() > 1e-300) || !det.is_finite() {
+        if det.abs() <= 1e-300 || !det.is_finite() {
             continue;
         }
         let lo = [a[0].min(b[0]).min(c[0]), a[1].min(b[1]).min(c[1])];

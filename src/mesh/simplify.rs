@@ -61,8 +61,8 @@ fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<TriMesh>
         let mut mean = [0.0; 3];
         for &v in members {
             cluster[v as usize] = id;
-            for d in 0..3 {
-                mean[d] += mesh.positions[v as usize][d] / members.len() as f64;
+            for (m, x) in mean.iter_mut().zip(mesh.positions[v as usize]) {
+                *m += x / members.len() as f64;
             }
         }
         let best = if key[members[0] as usize] & RIM != 0 {
