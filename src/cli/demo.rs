@@ -8,6 +8,9 @@ use crate::farm::pipeline::RealPipeline;
 use crate::farm::printers::real_drivers;
 use crate::farm::scheduler::{Control, Farm};
 use crate::farm::spool::{read_records, JobState};
+use crate::printer::chitu::mock::{ChituMock, ChituMockOptions};
+use crate::printer::direct::framebuffer::FbGeometry;
+use crate::printer::direct::mock::{BoardOptions, MockBoard};
 use crate::printer::lampshade::mock::{MockOptions, MockPrinter};
 use anyhow::Context;
 use std::path::PathBuf;
@@ -16,6 +19,10 @@ use std::time::{Duration, Instant};
 
 /// The printer profile the demo's mock printer and slicer use.
 const DEMO_PRINTER: &str = "saturn3-ultra";
+
+/// The profile for `--driver direct`: a 4K panel, since the host writes every mask to the
+/// (file-backed) framebuffer itself and a 12K frame is 59 MB a layer.
+const DEMO_DIRECT_PRINTER: &str = "generic-4k";
 
 /// The sample photo (public domain, see assets/README.md).
 const SAMPLE_PHOTO: &[u8] = include_bytes!("../../assets/astronaut.jpg");
@@ -32,6 +39,38 @@ pub struct Args {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 300)]
     pub timeout: u64,
+    /// Which kind of printer to mock: lampshade (framed protocol), chitu (a ChiTu board printing
+    /// from its USB drive) or direct (a Marlin board behind a file-backed 12K framebuffer).
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct"])]
+    pub driver: String,
+}
+
+/// The demo's mock printer, whichever back end it stands for.
+enum DemoPrinter {
+    Lampshade(MockPrinter),
+    Chitu(ChituMock, Arc<std::sync::atomic::AtomicBool>),
+    Direct(MockBoard),
+}
+
+impl DemoPrinter {
+    fn layers_executed(&self) -> usize {
+        match self {
+            DemoPrinter::Lampshade(m) => m.journal().len(),
+            DemoPrinter::Chitu(m, _) => m.journal().len(),
+            DemoPrinter::Direct(m) => m.journal().len(),
+        }
+    }
+
+    fn stop(&mut self) {
+        match self {
+            DemoPrinter::Lampshade(m) => m.stop(),
+            DemoPrinter::Chitu(m, watching) => {
+                watching.store(false, std::sync::atomic::Ordering::Relaxed);
+                m.stop()
+            }
+            DemoPrinter::Direct(m) => m.stop(),
+        }
+    }
 }
 
 /// Run `lampshade demo`.
@@ -47,13 +86,69 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let root = dir.join("spool");
     let link = dir.join("printer0");
     let journal = dir.join("printer0-journal.jsonl");
-    let mut opts = MockOptions::new(&link);
     let profiles = crate::slice::profile::Profiles::builtin();
-    opts.model = mock_model(DEMO_PRINTER, profiles.printer(DEMO_PRINTER)?);
-    opts.time_scale = args.time_scale;
-    opts.journal = Some(journal.clone());
-    let mut printer = MockPrinter::spawn(opts).context("starting the mock printer")?;
-    println!("mock printer ({DEMO_PRINTER}, time scale {}) on {}", args.time_scale, link.display());
+    let demo_printer = if args.driver == "direct" { DEMO_DIRECT_PRINTER } else { DEMO_PRINTER };
+    let model = mock_model(demo_printer, profiles.printer(demo_printer)?);
+    // The `[[printer]]` entry naming the mock, by back end.
+    let (mut printer, printer_cfg) = match args.driver.as_str() {
+        "chitu" => {
+            let storage = dir.join("usb");
+            std::fs::create_dir_all(&storage)?;
+            let mut o = ChituMockOptions::new(&link, &storage);
+            o.time_scale = args.time_scale;
+            o.journal = Some(journal.clone());
+            let m = ChituMock::spawn(o).context("starting the mock ChiTu board")?;
+            // The board re-reads its drive when re-attached: the driver's `storage_reattach` asks
+            // for it with a marker file, as a real host would re-bind the mass-storage gadget.
+            let marker = dir.join("reattach-request");
+            let watching = Arc::new(std::sync::atomic::AtomicBool::new(true));
+            let (w, mk, reattach) = (watching.clone(), marker.clone(), m.reattach_handle());
+            std::thread::spawn(move || {
+                while w.load(std::sync::atomic::Ordering::Relaxed) {
+                    if std::fs::remove_file(&mk).is_ok() {
+                        reattach();
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            });
+            let cfg = format!(
+                "driver = \"chitu-serial\"\nport = {link:?}\nbaud = 115200\nstorage = {storage:?}\nstorage_reattach = \"touch {}\"\ntime_scale = {}\n",
+                marker.display(),
+                args.time_scale
+            );
+            (DemoPrinter::Chitu(m, watching), cfg)
+        }
+        "direct" => {
+            let fb = dir.join("fb0");
+            let geometry = format!("{}x{}x24", model.resolution.0 / 3, model.resolution.1);
+            let mut o = BoardOptions::new(&link);
+            o.time_scale = args.time_scale;
+            o.journal = Some(journal.clone());
+            o.framebuffer = Some(fb.clone());
+            o.fb_geometry = Some(FbGeometry::parse(&geometry).map_err(|e| anyhow::anyhow!("{e}"))?);
+            o.panel = model.resolution;
+            let m = MockBoard::spawn(o).context("starting the mock direct-drive board")?;
+            let cfg = format!(
+                "driver = \"direct\"\nport = {link:?}\nbaud = 250000\nframebuffer = {fb:?}\nfb_geometry = \"{geometry}\"\ntime_scale = {}\n",
+                args.time_scale
+            );
+            (DemoPrinter::Direct(m), cfg)
+        }
+        _ => {
+            let mut opts = MockOptions::new(&link);
+            opts.model = model.clone();
+            opts.time_scale = args.time_scale;
+            opts.journal = Some(journal.clone());
+            let m = MockPrinter::spawn(opts).context("starting the mock printer")?;
+            (DemoPrinter::Lampshade(m), format!("port = {link:?}\nbaud = 921600\n"))
+        }
+    };
+    println!(
+        "mock {} printer ({demo_printer}, time scale {}) on {}",
+        args.driver,
+        args.time_scale,
+        link.display()
+    );
 
     let cfg_path = dir.join("lampshade.toml");
     let cfg_text = format!(
@@ -64,7 +159,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
          [limits]\nworkers = 2\n\
          [status]\nfile = {status:?}\n\
          \
-         [[printer]]\nname = \"mock-0\"\nport = {link:?}\nbaud = 921600\nprofile = \"{DEMO_PRINTER}\"\nmaterial = \"standard\"\n",
+         [[printer]]\nname = \"mock-0\"\nprofile = \"{demo_printer}\"\nmaterial = \"standard\"\n{printer_cfg}",
         cfg = cfg_path.display(),
         status = dir.join("status.json"),
     );
@@ -133,7 +228,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let rec = result?;
     anyhow::ensure!(rec.state == JobState::Done, "job ended {:?}", rec.state);
     let out = root.join("done").join(&rec.id);
-    let executed = printer.journal().len();
+    let executed = printer.layers_executed();
     printer.stop();
     println!("printed {} layers on the mock printer in {:.1} s in all", executed, t0.elapsed().as_secs_f64());
     println!("outputs in {}:", out.display());

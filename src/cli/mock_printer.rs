@@ -77,9 +77,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
-    match args.dialect.as_str() {
-        "direct" => return run_direct(args, &model),
-        _ => {}
+    if args.dialect == "direct" {
+        return run_direct(args, &model);
     }
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);

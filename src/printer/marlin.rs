@@ -8,8 +8,8 @@
 //! line only after the one it is executing (an `M400` waits for the moves), so that answer also
 //! means the command had finished.
 
-use crate::printer::link::{self, LinkEvent, OpenError, SerialLink};
 use crate::printer::lampshade::protocol::{numbered_line, PrinterMsg};
+use crate::printer::link::{self, LinkEvent, OpenError, SerialLink};
 use std::collections::VecDeque;
 use std::time::Duration;
 use tokio::time::Instant;

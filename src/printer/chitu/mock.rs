@@ -143,6 +143,12 @@ impl ChituMock {
         self.reattach.store(true, Ordering::Relaxed);
     }
 
+    /// A handle that re-attaches the drive from another thread (a host's re-attach command).
+    pub fn reattach_handle(&self) -> impl Fn() + Send + 'static {
+        let r = self.reattach.clone();
+        move || r.store(true, Ordering::Relaxed)
+    }
+
     /// The layers exposed so far.
     pub fn journal(&self) -> Vec<JournalEntry> {
         self.journal.lock().map(|j| j.clone()).unwrap_or_default()

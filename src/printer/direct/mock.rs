@@ -10,9 +10,9 @@
 use super::framebuffer::{FbGeometry, FrameLayout, Framebuffer};
 use crate::printer::journal::JournalEntry;
 use crate::printer::lampshade::mock::MockError;
-use crate::printer::pty::PtyError;
 use crate::printer::lampshade::protocol::{parse_command_line, CommandWords, ParsedLine};
 use crate::printer::pty::Pty;
+use crate::printer::pty::PtyError;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
 use std::collections::VecDeque;
 use std::fs::File;
