@@ -16,6 +16,12 @@
 //!    next mask was on the framebuffer (max and p99, real ms; the target is 50 ms) and how long the
 //!    board ever waited for the host. `LINK_BENCH_ONLY=direct` runs this part alone.
 //!
+//! 5. ChiTu: the shell's job (part 1) written to a `.goo` and printed through `chitu-serial`
+//!    against the mock ChiTu board (clock × `LINK_BENCH_CHITU_SCALE`, default 0.01; stopped after
+//!    `LINK_BENCH_CHITU_LAYERS`, default 20). Reports how long the printer waited for the host:
+//!    copy into the storage + verify, re-attach + `M23` + `M6030`, `M6030` to the first layer, and
+//!    the `M4000` poll round trip. `LINK_BENCH_ONLY=chitu` runs parts 1 and 5 alone.
+//!
 //! Run: `CARGO_TARGET_DIR=/work/bench-target cargo bench --bench link`
 //! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
 //! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
@@ -244,10 +250,120 @@ fn bench_direct() {
     );
 }
 
+/// Percentile `p` of sorted `v` (NaN when empty).
+fn percentile(v: &[f64], p: f64) -> f64 {
+    v.get(((v.len().max(1) - 1) as f64 * p).round() as usize).copied().unwrap_or(f64::NAN)
+}
+
+/// Part 5: how long a ChiTu board waits for the host to start a 12K job, and the poll latency.
+fn bench_chitu(job: &[PrintLayer]) {
+    use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions};
+    use lampshade::printer::chitu::ChituDriver;
+    use lampshade::printer::driver::{
+        control_channel, CancellationToken, Control, DriverEvent, DriverKind, DriverSpec, JobFile,
+        PrinterDriver, Start,
+    };
+    use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef};
+    let scale: f64 =
+        std::env::var("LINK_BENCH_CHITU_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.01);
+    let stop_after: u32 =
+        std::env::var("LINK_BENCH_CHITU_LAYERS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("shade-12k.goo");
+    let header = GooHeader {
+        printer_name: "saturn3-ultra".into(),
+        x_resolution: 11520,
+        y_resolution: 5120,
+        total_layers: job.len() as u32,
+        ..GooHeader::default()
+    };
+    let mut w = GooWriter::create(&path, header.clone()).unwrap();
+    for l in job {
+        w.write_layer(&LayerDef::from_print(l), &l.mask).unwrap();
+    }
+    w.finish(header).unwrap();
+    let size = std::fs::metadata(&path).unwrap().len();
+    println!(
+        "\n== chitu-serial: {} layers at 12K, {:.1} MB .goo, mock ChiTu board on a pty, clock × {scale}, stopped after {stop_after} layers (load {}) ==",
+        job.len(),
+        size as f64 / 1e6,
+        load()
+    );
+    let storage = dir.path().join("usb");
+    std::fs::create_dir(&storage).unwrap();
+    let link = dir.path().join("chitu0");
+    let mut o = ChituMockOptions::new(&link, &storage);
+    o.time_scale = scale;
+    let mock = ChituMock::spawn(o).unwrap();
+    let flag = dir.path().join("reattach");
+    let mut spec = DriverSpec::new("bench-chitu", DriverKind::ChituSerial, &link);
+    spec.storage = Some(storage);
+    spec.time_scale = scale;
+    spec.storage_reattach = Some(format!("touch {}", flag.display()));
+    let jf = JobFile::open("bench-chitu", &path).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let reattach = mock.reattach_handle();
+    let (outcome, t, wall) = rt.block_on(async move {
+        // The in-process stand-in for re-binding the gadget: the mock re-reads its drive.
+        let watcher = tokio::spawn(async move {
+            loop {
+                if std::fs::remove_file(&flag).is_ok() {
+                    reattach();
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+            }
+        });
+        let mut d = ChituDriver::new(spec);
+        d.check(&jf).await.unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (ctl, crx) = control_channel();
+        let stopper = tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                if matches!(e, DriverEvent::LayerFinished(p) if p.layer >= stop_after) {
+                    let _ = ctl.send(Control::Stop);
+                }
+            }
+        });
+        let t0 = Instant::now();
+        let out = d.print(&jf, Start::Beginning, tx, crx, CancellationToken::new()).await;
+        let wall = t0.elapsed();
+        d.close().await;
+        watcher.abort();
+        let _ = stopper.await;
+        (out, d.timings().clone(), wall)
+    });
+    let ms = |d: Option<std::time::Duration>| d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e3);
+    let copy = ms(t.copy_and_verify);
+    println!(
+        "{outcome:?} in {:.1} s wall; copy into the storage + verify (size, CRC-32): {copy:.0} ms ({:.0} MB/s); re-attach + M23 + M6030: {:.0} ms",
+        wall.as_secs_f64(),
+        size as f64 / 1e6 / (copy / 1e3),
+        ms(t.select_and_start)
+    );
+    let first = ms(t.start_to_first_layer);
+    println!(
+        "M6030 ok to the first layer (the board's own homing, {:.1} printer-s in the mock): {first:.0} ms = {:.2} printer-s, seen at the host's poll interval",
+        lampshade::printer::chitu::mock::HOMING_S,
+        first / 1e3 / scale
+    );
+    let mut rt_ms: Vec<f64> = t.m4000_round_trips.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+    rt_ms.sort_by(f64::total_cmp);
+    println!(
+        "M4000 round trip over {} polls: median {:.2} ms, p99 {:.2} ms, max {:.2} ms (a pty: no line-rate delay; a reply of ~60 B adds ~5 ms at 115200)",
+        rt_ms.len(),
+        percentile(&rt_ms, 0.5),
+        percentile(&rt_ms, 0.99),
+        percentile(&rt_ms, 1.0)
+    );
+}
+
 fn main() {
     println!("load average at start: {}", load());
-    bench_direct();
-    if std::env::var("LINK_BENCH_ONLY").is_ok_and(|v| v == "direct") {
+    let only = std::env::var("LINK_BENCH_ONLY").unwrap_or_default();
+    if only.is_empty() || only == "direct" {
+        bench_direct();
+    }
+    if only == "direct" {
         return;
     }
     // 1. Typical layer sizes, from the slicer itself.
@@ -269,6 +385,12 @@ fn main() {
         pct(1.0),
         total as f64 / 1e6
     );
+    if only.is_empty() || only == "chitu" {
+        bench_chitu(&job);
+    }
+    if only == "chitu" {
+        return;
+    }
     let normal = &job[job.len() / 2];
     println!(
         "a normal layer: {:.1} s at the printer ({} s exposure), {:.1} KB → needs {:.1} KB/s; 115200 baud carries 11.5 KB/s",

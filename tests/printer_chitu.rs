@@ -476,3 +476,93 @@ fn shutdown_lets_go_at_once_and_a_new_driver_proves_and_follows_the_print() {
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     assert_eq!(mock.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1);
 }
+
+/// The daemon gives a ChiTu printer the display of its profile to check: a job sliced for another
+/// (here: queued when the profile still said 16x8, the profile since changed to 32x16) fails naming
+/// the printer and both displays, before anything is copied to the drive, and the job is kept.
+#[test]
+fn the_daemon_refuses_a_job_for_another_display_before_the_copy() {
+    use lampshade::farm::config::{CurveName, ResolvedJob};
+    use lampshade::farm::spool::{read_records, Inputs, JobRecord, JobState};
+    let r = Rig::new(&[]);
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261216-1";
+    let job_dir = root.join("work").join(id);
+    std::fs::create_dir_all(job_dir.join("inputs")).unwrap();
+    std::fs::copy(&r.job, job_dir.join("job.goo")).unwrap();
+    // The user's files (their content does not matter once sliced).
+    std::fs::write(job_dir.join("inputs/ring.png"), b"png").unwrap();
+    std::fs::write(job_dir.join("inputs/ring.stl"), b"stl").unwrap();
+    let record = JobRecord {
+        id: id.into(),
+        stem: "ring".into(),
+        state: JobState::Queued,
+        inputs: Inputs { image: Some("ring.png".into()), surface: Some("ring.stl".into()), settings: None },
+        settings: Some(ResolvedJob {
+            tmin: 0.8,
+            tmax: 2.0,
+            curve: CurveName::Linear,
+            transmission_per_mm: 0.5,
+            spacing_mm: Some(1.0),
+            min_spacing_mm: 0.2,
+            printer: None,
+            material: None,
+            copies: 1,
+        }),
+        profile: Some("tiny-chitu".into()),
+        material: Some("standard".into()),
+        layers: Some(LAYERS),
+        printer: None,
+        last_finished_layer: None,
+        copies_done: 0,
+        attempts: 0,
+        error: None,
+        history: Vec::new(),
+    };
+    std::fs::write(job_dir.join("state.json"), serde_json::to_vec_pretty(&record).unwrap()).unwrap();
+    let pid = r.mock.as_ref().unwrap().0.id();
+    let cfg = format!(
+        "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
+         [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [32, 16]\ndisplay_mm = [3.2, 1.6]\n\
+         [[printer]]\nname = \"vat-1\"\ndriver = \"chitu-serial\"\nport = {link:?}\nstorage = {storage:?}\n\
+         storage_reattach = \"kill -USR1 {pid}\"\ntime_scale = 0.02\nprofile = \"tiny-chitu\"\nmaterial = \"standard\"\n",
+        link = r.link,
+        storage = r.storage,
+    );
+    let cfg_path = r.dir.path().join("lampshade.toml");
+    std::fs::write(&cfg_path, cfg).unwrap();
+    let log = r.dir.path().join("daemon.log");
+    let daemon = common::Mock(
+        Command::new(BIN)
+            .args(["daemon", "--config"])
+            .arg(&cfg_path)
+            .env("RUST_LOG", "info")
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = std::time::Instant::now();
+    let failed = loop {
+        if let Some(f) = read_records(&root.join("failed")).into_iter().find(|j| j.id == id) {
+            break f;
+        }
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(30),
+            "the job did not fail: {:?}\n{}",
+            read_records(&root.join("work")),
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    drop(daemon);
+    let reason = failed.error.map(|e| e.reason).unwrap_or_default();
+    assert!(reason.contains("vat-1"), "names the printer: {reason}");
+    assert!(reason.contains("sliced for 16x8 px") && reason.contains("32x16 px"), "{reason}");
+    assert!(r.our_files(&r.storage).is_empty(), "nothing copied to the drive");
+    assert!(!r.commands().iter().any(|c| c.starts_with("M23") || c.starts_with("M6030")));
+    // Failed jobs keep their inputs and the reason; outputs are removed (issue 11: a full disk).
+    let kept = root.join("failed").join(id);
+    assert_eq!(std::fs::read(kept.join("inputs/ring.png")).unwrap(), b"png", "the inputs are kept");
+    assert_eq!(std::fs::read(kept.join("inputs/ring.stl")).unwrap(), b"stl", "the inputs are kept");
+    assert!(kept.join("error.json").exists());
+}

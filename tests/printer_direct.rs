@@ -18,6 +18,8 @@ const SCALE: &str = "0.02";
 
 struct Rig {
     dir: tempfile::TempDir,
+    /// Host and board clock scale.
+    scale: &'static str,
     job: PathBuf,
     config: PathBuf,
     fb: PathBuf,
@@ -27,6 +29,12 @@ struct Rig {
 
 impl Rig {
     fn new(layers: u32) -> Rig {
+        Rig::with_scale(layers, SCALE)
+    }
+
+    /// A rig whose clocks run at `scale` (slower than [`SCALE`] where a fault must land inside an
+    /// exposure).
+    fn with_scale(layers: u32, scale: &'static str) -> Rig {
         let dir = tempfile::tempdir().unwrap();
         let job = dir.path().join("shade.goo");
         write_job(&job, layers);
@@ -42,7 +50,7 @@ impl Rig {
         let fb = dir.path().join("fb0");
         let journal = dir.path().join("journal.jsonl");
         let link = dir.path().join("board0");
-        Rig { dir, job, config, fb, journal, link }
+        Rig { dir, scale, job, config, fb, journal, link }
     }
 
     fn mock(&self, faults: &str) -> common::Mock {
@@ -62,7 +70,7 @@ impl Rig {
                 "--journal",
                 self.journal.to_str().unwrap(),
                 "--time-scale",
-                SCALE,
+                self.scale,
                 "--faults",
                 faults,
             ],
@@ -77,7 +85,7 @@ impl Rig {
             .arg(&self.job)
             .arg("--framebuffer")
             .arg(fb)
-            .args(["--fb-geometry", geometry, "--time-scale", SCALE])
+            .args(["--fb-geometry", geometry, "--time-scale", self.scale])
             .output()
             .unwrap()
     }
@@ -147,20 +155,30 @@ fn expected(job: &Path) -> Vec<(f32, f32, u32)> {
 }
 
 fn assert_journal_matches(rig: &Rig, stderr: &str) {
-    let want = expected(&rig.job);
+    assert_journal_is_the_job(rig, stderr, expected(&rig.job).len(), &[]);
+}
+
+/// The journal holds the job's first `layers` layers, each exactly once and in order, with the
+/// job's z and mask; exposures are the job's except for the `cut` layers (a fault ended them early).
+fn assert_journal_is_the_job(rig: &Rig, stderr: &str, layers: usize, cut: &[u32]) {
+    let want = &expected(&rig.job)[..layers];
     let got = rig.journal();
     assert_eq!(got.len(), want.len(), "every layer exposed exactly once: {got:?}\n{stderr}");
-    for (i, (e, (z, exposure, crc))) in got.iter().zip(&want).enumerate() {
+    for (i, (e, (z, exposure, crc))) in got.iter().zip(want).enumerate() {
         assert_eq!(e.index, i as u32);
         assert!((e.z - z).abs() < 1e-3, "layer {i}: z {} on the board, {z} in the job\n{stderr}", e.z);
         assert_eq!(e.crc, *crc, "layer {i}: the panel showed another mask\n{stderr}");
         // Never shorter than the job asks; never longer than scheduling noise allows (5 s of
-        // board time is 100 ms of real time at this scale).
-        assert!(
-            e.exposure >= exposure * 0.98 && e.exposure < exposure + 5.0,
-            "layer {i}: {} s\n{stderr}",
-            e.exposure
-        );
+        // board time is 100 ms of real time at the default scale).
+        if cut.contains(&(i as u32)) {
+            assert!(e.exposure < *exposure, "layer {i} was cut: {} s\n{stderr}", e.exposure);
+        } else {
+            assert!(
+                e.exposure >= exposure * 0.98 && e.exposure < exposure + 5.0,
+                "layer {i}: {} s\n{stderr}",
+                e.exposure
+            );
+        }
         assert!(e.job.starts_with("shade"), "{}", e.job);
     }
 }
@@ -186,6 +204,34 @@ fn a_lost_board_is_reconnected_and_the_print_goes_on_at_the_proven_layer() {
     assert!(stderr.contains("link lost"), "{stderr}");
     assert!(stderr.contains("reconnected"), "{stderr}");
     assert_journal_matches(&rig, &stderr);
+}
+
+#[test]
+fn a_link_lost_during_an_exposure_goes_on_without_exposing_that_layer_twice() {
+    // At 0.1 a normal layer's exposure is 100 ms and the board resets 50 ms into exposure 5.
+    let rig = Rig::with_scale(12, "0.1");
+    let _m = rig.mock("disconnect-lit=5");
+    let out = rig.print(&rig.fb, FB);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("link lost") && stderr.contains("reconnected"), "{stderr}");
+    assert!(stderr.contains("layer 5: exposure cut"), "{stderr}");
+    assert!(stderr.contains("layer 12 of 12"), "{stderr}");
+    // Layer 5 is in the journal once, with the exposure the reset ended; 6.. follow it.
+    assert_journal_is_the_job(&rig, &stderr, 12, &[5]);
+}
+
+#[test]
+fn a_link_lost_as_the_light_goes_on_is_interrupted_rather_than_exposed_twice() {
+    let rig = Rig::new(12);
+    let _m = rig.mock("disconnect-on-light=4");
+    let out = rig.print(&rig.fb, FB);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("interrupted after layer 3"), "{stderr}");
+    assert!(stderr.contains("whether it was exposed is unknown"), "{stderr}");
+    // The light did go on for layer 4 (the board journaled it at its reset): once, and no more.
+    assert_journal_is_the_job(&rig, &stderr, 5, &[4]);
 }
 
 #[test]

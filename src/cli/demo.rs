@@ -166,6 +166,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::write(&cfg_path, &cfg_text)?;
     let cfg = Config::parse(&cfg_path, &cfg_text)?;
     let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let drivers = real_drivers(pipeline.profiles().clone());
 
     // The sample pair, written beside the inbox and moved in, as a user's file manager would.
     let stage = dir.join("staging");
@@ -177,7 +178,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {
-        let farm = Farm::new(cfg, Some(cfg_path.clone()), Arc::new(pipeline), real_drivers())?;
+        let farm = Farm::new(cfg, Some(cfg_path.clone()), Arc::new(pipeline), drivers)?;
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         let inbox = farm.spool().inbox.clone();
         let done_dir = farm.spool().done.clone();

@@ -137,6 +137,11 @@ impl RealPipeline {
         }
         Ok(Self { profiles, aa: 16 })
     }
+
+    /// The printer profiles and materials jobs are sliced with.
+    pub fn profiles(&self) -> &crate::slice::profile::Profiles {
+        &self.profiles
+    }
 }
 
 /// Where the generate stage leaves the `.goo` thumbnails for the slice stage.

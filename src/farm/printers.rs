@@ -6,14 +6,15 @@ pub use crate::printer::driver::{
     control_channel, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind,
     DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
+use crate::slice::profile::Profiles;
 use std::sync::Arc;
 
 /// Makes the driver for a configured printer.
 pub type DriverFactory =
     Arc<dyn Fn(&PrinterConfig) -> Result<Box<dyn PrinterDriver>, DriverError> + Send + Sync>;
 
-/// What the back end of `p` needs, from its `[[printer]]` entry.
-pub fn driver_spec(p: &PrinterConfig) -> DriverSpec {
+/// What the back end of `p` needs, from its `[[printer]]` entry and its profile in `profiles`.
+pub fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec {
     let mut s = DriverSpec::new(&p.name, p.driver, &p.port);
     s.baud = p.baud;
     s.storage = p.storage.clone();
@@ -28,10 +29,16 @@ pub fn driver_spec(p: &PrinterConfig) -> DriverSpec {
     }
     s.time_scale = p.time_scale;
     s.expected_model = Some(p.profile.clone());
+    // ChiTu and G-code boards cannot tell their display: the profile's is what a job must match.
+    if let Ok(profile) = profiles.printer(&p.slice_profile()) {
+        s.expected_resolution = Some((profile.resolution_px[0], profile.resolution_px[1]));
+    }
     s
 }
 
-/// Drivers for real (or mock) printers, each back end as its `[[printer]]` entry names.
-pub fn real_drivers() -> DriverFactory {
-    Arc::new(|p: &PrinterConfig| crate::printer::open_driver(driver_spec(p)))
+/// Drivers for real (or mock) printers, each back end as its `[[printer]]` entry names, each
+/// expecting the display of its profile in `profiles` (the pipeline's: built-in, `[profiles]`
+/// and the printer's own overrides).
+pub fn real_drivers(profiles: Profiles) -> DriverFactory {
+    Arc::new(move |p: &PrinterConfig| crate::printer::open_driver(driver_spec(p, &profiles)))
 }

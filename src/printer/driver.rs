@@ -299,6 +299,17 @@ pub fn check_resolution(printer: &str, info: &PrinterInfo, job: &JobFile) -> Res
     }
 }
 
+/// Refuse a job sliced for another display than the one `spec` is configured with (for back ends
+/// whose printer cannot tell its own: ChiTu boards, G-code boards).
+pub fn check_configured_resolution(spec: &DriverSpec, job: &JobFile) -> Result<(), DriverError> {
+    let configured = PrinterInfo {
+        model: spec.expected_model.clone().unwrap_or_else(|| "configured profile".into()),
+        resolution: spec.expected_resolution,
+        ..PrinterInfo::default()
+    };
+    check_resolution(&spec.name, &configured, job)
+}
+
 /// One printer as the farm and `lampshade print` drive it, whatever the back end.
 #[async_trait::async_trait]
 pub trait PrinterDriver: Send {

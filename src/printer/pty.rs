@@ -71,3 +71,50 @@ impl Pty {
         }
     }
 }
+
+/// The thread a mock printer runs on: stopped, and its link removed, when dropped.
+pub struct MockThread {
+    link: PathBuf,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl MockThread {
+    /// Run `body` on a thread called `name` until it returns; it is handed the flag
+    /// [`MockThread::stop`] sets and must return soon after. `link` is removed at the stop.
+    pub fn spawn(
+        name: &str,
+        link: &Path,
+        body: impl FnOnce(&std::sync::atomic::AtomicBool) + Send + 'static,
+    ) -> std::io::Result<MockThread> {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::Builder::new().name(name.into()).spawn(move || body(&flag))?;
+        Ok(MockThread { link: link.to_path_buf(), stop, thread: Some(thread) })
+    }
+
+    /// The symlink a host opens.
+    pub fn link(&self) -> &Path {
+        &self.link
+    }
+
+    /// True while the thread runs.
+    pub fn is_running(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+    }
+
+    /// Stop the thread, wait for it and remove the link (idempotent).
+    pub fn stop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        let _ = std::fs::remove_file(&self.link);
+    }
+}
+
+impl Drop for MockThread {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}

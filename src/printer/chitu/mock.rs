@@ -8,7 +8,7 @@
 
 use crate::printer::journal::JournalEntry;
 use crate::printer::lampshade::mock::{Faults, MockError};
-use crate::printer::pty::Pty;
+use crate::printer::pty::{MockThread, Pty};
 use crate::slice::format::goo::GooReader;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
 use std::collections::BTreeMap;
@@ -82,18 +82,16 @@ impl ChituMockOptions {
 /// The firmware version the mock reports (a real board's, from mariner's tests).
 pub const FIRMWARE: &str = "V4.3.4_LCDC";
 /// Printer seconds a board homes before the first layer (it reports `D:0/size` meanwhile).
-const HOMING_S: f64 = 2.0;
+pub const HOMING_S: f64 = 2.0;
 /// What the board says when the `error-at` fault pauses it.
 pub const ERROR_WORDS: &str = "Error:Resin level low, print paused";
 
 /// A running mock ChiTu board; stops when dropped.
 pub struct ChituMock {
-    link: PathBuf,
-    stop: Arc<AtomicBool>,
     reattach: Arc<AtomicBool>,
     journal: Arc<Mutex<Vec<JournalEntry>>>,
     commands: Arc<Mutex<Vec<String>>>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    thread: MockThread,
 }
 
 impl ChituMock {
@@ -112,7 +110,6 @@ impl ChituMock {
                 .transpose()
         };
         let (journal_file, log_file) = (open(&o.journal)?, open(&o.command_log)?);
-        let stop = Arc::new(AtomicBool::new(false));
         let reattach = Arc::new(AtomicBool::new(false));
         let journal = Arc::new(Mutex::new(Vec::new()));
         let commands = Arc::new(Mutex::new(Vec::new()));
@@ -130,12 +127,10 @@ impl ChituMock {
             commands: commands.clone(),
             z: 0.0,
         };
-        let (stop_t, reattach_t) = (stop.clone(), reattach.clone());
-        let thread = std::thread::Builder::new()
-            .name("mock-chitu".into())
-            .spawn(move || b.run(&stop_t, &reattach_t))
+        let reattach_t = reattach.clone();
+        let thread = MockThread::spawn("mock-chitu", &o.link, move |stop| b.run(stop, &reattach_t))
             .map_err(|e| MockError::Thread(e.to_string()))?;
-        Ok(ChituMock { link: o.link, stop, reattach, journal, commands, thread: Some(thread) })
+        Ok(ChituMock { reattach, journal, commands, thread })
     }
 
     /// Re-attach the USB drive: the board reads its directory again.
@@ -161,22 +156,12 @@ impl ChituMock {
 
     /// True while the board thread runs.
     pub fn is_running(&self) -> bool {
-        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+        self.thread.is_running()
     }
 
     /// Stop the board and remove its symlink.
     pub fn stop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let _ = std::fs::remove_file(&self.link);
-    }
-}
-
-impl Drop for ChituMock {
-    fn drop(&mut self) {
-        self.stop();
+        self.thread.stop();
     }
 }
 

@@ -11,8 +11,9 @@ pub mod storage;
 pub mod uart;
 
 use crate::printer::driver::{
-    CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind,
-    EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+    check_configured_resolution, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent,
+    DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress,
+    Proof, Start,
 };
 use crate::printer::link::OpenError;
 use status::{parse_m4000, parse_m4002, parse_m4006, BoardStatus, CounterSense, Counting, LayerTable};
@@ -36,7 +37,20 @@ const START_GRACE_S: f64 = 30.0;
 
 /// The `chitu-serial` driver for `spec`.
 pub fn driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverError> {
-    Ok(Box::new(ChituDriver { spec, uart: None, firmware: String::new(), counting: Counting::Unknown }))
+    Ok(Box::new(ChituDriver::new(spec)))
+}
+
+/// How long the printer waited for the host, as the host measured it (for the bench).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Timings {
+    /// Copying the job into the storage and verifying the copy (size and CRC-32).
+    pub copy_and_verify: Option<Duration>,
+    /// Re-attaching the drive, `M23` and `M6030`, until the board's `ok` to `M6030`.
+    pub select_and_start: Option<Duration>,
+    /// From the `ok` to `M6030` until an `M4000` first showed the board reading layer data.
+    pub start_to_first_layer: Option<Duration>,
+    /// Round trip of every `M4000` poll.
+    pub m4000_round_trips: Vec<Duration>,
 }
 
 /// A ChiTu board on a UART plus its USB-drive storage directory.
@@ -46,6 +60,7 @@ pub struct ChituDriver {
     firmware: String,
     /// How this board's firmware counts bytes, once a print showed it.
     counting: Counting,
+    timings: Timings,
 }
 
 /// Where a followed print is.
@@ -72,6 +87,22 @@ impl Follow {
 }
 
 impl ChituDriver {
+    /// A driver for `spec` (nothing is opened yet).
+    pub fn new(spec: DriverSpec) -> ChituDriver {
+        ChituDriver {
+            spec,
+            uart: None,
+            firmware: String::new(),
+            counting: Counting::Unknown,
+            timings: Timings::default(),
+        }
+    }
+
+    /// What the host measured so far.
+    pub fn timings(&self) -> &Timings {
+        &self.timings
+    }
+
     fn port(&self) -> String {
         self.spec.port.to_string_lossy().into_owned()
     }
@@ -212,10 +243,13 @@ impl ChituDriver {
         let dir = self.storage_dir()?;
         self.clean_storage(None, events).await?;
         let (d, src, n) = (dir.clone(), job.path.clone(), name.to_string());
+        let t0 = Instant::now();
         let dest = tokio::task::spawn_blocking(move || storage::put(&d, &src, &n))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))?;
+        self.timings.copy_and_verify = Some(t0.elapsed());
+        let t0 = Instant::now();
         let _ = events.send(DriverEvent::Note(format!(
             "copied {} to {} (size and CRC-32 verified)",
             job.path.display(),
@@ -242,6 +276,7 @@ impl ChituDriver {
             let _ = self.clean_storage(None, events).await;
             return Err(e);
         }
+        self.timings.select_and_start = Some(t0.elapsed());
         Ok(())
     }
 
@@ -395,8 +430,12 @@ impl ChituDriver {
                 continue;
             }
 
+            let polled = Instant::now();
             let reply = match self.cmd("M4000", REPLY_TIMEOUT).await {
-                Ok(r) => r,
+                Ok(r) => {
+                    self.timings.m4000_round_trips.push(polled.elapsed());
+                    r
+                }
                 Err(e) => {
                     let why = e.to_string();
                     if self.reconnect(why, &f, events, shutdown).await?.is_none() {
@@ -483,6 +522,11 @@ impl ChituDriver {
                         let _ = events.send(DriverEvent::LayerStarted(f.done));
                     }
                     if let Some(read) = f.sense.bytes_read(counter, size, fresh) {
+                        if read > 0 && self.timings.start_to_first_layer.is_none() {
+                            if let Some(t) = f.started_at {
+                                self.timings.start_to_first_layer = Some(t.elapsed());
+                            }
+                        }
                         self.counting = f.sense.counting();
                         if let Some(layer) = f.table.layer_at(read) {
                             self.advance(&mut f, layer, events);
@@ -545,23 +589,9 @@ impl PrinterDriver for ChituDriver {
     }
 
     async fn check(&mut self, job: &JobFile) -> Result<(), DriverError> {
-        // A ChiTu board does not report its display: the configured profile's resolution is the check.
-        if let Some(r) = self.spec.expected_resolution {
-            if r != job.resolution {
-                return Err(self.err(
-                    ErrorKind::Mismatch,
-                    format!(
-                        "{} is sliced for {}x{} px, but the printer ({}) has {}x{} px; nothing was copied",
-                        job.path.display(),
-                        job.resolution.0,
-                        job.resolution.1,
-                        self.spec.expected_model.as_deref().unwrap_or("configured profile"),
-                        r.0,
-                        r.1
-                    ),
-                ));
-            }
-        }
+        // A ChiTu board does not report its display: the configured profile's resolution is the
+        // check, before anything is copied.
+        check_configured_resolution(&self.spec, job)?;
         let dir = self.storage_dir()?;
         let need = std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?

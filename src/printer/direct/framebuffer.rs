@@ -4,11 +4,73 @@
 //! Geometry comes from the `FBIOGET_VSCREENINFO` / `FBIOGET_FSCREENINFO` ioctls, else from
 //! `/sys/class/graphics/fbN/{virtual_size,bits_per_pixel,stride}`, else from a `WxHxBPP` given by
 //! hand (required for a plain file).
+//!
+//! Showing a mask writes only the bytes that differ from the frame on the screen
+//! ([`changed_spans`]), into a shared mapping of the device (fbdev's usual way; a file stand-in is
+//! mapped the same). Where mapping fails, each span is one `pwrite` (spans close together merged:
+//! a system call costs as much as copying kilobytes).
 
 use crate::slice::format::goo::{decode_runs, RleError};
+use memmap2::{MmapMut, MmapOptions};
 use std::fs::File;
+use std::ops::Range;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+
+/// Granularity of the comparison: a changed byte marks its 64-byte chunk changed.
+const CHUNK: usize = 64;
+/// Changed chunks this close are one span (copying the gap is cheaper than a second span).
+const MERGE_GAP: usize = 256;
+/// Without a mapping, spans this close are one `pwrite`.
+const PWRITE_GAP: usize = 64 * 1024;
+
+/// Byte ranges of two equally long frames (rows of `stride` bytes) where `new` differs from
+/// `old`, ascending, at [`CHUNK`] granularity; ranges closer than [`MERGE_GAP`] are joined.
+pub fn changed_spans(old: &[u8], new: &[u8], stride: usize, out: &mut Vec<Range<usize>>) {
+    assert_eq!(old.len(), new.len(), "frames of different sizes");
+    out.clear();
+    let stride = stride.max(1);
+    for row in (0..new.len()).step_by(stride) {
+        let end = (row + stride).min(new.len());
+        // Most rows of consecutive layers are equal: one comparison skips them.
+        if old[row..end] == new[row..end] {
+            continue;
+        }
+        for at in (row..end).step_by(CHUNK) {
+            let to = (at + CHUNK).min(end);
+            if old[at..to] != new[at..to] {
+                push_span(out, at..to, MERGE_GAP);
+            }
+        }
+    }
+}
+
+/// Byte ranges of `frame` (rows of `stride` bytes) that are not black, as [`changed_spans`]
+/// against an all-zero frame.
+pub fn lit_spans(frame: &[u8], stride: usize, out: &mut Vec<Range<usize>>) {
+    out.clear();
+    let stride = stride.max(1);
+    for row in (0..frame.len()).step_by(stride) {
+        let end = (row + stride).min(frame.len());
+        if frame[row..end].iter().all(|&b| b == 0) {
+            continue;
+        }
+        for at in (row..end).step_by(CHUNK) {
+            let to = (at + CHUNK).min(end);
+            if frame[at..to].iter().any(|&b| b != 0) {
+                push_span(out, at..to, MERGE_GAP);
+            }
+        }
+    }
+}
+
+/// Append `r` (after every span in `out`), joining it to the last span when the gap is below `gap`.
+fn push_span(out: &mut Vec<Range<usize>>, r: Range<usize>, gap: usize) {
+    match out.last_mut() {
+        Some(last) if r.start <= last.end + gap => last.end = last.end.max(r.end),
+        _ => out.push(r),
+    }
+}
 
 /// Size and pixel layout of a framebuffer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -362,6 +424,9 @@ pub struct Framebuffer {
     path: PathBuf,
     geometry: FbGeometry,
     zeros: Vec<u8>,
+    /// The frame mapped for writing, once a write tried to map it (`Some(None)`: it cannot be
+    /// mapped, writes go by `pwrite`).
+    map: Option<Option<MmapMut>>,
 }
 
 impl Framebuffer {
@@ -394,7 +459,7 @@ impl Framebuffer {
                 }
             },
         };
-        Ok(Framebuffer { file, path: path.to_path_buf(), geometry, zeros: Vec::new() })
+        Ok(Framebuffer { file, path: path.to_path_buf(), geometry, zeros: Vec::new(), map: None })
     }
 
     /// Its geometry.
@@ -407,29 +472,92 @@ impl Framebuffer {
         &self.path
     }
 
+    /// Whether writes go through a mapping (after the first write; `false` before it).
+    pub fn is_mapped(&self) -> bool {
+        matches!(self.map, Some(Some(_)))
+    }
+
     fn io(&self, e: std::io::Error) -> FbError {
         FbError::Io { path: self.path.clone(), detail: e.to_string() }
     }
 
+    /// The shared mapping of one frame, made on first use; `None` when the device cannot be mapped.
+    fn mapping(&mut self) -> Option<&mut MmapMut> {
+        if self.map.is_none() {
+            let len = self.geometry.frame_len();
+            // A file standing in for a device must hold a whole frame, or touching the mapping
+            // past its end faults; a device's length reads as 0 and is left alone.
+            let grown = match self.file.metadata() {
+                Ok(m) if m.is_file() && m.len() < len as u64 => self.file.set_len(len as u64).is_ok(),
+                Ok(_) => true,
+                Err(_) => false,
+            };
+            // SAFETY: the mapping covers one frame of a framebuffer device (fixed size) or of a
+            // file stand-in grown to a frame above; only this process writes it, readers (the
+            // panel, a mock board) only read, and nothing here truncates it while mapped.
+            let map =
+                grown.then(|| unsafe { MmapOptions::new().len(len).map_mut(&self.file) }.ok()).flatten();
+            if map.is_none() {
+                tracing::debug!("framebuffer {}: not mappable, writing with pwrite", self.path.display());
+            }
+            self.map = Some(map);
+        }
+        self.map.as_mut().and_then(|m| m.as_mut())
+    }
+
+    /// Put the bytes `spans` of `frame` (a whole frame) on the screen; the rest stays as it is.
+    pub fn write_spans(&mut self, frame: &[u8], spans: &[Range<usize>]) -> Result<(), FbError> {
+        debug_assert_eq!(frame.len(), self.geometry.frame_len());
+        if let Some(map) = self.mapping() {
+            for s in spans {
+                map[s.clone()].copy_from_slice(&frame[s.clone()]);
+            }
+            return Ok(());
+        }
+        let mut merged: Vec<Range<usize>> = Vec::with_capacity(spans.len());
+        for s in spans {
+            push_span(&mut merged, s.clone(), PWRITE_GAP);
+        }
+        for s in merged {
+            self.file.write_all_at(&frame[s.clone()], s.start as u64).map_err(|e| self.io(e))?;
+        }
+        Ok(())
+    }
+
+    /// Black out the bytes `spans` of the screen.
+    pub fn zero_spans(&mut self, spans: &[Range<usize>]) -> Result<(), FbError> {
+        if let Some(map) = self.mapping() {
+            for s in spans {
+                map[s.clone()].fill(0);
+            }
+            return Ok(());
+        }
+        const ZEROS: usize = 1 << 20;
+        if self.zeros.is_empty() {
+            self.zeros = vec![0; ZEROS];
+        }
+        // Not merged across gaps, unlike `write_spans`: a gap's bytes are not ours to zero.
+        for s in spans.iter().cloned() {
+            let mut at = s.start;
+            while at < s.end {
+                let n = ZEROS.min(s.end - at);
+                self.file.write_all_at(&self.zeros[..n], at as u64).map_err(|e| self.io(e))?;
+                at += n;
+            }
+        }
+        Ok(())
+    }
+
     /// Put a whole frame on the screen.
-    pub fn show(&self, frame: &[u8]) -> Result<(), FbError> {
-        self.file.write_all_at(frame, 0).map_err(|e| self.io(e))
+    pub fn show(&mut self, frame: &[u8]) -> Result<(), FbError> {
+        let all = 0..self.geometry.frame_len();
+        self.write_spans(frame, &[all])
     }
 
     /// Black screen.
     pub fn blank(&mut self) -> Result<(), FbError> {
-        const CHUNK: usize = 1 << 20;
-        if self.zeros.is_empty() {
-            self.zeros = vec![0; CHUNK];
-        }
-        let len = self.geometry.frame_len();
-        let mut at = 0;
-        while at < len {
-            let n = CHUNK.min(len - at);
-            self.file.write_all_at(&self.zeros[..n], at as u64).map_err(|e| self.io(e))?;
-            at += n;
-        }
-        Ok(())
+        let all = 0..self.geometry.frame_len();
+        self.zero_spans(&[all])
     }
 
     /// Read the frame on the screen into `frame` (sized to the geometry).
@@ -568,6 +696,98 @@ mod tests {
         assert!(Packing::for_job((11520, 5120), &g8).unwrap_err().contains("smaller"));
         assert!(FbGeometry::parse("3840x5120").is_err());
         assert!(FbGeometry::parse("3840x5120x12").is_err());
+    }
+
+    /// Two frames of `rows` rows of `stride` bytes differing at the byte offsets `at`.
+    fn frames_differing_at(stride: usize, rows: usize, at: &[usize]) -> (Vec<u8>, Vec<u8>) {
+        let old: Vec<u8> = (0..stride * rows).map(|i| (i * 7 % 251) as u8).collect();
+        let mut new = old.clone();
+        for &i in at {
+            new[i] ^= 0x5a;
+        }
+        (old, new)
+    }
+
+    #[test]
+    fn changed_spans_cover_every_change_and_little_else() {
+        let (stride, rows) = (1000, 40);
+        let mut rng = fastrand::Rng::with_seed(7);
+        for round in 0..50 {
+            let mut at: Vec<usize> = (0..rng.usize(0..30)).map(|_| rng.usize(0..stride * rows)).collect();
+            at.sort_unstable();
+            at.dedup();
+            let (old, new) = frames_differing_at(stride, rows, &at);
+            let mut spans = Vec::new();
+            changed_spans(&old, &new, stride, &mut spans);
+            // Applying the spans to the old frame gives the new one.
+            let mut applied = old.clone();
+            for s in &spans {
+                applied[s.clone()].copy_from_slice(&new[s.clone()]);
+            }
+            assert_eq!(applied, new, "round {round}");
+            // Ascending, disjoint, and each span holds a change near both of its ends.
+            for w in spans.windows(2) {
+                assert!(w[0].end + MERGE_GAP < w[1].start, "{spans:?}");
+            }
+            for s in &spans {
+                let changed: Vec<usize> = at.iter().copied().filter(|i| s.contains(i)).collect();
+                let (lo, hi) = (changed.iter().min().unwrap(), changed.iter().max().unwrap());
+                assert!(lo - s.start < CHUNK && s.end - hi <= CHUNK, "{s:?} around {changed:?}");
+            }
+            let written: usize = spans.iter().map(|s| s.len()).sum();
+            assert!(written <= at.len() * (CHUNK + MERGE_GAP), "{written} bytes for {} changes", at.len());
+        }
+        let (old, _) = frames_differing_at(stride, rows, &[]);
+        // Left over from a previous frame: cleared, not appended to.
+        let mut spans = Vec::new();
+        spans.push(0..1);
+        changed_spans(&old, &old, stride, &mut spans);
+        assert!(spans.is_empty(), "equal frames change nothing");
+    }
+
+    #[test]
+    fn lit_spans_are_the_changes_from_black() {
+        let mut frame = vec![0u8; 64 * 30];
+        for i in [5, 700, 701, 1900] {
+            frame[i] = 9;
+        }
+        let mut lit = Vec::new();
+        lit_spans(&frame, 64, &mut lit);
+        let mut by_diff = Vec::new();
+        changed_spans(&vec![0u8; frame.len()], &frame, 64, &mut by_diff);
+        assert_eq!(lit, by_diff);
+        assert!(!lit.is_empty() && lit.iter().all(|s| frame[s.clone()].iter().any(|&b| b != 0)));
+    }
+
+    #[test]
+    fn spans_written_through_the_mapping_or_pwrite_reach_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("fb");
+        // Shorter than a frame: the mapping grows the stand-in to a whole frame.
+        std::fs::write(&path, [1u8; 10]).unwrap();
+        let mut fb = Framebuffer::open(&path, Some("16x8x24")).unwrap();
+        let len = fb.geometry().frame_len();
+        let (old, new) = frames_differing_at(48, 8, &[3, 100, 383]);
+        fb.show(&old).unwrap();
+        assert!(fb.is_mapped(), "a regular file maps");
+        let mut spans = Vec::new();
+        changed_spans(&old, &new, 48, &mut spans);
+        fb.write_spans(&new, &spans).unwrap();
+        let mut back = Vec::new();
+        fb.read(&mut back).unwrap();
+        assert_eq!(back, new);
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), len as u64);
+        // Without a mapping: the same through pwrite.
+        fb.map = Some(None);
+        fb.write_spans(&old, &spans).unwrap();
+        fb.read(&mut back).unwrap();
+        assert_eq!(back, old);
+        fb.zero_spans(&[10..20, 300..330]).unwrap();
+        fb.read(&mut back).unwrap();
+        let mut want = old.clone();
+        want[10..20].fill(0);
+        want[300..330].fill(0);
+        assert_eq!(back, want);
     }
 
     #[test]

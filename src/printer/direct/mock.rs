@@ -11,8 +11,7 @@ use super::framebuffer::{FbGeometry, FrameLayout, Framebuffer};
 use crate::printer::journal::JournalEntry;
 use crate::printer::lampshade::mock::MockError;
 use crate::printer::lampshade::protocol::{parse_command_line, CommandWords, ParsedLine};
-use crate::printer::pty::Pty;
-use crate::printer::pty::PtyError;
+use crate::printer::pty::{MockThread, Pty, PtyError};
 use nix::poll::{PollFd, PollFlags, PollTimeout};
 use std::collections::VecDeque;
 use std::fs::File;
@@ -29,6 +28,10 @@ pub struct BoardFaults {
     /// Hang up (a new pty behind the same link, the board reset) on the first line after the
     /// light-off of exposure K.
     pub disconnect_at: Option<u32>,
+    /// Hang up (the board reset, its light off) [`LIT_CUT_S`] board seconds into exposure K.
+    pub disconnect_lit: Option<u32>,
+    /// Hang up on the light-on of exposure K: the light goes on, its `ok` never goes out.
+    pub disconnect_on_light: Option<u32>,
     /// Stop with `Error:Printer stopped …` after the light-off of exposure K, until `M999`.
     pub error_at: Option<u32>,
     /// Probability that an `ok` is not sent.
@@ -38,7 +41,7 @@ pub struct BoardFaults {
 }
 
 impl BoardFaults {
-    /// Parse `disconnect-at=K,error-at=K,drop-ok=P,bit-error=P`.
+    /// Parse `disconnect-at=K,disconnect-lit=K,disconnect-on-light=K,error-at=K,drop-ok=P,bit-error=P`.
     pub fn parse(s: &str) -> Result<BoardFaults, String> {
         let mut f = BoardFaults::default();
         for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
@@ -55,12 +58,14 @@ impl BoardFaults {
             let layer = |v: &str| v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a layer index"));
             match k {
                 "disconnect-at" => f.disconnect_at = Some(layer(v)?),
+                "disconnect-lit" => f.disconnect_lit = Some(layer(v)?),
+                "disconnect-on-light" => f.disconnect_on_light = Some(layer(v)?),
                 "error-at" => f.error_at = Some(layer(v)?),
                 "drop-ok" => f.drop_ok = prob(v)?,
                 "bit-error" => f.bit_error = prob(v)?,
                 _ => {
                     return Err(format!(
-                        "unknown fault `{k}` for the direct board (known: disconnect-at, error-at, drop-ok, bit-error)"
+                        "unknown fault `{k}` for the direct board (known: disconnect-at, disconnect-lit, disconnect-on-light, error-at, drop-ok, bit-error)"
                     ))
                 }
             }
@@ -158,11 +163,9 @@ pub enum BoardError {
 
 /// A running mock board; stops when dropped.
 pub struct MockBoard {
-    link: PathBuf,
-    stop: Arc<AtomicBool>,
     stats: Arc<Mutex<BoardStats>>,
     journal: Arc<Mutex<Vec<JournalEntry>>>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    thread: MockThread,
 }
 
 impl MockBoard {
@@ -192,21 +195,17 @@ impl MockBoard {
             None => None,
         };
         let pty = Pty::open(&o.link)?;
-        let stop = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(Mutex::new(BoardStats::default()));
         let journal = Arc::new(Mutex::new(Vec::new()));
         let mut b = Board::new(o.clone(), pty, panel, journal_file, stats.clone(), journal.clone());
-        let stop_t = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("mock-board".into())
-            .spawn(move || b.run(&stop_t))
+        let thread = MockThread::spawn("mock-board", &o.link, move |stop| b.run(stop))
             .map_err(|e| MockError::Thread(e.to_string()))?;
-        Ok(MockBoard { link: o.link, stop, stats, journal, thread: Some(thread) })
+        Ok(MockBoard { stats, journal, thread })
     }
 
     /// The symlink a host opens.
     pub fn link(&self) -> &Path {
-        &self.link
+        self.thread.link()
     }
 
     /// A snapshot of the counters.
@@ -221,22 +220,12 @@ impl MockBoard {
 
     /// True while the board thread runs.
     pub fn is_running(&self) -> bool {
-        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+        self.thread.is_running()
     }
 
     /// Stop the board and remove its link.
     pub fn stop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let _ = std::fs::remove_file(&self.link);
-    }
-}
-
-impl Drop for MockBoard {
-    fn drop(&mut self) {
-        self.stop();
+        self.thread.stop();
     }
 }
 
@@ -294,10 +283,14 @@ struct Board {
     stopped: bool,
     job: String,
     armed_disconnect: bool,
-    fired: (bool, bool),
+    /// Fired: disconnect-at, error-at, disconnect-lit, disconnect-on-light.
+    fired: [bool; 4],
     motion_ok_at: Option<Instant>,
     light_off_ok_at: Option<Instant>,
 }
+
+/// Board seconds into an exposure at which `disconnect-lit` hangs up.
+pub const LIT_CUT_S: f64 = 0.5;
 
 const STOPPED: &str = "Printer stopped due to errors. Fix the error and use M999 to restart.";
 
@@ -334,7 +327,7 @@ impl Board {
             stopped: false,
             job: String::new(),
             armed_disconnect: false,
-            fired: (false, false),
+            fired: [false; 4],
             motion_ok_at: None,
             light_off_ok_at: None,
             o,
@@ -348,6 +341,16 @@ impl Board {
         let mut buf = vec![0u8; 4096];
         while !stop.load(Ordering::Relaxed) {
             self.publish();
+            if self
+                .lit
+                .as_ref()
+                .is_some_and(|l| l.at.elapsed().as_secs_f64() >= LIT_CUT_S * self.o.time_scale)
+                && self.o.faults.disconnect_lit == Some(self.stats.exposures)
+                && !self.fired[2]
+            {
+                self.fired[2] = true;
+                self.disconnect();
+            }
             if let Some(what) = self.blocking {
                 let now = Instant::now();
                 let end = self.motion_end();
@@ -646,17 +649,24 @@ impl Board {
                 self.stats.max_wait_move_to_light_s = self.stats.max_wait_move_to_light_s.max(w);
             }
             let z = self.current_z() as f32;
+            let cut = self.o.faults.disconnect_on_light == Some(self.stats.exposures) && !self.fired[3];
             // Answer first: reading a 12K frame takes a while and the exposure runs on the host.
-            self.ok();
+            if !cut {
+                self.ok();
+            }
             let crc = self.screen_crc();
             self.lit = Some(Lit { at: now, z, crc });
+            if cut {
+                self.fired[3] = true;
+                self.disconnect();
+            }
         } else {
             self.ok();
         }
     }
 
-    fn light_off(&mut self) {
-        let Some(lit) = self.lit.take() else { return self.ok() };
+    /// The light goes off (by command or by a reset): journal the exposure; its index.
+    fn end_exposure(&mut self, lit: Lit) -> u32 {
         let exposure = (lit.at.elapsed().as_secs_f64() / self.o.time_scale) as f32;
         if self.panel.is_some() && self.screen_crc() != lit.crc {
             self.stats.changed_while_lit += 1;
@@ -672,23 +682,33 @@ impl Board {
             j.push(entry);
         }
         self.stats.exposures += 1;
+        index
+    }
+
+    fn light_off(&mut self) {
+        let Some(lit) = self.lit.take() else { return self.ok() };
+        let index = self.end_exposure(lit);
         self.ok();
         self.light_off_ok_at = Some(Instant::now());
         let f = self.o.faults.clone();
-        if f.error_at == Some(index) && !self.fired.1 {
-            self.fired.1 = true;
+        if f.error_at == Some(index) && !self.fired[1] {
+            self.fired[1] = true;
             self.stopped = true;
             self.say(&format!("Error:{STOPPED}"));
         }
-        if f.disconnect_at == Some(index) && !self.fired.0 {
-            self.fired.0 = true;
+        if f.disconnect_at == Some(index) && !self.fired[0] {
+            self.fired[0] = true;
             self.armed_disconnect = true;
         }
     }
 
-    /// Hang up and come back as a freshly reset board behind the same link.
+    /// Hang up and come back as a freshly reset board behind the same link (a reset turns the
+    /// light off: an exposure under way ends there, and is journaled).
     fn disconnect(&mut self) {
         self.stats.disconnects += 1;
+        if let Some(lit) = self.lit.take() {
+            self.end_exposure(lit);
+        }
         match Pty::open(&self.o.link) {
             Ok(p) => self.pty = p, // the old pair closes here: the host sees a hang-up
             Err(e) => tracing::error!("mock board: cannot reopen its pty: {e}"),
@@ -713,8 +733,12 @@ mod tests {
 
     #[test]
     fn faults_parse_and_reject_nonsense() {
-        let f = BoardFaults::parse("disconnect-at=12,error-at=3,drop-ok=0.01,bit-error=1e-5").unwrap();
+        let f = BoardFaults::parse(
+            "disconnect-at=12,disconnect-lit=4,disconnect-on-light=5,error-at=3,drop-ok=0.01,bit-error=1e-5",
+        )
+        .unwrap();
         assert_eq!(f.disconnect_at, Some(12));
+        assert_eq!((f.disconnect_lit, f.disconnect_on_light), (Some(4), Some(5)));
         assert_eq!(f.error_at, Some(3));
         assert_eq!(f.drop_ok, 0.01);
         assert!(BoardFaults::parse("drop-ok=3").is_err());

@@ -18,13 +18,15 @@ pub mod framebuffer;
 pub mod mock;
 
 use crate::printer::driver::{
-    CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind,
-    EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+    check_configured_resolution, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent,
+    DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress,
+    Proof, Start,
 };
 use crate::printer::link::OpenError;
 use crate::printer::marlin::{MarlinClient, MarlinError, MarlinOptions, Reply};
 use crate::slice::format::goo::{GooReader, LayerDef};
-use framebuffer::{FbError, FrameLayout, Framebuffer};
+use framebuffer::{changed_spans, lit_spans, FbError, FrameLayout, Framebuffer};
+use std::ops::Range;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::time::Instant;
@@ -49,51 +51,114 @@ pub struct DirectDriver {
     timings: Arc<Mutex<Timings>>,
 }
 
-/// The framebuffer, the job it shows and the one frame masks are decoded into.
+/// The framebuffer, the job it shows, the frame on the screen and the next one decoded ahead:
+/// two frames whatever the job's length.
 struct Panel {
     fb: Framebuffer,
     layout: FrameLayout,
     reader: GooReader,
-    frame: Vec<u8>,
-    /// Layer whose mask the frame holds, with its definition.
+    /// What the screen shows, as last written (meaningful once `screen_known`).
+    screen: Vec<u8>,
+    /// False until the first whole frame went out (what a device shows at open is unknown) and
+    /// after a failed write.
+    screen_known: bool,
+    /// The next mask, decoded ahead of its turn.
+    next: Vec<u8>,
+    /// Where `next` differs from `screen`: all that showing it writes.
+    spans: Vec<Range<usize>>,
+    /// Layer whose mask `next` holds, with its definition.
     holds: Option<(u32, LayerDef)>,
-    /// Layer whose mask is on the screen.
-    shown: Option<u32>,
+    /// Layer whose mask is on the screen, with its definition.
+    shown: Option<(u32, LayerDef)>,
 }
 
 impl Panel {
-    /// Decode layer `k` into the frame; its definition.
+    fn new(fb: Framebuffer, layout: FrameLayout, reader: GooReader) -> Panel {
+        let len = fb.geometry().frame_len();
+        Panel {
+            fb,
+            layout,
+            reader,
+            screen: vec![0; len],
+            screen_known: false,
+            next: vec![0; len],
+            spans: Vec::new(),
+            holds: None,
+            shown: None,
+        }
+    }
+
+    /// Where `next` differs from the screen (everything while the screen is unknown).
+    fn diff_next(&mut self) {
+        if self.screen_known {
+            changed_spans(&self.screen, &self.next, self.layout.geometry.stride as usize, &mut self.spans);
+        } else {
+            self.spans.clear();
+            self.spans.push(0..self.next.len());
+        }
+    }
+
+    /// Decode layer `k` into the next frame and find what showing it changes; its definition.
     fn prepare(&mut self, k: u32) -> Result<LayerDef, String> {
         let (def, rle) = self.reader.read_layer(k).map_err(|e| e.to_string())?;
         self.holds = None;
-        self.layout.write_mask(&rle, &mut self.frame).map_err(|e| format!("layer {k}: {e}"))?;
+        self.layout.write_mask(&rle, &mut self.next).map_err(|e| format!("layer {k}: {e}"))?;
+        self.diff_next();
         self.holds = Some((k, def.clone()));
         Ok(def)
     }
 
-    /// Layer `k`'s definition, its mask in the frame (decoded unless it is there already).
+    /// Layer `k`'s definition, its mask on the screen or in the next frame (decoded unless it is).
     fn layer(&mut self, k: u32) -> Result<LayerDef, String> {
-        match &self.holds {
-            Some((h, def)) if *h == k => Ok(def.clone()),
+        match (&self.shown, &self.holds) {
+            (Some((s, def)), _) if *s == k => Ok(def.clone()),
+            (_, Some((h, def))) if *h == k => Ok(def.clone()),
             _ => self.prepare(k),
         }
     }
 
-    /// Put layer `k` on the screen.
+    /// Put layer `k` on the screen: only the bytes that differ from what it shows are written.
     fn show(&mut self, k: u32) -> Result<(), String> {
-        if self.shown == Some(k) {
+        if self.shown.as_ref().is_some_and(|(s, _)| *s == k) {
             return Ok(());
         }
-        self.layer(k)?;
-        self.fb.show(&self.frame).map_err(|e| e.to_string())?;
-        self.shown = Some(k);
+        if self.holds.as_ref().is_none_or(|(h, _)| *h != k) {
+            self.prepare(k)?;
+        }
+        if let Err(e) = self.fb.write_spans(&self.next, &self.spans) {
+            self.screen_known = false;
+            self.shown = None;
+            return Err(e.to_string());
+        }
+        // The written frame is the screen now; the old one is the buffer the next mask goes into.
+        std::mem::swap(&mut self.screen, &mut self.next);
+        self.screen_known = true;
+        self.shown = self.holds.take();
+        self.spans.clear();
         Ok(())
     }
 
-    /// Black screen.
+    /// Black screen (only what is lit is written).
     fn blank(&mut self) -> Result<(), String> {
         self.shown = None;
-        self.fb.blank().map_err(|e| e.to_string())
+        let stride = self.layout.geometry.stride as usize;
+        let r = if self.screen_known {
+            let mut lit = Vec::new();
+            lit_spans(&self.screen, stride, &mut lit);
+            self.fb.zero_spans(&lit).map(|()| {
+                for s in lit {
+                    self.screen[s].fill(0);
+                }
+            })
+        } else {
+            self.fb.blank().map(|()| self.screen.fill(0))
+        };
+        self.screen_known = r.is_ok();
+        // A mask decoded ahead was compared with the screen as it was.
+        if self.holds.is_some() {
+            self.diff_next();
+        }
+        r.map_err(|e| e.to_string())
     }
 }
 
@@ -123,6 +188,16 @@ enum Fail {
     Stopped,
     /// Anything else ends the print.
     Fatal(DriverError),
+    /// The board acknowledged the light-on, so the layer is exposed (perhaps cut short) and is
+    /// never exposed again; then `cause` ended the exposure.
+    AfterLightOn {
+        /// What ended it.
+        cause: Box<Fail>,
+        /// How long the host saw the light on before `cause`.
+        lit: Duration,
+    },
+    /// The link went while the light-on was on its way: whether the light went on is unknown.
+    LightUnknown(String),
 }
 
 /// What to do after a pause.
@@ -169,8 +244,7 @@ impl DirectDriver {
             self.err(ErrorKind::Display, FbError::Geometry { path: path.clone(), detail: e }.to_string())
         })?;
         let reader = GooReader::open(&job.path).map_err(|e| self.err(ErrorKind::Job, e.to_string()))?;
-        let frame = vec![0; fb.geometry().frame_len()];
-        Ok(Panel { fb, layout, reader, frame, holds: None, shown: None })
+        Ok(Panel::new(fb, layout, reader))
     }
 
     async fn open_client(&self) -> Result<MarlinClient, MarlinError> {
@@ -310,7 +384,8 @@ impl DirectDriver {
     }
 
     /// Expose layer `k` (its mask shown unless the panel is the light); the next mask is prepared
-    /// meanwhile and shown once the light is off.
+    /// meanwhile and shown once the light is off. Once the light-on is acknowledged every failure
+    /// comes as [`Fail::AfterLightOn`]: the layer is exposed and must not be exposed again.
     #[allow(clippy::too_many_arguments)]
     async fn expose(
         &mut self,
@@ -324,17 +399,24 @@ impl DirectDriver {
         events: &EventSender,
     ) -> Result<(), Fail> {
         let panel_light = self.spec.light_on.trim().is_empty();
-        let fatal = |name: &str, e: String| Fail::Fatal(DriverError::new(name, ErrorKind::Display, e));
-        if panel_light {
-            on_panel(panel, move |p| p.show(k)).await.map_err(|e| fatal(&self.spec.name, e))?;
-        }
+        let name = self.spec.name.clone();
+        let fatal = |e: String| Fail::Fatal(DriverError::new(&name, ErrorKind::Display, e));
+        // The light-off delay lets the resin settle after the moves: nothing is lit during it.
         let off_delay = self.scaled(def.off_time_s);
         self.wait_listening(off_delay, control, pause, open).await?;
-        if !panel_light {
+        if panel_light {
+            on_panel(panel, move |p| p.show(k)).await.map_err(&fatal)?;
+        } else {
             let on = self.spec.light_on.clone();
-            self.cmd(&on, None).await?;
+            match self.cmd(&on, None).await {
+                Ok(_) => {}
+                // The line may have reached the board: never expose this layer again blind.
+                Err(Fail::Link(why)) => return Err(Fail::LightUnknown(why)),
+                Err(e) => return Err(e),
+            }
         }
         let lit = Instant::now();
+        let after_light_on = |cause: Fail| Fail::AfterLightOn { cause: Box::new(cause), lit: lit.elapsed() };
         let _ = events.send(DriverEvent::LayerStarted(k));
         let next = (k + 1 < layers).then_some(k + 1);
         let prepare = next.map(|n| {
@@ -345,21 +427,33 @@ impl DirectDriver {
         let waited = self.wait_listening(exposure.saturating_sub(lit.elapsed()), control, pause, open).await;
         if panel_light {
             let r = on_panel(panel, |p| p.blank()).await;
-            waited?;
-            r.map_err(|e| fatal(&self.spec.name, e))?;
+            waited.map_err(after_light_on)?;
+            r.map_err(|e| after_light_on(fatal(e)))?;
         } else {
+            if let Err(Fail::Link(why)) = waited {
+                // The board is gone with the light perhaps still on: the mask stays up to the
+                // planned end and then goes black, so the layer gets at most its exposure.
+                let cut = after_light_on(Fail::Link(why));
+                tokio::time::sleep(exposure.saturating_sub(lit.elapsed())).await;
+                let _ = on_panel(panel, |p| p.blank()).await;
+                return Err(cut);
+            }
             let off = self.spec.light_off.clone();
             // Light off before anything else, whatever ended the exposure.
             let r = self.cmd(&off, None).await;
-            waited?;
-            r?;
+            if let Err(Fail::Link(why)) = r {
+                let _ = on_panel(panel, |p| p.blank()).await;
+                return Err(after_light_on(Fail::Link(why)));
+            }
+            waited.map_err(after_light_on)?;
+            r.map_err(after_light_on)?;
         }
         let off_at = Instant::now();
         if let (Some(n), Some(prep)) = (next, prepare) {
-            let r = prep.await.map_err(|e| fatal(&self.spec.name, e.to_string()))?;
-            r.map_err(|e| fatal(&self.spec.name, e))?;
+            let r = prep.await.map_err(|e| after_light_on(fatal(e.to_string())))?;
+            r.map_err(|e| after_light_on(fatal(e)))?;
             if !panel_light {
-                on_panel(panel, move |p| p.show(n)).await.map_err(|e| fatal(&self.spec.name, e))?;
+                on_panel(panel, move |p| p.show(n)).await.map_err(|e| after_light_on(fatal(e)))?;
                 if let Ok(mut t) = self.timings.lock() {
                     t.mask_after_light_off.push(off_at.elapsed());
                 }
@@ -411,6 +505,39 @@ impl DirectDriver {
         }
     }
 
+    /// After the link went while the light-on was unanswered: blank the panel, reconnect to turn
+    /// the light off, and report the print `interrupted` rather than expose the layer twice.
+    async fn light_unknown(
+        &mut self,
+        panel: &SharedPanel,
+        k: u32,
+        why: String,
+        last: Option<u32>,
+        events: &EventSender,
+        shutdown: &CancellationToken,
+    ) -> Outcome {
+        let _ = on_panel(panel, |p| p.blank()).await;
+        let back = match self.reconnect(why.clone(), events, shutdown).await {
+            Ok(true) => {
+                let off = self.spec.light_off.clone();
+                match self.cmd(&off, None).await {
+                    Ok(_) => "the board is back and the light off".to_string(),
+                    Err(_) => "the board came back but did not take the light-off".to_string(),
+                }
+            }
+            Ok(false) => "shutdown came before the board answered again".to_string(),
+            Err(e) => e.message,
+        };
+        Outcome::Interrupted {
+            last_finished: last,
+            reason: format!(
+                "the link to the board on {} was lost while the light went on for layer {k} ({why}): \
+                 whether it was exposed is unknown, so it is not exposed again; {back}",
+                self.port()
+            ),
+        }
+    }
+
     #[allow(clippy::too_many_arguments)]
     async fn run(
         &mut self,
@@ -435,7 +562,10 @@ impl DirectDriver {
         let mut home = true;
         let mut pause = false;
         let mut open = true;
+        // After a reconnect the light may still be on: it goes off before any mask goes up.
+        let mut light_unsure = false;
         let mut current: Option<LayerDef> = None;
+        let panel_light = self.spec.light_on.trim().is_empty();
         let label: String =
             job.print_id.chars().filter(|c| c.is_ascii_graphic() && !matches!(c, '*' | ';')).collect();
         // Marlin shows it on its screen; the mock names its journal entries after it.
@@ -471,14 +601,19 @@ impl DirectDriver {
                 }
             }
             let k = next;
-            let res = async {
+            let moved: Result<LayerDef, Fail> = async {
                 if self.client.is_none() {
                     return Err(Fail::Link("not connected".into()));
+                }
+                if light_unsure && !panel_light {
+                    let off = self.spec.light_off.clone();
+                    self.cmd(&off, None).await?;
+                    light_unsure = false;
                 }
                 let def = on_panel(&panel, move |p| p.layer(k))
                     .await
                     .map_err(|e| Fail::Fatal(DriverError::new(&self.spec.name, ErrorKind::Job, e)))?;
-                if !self.spec.light_on.trim().is_empty() {
+                if !panel_light {
                     // With the light off the mask may go up before the moves.
                     let name = self.spec.name.clone();
                     on_panel(&panel, move |p| p.show(k))
@@ -487,41 +622,74 @@ impl DirectDriver {
                 }
                 self.move_to_layer(&def, home).await?;
                 home = false;
-                self.expose(&panel, k, &def, n, &mut control, &mut pause, &mut open, &events).await?;
                 Ok(def)
             }
             .await;
-            match res {
+            // A layer whose light-on the board acknowledged is done, however its exposure ended:
+            // the error carries its definition then.
+            let res: Result<LayerDef, (Fail, Option<LayerDef>)> = match moved {
+                Err(e) => Err((e, None)),
                 Ok(def) => {
-                    current = Some(def);
-                    last = Some(k);
-                    next = k + 1;
-                    let done = next - first;
-                    let elapsed = t0.elapsed();
-                    let eta = (done > 0).then(|| elapsed.mul_f64((n - next) as f64 / done as f64));
-                    let _ = events.send(DriverEvent::LayerFinished(Progress {
-                        layer: next,
-                        total: n,
-                        elapsed,
-                        eta,
-                    }));
+                    match self.expose(&panel, k, &def, n, &mut control, &mut pause, &mut open, &events).await
+                    {
+                        Ok(()) => Ok(def),
+                        Err(Fail::AfterLightOn { cause, lit }) => {
+                            let planned = self.scaled(def.exposure_s);
+                            if lit + Duration::from_millis(1) < planned {
+                                let _ = events.send(DriverEvent::Note(format!(
+                                "layer {k}: exposure cut {:.2} s into its {:.2} s ({}); it counts as exposed and is not exposed again",
+                                lit.as_secs_f64(),
+                                planned.as_secs_f64(),
+                                match cause.as_ref() {
+                                    Fail::Link(_) => "link lost; the mask stayed up to the planned end",
+                                    Fail::Board(_) => "board error",
+                                    Fail::Stopped => "stop",
+                                    _ => "display error",
+                                }
+                            )));
+                            }
+                            Err((*cause, Some(def)))
+                        }
+                        Err(e) => Err((e, None)),
+                    }
                 }
-                Err(Fail::Stopped) => {
+            };
+            let exposed = match &res {
+                Ok(def) => Some(def.clone()),
+                Err((_, def)) => def.clone(),
+            };
+            if let Some(def) = exposed {
+                current = Some(def);
+                last = Some(k);
+                next = k + 1;
+                let done = next - first;
+                let elapsed = t0.elapsed();
+                let eta = (done > 0).then(|| elapsed.mul_f64((n - next) as f64 / done as f64));
+                let _ =
+                    events.send(DriverEvent::LayerFinished(Progress { layer: next, total: n, elapsed, eta }));
+            }
+            let Err((fail, _)) = res else { continue };
+            match fail {
+                Fail::Stopped => {
                     self.lift(current.as_ref()).await;
                     self.go_dark(&panel).await;
                     return Ok(Outcome::Stopped { last_finished: last });
                 }
-                Err(Fail::Fatal(e)) => {
+                Fail::Fatal(e) => {
                     self.go_dark(&panel).await;
                     return Err(e.after(last));
                 }
-                Err(Fail::Link(reason)) => {
+                Fail::LightUnknown(why) => {
+                    return Ok(self.light_unknown(&panel, k, why, last, &events, &shutdown).await);
+                }
+                Fail::Link(reason) => {
                     if !self.reconnect(reason, &events, &shutdown).await.map_err(|e| e.after(last))? {
                         return Ok(Outcome::Detached { last_finished: last });
                     }
                     home = true;
+                    light_unsure = true;
                 }
-                Err(Fail::Board(words)) => {
+                Fail::Board(words) => {
                     self.go_dark(&panel).await;
                     let _ = events.send(DriverEvent::Paused { reason: words, printer_error: true });
                     match self.paused(&mut control, &mut open, &shutdown).await {
@@ -536,6 +704,7 @@ impl DirectDriver {
                         AfterPause::Detach => return Ok(Outcome::Detached { last_finished: last }),
                     }
                 }
+                Fail::AfterLightOn { .. } => unreachable!("unwrapped above"),
             }
         }
         self.lift(current.as_ref()).await;
@@ -583,22 +752,7 @@ impl PrinterDriver for DirectDriver {
     /// and the configured display must be the job's. A G-code board knows nothing of the panel, so
     /// `expected_model` (a profile key) is taken as configured and not asked of the board.
     async fn check(&mut self, job: &JobFile) -> Result<(), DriverError> {
-        if let Some(r) = self.spec.expected_resolution {
-            if r != job.resolution {
-                return Err(self.err(
-                    ErrorKind::Mismatch,
-                    format!(
-                        "{} is sliced for {}x{} px but the printer ({}) has {}x{} px",
-                        job.path.display(),
-                        job.resolution.0,
-                        job.resolution.1,
-                        self.spec.expected_model.as_deref().unwrap_or("configured display"),
-                        r.0,
-                        r.1
-                    ),
-                ));
-            }
-        }
+        check_configured_resolution(&self.spec, job)?;
         self.open_panel(job).map(|_| ())
     }
 
@@ -624,5 +778,70 @@ impl PrinterDriver for DirectDriver {
 
     async fn close(&mut self) {
         self.drop_client().await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slice::format::goo::{GooHeader, GooWriter, RleEncoder};
+
+    /// A 12x4 job of `n` layers, each with its own pixels, on a 4x4x24 file framebuffer.
+    fn panel(dir: &std::path::Path, n: u32) -> Panel {
+        let job = dir.join("job.goo");
+        let header = GooHeader { x_resolution: 12, y_resolution: 4, total_layers: n, ..GooHeader::default() };
+        let mut w = GooWriter::create(&job, header.clone()).unwrap();
+        for k in 0..n {
+            let mut e = RleEncoder::new();
+            for i in 0..48u32 {
+                e.run(if (i + k) % 5 < 2 { (40 * k + i) as u8 } else { 0 }, 1);
+            }
+            w.write_layer(&LayerDef { z_mm: k as f32, ..LayerDef::default() }, &e.finish()).unwrap();
+        }
+        w.finish(header).unwrap();
+        let fb_path = dir.join("fb");
+        std::fs::write(&fb_path, vec![0xEEu8; 4 * 4 * 3]).unwrap();
+        let fb = Framebuffer::open(&fb_path, Some("4x4x24")).unwrap();
+        let layout = FrameLayout::new((12, 4), fb.geometry()).unwrap();
+        Panel::new(fb, layout, GooReader::open(&job).unwrap())
+    }
+
+    /// Layer `k` decoded whole into a black frame.
+    fn whole(p: &mut Panel, k: u32) -> Vec<u8> {
+        let (_, rle) = p.reader.read_layer(k).unwrap();
+        let mut f = vec![0; p.fb.geometry().frame_len()];
+        p.layout.write_mask(&rle, &mut f).unwrap();
+        f
+    }
+
+    fn on_screen(p: &Panel) -> Vec<u8> {
+        let mut f = Vec::new();
+        p.fb.read(&mut f).unwrap();
+        f
+    }
+
+    #[test]
+    fn the_screen_shows_each_mask_whole_though_only_changes_are_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = panel(dir.path(), 5);
+        // What the device showed at open (0xEE) is unknown to the panel: the first show is whole.
+        p.show(0).unwrap();
+        assert_eq!(on_screen(&p), whole(&mut p, 0));
+        p.prepare(1).unwrap();
+        assert!(p.spans.iter().map(|s| s.len()).sum::<usize>() <= p.next.len());
+        p.show(1).unwrap();
+        assert_eq!(on_screen(&p), whole(&mut p, 1));
+        p.blank().unwrap();
+        assert!(on_screen(&p).iter().all(|&b| b == 0));
+        p.show(2).unwrap();
+        assert_eq!(on_screen(&p), whole(&mut p, 2));
+        // Decoded ahead, then the screen went black: showing it must still put all of it up.
+        p.prepare(3).unwrap();
+        p.blank().unwrap();
+        p.show(3).unwrap();
+        assert_eq!(on_screen(&p), whole(&mut p, 3));
+        assert_eq!(p.layer(3).unwrap().z_mm, 3.0);
+        p.show(4).unwrap();
+        assert_eq!(on_screen(&p), whole(&mut p, 4));
     }
 }

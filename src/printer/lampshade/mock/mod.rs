@@ -10,12 +10,11 @@ mod faults;
 mod machine;
 
 use crate::printer::journal::JournalEntry;
-use crate::printer::pty::Pty;
+use crate::printer::pty::{MockThread, Pty};
 pub use faults::Faults;
 use machine::Machine;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// The printer the mock pretends to be: what it announces in its `cap:` line.
@@ -135,11 +134,9 @@ pub struct MockStats {
 
 /// A running mock printer; stops when dropped.
 pub struct MockPrinter {
-    link: PathBuf,
-    stop: Arc<AtomicBool>,
     stats: Arc<Mutex<MockStats>>,
     journal: Arc<Mutex<Vec<JournalEntry>>>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    thread: MockThread,
 }
 
 /// Why a mock could not start.
@@ -175,21 +172,17 @@ impl MockPrinter {
             ),
             None => None,
         };
-        let stop = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(Mutex::new(MockStats::default()));
         let journal = Arc::new(Mutex::new(Vec::new()));
         let mut m = Machine::new(opts.clone(), pty, journal_file, stats.clone(), journal.clone());
-        let stop_t = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("mock-printer".into())
-            .spawn(move || m.run(&stop_t))
+        let thread = MockThread::spawn("mock-printer", &opts.link, move |stop| m.run(stop))
             .map_err(|e| MockError::Thread(e.to_string()))?;
-        Ok(MockPrinter { link: opts.link, stop, stats, journal, thread: Some(thread) })
+        Ok(MockPrinter { stats, journal, thread })
     }
 
     /// The symlink a host opens.
     pub fn link(&self) -> &Path {
-        &self.link
+        self.thread.link()
     }
 
     /// A snapshot of the counters.
@@ -204,21 +197,11 @@ impl MockPrinter {
 
     /// True while the printer thread runs.
     pub fn is_running(&self) -> bool {
-        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+        self.thread.is_running()
     }
 
     /// Stop the printer and remove its symlink.
     pub fn stop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let _ = std::fs::remove_file(&self.link);
-    }
-}
-
-impl Drop for MockPrinter {
-    fn drop(&mut self) {
-        self.stop();
+        self.thread.stop();
     }
 }
