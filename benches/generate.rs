@@ -7,24 +7,13 @@
 //! both closer by the same factor; one size per process so the peak memory is that size's own).
 //! Target on 2 cores: ≤ 2 s read to write with verification, ≤ 1 GB peak.
 
-use lampshade::litho::image::GrayImage;
+mod shared;
+
 use lampshade::litho::{generate_with, Params, Stage};
 use lampshade::mesh::{io, TriMesh};
+use shared::{cpu_seconds, photo};
 use std::f64::consts::{PI, TAU};
 use std::time::Instant;
-
-fn photo(w: u32, h: u32) -> GrayImage {
-    let mut pixels = Vec::with_capacity((w * h) as usize);
-    for y in 0..h {
-        for x in 0..w {
-            let (u, v) = (x as f32 / w as f32 - 0.5, y as f32 / h as f32 - 0.4);
-            let face = (-(u * u + v * v) * 10.0).exp();
-            let stripes = 0.5 + 0.5 * ((x as f32) * 0.07).sin() * ((y as f32) * 0.05).cos();
-            pixels.push((0.7 * face + 0.3 * stripes).clamp(0.0, 1.0));
-        }
-    }
-    GrayImage { width: w, height: h, pixels }
-}
 
 /// The vase as a CAD revolve writes it: `rings` rings, `segments` around, quads split in two.
 fn cad_vase(rings: usize, segments: usize) -> TriMesh {
@@ -54,16 +43,6 @@ fn peak_memory_mb() -> Option<f64> {
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
-}
-
-/// User + system CPU seconds of this process (the machine is shared, so wall time alone misleads).
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let after = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = after.split_whitespace().collect();
-    // Fields 14 and 15 of stat (utime, stime) sit at 11 and 12 after the name; 100 ticks per second.
-    let tick = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
-    (tick(11) + tick(12)) / 100.0
 }
 
 fn main() {

@@ -1,8 +1,9 @@
 //! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
 
 use crate::slice::format::png::write_layer_png;
+use crate::slice::pipeline::{slice_file, SliceFile};
 use crate::slice::profile::DEFAULT_MATERIAL;
-use crate::slice::{check_closed, slice_to_goo, SliceOptions};
+use crate::slice::{SliceError, SliceOptions};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -47,17 +48,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let material = profiles.material(&args.material)?;
     let h = args.layer_height.unwrap_or(material.layer_height_mm);
 
-    let mut mesh = crate::mesh::io::read_mesh(&args.mesh)?;
-    if let Some(note) = crate::slice::upright::stand_upright(&mut mesh) {
-        eprintln!("{}: {note}", args.mesh.display());
-    }
-    check_closed(&mesh).with_context(|| format!("{}", args.mesh.display()))?;
     if let Some(dir) = &args.png_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     }
     let [w, hp] = printer.resolution_px;
-    let opts = SliceOptions { layer_height_mm: Some(h), aa: args.aa };
-    let summary = slice_to_goo(&mesh, printer, &args.material, material, &opts, None, &args.out, |l| {
+    let job = SliceFile {
+        mesh: &args.mesh,
+        printer,
+        material_key: &args.material,
+        material,
+        opts: SliceOptions { layer_height_mm: Some(h), aa: args.aa },
+        out: &args.out,
+    };
+    let run = slice_file(&job, |l| {
         if let Some(dir) = &args.png_dir {
             write_layer_png(&dir.join(format!("layer_{:05}.png", l.layer.index)), w, hp, &l.layer.mask)?;
         }
@@ -66,7 +69,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         Ok(())
     })
-    .with_context(|| format!("{}", args.mesh.display()))?;
+    .map_err(|e| match e {
+        // Read errors name the file already.
+        SliceError::Read(_) => anyhow::Error::from(e),
+        e => anyhow::Error::from(e).context(args.mesh.display().to_string()),
+    })?;
+    if let Some(note) = run.upright {
+        eprintln!("{}: {note}", args.mesh.display());
+    }
+    let summary = &run.summary;
     if summary.turn != crate::slice::PlateTurn::None {
         eprintln!(
             "{}: turned {}° about the printer's z to fit {}'s plate",
@@ -104,6 +115,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "lit_area_mm2": summary.lit_area_mm2,
             "peak_memory_bytes": peak,
             "seconds": seconds,
+            "stage_seconds": run.stage_seconds,
         });
         write_atomically(path, &serde_json::to_vec_pretty(&report)?)?;
     }

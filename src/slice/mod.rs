@@ -6,6 +6,7 @@
 //! order. Layers are made in parallel in small batches, so memory stays flat however many layers.
 
 pub mod format;
+pub mod pipeline;
 pub mod profile;
 pub mod raster;
 pub mod section;
@@ -13,6 +14,7 @@ pub mod solids;
 pub mod thumbnail;
 pub mod upright;
 
+use crate::litho::StageTime;
 use crate::mesh::TriMesh;
 use crate::printer::job::PrintLayer;
 use format::goo::{GooHeader, RleEncoder};
@@ -72,6 +74,9 @@ pub enum SliceError {
         /// Where, in the mesh's own coordinates (mm): midpoints of the offending mesh edges.
         at: Vec<[f64; 3]>,
     },
+    /// The mesh file could not be read.
+    #[error(transparent)]
+    Read(#[from] crate::mesh::io::MeshIoError),
     /// The layer sink failed (e.g. writing the printer file).
     #[error(transparent)]
     Sink(#[from] anyhow::Error),
@@ -341,6 +346,31 @@ pub fn slice_mesh(
     opts: &SliceOptions,
     mut sink: impl FnMut(SlicedLayer) -> anyhow::Result<()>,
 ) -> Result<SliceSummary, SliceError> {
+    slice_layers(mesh, printer, material, opts, |l| sink(l).map(|()| None))
+}
+
+/// [`slice_mesh`] with a sink that only borrows each layer, so its mask buffer is reused.
+pub fn slice_mesh_borrowed(
+    mesh: &TriMesh,
+    printer: &PrinterProfile,
+    material: &Material,
+    opts: &SliceOptions,
+    mut sink: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+) -> Result<SliceSummary, SliceError> {
+    slice_layers(mesh, printer, material, opts, |l| {
+        sink(&l)?;
+        Ok(Some(l.layer.mask))
+    })
+}
+
+/// The slicer: `sink` gets each layer in order and may hand its mask buffer back for reuse.
+fn slice_layers(
+    mesh: &TriMesh,
+    printer: &PrinterProfile,
+    material: &Material,
+    opts: &SliceOptions,
+    mut sink: impl FnMut(SlicedLayer) -> anyhow::Result<Option<Vec<u8>>>,
+) -> Result<SliceSummary, SliceError> {
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     if !(h.is_finite() && (0.005..=0.5).contains(&h)) {
         return Err(SliceError::Settings(format!("layer height {h} mm is outside 0.005..=0.5 mm")));
@@ -379,6 +409,8 @@ pub fn slice_mesh(
     let q = Quantiser::new(opts.aa);
     let pixel_area = px * py;
 
+    // Mask buffers the sink handed back, reused by the next layers (no allocation per layer).
+    let spare_masks = std::sync::Mutex::new(Vec::<Vec<u8>>::new());
     let make_layer = |i: u32, active: &[Active]| -> Result<(Vec<u8>, f64), SliceError> {
         WORKSPACE.with(|cell| {
             let mut slot = cell.borrow_mut();
@@ -403,7 +435,8 @@ pub fn slice_mesh(
             for s in &ws.segments {
                 ws.raster.add_line(s.a[0], s.a[1], s.b[0], s.b[1]);
             }
-            let mut enc = RleEncoder::with_buffer(Vec::with_capacity(ws.segments.len() * 16 + 64));
+            let buf = spare_masks.lock().unwrap_or_else(|e| e.into_inner()).pop().unwrap_or_default();
+            let mut enc = RleEncoder::with_buffer(buf);
             let mut lit = 0u64;
             ws.raster.drain_runs(&q, |g, len| {
                 lit += g as u64 * len as u64;
@@ -460,7 +493,9 @@ pub fn slice_mesh(
                 summary.lit_area_mm2.push(lit);
                 summary.mask_bytes += mask.len() as u64;
                 layer.mask = mask;
-                sink(SlicedLayer { layer, lit_area_mm2: lit })?;
+                if let Some(spare) = sink(SlicedLayer { layer, lit_area_mm2: lit })? {
+                    spare_masks.lock().unwrap_or_else(|e| e.into_inner()).push(spare);
+                }
             }
         }
         Ok(())
@@ -491,36 +526,66 @@ pub fn slice_to_goo(
     opts: &SliceOptions,
     thumbnails: Option<GooThumbnails>,
     out: &std::path::Path,
-    mut also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+    also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
 ) -> Result<SliceSummary, SliceError> {
+    slice_to_goo_timed(mesh, printer, material_key, material, opts, thumbnails, out, also).map(|(s, _)| s)
+}
+
+/// [`slice_to_goo`], also returning wall seconds of its stages: previews (rendered on their own
+/// thread while slicing runs), slice (sections to written layers) and finish (header, sync, rename).
+#[allow(clippy::too_many_arguments)]
+pub fn slice_to_goo_timed(
+    mesh: &TriMesh,
+    printer: &PrinterProfile,
+    material_key: &str,
+    material: &Material,
+    opts: &SliceOptions,
+    thumbnails: Option<GooThumbnails>,
+    out: &std::path::Path,
+    mut also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+) -> Result<(SliceSummary, Vec<StageTime>), SliceError> {
     use format::goo::{file_time_now, GooWriter, BIG_PREVIEW, SMALL_PREVIEW};
+    use std::time::Instant;
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     // Fail on size before creating any file.
     place(mesh, printer, h)?;
-    let GooThumbnails { small, big } = match thumbnails {
-        Some(t)
-            if t.small.len() == SMALL_PREVIEW * SMALL_PREVIEW && t.big.len() == BIG_PREVIEW * BIG_PREVIEW =>
-        {
-            t
+    let given = thumbnails.filter(|t| {
+        t.small.len() == SMALL_PREVIEW * SMALL_PREVIEW && t.big.len() == BIG_PREVIEW * BIG_PREVIEW
+    });
+    let header = |summary, previews: Option<&GooThumbnails>| {
+        let mut h = GooHeader {
+            file_time: file_time_now(),
+            ..goo_header(printer, material_key, material, h, opts.aa, summary)
+        };
+        if let Some(t) = previews {
+            h.small_preview = t.small.clone();
+            h.big_preview = t.big.clone();
         }
-        _ => GooThumbnails {
-            small: thumbnail::render_rgb565(mesh, SMALL_PREVIEW),
-            big: thumbnail::render_rgb565(mesh, BIG_PREVIEW),
-        },
+        h
     };
-    let header = |summary| GooHeader {
-        file_time: file_time_now(),
-        small_preview: small.clone(),
-        big_preview: big.clone(),
-        ..goo_header(printer, material_key, material, h, opts.aa, summary)
-    };
-    let mut writer = GooWriter::create(out, header(None)).map_err(anyhow::Error::from)?;
-    let summary = slice_mesh(mesh, printer, material, opts, |l| {
-        writer.write_print_layer(&l.layer)?;
-        also(&l)
+    // The previews go in with the final header, so they are rendered while the layers are made.
+    let mut writer = GooWriter::create(out, header(None, given.as_ref())).map_err(anyhow::Error::from)?;
+    let started = Instant::now();
+    let (summary, previews, preview_s) = std::thread::scope(|scope| {
+        let previews = scope.spawn(|| {
+            let t = Instant::now();
+            let p = given.clone().unwrap_or_else(|| thumbnail::render_goo_previews(mesh));
+            (p, t.elapsed().as_secs_f64())
+        });
+        let summary = slice_mesh_borrowed(mesh, printer, material, opts, |l| {
+            writer.write_print_layer(&l.layer)?;
+            also(l)
+        });
+        let (p, s) = previews.join().expect("preview thread");
+        summary.map(|summary| (summary, p, s))
     })?;
-    writer.finish(header(Some(&summary))).map_err(anyhow::Error::from)?;
-    Ok(summary)
+    let slice_s = started.elapsed().as_secs_f64();
+    let t = Instant::now();
+    writer.finish(header(Some(&summary), Some(&previews))).map_err(anyhow::Error::from)?;
+    let times = [("previews", preview_s), ("slice", slice_s), ("finish", t.elapsed().as_secs_f64())]
+        .map(|(stage, seconds)| StageTime { stage: stage.into(), seconds })
+        .to_vec();
+    Ok((summary, times))
 }
 
 /// The `.goo` header for a job: display, material settings and, when known, the slice totals.

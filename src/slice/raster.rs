@@ -154,19 +154,26 @@ impl Rasteriser {
         }
         // `start[r]` now holds the end of row r, which is where row r + 1 begins.
         let cells = &mut self.cells;
-        let mut empty: u32 = 0;
+        // Greys are coalesced here: equal neighbours (inside a wall, across empty rows) leave as one run.
+        let mut pending = (0u8, 0u32);
+        let mut emit = |g: u8, n: u32| {
+            if g == pending.0 {
+                pending.1 += n;
+            } else {
+                if pending.1 > 0 {
+                    run(pending.0, pending.1);
+                }
+                pending = (g, n);
+            }
+        };
         let mut begin = 0usize;
         for &end in &start[..self.height as usize] {
             let end = end as usize;
             let pieces = &self.by_row[begin..end];
             begin = end;
             if pieces.is_empty() {
-                empty += w;
+                emit(0, w);
                 continue;
-            }
-            if empty > 0 {
-                run(0, empty);
-                empty = 0;
             }
             // Deposit every piece (order does not matter for sums), then sweep the column spans
             // they touch in order: sorting packed integer spans is cheaper than sorting pieces.
@@ -189,22 +196,22 @@ impl Rasteriser {
                     i += 1;
                 }
                 if c0 > pos {
-                    run(q.grey(acc), (c0 - pos) as u32);
+                    emit(q.grey(acc), (c0 - pos) as u32);
                 }
                 for cell in &mut cells[c0..=c1] {
                     let [area, cover] = *cell;
-                    run(q.grey(acc + area), 1);
+                    emit(q.grey(acc + area), 1);
                     acc += cover;
                     *cell = [0.0; 2];
                 }
                 pos = c1 + 1;
             }
             if pos < w as usize {
-                run(q.grey(acc), (w as usize - pos) as u32);
+                emit(q.grey(acc), (w as usize - pos) as u32);
             }
         }
-        if empty > 0 {
-            run(0, empty);
+        if pending.1 > 0 {
+            run(pending.0, pending.1);
         }
         self.pieces.clear();
     }
@@ -217,25 +224,27 @@ impl Rasteriser {
 /// Returns the first and last column touched.
 #[inline]
 fn deposit(cells: &mut [[f32; 2]], p: Piece, last: usize) -> (usize, usize) {
-    let (xl, xr, dy) = (p.xl as f64, p.xr as f64, p.dy as f64);
-    let cl = (xl as usize).min(last);
-    let cr = (xr as usize).min(last);
+    let cl = (p.xl as usize).min(last);
+    let cr = (p.xr as usize).min(last);
+    // Relative to the first column: exact in f32 (nearby floats subtract exactly), and small, so
+    // the per-cell products keep their precision far out on a wide display.
+    let base = cl as f32;
+    let (xl, xr, dy) = (p.xl - base, p.xr - base, p.dy);
     if cl == cr {
-        let area = dy * ((cl + 1) as f64 - 0.5 * (xl + xr));
         let c = &mut cells[cl];
-        c[0] += area as f32;
-        c[1] += p.dy;
+        c[0] += dy * (1.0 - 0.5 * (xl + xr));
+        c[1] += dy;
         return (cl, cr);
     }
     // The piece's dy splits over columns in proportion to its x extent in each.
     let per_x = dy / (xr - xl);
     for (k, c) in cells[cl..=cr].iter_mut().enumerate() {
-        let x = (cl + k) as f64;
+        let x = k as f32;
         let a = xl.max(x);
         let b = xr.min(x + 1.0);
         let d = (b - a) * per_x;
-        c[0] += (d * (x + 1.0 - 0.5 * (a + b))) as f32;
-        c[1] += d as f32;
+        c[0] += d * (x + 1.0 - 0.5 * (a + b));
+        c[1] += d;
     }
     (cl, cr)
 }
@@ -310,5 +319,94 @@ mod tests {
         assert_eq!((q.grey(0.49), q.grey(0.5), q.grey(-1.0)), (0, 255, 255));
         let q = Quantiser::new(16);
         assert_eq!((q.grey(1.0 / 16.0), q.grey(0.5), q.grey(1.0)), (16, 128, 255));
+    }
+
+    /// Exact area of `poly` (any orientation, simple) inside the unit pixel at (x, y).
+    fn pixel_area(poly: &[[f64; 2]], x: f64, y: f64) -> f64 {
+        // Sutherland–Hodgman against the pixel's four half-planes; exact for a convex clip window.
+        let mut pts = poly.to_vec();
+        for (axis, bound, keep_below) in
+            [(0, x, false), (0, x + 1.0, true), (1, y, false), (1, y + 1.0, true)]
+        {
+            let inside = |p: &[f64; 2]| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
+            let mut out = Vec::new();
+            for k in 0..pts.len() {
+                let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
+                let (ia, ib) = (inside(&a), inside(&b));
+                if ia {
+                    out.push(a);
+                }
+                if ia != ib {
+                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                    out.push([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]);
+                }
+            }
+            pts = out;
+            if pts.is_empty() {
+                return 0.0;
+            }
+        }
+        let twice: f64 = (0..pts.len())
+            .map(|k| {
+                let (a, b) = (pts[k], pts[(k + 1) % pts.len()]);
+                a[0] * b[1] - b[0] * a[1]
+            })
+            .sum();
+        (twice / 2.0).abs()
+    }
+
+    /// A random star-shaped polygon about `c` with radii in `r0..r1`, counter-clockwise if `ccw`.
+    fn star(rng: &mut fastrand::Rng, c: [f64; 2], r0: f64, r1: f64, n: usize, ccw: bool) -> Vec<[f64; 2]> {
+        let mut p: Vec<[f64; 2]> = (0..n)
+            .map(|k| {
+                let a = std::f64::consts::TAU * (k as f64 + 0.8 * rng.f64()) / n as f64;
+                let r = r0 + (r1 - r0) * rng.f64();
+                [c[0] + r * a.cos(), c[1] + r * a.sin()]
+            })
+            .collect();
+        if !ccw {
+            p.reverse();
+        }
+        p
+    }
+
+    #[test]
+    fn random_polygons_with_holes_get_each_pixels_exact_area() {
+        // Random contours (an outer star and a reversed inner star: a ring with ragged walls, as
+        // sections of a lithophane are) against the exact clipped area of every pixel. Grey runs
+        // are decoded back to pixels, so however runs are coalesced each pixel must carry its area.
+        let mut rng = fastrand::Rng::with_seed(16);
+        let (w, h) = (64u32, 48u32);
+        for case in 0..40 {
+            let c = [32.0 + 4.0 * rng.f64() - 2.0, 24.0 + 4.0 * rng.f64() - 2.0];
+            let n = 5 + rng.usize(..60);
+            let outer = star(&mut rng, c, 14.0, 23.0, n, case % 2 == 0);
+            let inner = star(&mut rng, c, 4.0, 11.0, n / 2 + 3, case % 2 == 1);
+            let mut r = Rasteriser::new(w, h);
+            for poly in [&outer, &inner] {
+                for k in 0..poly.len() {
+                    let (a, b) = (poly[k], poly[(k + 1) % poly.len()]);
+                    r.add_line(a[0], a[1], b[0], b[1]);
+                }
+            }
+            let mut img = Vec::new();
+            r.drain_runs(&Quantiser::new(255), |g, n| {
+                assert!(n > 0);
+                img.extend(std::iter::repeat_n(g, n as usize))
+            });
+            assert_eq!(img.len(), (w * h) as usize);
+            for y in 0..h {
+                for x in 0..w {
+                    let exact =
+                        pixel_area(&outer, x as f64, y as f64) - pixel_area(&inner, x as f64, y as f64);
+                    let got = img[(y * w + x) as usize] as f64 / 255.0;
+                    // One grey step of rounding plus f32 accumulation.
+                    assert!(
+                        (got - exact).abs() <= 0.5 / 255.0 + 2e-4,
+                        "case {case} pixel {x},{y}: {got} vs {exact}"
+                    );
+                }
+            }
+        }
     }
 }

@@ -1,0 +1,81 @@
+//! `lampshade slice` as one library call: read the mesh, stand it upright, check it, slice it into
+//! a `.goo` file with previews, timing each stage. The CLI and the slice bench both call
+//! [`slice_file`], so what the bench measures is what users run.
+
+use super::profile::{Material, PrinterProfile};
+use super::{
+    check_closed, slice_to_goo_timed, GooThumbnails, SliceError, SliceOptions, SliceSummary, SlicedLayer,
+};
+use crate::litho::StageTime;
+use std::path::Path;
+use std::time::Instant;
+
+/// What to slice, for whom, and where the `.goo` goes.
+#[derive(Clone, Debug)]
+pub struct SliceFile<'a> {
+    /// Closed mesh file (STL, OBJ or PLY).
+    pub mesh: &'a Path,
+    /// Printer profile.
+    pub printer: &'a PrinterProfile,
+    /// Material key (written into the header).
+    pub material_key: &'a str,
+    /// Material settings.
+    pub material: &'a Material,
+    /// Layer height and anti-aliasing.
+    pub opts: SliceOptions,
+    /// The `.goo` file to write.
+    pub out: &'a Path,
+}
+
+/// What [`slice_file`] made and measured.
+#[derive(Clone, Debug)]
+pub struct SliceRun {
+    /// Totals of the slice.
+    pub summary: SliceSummary,
+    /// How the part was stood upright, when it had to be.
+    pub upright: Option<&'static str>,
+    /// Faces of the mesh as read.
+    pub faces: usize,
+    /// Vertices of the mesh as read.
+    pub vertices: usize,
+    /// Wall seconds per stage, in order: read, check, previews (overlapped with slicing), slice
+    /// (sections, rasterising, encoding and writing, overlapped), finish (header, sync, rename).
+    pub stage_seconds: Vec<StageTime>,
+}
+
+/// Read `job.mesh`, stand it upright, check it is closed and slice it into `job.out`, passing each
+/// layer to `also` too (layer images, a printer link). The previews are rendered alongside the slice.
+pub fn slice_file(
+    job: &SliceFile,
+    also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+) -> Result<SliceRun, SliceError> {
+    let mut stages = Vec::new();
+    let mut clock = Instant::now();
+    let mut lap = |name: &str, stages: &mut Vec<StageTime>| {
+        stages.push(StageTime { stage: name.into(), seconds: clock.elapsed().as_secs_f64() });
+        clock = Instant::now();
+    };
+    let mut mesh = crate::mesh::io::read_mesh(job.mesh)?;
+    lap("read", &mut stages);
+    let upright = super::upright::stand_upright(&mut mesh);
+    check_closed(&mesh)?;
+    lap("check", &mut stages);
+    let (summary, timed) = slice_to_goo_timed(
+        &mesh,
+        job.printer,
+        job.material_key,
+        job.material,
+        &job.opts,
+        None::<GooThumbnails>,
+        job.out,
+        also,
+    )?;
+    stages.extend(timed);
+    Ok(SliceRun {
+        summary,
+        upright,
+        faces: mesh.face_count(),
+        vertices: mesh.vertex_count(),
+        stage_seconds: stages,
+    })
+}
