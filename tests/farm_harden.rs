@@ -2,9 +2,9 @@
 //! the real binary. No printer is reachable here: a job that gets as far as the queue then fails
 //! its print attempts, so "sliced" is read from its history.
 
-#[allow(dead_code)] // start_mock: no printer is reachable here
 mod common;
 
+use common::farm::{spawn_daemon, wait_ready, Proc, Tmpfs};
 use common::BIN;
 use lampshade::farm::spool::{read_records, JobRecord, JobState, StageError};
 use std::fs;
@@ -12,17 +12,8 @@ use std::io::Write;
 use std::os::unix::fs::PermissionsExt;
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// A child process killed when dropped.
-struct Proc(Child);
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 struct Rig {
     t: tempfile::TempDir,
@@ -62,30 +53,11 @@ impl Rig {
         self.t.path().join("status.sock")
     }
 
-    fn daemon(&self, log: &Path) -> Child {
-        Command::new(BIN)
-            .args(["daemon", "--config"])
-            .arg(&self.cfg)
-            .env("NOTIFY_SOCKET", self.t.path().join("notify.sock"))
-            .env("RUST_LOG", "info")
-            .stderr(fs::File::create(log).unwrap())
-            .spawn()
-            .unwrap()
-    }
-
     /// Start the daemon and wait for READY=1.
     fn start(&self) -> Proc {
-        let child = Proc(self.daemon(&self.log_path()));
-        let t0 = Instant::now();
-        let mut buf = [0u8; 4096];
-        loop {
-            if let Ok(n) = self.notify.recv(&mut buf) {
-                if String::from_utf8_lossy(&buf[..n]).contains("READY=1") {
-                    return child;
-                }
-            }
-            assert!(t0.elapsed() < Duration::from_secs(15), "daemon never sent READY=1: {}", self.log());
-        }
+        let d = spawn_daemon(&self.cfg, self.t.path(), &self.log_path());
+        wait_ready(&self.notify, &self.log_path());
+        d
     }
 
     fn log(&self) -> String {
@@ -266,50 +238,6 @@ fn an_idle_inbox_is_not_rescanned_busily() {
     assert!(opens <= 2, "inbox opened {opens} times in 3 s");
 }
 
-/// A small tmpfs for the spool, unmounted on drop; `None` (with the reason printed) where mounting
-/// is not allowed.
-struct Tmpfs(PathBuf);
-impl Tmpfs {
-    fn mount(at: &Path, size: &str) -> Option<Tmpfs> {
-        fs::create_dir_all(at).unwrap();
-        let out = Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
-            .arg(at)
-            .output()
-            .ok()?;
-        if !out.status.success() {
-            eprintln!("skipped: cannot mount a tmpfs here: {}", String::from_utf8_lossy(&out.stderr));
-            return None;
-        }
-        Some(Tmpfs(at.to_owned()))
-    }
-    fn free_bytes(&self) -> u64 {
-        let s = nix::sys::statvfs::statvfs(&self.0).unwrap();
-        s.blocks_available() as u64 * s.fragment_size() as u64
-    }
-    /// Fill the filesystem until `leave` bytes are free.
-    fn fill(&self, leave: u64) -> PathBuf {
-        let p = self.0.join("ballast");
-        let n = self.free_bytes().saturating_sub(leave);
-        let mut f = fs::File::create(&p).unwrap();
-        let chunk = vec![1u8; 1 << 16];
-        let mut left = n;
-        while left > 0 {
-            let k = left.min(chunk.len() as u64) as usize;
-            if f.write_all(&chunk[..k]).is_err() {
-                break;
-            }
-            left -= k as u64;
-        }
-        p
-    }
-}
-impl Drop for Tmpfs {
-    fn drop(&mut self) {
-        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
-    }
-}
-
 #[test]
 fn a_full_disk_fails_the_job_with_its_inputs_and_a_clear_hint() {
     let t = tempfile::tempdir().unwrap();
@@ -369,7 +297,7 @@ fn low_free_space_holds_jobs_back_until_space_is_freed() {
 fn a_second_daemon_refuses_the_spool_and_leaves_the_first_ones_socket() {
     let rig = Rig::new(None, "", "");
     let first = rig.start();
-    let mut second = Proc(rig.daemon(&rig.t.path().join("second.log")));
+    let mut second = spawn_daemon(&rig.cfg, rig.t.path(), &rig.t.path().join("second.log"));
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = second.0.try_wait().unwrap() {

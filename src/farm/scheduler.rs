@@ -10,7 +10,7 @@ use super::printers::{
     control_channel, Control as PrintControl, DriverEvent, DriverFactory, ErrorKind, JobFile, Outcome,
     PrinterDriver, Proof, Start,
 };
-use super::spool::{ClaimedJob, JobState, Spool, StageError, Unfinished};
+use super::spool::{ClaimedJob, Ending, JobState, Spool, SpoolError, StageError, Unfinished};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
 use super::watch::{watch_inbox, Scanner};
@@ -50,7 +50,7 @@ pub struct Farm {
     parked: Mutex<Vec<ClaimedJob>>,
     /// Failed jobs whose move to failed/ could not be completed yet (a full disk): retried on every
     /// rescan, so freeing space recovers them without a restart.
-    unfinished: Mutex<Vec<(ClaimedJob, StageError)>>,
+    unfinished: Mutex<Vec<(ClaimedJob, Ending)>>,
     /// The status socket this daemon bound (device, inode), removed at exit if still the same.
     socket_id: Mutex<Option<(u64, u64)>>,
     shutdown: CancellationToken,
@@ -164,8 +164,8 @@ impl Farm {
         job.log(&format!("found in state {state:?} after a restart"));
         match state {
             JobState::Done => {
-                if let Err(e) = job.finish_done(&self.spool) {
-                    tracing::error!("{e}");
+                if let Err(u) = job.finish_done(&self.spool) {
+                    self.hold_unfinished(*u);
                 }
             }
             JobState::Failed => {
@@ -328,30 +328,37 @@ impl Farm {
         }
     }
 
-    /// Keep a failed job that could not be moved to failed/ (its lock held) until it can be.
+    /// Keep a job that could not be moved to done/ or failed/ (its lock held) until it can be.
     fn hold_unfinished(&self, u: Unfinished) {
+        let what = match u.ending {
+            Ending::Done => "printed",
+            Ending::Failed(_) => "failed",
+        };
         tracing::error!(
             job = u.job.id(),
-            "cannot finish the failed job yet ({}); it stays in work/ and is retried at every rescan",
+            "cannot finish the {what} job yet ({}); it stays in work/ and is retried at every rescan",
             u.cause
         );
         self.status.job(&u.job.record);
-        self.unfinished.lock().unwrap().push((u.job, u.error));
+        self.unfinished.lock().unwrap().push((u.job, u.ending));
     }
 
-    /// Try again to move the failed jobs that could not be moved (space may have been freed).
+    /// Try again to move the jobs that could not be moved (space may have been freed).
     fn retry_unfinished(&self) {
         let held: Vec<_> = std::mem::take(&mut *self.unfinished.lock().unwrap());
-        for (job, err) in held {
+        for (job, ending) in held {
             let id = job.id().to_string();
             let mut rec = job.record.clone();
-            match job.finish_failed(&self.spool, err) {
+            rec.state = match ending {
+                Ending::Done => JobState::Done,
+                Ending::Failed(_) => JobState::Failed,
+            };
+            match job.finish(&self.spool, ending) {
                 Ok(dir) => {
-                    tracing::info!(job = %id, "failed job finished at last: moved to {}", dir.display());
-                    rec.state = JobState::Failed;
+                    tracing::info!(job = %id, "job finished at last: moved to {}", dir.display());
                     self.status.job(&rec);
                 }
-                Err(u) => self.unfinished.lock().unwrap().push((u.job, u.error)),
+                Err(u) => self.unfinished.lock().unwrap().push((u.job, u.ending)),
             }
         }
     }
@@ -486,6 +493,7 @@ impl Farm {
                 Start::Beginning => 0,
                 Start::Resume { next } => next,
             };
+            let before = job.record.clone();
             if start == Start::Beginning {
                 job.record.attempts += 1;
                 job.record.last_finished_layer = None;
@@ -494,8 +502,25 @@ impl Farm {
             let note =
                 format!("{} copy {}/{} from layer {from}", pc.name, job.record.copies_done + 1, copies);
             job.log(&format!("printing on {note}"));
+            let mut unsaved = Unsaved::default();
             if let Err(e) = job.transition(JobState::Printing, note) {
-                tracing::error!("{e}");
+                if start == Start::Beginning {
+                    // Nothing is on the printer yet: a print the farm could not account for after a
+                    // crash must not start. The job waits in the queue until its state can be written.
+                    tracing::error!(job = job.id(), printer = %pc.name, "not starting the print: {e}");
+                    self.status.set_disk(Some(format!("cannot record job state: {e}")));
+                    job.record = before;
+                    self.enqueue(job);
+                    tokio::select! {
+                        _ = tokio::time::sleep(Duration::from_secs(5)) => {}
+                        _ = self.shutdown.cancelled() => {}
+                    }
+                    self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
+                    return;
+                }
+                // Resuming: the print is on the printer already. It stays paused until recorded.
+                unsaved.cause = Some(e.to_string());
+                unsaved.paused = true;
             }
             self.status.job(&job.record);
             let id = job.id().to_string();
@@ -533,6 +558,9 @@ impl Farm {
                 Ok(()) => {
                     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel();
                     let (ctl_tx, ctl_rx) = control_channel();
+                    if unsaved.paused {
+                        let _ = ctl_tx.send(PrintControl::Pause);
+                    }
                     let r = {
                         let print = driver.print(&jf, start, ev_tx, ctl_rx, self.shutdown.child_token());
                         tokio::pin!(print);
@@ -540,10 +568,17 @@ impl Farm {
                         loop {
                             tokio::select! {
                                 r = &mut print => break r,
-                                Some(e) = ev_rx.recv() => self.on_print_event(pc, &mut job, e, layers),
+                                Some(e) = ev_rx.recv() => {
+                                    if let Err(err) = self.on_print_event(pc, &mut job, e, layers) {
+                                        self.hold_for_save(pc, &job, &mut unsaved, err, &ctl_tx);
+                                    }
+                                }
                                 _ = tick.tick() => {
                                     // A live await means a live task: the drivers have their own timeouts.
                                     self.beats.beat(&beat);
+                                    if unsaved.cause.is_some() {
+                                        self.retry_save(pc, &mut job, &mut unsaved, &ctl_tx);
+                                    }
                                     // Operator requests (`lampshade cancel|pause|resume ID`) arrive as marker files.
                                     if operator::take(&job.dir, Request::Cancel) {
                                         operator_cancel = true;
@@ -561,7 +596,13 @@ impl Farm {
                         }
                     };
                     while let Ok(e) = ev_rx.try_recv() {
-                        self.on_print_event(pc, &mut job, e, layers);
+                        // The print has ended: what follows saves again, or holds the job.
+                        if let Err(err) = self.on_print_event(pc, &mut job, e, layers) {
+                            tracing::error!(job = job.id(), "{err}");
+                        }
+                    }
+                    if unsaved.cause.is_some() {
+                        self.status.set_disk(None);
                     }
                     r
                 }
@@ -571,16 +612,19 @@ impl Farm {
                     job.record.copies_done += 1;
                     job.record.last_finished_layer = None;
                     job.log(&format!("{}: copy {} finished", pc.name, job.record.copies_done));
+                    // Unsaved, the next copy does not start and the job is held until it can be
+                    // finished; after a crash the printer proves the copy finished.
                     if let Err(e) = job.save() {
-                        tracing::error!("{e}");
+                        tracing::error!(job = job.id(), "{e}");
                     }
                     start = Start::Beginning;
                 }
                 Ok(Outcome::Detached { last_finished }) => {
                     job.record.last_finished_layer = last_finished.or(job.record.last_finished_layer);
                     job.log(&format!("{}: stopped for shutdown after layer {last_finished:?}", pc.name));
+                    // Unsaved, the next start asks the printer, which proves the layer itself.
                     if let Err(e) = job.save() {
-                        tracing::error!("{e}");
+                        tracing::error!(job = job.id(), "{e}");
                     }
                     self.status.printer(&pc.name, |p| p.state = PrinterState::Stopping);
                     // The job stays `printing` on disk; the next start asks the printer where it is.
@@ -668,11 +712,13 @@ impl Farm {
         let id = job.id().to_string();
         let mut rec = job.record.clone();
         match job.finish_done(&self.spool) {
-            Ok(dir) => tracing::info!(job = %id, printer = %pc.name, "printed; outputs in {}", dir.display()),
-            Err(e) => tracing::error!(job = %id, "{e}"),
+            Ok(dir) => {
+                tracing::info!(job = %id, printer = %pc.name, "printed; outputs in {}", dir.display());
+                rec.state = JobState::Done;
+                self.status.job(&rec);
+            }
+            Err(u) => self.hold_unfinished(*u),
         }
-        rec.state = JobState::Done;
-        self.status.job(&rec);
         self.status.printer(&pc.name, |p| {
             p.state = PrinterState::Idle;
             p.job = None;
@@ -681,16 +727,21 @@ impl Farm {
         });
     }
 
-    /// Record what a running print reported.
-    fn on_print_event(&self, pc: &PrinterConfig, job: &mut ClaimedJob, e: DriverEvent, layers: u32) {
+    /// Record what a running print reported; an error says the job's state could not be saved.
+    fn on_print_event(
+        &self,
+        pc: &PrinterConfig,
+        job: &mut ClaimedJob,
+        e: DriverEvent,
+        layers: u32,
+    ) -> Result<(), SpoolError> {
         let name = &pc.name;
+        let mut saved = Ok(());
         match e {
             DriverEvent::LayerFinished(p) => {
                 let k = p.index();
                 job.record.last_finished_layer = Some(k);
-                if let Err(err) = job.save() {
-                    tracing::error!("{err}");
-                }
+                saved = job.save();
                 self.status.layer_finished(name, k, layers);
                 if let Some(eta) = p.eta {
                     self.status.printer(name, |s| s.eta_s = Some(eta.as_secs_f64()));
@@ -708,9 +759,7 @@ impl Farm {
                     tracing::info!(job = job.id(), printer = %name, "paused: {reason}");
                     job.log(&format!("{name}: paused: {reason}"));
                 }
-                if let Err(e) = job.transition(JobState::Paused, reason.clone()) {
-                    tracing::error!("{e}");
-                }
+                saved = job.transition(JobState::Paused, reason.clone());
                 self.status.job(&job.record);
                 self.status.printer(name, |p| {
                     p.state = PrinterState::Paused;
@@ -719,9 +768,7 @@ impl Farm {
             }
             DriverEvent::Resumed => {
                 job.log(&format!("{name}: resumed"));
-                if let Err(e) = job.transition(JobState::Printing, "resumed") {
-                    tracing::error!("{e}");
-                }
+                saved = job.transition(JobState::Printing, "resumed");
                 self.status.job(&job.record);
                 self.status.printer(name, |p| {
                     p.state = PrinterState::Printing;
@@ -735,6 +782,52 @@ impl Farm {
             DriverEvent::Reconnected => job.log(&format!("{name}: reconnected")),
             DriverEvent::Note(what) => job.log(&format!("{name}: {what}")),
         }
+        saved
+    }
+
+    /// A running print's state could not be saved: pause it at the printer until it can be, so the
+    /// farm never prints what it could not account for after a crash.
+    fn hold_for_save(
+        &self,
+        pc: &PrinterConfig,
+        job: &ClaimedJob,
+        unsaved: &mut Unsaved,
+        err: SpoolError,
+        ctl: &mpsc::UnboundedSender<PrintControl>,
+    ) {
+        let why = format!("cannot record the progress of job {}: {err}", job.id());
+        if unsaved.cause.is_none() {
+            tracing::error!(printer = %pc.name, "{why}; pausing the print until it can be recorded");
+        }
+        // Only a print that runs is paused here: a printer's own pause stays the printer's to clear.
+        if !unsaved.paused && job.record.state == JobState::Printing {
+            let _ = ctl.send(PrintControl::Pause);
+            unsaved.paused = true;
+        }
+        self.status.set_disk(Some(why.clone()));
+        self.status.printer(&pc.name, |p| p.last_error = Some(why.clone()));
+        unsaved.cause = Some(why);
+    }
+
+    /// Try again to save a held print's state; resume the print this daemon paused once it is saved.
+    fn retry_save(
+        &self,
+        pc: &PrinterConfig,
+        job: &mut ClaimedJob,
+        unsaved: &mut Unsaved,
+        ctl: &mpsc::UnboundedSender<PrintControl>,
+    ) {
+        if job.save().is_err() {
+            return;
+        }
+        tracing::info!(job = job.id(), printer = %pc.name, "progress recorded again; going on");
+        job.log(&format!("{}: progress recorded again; going on", pc.name));
+        if unsaved.paused {
+            let _ = ctl.send(PrintControl::Resume);
+        }
+        *unsaved = Unsaved::default();
+        self.status.set_disk(None);
+        self.status.printer(&pc.name, |p| p.last_error = None);
     }
 
     async fn scan_loop(self: Arc<Self>) {
@@ -961,6 +1054,13 @@ impl Farm {
             });
         }
     }
+}
+
+/// A print whose state could not be saved, and whether this daemon paused it for that.
+#[derive(Debug, Default)]
+struct Unsaved {
+    cause: Option<String>,
+    paused: bool,
 }
 
 fn resize(s: &Semaphore, old: usize, new: usize) {

@@ -273,14 +273,23 @@ pub struct DaemonLock {
     _lock: Flock<File>,
 }
 
-/// A failed job whose move to failed/ could not be completed (a full disk, say): still held, to be
+/// How a job ends: where it goes and why.
+#[derive(Debug, Clone)]
+pub enum Ending {
+    /// Printed: to done/.
+    Done,
+    /// Failed, for this reason: to failed/.
+    Failed(StageError),
+}
+
+/// A job whose move to done/ or failed/ could not be completed (a full disk, say): still held, to be
 /// finished again later, never left behind in work/ unaccounted for.
 #[derive(Debug)]
 pub struct Unfinished {
     /// The job, lock still held.
     pub job: ClaimedJob,
-    /// Why it failed.
-    pub error: StageError,
+    /// Where it was going.
+    pub ending: Ending,
     /// Why finishing it failed.
     pub cause: SpoolError,
 }
@@ -599,10 +608,24 @@ impl ClaimedJob {
         }
     }
 
-    /// Mark done and move to done/<id>/. Returns the new directory.
-    pub fn finish_done(mut self, spool: &Spool) -> Result<PathBuf, SpoolError> {
-        self.transition(JobState::Done, "")?;
-        self.move_to(&spool.done)
+    /// Mark done and move to done/<id>/. Returns the new directory; if it cannot be finished, the
+    /// job comes back still held.
+    pub fn finish_done(mut self, spool: &Spool) -> Result<PathBuf, Box<Unfinished>> {
+        if let Err(cause) = self.transition(JobState::Done, "") {
+            return Err(Box::new(Unfinished { job: self, ending: Ending::Done, cause }));
+        }
+        match self.rename_into(&spool.done) {
+            Ok(p) => Ok(p),
+            Err(cause) => Err(Box::new(Unfinished { job: self, ending: Ending::Done, cause })),
+        }
+    }
+
+    /// Finish the job as `ending` says.
+    pub fn finish(self, spool: &Spool, ending: Ending) -> Result<PathBuf, Box<Unfinished>> {
+        match ending {
+            Ending::Done => self.finish_done(spool),
+            Ending::Failed(e) => self.finish_failed(spool, e),
+        }
     }
 
     /// Mark failed and move to failed/<id>/ with the inputs untouched and `error.json`; outputs are
@@ -635,21 +658,17 @@ impl ClaimedJob {
         let bytes = serde_json::to_vec_pretty(&error).expect("error serialises");
         if let Err(e) = write_atomic(&path, &bytes) {
             let cause = io_err("writing", &path)(e);
-            return Err(Box::new(Unfinished { job: self, error, cause }));
+            return Err(Box::new(Unfinished { job: self, ending: Ending::Failed(error), cause }));
         }
         self.log(&format!("failed: {error}"));
         self.record.error = Some(error.clone());
         if let Err(cause) = self.transition(JobState::Failed, error.to_string()) {
-            return Err(Box::new(Unfinished { job: self, error, cause }));
+            return Err(Box::new(Unfinished { job: self, ending: Ending::Failed(error), cause }));
         }
         match self.rename_into(&spool.failed) {
             Ok(p) => Ok(p),
-            Err(cause) => Err(Box::new(Unfinished { job: self, error, cause })),
+            Err(cause) => Err(Box::new(Unfinished { job: self, ending: Ending::Failed(error), cause })),
         }
-    }
-
-    fn move_to(self, to_dir: &Path) -> Result<PathBuf, SpoolError> {
-        self.rename_into(to_dir)
     }
 
     /// Rename the job's directory into `to_dir`; on an error nothing has moved.

@@ -96,7 +96,8 @@ pub struct FarmStatus {
     /// Top-level inbox names the farm does not take, each with why.
     #[serde(default)]
     pub ignored: Vec<String>,
-    /// Why jobs are not being admitted for lack of disk space, while that is so.
+    /// Why jobs wait for disk space (not admitted, or a print paused because its state cannot be
+    /// saved), while that is so.
     #[serde(default)]
     pub disk: Option<String>,
     /// Inbox rescans since start (an idle inbox is rescanned only every poll interval).

@@ -1,4 +1,7 @@
 //! Shared by the tests that run `lampshade mock-printer` as its own process.
+#![allow(dead_code)] // each test binary uses its own part
+
+pub mod farm;
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
