@@ -9,26 +9,116 @@ use crate::printer::lampshade::protocol::{
     FRAME_DATA, FRAME_HEADER_LEN, FRAME_TRAILER_LEN, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
 };
 use crate::printer::link::{self, LinkEvent, SerialLink};
+use crate::printer::marlin::{LineBook, LineFailure, LineIo, MarlinOptions, Reply};
 use std::collections::VecDeque;
 use std::time::Duration;
 use tokio::time::Instant;
 
-/// What a command got back.
-#[derive(Debug, Default)]
-pub(super) struct Reply {
-    pub(super) lines: Vec<PrinterMsg>,
-}
+/// Lost `ok`s in a row before a command gives up (the printer is silent).
+const MAX_SILENT: u32 = 3;
+/// Tries of one command (resend requests and lost `ok`s) before it gives up.
+const MAX_TRIES: u32 = 10;
 
 pub(super) struct Conn {
     pub(super) link: SerialLink,
     pub(super) baud: u32,
-    pub(super) next_line: u32,
+    /// The Marlin line numbering of commands.
+    book: LineBook,
     pub(super) seq: u16,
     pub(super) caps: Capabilities,
+    pub(super) hearing: Hearing,
+}
+
+/// When the printer last spoke, for telling a silent printer from a slow one.
+pub(super) struct Hearing {
     /// When the printer last said anything.
     pub(super) last_heard: Instant,
     /// Whether [`PrintEvent::NotAnswering`] went out and no line came since.
     pub(super) silent_reported: bool,
+}
+
+impl Hearing {
+    /// Report once that the printer has said nothing for `threshold` although we wait for it.
+    fn note_silence(&mut self, tr: &Tracker, waiting_for: &str, threshold: Duration) {
+        let silent = self.last_heard.elapsed();
+        if !self.silent_reported && silent >= threshold {
+            self.silent_reported = true;
+            tr.emit(PrintEvent::NotAnswering { waiting_for: waiting_for.to_string(), silent });
+        }
+    }
+}
+
+fn next_seq(seq: &mut u16) -> u16 {
+    *seq = seq.wrapping_add(1);
+    *seq
+}
+
+/// The next line from the printer, noting that it spoke (and saying so after a silence).
+async fn next_line_heard(
+    link: &mut SerialLink,
+    hearing: &mut Hearing,
+    deadline: Instant,
+    events: &EventSender,
+) -> Result<Option<String>, HostError> {
+    match link.recv_until(deadline).await {
+        None => Ok(None),
+        Some(LinkEvent::Closed(why)) => Err(HostError::Lost(why)),
+        Some(LinkEvent::Line(l)) => {
+            tracing::trace!(line = %l, "printer");
+            if std::mem::take(&mut hearing.silent_reported) {
+                let _ = events.send(PrintEvent::Answering { silent: hearing.last_heard.elapsed() });
+            }
+            hearing.last_heard = Instant::now();
+            Ok(Some(l))
+        }
+    }
+}
+
+/// The serial line as the Marlin line protocol sees it, with this printer's reports and frames.
+struct FramedIo<'a> {
+    link: &'a mut SerialLink,
+    hearing: &'a mut Hearing,
+    seq: &'a mut u16,
+    boot_id: u64,
+    tr: &'a mut Tracker,
+    /// Silence after which [`PrintEvent::NotAnswering`] goes out.
+    threshold: Duration,
+}
+
+impl LineIo for FramedIo<'_> {
+    type Error = HostError;
+
+    fn send_line(&mut self, line: &str) {
+        self.link.send_line(line);
+    }
+
+    async fn recv_line(&mut self, deadline: Instant) -> Result<Option<String>, HostError> {
+        next_line_heard(self.link, self.hearing, deadline, &self.tr.events).await
+    }
+
+    fn take_report(&mut self, msg: &PrinterMsg) -> Result<bool, HostError> {
+        if !self.tr.on_report(msg, self.boot_id) {
+            return Ok(false);
+        }
+        if self.tr.rebooted {
+            return Err(HostError::Rebooted);
+        }
+        Ok(true)
+    }
+
+    async fn before_retry(&mut self, cmd: &str) -> Result<(), HostError> {
+        self.hearing.note_silence(self.tr, cmd, self.threshold);
+        // A printer still reading a layer takes the line as frame bytes: bring it to command mode.
+        let mut abort = Vec::new();
+        encode_frame(&mut abort, next_seq(self.seq), FRAME_ABORT, 0, &[]);
+        abort.push(b'\n');
+        self.link.send(abort);
+        let quiet = Duration::from_millis(100);
+        while let Some(l) = self.recv_line(Instant::now() + quiet).await? {
+            self.take_report(&PrinterMsg::parse(&l))?;
+        }
+        Ok(())
+    }
 }
 
 struct Frame {
@@ -39,13 +129,23 @@ struct Frame {
     in_flight: Option<u16>,
 }
 
+/// The line protocol's waits for this printer: a command's `ok` within the command timeout.
+fn line_options(opts: &ConnectOptions) -> MarlinOptions {
+    MarlinOptions {
+        ok_timeout: opts.command_timeout,
+        max_retries: MAX_TRIES,
+        max_silent: MAX_SILENT,
+        handshake_timeout: opts.handshake_timeout,
+    }
+}
+
 impl Conn {
     pub(super) async fn open(port: &str, baud: u32, opts: &ConnectOptions) -> Result<Conn, HostError> {
         let link = link::open(port, baud)?;
         let mut c = Conn {
             link,
             baud,
-            next_line: 1,
+            book: LineBook::new(line_options(opts), 0),
             seq: 0,
             caps: Capabilities {
                 proto: 0,
@@ -59,8 +159,7 @@ impl Conn {
                 window: 0,
                 boot_id: 0,
             },
-            last_heard: Instant::now(),
-            silent_reported: false,
+            hearing: Hearing { last_heard: Instant::now(), silent_reported: false },
         };
         c.handshake(port, opts).await?;
         Ok(c)
@@ -97,7 +196,8 @@ impl Conn {
                                     return Err(HostError::Version { port: port.to_string(), got: c.proto });
                                 }
                                 self.caps = c;
-                                self.next_line = 2;
+                                // M115 went as line 1.
+                                self.book = LineBook::new(line_options(opts), 1);
                                 return Ok(());
                             }
                             _ => {}
@@ -119,27 +219,13 @@ impl Conn {
         deadline: Instant,
         events: &EventSender,
     ) -> Result<Option<PrinterMsg>, HostError> {
-        match self.link.recv_until(deadline).await {
-            None => Ok(None),
-            Some(LinkEvent::Closed(why)) => Err(HostError::Lost(why)),
-            Some(LinkEvent::Line(l)) => {
-                tracing::trace!(line = %l, "printer");
-                if std::mem::take(&mut self.silent_reported) {
-                    let _ = events.send(PrintEvent::Answering { silent: self.last_heard.elapsed() });
-                }
-                self.last_heard = Instant::now();
-                Ok(Some(PrinterMsg::parse(&l)))
-            }
-        }
+        let heard = next_line_heard(&mut self.link, &mut self.hearing, deadline, events).await?;
+        Ok(heard.map(|l| PrinterMsg::parse(&l)))
     }
 
     /// Report once that the printer has said nothing for `threshold` although we wait for it.
     pub(super) fn note_silence(&mut self, tr: &Tracker, waiting_for: &str, threshold: Duration) {
-        let silent = self.last_heard.elapsed();
-        if !self.silent_reported && silent >= threshold {
-            self.silent_reported = true;
-            tr.emit(PrintEvent::NotAnswering { waiting_for: waiting_for.to_string(), silent });
-        }
+        self.hearing.note_silence(tr, waiting_for, threshold);
     }
 
     pub(super) async fn status(
@@ -149,121 +235,50 @@ impl Conn {
     ) -> Result<PrinterStatus, HostError> {
         let r = self.command("M6003", tr, opts).await?;
         r.lines
-            .into_iter()
+            .iter()
             .rev()
-            .find_map(|m| if let PrinterMsg::Status(s) = m { Some(s) } else { None })
+            .find_map(|l| if let PrinterMsg::Status(s) = PrinterMsg::parse(l) { Some(s) } else { None })
             .ok_or_else(|| HostError::NoAnswer("M6003 (no status line)".into()))
     }
 
-    /// Send one numbered command and wait for its `ok`, handling `Resend:` (with or without a
-    /// following `ok`), `busy:`, and lost `ok`s (timeout → abort frame, `M110`, resend).
+    /// Send one numbered command and wait for its `ok`, through the one Marlin line protocol
+    /// ([`LineBook`]: `Resend:` with or without a following `ok`, `busy:`, lost `ok`s); the printer's
+    /// reports that arrive meanwhile go to the tracker, and a lost `ok` first sends an abort frame
+    /// in case the printer is still reading a layer.
     pub(super) async fn command(
         &mut self,
         cmd: &str,
         tr: &mut Tracker,
         opts: &ConnectOptions,
     ) -> Result<Reply, HostError> {
-        let n = self.next_line;
-        let mut reply = Reply::default();
-        let mut errors: Vec<String> = Vec::new();
-        let mut timeouts = 0;
-        let mut resends = 0;
-        self.link.send_line(&numbered_line(n, cmd));
-        let mut deadline = Instant::now() + opts.command_timeout;
-        loop {
-            let Some(m) = self.next_msg(deadline, &tr.events).await? else {
-                timeouts += 1;
-                self.note_silence(tr, cmd, opts.command_timeout);
-                if timeouts > 3 {
-                    let waited_ms = self.last_heard.elapsed().as_millis();
-                    if waited_ms >= opts.command_timeout.as_millis() {
-                        return Err(HostError::Silent { cmd: cmd.to_string(), waited_ms });
-                    }
-                    return Err(HostError::NoAnswer(cmd.to_string()));
+        let Conn { link, book, hearing, seq, caps, .. } = self;
+        let mut io =
+            FramedIo { link, hearing, seq, boot_id: caps.boot_id, tr, threshold: opts.command_timeout };
+        match book.exchange(&mut io, cmd, opts.command_timeout).await {
+            Ok(mut r) => match r.errors.pop() {
+                Some(reason) => Err(HostError::Refused { cmd: cmd.to_string(), reason }),
+                None => Ok(r),
+            },
+            Err(LineFailure::Io(e)) => Err(e),
+            Err(LineFailure::GaveUp { silent: true, .. }) => {
+                let waited_ms = self.hearing.last_heard.elapsed().as_millis();
+                if waited_ms >= opts.command_timeout.as_millis() {
+                    Err(HostError::Silent { cmd: cmd.to_string(), waited_ms })
+                } else {
+                    Err(HostError::NoAnswer(cmd.to_string()))
                 }
-                // Lost ok: bring the printer back to command mode at our line number and resend.
-                let mut abort = Vec::new();
-                encode_frame(&mut abort, self.next_seq(), FRAME_ABORT, 0, &[]);
-                abort.push(b'\n');
-                self.link.send(abort);
-                self.link.send_line(&format!("M110 N{}", n - 1));
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                self.drain_until_quiet(tr, Duration::from_millis(100)).await?;
-                errors.clear();
-                self.link.send_line(&numbered_line(n, cmd));
-                deadline = Instant::now() + opts.command_timeout;
-                continue;
-            };
-            if tr.on_report(&m, self.caps.boot_id) {
-                if tr.rebooted {
-                    return Err(HostError::Rebooted);
-                }
-                continue;
             }
-            match m {
-                PrinterMsg::Ok => {
-                    self.next_line = n + 1;
-                    if let Some(e) = errors.pop() {
-                        return Err(HostError::Refused { cmd: cmd.to_string(), reason: e });
-                    }
-                    return Ok(reply);
-                }
-                PrinterMsg::Resend(r) if r == n + 1 => {
-                    // Our line was already consumed (its ok was lost); a trailing ok may follow.
-                    self.swallow_ok(tr, Duration::from_millis(100)).await?;
-                    self.next_line = n + 1;
-                    return Ok(reply);
-                }
-                PrinterMsg::Resend(r) => {
-                    resends += 1;
-                    if resends > 10 {
-                        return Err(HostError::NoAnswer(format!("{cmd} (resent 10 times)")));
-                    }
-                    errors.clear();
-                    self.swallow_ok(tr, Duration::from_millis(100)).await?;
-                    if r != n {
-                        // The printer expects another number: tell it ours.
-                        self.link.send_line(&format!("M110 N{}", n - 1));
-                        self.swallow_ok(tr, Duration::from_millis(200)).await?;
-                    }
-                    self.link.send_line(&numbered_line(n, cmd));
-                    deadline = Instant::now() + opts.command_timeout;
-                }
-                PrinterMsg::Busy => deadline = Instant::now() + opts.command_timeout,
-                PrinterMsg::Error(e) => errors.push(e),
-                other => reply.lines.push(other),
+            Err(LineFailure::GaveUp { retries, .. }) => {
+                Err(HostError::NoAnswer(format!("{cmd} (sent {retries} times)")))
+            }
+            Err(LineFailure::Halted { msg, .. }) => {
+                Err(HostError::Refused { cmd: cmd.to_string(), reason: msg })
             }
         }
-    }
-
-    /// Wait up to `grace` for an `ok` that belongs to a resend request.
-    pub(super) async fn swallow_ok(&mut self, tr: &mut Tracker, grace: Duration) -> Result<(), HostError> {
-        let deadline = Instant::now() + grace;
-        while let Some(m) = self.next_msg(deadline, &tr.events).await? {
-            if tr.on_report(&m, self.caps.boot_id) {
-                continue;
-            }
-            if m == PrinterMsg::Ok {
-                return Ok(());
-            }
-        }
-        Ok(())
-    }
-
-    pub(super) async fn drain_until_quiet(
-        &mut self,
-        tr: &mut Tracker,
-        quiet: Duration,
-    ) -> Result<(), HostError> {
-        while let Some(m) = self.next_msg(Instant::now() + quiet, &tr.events).await? {
-            tr.on_report(&m, self.caps.boot_id);
-        }
-        Ok(())
     }
 
     pub(super) fn next_seq(&mut self) -> u16 {
-        self.seq = self.seq.wrapping_add(1);
-        self.seq
+        next_seq(&mut self.seq)
     }
 
     /// Announce a layer and stream its frames with a window, selective resend and a backstop
@@ -363,8 +378,8 @@ impl Conn {
                     let waiting_for = format!("acks for layer {}", layer.index);
                     self.note_silence(tr, &waiting_for, opts.command_timeout);
                     // As long as a command would wait for its ok through all its re-syncs.
-                    let waited_ms = self.last_heard.elapsed().as_millis();
-                    if waited_ms > 4 * opts.command_timeout.as_millis() {
+                    let waited_ms = self.hearing.last_heard.elapsed().as_millis();
+                    if waited_ms > (MAX_SILENT + 1) as u128 * opts.command_timeout.as_millis() {
                         return Err(HostError::Silent { cmd: waiting_for, waited_ms });
                     }
                     // Backstop: the oldest frame (or its ack) vanished; resend it.
