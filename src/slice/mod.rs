@@ -388,7 +388,7 @@ fn slice_layers(
     // mirror flags turn it into what the printer's panel must show (see `PrinterProfile::mirror_x`).
     let positions: Vec<[f64; 3]> = mesh
         .positions
-        .iter()
+        .par_iter()
         .map(|&p| {
             let q = placement.turn.to_plate(p);
             let (x, y, z) = (q[0] + off[0], q[1] + off[1], q[2] + off[2]);

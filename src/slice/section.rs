@@ -59,32 +59,41 @@ pub fn mid_plane(i: u32, h: f64) -> f64 {
 impl LayerBuckets {
     /// Bucket `triangles` of `positions` (z in component 2) for `layers` layers of height `h`.
     pub fn new(positions: &[[f64; 3]], triangles: &[[u32; 3]], layers: u32, h: f64) -> Self {
-        let n = triangles.len();
-        let mut first = vec![u32::MAX; n];
-        let mut last = vec![0u32; n];
+        use rayon::prelude::*;
+        // The crossed layers of each triangle in parallel (a million triangles: half the serial
+        // time before slicing); counting them per layer is a cheap serial pass.
+        let spans: Vec<(u32, u32)> = triangles
+            .par_iter()
+            .map(|tri| {
+                let zs = tri.map(|v| positions[v as usize][2]);
+                let (lo, hi) = (zs[0].min(zs[1]).min(zs[2]), zs[0].max(zs[1]).max(zs[2]));
+                // Crossed layers: mid-plane zc with lo < zc <= hi (a vertex on the plane is above it).
+                let mut i0 = ((lo / h - 0.5).floor() + 1.0).max(0.0) as i64;
+                while i0 > 0 && mid_plane(i0 as u32 - 1, h) > lo {
+                    i0 -= 1;
+                }
+                while i0 < layers as i64 && mid_plane(i0 as u32, h) <= lo {
+                    i0 += 1;
+                }
+                let mut i1 = ((hi / h - 0.5).floor()).min(layers as f64 - 1.0) as i64;
+                while i1 + 1 < layers as i64 && mid_plane((i1 + 1) as u32, h) <= hi {
+                    i1 += 1;
+                }
+                while i1 >= 0 && mid_plane(i1 as u32, h) > hi {
+                    i1 -= 1;
+                }
+                if i0 <= i1 && i0 < layers as i64 {
+                    (i0 as u32, i1 as u32)
+                } else {
+                    (u32::MAX, 0)
+                }
+            })
+            .collect();
+        let (first, last): (Vec<u32>, Vec<u32>) = spans.into_iter().unzip();
         let mut counts = vec![0u32; layers as usize + 1];
-        for (t, tri) in triangles.iter().enumerate() {
-            let zs = tri.map(|v| positions[v as usize][2]);
-            let (lo, hi) = (zs[0].min(zs[1]).min(zs[2]), zs[0].max(zs[1]).max(zs[2]));
-            // Crossed layers: mid-plane zc with lo < zc <= hi (a vertex on the plane is above it).
-            let mut i0 = ((lo / h - 0.5).floor() + 1.0).max(0.0) as i64;
-            while i0 > 0 && mid_plane(i0 as u32 - 1, h) > lo {
-                i0 -= 1;
-            }
-            while i0 < layers as i64 && mid_plane(i0 as u32, h) <= lo {
-                i0 += 1;
-            }
-            let mut i1 = ((hi / h - 0.5).floor()).min(layers as f64 - 1.0) as i64;
-            while i1 + 1 < layers as i64 && mid_plane((i1 + 1) as u32, h) <= hi {
-                i1 += 1;
-            }
-            while i1 >= 0 && mid_plane(i1 as u32, h) > hi {
-                i1 -= 1;
-            }
-            if i0 <= i1 && i0 < layers as i64 {
-                first[t] = i0 as u32;
-                last[t] = i1 as u32;
-                counts[i0 as usize] += 1;
+        for &f in &first {
+            if f != u32::MAX {
+                counts[f as usize] += 1;
             }
         }
         let mut starts = vec![0u32; layers as usize + 1];

@@ -717,6 +717,54 @@ pub fn decode_runs(data: &[u8], mut run: impl FnMut(u8, u32)) -> Result<u64, Rle
     Ok(total)
 }
 
+/// Bytes written between background syncs.
+const SYNC_EVERY: u64 = 64 << 20;
+
+/// Flushes a file being written to the disk on its own thread, so the final sync finds little left.
+///
+/// A 300 MB job synced only at the end waits for all of it (0.3 s and more on a slow card); synced
+/// as it goes, the writer never waits for the disk: a request while one runs is skipped.
+struct BackgroundSync {
+    wake: Option<std::sync::mpsc::SyncSender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl BackgroundSync {
+    fn start(file: &File) -> Option<BackgroundSync> {
+        let file = file.try_clone().ok()?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
+        let thread = std::thread::Builder::new()
+            .name("goo-sync".into())
+            .spawn(move || {
+                // Errors surface at the final sync, which the writer checks.
+                while rx.recv().is_ok() {
+                    let _ = file.sync_data();
+                }
+            })
+            .ok()?;
+        Some(BackgroundSync { wake: Some(tx), thread: Some(thread) })
+    }
+
+    fn request(&self) {
+        if let Some(tx) = &self.wake {
+            let _ = tx.try_send(());
+        }
+    }
+
+    fn stop(&mut self) {
+        self.wake = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for BackgroundSync {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
 /// Writes a `.goo` file layer by layer.
 pub struct GooWriter {
     out: BufWriter<File>,
@@ -724,6 +772,9 @@ pub struct GooWriter {
     path: PathBuf,
     header: GooHeader,
     layers: u32,
+    written: u64,
+    synced_at: u64,
+    sync: Option<BackgroundSync>,
 }
 
 impl GooWriter {
@@ -735,7 +786,17 @@ impl GooWriter {
         let io = |source| GooError::Io { path: part.clone(), source };
         let mut out = BufWriter::with_capacity(1 << 20, File::create(&part).map_err(io)?);
         out.write_all(&header.to_bytes()).map_err(io)?;
-        Ok(GooWriter { out, part, path: path.to_path_buf(), header, layers: 0 })
+        let sync = BackgroundSync::start(out.get_ref());
+        Ok(GooWriter {
+            out,
+            part,
+            path: path.to_path_buf(),
+            header,
+            layers: 0,
+            written: HEADER_SIZE as u64,
+            synced_at: 0,
+            sync,
+        })
     }
 
     /// Append one layer: its definition and its image data (`0x55`, chunks, checksum).
@@ -751,6 +812,15 @@ impl GooWriter {
         self.out.write_all(image_data).map_err(io)?;
         self.out.write_all(b"\r\n").map_err(io)?;
         self.layers += 1;
+        self.written += (LAYER_DEF_SIZE + 6 + image_data.len()) as u64;
+        if self.written - self.synced_at >= SYNC_EVERY {
+            if let Some(s) = &self.sync {
+                // What is still in the buffer goes with the next request.
+                self.out.flush().map_err(io)?;
+                s.request();
+            }
+            self.synced_at = self.written;
+        }
         Ok(())
     }
 
@@ -770,6 +840,9 @@ impl GooWriter {
         self.out.seek(SeekFrom::Start(0)).map_err(io)?;
         self.out.write_all(&header.to_bytes()).map_err(io)?;
         self.out.flush().map_err(io)?;
+        if let Some(mut s) = self.sync.take() {
+            s.stop();
+        }
         self.out.get_ref().sync_all().map_err(io)?;
         std::fs::rename(&self.part, &self.path).map_err(io)?;
         self.header = header.clone();
