@@ -257,18 +257,20 @@ fn read_stl(
     }
     let mut reader = MaskedHeader { inner: BufReader::with_capacity(1 << 16, file), pos: 0 };
     let mut iter = stl_io::create_stl_reader(&mut reader).map_err(|e| stl_error(path, e, 0))?;
-    let mut positions = Vec::with_capacity(capacity * 3);
+    // A closed or open triangle soup has about one distinct position per six corners.
+    let mut positions = Vec::with_capacity(capacity / 2 + 16);
     let mut triangles = Vec::with_capacity(capacity);
+    let mut corners = CornerIndex::new(capacity / 2 + 16);
     for (t, tri) in iter.by_ref().enumerate() {
         let tri = tri.map_err(|e| stl_error(path, e, t))?;
-        let base = positions.len() as u32;
-        for v in tri.vertices {
+        let mut face = [0u32; 3];
+        for (k, v) in tri.vertices.iter().enumerate() {
             if !v.0.iter().all(|c| c.is_finite()) {
                 return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") });
             }
-            positions.push([v.0[0] as f64, v.0[1] as f64, v.0[2] as f64]);
+            face[k] = corners.id(v.0, &mut positions);
         }
-        triangles.push([base, base + 1, base + 2]);
+        triangles.push(face);
         if triangles.len() as u64 > opts.max_triangles {
             return Err(MeshIoError::TooLarge {
                 path: path.to_path_buf(),
@@ -723,6 +725,52 @@ impl Hasher for PositionHasher {
 
 type PositionMap<K> = HashMap<K, u32, BuildHasherDefault<PositionHasher>>;
 
+/// Slots of [`CornerIndex`]'s cache: more than the distinct corners between a vertex's uses in
+/// a revolve written ring by ring (one ring of 1000–2000 segments), small enough for L2.
+const RECENT_SLOTS: usize = 1 << 14;
+
+/// One id per distinct position while a binary STL streams by, so the reader never holds the
+/// soup (three positions per triangle: 290 MB for 4M triangles).
+///
+/// Triangles arrive strip by strip, so most corners repeat one seen a ring or less before: a small
+/// direct-mapped cache answers those, and only the rest go to the map.
+struct CornerIndex {
+    recent: Vec<([u32; 3], u32)>,
+    map: PositionMap<[u32; 3]>,
+}
+
+impl CornerIndex {
+    fn new(capacity: usize) -> Self {
+        let mut map = PositionMap::default();
+        map.reserve(capacity);
+        // All-ones bits are a NaN, which the reader refuses before asking: never a real key.
+        CornerIndex { recent: vec![([u32::MAX; 3], 0); RECENT_SLOTS], map }
+    }
+
+    /// The id of `p` (pushed onto `positions` when it is new).
+    #[inline]
+    fn id(&mut self, p: [f32; 3], positions: &mut Vec<[f64; 3]>) -> u32 {
+        // + 0.0 turns -0.0 into 0.0, so both are one position.
+        let key = p.map(|c| (c + 0.0).to_bits());
+        let h = (key[0] as u64)
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            .wrapping_add((key[1] as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f))
+            .wrapping_add((key[2] as u64).wrapping_mul(0x1656_67b1_9e37_79f9));
+        let slot = (h >> (64 - RECENT_SLOTS.trailing_zeros())) as usize;
+        let cached = self.recent[slot];
+        if cached.0 == key {
+            return cached.1;
+        }
+        let next = positions.len() as u32;
+        let id = *self.map.entry(key).or_insert(next);
+        if id == next {
+            positions.push(p.map(|c| c as f64));
+        }
+        self.recent[slot] = (key, id);
+        id
+    }
+}
+
 /// Weld, drop degenerate faces, compact, and check that something is left.
 fn finish(path: &Path, raw: RawMesh, opts: &ReadOptions) -> Result<TriMesh, MeshIoError> {
     let before = raw.triangles.len();
@@ -912,6 +960,31 @@ mod tests {
         assert_same_faces(&from_bin, &m);
         assert_same_faces(&from_asc, &m);
         assert_eq!(from_bin.triangles, from_asc.triangles);
+    }
+
+    #[test]
+    fn binary_stl_corners_far_apart_and_signed_zeros_are_one_vertex() {
+        // Faces shuffled: a vertex's uses lie far beyond the reader's cache of recent corners.
+        let m = shapes::cylinder(10.0, 20.0, 3000, 10);
+        let mut faces = m.triangles.clone();
+        let mut rng = fastrand::Rng::with_seed(7);
+        rng.shuffle(&mut faces);
+        let shuffled = TriMesh::new(m.positions.clone(), faces);
+        let d = dir();
+        let path = d.path().join("shuffled.stl");
+        write_stl(&path, &shuffled).unwrap();
+        let back = read_mesh(&path).unwrap();
+        assert_eq!(back.vertex_count(), m.vertex_count());
+        assert_same_faces(&back, &shuffled);
+        // A quad whose shared corner is written once as 0.0 and once as -0.0.
+        let quad = TriMesh::new(
+            vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [-0.0, 1.0, -0.0], [0.0, 1.0, 0.0]],
+            vec![[0, 1, 2], [0, 2, 3], [4, 2, 0]],
+        );
+        let path = d.path().join("zeros.stl");
+        write_stl(&path, &quad).unwrap();
+        let back = read_mesh(&path).unwrap();
+        assert_eq!(back.vertex_count(), 4, "0.0 and -0.0 are one position");
     }
 
     #[test]

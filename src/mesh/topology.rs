@@ -42,19 +42,35 @@ fn key_edge(key: u64) -> [u32; 2] {
 }
 
 /// All half-edges of `mesh`, sorted so that the uses of one undirected edge are adjacent.
+///
+/// A counting sort by the edge's smaller vertex, then each vertex's few edges sorted by the larger:
+/// two passes over the faces instead of a comparison sort of 3F keys (most of the time to check a
+/// 4M-triangle surface).
 fn sorted_half_edges(mesh: &TriMesh) -> Vec<HalfEdge> {
-    let mut h: Vec<HalfEdge> = Vec::with_capacity(mesh.triangles.len() * 3);
+    // Sized by the indices themselves: a malformed face must not make the check panic.
+    let n = mesh.triangles.iter().flatten().map(|&v| v as usize + 1).max().unwrap_or(0);
+    let mut start = vec![0u32; n + 1];
     for t in &mesh.triangles {
         for k in 0..3 {
             let (a, b) = (t[k], t[(k + 1) % 3]);
-            h.push(HalfEdge { key: edge_key(a, b), forward: a < b });
+            start[a.min(b) as usize + 1] += 1;
         }
     }
-    if h.len() > 200_000 {
-        use rayon::slice::ParallelSliceMut;
-        h.par_sort_unstable_by_key(|e| e.key);
-    } else {
-        h.sort_unstable_by_key(|e| e.key);
+    for v in 0..n {
+        start[v + 1] += start[v];
+    }
+    let mut fill = start.clone();
+    let mut h = vec![HalfEdge { key: 0, forward: false }; mesh.triangles.len() * 3];
+    for t in &mesh.triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            let at = &mut fill[a.min(b) as usize];
+            h[*at as usize] = HalfEdge { key: edge_key(a, b), forward: a < b };
+            *at += 1;
+        }
+    }
+    for v in 0..n {
+        h[start[v] as usize..start[v + 1] as usize].sort_unstable_by_key(|e| e.key);
     }
     h
 }
