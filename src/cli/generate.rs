@@ -29,10 +29,10 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Minimum wall thickness in mm (brightest pixel).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = litho::DEFAULT_TMIN_MM)]
     pub tmin: f64,
     /// Maximum wall thickness in mm (darkest pixel).
-    #[arg(long, default_value_t = 2.4)]
+    #[arg(long, default_value_t = litho::DEFAULT_TMAX_MM)]
     pub tmax: f64,
     /// Grey-to-thickness curve.
     #[arg(long, value_enum, default_value = "linear")]

@@ -20,13 +20,13 @@ pub struct Args {
     #[arg(long)]
     pub image: Option<PathBuf>,
     /// Thinnest wall in mm the lampshade was made with.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = crate::litho::DEFAULT_TMIN_MM)]
     pub tmin: f64,
     /// Thickest wall in mm the lampshade was made with.
-    #[arg(long, default_value_t = 2.4)]
+    #[arg(long, default_value_t = crate::litho::DEFAULT_TMAX_MM)]
     pub tmax: f64,
     /// Fraction of light 1 mm of the material lets through, in (0, 1).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = crate::litho::DEFAULT_TRANSMISSION_PER_MM)]
     pub transmission_per_mm: f64,
     /// Printer name for the caption.
     #[arg(long)]

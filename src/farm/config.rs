@@ -170,10 +170,10 @@ fn default_min_spacing_mm() -> f64 {
 impl Default for GenerateDefaults {
     fn default() -> Self {
         Self {
-            tmin: 1.0,
-            tmax: 2.4,
+            tmin: crate::litho::DEFAULT_TMIN_MM,
+            tmax: crate::litho::DEFAULT_TMAX_MM,
             curve: CurveName::Linear,
-            transmission_per_mm: 0.5,
+            transmission_per_mm: crate::litho::DEFAULT_TRANSMISSION_PER_MM,
             spacing_mm: None,
             min_spacing_mm: default_min_spacing_mm(),
         }

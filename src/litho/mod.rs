@@ -31,6 +31,13 @@ pub enum Curve {
     },
 }
 
+/// Thinnest wall in mm (the brightest pixel) unless a job says otherwise: the one default.
+pub const DEFAULT_TMIN_MM: f64 = 1.0;
+/// Thickest wall in mm (the darkest pixel) unless a job says otherwise.
+pub const DEFAULT_TMAX_MM: f64 = 2.4;
+/// Fraction of light 1 mm of a typical white resin lets through (Beer–Lambert curve, previews).
+pub const DEFAULT_TRANSMISSION_PER_MM: f64 = 0.5;
+
 /// Default floor of the vertex spacing, mm.
 pub const DEFAULT_MIN_SPACING_MM: f64 = 0.2;
 
@@ -58,8 +65,8 @@ pub struct Params {
 impl Default for Params {
     fn default() -> Self {
         Self {
-            tmin: 1.0,
-            tmax: 2.4,
+            tmin: DEFAULT_TMIN_MM,
+            tmax: DEFAULT_TMAX_MM,
             curve: Curve::Linear,
             spacing_mm: None,
             min_spacing_mm: DEFAULT_MIN_SPACING_MM,

@@ -62,7 +62,8 @@ pub struct Optics {
 
 impl Default for Optics {
     fn default() -> Self {
-        Self { tmin: 1.0, tmax: 2.4, transmission_per_mm: 0.5 }
+        use crate::litho::{DEFAULT_TMAX_MM, DEFAULT_TMIN_MM, DEFAULT_TRANSMISSION_PER_MM};
+        Self { tmin: DEFAULT_TMIN_MM, tmax: DEFAULT_TMAX_MM, transmission_per_mm: DEFAULT_TRANSMISSION_PER_MM }
     }
 }
 
