@@ -2,8 +2,9 @@
 
 use super::cut::Cut;
 use super::laplacian::{cotangent_weights, dirichlet_rhs, Pattern, System, Weights};
-use super::orient::{axis_point, cross, dot, norm, sub};
+use super::orient::axis_point;
 use super::LithoError;
+use crate::mesh::vector::{cross, dot, norm, sub};
 use crate::mesh::TriMesh;
 
 /// min, 5th percentile, median, 95th percentile and max of a sample.

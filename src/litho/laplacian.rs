@@ -3,8 +3,8 @@
 //! Constrained unknowns are eliminated so the system stays symmetric positive definite; each system is
 //! factored once and all its right-hand sides are solved in one multi-column solve.
 
-use super::orient::{cross, dot, norm, sub};
 use super::LithoError;
+use crate::mesh::vector::{cross, dot, norm, sub};
 use crate::mesh::TriMesh;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::perm::PermRef;

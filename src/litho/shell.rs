@@ -2,7 +2,7 @@
 //! the closed solid (rims filled, inner wall reversed).
 
 use super::laplacian::System;
-use super::orient::{cross, dot, norm, sub};
+use crate::mesh::vector::{cross, dot, norm, sub};
 use crate::mesh::TriMesh;
 
 /// Area-weighted unit vertex normals.

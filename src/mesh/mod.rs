@@ -6,6 +6,7 @@ pub mod refine;
 pub mod shapes;
 pub mod simplify;
 pub mod topology;
+pub mod vector;
 
 /// An indexed triangle mesh in millimetres, f64 positions, counter-clockwise faces.
 #[derive(Clone, Debug, Default, PartialEq)]

@@ -1,10 +1,10 @@
 //! Pictures on the flat rectangle of the unrolled wall: the image's cover-fit crop (Eq. 3.6–3.7), the
 //! light the measured wall lets through, the measured thickness and the flattening's area distortion.
 
-use super::bvh::{cross, dot, sub};
 use super::raster::{rasterize, ScreenVertex, NO_FACE};
 use super::thickness::{vertex_normals, WallProbe};
 use crate::litho::image::GrayImage;
+use crate::mesh::vector::{cross, dot, sub};
 use crate::mesh::TriMesh;
 use rayon::prelude::*;
 

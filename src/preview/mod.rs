@@ -63,7 +63,11 @@ pub struct Optics {
 impl Default for Optics {
     fn default() -> Self {
         use crate::litho::{DEFAULT_TMAX_MM, DEFAULT_TMIN_MM, DEFAULT_TRANSMISSION_PER_MM};
-        Self { tmin: DEFAULT_TMIN_MM, tmax: DEFAULT_TMAX_MM, transmission_per_mm: DEFAULT_TRANSMISSION_PER_MM }
+        Self {
+            tmin: DEFAULT_TMIN_MM,
+            tmax: DEFAULT_TMAX_MM,
+            transmission_per_mm: DEFAULT_TRANSMISSION_PER_MM,
+        }
     }
 }
 

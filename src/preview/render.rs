@@ -1,8 +1,8 @@
 //! 3-D views of the closed lampshade lit from inside: each visible point glows with the light its wall
 //! lets through (Beer–Lambert, T^d), as the lamp will look switched on in a dark room.
 
-use super::bvh::{cross, dot, sub};
 use super::raster::{rasterize, ScreenVertex, NO_FACE};
+use crate::mesh::vector::{cross, dot, sub};
 use crate::mesh::TriMesh;
 use image::{Rgb, RgbImage};
 use rayon::prelude::*;

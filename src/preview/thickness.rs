@@ -1,6 +1,7 @@
 //! Measuring the wall of a finished mesh: how thick it really is where light goes through.
 
-use super::bvh::{dot, TriangleBvh};
+use super::bvh::TriangleBvh;
+use crate::mesh::vector::{cross, dot, sub};
 use crate::mesh::TriMesh;
 use rayon::prelude::*;
 
@@ -51,7 +52,7 @@ pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
     let mut n = vec![[0.0f64; 3]; mesh.vertex_count()];
     for (f, t) in mesh.triangles.iter().enumerate() {
         let c = mesh.corners(f);
-        let fa = super::bvh::cross(super::bvh::sub(c[1], c[0]), super::bvh::sub(c[2], c[0]));
+        let fa = cross(sub(c[1], c[0]), sub(c[2], c[0]));
         let l = dot(fa, fa).sqrt();
         if l == 0.0 {
             continue;
@@ -59,8 +60,8 @@ pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
         for k in 0..3 {
             // Weighted by the corner angle, so a vertex's normal does not lean towards the side
             // where a regular grid happens to put more (thinner) triangles, e.g. along a rim.
-            let u = super::bvh::sub(c[(k + 1) % 3], c[k]);
-            let v = super::bvh::sub(c[(k + 2) % 3], c[k]);
+            let u = sub(c[(k + 1) % 3], c[k]);
+            let v = sub(c[(k + 2) % 3], c[k]);
             let cosang = dot(u, v) / (dot(u, u) * dot(v, v)).sqrt();
             let w = cosang.clamp(-1.0, 1.0).acos() / l;
             let e = &mut n[t[k] as usize];
