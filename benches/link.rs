@@ -22,6 +22,12 @@
 //!    copy into the storage + verify, re-attach + `M23` + `M6030`, `M6030` to the first layer, and
 //!    the `M4000` poll round trip. `LINK_BENCH_ONLY=chitu` runs parts 1 and 5 alone.
 //!
+//! 6. SDCP: the same job uploaded and printed through `sdcp` against the mock SDCP V3 printer on
+//!    loopback (clock × `LINK_BENCH_SDCP_SCALE`, default 0.01; stopped after `LINK_BENCH_SDCP_LAYERS`,
+//!    default 5). Reports the upload throughput (1 MB multipart chunks, MD5 checked by the printer)
+//!    and the time from the claim (the driver's `print`) to the printer's first layer, split into
+//!    upload, start and the printer's own homing. `LINK_BENCH_ONLY=sdcp` runs parts 1 and 6 alone.
+//!
 //! Run: `CARGO_TARGET_DIR=/work/bench-target cargo bench --bench link`
 //! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
 //! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
@@ -357,6 +363,93 @@ fn bench_chitu(job: &[PrintLayer]) {
     );
 }
 
+/// The shell's job as a 12K `.goo` at `path`; its size.
+fn write_goo_12k(path: &std::path::Path, job: &[PrintLayer]) -> u64 {
+    use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef};
+    let header = GooHeader {
+        printer_name: "saturn3-ultra".into(),
+        x_resolution: 11520,
+        y_resolution: 5120,
+        total_layers: job.len() as u32,
+        ..GooHeader::default()
+    };
+    let mut w = GooWriter::create(path, header.clone()).unwrap();
+    for l in job {
+        w.write_layer(&LayerDef::from_print(l), &l.mask).unwrap();
+    }
+    w.finish(header).unwrap();
+    std::fs::metadata(path).unwrap().len()
+}
+
+fn bench_sdcp(job: &[PrintLayer]) {
+    use lampshade::printer::driver::{
+        control_channel, CancellationToken, Control, DriverEvent, DriverKind, DriverSpec, JobFile,
+        PrinterDriver, Start,
+    };
+    use lampshade::printer::sdcp::mock::{SdcpMock, SdcpMockOptions, HOMING_S};
+    use lampshade::printer::sdcp::SdcpDriver;
+    let scale: f64 = std::env::var("LINK_BENCH_SDCP_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.01);
+    let stop_after: u32 =
+        std::env::var("LINK_BENCH_SDCP_LAYERS").ok().and_then(|v| v.parse().ok()).unwrap_or(5);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("shade-12k.goo");
+    let size = write_goo_12k(&path, job);
+    println!(
+        "\n== sdcp: {} layers at 12K, {:.1} MB .goo, mock SDCP V3 printer on loopback, clock × {scale}, stopped after {stop_after} layers (load {}) ==",
+        job.len(),
+        size as f64 / 1e6,
+        load()
+    );
+    let mut o = SdcpMockOptions::new("127.0.0.1:0".parse().unwrap(), dir.path().join("printer-storage"));
+    o.time_scale = scale;
+    let mock = SdcpMock::spawn(o).unwrap();
+    let mut spec = DriverSpec::new("bench-sdcp", DriverKind::Sdcp, "");
+    spec.address = Some(mock.addr().to_string());
+    spec.time_scale = scale;
+    let jf = JobFile::open("bench-sdcp", &path).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (outcome, t, wall) = rt.block_on(async move {
+        let mut d = SdcpDriver::new(spec).unwrap();
+        d.check(&jf).await.unwrap();
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (ctl, crx) = control_channel();
+        let stopper = tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                if matches!(e, DriverEvent::LayerFinished(p) if p.layer >= stop_after) {
+                    let _ = ctl.send(Control::Stop);
+                }
+            }
+        });
+        let t0 = Instant::now();
+        let out = d.print(&jf, Start::Beginning, tx, crx, CancellationToken::new()).await;
+        let wall = t0.elapsed();
+        d.close().await;
+        let _ = stopper.await;
+        (out, d.timings().clone(), wall)
+    });
+    let ms = |d: Option<std::time::Duration>| d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e3);
+    let up = t.upload.clone().unwrap_or_default();
+    println!(
+        "{outcome:?} in {:.1} s wall; upload {:.1} MB in {} chunks: {:.0} ms = {:.1} MB/s ({} re-sent)",
+        wall.as_secs_f64(),
+        up.bytes as f64 / 1e6,
+        up.requests,
+        up.elapsed.as_secs_f64() * 1e3,
+        up.mb_per_s(),
+        up.resent + up.restarted
+    );
+    let first = ms(t.claim_to_first_layer);
+    let start = ms(t.claim_to_start);
+    println!(
+        "claim to the printer's first layer: {first:.0} ms = clean-up + upload + file list + Cmd 128 ({start:.0} ms) + the printer's homing ({HOMING_S:.1} printer-s × {scale} = {:.0} ms) and the status push",
+        HOMING_S * scale * 1e3
+    );
+    println!(
+        "mock journal: {} layers exposed before the stop",
+        mock.journal().len()
+    );
+}
+
 fn main() {
     println!("load average at start: {}", load());
     let only = std::env::var("LINK_BENCH_ONLY").unwrap_or_default();
@@ -388,7 +481,10 @@ fn main() {
     if only.is_empty() || only == "chitu" {
         bench_chitu(&job);
     }
-    if only == "chitu" {
+    if only.is_empty() || only == "sdcp" {
+        bench_sdcp(&job);
+    }
+    if only == "chitu" || only == "sdcp" {
         return;
     }
     let normal = &job[job.len() / 2];

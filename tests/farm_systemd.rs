@@ -141,6 +141,16 @@ fn unit_file_is_hardened_and_verifies() {
     ] {
         assert!(unit.lines().any(|l| l.starts_with(d)), "unit lacks {d}");
     }
+    // No network for serial printers; the drop-in for SDCP network printers opens IPv4 and IPv6 only.
+    assert!(unit.lines().any(|l| l == "RestrictAddressFamilies=AF_UNIX"), "the unit keeps the network closed");
+    let dropin = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/systemd/lampshade.service.d/sdcp-network.conf"
+    ))
+    .unwrap();
+    let families: Vec<&str> = dropin.lines().filter(|l| l.starts_with("RestrictAddressFamilies=")).collect();
+    assert_eq!(families, ["RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"], "{dropin}");
+    assert!(dropin.lines().any(|l| l == "[Service]"));
     let rules =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/99-lampshade.rules")).unwrap();
     assert!(
@@ -157,4 +167,13 @@ fn unit_file_is_hardened_and_verifies() {
     let out = Command::new("systemd-analyze").arg("verify").arg(&p).output().unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success() && text.trim().is_empty(), "systemd-analyze verify: {text}");
+    // The unit as the drop-in makes it for a host with network printers verifies too.
+    let net = t.path().join("lampshade-net.service");
+    let merged = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("RestrictAddressFamilies=AF_UNIX\n", &format!("{}\n", families[0]));
+    std::fs::write(&net, merged).unwrap();
+    let out = Command::new("systemd-analyze").arg("verify").arg(&net).output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && text.trim().is_empty(), "systemd-analyze verify (network drop-in): {text}");
 }

@@ -1,4 +1,5 @@
-//! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal.
+//! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal (or, `--dialect sdcp`,
+//! on a loopback network address).
 
 use crate::printer::lampshade::mock::{Faults, MockModel, MockOptions, MockPrinter};
 use crate::slice::profile::PrinterProfile;
@@ -10,9 +11,21 @@ use std::time::Duration;
 /// Arguments of `lampshade mock-printer`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Where to place the symlink to the pty the host opens (e.g. /tmp/printer0).
+    /// Where to place the symlink to the pty the host opens (e.g. /tmp/printer0); not for sdcp.
     #[arg(long)]
-    pub link: PathBuf,
+    pub link: Option<PathBuf>,
+    /// sdcp: the TCP address of the WebSocket and upload server (e.g. 127.0.0.1:3030).
+    #[arg(long)]
+    pub listen: Option<std::net::SocketAddr>,
+    /// sdcp: answer discovery (M99999) on this UDP port, on the --listen address.
+    #[arg(long)]
+    pub discovery_port: Option<u16>,
+    /// sdcp: the mainboard id reported.
+    #[arg(long, default_value = crate::printer::sdcp::mock::MAINBOARD_ID)]
+    pub mainboard_id: String,
+    /// sdcp: append one line per upload chunk received (uuid offset length outcome).
+    #[arg(long)]
+    pub upload_log: Option<PathBuf>,
     /// Printer profile to pretend to be (see `lampshade printers`): resolution, pitch and Z announced.
     #[arg(long, default_value = "saturn3-ultra")]
     pub printer: String,
@@ -44,8 +57,9 @@ pub struct Args {
     #[arg(long, default_value_t = 4096)]
     pub max_payload: u32,
     /// What the printer speaks: lampshade (the framed protocol), chitu (a ChiTu board's M-codes,
-    /// printing from --storage), direct (a Marlin motion board behind a framebuffer).
-    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct"])]
+    /// printing from --storage), direct (a Marlin motion board behind a framebuffer), sdcp (an
+    /// Elegoo SDCP V3 network printer on --listen).
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct", "sdcp"])]
     pub dialect: String,
     /// direct: the file-backed framebuffer read at each light-on (made when missing).
     #[arg(long)]
@@ -59,7 +73,8 @@ pub struct Args {
     /// direct: the command that turns the UV light off.
     #[arg(long, default_value = "M107")]
     pub light_off: String,
-    /// chitu: the directory the board sees as its USB drive (re-read on SIGUSR1, the re-attach).
+    /// chitu: the directory the board sees as its USB drive (re-read on SIGUSR1, the re-attach);
+    /// sdcp: where uploaded files are kept (a temporary directory when left out).
     #[arg(long)]
     pub storage: Option<PathBuf>,
     /// chitu: reproduce known firmware: bytes-remaining (M4000 counts down) or broken-m4000.
@@ -72,13 +87,19 @@ pub struct Args {
 
 /// Run `lampshade mock-printer` until SIGINT or SIGTERM.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.dialect == "sdcp" {
+        return run_sdcp(args);
+    }
+    let Some(link) = args.link.clone() else {
+        anyhow::bail!("--dialect {} needs --link PATH (where the pty's symlink goes)", args.dialect);
+    };
     if args.dialect == "chitu" {
-        return run_chitu(args);
+        return run_chitu(args, link);
     }
     let profiles = super::printers::profiles_with(args.config.as_deref())?;
     let model = mock_model(&args.printer, profiles.printer(&args.printer)?);
     if args.dialect == "direct" {
-        return run_direct(args, &model);
+        return run_direct(args, link, &model);
     }
     if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);
@@ -90,7 +111,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("--slots 0: the printer needs at least one layer slot");
     }
     let faults = Faults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
-    let mut o = MockOptions::new(&args.link);
+    let mut o = MockOptions::new(&link);
     o.model = model.clone();
     o.time_scale = args.time_scale;
     o.journal = args.journal;
@@ -104,7 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     let mut m = MockPrinter::spawn(o)?;
-    let target = std::fs::read_link(&args.link).map(|p| p.display().to_string()).unwrap_or_default();
+    let target = std::fs::read_link(&link).map(|p| p.display().to_string()).unwrap_or_default();
     eprintln!(
         "mock printer {} ({}x{} px, {}x{} µm, Z {} mm) on {} → {target}",
         model.name,
@@ -113,7 +134,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         model.pitch_um.0,
         model.pitch_um.1,
         model.z_max_mm,
-        args.link.display()
+        link.display()
     );
     while !stop.load(Ordering::Relaxed) && m.is_running() {
         std::thread::sleep(Duration::from_millis(50));
@@ -128,13 +149,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// `--dialect direct`: a Marlin motion board with a file-backed framebuffer, until SIGINT or SIGTERM.
-fn run_direct(args: Args, model: &MockModel) -> anyhow::Result<()> {
+fn run_direct(args: Args, link: PathBuf, model: &MockModel) -> anyhow::Result<()> {
     use crate::printer::direct::framebuffer::FbGeometry;
     use crate::printer::direct::mock::{BoardFaults, BoardOptions, MockBoard};
     if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: the direct board needs a finite number > 0", args.time_scale);
     }
-    let mut o = BoardOptions::new(&args.link);
+    let mut o = BoardOptions::new(&link);
     o.time_scale = args.time_scale;
     o.journal = args.journal;
     o.framebuffer = args.framebuffer;
@@ -154,13 +175,13 @@ fn run_direct(args: Args, model: &MockModel) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     let fb = o.framebuffer.as_ref().map_or("none".to_string(), |p| p.display().to_string());
     let mut b = MockBoard::spawn(o)?;
-    let target = std::fs::read_link(&args.link).map(|p| p.display().to_string()).unwrap_or_default();
+    let target = std::fs::read_link(&link).map(|p| p.display().to_string()).unwrap_or_default();
     eprintln!(
         "mock direct-drive board for {} ({}x{} px panel, framebuffer {fb}) on {} → {target}",
         model.name,
         model.resolution.0,
         model.resolution.1,
-        args.link.display()
+        link.display()
     );
     while !stop.load(Ordering::Relaxed) && b.is_running() {
         std::thread::sleep(Duration::from_millis(50));
@@ -176,7 +197,7 @@ fn run_direct(args: Args, model: &MockModel) -> anyhow::Result<()> {
 
 /// `lampshade mock-printer --dialect chitu`: a mock ChiTu board printing from `--storage`, until
 /// SIGINT or SIGTERM; SIGUSR1 re-attaches its drive (it re-reads the directory).
-fn run_chitu(args: Args) -> anyhow::Result<()> {
+fn run_chitu(args: Args, link: PathBuf) -> anyhow::Result<()> {
     use crate::printer::chitu::mock::{ChituMock, ChituMockOptions, Quirk};
     let storage = args.storage.ok_or_else(|| anyhow::anyhow!("--dialect chitu needs --storage DIR"))?;
     if !storage.is_dir() {
@@ -199,7 +220,7 @@ fn run_chitu(args: Args) -> anyhow::Result<()> {
             args.faults
         );
     }
-    let mut o = ChituMockOptions::new(&args.link, &storage);
+    let mut o = ChituMockOptions::new(&link, &storage);
     o.time_scale = args.time_scale;
     o.journal = args.journal;
     o.command_log = args.command_log;
@@ -212,7 +233,7 @@ fn run_chitu(args: Args) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGUSR1, reattach.clone())?;
     let mut m = ChituMock::spawn(o)?;
-    eprintln!("mock ChiTu board on {} printing from {}", args.link.display(), storage.display());
+    eprintln!("mock ChiTu board on {} printing from {}", link.display(), storage.display());
     while !stop.load(Ordering::Relaxed) && m.is_running() {
         if reattach.swap(false, Ordering::Relaxed) {
             m.reattach();
@@ -222,6 +243,61 @@ fn run_chitu(args: Args) -> anyhow::Result<()> {
     let layers = m.journal().len();
     m.stop();
     eprintln!("mock ChiTu board stopped: {layers} layers exposed");
+    Ok(())
+}
+
+/// `lampshade mock-printer --dialect sdcp`: a mock SDCP V3 printer on `--listen` (and discovery on
+/// `--discovery-port`), with the display of `--printer`, until SIGINT or SIGTERM.
+fn run_sdcp(args: Args) -> anyhow::Result<()> {
+    use crate::printer::sdcp::mock::{SdcpFaults, SdcpMock, SdcpMockOptions};
+    let Some(listen) = args.listen else {
+        anyhow::bail!("--dialect sdcp needs --listen ADDR:PORT (e.g. 127.0.0.1:3030)");
+    };
+    if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
+        anyhow::bail!("--time-scale {}: must be a finite number > 0", args.time_scale);
+    }
+    let profiles = super::printers::profiles_with(args.config.as_deref())?;
+    let p = profiles.printer(&args.printer)?;
+    // Kept until the mock stops when no --storage was given.
+    let scratch;
+    let storage = match &args.storage {
+        Some(s) => s.clone(),
+        None => {
+            scratch = tempfile::tempdir()?;
+            scratch.path().to_path_buf()
+        }
+    };
+    let mut o = SdcpMockOptions::new(listen, &storage);
+    o.discovery = args.discovery_port.map(|port| std::net::SocketAddr::new(listen.ip(), port));
+    o.machine_name = p.name.clone();
+    o.name = format!("mock-{}", args.printer);
+    o.resolution = (p.resolution_px[0], p.resolution_px[1]);
+    o.mainboard_id = args.mainboard_id.clone();
+    o.time_scale = args.time_scale;
+    o.journal = args.journal.clone();
+    o.upload_log = args.upload_log.clone();
+    o.faults = SdcpFaults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let mut m = SdcpMock::spawn(o)?;
+    eprintln!(
+        "mock SDCP printer {} ({}x{} px, mainboard {}) on ws://{}/websocket{}, files in {}",
+        p.name,
+        p.resolution_px[0],
+        p.resolution_px[1],
+        args.mainboard_id,
+        m.addr(),
+        m.discovery_addr().map_or(String::new(), |d| format!(", discovery on udp {d}")),
+        storage.display()
+    );
+    while !stop.load(Ordering::Relaxed) && m.is_running() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let layers = m.journal().len();
+    let chunks = m.chunks().len();
+    m.stop();
+    eprintln!("mock SDCP printer stopped: {layers} layers exposed, {chunks} upload chunks received");
     Ok(())
 }
 

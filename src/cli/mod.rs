@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 pub mod daemon;
 pub mod demo;
+pub mod discover;
 pub mod generate;
 pub mod job;
 pub mod mock_printer;
@@ -44,6 +45,8 @@ pub enum Command {
     Print(print::Args),
     /// Stream a plain G-code file over the Marlin host protocol.
     Send(send::Args),
+    /// Find Elegoo SDCP network printers (UDP M99999) and list what answers.
+    Discover(discover::Args),
     /// Run the print-farm daemon on a drop folder.
     Daemon(daemon::Args),
     /// Show the daemon's queue and printers.
@@ -73,6 +76,7 @@ pub fn main() -> ExitCode {
         Command::MockPrinter(a) => mock_printer::run(a),
         Command::Print(a) => print::run(a),
         Command::Send(a) => send::run(a),
+        Command::Discover(a) => discover::run(a),
         Command::Daemon(a) => daemon::run(a),
         Command::Status(a) => status::run(a),
         Command::Retry(a) => job::run(a, crate::farm::operator::Request::Retry),

@@ -10,9 +10,21 @@ use std::time::Duration;
 /// Arguments of `lampshade print`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Serial port of the printer (/dev/ttyACM0, /dev/ttyUSB0, a mock printer's link).
-    #[arg(long)]
+    /// Serial port of the printer (/dev/ttyACM0, /dev/ttyUSB0, a mock printer's link); not for sdcp.
+    #[arg(long, default_value = "")]
     pub port: String,
+    /// sdcp: the printer's address, host or host:port (port 3030 when left out).
+    #[arg(long)]
+    pub address: Option<String>,
+    /// sdcp: the printer's mainboard id (checked; found by discovery when there is no --address).
+    #[arg(long)]
+    pub mainboard_id: Option<String>,
+    /// sdcp: the UDP port discovery probes go to.
+    #[arg(long, default_value_t = crate::printer::sdcp::protocol::DISCOVERY_PORT)]
+    pub discovery_port: u16,
+    /// sdcp: where discovery probes go (the local segment's broadcast by default).
+    #[arg(long, default_value = "255.255.255.255")]
+    pub discovery_address: std::net::IpAddr,
     /// The sliced job (.goo).
     #[arg(long)]
     pub job: PathBuf,
@@ -23,7 +35,7 @@ pub struct Args {
     #[arg(long)]
     pub resume: bool,
     /// Back end: lampshade (framed protocol), chitu-serial (ChiTu UART + USB storage), direct
-    /// (framebuffer + G-code board). See `lampshade printers`.
+    /// (framebuffer + G-code board), sdcp (Elegoo network printer). See `lampshade printers`.
     #[arg(long, default_value = "lampshade", value_parser = parse_driver)]
     pub driver: DriverKind,
     /// chitu-serial: the directory the printer sees as its USB drive.
@@ -58,6 +70,13 @@ fn parse_driver(s: &str) -> Result<DriverKind, String> {
 
 /// Run `lampshade print`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.driver == DriverKind::Sdcp {
+        if args.address.is_none() && args.mainboard_id.is_none() {
+            anyhow::bail!("--driver sdcp needs --address HOST[:PORT] or --mainboard-id ID");
+        }
+    } else if args.port.is_empty() {
+        anyhow::bail!("--driver {} needs --port (the printer's serial port)", args.driver);
+    }
     if args.driver != DriverKind::Lampshade {
         return run_driver(args);
     }
@@ -198,7 +217,17 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
     if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number > 0", args.time_scale);
     }
-    let mut spec = DriverSpec::new(&args.port, args.driver, &args.port);
+    // The printer is named by what reaches it: its port, or its network address.
+    let name = match (&args.address, &args.mainboard_id) {
+        _ if !args.port.is_empty() => args.port.clone(),
+        (Some(a), _) => a.clone(),
+        (None, Some(m)) => format!("mainboard {m}"),
+        (None, None) => String::new(),
+    };
+    let mut spec = DriverSpec::new(&name, args.driver, &args.port);
+    spec.address = args.address.clone();
+    spec.mainboard_id = args.mainboard_id.clone();
+    spec.discovery = std::net::SocketAddr::new(args.discovery_address, args.discovery_port);
     spec.baud = args.baud;
     spec.storage = args.storage.clone();
     spec.storage_reattach = args.storage_reattach.clone();
@@ -221,7 +250,7 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
             d.kind(),
             if info.model.is_empty() { "?" } else { &info.model },
             if info.firmware.is_empty() { "?" } else { &info.firmware },
-            args.port,
+            d.name(),
             info.resolution.map_or(String::new(), |(x, y)| format!(": {x}x{y} px"))
         );
         // A job for another printer would print garbage: refuse before anything is sent.

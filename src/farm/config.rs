@@ -263,12 +263,25 @@ pub enum FailurePolicy {
 pub struct PrinterConfig {
     /// Name used in job settings and status.
     pub name: String,
-    /// Back end: `lampshade` (framed protocol, default), `chitu-serial` or `direct`.
+    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct` or `sdcp`.
     #[serde(default)]
     pub driver: crate::printer::driver::DriverKind,
     /// Serial port: the printer's link, a ChiTu board's UART, or a direct-drive motion board
-    /// (a udev symlink such as /dev/lampshade-saturn-1 is best).
-    pub port: PathBuf,
+    /// (a udev symlink such as /dev/lampshade-saturn-1 is best). Every driver but `sdcp` needs it.
+    #[serde(default)]
+    pub port: Option<PathBuf>,
+    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
+    #[serde(default)]
+    pub address: Option<String>,
+    /// `sdcp`: the printer's mainboard id; without `address` the printer is found by discovery.
+    #[serde(default)]
+    pub mainboard_id: Option<String>,
+    /// `sdcp`: the UDP port discovery probes go to (default 3000).
+    #[serde(default)]
+    pub discovery_port: Option<u16>,
+    /// `sdcp`: where discovery probes go (default the local segment's broadcast, 255.255.255.255).
+    #[serde(default)]
+    pub discovery_address: Option<std::net::IpAddr>,
     /// `chitu-serial`: the directory the printer sees as its USB drive.
     #[serde(default)]
     pub storage: Option<PathBuf>,
@@ -303,6 +316,58 @@ pub struct PrinterConfig {
 }
 
 impl PrinterConfig {
+    /// What reaches the printer, for status lines and logs: its serial port or network address.
+    pub fn endpoint(&self) -> PathBuf {
+        match (&self.port, &self.address, &self.mainboard_id) {
+            (Some(p), _, _) => p.clone(),
+            (None, Some(a), _) => PathBuf::from(crate::printer::sdcp::server_of(a)),
+            (None, None, Some(m)) => PathBuf::from(format!("mainboard {m}")),
+            (None, None, None) => PathBuf::new(),
+        }
+    }
+
+    /// Whether the keys fit the driver: what it needs is there, what belongs to another is not.
+    pub fn check_keys(&self) -> Result<(), String> {
+        use crate::printer::driver::DriverKind;
+        let network = self.address.is_some()
+            || self.mainboard_id.is_some()
+            || self.discovery_port.is_some()
+            || self.discovery_address.is_some();
+        match self.driver {
+            DriverKind::Sdcp => {
+                if self.port.is_some() {
+                    return Err(format!(
+                        "printer {:?}: an sdcp printer is reached by `address` or `mainboard_id`, not `port`",
+                        self.name
+                    ));
+                }
+                if self.address.is_none() && self.mainboard_id.is_none() {
+                    return Err(format!(
+                        "printer {:?}: driver \"sdcp\" needs `address` (host or host:port) or `mainboard_id` (found by `lampshade discover`)",
+                        self.name
+                    ));
+                }
+                if let Some(a) = &self.address {
+                    if a.trim().is_empty() || a.contains(['/', ' ']) {
+                        return Err(format!("printer {:?}: address {a:?} is not a host or host:port", self.name));
+                    }
+                }
+            }
+            other => {
+                if self.port.as_ref().is_none_or(|p| p.as_os_str().is_empty()) {
+                    return Err(format!("printer {:?}: driver \"{other}\" needs `port` (its serial port)", self.name));
+                }
+                if network {
+                    return Err(format!(
+                        "printer {:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\", not \"{other}\"",
+                        self.name
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The profile key jobs for this printer are sliced with: the profile itself, or, when this
     /// printer overrides it, a profile of its own named after the printer.
     pub fn slice_profile(&self) -> String {
@@ -425,6 +490,9 @@ impl Config {
                     locate(&format!("\"{}\"", p.name)),
                     format!("printer name {:?} must be non-empty without spaces or '/'", p.name),
                 ));
+            }
+            if let Err(e) = p.check_keys() {
+                return Err(error_at(path, text, locate(&format!("\"{}\"", p.name)), e));
             }
             if !names.insert(p.name.to_lowercase()) {
                 return Err(error_at(
@@ -623,6 +691,27 @@ mod tests {
         let text = format!("{MIN}{p}{p}");
         let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
         assert!(e.contains("two printers"), "{e}");
+    }
+
+    #[test]
+    fn each_driver_takes_its_own_keys() {
+        let parse = |keys: &str| {
+            let text = format!("{MIN}[[printer]]\nname = \"a\"\n{keys}profile = \"p\"\nmaterial = \"m\"\n");
+            Config::parse(Path::new("l.toml"), &text).map_err(|e| e.to_string())
+        };
+        let c = parse("driver = \"sdcp\"\naddress = \"192.0.2.10\"\n").unwrap();
+        assert_eq!(c.printers[0].endpoint(), PathBuf::from("192.0.2.10:3030"));
+        let c = parse("driver = \"sdcp\"\nmainboard_id = \"000000000001d354\"\ndiscovery_port = 3001\n").unwrap();
+        assert_eq!(c.printers[0].discovery_port, Some(3001));
+        let e = parse("driver = \"sdcp\"\n").unwrap_err();
+        assert!(e.contains("needs `address`") && e.starts_with("l.toml:4:"), "{e}");
+        let e = parse("driver = \"sdcp\"\naddress = \"h\"\nport = \"/dev/x\"\n").unwrap_err();
+        assert!(e.contains("not `port`"), "{e}");
+        let e = parse("driver = \"chitu-serial\"\n").unwrap_err();
+        assert!(e.contains("needs `port`"), "{e}");
+        let e = parse("port = \"/dev/x\"\naddress = \"h\"\n").unwrap_err();
+        assert!(e.contains("for driver \"sdcp\""), "{e}");
+        assert_eq!(parse("port = \"/dev/x\"\n").unwrap().printers[0].endpoint(), PathBuf::from("/dev/x"));
     }
 
     #[test]

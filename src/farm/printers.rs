@@ -15,7 +15,15 @@ pub type DriverFactory =
 
 /// What the back end of `p` needs, from its `[[printer]]` entry and its profile in `profiles`.
 pub fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec {
-    let mut s = DriverSpec::new(&p.name, p.driver, &p.port);
+    let mut s = DriverSpec::new(&p.name, p.driver, p.port.clone().unwrap_or_default());
+    s.address = p.address.clone();
+    s.mainboard_id = p.mainboard_id.clone();
+    if let Some(port) = p.discovery_port {
+        s.discovery.set_port(port);
+    }
+    if let Some(ip) = p.discovery_address {
+        s.discovery.set_ip(ip);
+    }
     s.baud = p.baud;
     s.storage = p.storage.clone();
     s.storage_reattach = p.storage_reattach.clone();
@@ -29,7 +37,8 @@ pub fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec {
     }
     s.time_scale = p.time_scale;
     s.expected_model = Some(p.profile.clone());
-    // ChiTu and G-code boards cannot tell their display: the profile's is what a job must match.
+    // ChiTu and G-code boards cannot tell their display: the profile's is what a job must match
+    // (an SDCP printer tells its own, and the driver checks that).
     if let Ok(profile) = profiles.printer(&p.slice_profile()) {
         s.expected_resolution = Some((profile.resolution_px[0], profile.resolution_px[1]));
     }

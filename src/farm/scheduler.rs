@@ -1079,7 +1079,7 @@ fn print_id(job: &ClaimedJob) -> String {
 fn printer_line(p: &PrinterConfig) -> PrinterStatus {
     PrinterStatus {
         name: p.name.clone(),
-        port: p.port.clone(),
+        port: p.endpoint(),
         profile: p.profile.clone(),
         material: p.material.clone(),
         state: PrinterState::Starting,

@@ -24,11 +24,14 @@ pub enum DriverKind {
     ChituSerial,
     /// The host drives the printer: masks on a Linux framebuffer, Z and light by G-code to a board.
     Direct,
+    /// An Elegoo network printer speaking SDCP V3: WebSocket control, HTTP upload.
+    Sdcp,
 }
 
 impl DriverKind {
     /// Every back end, in the order `lampshade printers` lists them.
-    pub const ALL: [DriverKind; 3] = [DriverKind::Lampshade, DriverKind::ChituSerial, DriverKind::Direct];
+    pub const ALL: [DriverKind; 4] =
+        [DriverKind::Lampshade, DriverKind::ChituSerial, DriverKind::Direct, DriverKind::Sdcp];
 
     /// The name used in the config and on the command line.
     pub fn as_str(self) -> &'static str {
@@ -36,6 +39,7 @@ impl DriverKind {
             DriverKind::Lampshade => "lampshade",
             DriverKind::ChituSerial => "chitu-serial",
             DriverKind::Direct => "direct",
+            DriverKind::Sdcp => "sdcp",
         }
     }
 
@@ -49,6 +53,9 @@ impl DriverKind {
             DriverKind::Direct => {
                 "host-driven: masks on a framebuffer (`framebuffer`), Z and light by G-code to a Marlin/Klipper board (`port`)"
             }
+            DriverKind::Sdcp => {
+                "Elegoo network printer, SDCP V3 (`address` host[:port], or `mainboard_id` found by discovery on `discovery_port`)"
+            }
         }
     }
 
@@ -58,6 +65,7 @@ impl DriverKind {
             "lampshade" => Some(DriverKind::Lampshade),
             "chitu-serial" | "chitu" => Some(DriverKind::ChituSerial),
             "direct" => Some(DriverKind::Direct),
+            "sdcp" => Some(DriverKind::Sdcp),
             _ => None,
         }
     }
@@ -353,8 +361,14 @@ pub struct DriverSpec {
     pub name: String,
     /// Which back end.
     pub kind: DriverKind,
-    /// Serial port: the framed link, the ChiTu UART, or the direct-drive motion board.
+    /// Serial port: the framed link, the ChiTu UART, or the direct-drive motion board (empty for `sdcp`).
     pub port: PathBuf,
+    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
+    pub address: Option<String>,
+    /// `sdcp`: the printer's mainboard id (checked on connect; found by discovery without `address`).
+    pub mainboard_id: Option<String>,
+    /// `sdcp`: where discovery probes go (the limited broadcast, port 3000, by default).
+    pub discovery: std::net::SocketAddr,
     /// Line rate.
     pub baud: u32,
     /// `chitu-serial`: the directory the printer sees as its USB drive.
@@ -386,6 +400,12 @@ impl DriverSpec {
             name: name.into(),
             kind,
             port: port.into(),
+            address: None,
+            mainboard_id: None,
+            discovery: std::net::SocketAddr::new(
+                std::net::Ipv4Addr::BROADCAST.into(),
+                crate::printer::sdcp::protocol::DISCOVERY_PORT,
+            ),
             baud: 115_200,
             storage: None,
             storage_reattach: None,

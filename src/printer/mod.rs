@@ -1,6 +1,7 @@
 //! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
 //! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
-//! [`chitu`] (ChiTu boards: UART + USB storage) and [`direct`] (framebuffer + G-code board).
+//! [`chitu`] (ChiTu boards: UART + USB storage), [`direct`] (framebuffer + G-code board) and
+//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload).
 //!
 //! Architecture invariant: this module knows job files, layers and masks, never meshes, and never
 //! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
@@ -15,6 +16,7 @@ pub mod lampshade;
 pub mod link;
 pub mod marlin;
 pub mod pty;
+pub mod sdcp;
 
 use driver::{DriverError, DriverKind, DriverSpec, PrinterDriver};
 
@@ -24,5 +26,6 @@ pub fn open_driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverErr
         DriverKind::Lampshade => lampshade::driver(spec),
         DriverKind::ChituSerial => chitu::driver(spec),
         DriverKind::Direct => direct::driver(spec),
+        DriverKind::Sdcp => sdcp::driver(spec),
     }
 }

@@ -1,0 +1,65 @@
+//! `lampshade discover`: find SDCP printers on the network and say what they are.
+
+use crate::printer::sdcp::discovery::{discover, Found};
+use crate::printer::sdcp::link::Link;
+use crate::printer::sdcp::protocol::{CONTROL_PORT, DISCOVERY_PORT, WEBSOCKET_PATH};
+use std::net::{IpAddr, SocketAddr};
+use std::time::Duration;
+
+/// Arguments of `lampshade discover`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Seconds to wait for answers.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout: f64,
+    /// UDP port the probe goes to.
+    #[arg(long, default_value_t = DISCOVERY_PORT)]
+    pub port: u16,
+    /// Where the probe goes: the local segment's broadcast, or one printer's address.
+    #[arg(long, default_value = "255.255.255.255")]
+    pub to: IpAddr,
+    /// Port of the printers' WebSocket, asked for each one's display resolution.
+    #[arg(long, default_value_t = CONTROL_PORT)]
+    pub control_port: u16,
+}
+
+/// Run `lampshade discover`: one line per printer that answered.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if !(args.timeout > 0.0 && args.timeout <= 600.0) {
+        anyhow::bail!("--timeout {}: must lie in (0, 600] seconds", args.timeout);
+    }
+    let to = SocketAddr::new(args.to, args.port);
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let found = discover(to, Duration::from_secs_f64(args.timeout), None).await?;
+        if found.is_empty() {
+            eprintln!("no SDCP printer answered M99999 at {to} within {} s", args.timeout);
+            return Ok(());
+        }
+        println!("{:<20} {:<22} {:<18} {:<10} {:<12} address", "name", "model", "mainboard id", "firmware", "resolution");
+        for f in &found {
+            let res = resolution(f, args.control_port).await;
+            println!(
+                "{:<20} {:<22} {:<18} {:<10} {:<12} {}",
+                f.data.name,
+                f.data.machine_name,
+                f.data.mainboard_id,
+                f.data.firmware_version,
+                res,
+                f.ip()
+            );
+        }
+        Ok(())
+    })
+}
+
+/// The display the printer reports in its attributes (the discovery answer has none).
+async fn resolution(f: &Found, port: u16) -> String {
+    let url = format!("ws://{}{WEBSOCKET_PATH}", SocketAddr::new(f.ip(), port));
+    let Ok(mut link) = Link::connect(&url, &f.data.mainboard_id, Duration::from_secs(2)).await else {
+        return "?".into();
+    };
+    let r = link.attributes(Duration::from_secs(2)).await;
+    link.close().await;
+    r.map_or_else(|_| "?".into(), |a| a.resolution)
+}
