@@ -444,10 +444,7 @@ fn bench_sdcp(job: &[PrintLayer]) {
         "claim to the printer's first layer: {first:.0} ms = clean-up + upload + file list + Cmd 128 ({start:.0} ms) + the printer's homing ({HOMING_S:.1} printer-s × {scale} = {:.0} ms) and the status push",
         HOMING_S * scale * 1e3
     );
-    println!(
-        "mock journal: {} layers exposed before the stop",
-        mock.journal().len()
-    );
+    println!("mock journal: {} layers exposed before the stop", mock.journal().len());
 }
 
 fn main() {

@@ -142,7 +142,10 @@ fn unit_file_is_hardened_and_verifies() {
         assert!(unit.lines().any(|l| l.starts_with(d)), "unit lacks {d}");
     }
     // No network for serial printers; the drop-in for SDCP network printers opens IPv4 and IPv6 only.
-    assert!(unit.lines().any(|l| l == "RestrictAddressFamilies=AF_UNIX"), "the unit keeps the network closed");
+    assert!(
+        unit.lines().any(|l| l == "RestrictAddressFamilies=AF_UNIX"),
+        "the unit keeps the network closed"
+    );
     let dropin = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/systemd/lampshade.service.d/sdcp-network.conf"
@@ -175,5 +178,8 @@ fn unit_file_is_hardened_and_verifies() {
     std::fs::write(&net, merged).unwrap();
     let out = Command::new("systemd-analyze").arg("verify").arg(&net).output().unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success() && text.trim().is_empty(), "systemd-analyze verify (network drop-in): {text}");
+    assert!(
+        out.status.success() && text.trim().is_empty(),
+        "systemd-analyze verify (network drop-in): {text}"
+    );
 }

@@ -61,7 +61,13 @@ fn expected_journal(job: &Path, name: &str) -> Vec<JournalEntry> {
     (0..r.layer_count())
         .map(|i| {
             let (def, data) = r.read_layer(i).unwrap();
-            JournalEntry { job: name.into(), index: i, z: def.z_mm, exposure: def.exposure_s, crc: crc32fast::hash(&data) }
+            JournalEntry {
+                job: name.into(),
+                index: i,
+                z: def.z_mm,
+                exposure: def.exposure_s,
+                crc: crc32fast::hash(&data),
+            }
         })
         .collect()
 }
@@ -82,6 +88,8 @@ struct Rig {
     uploads: PathBuf,
     job: PathBuf,
     cfg: PathBuf,
+    /// The profile the mock takes its display and model from.
+    printer: &'static str,
     mock: Option<Mock>,
 }
 
@@ -98,6 +106,7 @@ impl Rig {
             job: noisy_job(&dir.path().join("ring.goo")),
             cfg,
             dir,
+            printer: "tiny-sdcp",
             mock: None,
         };
         r.start(mock_args);
@@ -106,7 +115,7 @@ impl Rig {
 
     fn start(&mut self, extra: &[&str]) {
         let child = Command::new(BIN)
-            .args(["mock-printer", "--dialect", "sdcp", "--listen", &self.addr, "--printer", "tiny-sdcp"])
+            .args(["mock-printer", "--dialect", "sdcp", "--listen", &self.addr, "--printer", self.printer])
             .arg("--config")
             .arg(&self.cfg)
             .arg("--storage")
@@ -123,7 +132,11 @@ impl Rig {
         let mock = Mock(child);
         let t0 = Instant::now();
         while std::net::TcpStream::connect(&self.addr).is_err() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the mock SDCP printer did not listen on {}", self.addr);
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "the mock SDCP printer did not listen on {}",
+                self.addr
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
         self.mock = Some(mock);
@@ -156,7 +169,11 @@ impl Rig {
 
     fn our_files(&self) -> Vec<String> {
         std::fs::read_dir(&self.storage)
-            .map(|d| d.map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with("lampshade-")).collect())
+            .map(|d| {
+                d.map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                    .filter(|n| n.starts_with("lampshade-"))
+                    .collect()
+            })
             .unwrap_or_default()
     }
 }
@@ -206,8 +223,10 @@ fn a_dropped_websocket_is_reopened_and_the_print_followed_to_the_end() {
     assert!(stderr.contains("reconnected"), "{stderr}");
     assert_printed_whole(&r, &out);
     // Every layer reported once, in order, across the drop.
-    let reported: Vec<u32> =
-        stderr.lines().filter_map(|l| l.strip_prefix("layer ")?.split_whitespace().next()?.parse().ok()).collect();
+    let reported: Vec<u32> = stderr
+        .lines()
+        .filter_map(|l| l.strip_prefix("layer ")?.split_whitespace().next()?.parse().ok())
+        .collect();
     assert_eq!(reported, (1..=LAYERS).collect::<Vec<_>>(), "{stderr}");
 }
 
@@ -263,13 +282,17 @@ fn a_job_for_another_display_fails_before_upload_in_the_printers_words() {
     let mut r = Rig::new(&[]);
     // The same mock, now with a 12K Saturn's display.
     r.mock = None;
-    r.start(&["--printer", "saturn3-ultra"]);
+    r.printer = "saturn3-ultra";
+    r.start(&[]);
     let out = r.print(&[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains(&r.addr), "names the printer: {stderr}");
     assert!(stderr.contains("sliced for 256x128 px"), "{stderr}");
-    assert!(stderr.contains("Resolution \"11520x5120\"") && stderr.contains("Elegoo Saturn 3 Ultra"), "the printer's words: {stderr}");
+    assert!(
+        stderr.contains("Resolution \"11520x5120\"") && stderr.contains("Elegoo Saturn 3 Ultra"),
+        "the printer's words: {stderr}"
+    );
     assert!(r.chunks().is_empty(), "nothing uploaded: {:?}", r.chunks());
     assert!(read_journal(&r.journal).map_or(true, |j| j.is_empty()));
     assert!(r.job.exists(), "the job is kept");
@@ -281,7 +304,17 @@ fn discovery_on_a_loopback_port_lists_the_printer() {
     let r = Rig::new(&["--discovery-port", &udp.to_string(), "--mainboard-id", "00000000cafe0001"]);
     let port = r.addr.rsplit(':').next().unwrap().to_string();
     let out = Command::new(BIN)
-        .args(["discover", "--timeout", "1", "--to", "127.0.0.1", "--port", &udp.to_string(), "--control-port", &port])
+        .args([
+            "discover",
+            "--timeout",
+            "1",
+            "--to",
+            "127.0.0.1",
+            "--port",
+            &udp.to_string(),
+            "--control-port",
+            &port,
+        ])
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -423,11 +456,17 @@ fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
             _ => None,
         })
         .collect();
-    assert_eq!(paused, vec![("resin level low detected (ErrorStatusReason 3)".to_string(), true)], "{events:?}");
+    assert_eq!(
+        paused,
+        vec![("resin level low detected (ErrorStatusReason 3)".to_string(), true)],
+        "{events:?}"
+    );
     let at_pause = events.iter().position(|e| matches!(e, DriverEvent::Paused { .. })).unwrap();
     assert!(events.iter().skip(at_pause).any(|e| *e == DriverEvent::Resumed), "{events:?}");
-    let finished: Vec<u32> =
-        events.iter().filter_map(|e| if let DriverEvent::LayerFinished(p) = e { Some(p.layer) } else { None }).collect();
+    let finished: Vec<u32> = events
+        .iter()
+        .filter_map(|e| if let DriverEvent::LayerFinished(p) = e { Some(p.layer) } else { None })
+        .collect();
     assert_eq!(finished, (1..=LAYERS).collect::<Vec<_>>());
     let name = lampshade::printer::chitu::storage::file_name_for("job-7");
     assert_eq!(mock.journal(), expected_journal(&dir.path().join("ring.goo"), &name));

@@ -36,7 +36,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             eprintln!("no SDCP printer answered M99999 at {to} within {} s", args.timeout);
             return Ok(());
         }
-        println!("{:<20} {:<22} {:<18} {:<10} {:<12} address", "name", "model", "mainboard id", "firmware", "resolution");
+        println!(
+            "{:<20} {:<22} {:<18} {:<10} {:<12} address",
+            "name", "model", "mainboard id", "firmware", "resolution"
+        );
         for f in &found {
             let res = resolution(f, args.control_port).await;
             println!(

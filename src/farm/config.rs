@@ -349,13 +349,19 @@ impl PrinterConfig {
                 }
                 if let Some(a) = &self.address {
                     if a.trim().is_empty() || a.contains(['/', ' ']) {
-                        return Err(format!("printer {:?}: address {a:?} is not a host or host:port", self.name));
+                        return Err(format!(
+                            "printer {:?}: address {a:?} is not a host or host:port",
+                            self.name
+                        ));
                     }
                 }
             }
             other => {
                 if self.port.as_ref().is_none_or(|p| p.as_os_str().is_empty()) {
-                    return Err(format!("printer {:?}: driver \"{other}\" needs `port` (its serial port)", self.name));
+                    return Err(format!(
+                        "printer {:?}: driver \"{other}\" needs `port` (its serial port)",
+                        self.name
+                    ));
                 }
                 if network {
                     return Err(format!(
@@ -701,7 +707,8 @@ mod tests {
         };
         let c = parse("driver = \"sdcp\"\naddress = \"192.0.2.10\"\n").unwrap();
         assert_eq!(c.printers[0].endpoint(), PathBuf::from("192.0.2.10:3030"));
-        let c = parse("driver = \"sdcp\"\nmainboard_id = \"000000000001d354\"\ndiscovery_port = 3001\n").unwrap();
+        let c =
+            parse("driver = \"sdcp\"\nmainboard_id = \"000000000001d354\"\ndiscovery_port = 3001\n").unwrap();
         assert_eq!(c.printers[0].discovery_port, Some(3001));
         let e = parse("driver = \"sdcp\"\n").unwrap_err();
         assert!(e.contains("needs `address`") && e.starts_with("l.toml:4:"), "{e}");

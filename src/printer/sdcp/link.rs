@@ -80,7 +80,11 @@ impl Link {
                     }
                     Some(Ok(Message::Close(frame))) => format!(
                         "the printer closed the WebSocket{}",
-                        frame.map_or(String::new(), |f| format!(" ({} {})", u16::from(f.code), f.reason.as_str()))
+                        frame.map_or(String::new(), |f| format!(
+                            " ({} {})",
+                            u16::from(f.code),
+                            f.reason.as_str()
+                        ))
                     ),
                     Some(Ok(_)) => continue,
                     Some(Err(e)) => format!("WebSocket failed: {e}"),
@@ -118,7 +122,10 @@ impl Link {
     }
 
     async fn send_text(&mut self, text: String) -> Result<(), LinkError> {
-        self.sink.send(Message::Text(text.into())).await.map_err(|e| LinkError::Closed(format!("send failed: {e}")))
+        self.sink
+            .send(Message::Text(text.into()))
+            .await
+            .map_err(|e| LinkError::Closed(format!("send failed: {e}")))
     }
 
     /// Send `cmd` with `data`; the request's id.
@@ -165,7 +172,12 @@ impl Link {
         }
     }
 
-    async fn recv_within(&mut self, deadline: Instant, what: &str, t: Duration) -> Result<Incoming, LinkError> {
+    async fn recv_within(
+        &mut self,
+        deadline: Instant,
+        what: &str,
+        t: Duration,
+    ) -> Result<Incoming, LinkError> {
         match tokio::time::timeout_at(deadline, self.rx.recv()).await {
             Err(_) => Err(LinkError::Timeout { what: what.to_string(), secs: t.as_secs_f64() }),
             Ok(Some(Ok(m))) => {

@@ -47,7 +47,8 @@ impl SdcpFaults {
     pub fn parse(s: &str) -> Result<SdcpFaults, String> {
         let mut f = SdcpFaults::default();
         for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-            let (k, v) = item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
+            let (k, v) =
+                item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
             let n = Some(v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a whole number"))?);
             match k {
                 "disconnect-at" => f.disconnect_at = n,
@@ -239,7 +240,8 @@ impl SdcpMock {
             None => None,
         };
         let discovery = udp.as_ref().and_then(|s| s.local_addr().ok());
-        std::fs::create_dir_all(&o.storage).map_err(|source| SdcpMockError::File { path: o.storage.clone(), source })?;
+        std::fs::create_dir_all(&o.storage)
+            .map_err(|source| SdcpMockError::File { path: o.storage.clone(), source })?;
         let open = |p: &Option<PathBuf>| -> Result<Option<std::fs::File>, SdcpMockError> {
             p.as_ref()
                 .map(|p| {
@@ -288,7 +290,11 @@ impl SdcpMock {
         let thread = std::thread::Builder::new()
             .name("mock-sdcp".into())
             .spawn(move || {
-                let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+                let rt = match tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .enable_all()
+                    .build()
+                {
                     Ok(rt) => rt,
                     Err(e) => return tracing::error!("mock sdcp: no runtime: {e}"),
                 };
@@ -348,7 +354,12 @@ impl Drop for SdcpMock {
     }
 }
 
-async fn serve(s: Arc<Shared>, stop: CancellationToken, tcp: std::net::TcpListener, udp: Option<std::net::UdpSocket>) {
+async fn serve(
+    s: Arc<Shared>,
+    stop: CancellationToken,
+    tcp: std::net::TcpListener,
+    udp: Option<std::net::UdpSocket>,
+) {
     let tcp = match tokio::net::TcpListener::from_std(tcp) {
         Ok(t) => t,
         Err(e) => return tracing::error!("mock sdcp: {e}"),
@@ -489,7 +500,12 @@ async fn upload(State((s, _)): State<AppState>, mut form: Multipart) -> Response
                 }
             }
             Ok(None) => break,
-            Err(e) => return reply(UploadReply::failed(&[("common_field", json!(-4)), ("form", json!(e.to_string()))])),
+            Err(e) => {
+                return reply(UploadReply::failed(&[
+                    ("common_field", json!(-4)),
+                    ("form", json!(e.to_string())),
+                ]))
+            }
         }
     }
     let (r, pushes) = match s.m.lock() {
@@ -540,7 +556,8 @@ impl Machine {
         let mut info = self.info.clone();
         let mut current = Vec::new();
         if let Some(p) = &self.print {
-            info.current_ticks = (p.started.elapsed().as_secs_f64() / self.o.time_scale.max(1e-9) * 1e3) as u64;
+            info.current_ticks =
+                (p.started.elapsed().as_secs_f64() / self.o.time_scale.max(1e-9) * 1e3) as u64;
             info.total_ticks = (p.total_s * 1e3) as u64;
             current.push(protocol::machine::PRINTING);
         }
@@ -640,7 +657,11 @@ impl Machine {
                         let _ = std::fs::remove_file(self.o.storage.join(&base));
                     }
                 }
-                let data = if failed.is_empty() { json!({ "Ack": 0 }) } else { json!({ "Ack": 1, "ErrData": failed }) };
+                let data = if failed.is_empty() {
+                    json!({ "Ack": 0 })
+                } else {
+                    json!({ "Ack": 1, "ErrData": failed })
+                };
                 (vec![respond(data)], Vec::new())
             }
             None => (vec![respond(ack(1))], Vec::new()),
@@ -667,7 +688,9 @@ impl Machine {
         let layers = reader.layer_count();
         let total_s = HOMING_S
             + (0..layers)
-                .map(|i| reader.layer_def(i).map_or(0.0, |d| crate::printer::chitu::status::layer_seconds(&d)))
+                .map(|i| {
+                    reader.layer_def(i).map_or(0.0, |d| crate::printer::chitu::status::layer_seconds(&d))
+                })
                 .sum::<f64>();
         let task_id = format!("{:016x}{:016x}", fastrand::u64(..), fastrand::u64(..));
         self.info = PrintInfo {
@@ -693,7 +716,12 @@ impl Machine {
     }
 
     /// One upload chunk: the reply and the pushes.
-    fn chunk(&mut self, s: &Shared, fields: &HashMap<String, String>, file: Option<(String, Vec<u8>)>) -> (UploadReply, Vec<Push>) {
+    fn chunk(
+        &mut self,
+        s: &Shared,
+        fields: &HashMap<String, String>,
+        file: Option<(String, Vec<u8>)>,
+    ) -> (UploadReply, Vec<Push>) {
         let get = |k: &str| fields.get(k).map(String::as_str).unwrap_or("");
         let uuid = get("Uuid").to_string();
         let offset: Option<u64> = get("Offset").trim().parse().ok();
@@ -705,7 +733,12 @@ impl Machine {
         let (name, mut data) = file.unwrap_or_default();
         let len = data.len();
         let record = |m: &mut Machine, outcome: &str| {
-            let r = ChunkRecord { uuid: uuid.clone(), offset: offset.unwrap_or(0), len, outcome: outcome.to_string() };
+            let r = ChunkRecord {
+                uuid: uuid.clone(),
+                offset: offset.unwrap_or(0),
+                len,
+                outcome: outcome.to_string(),
+            };
             if let Some(f) = &mut m.upload_log {
                 let _ = writeln!(f, "{} {} {} {}", r.uuid, r.offset, r.len, r.outcome);
             }
@@ -720,7 +753,10 @@ impl Machine {
         if uuid.is_empty() || name.is_empty() || md5.len() != 32 {
             record(self, "refused: missing field");
             return (
-                UploadReply::failed(&[("Uuid", json!("Cannot be empty")), ("filename", json!("Cannot be empty"))]),
+                UploadReply::failed(&[
+                    ("Uuid", json!("Cannot be empty")),
+                    ("filename", json!("Cannot be empty")),
+                ]),
                 Vec::new(),
             );
         }
@@ -746,7 +782,11 @@ impl Machine {
             outcome = "corrupted";
         }
         self.transferring = true;
-        let p = self.uploads.entry(uuid.clone()).or_insert_with(|| Partial { name: name.clone(), total, data: Vec::new() });
+        let p = self.uploads.entry(uuid.clone()).or_insert_with(|| Partial {
+            name: name.clone(),
+            total,
+            data: Vec::new(),
+        });
         p.data.extend_from_slice(&data);
         if (p.data.len() as u64) < p.total {
             record(self, outcome);
@@ -784,7 +824,10 @@ impl Machine {
         let path = self.o.storage.join(&p.name);
         if let Err(e) = std::fs::write(&path, &p.data) {
             record(self, "refused: write");
-            return (UploadReply::failed(&[("common_field", json!(-3)), ("File", json!(e.to_string()))]), Vec::new());
+            return (
+                UploadReply::failed(&[("common_field", json!(-3)), ("File", json!(e.to_string()))]),
+                Vec::new(),
+            );
         }
         self.files.insert(p.name.clone(), p.total);
         record(self, outcome);
@@ -829,7 +872,13 @@ impl Machine {
     fn expose(&mut self, s: &Shared, index: u32) {
         let Some(p) = &mut self.print else { return };
         let Ok((def, data)) = p.reader.read_layer(index) else { return };
-        let e = JournalEntry { job: p.name.clone(), index, z: def.z_mm, exposure: def.exposure_s, crc: crc32fast::hash(&data) };
+        let e = JournalEntry {
+            job: p.name.clone(),
+            index,
+            z: def.z_mm,
+            exposure: def.exposure_s,
+            crc: crc32fast::hash(&data),
+        };
         if let Some(f) = &mut self.journal_file {
             if let Ok(line) = serde_json::to_string(&e) {
                 let _ = writeln!(f, "{line}");

@@ -19,7 +19,9 @@ use crate::printer::driver::{
     EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
 use link::{Link, LinkError};
-use protocol::{ack_of, print_ack_is_mismatch, print_ack_words, Attributes, Cmd, Incoming, PrintState, Status};
+use protocol::{
+    ack_of, print_ack_is_mismatch, print_ack_words, Attributes, Cmd, Incoming, PrintState, Status,
+};
 use serde_json::json;
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -110,7 +112,14 @@ impl SdcpDriver {
             .connect_timeout(CONNECT_TIMEOUT)
             .build()
             .map_err(|e| DriverError::new(&spec.name, ErrorKind::Connect, format!("HTTP client: {e}")))?;
-        Ok(SdcpDriver { server: spec.address.as_deref().map(server_of), spec, http, link: None, attrs: None, timings: Timings::default() })
+        Ok(SdcpDriver {
+            server: spec.address.as_deref().map(server_of),
+            spec,
+            http,
+            link: None,
+            attrs: None,
+            timings: Timings::default(),
+        })
     }
 
     /// What the host measured so far.
@@ -187,7 +196,8 @@ impl SdcpDriver {
         let server = self.locate().await?;
         let url = format!("ws://{server}{}", protocol::WEBSOCKET_PATH);
         let want = self.spec.mainboard_id.clone().unwrap_or_default();
-        let mut link = Link::connect(&url, &want, CONNECT_TIMEOUT).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+        let mut link =
+            Link::connect(&url, &want, CONNECT_TIMEOUT).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
         let attrs = match link.attributes(REPLY_TIMEOUT).await {
             Ok(a) => a,
             Err(e) => {
@@ -311,7 +321,9 @@ impl SdcpDriver {
             ));
         }
         let caps = &a.capabilities;
-        if !caps.is_empty() && !(caps.iter().any(|c| c == "FILE_TRANSFER") && caps.iter().any(|c| c == "PRINT_CONTROL")) {
+        if !caps.is_empty()
+            && !(caps.iter().any(|c| c == "FILE_TRANSFER") && caps.iter().any(|c| c == "PRINT_CONTROL"))
+        {
             return Err(self.err(
                 ErrorKind::Refused,
                 format!("the printer offers {caps:?}, not FILE_TRANSFER and PRINT_CONTROL"),
@@ -321,7 +333,12 @@ impl SdcpDriver {
     }
 
     /// Upload the job (verified by the printer's MD5 check and its file list) and start it.
-    async fn upload_and_start(&mut self, job: &JobFile, f: &mut Follow, events: &EventSender) -> Result<(), DriverError> {
+    async fn upload_and_start(
+        &mut self,
+        job: &JobFile,
+        f: &mut Follow,
+        events: &EventSender,
+    ) -> Result<(), DriverError> {
         self.clean_storage(None, events).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
         let url = format!("http://{}{}", self.server.clone().unwrap_or_default(), protocol::UPLOAD_PATH);
         let ev = events.clone();
@@ -365,7 +382,10 @@ impl SdcpDriver {
             a => {
                 let ack = a.unwrap_or(u64::MAX);
                 let kind = if print_ack_is_mismatch(ack) { ErrorKind::Mismatch } else { ErrorKind::Refused };
-                let e = self.err(kind, format!("the printer refused to start {} (Ack {ack}: {})", f.name, print_ack_words(ack)));
+                let e = self.err(
+                    kind,
+                    format!("the printer refused to start {} (Ack {ack}: {})", f.name, print_ack_words(ack)),
+                );
                 let _ = self.clean_storage(None, events).await;
                 return Err(e);
             }
@@ -378,7 +398,8 @@ impl SdcpDriver {
 
     fn progress(&self, f: &Follow) -> Progress {
         let elapsed = f.since.elapsed();
-        let eta = (f.done > 0).then(|| elapsed.mul_f64(f.total.saturating_sub(f.done) as f64 / f.done as f64));
+        let eta =
+            (f.done > 0).then(|| elapsed.mul_f64(f.total.saturating_sub(f.done) as f64 / f.done as f64));
         Progress { layer: f.done, total: f.total, elapsed, eta }
     }
 
@@ -395,11 +416,18 @@ impl SdcpDriver {
     }
 
     /// Take in a status push; `Some` when the print ended.
-    fn on_status(&mut self, f: &mut Follow, s: &Status, events: &EventSender) -> Result<Option<Outcome>, DriverError> {
+    fn on_status(
+        &mut self,
+        f: &mut Follow,
+        s: &Status,
+        events: &EventSender,
+    ) -> Result<Option<Outcome>, DriverError> {
         let pi = &s.print_info;
         let ours = pi.filename.rsplit('/').next() == Some(f.name.as_str());
         let state = pi.state();
-        let interrupted = |f: &Follow, reason: String| Ok(Some(Outcome::Interrupted { last_finished: f.last_finished(), reason }));
+        let interrupted = |f: &Follow, reason: String| {
+            Ok(Some(Outcome::Interrupted { last_finished: f.last_finished(), reason }))
+        };
         if !ours && !pi.filename.is_empty() && (f.seen_printing || state.is_running()) {
             if f.seen_printing || f.started_at.is_some_and(|t| t.elapsed().as_secs_f64() > 1.0) {
                 return interrupted(f, format!("the printer prints {}, not {}", pi.filename, f.name));
@@ -410,7 +438,13 @@ impl SdcpDriver {
             match &f.task_id {
                 None => f.task_id = Some(pi.task_id.clone()),
                 Some(t) if *t != pi.task_id => {
-                    return interrupted(f, format!("the printer runs task {} of {}, not task {t}: it started the file again", pi.task_id, f.name));
+                    return interrupted(
+                        f,
+                        format!(
+                            "the printer runs task {} of {}, not task {t}: it started the file again",
+                            pi.task_id, f.name
+                        ),
+                    );
                 }
                 Some(_) => {}
             }
@@ -419,7 +453,14 @@ impl SdcpDriver {
             let n = pi.error_number;
             let kind = if matches!(n, 3..=5) { ErrorKind::Mismatch } else { ErrorKind::Refused };
             return Err(self
-                .err(kind, format!("the printer refused {} (ErrorNumber {n}: {})", f.name, protocol::print_error_words(n)))
+                .err(
+                    kind,
+                    format!(
+                        "the printer refused {} (ErrorNumber {n}: {})",
+                        f.name,
+                        protocol::print_error_words(n)
+                    ),
+                )
                 .after(f.last_finished()));
         }
         match state {
@@ -451,12 +492,20 @@ impl SdcpDriver {
                     let _ = events.send(DriverEvent::Paused { reason, printer_error: true });
                 }
             }
-            PrintState::Stopping | PrintState::Stopped if ours && (f.seen_printing || f.started_at.is_some()) => {
+            PrintState::Stopping | PrintState::Stopped
+                if ours && (f.seen_printing || f.started_at.is_some()) =>
+            {
                 let why = match pi.error_status_reason {
                     0 => String::new(),
                     c => format!(": {}", protocol::cause_words(c)),
                 };
-                return interrupted(f, format!("the print was stopped at the printer after layer {} of {}{why}", f.done, f.total));
+                return interrupted(
+                    f,
+                    format!(
+                        "the print was stopped at the printer after layer {} of {}{why}",
+                        f.done, f.total
+                    ),
+                );
             }
             PrintState::Complete if ours && (f.seen_printing || f.started_at.is_some()) => {
                 self.advance(f, f.total, events);
@@ -482,7 +531,13 @@ impl SdcpDriver {
     }
 
     /// Reconnect with back-off until `reconnect_for` runs out; `None` when shutdown fired first.
-    async fn reconnect(&mut self, reason: String, f: &Follow, events: &EventSender, shutdown: &CancellationToken) -> Result<Option<()>, DriverError> {
+    async fn reconnect(
+        &mut self,
+        reason: String,
+        f: &Follow,
+        events: &EventSender,
+        shutdown: &CancellationToken,
+    ) -> Result<Option<()>, DriverError> {
         self.drop_link().await;
         let t0 = Instant::now();
         let mut wait = Duration::from_millis(50);
@@ -519,7 +574,13 @@ impl SdcpDriver {
     }
 
     /// After a lost link: reopen, then read the status afresh. `Some` when the print ended.
-    async fn recover(&mut self, why: String, f: &mut Follow, events: &EventSender, shutdown: &CancellationToken) -> Result<Option<Outcome>, DriverError> {
+    async fn recover(
+        &mut self,
+        why: String,
+        f: &mut Follow,
+        events: &EventSender,
+        shutdown: &CancellationToken,
+    ) -> Result<Option<Outcome>, DriverError> {
         let mut why = why;
         loop {
             if self.reconnect(why, f, events, shutdown).await?.is_none() {
@@ -532,7 +593,12 @@ impl SdcpDriver {
         }
     }
 
-    async fn control(&mut self, c: Control, f: &mut Follow, events: &EventSender) -> Result<Option<Outcome>, LinkError> {
+    async fn control(
+        &mut self,
+        c: Control,
+        f: &mut Follow,
+        events: &EventSender,
+    ) -> Result<Option<Outcome>, LinkError> {
         let cmd = match c {
             Control::Pause => Cmd::Pause,
             Control::Resume => Cmd::Resume,
@@ -550,11 +616,18 @@ impl SdcpDriver {
                 return Ok(Some(Outcome::Stopped { last_finished: f.last_finished() }));
             }
             _ if ack != 0 => {
-                let _ = events.send(DriverEvent::Note(format!("Cmd {} refused: Ack {ack} ({})", cmd.code(), print_ack_words(ack))));
+                let _ = events.send(DriverEvent::Note(format!(
+                    "Cmd {} refused: Ack {ack} ({})",
+                    cmd.code(),
+                    print_ack_words(ack)
+                )));
             }
             Control::Pause => {
                 f.host_paused = true;
-                let _ = events.send(DriverEvent::Paused { reason: "paused by the host (Cmd 129)".into(), printer_error: false });
+                let _ = events.send(DriverEvent::Paused {
+                    reason: "paused by the host (Cmd 129)".into(),
+                    printer_error: false,
+                });
             }
             Control::Resume => {
                 f.host_paused = false;
@@ -565,7 +638,13 @@ impl SdcpDriver {
         Ok(None)
     }
 
-    async fn follow(&mut self, mut f: Follow, events: &EventSender, control: &mut ControlReceiver, shutdown: &CancellationToken) -> Result<Outcome, DriverError> {
+    async fn follow(
+        &mut self,
+        mut f: Follow,
+        events: &EventSender,
+        control: &mut ControlReceiver,
+        shutdown: &CancellationToken,
+    ) -> Result<Outcome, DriverError> {
         enum Ev {
             Shutdown,
             Control(Option<Control>),
@@ -602,7 +681,10 @@ impl SdcpDriver {
                     None => None,
                 },
                 Ev::Msg(Ok(Incoming::Error(code))) => {
-                    let _ = events.send(DriverEvent::Note(format!("the printer reports error {code}: {}", protocol::error_code_words(code))));
+                    let _ = events.send(DriverEvent::Note(format!(
+                        "the printer reports error {code}: {}",
+                        protocol::error_code_words(code)
+                    )));
                     None
                 }
                 Ev::Msg(Ok(Incoming::Notice(m))) => {
@@ -665,11 +747,19 @@ impl PrinterDriver for SdcpDriver {
         };
         let fresh = fresh.map_err(|e| self.err(ErrorKind::Connect, e))?;
         self.attrs = Some(fresh);
-        std::fs::metadata(&job.path).map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;
+        std::fs::metadata(&job.path)
+            .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;
         self.check_attributes(job)
     }
 
-    async fn print(&mut self, job: &JobFile, start: Start, events: EventSender, mut control: ControlReceiver, shutdown: CancellationToken) -> Result<Outcome, DriverError> {
+    async fn print(
+        &mut self,
+        job: &JobFile,
+        start: Start,
+        events: EventSender,
+        mut control: ControlReceiver,
+        shutdown: CancellationToken,
+    ) -> Result<Outcome, DriverError> {
         let claimed_at = Instant::now();
         let name = file_name_for(&job.print_id);
         let st = self.fresh_status().await?;
@@ -703,7 +793,8 @@ impl PrinterDriver for SdcpDriver {
             f.done = next.min(job.layers);
         }
         if holds {
-            let _ = events.send(DriverEvent::Note(format!("the printer is already printing {name}: following it")));
+            let _ = events
+                .send(DriverEvent::Note(format!("the printer is already printing {name}: following it")));
             let s = st.clone();
             if let Some(o) = self.on_status(&mut f, &s, &events)? {
                 return self.ended(o, &events).await;
@@ -713,7 +804,10 @@ impl PrinterDriver for SdcpDriver {
             if busy {
                 return Err(self.err(
                     ErrorKind::Refused,
-                    format!("the printer is busy (CurrentStatus {:?}, printing {:?})", st.current_status, pi.filename),
+                    format!(
+                        "the printer is busy (CurrentStatus {:?}, printing {:?})",
+                        st.current_status, pi.filename
+                    ),
                 ));
             }
             self.upload_and_start(job, &mut f, &events).await?;
@@ -725,7 +819,8 @@ impl PrinterDriver for SdcpDriver {
         let name = file_name_for(print_id);
         let st = self.fresh_status().await?;
         let pi = &st.print_info;
-        let printing = pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing);
+        let printing =
+            pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing);
         if printing && pi.filename.rsplit('/').next() == Some(name.as_str()) {
             Ok(Proof::Holds(pi.current_layer.checked_sub(1)))
         } else {

@@ -667,7 +667,8 @@ mod tests {
 
     #[test]
     fn a_request_carries_the_envelope_the_specification_shows() {
-        let r = Request::new(Cmd::Start, "abc", "r7", serde_json::json!({"Filename": "f.goo", "StartLayer": 0}));
+        let r =
+            Request::new(Cmd::Start, "abc", "r7", serde_json::json!({"Filename": "f.goo", "StartLayer": 0}));
         let v = serde_json::to_value(&r).unwrap();
         assert_eq!(v["Topic"], "sdcp/request/abc");
         assert_eq!(v["Data"]["Cmd"], 128);

@@ -122,7 +122,10 @@ struct Transfer<'a> {
 
 async fn send_chunk(http: &reqwest::Client, t: &Transfer<'_>, offset: u64, chunk: Vec<u8>) -> Sent {
     let (url, name, md5, uuid, total) = (t.url, t.name, t.md5, t.uuid.as_str(), t.total);
-    let part = match reqwest::multipart::Part::bytes(chunk).file_name(name.to_string()).mime_str("application/octet-stream") {
+    let part = match reqwest::multipart::Part::bytes(chunk)
+        .file_name(name.to_string())
+        .mime_str("application/octet-stream")
+    {
         Ok(p) => p,
         Err(e) => return Sent::Again(e.to_string()),
     };
@@ -141,7 +144,9 @@ async fn send_chunk(http: &reqwest::Client, t: &Transfer<'_>, offset: u64, chunk
     let body = resp.text().await.unwrap_or_default();
     let reply: UploadReply = match serde_json::from_str(&body) {
         Ok(r) => r,
-        Err(_) => return Sent::Again(format!("HTTP {status}: `{}`", body.chars().take(200).collect::<String>())),
+        Err(_) => {
+            return Sent::Again(format!("HTTP {status}: `{}`", body.chars().take(200).collect::<String>()))
+        }
     };
     if reply.success {
         Sent::Ok
@@ -197,7 +202,9 @@ pub async fn upload(
                         if attempt == FILE_TRIES {
                             return Err(UploadError::Failed {
                                 name: name.to_string(),
-                                detail: format!("the printer's MD5 check failed {FILE_TRIES} times ({words})"),
+                                detail: format!(
+                                    "the printer's MD5 check failed {FILE_TRIES} times ({words})"
+                                ),
                             });
                         }
                         report.restarted += 1;
@@ -211,7 +218,9 @@ pub async fn upload(
                         if tries >= CHUNK_TRIES {
                             return Err(UploadError::Failed {
                                 name: name.to_string(),
-                                detail: format!("the chunk at offset {offset} was refused {tries} times ({words})"),
+                                detail: format!(
+                                    "the chunk at offset {offset} was refused {tries} times ({words})"
+                                ),
                             });
                         }
                         report.resent += 1;
