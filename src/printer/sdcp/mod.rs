@@ -321,9 +321,10 @@ impl SdcpDriver {
             ));
         }
         let caps = &a.capabilities;
-        if !caps.is_empty()
-            && !(caps.iter().any(|c| c == "FILE_TRANSFER") && caps.iter().any(|c| c == "PRINT_CONTROL"))
-        {
+        let offers = |c: &str| caps.iter().any(|x| x == c);
+        // An empty list is firmware that does not say: it is not refused for that.
+        let says_enough = caps.is_empty() || (offers("FILE_TRANSFER") && offers("PRINT_CONTROL"));
+        if !says_enough {
             return Err(self.err(
                 ErrorKind::Refused,
                 format!("the printer offers {caps:?}, not FILE_TRANSFER and PRINT_CONTROL"),
@@ -645,6 +646,9 @@ impl SdcpDriver {
         control: &mut ControlReceiver,
         shutdown: &CancellationToken,
     ) -> Result<Outcome, DriverError> {
+        // One value per loop turn, taken apart at once: boxing the large variant would only add
+        // an allocation per message.
+        #[allow(clippy::large_enum_variant)]
         enum Ev {
             Shutdown,
             Control(Option<Control>),
