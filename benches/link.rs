@@ -441,7 +441,7 @@ fn bench_sdcp(job: &[PrintLayer]) {
     let first = ms(t.claim_to_first_layer);
     let start = ms(t.claim_to_start);
     println!(
-        "claim to the printer's first layer: {first:.0} ms = clean-up + upload + file list + Cmd 128 ({start:.0} ms) + the printer's homing ({HOMING_S:.1} printer-s × {scale} = {:.0} ms) and the status push",
+        "claim to the printer's first layer: {first:.0} ms = clean-up, the host's MD5 of the file, upload, the printer's MD5 check and file list, Cmd 128 ({start:.0} ms) + the printer's homing ({HOMING_S:.1} printer-s × {scale} = {:.0} ms) and the status push",
         HOMING_S * scale * 1e3
     );
     println!("mock journal: {} layers exposed before the stop", mock.journal().len());

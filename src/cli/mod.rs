@@ -39,9 +39,9 @@ pub enum Command {
     Slice(slice::Args),
     /// List built-in printer profiles and materials.
     Printers(printers::Args),
-    /// Run a mock resin printer behind a pseudo-terminal.
+    /// Run a mock resin printer behind a pseudo-terminal (sdcp: on a network address).
     MockPrinter(mock_printer::Args),
-    /// Stream a sliced job to a printer over a serial line.
+    /// Print a sliced job on a printer: over a serial line, or (sdcp) over the network.
     Print(print::Args),
     /// Stream a plain G-code file over the Marlin host protocol.
     Send(send::Args),

@@ -1,9 +1,9 @@
 //! One driver interface for every printer back end.
 //!
 //! A back end is either *file + control* (the job file goes to the printer's storage, the printer
-//! prints it on its own clock and the host follows: `chitu-serial`), *direct drive* (the host is the
-//! controller: it shows each mask and moves Z itself: `direct`), or the project's own framed
-//! protocol (`lampshade`). The farm sees the same outcomes whatever the back end.
+//! prints it on its own clock and the host follows: `chitu-serial`, `sdcp`), *direct drive* (the
+//! host is the controller: it shows each mask and moves Z itself: `direct`), or the project's own
+//! framed protocol (`lampshade`). The farm sees the same outcomes whatever the back end.
 //!
 //! Architecture invariant: drivers know job files (`.goo`) and layers, never meshes or the drop
 //! folder. Everything here is async; shutdown is a [`CancellationToken`], never a polled flag.
