@@ -20,9 +20,13 @@ pub struct Found {
 }
 
 impl Found {
-    /// The address to reach it at: the one it names, else the one it answered from.
+    /// The address to reach it at: the one it names, else (none, or a wildcard such as
+    /// 0.0.0.0) the one it answered from.
     pub fn ip(&self) -> IpAddr {
-        self.data.mainboard_ip.parse().unwrap_or(self.from.ip())
+        match self.data.mainboard_ip.parse::<IpAddr>() {
+            Ok(ip) if !ip.is_unspecified() => ip,
+            _ => self.from.ip(),
+        }
     }
 }
 

@@ -916,3 +916,27 @@ impl Machine {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn faults_parse_and_unknown_ones_are_named() {
+        let f = SdcpFaults::parse("disconnect-at=4, reboot-at=9,error-at=2,chunk-lost=0,chunk-corrupt=1")
+            .unwrap();
+        assert_eq!(
+            f,
+            SdcpFaults {
+                disconnect_at: Some(4),
+                reboot_at: Some(9),
+                error_at: Some(2),
+                chunk_lost: Some(0),
+                chunk_corrupt: Some(1)
+            }
+        );
+        assert_eq!(SdcpFaults::parse("").unwrap(), SdcpFaults::default());
+        assert!(SdcpFaults::parse("bit-error=0.1").unwrap_err().contains("chunk-corrupt"));
+        assert!(SdcpFaults::parse("reboot-at=x").is_err());
+    }
+}
