@@ -49,19 +49,20 @@ impl SdcpFaults {
         for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
             let (k, v) =
                 item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
-            let n = Some(v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a whole number"))?);
-            match k {
-                "disconnect-at" => f.disconnect_at = n,
-                "reboot-at" => f.reboot_at = n,
-                "error-at" => f.error_at = n,
-                "chunk-lost" => f.chunk_lost = n,
-                "chunk-corrupt" => f.chunk_corrupt = n,
+            // The name first, so an unknown fault is named whatever its value.
+            let slot = match k {
+                "disconnect-at" => &mut f.disconnect_at,
+                "reboot-at" => &mut f.reboot_at,
+                "error-at" => &mut f.error_at,
+                "chunk-lost" => &mut f.chunk_lost,
+                "chunk-corrupt" => &mut f.chunk_corrupt,
                 _ => {
                     return Err(format!(
                         "unknown fault `{k}` (the sdcp dialect knows disconnect-at, reboot-at, error-at, chunk-lost, chunk-corrupt)"
                     ))
                 }
-            }
+            };
+            *slot = Some(v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a whole number"))?);
         }
         Ok(f)
     }
