@@ -528,3 +528,22 @@ fn shutdown_lets_go_and_a_new_driver_proves_and_follows_the_print() {
     let uuids: std::collections::BTreeSet<_> = mock.chunks().into_iter().map(|c| c.uuid).collect();
     assert_eq!(uuids.len(), 1);
 }
+
+/// In-process: a configured mainboard id that the printer at the address does not have is a
+/// connect error naming both, before anything is sent.
+#[test]
+fn another_mainboard_at_the_address_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = SdcpMockOptions::new("127.0.0.1:0".parse().unwrap(), dir.path().join("storage"));
+    o.resolution = RES;
+    let mock = SdcpMock::spawn(o).unwrap();
+    let mut spec = DriverSpec::new("net-c", DriverKind::Sdcp, "");
+    spec.address = Some(mock.addr().to_string());
+    spec.mainboard_id = Some("00000000deadbeef".into());
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let e =
+        rt.block_on(async { lampshade::printer::open_driver(spec).unwrap().connect().await }).unwrap_err();
+    assert_eq!(e.kind, lampshade::printer::driver::ErrorKind::Connect);
+    assert!(e.message.contains("00000000deadbeef") && e.message.contains("000000000001d354"), "{e}");
+    assert!(mock.chunks().is_empty());
+}

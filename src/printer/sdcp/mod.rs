@@ -198,7 +198,16 @@ impl SdcpDriver {
         let want = self.spec.mainboard_id.clone().unwrap_or_default();
         let mut link =
             Link::connect(&url, &want, CONNECT_TIMEOUT).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
-        let attrs = match link.attributes(REPLY_TIMEOUT).await {
+        let mut attrs = link.attributes(REPLY_TIMEOUT).await;
+        if attrs.is_err() && !want.is_empty() {
+            // A printer ignores requests for another mainboard: ask unaddressed who is there, so
+            // a wrong id is told as such rather than as silence.
+            link.set_mainboard("");
+            if let Ok(a) = link.attributes(REPLY_TIMEOUT).await {
+                attrs = Ok(a);
+            }
+        }
+        let attrs = match attrs {
             Ok(a) => a,
             Err(e) => {
                 link.close().await;
