@@ -547,3 +547,39 @@ fn another_mainboard_at_the_address_is_refused() {
     assert!(e.message.contains("00000000deadbeef") && e.message.contains("000000000001d354"), "{e}");
     assert!(mock.chunks().is_empty());
 }
+
+/// In-process: a printer named only by its mainboard id is found by discovery (a loopback port)
+/// and reached on the SDCP control port, 3030 (skipped where that port is taken on this host).
+#[test]
+fn a_printer_named_by_mainboard_id_is_found_by_discovery_and_prints() {
+    if std::net::TcpListener::bind("127.0.0.1:3030").is_err() {
+        println!("skipped: 127.0.0.1:3030 is in use here");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let job_path = noisy_job(&dir.path().join("ring.goo"));
+    let mut o = SdcpMockOptions::new("127.0.0.1:3030".parse().unwrap(), dir.path().join("storage"));
+    o.discovery = Some("127.0.0.1:0".parse().unwrap());
+    o.resolution = RES;
+    o.time_scale = 0.02;
+    o.mainboard_id = "00000000beef0002".into();
+    let mock = SdcpMock::spawn(o).unwrap();
+    let mut spec = DriverSpec::new("net-d", DriverKind::Sdcp, "");
+    spec.mainboard_id = Some("00000000BEEF0002".into());
+    spec.discovery = mock.discovery_addr().unwrap();
+    spec.time_scale = 0.02;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let outcome = rt.block_on(async {
+        let mut d = lampshade::printer::open_driver(spec).unwrap();
+        let job = JobFile::open("job-9", &job_path).unwrap();
+        d.check(&job).await.unwrap();
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_ctl, ctl_rx) = control_channel();
+        let o = d.print(&job, Start::Beginning, tx, ctl_rx, CancellationToken::new()).await;
+        d.close().await;
+        o
+    });
+    assert_eq!(outcome.unwrap(), Outcome::Finished);
+    let name = lampshade::printer::chitu::storage::file_name_for("job-9");
+    assert_eq!(mock.journal(), expected_journal(&job_path, &name));
+}
