@@ -1,0 +1,240 @@
+//! Binary STL through `stl_io` (welded as it streams), ASCII STL by hand, and writing binary STL.
+
+use super::weld::PositionMap;
+use super::{parse_error, parse_f64, Format, Lines};
+use super::{MeshIoError, RawMesh, ReadOptions};
+use crate::mesh::TriMesh;
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom, Write};
+use std::path::Path;
+
+/// Hides a leading "solid" in a binary STL header so `stl_io` does not take it for ASCII.
+struct MaskedHeader<R> {
+    inner: R,
+    pos: u64,
+}
+
+impl<R: Read> Read for MaskedHeader<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        let masked = (80u64.saturating_sub(self.pos) as usize).min(n);
+        buf[..masked].fill(0);
+        self.pos += n as u64;
+        Ok(n)
+    }
+}
+
+impl<R: Seek> Seek for MaskedHeader<R> {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.inner.seek(to)?;
+        Ok(self.pos)
+    }
+}
+
+pub(super) fn read_stl(
+    path: &Path,
+    file: File,
+    format: Format,
+    size: u64,
+    opts: &ReadOptions,
+) -> Result<RawMesh, MeshIoError> {
+    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let mut capacity = 0usize;
+    if format == Format::BinaryStl {
+        if size < 84 {
+            return Err(MeshIoError::Parse {
+                path: path.to_path_buf(),
+                format: "STL",
+                at: format!("byte {size}"),
+                reason: "binary STL needs an 84-byte header".into(),
+            });
+        }
+        let mut count = [0u8; 4];
+        let mut f = &file;
+        f.seek(SeekFrom::Start(80)).map_err(io_err)?;
+        f.read_exact(&mut count).map_err(io_err)?;
+        f.seek(SeekFrom::Start(0)).map_err(io_err)?;
+        let declared = u32::from_le_bytes(count) as u64;
+        let held = (size - 84) / 50;
+        if held < declared {
+            return Err(MeshIoError::Truncated { path: path.to_path_buf(), declared, held });
+        }
+        if declared > opts.max_triangles {
+            return Err(MeshIoError::TooLarge {
+                path: path.to_path_buf(),
+                count: declared,
+                limit: opts.max_triangles,
+            });
+        }
+        if held > declared {
+            tracing::warn!(
+                "{}: {} bytes after the last triangle ignored",
+                path.display(),
+                size - 84 - 50 * declared
+            );
+        }
+        capacity = declared as usize;
+    }
+    if format == Format::AsciiStl {
+        return read_ascii_stl(path, file, opts);
+    }
+    let mut reader = MaskedHeader { inner: BufReader::with_capacity(1 << 16, file), pos: 0 };
+    let mut iter = stl_io::create_stl_reader(&mut reader).map_err(|e| stl_error(path, e, 0))?;
+    // A closed or open triangle soup has about one distinct position per six corners.
+    let mut positions = Vec::with_capacity(capacity / 2 + 16);
+    let mut triangles = Vec::with_capacity(capacity);
+    let mut corners = CornerIndex::new(capacity / 2 + 16);
+    for (t, tri) in iter.by_ref().enumerate() {
+        let tri = tri.map_err(|e| stl_error(path, e, t))?;
+        let mut face = [0u32; 3];
+        for (k, v) in tri.vertices.iter().enumerate() {
+            if !v.0.iter().all(|c| c.is_finite()) {
+                return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") });
+            }
+            face[k] = corners.id(v.0, &mut positions);
+        }
+        triangles.push(face);
+        if triangles.len() as u64 > opts.max_triangles {
+            return Err(MeshIoError::TooLarge {
+                path: path.to_path_buf(),
+                count: triangles.len() as u64,
+                limit: opts.max_triangles,
+            });
+        }
+    }
+    Ok(RawMesh { positions, triangles })
+}
+
+/// ASCII STL by hand: `stl_io`'s reader needs "solid " with a space, allocates per line and
+/// reports NaN as a generic parse error; this one takes any `solid` line and names the line.
+pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Result<RawMesh, MeshIoError> {
+    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let mut lines = Lines::new(BufReader::with_capacity(1 << 16, file));
+    let mut positions: Vec<[f64; 3]> = Vec::new();
+    let mut triangles: Vec<[u32; 3]> = Vec::new();
+    let mut in_loop = 0usize; // vertices seen in the current loop
+    while let Some((n, line)) = lines.next_line().map_err(io_err)? {
+        let mut toks = line.split_ascii_whitespace();
+        match toks.next() {
+            Some("vertex") => {
+                let (x, y, z) = (parse_f64(toks.next()), parse_f64(toks.next()), parse_f64(toks.next()));
+                let (Some(x), Some(y), Some(z)) = (x, y, z) else {
+                    return Err(parse_error(path, "STL", n, "a vertex needs three numbers"));
+                };
+                if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                    return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("line {n}") });
+                }
+                positions.push([x, y, z]);
+                in_loop += 1;
+            }
+            Some("endloop") => {
+                if in_loop != 3 {
+                    return Err(parse_error(
+                        path,
+                        "STL",
+                        n,
+                        format!("a facet needs 3 vertices, found {in_loop}"),
+                    ));
+                }
+                let b = (positions.len() - 3) as u32;
+                triangles.push([b, b + 1, b + 2]);
+                in_loop = 0;
+                if triangles.len() as u64 > opts.max_triangles {
+                    return Err(MeshIoError::TooLarge {
+                        path: path.to_path_buf(),
+                        count: triangles.len() as u64,
+                        limit: opts.max_triangles,
+                    });
+                }
+            }
+            _ => {}
+        }
+    }
+    if in_loop != 0 {
+        return Err(parse_error(path, "STL", lines.number, "file ends inside a facet (truncated?)"));
+    }
+    Ok(RawMesh { positions, triangles })
+}
+
+fn stl_error(path: &Path, e: std::io::Error, triangle: usize) -> MeshIoError {
+    MeshIoError::Parse {
+        path: path.to_path_buf(),
+        format: "STL",
+        at: format!("triangle {triangle}"),
+        reason: e.to_string(),
+    }
+}
+
+/// Slots of [`CornerIndex`]'s cache: more than the distinct corners between a vertex's uses in
+/// a revolve written ring by ring (one ring of 1000–2000 segments), small enough for L2.
+const RECENT_SLOTS: usize = 1 << 14;
+
+/// One id per distinct position while a binary STL streams by, so the reader never holds the
+/// soup (three positions per triangle: 290 MB for 4M triangles).
+///
+/// Triangles arrive strip by strip, so most corners repeat one seen a ring or less before: a small
+/// direct-mapped cache answers those, and only the rest go to the map.
+struct CornerIndex {
+    recent: Vec<([u32; 3], u32)>,
+    map: PositionMap<[u32; 3]>,
+}
+
+impl CornerIndex {
+    fn new(capacity: usize) -> Self {
+        let mut map = PositionMap::default();
+        map.reserve(capacity);
+        // All-ones bits are a NaN, which the reader refuses before asking: never a real key.
+        CornerIndex { recent: vec![([u32::MAX; 3], 0); RECENT_SLOTS], map }
+    }
+
+    /// The id of `p` (pushed onto `positions` when it is new).
+    #[inline]
+    fn id(&mut self, p: [f32; 3], positions: &mut Vec<[f64; 3]>) -> u32 {
+        // + 0.0 turns -0.0 into 0.0, so both are one position.
+        let key = p.map(|c| (c + 0.0).to_bits());
+        let h = (key[0] as u64)
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            .wrapping_add((key[1] as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f))
+            .wrapping_add((key[2] as u64).wrapping_mul(0x1656_67b1_9e37_79f9));
+        let slot = (h >> (64 - RECENT_SLOTS.trailing_zeros())) as usize;
+        let cached = self.recent[slot];
+        if cached.0 == key {
+            return cached.1;
+        }
+        let next = positions.len() as u32;
+        let id = *self.map.entry(key).or_insert(next);
+        if id == next {
+            positions.push(p.map(|c| c as f64));
+        }
+        self.recent[slot] = (key, id);
+        id
+    }
+}
+
+/// Write a binary STL, through a temporary file renamed into place so a failed write never
+/// leaves a half-written file where a good one was.
+pub fn write_stl(path: &Path, mesh: &TriMesh) -> Result<(), MeshIoError> {
+    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut tmp =
+        tempfile::Builder::new().prefix(".lampshade-").suffix(".stl.tmp").tempfile_in(dir).map_err(io_err)?;
+    {
+        let triangles = mesh.triangles.iter().map(|t| {
+            let [a, b, c] = t.map(|v| mesh.positions[v as usize]);
+            let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+            let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(f64::MIN_POSITIVE);
+            let f = |p: [f64; 3]| [p[0] as f32, p[1] as f32, p[2] as f32];
+            stl_io::Triangle {
+                normal: stl_io::Normal::new(f([n[0] / len, n[1] / len, n[2] / len])),
+                vertices: [stl_io::Vertex::new(f(a)), stl_io::Vertex::new(f(b)), stl_io::Vertex::new(f(c))],
+            }
+        });
+        stl_io::write_stl(tmp.as_file_mut(), triangles).map_err(io_err)?;
+        tmp.as_file_mut().flush().map_err(io_err)?;
+        tmp.as_file().sync_all().map_err(io_err)?;
+    }
+    tmp.persist(path).map_err(|e| io_err(e.error))?;
+    Ok(())
+}
