@@ -116,14 +116,17 @@ fn score_uses_the_measured_wall_not_the_intended_one() {
 fn holes_and_foreign_meshes_are_reported_not_guessed() {
     let sh = cylinder_shell(R, H, 120, 30, &|_| 1.5);
     // Remove the outer wall's faces on the front quarter: a hole.
-    let n_inner_ring = 31 * 120;
+    let off_axis = |v: u32| {
+        let p = sh.mesh.positions[v as usize];
+        (p[0] * p[0] + p[2] * p[2]).sqrt()
+    };
     let holed: Vec<[u32; 3]> = sh
         .mesh
         .triangles
         .iter()
         .copied()
         .filter(|t| {
-            let outer = t.iter().all(|&v| v as usize >= n_inner_ring);
+            let outer = t.iter().all(|&v| off_axis(v) > R + 0.75);
             let p = sh.mesh.positions[t[0] as usize];
             !(outer && p[2] > 0.0 && p[0].abs() < 10.0)
         })

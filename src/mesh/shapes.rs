@@ -1,4 +1,6 @@
-//! Open surfaces of revolution about +y (the paper's axis), front facing +z, normals outward.
+//! Surfaces made of rings about +y (the paper's axis), front facing +z, normals outward: the one
+//! ring builder ([`ring_loop`] for closed solids, [`revolve`] for open bands) that the slicer's and
+//! the preview's test solids are built with too.
 
 use super::TriMesh;
 use std::f64::consts::TAU;
@@ -18,27 +20,66 @@ pub fn revolve(profile: &[(f64, f64)], segments: usize, rows_per_span: usize) ->
         }
     }
     rings.push(*profile.last().unwrap());
-    let mut positions = Vec::with_capacity(rings.len() * segments);
-    for &(r, h) in &rings {
+    let rising = profile.last().unwrap().1 > profile[0].1;
+    // Angle 0 at the front (+z); the seam region (−z) sits mid-row, as in real exports.
+    ring_mesh(rings.len(), segments, Rings::Open { rising }, |i, j| {
+        let (r, h) = rings[i];
+        at(r, h, TAU * j as f64 / segments as f64)
+    })
+}
+
+/// The point at radius `r`, height `y`, angle `a` (0 at +z, increasing counter-clockwise from +y).
+pub fn at(r: f64, y: f64, a: f64) -> [f64; 3] {
+    [r * a.sin(), y, r * a.cos()]
+}
+
+/// A closed solid from a loop of rings of `segments` points each: ring `i` joins ring `i + 1` and
+/// the last joins the first; `point(i, j)` is ring `i`'s point `j`, `j` counter-clockwise seen from +y.
+///
+/// Faces point outward when the rings walk the profile counter-clockwise in the (radius, y)
+/// half-plane (up the outside, in across the top, down the inside, out across the bottom).
+pub fn ring_loop(rings: usize, segments: usize, point: impl Fn(usize, usize) -> [f64; 3]) -> TriMesh {
+    assert!(rings >= 3 && segments >= 3);
+    ring_mesh(rings, segments, Rings::Closed, point)
+}
+
+/// Whether the last ring joins the first.
+enum Rings {
+    /// An open band; `rising` when the rings go up +y (else faces are turned to stay outward).
+    Open { rising: bool },
+    /// A closed loop of rings.
+    Closed,
+}
+
+/// Rings of `segments` points joined by quads split in two, faces outward (see [`ring_loop`]).
+fn ring_mesh(
+    rings: usize,
+    segments: usize,
+    kind: Rings,
+    point: impl Fn(usize, usize) -> [f64; 3],
+) -> TriMesh {
+    let mut positions = Vec::with_capacity(rings * segments);
+    for i in 0..rings {
         for j in 0..segments {
-            // Angle 0 at the front (+z); the seam region (−z) sits mid-row, as in real exports.
-            let a = TAU * j as f64 / segments as f64;
-            positions.push([r * a.sin(), h, r * a.cos()]);
+            positions.push(point(i, j));
         }
     }
-    let mut triangles = Vec::with_capacity((rings.len() - 1) * segments * 2);
-    let idx = |i: usize, j: usize| (i * segments + j % segments) as u32;
-    let rising = profile.last().unwrap().1 > profile[0].1;
-    for i in 0..rings.len() - 1 {
+    let (strips, flip) = match kind {
+        Rings::Open { rising } => (rings - 1, !rising),
+        Rings::Closed => (rings, false),
+    };
+    let idx = |i: usize, j: usize| ((i % rings) * segments + j % segments) as u32;
+    let mut triangles = Vec::with_capacity(strips * segments * 2);
+    for i in 0..strips {
         for j in 0..segments {
             let (a, b, c, d) = (idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j));
-            // With j increasing counter-clockwise seen from +y and rows rising, (a, b, c) faces outward.
-            if rising {
-                triangles.push([a, b, c]);
-                triangles.push([a, c, d]);
-            } else {
+            // With j counter-clockwise seen from +y and rings rising, (a, b, c) faces outward.
+            if flip {
                 triangles.push([a, c, b]);
                 triangles.push([a, d, c]);
+            } else {
+                triangles.push([a, b, c]);
+                triangles.push([a, c, d]);
             }
         }
     }

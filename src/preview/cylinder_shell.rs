@@ -6,6 +6,7 @@ use super::flatmap::{sample_bilinear, CoverFit, FlatRect};
 use super::Optics;
 use crate::litho::image::GrayImage;
 use crate::litho::Curve;
+use crate::mesh::shapes::{at, ring_loop};
 use crate::mesh::TriMesh;
 use std::f64::consts::PI;
 
@@ -48,7 +49,7 @@ pub fn cylinder_shell(
             let a = angle(j);
             // The seam's second copy is the same point, bit for bit, as a cut makes it.
             let a_pos = if j == s { angle(0) } else { a };
-            inner_pos.push([r * a_pos.sin(), y, r * a_pos.cos()]);
+            inner_pos.push(at(r, y, a_pos));
             let q = [r * a, y - h / 2.0];
             flat.push(q);
             intended.push(if j == 0 || j == s { seam } else { d(q) });
@@ -65,40 +66,20 @@ pub fn cylinder_shell(
     }
     let inner = TriMesh::new(inner_pos, inner_tris);
 
-    // Closed solid: inner ring vertices (uncut), then outer ones at r + d along the radial normal.
-    let ring = (rows + 1) * s;
-    let mut pos = Vec::with_capacity(2 * ring);
-    for i in 0..=rows {
-        for k in 0..s {
-            pos.push(inner.positions[cut(i, k) as usize]);
+    // Closed solid by the one ring builder, inner vertices first: down the inner wall, out across
+    // the bottom, up the outer wall (at r + d along the radial normal), in across the top.
+    let wall = |i: usize, k: usize, outer: bool| {
+        let rr = if outer { r + intended[cut(i, k) as usize] } else { r };
+        at(rr, height(i), angle(k))
+    };
+    let mesh = ring_loop(2 * (rows + 1), s, |i, k| {
+        if i <= rows {
+            wall(rows - i, k, false)
+        } else {
+            wall(i - rows - 1, k, true)
         }
-    }
-    for i in 0..=rows {
-        for k in 0..s {
-            let a = angle(k);
-            let rr = r + intended[cut(i, k) as usize];
-            pos.push([rr * a.sin(), height(i), rr * a.cos()]);
-        }
-    }
-    let iv = |i: usize, k: usize| (i * s + k % s) as u32;
-    let ov = |i: usize, k: usize| (ring + i * s + k % s) as u32;
-    let mut tris = Vec::with_capacity(4 * rows * s + 4 * s);
-    for i in 0..rows {
-        for k in 0..s {
-            tris.push([ov(i, k), ov(i, k + 1), ov(i + 1, k + 1)]);
-            tris.push([ov(i, k), ov(i + 1, k + 1), ov(i + 1, k)]);
-            tris.push([iv(i, k), iv(i + 1, k + 1), iv(i, k + 1)]);
-            tris.push([iv(i, k), iv(i + 1, k), iv(i + 1, k + 1)]);
-        }
-    }
-    for k in 0..s {
-        let t = rows;
-        tris.push([iv(t, k), ov(t, k), ov(t, k + 1)]);
-        tris.push([iv(t, k), ov(t, k + 1), iv(t, k + 1)]);
-        tris.push([iv(0, k), ov(0, k + 1), ov(0, k)]);
-        tris.push([iv(0, k), iv(0, k + 1), ov(0, k + 1)]);
-    }
-    CylinderShell { mesh: TriMesh::new(pos, tris), inner, flat, intended }
+    });
+    CylinderShell { mesh, inner, flat, intended }
 }
 
 /// Thickness from an image as the lithophane method assigns it: cover fit onto the 2πr × h rectangle

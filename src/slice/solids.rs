@@ -3,46 +3,18 @@
 //!
 //! Tests and benchmarks slice these instead of files, so they do not depend on mesh I/O.
 
+use crate::mesh::shapes::{at, ring_loop};
 use crate::mesh::TriMesh;
 use std::collections::{HashMap, HashSet};
 use std::f64::consts::{PI, TAU};
-
-/// A closed solid from a loop of rings of `segments` points each: ring `i` joins ring `i + 1` and
-/// the last joins the first. `point(i, j)` gives ring `i`'s point at angle `TAU * j / segments`.
-///
-/// Faces point outward when the rings walk the profile counter-clockwise in the (radius, y)
-/// half-plane (up the outside, in across the top, down the inside, out across the bottom).
-pub fn ring_loop(rings: usize, segments: usize, point: impl Fn(usize, f64) -> [f64; 3]) -> TriMesh {
-    assert!(rings >= 3 && segments >= 3);
-    let mut positions = Vec::with_capacity(rings * segments);
-    for i in 0..rings {
-        for j in 0..segments {
-            positions.push(point(i, TAU * j as f64 / segments as f64));
-        }
-    }
-    let idx = |i: usize, j: usize| ((i % rings) * segments + j % segments) as u32;
-    let mut triangles = Vec::with_capacity(rings * segments * 2);
-    for i in 0..rings {
-        for j in 0..segments {
-            let (a, b, c, d) = (idx(i, j), idx(i, j + 1), idx(i + 1, j + 1), idx(i + 1, j));
-            triangles.push([a, b, c]);
-            triangles.push([a, c, d]);
-        }
-    }
-    TriMesh::new(positions, triangles)
-}
-
-/// The point at radius `r`, height `y`, angle `a` (0 at +z, as `mesh::shapes::revolve`).
-fn at(r: f64, y: f64, a: f64) -> [f64; 3] {
-    [r * a.sin(), y, r * a.cos()]
-}
 
 /// A closed ring (thick-walled tube): outer radius `r_outer`, wall `wall`, height `height`, base
 /// at y = 0, axis +y.
 pub fn closed_ring(r_outer: f64, wall: f64, height: f64, segments: usize) -> TriMesh {
     let ri = r_outer - wall;
     let profile = [(r_outer, 0.0), (r_outer, height), (ri, height), (ri, 0.0)];
-    ring_loop(4, segments, |i, a| at(profile[i].0, profile[i].1, a))
+    let angle = |j: usize| TAU * j as f64 / segments as f64;
+    ring_loop(4, segments, |i, j| at(profile[i].0, profile[i].1, angle(j)))
 }
 
 /// A lithophane-like lampshade shell: an inner wall bulging from 45 to 53 mm radius over `height`,
@@ -62,7 +34,8 @@ pub fn lampshade_shell(height: f64, rows: usize, segments: usize) -> TriMesh {
     };
     // Rings 0..=rows go up the outside, rows+1..=2*rows+1 come down the inside.
     let rings = 2 * (rows + 1);
-    ring_loop(rings, segments, |i, a| {
+    ring_loop(rings, segments, |i, j| {
+        let a = TAU * j as f64 / segments as f64;
         if i <= rows {
             let y = height * i as f64 / rows as f64;
             at(inner(y) + thickness(y, a), y, a)
