@@ -287,6 +287,45 @@ pub fn control_channel() -> (mpsc::UnboundedSender<Control>, ControlReceiver) {
     mpsc::unbounded_channel()
 }
 
+/// The reconnect schedule every back end follows after a lost link: each attempt announced as
+/// [`DriverEvent::LinkLost`], waits doubling from the first up to 2 s, given up after the spec's
+/// `reconnect_for`.
+#[derive(Debug)]
+pub struct Backoff {
+    since: tokio::time::Instant,
+    wait: Duration,
+    limit: Duration,
+    attempt: u32,
+}
+
+impl Backoff {
+    /// A schedule starting now, first waiting `first`, for at most `limit`.
+    pub fn new(first: Duration, limit: Duration) -> Backoff {
+        Backoff { since: tokio::time::Instant::now(), wait: first, limit, attempt: 0 }
+    }
+
+    /// Count the next attempt and tell the farm why the link is down.
+    pub fn announce(&mut self, events: &EventSender, reason: &str) {
+        self.attempt += 1;
+        let _ = events.send(DriverEvent::LinkLost { attempt: self.attempt, reason: reason.to_string() });
+    }
+
+    /// True once the time for reconnecting has run out.
+    pub fn exhausted(&self) -> bool {
+        self.since.elapsed() >= self.limit
+    }
+
+    /// Wait before the next attempt; false when `shutdown` fired first.
+    pub async fn pause(&mut self, shutdown: &CancellationToken) -> bool {
+        tokio::select! {
+            _ = shutdown.cancelled() => return false,
+            _ = tokio::time::sleep(self.wait) => {}
+        }
+        self.wait = (self.wait * 2).min(Duration::from_secs(2));
+        true
+    }
+}
+
 /// Refuse a job sliced for another display, naming both resolutions.
 pub fn check_resolution(printer: &str, info: &PrinterInfo, job: &JobFile) -> Result<(), DriverError> {
     match info.resolution {

@@ -11,9 +11,9 @@ pub mod storage;
 pub mod uart;
 
 use crate::printer::driver::{
-    check_configured_resolution, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent,
-    DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress,
-    Proof, Start,
+    check_configured_resolution, Backoff, CancellationToken, Control, ControlReceiver, DriverError,
+    DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver,
+    PrinterInfo, Progress, Proof, Start,
 };
 use crate::printer::link::OpenError;
 use status::{parse_m4000, parse_m4002, parse_m4006, BoardStatus, CounterSense, Counting, LayerTable};
@@ -322,13 +322,10 @@ impl ChituDriver {
         shutdown: &CancellationToken,
     ) -> Result<Option<()>, DriverError> {
         self.drop_uart().await;
-        let t0 = Instant::now();
-        let mut wait = Duration::from_millis(100);
-        let mut attempt = 0;
+        let mut backoff = Backoff::new(Duration::from_millis(100), self.spec.reconnect_for);
         let mut last = reason.clone();
         loop {
-            attempt += 1;
-            let _ = events.send(DriverEvent::LinkLost { attempt, reason: last.clone() });
+            backoff.announce(events, &last);
             match self.open().await {
                 Ok(()) => {
                     let _ = events.send(DriverEvent::Reconnected);
@@ -336,7 +333,7 @@ impl ChituDriver {
                 }
                 Err(e) => last = e.message,
             }
-            if t0.elapsed() >= self.spec.reconnect_for {
+            if backoff.exhausted() {
                 return Err(self
                     .err(
                         ErrorKind::Link,
@@ -348,11 +345,9 @@ impl ChituDriver {
                     )
                     .after(f.last_finished()));
             }
-            tokio::select! {
-                _ = shutdown.cancelled() => return Ok(None),
-                _ = tokio::time::sleep(wait) => {}
+            if !backoff.pause(shutdown).await {
+                return Ok(None);
             }
-            wait = (wait * 2).min(Duration::from_secs(2));
         }
     }
 

@@ -18,9 +18,9 @@ pub mod framebuffer;
 pub mod mock;
 
 use crate::printer::driver::{
-    check_configured_resolution, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent,
-    DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress,
-    Proof, Start,
+    check_configured_resolution, Backoff, CancellationToken, Control, ControlReceiver, DriverError,
+    DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver,
+    PrinterInfo, Progress, Proof, Start,
 };
 use crate::printer::link::OpenError;
 use crate::printer::marlin::{MarlinClient, MarlinError, MarlinOptions, Reply};
@@ -302,14 +302,13 @@ impl DirectDriver {
         shutdown: &CancellationToken,
     ) -> Result<bool, DriverError> {
         self.drop_client().await;
-        let t0 = Instant::now();
-        let mut delay = Duration::from_millis(100);
+        let mut backoff = Backoff::new(Duration::from_millis(100), self.spec.reconnect_for);
         let mut why = reason;
-        for attempt in 1.. {
-            let _ = events.send(DriverEvent::LinkLost { attempt, reason: why.clone() });
-            tokio::select! {
-                _ = tokio::time::sleep(delay) => {}
-                _ = shutdown.cancelled() => return Ok(false),
+        loop {
+            backoff.announce(events, &why);
+            // The board may still be resetting: wait before the first try too.
+            if !backoff.pause(shutdown).await {
+                return Ok(false);
             }
             match self.open_client().await {
                 Ok(c) => {
@@ -317,7 +316,7 @@ impl DirectDriver {
                     let _ = events.send(DriverEvent::Reconnected);
                     return Ok(true);
                 }
-                Err(e) if t0.elapsed() < self.spec.reconnect_for => why = e.to_string(),
+                Err(e) if !backoff.exhausted() => why = e.to_string(),
                 Err(e) => {
                     return Err(self.err(
                         ErrorKind::Link,
@@ -329,9 +328,7 @@ impl DirectDriver {
                     ))
                 }
             }
-            delay = (delay * 2).min(Duration::from_secs(2));
         }
-        unreachable!("the attempt counter never ends")
     }
 
     /// Home, then go to layer `k`'s height: lift and retract as its definition says, `M400`.

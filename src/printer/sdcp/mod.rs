@@ -15,8 +15,8 @@ pub mod upload;
 
 use crate::printer::chitu::storage::{file_name_for, FILE_PREFIX};
 use crate::printer::driver::{
-    CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind,
-    EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+    Backoff, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec,
+    ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
 use link::{Link, LinkError};
 use protocol::{
@@ -549,13 +549,10 @@ impl SdcpDriver {
         shutdown: &CancellationToken,
     ) -> Result<Option<()>, DriverError> {
         self.drop_link().await;
-        let t0 = Instant::now();
-        let mut wait = Duration::from_millis(50);
-        let mut attempt = 0;
+        let mut backoff = Backoff::new(Duration::from_millis(50), self.spec.reconnect_for);
         let mut last = reason.clone();
         loop {
-            attempt += 1;
-            let _ = events.send(DriverEvent::LinkLost { attempt, reason: last.clone() });
+            backoff.announce(events, &last);
             match self.open().await {
                 Ok(()) => {
                     let _ = events.send(DriverEvent::Reconnected);
@@ -563,7 +560,7 @@ impl SdcpDriver {
                 }
                 Err(e) => last = e.message,
             }
-            if t0.elapsed() >= self.spec.reconnect_for {
+            if backoff.exhausted() {
                 return Err(self
                     .err(
                         ErrorKind::Link,
@@ -575,11 +572,9 @@ impl SdcpDriver {
                     )
                     .after(f.last_finished()));
             }
-            tokio::select! {
-                _ = shutdown.cancelled() => return Ok(None),
-                _ = tokio::time::sleep(wait) => {}
+            if !backoff.pause(shutdown).await {
+                return Ok(None);
             }
-            wait = (wait * 2).min(Duration::from_secs(2));
         }
     }
 
