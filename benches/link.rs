@@ -265,30 +265,14 @@ fn percentile(v: &[f64], p: f64) -> f64 {
 fn bench_chitu(job: &[PrintLayer]) {
     use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions};
     use lampshade::printer::chitu::ChituDriver;
-    use lampshade::printer::driver::{
-        control_channel, CancellationToken, Control, DriverEvent, DriverKind, DriverSpec, JobFile,
-        PrinterDriver, Start,
-    };
-    use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef};
+    use lampshade::printer::driver::{DriverKind, DriverSpec, JobFile, PrinterDriver};
     let scale: f64 =
         std::env::var("LINK_BENCH_CHITU_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.01);
     let stop_after: u32 =
         std::env::var("LINK_BENCH_CHITU_LAYERS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("shade-12k.goo");
-    let header = GooHeader {
-        printer_name: "saturn3-ultra".into(),
-        x_resolution: 11520,
-        y_resolution: 5120,
-        total_layers: job.len() as u32,
-        ..GooHeader::default()
-    };
-    let mut w = GooWriter::create(&path, header.clone()).unwrap();
-    for l in job {
-        w.write_layer(&LayerDef::from_print(l), &l.mask).unwrap();
-    }
-    w.finish(header).unwrap();
-    let size = std::fs::metadata(&path).unwrap().len();
+    let size = write_goo_12k(&path, job);
     println!(
         "\n== chitu-serial: {} layers at 12K, {:.1} MB .goo, mock ChiTu board on a pty, clock × {scale}, stopped after {stop_after} layers (load {}) ==",
         job.len(),
@@ -321,21 +305,8 @@ fn bench_chitu(job: &[PrintLayer]) {
         });
         let mut d = ChituDriver::new(spec);
         d.check(&jf).await.unwrap();
-        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
-        let (ctl, crx) = control_channel();
-        let stopper = tokio::spawn(async move {
-            while let Some(e) = rx.recv().await {
-                if matches!(e, DriverEvent::LayerFinished(p) if p.layer >= stop_after) {
-                    let _ = ctl.send(Control::Stop);
-                }
-            }
-        });
-        let t0 = Instant::now();
-        let out = d.print(&jf, Start::Beginning, tx, crx, CancellationToken::new()).await;
-        let wall = t0.elapsed();
-        d.close().await;
+        let (out, wall) = print_until(&mut d, &jf, stop_after).await;
         watcher.abort();
-        let _ = stopper.await;
         (out, d.timings().clone(), wall)
     });
     let ms = |d: Option<std::time::Duration>| d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e3);
@@ -381,11 +352,34 @@ fn write_goo_12k(path: &std::path::Path, job: &[PrintLayer]) -> u64 {
     std::fs::metadata(path).unwrap().len()
 }
 
+/// Print `jf` on `d` from the beginning, stopping after `stop_after` layers, and close the driver:
+/// the outcome and the wall time of the print.
+async fn print_until(
+    d: &mut dyn lampshade::printer::driver::PrinterDriver,
+    jf: &lampshade::printer::driver::JobFile,
+    stop_after: u32,
+) -> (Result<lampshade::printer::driver::Outcome, lampshade::printer::driver::DriverError>, std::time::Duration)
+{
+    use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, Start};
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let (ctl, crx) = control_channel();
+    let stopper = tokio::spawn(async move {
+        while let Some(e) = rx.recv().await {
+            if matches!(e, DriverEvent::LayerFinished(p) if p.layer >= stop_after) {
+                let _ = ctl.send(Control::Stop);
+            }
+        }
+    });
+    let t0 = Instant::now();
+    let out = d.print(jf, Start::Beginning, tx, crx, CancellationToken::new()).await;
+    let wall = t0.elapsed();
+    d.close().await;
+    let _ = stopper.await;
+    (out, wall)
+}
+
 fn bench_sdcp(job: &[PrintLayer]) {
-    use lampshade::printer::driver::{
-        control_channel, CancellationToken, Control, DriverEvent, DriverKind, DriverSpec, JobFile,
-        PrinterDriver, Start,
-    };
+    use lampshade::printer::driver::{DriverKind, DriverSpec, JobFile, PrinterDriver};
     use lampshade::printer::sdcp::mock::{SdcpMock, SdcpMockOptions, HOMING_S};
     use lampshade::printer::sdcp::SdcpDriver;
     let scale: f64 = std::env::var("LINK_BENCH_SDCP_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.01);
@@ -411,20 +405,7 @@ fn bench_sdcp(job: &[PrintLayer]) {
     let (outcome, t, wall) = rt.block_on(async move {
         let mut d = SdcpDriver::new(spec).unwrap();
         d.check(&jf).await.unwrap();
-        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
-        let (ctl, crx) = control_channel();
-        let stopper = tokio::spawn(async move {
-            while let Some(e) = rx.recv().await {
-                if matches!(e, DriverEvent::LayerFinished(p) if p.layer >= stop_after) {
-                    let _ = ctl.send(Control::Stop);
-                }
-            }
-        });
-        let t0 = Instant::now();
-        let out = d.print(&jf, Start::Beginning, tx, crx, CancellationToken::new()).await;
-        let wall = t0.elapsed();
-        d.close().await;
-        let _ = stopper.await;
+        let (out, wall) = print_until(&mut d, &jf, stop_after).await;
         (out, d.timings().clone(), wall)
     });
     let ms = |d: Option<std::time::Duration>| d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e3);
