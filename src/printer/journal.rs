@@ -19,6 +19,42 @@ pub struct JournalEntry {
     pub crc: u32,
 }
 
+impl JournalEntry {
+    /// The entry for layer `index` of `job` as its `.goo` definition and image data give it.
+    pub fn of_goo_layer(
+        job: &str,
+        index: u32,
+        def: &crate::slice::format::goo::LayerDef,
+        data: &[u8],
+    ) -> Self {
+        JournalEntry {
+            job: job.to_string(),
+            index,
+            z: def.z_mm,
+            exposure: def.exposure_s,
+            crc: crc32fast::hash(data),
+        }
+    }
+}
+
+/// Keep `entry`: one JSON line appended to the mock's journal file, when it keeps one, and the
+/// in-memory journal the mock's owner reads. A failed write shows as a missing line in the test.
+pub fn record(
+    entry: JournalEntry,
+    file: Option<&mut std::fs::File>,
+    shared: &std::sync::Mutex<Vec<JournalEntry>>,
+) {
+    if let Some(f) = file {
+        if let Ok(line) = serde_json::to_string(&entry) {
+            use std::io::Write;
+            let _ = writeln!(f, "{line}");
+        }
+    }
+    if let Ok(mut j) = shared.lock() {
+        j.push(entry);
+    }
+}
+
 /// Why a journal could not be read back.
 #[derive(Debug, thiserror::Error)]
 pub enum JournalError {

@@ -6,7 +6,7 @@
 //! re-attach ([`ChituMock::reattach`]; `lampshade mock-printer --dialect chitu` does it on SIGUSR1,
 //! so a test's `storage_reattach` is `kill -USR1 <pid>`). One thread owns the pty and the clock.
 
-use crate::printer::journal::JournalEntry;
+use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::mock::{Faults, MockError};
 use crate::printer::pty::{MockThread, Pty};
 use crate::slice::format::goo::GooReader;
@@ -392,21 +392,8 @@ impl Board {
         let Some(p) = &mut self.print else { return };
         let Ok((def, data)) = p.reader.read_layer(index) else { return };
         self.z = def.z_mm;
-        let e = JournalEntry {
-            job: p.name.clone(),
-            index,
-            z: def.z_mm,
-            exposure: def.exposure_s,
-            crc: crc32fast::hash(&data),
-        };
-        if let Some(f) = &mut self.journal_file {
-            if let Ok(s) = serde_json::to_string(&e) {
-                let _ = writeln!(f, "{s}");
-            }
-        }
-        if let Ok(mut j) = self.journal.lock() {
-            j.push(e);
-        }
+        let e = JournalEntry::of_goo_layer(&p.name, index, &def, &data);
+        journal::record(e, self.journal_file.as_mut(), &self.journal);
     }
 
     fn faults_after(&mut self, index: u32) {

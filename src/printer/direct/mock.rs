@@ -8,14 +8,13 @@
 //! not wait); at light-off it journals one [`JournalEntry`] per exposure.
 
 use super::framebuffer::{FbGeometry, FrameLayout, Framebuffer};
-use crate::printer::journal::JournalEntry;
+use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::mock::MockError;
 use crate::printer::lampshade::protocol::{parse_command_line, CommandWords, ParsedLine};
 use crate::printer::pty::{MockThread, Pty, PtyError};
 use nix::poll::{PollFd, PollFlags, PollTimeout};
 use std::collections::VecDeque;
 use std::fs::File;
-use std::io::Write;
 use std::os::fd::AsFd;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -673,14 +672,7 @@ impl Board {
         }
         let index = self.stats.exposures;
         let entry = JournalEntry { job: self.job.clone(), index, z: lit.z, exposure, crc: lit.crc };
-        if let Some(f) = &mut self.journal_file {
-            if let Ok(s) = serde_json::to_string(&entry) {
-                let _ = writeln!(f, "{s}");
-            }
-        }
-        if let Ok(mut j) = self.journal.lock() {
-            j.push(entry);
-        }
+        journal::record(entry, self.journal_file.as_mut(), &self.journal);
         self.stats.exposures += 1;
         index
     }

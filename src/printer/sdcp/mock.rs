@@ -8,7 +8,7 @@ use super::protocol::{
     self, attributes_message, error_message, response_message, status_message, Attributes, Cmd,
     DiscoveryAnswer, DiscoveryData, PrintInfo, PrintState, Request, Status, UploadReply,
 };
-use crate::printer::journal::JournalEntry;
+use crate::printer::journal::{self, JournalEntry};
 use crate::slice::format::goo::{GooHeader, GooReader};
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{DefaultBodyLimit, Multipart, State};
@@ -873,21 +873,8 @@ impl Machine {
     fn expose(&mut self, s: &Shared, index: u32) {
         let Some(p) = &mut self.print else { return };
         let Ok((def, data)) = p.reader.read_layer(index) else { return };
-        let e = JournalEntry {
-            job: p.name.clone(),
-            index,
-            z: def.z_mm,
-            exposure: def.exposure_s,
-            crc: crc32fast::hash(&data),
-        };
-        if let Some(f) = &mut self.journal_file {
-            if let Ok(line) = serde_json::to_string(&e) {
-                let _ = writeln!(f, "{line}");
-            }
-        }
-        if let Ok(mut j) = s.journal.lock() {
-            j.push(e);
-        }
+        let e = JournalEntry::of_goo_layer(&p.name, index, &def, &data);
+        journal::record(e, self.journal_file.as_mut(), &s.journal);
     }
 
     fn faults_after(&mut self, index: u32, pushes: &mut Vec<Push>) {

@@ -2,7 +2,7 @@
 //! executor on its own clock.
 
 use super::{GcodeEntry, MockOptions, MockStats};
-use crate::printer::journal::JournalEntry;
+use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::protocol::{
     parse_command_line, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce, ParsedLine,
     PrinterStatus, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
@@ -694,14 +694,7 @@ impl Machine {
             exposure: e.layer.ann.exposure_s,
             crc: e.layer.crc,
         };
-        if let Some(f) = &mut self.journal_file {
-            if let Ok(s) = serde_json::to_string(&entry) {
-                let _ = writeln!(f, "{s}");
-            }
-        }
-        if let Ok(mut jl) = self.journal.lock() {
-            jl.push(entry);
-        }
+        journal::record(entry, self.journal_file.as_mut(), &self.journal);
         self.local.layers_executed += 1;
     }
 
