@@ -5,14 +5,14 @@
 use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions, ERROR_WORDS};
 use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, DriverKind};
 use lampshade::printer::driver::{DriverSpec, JobFile, Outcome, Start};
-use lampshade::printer::journal::{read_journal, JournalEntry};
+use lampshade::printer::journal::read_journal;
 use lampshade::printer::lampshade::mock::Faults;
-use lampshade::slice::format::goo::{GooHeader, GooReader, GooWriter, LayerDef, RleEncoder};
+use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 mod common;
-use common::{start_mock, BIN};
+use common::{expected_journal, start_mock, BIN};
 
 const LAYERS: u32 = 12;
 /// The mock's clock and the host's poll both run at this scale: a layer (5 printer s) is 100 ms.
@@ -49,22 +49,6 @@ fn small_job(dir: &Path) -> PathBuf {
 }
 
 /// What the printer must have exposed: every layer of `job` once, in order.
-fn expected_journal(job: &Path, name: &str) -> Vec<JournalEntry> {
-    let mut r = GooReader::open(job).unwrap();
-    (0..r.layer_count())
-        .map(|i| {
-            let (def, data) = r.read_layer(i).unwrap();
-            JournalEntry {
-                job: name.into(),
-                index: i,
-                z: def.z_mm,
-                exposure: def.exposure_s,
-                crc: crc32fast::hash(&data),
-            }
-        })
-        .collect()
-}
-
 struct Rig {
     dir: tempfile::TempDir,
     link: PathBuf,

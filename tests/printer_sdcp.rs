@@ -5,15 +5,15 @@
 
 use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, DriverKind};
 use lampshade::printer::driver::{DriverSpec, JobFile, Outcome, Start};
-use lampshade::printer::journal::{read_journal, JournalEntry};
+use lampshade::printer::journal::read_journal;
 use lampshade::printer::sdcp::mock::{SdcpFaults, SdcpMock, SdcpMockOptions};
-use lampshade::slice::format::goo::{GooHeader, GooReader, GooWriter, LayerDef, RleEncoder};
+use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{Mock, BIN};
+use common::{expected_journal, Mock, BIN};
 
 const LAYERS: u32 = 24;
 /// The display of the test profile (and of the job): 256 × 128 px.
@@ -56,22 +56,6 @@ fn noisy_job(path: &Path) -> PathBuf {
 }
 
 /// What the printer must have exposed: every layer of `job` once, in order, under `name`.
-fn expected_journal(job: &Path, name: &str) -> Vec<JournalEntry> {
-    let mut r = GooReader::open(job).unwrap();
-    (0..r.layer_count())
-        .map(|i| {
-            let (def, data) = r.read_layer(i).unwrap();
-            JournalEntry {
-                job: name.into(),
-                index: i,
-                z: def.z_mm,
-                exposure: def.exposure_s,
-                crc: crc32fast::hash(&data),
-            }
-        })
-        .collect()
-}
-
 fn free_tcp_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }

@@ -7,6 +7,17 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// What a mock's journal must hold after printing the `.goo` at `job` as `name`: every layer once.
+pub fn expected_journal(job: &Path, name: &str) -> Vec<lampshade::printer::journal::JournalEntry> {
+    let mut r = lampshade::slice::format::goo::GooReader::open(job).unwrap();
+    (0..r.layer_count())
+        .map(|i| {
+            let (def, data) = r.read_layer(i).unwrap();
+            lampshade::printer::journal::JournalEntry::of_goo_layer(name, i, &def, &data)
+        })
+        .collect()
+}
+
 /// The binary under test.
 pub const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
 
