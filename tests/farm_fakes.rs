@@ -13,7 +13,7 @@ use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
 use std::collections::HashMap;
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -73,6 +73,8 @@ struct FakePrinter {
     memory: PrinterMemory,
     proves: bool,
     fail_first: Arc<AtomicBool>,
+    /// Asks for proof this many times fail as a printer still booting does, before it answers.
+    silent_proofs: Arc<AtomicU32>,
 }
 
 #[async_trait::async_trait]
@@ -124,6 +126,13 @@ impl PrinterDriver for FakePrinter {
         Ok(Outcome::Finished)
     }
     async fn proof_of(&mut self, print_id: &str, _recorded: Option<u32>) -> Result<Proof, DriverError> {
+        if self.silent_proofs.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1)).is_ok() {
+            return Err(DriverError::new(
+                &self.name,
+                ErrorKind::Connect,
+                "no answer to `M6003` after re-syncing",
+            ));
+        }
         let m = self.memory.lock().unwrap();
         Ok(match m.get(&self.name) {
             Some((id, last)) if self.proves && id == print_id => Proof::Holds(*last),
@@ -140,6 +149,7 @@ struct Rig {
     journal: Journal,
     memory: PrinterMemory,
     fail_first: Arc<AtomicBool>,
+    silent_proofs: Arc<AtomicU32>,
 }
 
 impl Rig {
@@ -162,6 +172,7 @@ impl Rig {
             journal: Journal::default(),
             memory: Default::default(),
             fail_first: Arc::new(AtomicBool::new(false)),
+            silent_proofs: Arc::new(AtomicU32::new(0)),
         }
     }
 
@@ -171,6 +182,7 @@ impl Rig {
         proves: bool,
     ) -> (tokio::sync::mpsc::UnboundedSender<Control>, std::thread::JoinHandle<()>) {
         let (journal, memory, fail) = (self.journal.clone(), self.memory.clone(), self.fail_first.clone());
+        let silent = self.silent_proofs.clone();
         let links: DriverFactory = Arc::new(move |p| {
             Ok(Box::new(FakePrinter {
                 name: p.name.clone(),
@@ -178,6 +190,7 @@ impl Rig {
                 memory: memory.clone(),
                 proves,
                 fail_first: fail.clone(),
+                silent_proofs: silent.clone(),
             }) as Box<dyn PrinterDriver>)
         });
         let farm = Farm::new(self.cfg.clone(), None, Arc::new(FakePipeline), links).unwrap();
@@ -336,6 +349,32 @@ fn stop_mid_print_then_restart_resumes_only_where_the_printer_proves() {
     assert_eq!(by.len(), 1);
     let layers = by.values().next().unwrap();
     assert_eq!(layers, &(0..LAYERS).collect::<Vec<_>>(), "no layer twice, none skipped");
+}
+
+#[test]
+fn a_printer_that_does_not_answer_at_restart_is_asked_again_not_interrupted() {
+    let rig = Rig::new(&["p1"], "");
+    let (tx, h) = rig.start(true);
+    rig.drop_pair("one", "solid ok");
+    rig.wait_for("a few layers", 10.0, |r| r.journal.lock().unwrap().len() >= 4);
+    tx.send(Control::Stop).unwrap();
+    h.join().unwrap();
+    // After the restart the printer fails the first three asks (a board still booting, a line
+    // still settling): not being able to ask is not an answer, so the job is not interrupted.
+    rig.silent_proofs.store(3, Ordering::SeqCst);
+    let (tx, h) = rig.start(true);
+    rig.wait_for("done after asking again", 20.0, |r| r.records("done").len() == 1);
+    tx.send(Control::Stop).unwrap();
+    h.join().unwrap();
+    assert_eq!(rig.silent_proofs.load(Ordering::SeqCst), 0, "every failing ask was made");
+    let done = &rig.records("done")[0];
+    assert!(
+        done.history.iter().all(|t| t.state != JobState::Interrupted),
+        "{:?}",
+        done.history.iter().map(|t| (t.state, t.note.as_str())).collect::<Vec<_>>()
+    );
+    let by = rig.layers_by_print();
+    assert_eq!(by.values().next().unwrap(), &(0..LAYERS).collect::<Vec<_>>(), "no layer twice, none skipped");
 }
 
 #[test]

@@ -74,3 +74,24 @@ fn a_device_that_does_not_speak_the_protocol_is_named_within_seconds() {
     chatter.join().unwrap();
     drop(pty.slave);
 }
+
+#[test]
+fn a_board_slow_to_answer_its_first_line_is_asked_for_status_correctly() {
+    // The board answers the first line 1.5 s late, longer than one handshake attempt waits: the
+    // answers to that attempt arrive during the next one. They must not be taken for the answers to
+    // the next commands (they were: the status query took a stale `ok` and lost its status line).
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = MockOptions::new(dir.path().join("p0"));
+    o.faults = lampshade::printer::lampshade::mock::Faults::parse("slow-first-s=1.5").unwrap();
+    let m = MockPrinter::spawn(o).unwrap();
+    let port = m.link().to_str().unwrap().to_string();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut s = PrintSession::connect(&port, 115200, ConnectOptions::default()).await.expect("connects");
+        for _ in 0..3 {
+            let st = s.status().await.expect("a status line for every status query");
+            assert_eq!(st.state, "idle", "{}", st.to_line());
+        }
+        s.command("M115").await.expect("and the next command gets its own answer");
+    });
+}

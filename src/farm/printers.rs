@@ -3,8 +3,9 @@
 
 use super::config::PrinterConfig;
 pub use crate::printer::driver::{
-    control_channel, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind,
-    DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+    control_channel, Backoff, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent,
+    DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress,
+    Proof, Start,
 };
 use crate::slice::profile::Profiles;
 use std::sync::Arc;

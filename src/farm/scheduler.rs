@@ -7,8 +7,8 @@ use super::intake::{open_no_follow, read_capped, SizeCaps};
 use super::operator::{self, Request};
 use super::pipeline::{GenerateRequest, JobPipeline, SliceTarget, TargetFit};
 use super::printers::{
-    control_channel, Control as PrintControl, DriverEvent, DriverFactory, ErrorKind, JobFile, Outcome,
-    PrinterDriver, Proof, Start,
+    control_channel, Backoff, Control as PrintControl, DriverError, DriverEvent, DriverFactory, ErrorKind,
+    JobFile, Outcome, PrinterDriver, Proof, Start,
 };
 use super::spool::{ClaimedJob, Ending, JobState, Spool, SpoolError, StageError, Unfinished};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
@@ -32,6 +32,8 @@ pub enum Control {
 
 /// Print attempts before a requeued job fails anyway.
 const MAX_ATTEMPTS: u32 = 3;
+/// How long a restarted farm keeps asking a printer that does not answer where its print is.
+const PROOF_WAIT: Duration = Duration::from_secs(60);
 
 /// The running farm.
 pub struct Farm {
@@ -407,6 +409,42 @@ impl Farm {
         }
     }
 
+    /// What the printer proves about `job` found printing after a restart, asked again with back-off
+    /// while the printer cannot be reached or does not answer: only its answer that it holds
+    /// nothing makes the job `interrupted`, not a printer still booting or a line still settling.
+    /// `None` when the farm shuts down first.
+    async fn proof_after_restart(
+        &self,
+        pc: &PrinterConfig,
+        driver: &mut dyn PrinterDriver,
+        job: &ClaimedJob,
+    ) -> Option<Result<Proof, DriverError>> {
+        let beat = format!("printer:{}", pc.name);
+        let mut backoff = Backoff::new(Duration::from_millis(200), PROOF_WAIT);
+        loop {
+            self.beats.beat(&beat);
+            match driver.proof_of(&print_id(job), job.record.last_finished_layer).await {
+                Err(e) if matches!(e.kind, ErrorKind::Connect | ErrorKind::Link) && !backoff.exhausted() => {
+                    tracing::warn!(job = job.id(), printer = %pc.name, "cannot ask the printer where the print is yet: {e}");
+                    driver.close().await;
+                    if self.shutdown.is_cancelled() || !backoff.pause(&self.shutdown).await {
+                        return None;
+                    }
+                }
+                Err(e) if backoff.exhausted() => {
+                    let message = format!(
+                        "asked for {} s after the restart, no answer: {}",
+                        PROOF_WAIT.as_secs(),
+                        e.message
+                    );
+                    return Some(Err(DriverError { message, ..e }));
+                }
+                Err(e) => return Some(Err(e)),
+                Ok(p) => return Some(Ok(p)),
+            }
+        }
+    }
+
     /// Take the first queued job this printer fits.
     fn take_job_for(&self, pc: &PrinterConfig) -> Option<ClaimedJob> {
         let mut q = self.queue.lock().unwrap();
@@ -436,7 +474,12 @@ impl Farm {
         };
         for job in found {
             let last = job.record.last_finished_layer;
-            match driver.proof_of(&print_id(&job), last).await {
+            let Some(proof) = self.proof_after_restart(&pc, driver.as_mut(), &job).await else {
+                // Shut down while asking: the job stays `printing` for the next start to ask again.
+                self.parked.lock().unwrap().push(job);
+                continue;
+            };
+            match proof {
                 Ok(Proof::Holds(Some(k))) => {
                     tracing::info!(job = job.id(), printer = %pc.name, "printer proves layer {k} finished; resuming");
                     job.log(&format!(

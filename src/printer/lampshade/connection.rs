@@ -129,6 +129,13 @@ struct Frame {
     in_flight: Option<u16>,
 }
 
+/// An unnumbered line no other handshake sends: this process, this attempt, and the clock.
+fn sync_marker(attempt: u32) -> String {
+    let nanos =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+    format!("SYNC{}x{attempt}x{nanos}", std::process::id())
+}
+
 /// The line protocol's waits for this printer: a command's `ok` within the command timeout.
 fn line_options(opts: &ConnectOptions) -> MarlinOptions {
     MarlinOptions {
@@ -169,12 +176,15 @@ impl Conn {
         let t0 = Instant::now();
         let deadline = t0 + opts.handshake_timeout;
         let mut heard: Vec<String> = Vec::new();
+        let mut attempt = 0u32;
         while Instant::now() < deadline {
+            attempt += 1;
             // An abort frame first: a printer left in a layer transfer returns to command mode.
             let mut abort = Vec::new();
             encode_frame(&mut abort, 0, FRAME_ABORT, 0, &[]);
             abort.push(b'\n');
             self.link.send(abort);
+            self.drain_until_echo(port, &sync_marker(attempt), &mut heard, deadline).await?;
             self.link.send_line("M110 N0");
             self.link.send_line(&numbered_line(1, "M115"));
             let attempt_end = (Instant::now() + Duration::from_millis(1000)).min(deadline);
@@ -212,6 +222,37 @@ impl Conn {
             format!("heard {:?}", heard.join(" | "))
         };
         Err(HostError::NoProtocol { port: port.to_string(), waited_ms: t0.elapsed().as_millis(), heard })
+    }
+
+    /// Send the unnumbered `marker` and drop what the printer says until it echoes it back.
+    ///
+    /// The printer answers lines in order, so whatever comes before the echo answers lines sent
+    /// before it — an earlier handshake attempt that was slow, or a host killed mid-command — and
+    /// would otherwise be taken for the answers to this connection's first commands (a stale `ok`
+    /// taken as `M6003`'s left its status line unread). A printer that does not echo within half a
+    /// second is handshaken without the barrier.
+    async fn drain_until_echo(
+        &mut self,
+        port: &str,
+        marker: &str,
+        heard: &mut Vec<String>,
+        deadline: Instant,
+    ) -> Result<(), HostError> {
+        self.link.send_line(marker);
+        let until = (Instant::now() + Duration::from_millis(500)).min(deadline);
+        while let Some(ev) = self.link.recv_until(until).await {
+            match ev {
+                LinkEvent::Closed(why) => return Err(HostError::Lost(format!("{port}: {why}"))),
+                LinkEvent::Line(l) if l.contains(marker) => return Ok(()),
+                LinkEvent::Line(l) => {
+                    tracing::debug!(line = %l, "dropped before the handshake");
+                    if heard.len() < 4 {
+                        heard.push(l.chars().take(60).collect());
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 
     pub(super) async fn next_msg(

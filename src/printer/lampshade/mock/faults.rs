@@ -24,6 +24,9 @@ pub struct Faults {
     pub busy: f64,
     /// Probability that a good command line is answered with a resend request instead.
     pub resend: f64,
+    /// The first line after start is answered this many real seconds late, as a board that resets
+    /// when its port opens (an Arduino-style auto-reset takes 1–2 s before it reads the line).
+    pub slow_first_s: f64,
 }
 
 impl Faults {
@@ -60,6 +63,13 @@ impl Faults {
                             .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?,
                     )
                 }
+                "slow-first-s" => {
+                    f.slow_first_s = v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|s| s.is_finite() && (0.0..=60.0).contains(s))
+                        .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=60"))?
+                }
                 "stall-s" => {
                     f.stall_s = v
                         .parse::<f64>()
@@ -69,7 +79,7 @@ impl Faults {
                 }
                 _ => {
                     return Err(format!(
-                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, error-clear-s, stall-at, stall-s)"
+                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, error-clear-s, stall-at, stall-s, slow-first-s)"
                     ))
                 }
             }

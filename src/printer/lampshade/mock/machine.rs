@@ -105,6 +105,8 @@ pub(super) struct Machine {
     stalled_until: Option<Instant>,
     /// A raised fault clears by itself then (`error-clear-s`).
     fault_clears_at: Option<Instant>,
+    /// Whether a line has been handled yet (`slow-first-s` delays the first).
+    answered_first: bool,
 }
 
 const RX_TIMEOUT: Duration = Duration::from_secs(5);
@@ -142,6 +144,7 @@ impl Machine {
             stall_fired: false,
             stalled_until: None,
             fault_clears_at: None,
+            answered_first: false,
             o,
         };
         m.bits_to_next_error = m.draw_error_gap();
@@ -329,6 +332,9 @@ impl Machine {
     }
 
     fn handle_line(&mut self, line: &str) {
+        if !std::mem::replace(&mut self.answered_first, true) && self.o.faults.slow_first_s > 0.0 {
+            std::thread::sleep(Duration::from_secs_f64(self.o.faults.slow_first_s));
+        }
         let cmd = match parse_command_line(line) {
             ParsedLine::Corrupt(_) => {
                 self.request_resend("checksum mismatch", true);
