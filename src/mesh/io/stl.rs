@@ -78,30 +78,68 @@ pub(super) fn read_stl(
     if format == Format::AsciiStl {
         return read_ascii_stl(path, file, opts);
     }
-    let mut reader = MaskedHeader { inner: BufReader::with_capacity(1 << 16, file), pos: 0 };
-    let mut iter = stl_io::create_stl_reader(&mut reader).map_err(|e| stl_error(path, e, 0))?;
-    // A closed or open triangle soup has about one distinct position per six corners.
+    let reader = MaskedHeader { inner: BufReader::with_capacity(1 << 16, file), pos: 0 };
+    // Parsing (stl_io, one thread) and welding take about as long each: one thread parses chunks
+    // of triangles while this one welds them, a few chunks in flight at most.
+    const CHUNK: usize = 1 << 14;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<[[f32; 3]; 3]>, (usize, std::io::Error)>>(4);
     let mut positions = Vec::with_capacity(capacity / 2 + 16);
-    let mut triangles = Vec::with_capacity(capacity);
-    let mut corners = CornerIndex::new(capacity / 2 + 16);
-    for (t, tri) in iter.by_ref().enumerate() {
-        let tri = tri.map_err(|e| stl_error(path, e, t))?;
-        let mut face = [0u32; 3];
-        for (k, v) in tri.vertices.iter().enumerate() {
-            if !v.0.iter().all(|c| c.is_finite()) {
-                return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") });
+    let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(capacity);
+    std::thread::scope(|scope| -> Result<(), MeshIoError> {
+        scope.spawn(move || {
+            let mut reader = reader;
+            let iter = match stl_io::create_stl_reader(&mut reader) {
+                Ok(it) => it,
+                Err(e) => {
+                    let _ = tx.send(Err((0, e)));
+                    return;
+                }
+            };
+            let mut chunk = Vec::with_capacity(CHUNK);
+            for (t, tri) in iter.enumerate() {
+                match tri {
+                    Ok(tri) => chunk.push(tri.vertices.map(|v| v.0)),
+                    Err(e) => {
+                        let _ = tx.send(Err((t, e)));
+                        return;
+                    }
+                }
+                if chunk.len() == CHUNK
+                    && tx.send(Ok(std::mem::replace(&mut chunk, Vec::with_capacity(CHUNK)))).is_err()
+                {
+                    return; // the welder gave up
+                }
             }
-            face[k] = corners.id(v.0, &mut positions);
+            let _ = tx.send(Ok(chunk));
+        });
+        // A closed or open triangle soup has about one distinct position per six corners.
+        let mut corners = CornerIndex::new(capacity / 2 + 16);
+        for chunk in rx {
+            let chunk = chunk.map_err(|(t, e)| stl_error(path, e, t))?;
+            for tri in chunk {
+                let t = triangles.len();
+                let mut face = [0u32; 3];
+                for (k, v) in tri.iter().enumerate() {
+                    if !v.iter().all(|c| c.is_finite()) {
+                        return Err(MeshIoError::NotFinite {
+                            path: path.to_path_buf(),
+                            at: format!("triangle {t}"),
+                        });
+                    }
+                    face[k] = corners.id(*v, &mut positions);
+                }
+                triangles.push(face);
+                if triangles.len() as u64 > opts.max_triangles {
+                    return Err(MeshIoError::TooLarge {
+                        path: path.to_path_buf(),
+                        count: triangles.len() as u64,
+                        limit: opts.max_triangles,
+                    });
+                }
+            }
         }
-        triangles.push(face);
-        if triangles.len() as u64 > opts.max_triangles {
-            return Err(MeshIoError::TooLarge {
-                path: path.to_path_buf(),
-                count: triangles.len() as u64,
-                limit: opts.max_triangles,
-            });
-        }
-    }
+        Ok(())
+    })?;
     Ok(RawMesh { positions, triangles })
 }
 
