@@ -428,3 +428,46 @@ fn preview_sheet_and_score_come_with_generate() {
     assert!(ssim > 0.8, "ssim {ssim}");
     assert!(stderr(&o).contains("ssim "), "{}", stderr(&o));
 }
+
+#[test]
+fn conformal_flattening_is_chosen_reported_and_keeps_angles_on_a_vase() {
+    let d = tempfile::tempdir().unwrap();
+    let shade = d.path().join("vase.stl");
+    let o = bin()
+        .args(["surface", "--shape", "vase", "--radius", "40", "--height", "100", "--segments", "96"])
+        .args(["--rows", "30", "--out"])
+        .arg(&shade)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let sigma = |flatten: &str| {
+        let (out, report) =
+            (d.path().join(format!("{flatten}.stl")), d.path().join(format!("{flatten}.json")));
+        let o = bin()
+            .arg("generate")
+            .arg("--surface")
+            .arg(&shade)
+            .arg("--image")
+            .arg(asset("coffee.jpg"))
+            .arg("--out")
+            .arg(&out)
+            .args(["--spacing", "1.5", "--flatten", flatten, "--report"])
+            .arg(&report)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{flatten}: {}", stderr(&o));
+        for (e, uses) in edge_uses(&io::read_mesh(&out).unwrap()) {
+            assert_eq!(uses, (1, 1), "{flatten}: edge {e:?}");
+        }
+        let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        assert_eq!(json["flattening"], flatten);
+        json["distortion"]["sigma_ratio"]["median"].as_f64().unwrap()
+    };
+    let (paper, conformal) = (sigma("paper"), sigma("conformal"));
+    assert!(
+        conformal < 1.05 && conformal - 1.0 < (paper - 1.0) / 3.0,
+        "σ1/σ2 paper {paper}, conformal {conformal}"
+    );
+    let o = bin().args(["generate", "--flatten", "sideways"]).output().unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("sideways"), "{}", stderr(&o));
+}

@@ -104,3 +104,86 @@ fn fixed_boundary_fallback_fills_the_rectangle_without_folds() {
         assert!((uv[v as usize][0] - 150.0).abs() < 1e-12);
     }
 }
+
+#[test]
+fn conformal_map_of_a_cylinder_is_its_development() {
+    let (r, h) = (40.0, 90.0);
+    let m = shapes::cylinder(r, h, 128, 40);
+    let u = litho::unroll_with(&m, litho::Flattening::Conformal).unwrap();
+    let [l, d] = u.size;
+    assert!((l / (TAU * r) - 1.0).abs() < 2e-3, "width {l} vs {}", TAU * r);
+    assert!((d / h - 1.0).abs() < 2e-3, "height {d} vs {h}");
+    assert_eq!(u.flipped, 0);
+    assert!(u.distortion.sigma_ratio.max < 1.01, "{:?}", u.distortion.sigma_ratio);
+    assert!((u.distortion.area_ratio.min - 1.0).abs() < 5e-3, "{:?}", u.distortion.area_ratio);
+}
+
+#[test]
+fn conformal_map_keeps_angles_where_the_papers_squashes_them() {
+    for (name, m) in [("vase", shapes::vase(40.0, 100.0, 96, 30)), ("twisted vase", twisted_vase())] {
+        let paper = litho::unroll(&m).unwrap();
+        let conf = litho::unroll_with(&m, litho::Flattening::Conformal).unwrap();
+        assert_eq!(conf.flipped, 0, "{name}");
+        let (p, c) = (paper.distortion.sigma_ratio, conf.distortion.sigma_ratio);
+        eprintln!(
+            "{name}: σ1/σ2 median paper {:.3}, conformal {:.3}; p95 {:.3} / {:.3}",
+            p.median, c.median, p.p95, c.p95
+        );
+        // Discretely conformal: off by the mesh's resolution of the lobes, not by the shape.
+        assert!(c.median < 1.05 && c.p95 < 1.2, "{name}: conformal σ1/σ2 {c:?}");
+        assert!(c.median - 1.0 < (p.median - 1.0) / 3.0, "{name}: conformal {c:?} vs paper {p:?}");
+        // Rims are the rectangle's bottom and top; a seam vertex and its copy are one width apart.
+        let [w, d] = conf.size;
+        for (k, q) in conf.flat.iter().enumerate() {
+            assert!(q[1] >= -d / 2.0 - 1e-9 && q[1] <= d / 2.0 + 1e-9, "{name}: vertex {k} at y {}", q[1]);
+        }
+        let n = m.positions.len();
+        let mut copies = 0;
+        for c in 0..conf.cut.positions.len() {
+            let o = conf.original[c] as usize;
+            if c >= n {
+                let orig = (0..n).find(|&i| conf.original[i] as usize == o).unwrap();
+                let dx = conf.flat[c][0] - conf.flat[orig][0];
+                assert!((dx - w).abs() < 1e-6 * w, "{name}: seam jump {dx} vs width {w}");
+                assert!((conf.flat[c][1] - conf.flat[orig][1]).abs() < 1e-9);
+                copies += 1;
+            }
+        }
+        assert!(copies > 10, "{name}: {copies} seam copies");
+        // The map keeps the surface's area overall.
+        let area: f64 = (0..m.face_count())
+            .map(|f| {
+                let [a, b, c] = m.corners(f);
+                let (e1, e2) =
+                    ([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]]);
+                let x = [
+                    e1[1] * e2[2] - e1[2] * e2[1],
+                    e1[2] * e2[0] - e1[0] * e2[2],
+                    e1[0] * e2[1] - e1[1] * e2[0],
+                ];
+                0.5 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+            })
+            .sum();
+        assert!((w * d / area - 1.0).abs() < 1e-9, "{name}: rectangle {w}×{d} vs area {area}");
+    }
+}
+
+#[test]
+fn a_conformal_lampshade_is_closed_and_as_thick_as_mapped() {
+    let m = twisted_vase();
+    let pixels = (0..96 * 64).map(|k| ((k % 96) * 7 + (k / 96) * 3) as f32 % 256.0 / 255.0).collect();
+    let img = litho::image::GrayImage { width: 96, height: 64, pixels };
+    let params =
+        litho::Params { spacing_mm: Some(1.5), flatten: litho::Flattening::Conformal, ..Default::default() };
+    let out = litho::generate(&m, &img, &params).unwrap();
+    let r = &out.report;
+    assert_eq!(r.flattening, litho::Flattening::Conformal);
+    assert!(lampshade::mesh::topology::edge_report(&out.mesh).is_closed_manifold());
+    assert_eq!(r.euler_characteristic, 0, "a closed genus-1 shell");
+    assert_eq!(r.self_intersections, Some(0));
+    assert!(r.distortion.sigma_ratio.median < 1.05, "{:?}", r.distortion.sigma_ratio);
+    assert!(r.wall_error.worst_relative <= r.wall_error.bound_relative, "{:?}", r.wall_error);
+    // The grid follows the conformal rectangle.
+    assert_eq!(r.flat_size_mm, out.flat_size);
+    assert_eq!(r.grid.cols, (r.flat_size_mm[0] / 1.5).round() as usize);
+}

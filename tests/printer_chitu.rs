@@ -489,6 +489,7 @@ fn the_daemon_refuses_a_job_for_another_display_before_the_copy() {
             transmission_per_mm: 0.5,
             spacing_mm: Some(1.0),
             min_spacing_mm: 0.2,
+            flatten: Default::default(),
             printer: None,
             material: None,
             copies: 1,

@@ -342,6 +342,7 @@ fn the_daemon_prints_a_queued_job_on_an_sdcp_printer() {
             transmission_per_mm: 0.5,
             spacing_mm: Some(1.0),
             min_spacing_mm: 0.2,
+            flatten: Default::default(),
             printer: None,
             material: None,
             copies: 1,

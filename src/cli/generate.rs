@@ -47,6 +47,10 @@ pub struct Args {
     /// Floor of the vertex spacing in mm: a photo with more pixels is area-averaged down to it.
     #[arg(long, default_value_t = litho::DEFAULT_MIN_SPACING_MM)]
     pub min_spacing: f64,
+    /// Flat map: `paper` (Eq. 3.1–3.5) or `conformal` (angle-preserving: the photo keeps its shape
+    /// and changes scale with the radius).
+    #[arg(long, default_value_t = litho::Flattening::Paper)]
+    pub flatten: litho::Flattening,
     /// Refuse surfaces (as read, and output walls) with more triangles than this.
     #[arg(long, default_value_t = 4_000_000)]
     pub max_triangles: usize,
@@ -237,6 +241,7 @@ fn params_from(args: &Args) -> anyhow::Result<Params> {
         spacing_mm: args.spacing,
         min_spacing_mm: args.min_spacing,
         max_triangles: args.max_triangles,
+        flatten: args.flatten,
         ..Params::default()
     };
     Ok(params)

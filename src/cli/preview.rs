@@ -28,6 +28,9 @@ pub struct Args {
     /// Fraction of light 1 mm of the material lets through, in (0, 1).
     #[arg(long, default_value_t = crate::litho::DEFAULT_TRANSMISSION_PER_MM)]
     pub transmission_per_mm: f64,
+    /// The flat map the lampshade was made with (`generate --flatten`): the photo is compared on it.
+    #[arg(long, default_value_t = litho::Flattening::Paper)]
+    pub flatten: litho::Flattening,
     /// Printer name for the caption.
     #[arg(long)]
     pub printer: Option<String>,
@@ -62,7 +65,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let surface = io::read_mesh_with(&args.surface, &opts)?;
     let photo = args.image.as_ref().map(|p| image::load_gray(p, args.max_pixels)).transpose()?;
     // The unroll checks the surface (two boundary loops, manifold) and names the problem.
-    let unrolled = litho::unroll(&surface).with_context(|| args.surface.display().to_string())?;
+    let unrolled =
+        litho::unroll_with(&surface, args.flatten).with_context(|| args.surface.display().to_string())?;
     // Views are taken in the paper's frame (axis +y, front +z): a CAD surface with its axis on +z is
     // turned exactly as `generate` turns it, and the lampshade with it.
     let turn = topology::check_lampshade(&surface)

@@ -161,6 +161,9 @@ pub struct GenerateDefaults {
     /// Floor of the vertex spacing in mm (finer photos are area-averaged down to it).
     #[serde(default = "default_min_spacing_mm", deserialize_with = "positive_mm")]
     pub min_spacing_mm: f64,
+    /// The flat map: `paper` (Eq. 3.1–3.5) or `conformal` (angle-preserving).
+    #[serde(default)]
+    pub flatten: crate::litho::Flattening,
 }
 
 fn default_min_spacing_mm() -> f64 {
@@ -176,6 +179,7 @@ impl Default for GenerateDefaults {
             transmission_per_mm: crate::litho::DEFAULT_TRANSMISSION_PER_MM,
             spacing_mm: None,
             min_spacing_mm: default_min_spacing_mm(),
+            flatten: crate::litho::Flattening::Paper,
         }
     }
 }
@@ -528,6 +532,8 @@ pub struct JobSettings {
     pub tmax: Option<f64>,
     /// Grey-to-thickness curve.
     pub curve: Option<CurveName>,
+    /// The flat map (`paper` or `conformal`).
+    pub flatten: Option<crate::litho::Flattening>,
     /// Print on this printer only.
     pub printer: Option<String>,
     /// Print in this material only.
@@ -551,6 +557,9 @@ pub struct ResolvedJob {
     pub spacing_mm: Option<f64>,
     /// Floor of the vertex spacing, mm.
     pub min_spacing_mm: f64,
+    /// The flat map.
+    #[serde(default)]
+    pub flatten: crate::litho::Flattening,
     /// Required printer, if any.
     pub printer: Option<String>,
     /// Required material, if any.
@@ -580,6 +589,7 @@ impl ResolvedJob {
             spacing_mm: self.spacing_mm,
             min_spacing_mm: self.min_spacing_mm,
             max_triangles: limits.max_triangles,
+            flatten: self.flatten,
             ..Default::default()
         }
     }
@@ -645,6 +655,7 @@ impl JobSettings {
             transmission_per_mm: g.transmission_per_mm,
             spacing_mm: g.spacing_mm,
             min_spacing_mm: g.min_spacing_mm,
+            flatten: self.flatten.unwrap_or(g.flatten),
             printer: self.printer.clone(),
             material: self.material.clone(),
             copies,
@@ -747,5 +758,25 @@ mod tests {
         }
         let e = JobSettings::parse(Path::new("j.toml"), "colour = 1\n").unwrap_err().to_string();
         assert!(e.starts_with("j.toml:1:1:") && e.contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn flattening_comes_from_the_job_then_the_config() {
+        use crate::litho::Flattening;
+        let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"clear\"\n";
+        let resolve = |cfg: &Config, job: &str| {
+            let r =
+                JobSettings::parse(Path::new("j.toml"), job).unwrap().resolve(cfg, Path::new("j.toml"), job);
+            r.unwrap().litho_params(&cfg.limits).flatten
+        };
+        let plain = Config::parse(Path::new("l.toml"), &format!("{MIN}{p}")).unwrap();
+        assert_eq!(resolve(&plain, ""), Flattening::Paper);
+        assert_eq!(resolve(&plain, "flatten = \"conformal\"\n"), Flattening::Conformal);
+        let text = format!("{MIN}[generate]\ntmin = 1.0\ntmax = 2.4\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nflatten = \"conformal\"\n{p}");
+        let conformal = Config::parse(Path::new("l.toml"), &text).unwrap();
+        assert_eq!(resolve(&conformal, ""), Flattening::Conformal);
+        assert_eq!(resolve(&conformal, "flatten = \"paper\"\n"), Flattening::Paper);
+        let e = JobSettings::parse(Path::new("j.toml"), "flatten = \"sideways\"\n").unwrap_err().to_string();
+        assert!(e.starts_with("j.toml:1:") && e.contains("sideways"), "{e}");
     }
 }

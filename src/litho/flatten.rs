@@ -352,3 +352,140 @@ pub fn fixed_boundary_map(
     let sol = sys.solve(&[xv, yv], None);
     Ok((0..n).map(|i| [sol[0][i], sol[1][i]]).collect())
 }
+
+/// Which flat map the band gets.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Flattening {
+    /// The paper's map (Eq. 3.1–3.5): x unrolled around the axis, y moved harmonically onto the rims.
+    #[default]
+    Paper,
+    /// Angle-preserving: the photo keeps its shape and changes scale with the radius.
+    Conformal,
+}
+
+impl Flattening {
+    /// The name used on the command line and in settings files.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Flattening::Paper => "paper",
+            Flattening::Conformal => "conformal",
+        }
+    }
+}
+
+impl std::str::FromStr for Flattening {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(Flattening::Paper),
+            "conformal" => Ok(Flattening::Conformal),
+            _ => Err(format!("unknown flattening `{s}` (known: paper, conformal)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Flattening {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The angle-preserving flat map of the band (`--flatten conformal`).
+///
+/// v is harmonic with the bottom rim at 0 and the top rim at 1; u is its harmonic conjugate: harmonic
+/// with free (Neumann) rims and a jump of the period P across the seam, where P is v's discrete flux
+/// from one rim to the other — the only period for which |∇u| = |∇v| (Cauchy–Riemann). The band is then
+/// conformally a P × 1 rectangle, scaled by s = √(A/P) to keep the surface's area A. The rims are the
+/// rectangle's bottom and top; the seam becomes a curve whose two sides lie exactly one width apart,
+/// so the grid wraps across it ([`super::grid::lift`] looks a width to either side).
+pub fn conformal(
+    cut: &Cut,
+    surface: &TriMesh,
+    surface_weights: &Weights,
+    pattern: &Pattern,
+    surface_bottom: &[u32],
+    surface_top: &[u32],
+) -> Result<Flat, LithoError> {
+    let m = &cut.mesh;
+    let ns = surface.positions.len();
+    let mut rims = vec![false; ns];
+    let mut v_rim = vec![0.0; ns];
+    for &i in surface_bottom {
+        rims[i as usize] = true;
+    }
+    for &i in surface_top {
+        rims[i as usize] = true;
+        v_rim[i as usize] = 1.0;
+    }
+    let (v, u_system) = rayon::join(
+        || {
+            System::new(surface_weights, pattern, rims)
+                .map(|s| s.solve(&[v_rim], None).pop().unwrap_or_default())
+        },
+        || {
+            // One pinned vertex fixes u's constant; the rest is free (Neumann rims).
+            let mut pin = vec![false; ns];
+            pin[surface_bottom[0] as usize] = true;
+            System::new(surface_weights, pattern, pin)
+        },
+    );
+    let (v, u_system) = (v?, u_system?);
+    let w = surface_weights;
+    let weight = |i: u32, j: u32| {
+        let (r0, r1) = (w.row[i as usize], w.row[i as usize + 1]);
+        w.col[r0..r1].binary_search(&j).map_or(0.0, |k| w.w[r0 + k])
+    };
+    // The flux of ∇v through the bottom rim: Σ over rim vertices of the pull of their neighbours.
+    let flux = |rim: &[u32], at: f64| -> f64 {
+        rim.iter()
+            .map(|&i| {
+                let (r0, r1) = (w.row[i as usize], w.row[i as usize + 1]);
+                (r0..r1).map(|k| w.w[k] * (v[w.col[k] as usize] - at)).sum::<f64>()
+            })
+            .sum()
+    };
+    let (p_bottom, p_top) = (flux(surface_bottom, 0.0), -flux(surface_top, 1.0));
+    let period = 0.5 * (p_bottom + p_top);
+    if !(period.is_finite() && period > 0.0) {
+        return Err(LithoError::Degenerate(format!("the band's conformal period is {period}")));
+    }
+    // u jumps by P from a seam vertex to its copy: each edge from a free vertex p to a copy of o
+    // moves w·P to the right-hand side of p, and −w·P to that of o (the same edge seen from o).
+    let mut rhs = vec![0.0; ns];
+    let mut seen = std::collections::HashSet::new();
+    for t in &m.triangles {
+        for &q in t.iter().filter(|&&q| q as usize >= ns) {
+            let o = cut.original[q as usize];
+            for &p in t.iter().filter(|&&p| (p as usize) < ns && p != o) {
+                if seen.insert((p, o)) {
+                    let wpo = weight(p, o);
+                    rhs[p as usize] += wpo * period;
+                    rhs[o as usize] -= wpo * period;
+                }
+            }
+        }
+    }
+    rhs[surface_bottom[0] as usize] = 0.0;
+    let u = u_system.solve_rhs(vec![rhs]).pop().unwrap_or_default();
+    let area: f64 = (0..surface.face_count())
+        .map(|f| {
+            let [a, b, c] = surface.corners(f);
+            0.5 * norm(cross(sub(b, a), sub(c, a)))
+        })
+        .sum();
+    let s = (area / period).sqrt();
+    let left_mean = cut.left.iter().map(|&i| u[cut.original[i as usize] as usize]).sum::<f64>()
+        / cut.left.len().max(1) as f64;
+    let half_w = 0.5 * s * period;
+    let uv: Vec<[f64; 2]> = (0..m.positions.len())
+        .map(|c| {
+            let o = cut.original[c] as usize;
+            let jump = if c >= ns { period } else { 0.0 };
+            [s * (u[o] + jump - left_mean) - half_w, s * (v[o] - 0.5)]
+        })
+        .collect();
+    let flipped = flipped_count(m, &uv);
+    let distortion = distortion(m, &uv);
+    Ok(Flat { uv, size: [2.0 * half_w, s], flipped, fallback: false, distortion })
+}

@@ -69,33 +69,43 @@ pub fn lift(cut: &TriMesh, uv: &[[f64; 2]], size: [f64; 2], grid: &GridSize) -> 
     let (x0, y0) = (-size[0] / 2.0, -size[1] / 2.0);
     // Points within this many barycentric units outside a face still count as in it.
     const SLACK: f64 = 1e-7;
+    let width = size[0];
     for (f, t) in cut.triangles.iter().enumerate() {
-        let [a, b, c] = t.map(|v| uv[v as usize]);
-        let det = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+        let [a0, b0, c0] = t.map(|v| uv[v as usize]);
+        let det = (b0[0] - a0[0]) * (c0[1] - a0[1]) - (b0[1] - a0[1]) * (c0[0] - a0[0]);
         if det.abs() <= 1e-300 || !det.is_finite() {
             continue;
         }
-        let lo = [a[0].min(b[0]).min(c[0]), a[1].min(b[1]).min(c[1])];
-        let hi = [a[0].max(b[0]).max(c[0]), a[1].max(b[1]).max(c[1])];
-        let i0 = (((lo[0] - x0) / dx - 1e-6).ceil().max(0.0)) as usize;
-        let i1 = (((hi[0] - x0) / dx + 1e-6).floor()).min((cols - 1) as f64);
-        let j0 = (((lo[1] - y0) / dy - 1e-6).ceil().max(0.0)) as usize;
-        let j1 = (((hi[1] - y0) / dy + 1e-6).floor()).min((rows - 1) as f64);
-        if i1 < 0.0 || j1 < 0.0 {
-            continue;
-        }
-        for j in j0..=j1 as usize {
-            for i in i0..=i1 as usize {
-                let p = grid.flat(size, i, j);
-                let l1 = ((p[0] - a[0]) * (c[1] - a[1]) - (p[1] - a[1]) * (c[0] - a[0])) / det;
-                let l2 = ((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])) / det;
-                let l0 = 1.0 - l1 - l2;
-                let s = l0.min(l1).min(l2);
-                let k = j * cols + i;
-                if s >= -SLACK && s > score[k] {
-                    score[k] = s;
-                    best_face[k] = f as u32;
-                    best_bary[k] = [l0, l1, l2];
+        let lo0 = a0[0].min(b0[0]).min(c0[0]);
+        let hi0 = a0[0].max(b0[0]).max(c0[0]);
+        // A seam that is a curve (the conformal map) leaves faces past the rectangle's sides: the
+        // part beyond one side covers grid points at the other, one width away.
+        let shifts =
+            [0.0, if hi0 > x0 + width { -width } else { f64::NAN }, if lo0 < x0 { width } else { f64::NAN }];
+        for shift in shifts.into_iter().filter(|s| !s.is_nan()) {
+            let [a, b, c] = [a0, b0, c0].map(|p| [p[0] + shift, p[1]]);
+            let lo = [a[0].min(b[0]).min(c[0]), a[1].min(b[1]).min(c[1])];
+            let hi = [a[0].max(b[0]).max(c[0]), a[1].max(b[1]).max(c[1])];
+            let i0 = (((lo[0] - x0) / dx - 1e-6).ceil().max(0.0)) as usize;
+            let i1 = (((hi[0] - x0) / dx + 1e-6).floor()).min((cols - 1) as f64);
+            let j0 = (((lo[1] - y0) / dy - 1e-6).ceil().max(0.0)) as usize;
+            let j1 = (((hi[1] - y0) / dy + 1e-6).floor()).min((rows - 1) as f64);
+            if i1 < 0.0 || j1 < 0.0 || hi[0] < x0 {
+                continue;
+            }
+            for j in j0..=j1 as usize {
+                for i in i0..=i1 as usize {
+                    let p = grid.flat(size, i, j);
+                    let l1 = ((p[0] - a[0]) * (c[1] - a[1]) - (p[1] - a[1]) * (c[0] - a[0])) / det;
+                    let l2 = ((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])) / det;
+                    let l0 = 1.0 - l1 - l2;
+                    let s = l0.min(l1).min(l2);
+                    let k = j * cols + i;
+                    if s >= -SLACK && s > score[k] {
+                        score[k] = s;
+                        best_face[k] = f as u32;
+                        best_bary[k] = [l0, l1, l2];
+                    }
                 }
             }
         }

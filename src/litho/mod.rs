@@ -13,6 +13,7 @@ pub mod shell;
 
 use crate::mesh::{intersect, topology, TriMesh};
 use flatten::Distortion;
+pub use flatten::Flattening;
 use image::GrayImage;
 use mapping::Cover;
 use orient::AxisTurn;
@@ -60,6 +61,8 @@ pub struct Params {
     pub max_triangles: usize,
     /// Run the self-intersection test on the result (adds a `verify` stage).
     pub check_self_intersections: bool,
+    /// The flat map: the paper's (default) or the angle-preserving one.
+    pub flatten: Flattening,
 }
 
 impl Default for Params {
@@ -72,6 +75,7 @@ impl Default for Params {
             min_spacing_mm: DEFAULT_MIN_SPACING_MM,
             max_triangles: 4_000_000,
             check_self_intersections: true,
+            flatten: Flattening::Paper,
         }
     }
 }
@@ -195,6 +199,8 @@ pub struct GenerateReport {
     pub pixels_per_mm: f64,
     /// Vertices on the seam (each duplicated while flat).
     pub seam_vertices: usize,
+    /// Which flat map was used.
+    pub flattening: Flattening,
     /// Flattening distortion.
     pub distortion: Distortion,
     /// Inverted flat triangles (0 unless the fallback also failed).
@@ -362,8 +368,10 @@ pub fn generate_with(
     stage(Stage::Flatten, &mut times, Some(Stage::Cut), &mut clock);
     let weights = laplacian::cotangent_weights(m0);
     let pattern = laplacian::Pattern::new(&weights, &m0.positions)?;
-    let (flat, system) = flatten::flatten(&cut, m0, &weights, &pattern, &bottom, &top)?;
-    drop(system);
+    let flat = match params.flatten {
+        Flattening::Paper => flatten::flatten(&cut, m0, &weights, &pattern, &bottom, &top)?.0,
+        Flattening::Conformal => flatten::conformal(&cut, m0, &weights, &pattern, &bottom, &top)?,
+    };
     if flat.fallback {
         warnings.push(format!(
             "the paper's flattening inverted triangles; used a fixed-boundary harmonic map ({} inverted)",
@@ -477,6 +485,7 @@ pub fn generate_with(
         flat_size_mm: flat.size,
         pixels_per_mm: cover.alpha,
         seam_vertices: grid.rows,
+        flattening: params.flatten,
         distortion: flat.distortion,
         flipped_triangles: flat.flipped,
         thickness_range_mm: [tlo, thi],
@@ -501,8 +510,13 @@ pub fn generate_with(
     })
 }
 
-/// Cut and flatten `surface` (no refinement, no image): for previews of the flat map.
+/// Cut and flatten `surface` with the paper's map (no refinement, no image): for previews.
 pub fn unroll(surface: &TriMesh) -> Result<Unrolled, LithoError> {
+    unroll_with(surface, Flattening::Paper)
+}
+
+/// Cut and flatten `surface` with the flat map `how`.
+pub fn unroll_with(surface: &TriMesh, how: Flattening) -> Result<Unrolled, LithoError> {
     let loops = topology::check_lampshade(surface)?;
     let oriented = orient::orient(surface, &loops);
     let mut warnings: Vec<String> = oriented.turn.warning().into_iter().collect();
@@ -511,7 +525,14 @@ pub fn unroll(surface: &TriMesh) -> Result<Unrolled, LithoError> {
     let cut = cut::cut_along(m, &path)?;
     let weights = laplacian::cotangent_weights(m);
     let pattern = laplacian::Pattern::new(&weights, &m.positions)?;
-    let (flat, _) = flatten::flatten(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?;
+    let flat = match how {
+        Flattening::Paper => {
+            flatten::flatten(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?.0
+        }
+        Flattening::Conformal => {
+            flatten::conformal(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?
+        }
+    };
     if flat.fallback {
         warnings.push("the paper's flattening inverted triangles; used a fixed-boundary harmonic map".into());
     }
