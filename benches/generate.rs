@@ -4,7 +4,8 @@
 //!
 //! Prints seconds per stage (read, each pipeline stage with verification, write) and peak memory
 //! (VmHWM). `LAMPSHADE_BENCH_VERTICES=2000000` runs the 2M-vertex case instead (rings and segments
-//! both closer by the same factor; one size per process so the peak memory is that size's own).
+//! both closer by the same factor; one size per process so the peak memory is that size's own);
+//! `LAMPSHADE_BENCH_FLATTEN=conformal` flattens with the angle-preserving map.
 //! Target on 2 cores: ≤ 2 s read to write with verification, ≤ 1 GB peak.
 
 mod shared;
@@ -70,7 +71,12 @@ fn main() {
     }
     let image = photo(512, 512);
     println!("memory before read: {:.0} MB", peak_memory_mb().unwrap_or(f64::NAN));
-    let params = Params::default();
+    // `LAMPSHADE_BENCH_FLATTEN=conformal` runs the angle-preserving map instead of the paper's.
+    let flatten = std::env::var("LAMPSHADE_BENCH_FLATTEN").ok().map_or(Ok(Default::default()), |s| s.parse());
+    let params = Params {
+        flatten: flatten.expect("LAMPSHADE_BENCH_FLATTEN: paper or conformal"),
+        ..Params::default()
+    };
     let cpu0 = cpu_seconds();
     let t = Instant::now();
     let surface = io::read_mesh(&surface_path).expect("read the input");

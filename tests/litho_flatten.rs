@@ -187,3 +187,29 @@ fn a_conformal_lampshade_is_closed_and_as_thick_as_mapped() {
     assert_eq!(r.flat_size_mm, out.flat_size);
     assert_eq!(r.grid.cols, (r.flat_size_mm[0] / 1.5).round() as usize);
 }
+
+#[test]
+fn a_dense_cad_vase_is_flattened_conformally_through_a_regular_grid() {
+    // Past FLATTEN_MAX_FACES, like a CAD export: rings much closer than segments (0.3 vs 1.3 mm).
+    let profile: Vec<(f64, f64)> = (0..330)
+        .map(|i| {
+            let h = 100.0 * i as f64 / 329.0;
+            (45.0 + 17.0 * (std::f64::consts::PI * h / 100.0).sin(), h)
+        })
+        .collect();
+    let m = shapes::revolve(&profile, 300, 1);
+    assert!(m.face_count() > litho::FLATTEN_MAX_FACES);
+    let pixels = (0..128 * 96).map(|k| ((k % 128) * 2) as f32 / 255.0).collect();
+    let img = litho::image::GrayImage { width: 128, height: 96, pixels };
+    let run = |flatten| {
+        let params = litho::Params { spacing_mm: Some(1.0), flatten, ..Default::default() };
+        litho::generate(&m, &img, &params).unwrap().report
+    };
+    let (paper, conf) = (run(litho::Flattening::Paper), run(litho::Flattening::Conformal));
+    let (p, c) = (paper.distortion.sigma_ratio.median, conf.distortion.sigma_ratio.median);
+    eprintln!("dense CAD vase σ1/σ2 median: paper {p:.3}, conformal {c:.3}");
+    assert!(c < 1.05 && c - 1.0 < (p - 1.0) / 3.0, "paper {p}, conformal {c}");
+    assert!(conf.faces_flattened < litho::FLATTEN_MAX_FACES, "{}", conf.faces_flattened);
+    assert_eq!(conf.euler_characteristic, 0);
+    assert_eq!(conf.self_intersections, Some(0));
+}

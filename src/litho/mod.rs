@@ -368,11 +368,20 @@ pub fn generate_with(
     stage(Stage::Flatten, &mut times, Some(Stage::Cut), &mut clock);
     let weights = laplacian::cotangent_weights(m0);
     let pattern = laplacian::Pattern::new(&weights, &m0.positions)?;
-    let flat = match params.flatten {
-        Flattening::Paper => flatten::flatten(&cut, m0, &weights, &pattern, &bottom, &top)?.0,
-        Flattening::Conformal => flatten::conformal(&cut, m0, &weights, &pattern, &bottom, &top)?,
+    let mut flattened = (m0.vertex_count(), m0.face_count());
+    let (flat, cut) = match params.flatten {
+        Flattening::Paper => (flatten::flatten(&cut, m0, &weights, &pattern, &bottom, &top)?.0, cut),
+        // A vertex-clustered copy has obtuse faces whose clamped cotangents are not conformal:
+        // flatten a regular grid laid on it instead (its faces are near-Delaunay).
+        Flattening::Conformal if simplified.is_some() => {
+            let (flat, grid_cut) = conformal_through_grid(&cut, m0, &weights, &pattern, &bottom, &top)?;
+            flattened =
+                (grid_cut.original.iter().max().map_or(0, |&v| v as usize + 1), grid_cut.mesh.face_count());
+            (flat, grid_cut)
+        }
+        Flattening::Conformal => (flatten::conformal(&cut, m0, &weights, &pattern, &bottom, &top)?, cut),
     };
-    if flat.fallback {
+    if flat.fallback && params.flatten == Flattening::Paper {
         warnings.push(format!(
             "the paper's flattening inverted triangles; used a fixed-boundary harmonic map ({} inverted)",
             flat.flipped
@@ -471,8 +480,8 @@ pub fn generate_with(
     let report = GenerateReport {
         vertices_in: surface.vertex_count(),
         faces_in: surface.face_count(),
-        vertices_flattened: m0.vertex_count(),
-        faces_flattened: m0.face_count(),
+        vertices_flattened: flattened.0,
+        faces_flattened: flattened.1,
         grid,
         vertices_wall: band.mesh.vertex_count(),
         faces_wall: band.mesh.face_count(),
@@ -508,6 +517,29 @@ pub fn generate_with(
         turn,
         report,
     })
+}
+
+/// The conformal map of a dense surface's simplified copy `m0`, computed on a regular grid of about
+/// half [`FLATTEN_MAX_FACES`] faces laid over the copy by the paper's map (which cannot fold: its
+/// fallback is Tutte's). Returns the map and the grid band opened at its own seam.
+fn conformal_through_grid(
+    cut: &cut::Cut,
+    m0: &TriMesh,
+    weights: &laplacian::Weights,
+    pattern: &laplacian::Pattern,
+    bottom: &[u32],
+    top: &[u32],
+) -> Result<(flatten::Flat, cut::Cut), LithoError> {
+    let paper = flatten::flatten(cut, m0, weights, pattern, bottom, top)?.0;
+    let spacing = (2.0 * paper.size[0] * paper.size[1] / (FLATTEN_MAX_FACES as f64 / 2.0)).sqrt();
+    let g = grid::GridSize::for_spacing(paper.size, spacing);
+    let band = grid::lift(&cut.mesh, &paper.uv, paper.size, &g)?;
+    let path = cut::seam_path(&band.mesh, &band.bottom, &band.top)?;
+    let grid_cut = cut::cut_along(&band.mesh, &path)?;
+    let w = laplacian::cotangent_weights(&band.mesh);
+    let p = laplacian::Pattern::new(&w, &band.mesh.positions)?;
+    let flat = flatten::conformal(&grid_cut, &band.mesh, &w, &p, &band.bottom, &band.top)?;
+    Ok((flat, grid_cut))
 }
 
 /// Cut and flatten `surface` with the paper's map (no refinement, no image): for previews.
