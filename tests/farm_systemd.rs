@@ -154,6 +154,14 @@ fn unit_file_is_hardened_and_verifies() {
     let families: Vec<&str> = dropin.lines().filter(|l| l.starts_with("RestrictAddressFamilies=")).collect();
     assert_eq!(families, ["RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"], "{dropin}");
     assert!(dropin.lines().any(|l| l == "[Service]"));
+    // [http] opens the network the same way, by its own drop-in, and only that.
+    let http = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/systemd/lampshade.service.d/http.conf"
+    ))
+    .unwrap();
+    let live: Vec<&str> = http.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).collect();
+    assert_eq!(live, ["[Service]", "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"], "{http}");
     let rules =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/99-lampshade.rules")).unwrap();
     assert!(

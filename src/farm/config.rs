@@ -78,6 +78,9 @@ pub struct Config {
     /// Where status is served.
     #[serde(default)]
     pub status: StatusConfig,
+    /// The web page and REST API.
+    #[serde(default)]
+    pub http: HttpConfig,
     /// What happens when a printer fails mid-job.
     #[serde(default)]
     pub on_printer_failure: FailurePolicy,
@@ -244,6 +247,16 @@ pub struct StatusConfig {
     pub file: Option<PathBuf>,
     /// A unix socket answering each connection with the status JSON.
     pub socket: Option<PathBuf>,
+}
+
+/// The web page and REST API (`[http]`): off unless `listen` is set.
+#[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct HttpConfig {
+    /// Address and port to listen on, e.g. `127.0.0.1:8420`; absent, no HTTP server runs.
+    pub listen: Option<std::net::SocketAddr>,
+    /// File holding the bearer token (absent: systemd's `$CREDENTIALS_DIRECTORY/http-token`, if any).
+    pub token_file: Option<PathBuf>,
 }
 
 /// What a failed print does with its job.

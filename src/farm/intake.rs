@@ -2,7 +2,7 @@
 //! within its size cap, and complete by its own format, not only still. A network copy that stalls
 //! for longer than the settle time leaves a file that is still but incomplete: it waits.
 
-use super::config::Limits;
+use super::config::{Config, JobSettings, Limits};
 use super::watch::FileKind;
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom};
@@ -112,6 +112,51 @@ pub fn completeness(path: &Path, kind: FileKind) -> io::Result<Completeness> {
         }
         FileKind::Surface => stl_completeness(&head, &tail, len),
     })
+}
+
+/// Why a file that arrived whole (an upload over HTTP) cannot be a job's input, if it cannot.
+///
+/// The drop folder's own checks: its size cap, its format's completeness (here "more is to come"
+/// means cut off, since nothing more will come), the image's content and header as the generator
+/// reads them, and settings as the job would resolve them. `shown` names the file in the reason.
+pub fn refusal_of_whole(path: &Path, shown: &str, kind: FileKind, cfg: &Config) -> Option<String> {
+    let caps = SizeCaps::from_limits(&cfg.limits);
+    let len = match std::fs::symlink_metadata(path) {
+        Ok(m) => m.len(),
+        Err(e) => return Some(format!("{shown}: {e}")),
+    };
+    if let Some(why) = caps.refusal(shown, kind, len) {
+        return Some(why);
+    }
+    match completeness(path, kind) {
+        Ok(Completeness::Complete) => {}
+        Ok(Completeness::Incomplete(why)) => return Some(format!("{shown}: incomplete or truncated: {why}")),
+        Err(e) => return Some(format!("{shown}: {e}")),
+    }
+    match kind {
+        FileKind::Image => crate::litho::image::check_header(path, cfg.limits.max_pixels)
+            .err()
+            .map(|e| format!("{shown}: {}", strip_path(&e.to_string(), path))),
+        FileKind::Surface => None,
+        FileKind::Settings => {
+            let bytes = match read_capped(path, caps.settings, "limits.max_settings_bytes") {
+                Ok(b) => b,
+                Err(e) => return Some(format!("{shown}: {e}")),
+            };
+            let Ok(text) = String::from_utf8(bytes) else { return Some(format!("{shown}: not UTF-8 text")) };
+            let name = Path::new(shown);
+            JobSettings::parse(name, &text)
+                .and_then(|s| s.resolve(cfg, name, &text))
+                .err()
+                .map(|e| e.to_string())
+        }
+    }
+}
+
+/// An error's text without the leading `path: ` its reader put there (the caller names the file).
+fn strip_path(text: &str, path: &Path) -> String {
+    let prefix = format!("{}: ", path.display());
+    text.strip_prefix(&prefix).unwrap_or(text).to_string()
 }
 
 fn read_at(f: &mut File, at: u64, n: usize) -> io::Result<Vec<u8>> {

@@ -3,6 +3,7 @@
 //! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.
 
 pub mod config;
+pub mod http;
 pub mod intake;
 pub mod operator;
 pub mod pipeline;

@@ -118,7 +118,12 @@ impl Farm {
         for job in orphans {
             self.recover(job);
         }
+        // Bound before READY: a bad [http] (no token beyond loopback, a taken port) stops the start.
+        let http = super::http::Server::bind(&cfg.http, self.clone(), self.shutdown.clone()).await?;
         let mut tasks = tokio::task::JoinSet::new();
+        if let Some(server) = http {
+            tasks.spawn(server.serve());
+        }
         tasks.spawn(self.clone().status_writer());
         if let Some(sock) = cfg.status.socket.clone() {
             tasks.spawn(self.clone().status_socket(sock));
@@ -233,6 +238,9 @@ impl Farm {
                 "{}: spool.root cannot change while running; restart the daemon",
                 path.display()
             ));
+        }
+        if new.http != old.http {
+            tracing::warn!("[http] changed; the web server takes it at the next restart");
         }
         if new.printers != old.printers {
             tracing::warn!("printer list changed; printers are re-read at the next restart");

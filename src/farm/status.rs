@@ -186,11 +186,24 @@ pub fn format_secs(s: f64) -> String {
 }
 
 /// Shared, mutable status; every change marks it dirty for the writer task.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct StatusBoard {
     inner: Mutex<Inner>,
     /// Woken on every change.
     pub changed: tokio::sync::Notify,
+    /// A change counter for any number of listeners (the web page's event streams): `changed`
+    /// wakes one waiter only, and the status writer is that one.
+    version: tokio::sync::watch::Sender<u64>,
+}
+
+impl Default for StatusBoard {
+    fn default() -> Self {
+        Self {
+            inner: Mutex::default(),
+            changed: tokio::sync::Notify::new(),
+            version: tokio::sync::watch::channel(0).0,
+        }
+    }
 }
 
 #[derive(Debug, Default)]
@@ -219,6 +232,12 @@ impl StatusBoard {
             i.status.updated = unix_now();
         }
         self.changed.notify_one();
+        self.version.send_modify(|v| *v += 1);
+    }
+
+    /// A receiver that sees every later change (its value is a change counter).
+    pub fn subscribe(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.version.subscribe()
     }
 
     /// Record a job's current state; finished jobs leave the queue and count.

@@ -70,6 +70,34 @@ pub enum ImageError {
 /// alpha composited on white, EXIF orientation applied. Images with more than `max_pixels`
 /// pixels are refused from their header.
 pub fn load_gray(path: &Path, max_pixels: u64) -> Result<GrayImage, ImageError> {
+    let (mut decoder, (width, height)) = open_checked(path, max_pixels)?;
+    let decode_err =
+        |e: ::image::ImageError| ImageError::Decode { path: path.to_path_buf(), reason: e.to_string() };
+    use ::image::ImageDecoder;
+    let mut limits = ::image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    // Room for the widest pixel type (RGBA f32) plus decoder scratch.
+    limits.max_alloc = Some((width as u64 * height as u64 * 16).max(64 << 20) + (64 << 20));
+    decoder.set_limits(limits).map_err(decode_err)?;
+    let orientation = decoder.orientation().unwrap_or(::image::metadata::Orientation::NoTransforms);
+    let mut img = ::image::DynamicImage::from_decoder(decoder).map_err(decode_err)?;
+    img.apply_orientation(orientation);
+    Ok(gray_from_dynamic(&img))
+}
+
+/// Check that `path` is an image within `max_pixels` from its content and header alone, decoding
+/// no pixel: the farm's upload refuses what `load_gray` would, before the job is queued.
+pub fn check_header(path: &Path, max_pixels: u64) -> Result<(u32, u32), ImageError> {
+    open_checked(path, max_pixels).map(|(_, size)| size)
+}
+
+/// The decoder for `path` with its dimensions, once content (never the extension) and header
+/// say it is an image of at most `max_pixels` pixels.
+fn open_checked(
+    path: &Path,
+    max_pixels: u64,
+) -> Result<(impl ::image::ImageDecoder, (u32, u32)), ImageError> {
     let io_err = |source| ImageError::Io { path: path.to_path_buf(), source };
     let not_image = |reason: String| ImageError::NotAnImage { path: path.to_path_buf(), reason };
     let mut file = std::fs::File::open(path).map_err(io_err)?;
@@ -89,18 +117,15 @@ pub fn load_gray(path: &Path, max_pixels: u64) -> Result<GrayImage, ImageError> 
         let text = head[..n].iter().all(|b| b.is_ascii_graphic() || b.is_ascii_whitespace());
         not_image(if text { "the file holds text".into() } else { "unknown file signature".into() })
     })?;
-    let reader = ::image::ImageReader::with_format(
+    let mut reader = ::image::ImageReader::with_format(
         std::io::BufReader::new(std::fs::File::open(path).map_err(io_err)?),
         format,
     );
-    let mut reader = reader;
     // Header limits are checked by us below, with a clear message; the decoder gets strict ones.
     reader.no_limits();
-    let decode_err =
-        |e: ::image::ImageError| ImageError::Decode { path: path.to_path_buf(), reason: e.to_string() };
-    let mut decoder = reader.into_decoder().map_err(|e| match e {
+    let decoder = reader.into_decoder().map_err(|e| match e {
         ::image::ImageError::Unsupported(u) => not_image(u.to_string()),
-        other => decode_err(other),
+        other => ImageError::Decode { path: path.to_path_buf(), reason: other.to_string() },
     })?;
     use ::image::ImageDecoder;
     let (width, height) = decoder.dimensions();
@@ -110,16 +135,7 @@ pub fn load_gray(path: &Path, max_pixels: u64) -> Result<GrayImage, ImageError> 
     if width == 0 || height == 0 {
         return Err(not_image(format!("{width} × {height} pixels")));
     }
-    let mut limits = ::image::Limits::default();
-    limits.max_image_width = Some(width);
-    limits.max_image_height = Some(height);
-    // Room for the widest pixel type (RGBA f32) plus decoder scratch.
-    limits.max_alloc = Some((width as u64 * height as u64 * 16).max(64 << 20) + (64 << 20));
-    decoder.set_limits(limits).map_err(decode_err)?;
-    let orientation = decoder.orientation().unwrap_or(::image::metadata::Orientation::NoTransforms);
-    let mut img = ::image::DynamicImage::from_decoder(decoder).map_err(decode_err)?;
-    img.apply_orientation(orientation);
-    Ok(gray_from_dynamic(&img))
+    Ok((decoder, (width, height)))
 }
 
 /// Grey per pixel from any decoded image.

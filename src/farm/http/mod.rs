@@ -1,0 +1,268 @@
+//! The farm's web page and REST API (`[http]`): live status, job details and previews, uploads into
+//! the inbox, operator requests, and updates by Server-Sent Events, served by axum on the daemon's
+//! own runtime and stopped by its shutdown token.
+//!
+//! Security: every request that changes anything needs `Authorization: Bearer <token>` (the token
+//! from `[http] token_file`); beyond loopback every request needs the token (a browser may give it
+//! as the password of HTTP Basic for reads, so the page and its event stream load), and the server
+//! refuses to start without one. Request paths name jobs and printers only by validated names and
+//! never reach the filesystem outside the spool.
+
+mod api;
+mod events;
+mod page;
+
+use super::config::HttpConfig;
+use super::scheduler::Farm;
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderMap, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use tokio_util::sync::CancellationToken;
+
+/// The name systemd's `LoadCredential=` gives the token when `token_file` is not set.
+pub const CREDENTIAL_NAME: &str = "http-token";
+
+/// Why the HTTP server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum HttpError {
+    /// Listening beyond loopback without a token would let anyone on the network read the farm.
+    #[error(
+        "[http] listen = {addr} is beyond loopback, and no token is set: set [http] token_file \
+         (or systemd LoadCredential=http-token:FILE) so that every request needs it"
+    )]
+    NoTokenBeyondLoopback {
+        /// The configured address.
+        addr: SocketAddr,
+    },
+    /// The token file could not be read.
+    #[error("{}: cannot read the HTTP token: {source}", path.display())]
+    Token {
+        /// The token file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The token file holds nothing usable.
+    #[error("{}: the HTTP token file is empty", path.display())]
+    EmptyToken {
+        /// The token file.
+        path: PathBuf,
+    },
+    /// The address could not be bound.
+    #[error("[http] listen = {addr}: {source}")]
+    Bind {
+        /// The configured address.
+        addr: SocketAddr,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// What every handler shares.
+pub(crate) struct AppState {
+    farm: Arc<Farm>,
+    token: Option<String>,
+    loopback: bool,
+    shutdown: CancellationToken,
+}
+
+/// A bound, not yet serving, HTTP server.
+pub struct Server {
+    listener: tokio::net::TcpListener,
+    state: Arc<AppState>,
+}
+
+impl Server {
+    /// Bind `[http] listen` for `farm` (`None` when HTTP is off), reading the token first.
+    pub async fn bind(
+        cfg: &HttpConfig,
+        farm: Arc<Farm>,
+        shutdown: CancellationToken,
+    ) -> Result<Option<Server>, HttpError> {
+        let Some(addr) = cfg.listen else { return Ok(None) };
+        let token = read_token(cfg)?;
+        let loopback = addr.ip().is_loopback();
+        if !loopback && token.is_none() {
+            return Err(HttpError::NoTokenBeyondLoopback { addr });
+        }
+        let listener =
+            tokio::net::TcpListener::bind(addr).await.map_err(|source| HttpError::Bind { addr, source })?;
+        api::clear_stale_uploads(farm.spool());
+        Ok(Some(Server { listener, state: Arc::new(AppState { farm, token, loopback, shutdown }) }))
+    }
+
+    /// The address actually bound (port 0 picks one).
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    /// Serve until the shutdown token is cancelled.
+    pub async fn serve(self) {
+        let shutdown = self.state.shutdown.clone();
+        let app = router(self.state);
+        if let Ok(a) = self.listener.local_addr() {
+            tracing::info!("web page and API on http://{a}/");
+        }
+        if let Err(e) =
+            axum::serve(self.listener, app).with_graceful_shutdown(shutdown.cancelled_owned()).await
+        {
+            tracing::error!("http server: {e}");
+        }
+    }
+}
+
+/// The token from `token_file`, else from systemd's credentials directory, else none.
+fn read_token(cfg: &HttpConfig) -> Result<Option<String>, HttpError> {
+    let path = match &cfg.token_file {
+        Some(p) => p.clone(),
+        None => match std::env::var_os("CREDENTIALS_DIRECTORY") {
+            Some(d) if PathBuf::from(&d).join(CREDENTIAL_NAME).is_file() => {
+                PathBuf::from(d).join(CREDENTIAL_NAME)
+            }
+            _ => return Ok(None),
+        },
+    };
+    let text =
+        std::fs::read_to_string(&path).map_err(|source| HttpError::Token { path: path.clone(), source })?;
+    let token = text.trim().to_string();
+    if token.is_empty() {
+        return Err(HttpError::EmptyToken { path });
+    }
+    Ok(Some(token))
+}
+
+fn router(state: Arc<AppState>) -> axum::Router {
+    use axum::routing::{get, post};
+    let caps = super::intake::SizeCaps::from_limits(&state.farm.config().limits);
+    // The upload's whole body: its three files at their caps, plus room for the form's framing.
+    let upload_limit = (caps.image + caps.surface + caps.settings + (1 << 20)) as usize;
+    use std::convert::Infallible;
+    let upload = post(api::upload)
+        .layer::<_, Infallible>(axum::extract::DefaultBodyLimit::disable())
+        .layer::<_, Infallible>(tower_http::limit::RequestBodyLimitLayer::new(upload_limit));
+    axum::Router::new()
+        .route("/", get(page::index))
+        .route("/app.js", get(page::script))
+        .route("/style.css", get(page::style))
+        .route("/api/status", get(api::status))
+        .route("/api/events", get(events::events))
+        .route("/api/jobs", upload)
+        .route("/api/jobs/{id}", get(api::job))
+        .route("/api/jobs/{id}/preview.png", get(api::preview))
+        .route("/api/jobs/{id}/retry", post(api::retry))
+        .route("/api/jobs/{id}/cancel", post(api::cancel))
+        .route("/api/printers/{name}/pause", post(api::pause))
+        .route("/api/printers/{name}/resume", post(api::resume))
+        .fallback(api::not_found)
+        // Bodies of requests other than uploads are small (operator requests carry none).
+        .layer(axum::extract::DefaultBodyLimit::max(64 << 10))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), authorize))
+        .with_state(state)
+}
+
+/// An answer that is not a success: a status and a reason, as `{"error": reason}`.
+#[derive(Debug, thiserror::Error)]
+#[error("{status}: {message}")]
+pub struct ApiError {
+    /// The HTTP status.
+    pub status: StatusCode,
+    /// What went wrong, for the operator.
+    pub message: String,
+}
+
+impl ApiError {
+    /// An error answer with `status`.
+    pub fn new(status: StatusCode, message: impl Into<String>) -> Self {
+        Self { status, message: message.into() }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (self.status, axum::Json(serde_json::json!({ "error": self.message }))).into_response()
+    }
+}
+
+/// Token check before any handler runs (and before an upload's body is read).
+async fn authorize(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    let changing = !matches!(*req.method(), Method::GET | Method::HEAD);
+    if !changing && st.loopback {
+        return next.run(req).await;
+    }
+    match check_token(st.token.as_deref(), req.headers(), changing) {
+        Ok(()) => next.run(req).await,
+        Err(why) => {
+            // Reads beyond loopback may use the browser's own login prompt (Basic, token as password);
+            // changes only the Bearer header, which a page on another site cannot make a browser send.
+            let challenge = if changing {
+                "Bearer realm=\"lampshade\""
+            } else {
+                "Basic realm=\"lampshade\", charset=\"UTF-8\""
+            };
+            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, why).into_response();
+            r.headers_mut().insert(header::WWW_AUTHENTICATE, header::HeaderValue::from_static(challenge));
+            r
+        }
+    }
+}
+
+/// Whether `headers` carry `token`: as a Bearer token, or (reads only) as HTTP Basic's password.
+fn check_token(token: Option<&str>, headers: &HeaderMap, changing: bool) -> Result<(), String> {
+    let Some(token) = token else {
+        return Err("this daemon has no [http] token_file, so nothing may be changed over HTTP".into());
+    };
+    let Some(given) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) else {
+        return Err("this request needs the token: Authorization: Bearer <token>".into());
+    };
+    let offered = if let Some(t) = given.strip_prefix("Bearer ") {
+        Some(t.trim().to_string())
+    } else if let (Some(b), false) = (given.strip_prefix("Basic "), changing) {
+        use base64::Engine;
+        base64::engine::general_purpose::STANDARD
+            .decode(b.trim())
+            .ok()
+            .and_then(|raw| String::from_utf8(raw).ok())
+            .and_then(|pair| pair.split_once(':').map(|(_, pw)| pw.to_string()))
+    } else {
+        None
+    };
+    match offered {
+        Some(t) if same(t.as_bytes(), token.as_bytes()) => Ok(()),
+        Some(_) => Err("wrong token".into()),
+        None => Err("this request needs the token: Authorization: Bearer <token>".into()),
+    }
+}
+
+/// Compare without stopping at the first difference, so timing does not tell how much matched.
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn headers(auth: &str) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        h.insert(header::AUTHORIZATION, auth.parse().unwrap());
+        h
+    }
+
+    #[test]
+    fn bearer_for_changes_basic_only_for_reads() {
+        let basic = format!("Basic {}", {
+            use base64::Engine;
+            base64::engine::general_purpose::STANDARD.encode("op:s3cret")
+        });
+        assert!(check_token(Some("s3cret"), &headers("Bearer s3cret"), true).is_ok());
+        assert!(check_token(Some("s3cret"), &headers("Bearer s3cre"), true).is_err());
+        assert!(check_token(Some("s3cret"), &headers(&basic), false).is_ok());
+        assert!(check_token(Some("s3cret"), &headers(&basic), true).is_err(), "Basic never changes anything");
+        assert!(check_token(None, &headers("Bearer s3cret"), true).is_err(), "no token configured");
+        assert!(check_token(Some("s3cret"), &HeaderMap::new(), false).is_err());
+    }
+}
