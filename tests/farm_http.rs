@@ -302,7 +302,12 @@ fn every_changing_request_without_the_token_is_401_and_changes_nothing() {
             let (code, body) = web.post(path, token);
             assert_eq!(code, StatusCode::UNAUTHORIZED, "{path} with {token:?}: {body:#}");
         }
-        let (code, _) = web.upload(pair("sneaky", 6.0), token);
+        // A small body: the 401 comes before the body is read, and a client still sending a large
+        // one may see the connection close before it reads the answer.
+        let small = multipart::Form::new()
+            .part("image", part(b"\x89PNG".to_vec(), "sneaky.png"))
+            .part("surface", part(b"solid s\nendsolid s\n".to_vec(), "sneaky.stl"));
+        let (code, _) = web.upload(small, token);
         assert_eq!(code, StatusCode::UNAUTHORIZED, "upload with {token:?}");
     }
     // Basic (the browser's prompt) is for reads only, never for changes.
