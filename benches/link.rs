@@ -38,7 +38,9 @@ use lampshade::printer::lampshade::session::{
     control_channel, layer_seconds, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
 };
 use lampshade::slice::profile::Profiles;
-use lampshade::slice::{slice_mesh, solids, SliceOptions};
+use lampshade::slice::{slice_mesh, SliceOptions};
+#[path = "../tests/common/solids.rs"]
+mod solids;
 use std::time::Instant;
 
 /// Every layer of the lampshade shell as the slicer encodes it for the saturn3-ultra.

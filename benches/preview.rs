@@ -5,7 +5,9 @@
 
 use lampshade::litho::image::GrayImage;
 use lampshade::litho::Curve;
-use lampshade::preview::cylinder_shell::{cylinder_shell, image_thickness};
+#[path = "../tests/common/cylinder_shell.rs"]
+mod cylinder_shell;
+use cylinder_shell::{cylinder_shell, image_thickness};
 use lampshade::preview::flatmap::FlatRect;
 use lampshade::preview::render::{render_lit, View};
 use lampshade::preview::thickness::{measure_inner, measure_solid, WallProbe};
@@ -88,6 +90,7 @@ fn main() {
         image: Some(&img),
         optics,
         labels: &labels,
+        compare: &[],
     });
     println!(
         "whole sheet {}x{} (measure, grid {}x{}, renders, maps, score): {:.3} s; {:?}",

@@ -20,7 +20,9 @@ use lampshade::litho::{generate_with, Params};
 use lampshade::mesh::{io, shapes, TriMesh};
 use lampshade::slice::pipeline::{slice_file, SliceFile};
 use lampshade::slice::profile::Profiles;
-use lampshade::slice::{solids, SliceOptions};
+use lampshade::slice::SliceOptions;
+#[path = "../tests/common/solids.rs"]
+mod solids;
 use shared::{cpu_seconds, photo};
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};

@@ -10,3 +10,10 @@ pub mod mesh;
 pub mod preview;
 pub mod printer;
 pub mod slice;
+
+// Unit tests use the integration tests' solids fixture; it names the crate `lampshade` as they do.
+#[cfg(test)]
+extern crate self as lampshade;
+#[cfg(test)]
+#[path = "../tests/common/solids.rs"]
+mod solids;

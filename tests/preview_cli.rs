@@ -147,3 +147,61 @@ fn bad_inputs_are_named_and_inputs_are_never_overwritten() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("transmission"));
     assert!(!png.exists());
 }
+
+#[test]
+fn both_flat_maps_shape_distortion_is_drawn_when_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let (shade, lamp) = (dir.path().join("vase.stl"), dir.path().join("lamp.stl"));
+    let (s, l) = (shade.to_str().unwrap(), lamp.to_str().unwrap());
+    let out = run(&["surface", "--shape", "vase", "--radius", "40", "--height", "100", "--out", s]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let img = assets().join("astronaut.jpg");
+    let img = img.to_str().unwrap();
+    let out = run(&["generate", "--surface", s, "--image", img, "--flatten", "conformal", "--out", l]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let png = dir.path().join("preview.png");
+    let out = run(&[
+        "preview",
+        "--mesh",
+        l,
+        "--surface",
+        s,
+        "--image",
+        img,
+        "--flatten",
+        "conformal",
+        "--compare-flattenings",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // "paper map: s1/s2 median 1.358, area ratio median 0.739"
+    let median = |name: &str| -> f64 {
+        let line = stdout.lines().find(|l| l.starts_with(&format!("{name} map:"))).expect(name);
+        line.split_whitespace().nth(4).unwrap().trim_end_matches(',').parse().unwrap()
+    };
+    let (paper, conformal) = (median("paper"), median("conformal"));
+    // The vase squashes the paper's map where it bulges; the conformal map keeps shapes.
+    assert!(paper > 1.08 && conformal < 1.03 && paper - 1.0 > 3.0 * (conformal - 1.0), "{stdout}");
+
+    // The panel holds one strip per map, the paper's on top, on one σ1/σ2 scale (viridis: lighter is
+    // more distorted), so the paper's strip is the lighter one.
+    let sheet = image::open(&png).unwrap().to_rgb8();
+    let strip_light = |y0: u32, y1: u32| {
+        let (mut sum, mut n) = (0.0, 0u32);
+        for y in y0..y1 {
+            for x in 14..620 {
+                let p = sheet.get_pixel(x, y).0;
+                if p != [30, 30, 38] && p != [16, 16, 22] {
+                    sum += 0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64;
+                    n += 1;
+                }
+            }
+        }
+        assert!(n > 10_000, "strip {y0}..{y1} drew {n} pixels");
+        sum / n as f64
+    };
+    let (top, bottom) = (strip_light(996, 1116), strip_light(1152, 1272));
+    assert!(top > bottom + 30.0, "paper strip {top:.0}, conformal strip {bottom:.0}");
+}

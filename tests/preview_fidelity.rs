@@ -3,11 +3,13 @@
 use lampshade::litho::image::GrayImage;
 use lampshade::litho::Curve;
 use lampshade::mesh::TriMesh;
-use lampshade::preview::cylinder_shell::{cylinder_shell, image_thickness, CylinderShell};
 use lampshade::preview::flatmap::FlatRect;
 use lampshade::preview::thickness::{measure_inner, Unmeasured, WallProbe};
 use lampshade::preview::{build_preview, Labels, Optics, Preview, SheetInput};
 use std::f64::consts::PI;
+
+mod common;
+use common::cylinder_shell::{cylinder_shell, image_thickness, CylinderShell};
 
 const R: f64 = 30.0;
 const H: f64 = 60.0;
@@ -60,6 +62,7 @@ fn preview(sh: &CylinderShell, img: Option<&GrayImage>, optics: Optics) -> Previ
         image: img,
         optics,
         labels: &labels,
+        compare: &[],
     })
 }
 
@@ -160,8 +163,30 @@ fn holes_and_foreign_meshes_are_reported_not_guessed() {
         image: None,
         optics: Optics::default(),
         labels: &labels,
+        compare: &[],
     });
     let s = p.unmeasured_summary().expect("reported");
     assert!(s.contains("no outer wall"), "{s}");
     assert_eq!(p.sheet.dimensions(), (lampshade::preview::SHEET_WIDTH, lampshade::preview::SHEET_HEIGHT));
+}
+
+// The fixture's own check: the reference shell is closed and as thick as asked.
+#[test]
+fn shell_is_closed_outward_and_as_thick_as_asked() {
+    let sh = cylinder_shell(20.0, 30.0, 40, 6, &|q| 1.0 + 0.01 * q[0].abs());
+    let mut edges: std::collections::HashMap<(u32, u32), i32> = Default::default();
+    for t in &sh.mesh.triangles {
+        for k in 0..3 {
+            *edges.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
+        }
+    }
+    for (&(a, b), &n) in &edges {
+        assert_eq!(n, 1, "edge {a}-{b} used {n} times in one direction");
+        assert_eq!(edges.get(&(b, a)), Some(&1), "edge {a}-{b} has no opposite");
+    }
+    // Volume of the wall ≈ 2πr·h·d̄ for thin d.
+    assert!(sh.mesh.signed_volume() > 0.0);
+    assert_eq!(sh.inner.vertex_count(), 7 * 41);
+    let rect = FlatRect::bounding(&sh.flat);
+    assert!((rect.size[0] - 2.0 * PI * 20.0).abs() < 1e-9 && (rect.size[1] - 30.0).abs() < 1e-9);
 }

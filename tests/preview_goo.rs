@@ -1,9 +1,11 @@
 //! The `.goo` preview images decode: sizes, byte count, and a lit lampshade on a dark background.
 
-use lampshade::preview::cylinder_shell::cylinder_shell;
 use lampshade::preview::goo::{BIG_SIDE, SMALL_SIDE};
 use lampshade::preview::render::BACKGROUND;
 use lampshade::preview::{goo_previews, Optics};
+
+mod common;
+use common::cylinder_shell::cylinder_shell;
 
 /// Big-endian RGB565 → 8-bit RGB, written from the spec (red 5 bits, green 6, blue 5).
 fn decode_rgb565(bytes: &[u8], side: usize) -> Vec<[u8; 3]> {

@@ -17,8 +17,7 @@ fn run(args: &[&str]) -> Output {
 /// Slice a small closed ring (20 mm radius, 2 mm wall, 0.6 mm tall) at 0.1 mm for `printer`.
 fn sliced_ring(dir: &Path, printer: &str) -> std::path::PathBuf {
     let stl = dir.join("ring.stl");
-    lampshade::mesh::io::write_stl(&stl, &lampshade::slice::solids::closed_ring(20.0, 2.0, 0.6, 256))
-        .unwrap();
+    lampshade::mesh::io::write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 0.6, 256)).unwrap();
     let goo = dir.join("job.goo");
     let out = run(&[
         "slice",
@@ -106,8 +105,7 @@ fn ten_prints_in_a_row_on_a_noisy_line_expose_every_layer_once() {
     // `O1303`, the printer answered `unknown command` and 5 of 9 prints failed.
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
-    lampshade::mesh::io::write_stl(&stl, &lampshade::slice::solids::closed_ring(20.0, 2.0, 6.0, 256))
-        .unwrap();
+    lampshade::mesh::io::write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 6.0, 256)).unwrap();
     let goo = dir.path().join("job.goo");
     let out = run(&[
         "slice",

@@ -3,6 +3,8 @@
 use std::path::Path;
 use std::process::Command;
 
+mod common;
+
 fn lampshade(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_lampshade")).args(args).output().unwrap();
     (
@@ -99,7 +101,7 @@ fn bad_config_unknown_printer_and_missing_mesh_are_clear_errors() {
 fn slice_writes_goo_pngs_and_report() {
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
-    write_stl(&stl, &lampshade::slice::solids::closed_ring(20.0, 2.0, 0.3, 512));
+    write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 0.3, 512));
     let out = dir.path().join("ring.goo");
     let pngs = dir.path().join("layers");
     let report = dir.path().join("slice.json");
@@ -138,7 +140,7 @@ fn slice_refuses_a_part_too_large_and_an_open_mesh() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("big.goo");
     let stl = dir.path().join("big.stl");
-    write_stl(&stl, &lampshade::slice::solids::closed_ring(70.0, 2.0, 10.0, 128));
+    write_stl(&stl, &common::solids::closed_ring(70.0, 2.0, 10.0, 128));
     let (ok, _, err) = lampshade(&[
         "slice",
         "--mesh",
@@ -150,7 +152,7 @@ fn slice_refuses_a_part_too_large_and_an_open_mesh() {
     ]);
     assert!(!ok && err.contains("too large") && err.contains("in y"), "{err}");
     assert!(!out.exists() && !dir.path().join("big.goo.part").exists());
-    let mut open = lampshade::slice::solids::closed_ring(20.0, 2.0, 1.0, 64);
+    let mut open = common::solids::closed_ring(20.0, 2.0, 1.0, 64);
     open.triangles.truncate(open.triangles.len() - 2);
     write_stl(&stl, &open);
     let (ok, _, err) = lampshade(&[
@@ -171,7 +173,7 @@ fn a_118_by_127_mm_part_fits_the_saturn_turned_and_says_so() {
     let stl = dir.path().join("shade.stl");
     // Mesh (x, y, z) = 118 × 0.1 × 127: on the plate 118 (x) × 127 (y) × 0.1 (z), deeper than the
     // Saturn's 122.88 mm y, so it fits only turned a quarter.
-    write_stl(&stl, &lampshade::slice::solids::block([118.0, 0.1, 127.0]));
+    write_stl(&stl, &common::solids::block([118.0, 0.1, 127.0]));
     let out = dir.path().join("shade.goo");
     let report = dir.path().join("slice.json");
     let (ok, _, err) = lampshade(&[

@@ -7,6 +7,8 @@ use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::Command;
 
+mod common;
+
 type Cells = BTreeSet<[i32; 3]>;
 
 /// The model in the plate's frame (x right, y away, z up), 1 mm cells: an 11 × 8 × 1 slab with an
@@ -54,7 +56,7 @@ fn moved(c: &Cells, quarters: u32, mirror: bool) -> Cells {
 fn printed(dir: &Path, config: &str, printer: &str) -> (Cells, bool, String) {
     // The mesh frame is the plate's (x, −z, y) turned back: mesh (x, y, z) = plate (x, z, −y).
     let cells: Vec<[i32; 3]> = f_block().iter().map(|&[x, y, z]| [x, z, -y - 1]).collect();
-    let mesh = lampshade::slice::solids::voxels(&cells, [1.0, 1.0, 1.0]);
+    let mesh = common::solids::voxels(&cells, [1.0, 1.0, 1.0]);
     let stl = dir.join("f.stl");
     lampshade::mesh::io::write_stl(&stl, &mesh).unwrap();
     let cfg = dir.join("lampshade.toml");

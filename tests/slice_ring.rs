@@ -4,10 +4,11 @@
 use lampshade::printer::job::PrintLayer;
 use lampshade::slice::format::goo::{decode_runs, open_job, GooReader, GooWriter};
 use lampshade::slice::profile::{Material, Profiles};
-use lampshade::slice::{
-    goo_header, layer_settings, slice_mesh, slice_to_goo, solids, SliceError, SliceOptions,
-};
+use lampshade::slice::{goo_header, layer_settings, slice_mesh, slice_to_goo, SliceError, SliceOptions};
 use std::f64::consts::PI;
+
+mod common;
+use common::solids;
 
 fn annulus() -> f64 {
     PI * (50.0f64.powi(2) - 48.0f64.powi(2))
@@ -194,4 +195,30 @@ fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
         .unwrap_err();
     assert!(matches!(e, SliceError::TooLarge { .. }));
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "only ring.goo: no partial files");
+}
+
+// The fixture's own checks: the solids the slicer tests rely on are what they claim.
+#[test]
+fn voxel_blocks_are_closed_outward_and_have_their_volume() {
+    let b = solids::block([2.0, 3.0, 4.0]);
+    assert_eq!(b.face_count(), 12);
+    assert!((b.signed_volume() - 24.0).abs() < 1e-9);
+    // An L of three cells: closed, 2-manifold, volume 3 cells.
+    let l = solids::voxels(&[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [1.0, 2.0, 0.5]);
+    assert!(lampshade::mesh::topology::edge_report(&l).is_closed_manifold());
+    assert!((l.signed_volume() - 3.0).abs() < 1e-9);
+}
+
+#[test]
+fn ring_volume_is_the_annulus_times_height() {
+    let m = solids::closed_ring(50.0, 2.0, 3.0, 2048);
+    let exact = PI * (50.0f64.powi(2) - 48.0f64.powi(2)) * 3.0;
+    assert!((m.signed_volume() - exact).abs() / exact < 1e-5, "{}", m.signed_volume());
+}
+
+#[test]
+fn shell_is_outward_and_has_the_stated_faces() {
+    let m = solids::lampshade_shell(150.0, 20, 64);
+    assert_eq!(m.face_count(), 4 * 20 * 64 + 4 * 64);
+    assert!(m.signed_volume() > 0.0);
 }

@@ -3,7 +3,7 @@
 use crate::litho::{self, image};
 use crate::mesh::io::{self, ReadOptions};
 use crate::mesh::{topology, TriMesh};
-use crate::preview::{self, flatmap::FlatRect, Labels, Optics, SheetInput};
+use crate::preview::{self, flatmap::FlatRect, Labels, MapToCompare, Optics, SheetInput};
 use anyhow::{bail, Context};
 use std::path::{Path, PathBuf};
 
@@ -31,6 +31,10 @@ pub struct Args {
     /// The flat map the lampshade was made with (`generate --flatten`): the photo is compared on it.
     #[arg(long, default_value_t = litho::Flattening::Paper)]
     pub flatten: litho::Flattening,
+    /// Draw the shape distortion (σ1/σ2) of both flat maps, the paper's and the conformal one, side by
+    /// side in place of the area-distortion panel.
+    #[arg(long)]
+    pub compare_flattenings: bool,
     /// Printer name for the caption.
     #[arg(long)]
     pub printer: Option<String>,
@@ -75,6 +79,38 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let turned =
         |m: &TriMesh| TriMesh::new(m.positions.iter().map(|&p| turn.apply(p)).collect(), m.triangles.clone());
     let (mesh, inner) = (turned(&mesh), turned(&unrolled.cut));
+    // Both maps are taken of the same cut (the cut does not depend on the map), so one inner mesh
+    // carries either set of flat coordinates.
+    let other = match args.compare_flattenings {
+        false => None,
+        true => {
+            let how = match args.flatten {
+                litho::Flattening::Paper => litho::Flattening::Conformal,
+                litho::Flattening::Conformal => litho::Flattening::Paper,
+            };
+            let u = litho::unroll_with(&surface, how).with_context(|| args.surface.display().to_string())?;
+            if u.cut.triangles != unrolled.cut.triangles {
+                bail!("{}: the two flat maps were taken of different cuts", args.surface.display());
+            }
+            Some((how, u))
+        }
+    };
+    let rect_of = |u: &litho::Unrolled| FlatRect { size: u.size, centre: [0.0, 0.0] };
+    let (this_name, other_name) =
+        (args.flatten.to_string(), other.as_ref().map(|(h, _)| h.to_string()).unwrap_or_default());
+    let compare: Vec<MapToCompare> = match &other {
+        None => Vec::new(),
+        Some((how, u)) => {
+            let this = MapToCompare { name: &this_name, flat: &unrolled.flat, rect: rect_of(&unrolled) };
+            let that = MapToCompare { name: &other_name, flat: &u.flat, rect: rect_of(u) };
+            // The paper's map first, whichever the lampshade was made with.
+            if *how == litho::Flattening::Paper {
+                vec![that, this]
+            } else {
+                vec![this, that]
+            }
+        }
+    };
 
     let name = |p: &Path| p.display().to_string();
     let labels = Labels {
@@ -92,6 +128,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         image: photo.as_ref(),
         optics,
         labels: &labels,
+        compare: &compare,
     });
     p.write_png(&args.out).with_context(|| format!("{}: cannot write the preview", args.out.display()))?;
     if let Some(prefix) = &args.goo_png {
@@ -111,6 +148,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "warning: {} does not seem to be made from {}: none of its inner-surface vertices lies on the mesh",
             args.mesh.display(),
             args.surface.display()
+        );
+    }
+    for m in &p.compared {
+        println!(
+            "{} map: s1/s2 median {:.3}, area ratio median {:.3}",
+            m.name, m.sigma_ratio_median, m.area_ratio_median
         );
     }
     match (&p.fidelity, &photo) {

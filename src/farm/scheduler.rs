@@ -435,7 +435,7 @@ impl Farm {
                 Err(e) if matches!(e.kind, ErrorKind::Connect | ErrorKind::Link) && !backoff.exhausted() => {
                     tracing::warn!(job = job.id(), printer = %pc.name, "cannot ask the printer where the print is yet: {e}");
                     driver.close().await;
-                    if self.shutdown.is_cancelled() || !backoff.pause(&self.shutdown).await {
+                    if !backoff.pause(&self.shutdown).await {
                         return None;
                     }
                 }

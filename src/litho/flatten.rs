@@ -106,32 +106,7 @@ pub fn distortion(mesh: &TriMesh, uv: &[[f64; 2]]) -> Distortion {
     let mut s1 = Vec::with_capacity(mesh.triangles.len());
     let mut s2 = Vec::with_capacity(mesh.triangles.len());
     let mut ratio = Vec::with_capacity(mesh.triangles.len());
-    for (f, &t) in mesh.triangles.iter().enumerate() {
-        let [p0, p1, p2] = mesh.corners(f);
-        let e1 = sub(p1, p0);
-        let l1 = norm(e1);
-        let n = cross(e1, sub(p2, p0));
-        let a3 = norm(n);
-        if !(l1 > 0.0 && a3 > 1e-300) {
-            continue;
-        }
-        // Local orthonormal frame of the triangle: q1 = (l1, 0), q2 = (qx, qy).
-        let ex = e1.map(|c| c / l1);
-        let ey = cross(n.map(|c| c / a3), ex);
-        let d2 = sub(p2, p0);
-        let (qx, qy) = (dot(d2, ex), dot(d2, ey));
-        let [f0, f1, f2] = t.map(|v| uv[v as usize]);
-        let (u1, u2) = ([f1[0] - f0[0], f1[1] - f0[1]], [f2[0] - f0[0], f2[1] - f0[1]]);
-        // J = F Q⁻¹ with Q = [[l1, qx], [0, qy]].
-        let j00 = u1[0] / l1;
-        let j10 = u1[1] / l1;
-        let j01 = (u2[0] - j00 * qx) / qy;
-        let j11 = (u2[1] - j10 * qx) / qy;
-        let det = j00 * j11 - j01 * j10;
-        let fro = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11;
-        let disc = ((fro * fro - 4.0 * det * det).max(0.0)).sqrt();
-        let a = ((fro + disc) / 2.0).sqrt();
-        let b = ((fro - disc).max(0.0) / 2.0).sqrt();
+    for [det, a, b] in (0..mesh.face_count()).filter_map(|f| face_stretch(mesh, uv, f)) {
         area.push(det);
         s1.push(a);
         s2.push(b);
@@ -143,6 +118,49 @@ pub fn distortion(mesh: &TriMesh, uv: &[[f64; 2]]) -> Distortion {
         sigma2: Stats::of(s2),
         sigma_ratio: Stats::of(ratio),
     }
+}
+
+/// σ1/σ2 of each triangle's surface → flat map (1 = shape kept), `NaN` for a degenerate triangle.
+pub fn sigma_ratios(mesh: &TriMesh, uv: &[[f64; 2]]) -> Vec<f64> {
+    (0..mesh.face_count())
+        .map(|f| match face_stretch(mesh, uv, f) {
+            Some([_, a, b]) if b > 0.0 => a / b,
+            Some(_) => f64::INFINITY,
+            None => f64::NAN,
+        })
+        .collect()
+}
+
+/// Face `f`'s Jacobian determinant (flat / surface area) and singular values σ1 ≥ σ2; `None` for a
+/// degenerate triangle.
+fn face_stretch(mesh: &TriMesh, uv: &[[f64; 2]], f: usize) -> Option<[f64; 3]> {
+    let t = mesh.triangles[f];
+    let [p0, p1, p2] = mesh.corners(f);
+    let e1 = sub(p1, p0);
+    let l1 = norm(e1);
+    let n = cross(e1, sub(p2, p0));
+    let a3 = norm(n);
+    if !(l1 > 0.0 && a3 > 1e-300) {
+        return None;
+    }
+    // Local orthonormal frame of the triangle: q1 = (l1, 0), q2 = (qx, qy).
+    let ex = e1.map(|c| c / l1);
+    let ey = cross(n.map(|c| c / a3), ex);
+    let d2 = sub(p2, p0);
+    let (qx, qy) = (dot(d2, ex), dot(d2, ey));
+    let [f0, f1, f2] = t.map(|v| uv[v as usize]);
+    let (u1, u2) = ([f1[0] - f0[0], f1[1] - f0[1]], [f2[0] - f0[0], f2[1] - f0[1]]);
+    // J = F Q⁻¹ with Q = [[l1, qx], [0, qy]].
+    let j00 = u1[0] / l1;
+    let j10 = u1[1] / l1;
+    let j01 = (u2[0] - j00 * qx) / qy;
+    let j11 = (u2[1] - j10 * qx) / qy;
+    let det = j00 * j11 - j01 * j10;
+    let fro = j00 * j00 + j01 * j01 + j10 * j10 + j11 * j11;
+    let disc = ((fro * fro - 4.0 * det * det).max(0.0)).sqrt();
+    let a = ((fro + disc) / 2.0).sqrt();
+    let b = ((fro - disc).max(0.0) / 2.0).sqrt();
+    Some([det, a, b])
 }
 
 /// Eq. 3.1: the divergence b of the per-triangle "unrolled x" field. Each triangle, turned upright to
@@ -263,18 +281,9 @@ pub fn flatten<'w>(
         dirichlet_rhs(surface_weights, &x_fixed, &[xval.clone()], Some(&[b])).pop().unwrap_or_default();
     // The uncut couplings gave every seam neighbour the left value −L/2; a neighbour that the cut
     // attached to the copy sees +L/2 instead. Each free vertex touches only one of the two.
-    let mut seen = std::collections::HashSet::new();
-    for t in &m.triangles {
-        for &c in t.iter().filter(|&&c| c as usize >= ns) {
-            let o = cut.original[c as usize];
-            for &i in t.iter().filter(|&&i| (i as usize) < ns && !x_fixed[i as usize]) {
-                if seen.insert((i, o)) {
-                    let (r0, r1) = (surface_weights.row[i as usize], surface_weights.row[i as usize + 1]);
-                    if let Ok(k) = surface_weights.col[r0..r1].binary_search(&o) {
-                        rhs[i as usize] += surface_weights.w[r0 + k] * (xval[c as usize] - xval[o as usize]);
-                    }
-                }
-            }
+    for (i, o, c) in edges_to_seam_copies(cut, ns) {
+        if !x_fixed[i as usize] {
+            rhs[i as usize] += surface_weights.between(i, o) * (xval[c as usize] - xval[o as usize]);
         }
     }
     let rhs = vec![rhs];
@@ -391,6 +400,44 @@ impl std::fmt::Display for Flattening {
     }
 }
 
+/// The flat map `how` of the cut band: the paper's (Eq. 3.1–3.5, [`flatten`]) or [`conformal`].
+pub fn flat_map(
+    how: Flattening,
+    cut: &Cut,
+    surface: &TriMesh,
+    surface_weights: &Weights,
+    pattern: &Pattern,
+    surface_bottom: &[u32],
+    surface_top: &[u32],
+) -> Result<Flat, LithoError> {
+    match how {
+        Flattening::Paper => {
+            flatten(cut, surface, surface_weights, pattern, surface_bottom, surface_top).map(|(flat, _)| flat)
+        }
+        Flattening::Conformal => {
+            conformal(cut, surface, surface_weights, pattern, surface_bottom, surface_top)
+        }
+    }
+}
+
+/// Each edge the cut moved onto a seam copy, once: (p, o, c) with p a surface vertex beside the seam
+/// and c the copy of seam vertex o that p's faces now use. Both maps put the seam's jump on these.
+fn edges_to_seam_copies(cut: &Cut, ns: usize) -> Vec<(u32, u32, u32)> {
+    let mut seen = std::collections::HashSet::new();
+    let mut edges = Vec::new();
+    for t in &cut.mesh.triangles {
+        for &c in t.iter().filter(|&&c| c as usize >= ns) {
+            let o = cut.original[c as usize];
+            for &p in t.iter().filter(|&&p| (p as usize) < ns && p != o) {
+                if seen.insert((p, o)) {
+                    edges.push((p, o, c));
+                }
+            }
+        }
+    }
+    edges
+}
+
 /// The angle-preserving flat map of the band (`--flatten conformal`).
 ///
 /// v is harmonic with the bottom rim at 0 and the top rim at 1; u is its harmonic conjugate: harmonic
@@ -432,10 +479,6 @@ pub fn conformal(
     );
     let (v, u_system) = (v?, u_system?);
     let w = surface_weights;
-    let weight = |i: u32, j: u32| {
-        let (r0, r1) = (w.row[i as usize], w.row[i as usize + 1]);
-        w.col[r0..r1].binary_search(&j).map_or(0.0, |k| w.w[r0 + k])
-    };
     // The flux of ∇v through the bottom rim: Σ over rim vertices of the pull of their neighbours.
     let flux = |rim: &[u32], at: f64| -> f64 {
         rim.iter()
@@ -453,28 +496,14 @@ pub fn conformal(
     // u jumps by P from a seam vertex to its copy: each edge from a free vertex p to a copy of o
     // moves w·P to the right-hand side of p, and −w·P to that of o (the same edge seen from o).
     let mut rhs = vec![0.0; ns];
-    let mut seen = std::collections::HashSet::new();
-    for t in &m.triangles {
-        for &q in t.iter().filter(|&&q| q as usize >= ns) {
-            let o = cut.original[q as usize];
-            for &p in t.iter().filter(|&&p| (p as usize) < ns && p != o) {
-                if seen.insert((p, o)) {
-                    let wpo = weight(p, o);
-                    rhs[p as usize] += wpo * period;
-                    rhs[o as usize] -= wpo * period;
-                }
-            }
-        }
+    for (p, o, _) in edges_to_seam_copies(cut, ns) {
+        let wpo = surface_weights.between(p, o);
+        rhs[p as usize] += wpo * period;
+        rhs[o as usize] -= wpo * period;
     }
     rhs[surface_bottom[0] as usize] = 0.0;
     let u = u_system.solve_rhs(vec![rhs]).pop().unwrap_or_default();
-    let area: f64 = (0..surface.face_count())
-        .map(|f| {
-            let [a, b, c] = surface.corners(f);
-            0.5 * norm(cross(sub(b, a), sub(c, a)))
-        })
-        .sum();
-    let s = (area / period).sqrt();
+    let s = (surface.area() / period).sqrt();
     let left_mean = cut.left.iter().map(|&i| u[cut.original[i as usize] as usize]).sum::<f64>()
         / cut.left.len().max(1) as f64;
     let half_w = 0.5 * s * period;

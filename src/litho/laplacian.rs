@@ -31,6 +31,14 @@ pub struct Weights {
     pub w: Vec<f64>,
 }
 
+impl Weights {
+    /// The weight of edge i–j, 0 where they are not neighbours.
+    pub fn between(&self, i: u32, j: u32) -> f64 {
+        let (r0, r1) = (self.row[i as usize], self.row[i as usize + 1]);
+        self.col[r0..r1].binary_search(&j).map_or(0.0, |k| self.w[r0 + k])
+    }
+}
+
 /// Cotangent of the angle between `u` and `v`, 0 for a degenerate corner.
 fn cot(u: [f64; 3], v: [f64; 3]) -> f64 {
     let c = norm(cross(u, v));

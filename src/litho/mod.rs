@@ -370,16 +370,15 @@ pub fn generate_with(
     let pattern = laplacian::Pattern::new(&weights, &m0.positions)?;
     let mut flattened = (m0.vertex_count(), m0.face_count());
     let (flat, cut) = match params.flatten {
-        Flattening::Paper => (flatten::flatten(&cut, m0, &weights, &pattern, &bottom, &top)?.0, cut),
         // A vertex-clustered copy has obtuse faces whose clamped cotangents are not conformal:
         // flatten a regular grid laid on it instead (its faces are near-Delaunay).
         Flattening::Conformal if simplified.is_some() => {
             let (flat, grid_cut) = conformal_through_grid(&cut, m0, &weights, &pattern, &bottom, &top)?;
-            flattened =
-                (grid_cut.original.iter().max().map_or(0, |&v| v as usize + 1), grid_cut.mesh.face_count());
+            // The grid's vertices, its seam copies not counted twice.
+            flattened = (grid_cut.mesh.vertex_count() - grid_cut.right.len(), grid_cut.mesh.face_count());
             (flat, grid_cut)
         }
-        Flattening::Conformal => (flatten::conformal(&cut, m0, &weights, &pattern, &bottom, &top)?, cut),
+        how => (flatten::flat_map(how, &cut, m0, &weights, &pattern, &bottom, &top)?, cut),
     };
     if flat.fallback && params.flatten == Flattening::Paper {
         warnings.push(format!(
@@ -530,7 +529,7 @@ fn conformal_through_grid(
     bottom: &[u32],
     top: &[u32],
 ) -> Result<(flatten::Flat, cut::Cut), LithoError> {
-    let paper = flatten::flatten(cut, m0, weights, pattern, bottom, top)?.0;
+    let paper = flatten::flat_map(Flattening::Paper, cut, m0, weights, pattern, bottom, top)?;
     let spacing = (2.0 * paper.size[0] * paper.size[1] / (FLATTEN_MAX_FACES as f64 / 2.0)).sqrt();
     let g = grid::GridSize::for_spacing(paper.size, spacing);
     let band = grid::lift(&cut.mesh, &paper.uv, paper.size, &g)?;
@@ -557,14 +556,7 @@ pub fn unroll_with(surface: &TriMesh, how: Flattening) -> Result<Unrolled, Litho
     let cut = cut::cut_along(m, &path)?;
     let weights = laplacian::cotangent_weights(m);
     let pattern = laplacian::Pattern::new(&weights, &m.positions)?;
-    let flat = match how {
-        Flattening::Paper => {
-            flatten::flatten(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?.0
-        }
-        Flattening::Conformal => {
-            flatten::conformal(&cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?
-        }
-    };
+    let flat = flatten::flat_map(how, &cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?;
     if flat.fallback {
         warnings.push("the paper's flattening inverted triangles; used a fixed-boundary harmonic map".into());
     }

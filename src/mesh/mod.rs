@@ -59,6 +59,17 @@ impl TriMesh {
             .sum()
     }
 
+    /// Area of face `f`.
+    pub fn face_area(&self, f: usize) -> f64 {
+        let [a, b, c] = self.corners(f);
+        0.5 * vector::norm(vector::cross(vector::sub(b, a), vector::sub(c, a)))
+    }
+
+    /// Total surface area.
+    pub fn area(&self) -> f64 {
+        (0..self.triangles.len()).map(|f| self.face_area(f)).sum()
+    }
+
     /// Axis-aligned bounding box (min, max); `None` for an empty mesh.
     pub fn bounds(&self) -> Option<([f64; 3], [f64; 3])> {
         let mut it = self.positions.iter();

@@ -8,7 +8,6 @@
 
 pub mod bvh;
 pub mod colormap;
-pub mod cylinder_shell;
 pub mod fidelity;
 pub mod flatmap;
 pub mod font;
@@ -20,7 +19,9 @@ pub mod thickness;
 
 pub use fidelity::Fidelity;
 pub use goo::{goo_previews, GooPreviews};
-pub use sheet::{build_preview, Labels, Preview, SheetInput, SHEET_HEIGHT, SHEET_WIDTH};
+pub use sheet::{
+    build_preview, ComparedMap, Labels, MapToCompare, Preview, SheetInput, SHEET_HEIGHT, SHEET_WIDTH,
+};
 
 /// The preview of a lampshade just generated: its refined inner surface and flat map come from the
 /// pipeline, the views are taken in the paper's frame (axis +y, front +z) whatever the input's axis.
@@ -39,6 +40,7 @@ pub fn preview_lithophane(
         image,
         optics,
         labels,
+        compare: &[],
     })
 }
 

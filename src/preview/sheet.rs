@@ -10,7 +10,9 @@ use super::font::{draw_text, text_width, CELL};
 use super::render::{render_lit, View, BACKGROUND, UNMEASURED};
 use super::thickness::{measure_inner, measure_solid, ThicknessMap, WallProbe};
 use super::Optics;
+use crate::litho::flatten::sigma_ratios;
 use crate::litho::image::GrayImage;
+use crate::litho::mapping;
 use crate::mesh::TriMesh;
 use image::{imageops, Rgb, RgbImage};
 
@@ -57,6 +59,35 @@ pub struct SheetInput<'a> {
     pub optics: Optics,
     /// Caption texts.
     pub labels: &'a Labels,
+    /// Flat maps whose shape distortion the sheet draws side by side in place of the area distortion
+    /// (empty: the area distortion of `flat`).
+    pub compare: &'a [MapToCompare<'a>],
+}
+
+/// One flat map of the inner surface in the sheet's distortion comparison.
+#[derive(Clone, Copy, Debug)]
+pub struct MapToCompare<'a> {
+    /// Its name on the sheet (`paper`, `conformal`).
+    pub name: &'a str,
+    /// Flat coordinates (mm) of each `inner` vertex under this map.
+    pub flat: &'a [[f64; 2]],
+    /// Its flat rectangle.
+    pub rect: FlatRect,
+}
+
+/// The shape distortion of one compared flat map, as drawn.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ComparedMap {
+    /// The map's name.
+    pub name: String,
+    /// Median σ1/σ2 over the inner surface's faces (1 = shapes kept).
+    pub sigma_ratio_median: f64,
+    /// Median flat / surface area per face, relative to the whole map's (1 = areas kept).
+    pub area_ratio_median: f64,
+    /// Columns and rows of its grid.
+    pub grid_size: [usize; 2],
+    /// Per grid pixel: σ1/σ2 of the face under it (`NaN` off the map).
+    pub sigma_grid: Vec<f32>,
 }
 
 /// A finished preview and the numbers behind it.
@@ -85,6 +116,8 @@ pub struct Preview {
     pub target: Option<Vec<f32>>,
     /// Per grid pixel: measured wall thickness in mm (`NaN` where not measured).
     pub thickness_grid: Vec<f32>,
+    /// The compared flat maps' shape distortion, in the order asked (empty unless asked).
+    pub compared: Vec<ComparedMap>,
 }
 
 impl Preview {
@@ -174,6 +207,7 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         unrolled_light: Vec::new(),
         target: None,
         thickness_grid: Vec::new(),
+        compared: Vec::new(),
     };
     let mut sheet = std::mem::take(&mut preview.sheet);
     draw_caption(&mut sheet, input, &preview, &thick);
@@ -204,26 +238,11 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         None => draw_text(&mut sheet, ax as i64 + 10, ay as i64 + 10, "no image given", 2, DIM),
     }
 
-    // Distortion: log2 of the area ratio, symmetric range from the 1st/99th percentiles.
-    let mut logs: Vec<f64> = ratios.iter().filter(|r| **r > 0.0).map(|r| r.log2()).collect();
-    logs.sort_by(f64::total_cmp);
-    let pct = |p: f64| if logs.is_empty() { 0.0 } else { logs[((logs.len() - 1) as f64 * p) as usize] };
-    let range = pct(0.01).abs().max(pct(0.99).abs()).max(0.02);
-    let dist_img = grid_image(&distortion, &grid, |v| {
-        if v.is_finite() {
-            diverging((v as f64).log2() as f32 / range as f32)
-        } else {
-            PANEL
-        }
-    });
-    let (ax, ay, aw, ah) =
-        panel(&mut sheet, 0, 960, 800, 320, "Flattening area distortion (flat / 3-D area)");
-    blit_fit(&mut sheet, &dist_img, ax, ay, aw - 150, ah);
-    let ticks: Vec<(f32, String)> = [-1.0f32, -0.5, 0.0, 0.5, 1.0]
-        .iter()
-        .map(|&t| (t, format!("x{:.3}", 2f64.powf(t as f64 * range))))
-        .collect();
-    scale_bar(&mut sheet, ax + aw - 140, ay, ah, |t| diverging(2.0 * t - 1.0), &ticks, -1.0, 1.0);
+    if input.compare.is_empty() {
+        draw_area_distortion(&mut sheet, &ratios, &distortion, &grid);
+    } else {
+        preview.compared = draw_shape_distortions(&mut sheet, input.inner, input.compare);
+    }
 
     let (tlo, thi) = finite_range(&thick).unwrap_or((optics.tmin as f32, optics.tmax as f32));
     let (tlo, thi) = if thi - tlo < 0.02 { (tlo - 0.01, thi + 0.01) } else { (tlo, thi) };
@@ -250,6 +269,85 @@ pub fn build_preview(input: &SheetInput) -> Preview {
     preview
 }
 
+/// The bottom-left panel: the flattening's area distortion, log2 of the area ratio on a symmetric
+/// range from the 1st/99th percentiles.
+fn draw_area_distortion(sheet: &mut RgbImage, ratios: &[f64], distortion: &[f32], grid: &FlatGrid) {
+    // Distortion: log2 of the area ratio, symmetric range from the 1st/99th percentiles.
+    let mut logs: Vec<f64> = ratios.iter().filter(|r| **r > 0.0).map(|r| r.log2()).collect();
+    logs.sort_by(f64::total_cmp);
+    let pct = |p: f64| if logs.is_empty() { 0.0 } else { logs[((logs.len() - 1) as f64 * p) as usize] };
+    let range = pct(0.01).abs().max(pct(0.99).abs()).max(0.02);
+    let dist_img = grid_image(distortion, grid, |v| {
+        if v.is_finite() {
+            diverging((v as f64).log2() as f32 / range as f32)
+        } else {
+            PANEL
+        }
+    });
+    let (ax, ay, aw, ah) = panel(sheet, 0, 960, 800, 320, "Flattening area distortion (flat / 3-D area)");
+    blit_fit(sheet, &dist_img, ax, ay, aw - 150, ah);
+    let ticks: Vec<(f32, String)> = [-1.0f32, -0.5, 0.0, 0.5, 1.0]
+        .iter()
+        .map(|&t| (t, format!("x{:.3}", 2f64.powf(t as f64 * range))))
+        .collect();
+    scale_bar(sheet, ax + aw - 140, ay, ah, |t| diverging(2.0 * t - 1.0), &ticks, -1.0, 1.0);
+}
+
+/// The bottom-left panel split in one strip per compared map: σ1/σ2 of each, on one scale from 1 to
+/// the largest 99th percentile, so the map that keeps shapes shows as the darker strip.
+fn draw_shape_distortions(sheet: &mut RgbImage, inner: &TriMesh, maps: &[MapToCompare]) -> Vec<ComparedMap> {
+    let (x, y, w, h) = (0u32, 960u32, 800u32, 320u32);
+    fill(sheet, x + 4, y + 4, w - 8, h - 8, PANEL);
+    let per_face: Vec<Vec<f64>> = maps.iter().map(|m| sigma_ratios(inner, m.flat)).collect();
+    let mut hi = 1.02f64;
+    for r in &per_face {
+        let mut v: Vec<f64> = r.iter().copied().filter(|x| x.is_finite()).collect();
+        if !v.is_empty() {
+            let k = ((v.len() - 1) as f64 * 0.99) as usize;
+            hi = hi.max(*v.select_nth_unstable_by(k, f64::total_cmp).1);
+        }
+    }
+    let strip = (h - 8) / maps.len().max(1) as u32;
+    let mut out = Vec::new();
+    for (k, (m, r)) in maps.iter().zip(&per_face).enumerate() {
+        let grid = FlatGrid::new(m.rect, 400);
+        let sigma = per_face_grid(&grid, inner, m.flat, r);
+        let img = grid_image(&sigma, &grid, |v| {
+            if v.is_finite() {
+                sequential(((v as f64 - 1.0) / (hi - 1.0)) as f32)
+            } else {
+                PANEL
+            }
+        });
+        let median = |v: &[f64]| {
+            let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+            if v.is_empty() {
+                return f64::NAN;
+            }
+            let k = (v.len() - 1) / 2;
+            *v.select_nth_unstable_by(k, f64::total_cmp).1
+        };
+        let area_median = median(&area_ratios(inner, m.flat));
+        let sigma_median = median(r);
+        let sy = y + 4 + k as u32 * strip;
+        // The caption font is Latin-1: σ is written s.
+        let title = format!("{}: s1/s2 {sigma_median:.3}  area {area_median:.3}", m.name);
+        draw_text(sheet, x as i64 + 12, sy as i64 + 6, &title, 2, TEXT);
+        blit_fit(sheet, &img, x + 10, sy + 28, w - 170, strip - 32);
+        out.push(ComparedMap {
+            name: m.name.to_string(),
+            sigma_ratio_median: sigma_median,
+            area_ratio_median: area_median,
+            grid_size: [grid.width, grid.height],
+            sigma_grid: sigma,
+        });
+    }
+    let ticks: Vec<(f32, String)> =
+        (0..=4).map(|k| k as f32 / 4.0).map(|t| (t, format!("{:.2}", 1.0 + t as f64 * (hi - 1.0)))).collect();
+    scale_bar(sheet, x + w - 150, y + 32, h - 42, sequential, &ticks, 0.0, 1.0);
+    out
+}
+
 /// Comparison grid resolution: no finer than the image's mapped pixels nor the mesh's vertex spacing.
 fn grid_long_side(rect: FlatRect, mesh: &TriMesh, image: Option<&GrayImage>) -> usize {
     let (l, d) = (rect.size[0], rect.size[1]);
@@ -264,7 +362,7 @@ fn grid_long_side(rect: FlatRect, mesh: &TriMesh, image: Option<&GrayImage>) -> 
 /// between the image's darkest and brightest (as Eq. 3.8 does).
 fn target_grid(img: &GrayImage, rect: FlatRect, grid: &FlatGrid) -> Vec<f32> {
     let fit = CoverFit::new(img.width, img.height, rect);
-    let (gmin, gmax) = super::cylinder_shell::grey_range(img);
+    let (gmin, gmax) = mapping::grey_range(img).map_or((0.0, 1.0), |(lo, hi)| (lo as f32, hi as f32));
     let span = (gmax - gmin).max(1e-6);
     resample_area(img, fit.crop(), grid.width, grid.height).into_iter().map(|v| (v - gmin) / span).collect()
 }

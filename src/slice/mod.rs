@@ -10,7 +10,6 @@ pub mod pipeline;
 pub mod profile;
 pub mod raster;
 pub mod section;
-pub mod solids;
 pub mod thumbnail;
 pub mod upright;
 
@@ -647,6 +646,7 @@ pub fn goo_header(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::solids;
     use format::goo::decode_runs;
     use profile::Profiles;
 

@@ -150,7 +150,7 @@ mod tests {
 
     #[test]
     fn a_ring_fills_the_middle_and_leaves_the_corners() {
-        let m = crate::slice::solids::closed_ring(20.0, 2.0, 30.0, 128);
+        let m = crate::solids::closed_ring(20.0, 2.0, 30.0, 128);
         let img = render_rgb565(&m, 116);
         let bg = rgb565(32, 34, 40);
         assert_eq!(img.len(), 116 * 116);
@@ -163,7 +163,7 @@ mod tests {
 
     #[test]
     fn previews_rendered_together_and_in_chunks_equal_one_sequential_pass() {
-        let m = crate::slice::solids::closed_ring(20.0, 2.0, 30.0, 2048);
+        let m = crate::solids::closed_ring(20.0, 2.0, 30.0, 2048);
         // One chunk is the plain sequential z-buffer; many chunks must merge to the same pixels.
         let sequential = render_chunked(&m, &[116, 290], usize::MAX);
         let chunked = render_chunked(&m, &[116, 290], 1000);

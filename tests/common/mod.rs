@@ -1,7 +1,9 @@
 //! Shared by the tests that run `lampshade mock-printer` as its own process.
 #![allow(dead_code)] // each test binary uses its own part
 
+pub mod cylinder_shell;
 pub mod farm;
+pub mod solids;
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};

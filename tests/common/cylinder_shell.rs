@@ -1,13 +1,16 @@
 //! A reference lampshade built directly, without the lithophane pipeline: a closed cylindrical shell
 //! whose wall thickness at each point is given, with the exact unroll (rθ, y) of its inner surface.
-//! Tests and the preview example use it to check the preview against known answers.
+//! Tests and the preview bench use it to check the preview against known answers (a fixture: tests
+//! reach it as `common::cylinder_shell`, the bench includes this file by `#[path]`).
 
-use super::flatmap::{sample_bilinear, CoverFit, FlatRect};
-use super::Optics;
-use crate::litho::image::GrayImage;
-use crate::litho::Curve;
-use crate::mesh::shapes::{at, ring_loop};
-use crate::mesh::TriMesh;
+#![allow(dead_code)] // each includer uses its own part
+
+use lampshade::litho::image::GrayImage;
+use lampshade::litho::{mapping, Curve};
+use lampshade::mesh::shapes::{at, ring_loop};
+use lampshade::mesh::TriMesh;
+use lampshade::preview::flatmap::{sample_bilinear, CoverFit, FlatRect};
+use lampshade::preview::Optics;
 use std::f64::consts::PI;
 
 /// A closed shell and its cut, unrolled inner surface.
@@ -92,7 +95,8 @@ pub fn image_thickness<'a>(
     curve: Curve,
 ) -> impl Fn([f64; 2]) -> f64 + 'a {
     let fit = CoverFit::new(image.width, image.height, rect);
-    let (gmin, gmax) = grey_range(image);
+    let (gmin, gmax) = mapping::grey_range(image).expect("a usable image");
+    let (gmin, gmax) = (gmin as f32, gmax as f32);
     move |q| {
         let g = ((sample_bilinear(image, fit.pixel(q)) - gmin) / (gmax - gmin).max(1e-6)) as f64;
         match curve {
@@ -101,36 +105,5 @@ pub fn image_thickness<'a>(
                 Optics { transmission_per_mm, ..optics }.thickness_for_light(g)
             }
         }
-    }
-}
-
-/// Darkest and brightest grey of an image.
-pub fn grey_range(image: &GrayImage) -> (f32, f32) {
-    image.pixels.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use std::collections::HashMap;
-
-    #[test]
-    fn shell_is_closed_outward_and_as_thick_as_asked() {
-        let sh = cylinder_shell(20.0, 30.0, 40, 6, &|q| 1.0 + 0.01 * q[0].abs());
-        let mut edges: HashMap<(u32, u32), i32> = HashMap::new();
-        for t in &sh.mesh.triangles {
-            for k in 0..3 {
-                *edges.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
-            }
-        }
-        for (&(a, b), &n) in &edges {
-            assert_eq!(n, 1, "edge {a}-{b} used {n} times in one direction");
-            assert_eq!(edges.get(&(b, a)), Some(&1), "edge {a}-{b} has no opposite");
-        }
-        // Volume of the wall ≈ 2πr·h·d̄ for thin d.
-        assert!(sh.mesh.signed_volume() > 0.0);
-        assert_eq!(sh.inner.vertex_count(), 7 * 41);
-        let rect = FlatRect::bounding(&sh.flat);
-        assert!((rect.size[0] - 2.0 * PI * 20.0).abs() < 1e-9 && (rect.size[1] - 30.0).abs() < 1e-9);
     }
 }

@@ -1,10 +1,14 @@
 //! Closed solids built in code: solids of revolution about +y (a ring, a lithophane-like lampshade
 //! shell) and blocks made of voxels (boxes, lettering for orientation tests).
 //!
-//! Tests and benchmarks slice these instead of files, so they do not depend on mesh I/O.
+//! Tests and benchmarks slice these instead of files, so they do not depend on mesh I/O. A fixture,
+//! not the product: integration tests reach it as `common::solids`, benches and the library's unit
+//! tests include this file by `#[path]`.
 
-use crate::mesh::shapes::{at, ring_loop};
-use crate::mesh::TriMesh;
+#![allow(dead_code)] // each includer uses its own part
+
+use lampshade::mesh::shapes::{at, ring_loop};
+use lampshade::mesh::TriMesh;
 use std::collections::{HashMap, HashSet};
 use std::f64::consts::{PI, TAU};
 
@@ -96,34 +100,4 @@ pub fn voxels(cells: &[[i32; 3]], voxel_mm: [f64; 3]) -> TriMesh {
 /// A closed box from the origin to `size_mm`.
 pub fn block(size_mm: [f64; 3]) -> TriMesh {
     voxels(&[[0, 0, 0]], size_mm)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn voxel_blocks_are_closed_outward_and_have_their_volume() {
-        let b = block([2.0, 3.0, 4.0]);
-        assert_eq!(b.face_count(), 12);
-        assert!((b.signed_volume() - 24.0).abs() < 1e-9);
-        // An L of three cells: closed, 2-manifold, volume 3 cells.
-        let l = voxels(&[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [1.0, 2.0, 0.5]);
-        assert!(crate::mesh::topology::edge_report(&l).is_closed_manifold());
-        assert!((l.signed_volume() - 3.0).abs() < 1e-9);
-    }
-
-    #[test]
-    fn ring_volume_is_the_annulus_times_height() {
-        let m = closed_ring(50.0, 2.0, 3.0, 2048);
-        let exact = PI * (50.0f64.powi(2) - 48.0f64.powi(2)) * 3.0;
-        assert!((m.signed_volume() - exact).abs() / exact < 1e-5, "{}", m.signed_volume());
-    }
-
-    #[test]
-    fn shell_is_outward_and_has_the_stated_faces() {
-        let m = lampshade_shell(150.0, 20, 64);
-        assert_eq!(m.face_count(), 4 * 20 * 64 + 4 * 64);
-        assert!(m.signed_volume() > 0.0);
-    }
 }
