@@ -171,11 +171,14 @@ pub fn face_components(mesh: &TriMesh) -> usize {
             }
         }
     }
-    let mut roots = std::collections::HashSet::new();
+    // One root per component among the vertices faces use (a flag per vertex, not a hash set).
+    let mut used = vec![false; n];
     for t in &mesh.triangles {
-        roots.insert(find(&mut parent, t[0]));
+        for &v in t {
+            used[v as usize] = true;
+        }
     }
-    roots.len()
+    (0..n as u32).filter(|&v| used[v as usize] && find(&mut parent, v) == v).count()
 }
 
 /// Boundary loops in order, each following the faces' orientation (a face's boundary edge a→b is
@@ -321,7 +324,8 @@ pub fn check_lampshade(mesh: &TriMesh) -> Result<[Vec<u32>; 2], TopologyError> {
     {
         return Err(TopologyError::BadFace { face });
     }
-    let report = edge_report(mesh);
+    // Independent passes over 4M faces: one per core.
+    let (report, components) = rayon::join(|| edge_report(mesh), || face_components(mesh));
     if let Some(&example) = report.nonmanifold_edges.first() {
         return Err(TopologyError::NonManifoldEdges { count: report.nonmanifold_edges.len(), example });
     }
@@ -332,7 +336,6 @@ pub fn check_lampshade(mesh: &TriMesh) -> Result<[Vec<u32>; 2], TopologyError> {
     if loops.len() != 2 {
         return Err(TopologyError::BoundaryLoops { found: loops.len() });
     }
-    let components = face_components(mesh);
     if components != 1 {
         return Err(TopologyError::Disconnected { components });
     }

@@ -192,6 +192,8 @@ fn detect_format(path: &Path, head: &[u8], size: u64) -> Result<Format, MeshIoEr
 struct RawMesh {
     positions: Vec<[f64; 3]>,
     triangles: Vec<[u32; 3]>,
+    /// Every position occurs once (the reader welded exact duplicates as it read).
+    distinct: bool,
 }
 
 /// Reads lines into one reused buffer (no allocation per line).
@@ -237,7 +239,11 @@ fn parse_f64(tok: Option<&str>) -> Option<f64> {
 /// Weld, drop degenerate faces, compact, and check that something is left.
 fn finish(path: &Path, raw: RawMesh, opts: &ReadOptions) -> Result<TriMesh, MeshIoError> {
     let before = raw.triangles.len();
-    let mesh = weld(&raw.positions, &raw.triangles, opts.weld_tolerance);
+    // Exact duplicates welded while reading need no second pass over a position table.
+    let mesh = match opts.weld_tolerance {
+        None if raw.distinct => weld::compact(&raw.positions, &raw.triangles),
+        tol => weld(&raw.positions, &raw.triangles, tol),
+    };
     if mesh.triangles.is_empty() {
         return Err(MeshIoError::NoFaces { path: path.to_path_buf(), dropped: before });
     }

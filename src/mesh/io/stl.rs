@@ -140,7 +140,7 @@ pub(super) fn read_stl(
         }
         Ok(())
     })?;
-    Ok(RawMesh { positions, triangles })
+    Ok(RawMesh { positions, triangles, distinct: true })
 }
 
 /// ASCII STL by hand: `stl_io`'s reader needs "solid " with a space, allocates per line and
@@ -191,7 +191,7 @@ pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Res
     if in_loop != 0 {
         return Err(parse_error(path, "STL", lines.number, "file ends inside a facet (truncated?)"));
     }
-    Ok(RawMesh { positions, triangles })
+    Ok(RawMesh { positions, triangles, distinct: false })
 }
 
 fn stl_error(path: &Path, e: std::io::Error, triangle: usize) -> MeshIoError {

@@ -90,6 +90,19 @@ pub fn weld(positions: &[[f64; 3]], triangles: &[[u32; 3]], tolerance: Option<f6
             }
         }
     }
+    compact_with(positions, triangles, &canon)
+}
+
+/// Drop faces that repeat a vertex or have zero area, and unreferenced vertices, of a mesh whose
+/// positions are already distinct. Face orientation is kept.
+pub fn compact(positions: &[[f64; 3]], triangles: &[[u32; 3]]) -> TriMesh {
+    let identity: Vec<u32> = (0..positions.len() as u32).collect();
+    compact_with(positions, triangles, &identity)
+}
+
+/// Faces through `canon` (each vertex's representative), degenerate ones dropped, vertices
+/// renumbered in order of first use.
+fn compact_with(positions: &[[f64; 3]], triangles: &[[u32; 3]], canon: &[u32]) -> TriMesh {
     let mut new_index = vec![u32::MAX; positions.len()];
     let mut out_positions = Vec::with_capacity(positions.len() / 4);
     let mut out_triangles = Vec::with_capacity(triangles.len());
