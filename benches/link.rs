@@ -32,7 +32,7 @@
 //! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
 //! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
 
-use lampshade::printer::job::PrintLayer;
+use lampshade::job::PrintLayer;
 use lampshade::printer::lampshade::mock::{MockModel, MockOptions, MockPrinter};
 use lampshade::printer::lampshade::session::{
     control_channel, layer_seconds, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,

@@ -2,9 +2,15 @@
 //!
 //! Data flows one way: surface + image → [`litho`] → closed mesh → [`slice`] → layer masks →
 //! [`printer`]. [`farm`] orchestrates and is the only part that touches the drop folder.
+//!
+//! Architecture invariant (checked by `tests/architecture.rs`): a module names only the modules
+//! upstream of it. [`mesh`] names none; [`litho`] names `mesh`; [`slice`] names `mesh`, `litho` and
+//! [`job`] (the layer types it makes); [`preview`] names `mesh` and `litho`; [`printer`] names `job`
+//! and `slice` (it reads `.goo` files) but never `litho`, `mesh` or `farm`; [`job`] names none; only
+//! [`farm`] names everything.
 
-pub mod cli;
 pub mod farm;
+pub mod job;
 pub mod litho;
 pub mod mesh;
 pub mod preview;

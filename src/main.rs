@@ -1,3 +1,8 @@
+//! The `lampshade` command: the command line is the binary's own (clap and indicatif stay out of the
+//! library's API); everything it runs lives in the library.
+
+mod cli;
+
 fn main() -> std::process::ExitCode {
-    lampshade::cli::main()
+    cli::main()
 }

@@ -8,7 +8,7 @@ use lampshade::farm::printers::{
     EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
 use lampshade::farm::scheduler::{Control, Farm};
-use lampshade::farm::spool::{read_records, JobRecord, JobState, StageError};
+use lampshade::farm::spool::{read_records, JobRecord, JobStage, JobState, StageError};
 use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
 use std::collections::HashMap;
 use std::fs;
@@ -27,7 +27,7 @@ impl JobPipeline for FakePipeline {
         let text = fs::read_to_string(req.surface).unwrap_or_default();
         if text.contains("broken") {
             return Err(StageError::new(
-                "read-surface",
+                JobStage::ReadSurface,
                 format!("{}: truncated", req.surface.display()),
                 "re-export",
             ));

@@ -93,7 +93,7 @@ fn mock_printer_refuses_bad_arguments_clearly() {
 
 #[test]
 fn the_mock_printer_subcommand_runs_a_job_through_a_disconnect() {
-    use lampshade::printer::job::PrintLayer;
+    use lampshade::job::PrintLayer;
     use lampshade::printer::lampshade::session::{
         control_channel, ConnectOptions, PrintOutcome, PrintSession, Start,
     };

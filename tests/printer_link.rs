@@ -1,7 +1,7 @@
 //! The host streams whole jobs to the mock printer over real pseudo-terminals, with and without
 //! line faults; the mock's journal must match the job layer for layer.
 
-use lampshade::printer::job::PrintLayer;
+use lampshade::job::PrintLayer;
 use lampshade::printer::journal::{read_journal, JournalEntry};
 use lampshade::printer::lampshade::mock::{Faults, MockOptions, MockPrinter};
 use lampshade::printer::lampshade::session::{

@@ -1,7 +1,7 @@
 //! A closed ring (R = 50 mm, 2 mm wall) sliced at the Saturn 3 Ultra's full 11520 × 5120:
 //! coverage per layer, the `.goo` round trip, exposures, and a part too large for the printer.
 
-use lampshade::printer::job::PrintLayer;
+use lampshade::job::PrintLayer;
 use lampshade::slice::format::goo::{decode_runs, open_job, GooReader, GooWriter};
 use lampshade::slice::profile::{Material, Profiles};
 use lampshade::slice::{goo_header, layer_settings, slice_mesh, slice_to_goo, SliceError, SliceOptions};

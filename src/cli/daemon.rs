@@ -1,10 +1,10 @@
 //! `lampshade daemon`: run the print farm on a drop folder until SIGTERM; SIGHUP reloads the config.
 
-use crate::farm::config::Config;
-use crate::farm::pipeline::RealPipeline;
-use crate::farm::printers::real_drivers;
-use crate::farm::scheduler::{Control, Farm};
 use anyhow::Context;
+use lampshade::farm::config::Config;
+use lampshade::farm::pipeline::RealPipeline;
+use lampshade::farm::printers::real_drivers;
+use lampshade::farm::scheduler::{Control, Farm};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;

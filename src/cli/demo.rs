@@ -3,16 +3,16 @@
 //! and prints it, then says where everything is.
 
 use crate::cli::mock_printer::mock_model;
-use crate::farm::config::Config;
-use crate::farm::pipeline::RealPipeline;
-use crate::farm::printers::real_drivers;
-use crate::farm::scheduler::{Control, Farm};
-use crate::farm::spool::{read_records, JobState};
-use crate::printer::chitu::mock::{ChituMock, ChituMockOptions};
-use crate::printer::direct::framebuffer::FbGeometry;
-use crate::printer::direct::mock::{BoardOptions, MockBoard};
-use crate::printer::lampshade::mock::{MockOptions, MockPrinter};
 use anyhow::Context;
+use lampshade::farm::config::Config;
+use lampshade::farm::pipeline::RealPipeline;
+use lampshade::farm::printers::real_drivers;
+use lampshade::farm::scheduler::{Control, Farm};
+use lampshade::farm::spool::{read_records, JobState};
+use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions};
+use lampshade::printer::direct::framebuffer::FbGeometry;
+use lampshade::printer::direct::mock::{BoardOptions, MockBoard};
+use lampshade::printer::lampshade::mock::{MockOptions, MockPrinter};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let root = dir.join("spool");
     let link = dir.join("printer0");
     let journal = dir.join("printer0-journal.jsonl");
-    let profiles = crate::slice::profile::Profiles::builtin();
+    let profiles = lampshade::slice::profile::Profiles::builtin();
     let demo_printer = if args.driver == "direct" { DEMO_DIRECT_PRINTER } else { DEMO_PRINTER };
     let model = mock_model(demo_printer, profiles.printer(demo_printer)?);
     // The `[[printer]]` entry naming the mock, by back end.
@@ -173,8 +173,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&stage)?;
     std::fs::write(stage.join("astronaut.jpg"), SAMPLE_PHOTO)?;
     // A real size: 90 mm across, 80 mm tall, 0.05 mm layers on a 12K printer.
-    let shade = crate::mesh::shapes::cone(45.0, 35.0, 80.0, 256, 80);
-    crate::mesh::io::write_stl(&stage.join("astronaut.stl"), &shade)?;
+    let shade = lampshade::mesh::shapes::cone(45.0, 35.0, 80.0, 256, 80);
+    lampshade::mesh::io::write_stl(&stage.join("astronaut.stl"), &shade)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result = rt.block_on(async {

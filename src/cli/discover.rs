@@ -1,8 +1,8 @@
 //! `lampshade discover`: find SDCP printers on the network and say what they are.
 
-use crate::printer::sdcp::discovery::{discover, Found};
-use crate::printer::sdcp::link::Link;
-use crate::printer::sdcp::protocol::{CONTROL_PORT, DISCOVERY_PORT, WEBSOCKET_PATH};
+use lampshade::printer::sdcp::discovery::{discover, Found};
+use lampshade::printer::sdcp::link::Link;
+use lampshade::printer::sdcp::protocol::{CONTROL_PORT, DISCOVERY_PORT, WEBSOCKET_PATH};
 use std::net::{IpAddr, SocketAddr};
 use std::time::Duration;
 

@@ -1,8 +1,8 @@
 //! `lampshade generate`: an open lampshade surface and a photo become a closed, printable STL.
 
-use crate::litho::{self, image, Curve, LithoError, Params};
-use crate::mesh::io::{self, ReadOptions};
 use anyhow::{bail, Context};
+use lampshade::litho::{self, image, Curve, LithoError, Params};
+use lampshade::mesh::io::{self, ReadOptions};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -91,7 +91,7 @@ pub struct Report {
     pub litho: litho::GenerateReport,
     /// SSIM/PSNR of the light through the measured wall against the photo (with `--preview`).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub fidelity: Option<crate::preview::Fidelity>,
+    pub fidelity: Option<lampshade::preview::Fidelity>,
     /// Seconds measuring and drawing the preview (with `--preview`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub preview_seconds: Option<f64>,
@@ -135,21 +135,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.preview {
         progress.stage("preview");
         let t = Instant::now();
-        let optics = crate::preview::Optics {
+        let optics = lampshade::preview::Optics {
             tmin: args.tmin,
             tmax: args.tmax,
             transmission_per_mm: args
                 .transmission_per_mm
-                .unwrap_or(crate::preview::Optics::default().transmission_per_mm),
+                .unwrap_or(lampshade::preview::Optics::default().transmission_per_mm),
         };
-        let labels = crate::preview::Labels {
+        let labels = lampshade::preview::Labels {
             mesh: file_name(&args.out),
             surface: file_name(&args.surface),
             image: Some(file_name(&args.image)),
             printer: None,
             material: None,
         };
-        let p = crate::preview::preview_lithophane(&lithophane, Some(&photo), optics, &labels);
+        let p = lampshade::preview::preview_lithophane(&lithophane, Some(&photo), optics, &labels);
         p.write_png(path).with_context(|| format!("{}: cannot write the preview", path.display()))?;
         if let Some(s) = p.unmeasured_summary() {
             eprintln!("warning: preview: {s}");

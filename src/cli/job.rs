@@ -1,7 +1,7 @@
 //! `lampshade retry|cancel|pause|resume ID`: an operator's request for one job.
 
-use crate::farm::config::Config;
-use crate::farm::operator::{self, Request};
+use lampshade::farm::config::Config;
+use lampshade::farm::operator::{self, Request};
 use std::path::PathBuf;
 
 /// Arguments shared by the job requests.

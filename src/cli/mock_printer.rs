@@ -1,8 +1,8 @@
 //! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal (or, `--dialect sdcp`,
 //! on a loopback network address).
 
-use crate::printer::lampshade::mock::{Faults, MockModel, MockOptions, MockPrinter};
-use crate::slice::profile::PrinterProfile;
+use lampshade::printer::lampshade::mock::{Faults, MockModel, MockOptions, MockPrinter};
+use lampshade::slice::profile::PrinterProfile;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -21,7 +21,7 @@ pub struct Args {
     #[arg(long)]
     pub discovery_port: Option<u16>,
     /// sdcp: the mainboard id reported.
-    #[arg(long, default_value = crate::printer::sdcp::mock::MAINBOARD_ID)]
+    #[arg(long, default_value = lampshade::printer::sdcp::mock::MAINBOARD_ID)]
     pub mainboard_id: String,
     /// sdcp: append one line per upload chunk received (uuid offset length outcome).
     #[arg(long)]
@@ -153,8 +153,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// `--dialect direct`: a Marlin motion board with a file-backed framebuffer, until SIGINT or SIGTERM.
 fn run_direct(args: Args, link: PathBuf, model: &MockModel) -> anyhow::Result<()> {
-    use crate::printer::direct::framebuffer::FbGeometry;
-    use crate::printer::direct::mock::{BoardFaults, BoardOptions, MockBoard};
+    use lampshade::printer::direct::framebuffer::FbGeometry;
+    use lampshade::printer::direct::mock::{BoardFaults, BoardOptions, MockBoard};
     if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: the direct board needs a finite number > 0", args.time_scale);
     }
@@ -201,7 +201,7 @@ fn run_direct(args: Args, link: PathBuf, model: &MockModel) -> anyhow::Result<()
 /// `lampshade mock-printer --dialect chitu`: a mock ChiTu board printing from `--storage`, until
 /// SIGINT or SIGTERM; SIGUSR1 re-attaches its drive (it re-reads the directory).
 fn run_chitu(args: Args, link: PathBuf) -> anyhow::Result<()> {
-    use crate::printer::chitu::mock::{ChituMock, ChituMockOptions, Quirk};
+    use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions, Quirk};
     let storage = args.storage.ok_or_else(|| anyhow::anyhow!("--dialect chitu needs --storage DIR"))?;
     if !storage.is_dir() {
         anyhow::bail!("--storage {}: not a directory", storage.display());
@@ -252,7 +252,7 @@ fn run_chitu(args: Args, link: PathBuf) -> anyhow::Result<()> {
 /// `lampshade mock-printer --dialect sdcp`: a mock SDCP V3 printer on `--listen` (and discovery on
 /// `--discovery-port`), with the display of `--printer`, until SIGINT or SIGTERM.
 fn run_sdcp(args: Args) -> anyhow::Result<()> {
-    use crate::printer::sdcp::mock::{SdcpFaults, SdcpMock, SdcpMockOptions};
+    use lampshade::printer::sdcp::mock::{SdcpFaults, SdcpMock, SdcpMockOptions};
     let Some(listen) = args.listen else {
         anyhow::bail!("--dialect sdcp needs --listen ADDR:PORT (e.g. 127.0.0.1:3030)");
     };
@@ -321,7 +321,7 @@ pub fn mock_model(key: &str, p: &PrinterProfile) -> MockModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::slice::profile::Profiles;
+    use lampshade::slice::profile::Profiles;
 
     #[test]
     fn the_mock_announces_the_slicer_profile() {

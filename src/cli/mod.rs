@@ -79,10 +79,10 @@ pub fn main() -> ExitCode {
         Command::Discover(a) => discover::run(a),
         Command::Daemon(a) => daemon::run(a),
         Command::Status(a) => status::run(a),
-        Command::Retry(a) => job::run(a, crate::farm::operator::Request::Retry),
-        Command::Cancel(a) => job::run(a, crate::farm::operator::Request::Cancel),
-        Command::Pause(a) => job::run(a, crate::farm::operator::Request::Pause),
-        Command::Resume(a) => job::run(a, crate::farm::operator::Request::Resume),
+        Command::Retry(a) => job::run(a, lampshade::farm::operator::Request::Retry),
+        Command::Cancel(a) => job::run(a, lampshade::farm::operator::Request::Cancel),
+        Command::Pause(a) => job::run(a, lampshade::farm::operator::Request::Pause),
+        Command::Resume(a) => job::run(a, lampshade::farm::operator::Request::Resume),
         Command::Demo(a) => demo::run(a),
     };
     match result {

@@ -1,10 +1,10 @@
 //! `lampshade preview`: a sheet of the lampshade lit from inside, with its fidelity score.
 
-use crate::litho::{self, image};
-use crate::mesh::io::{self, ReadOptions};
-use crate::mesh::{topology, TriMesh};
-use crate::preview::{self, flatmap::FlatRect, Labels, MapToCompare, Optics, SheetInput};
 use anyhow::{bail, Context};
+use lampshade::litho::{self, image};
+use lampshade::mesh::io::{self, ReadOptions};
+use lampshade::mesh::{topology, TriMesh};
+use lampshade::preview::{self, flatmap::FlatRect, Labels, MapToCompare, Optics, SheetInput};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `lampshade preview`.
@@ -20,13 +20,13 @@ pub struct Args {
     #[arg(long)]
     pub image: Option<PathBuf>,
     /// Thinnest wall in mm the lampshade was made with.
-    #[arg(long, default_value_t = crate::litho::DEFAULT_TMIN_MM)]
+    #[arg(long, default_value_t = lampshade::litho::DEFAULT_TMIN_MM)]
     pub tmin: f64,
     /// Thickest wall in mm the lampshade was made with.
-    #[arg(long, default_value_t = crate::litho::DEFAULT_TMAX_MM)]
+    #[arg(long, default_value_t = lampshade::litho::DEFAULT_TMAX_MM)]
     pub tmax: f64,
     /// Fraction of light 1 mm of the material lets through, in (0, 1).
-    #[arg(long, default_value_t = crate::litho::DEFAULT_TRANSMISSION_PER_MM)]
+    #[arg(long, default_value_t = lampshade::litho::DEFAULT_TRANSMISSION_PER_MM)]
     pub transmission_per_mm: f64,
     /// The flat map the lampshade was made with (`generate --flatten`): the photo is compared on it.
     #[arg(long, default_value_t = litho::Flattening::Paper)]

@@ -1,7 +1,7 @@
 //! `lampshade print`: stream a sliced job to a printer.
 
-use crate::printer::driver::{self, DriverEvent, DriverKind, DriverSpec, JobFile, Outcome};
-use crate::printer::lampshade::session::{
+use lampshade::printer::driver::{self, DriverEvent, DriverKind, DriverSpec, JobFile, Outcome};
+use lampshade::printer::lampshade::session::{
     control_channel, ConnectOptions, PrintEvent, PrintOutcome, PrintSession, Start,
 };
 use std::path::PathBuf;
@@ -20,7 +20,7 @@ pub struct Args {
     #[arg(long)]
     pub mainboard_id: Option<String>,
     /// sdcp: the UDP port discovery probes go to.
-    #[arg(long, default_value_t = crate::printer::sdcp::protocol::DISCOVERY_PORT)]
+    #[arg(long, default_value_t = lampshade::printer::sdcp::protocol::DISCOVERY_PORT)]
     pub discovery_port: u16,
     /// sdcp: where discovery probes go (the local segment's broadcast by default).
     #[arg(long, default_value = "255.255.255.255")]
@@ -80,9 +80,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.driver != DriverKind::Lampshade {
         return run_driver(args);
     }
-    let reader = crate::slice::format::goo::GooReader::open(&args.job)?;
+    let reader = lampshade::slice::format::goo::GooReader::open(&args.job)?;
     let job_res = (reader.header().x_resolution as u32, reader.header().y_resolution as u32);
-    let job: Box<dyn crate::printer::job::LayerSource> = Box::new(reader);
+    let job: Box<dyn lampshade::job::LayerSource> = Box::new(reader);
     let job_id = job_id_for(&args.job);
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
@@ -243,7 +243,7 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
     let job = JobFile::open(&job_id_for(&args.job), &args.job)?;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
-        let mut d = crate::printer::open_driver(spec)?;
+        let mut d = lampshade::printer::open_driver(spec)?;
         let info = d.connect().await?;
         eprintln!(
             "{} printer {} (firmware {}) on {}{}",

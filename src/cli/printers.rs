@@ -1,7 +1,7 @@
 //! `lampshade printers`.
 
-use crate::slice::profile::{load_profiles, Profiles, DEFAULT_MATERIAL};
 use anyhow::Context;
+use lampshade::slice::profile::{load_profiles, Profiles, DEFAULT_MATERIAL};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `lampshade printers`.
@@ -50,7 +50,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     println!("Drivers ([[printer]] driver = …, lampshade print --driver …):");
-    for k in crate::printer::driver::DriverKind::ALL {
+    for k in lampshade::printer::driver::DriverKind::ALL {
         println!("  {:<18} {}", k.as_str(), k.describe());
     }
     println!("Materials (default: {DEFAULT_MATERIAL}):");

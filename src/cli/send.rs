@@ -1,7 +1,7 @@
 //! `lampshade send`: stream a plain G-code file over the Marlin host protocol.
 
-use crate::printer::gcode::{gcode_commands, send_gcode, SendOptions};
 use anyhow::Context;
+use lampshade::printer::gcode::{gcode_commands, send_gcode, SendOptions};
 use std::path::PathBuf;
 use std::time::Duration;
 

@@ -1,10 +1,10 @@
 //! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
 
-use crate::slice::format::png::write_layer_png;
-use crate::slice::pipeline::{slice_file, SliceFile};
-use crate::slice::profile::DEFAULT_MATERIAL;
-use crate::slice::{SliceError, SliceOptions};
 use anyhow::Context;
+use lampshade::slice::format::png::write_layer_png;
+use lampshade::slice::pipeline::{slice_file, SliceFile};
+use lampshade::slice::profile::DEFAULT_MATERIAL;
+use lampshade::slice::{SliceError, SliceOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -78,7 +78,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("{}: {note}", args.mesh.display());
     }
     let summary = &run.summary;
-    if summary.turn != crate::slice::PlateTurn::None {
+    if summary.turn != lampshade::slice::PlateTurn::None {
         eprintln!(
             "{}: turned {}° about the printer's z to fit {}'s plate",
             args.mesh.display(),

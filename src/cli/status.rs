@@ -1,7 +1,7 @@
 //! `lampshade status`: the daemon's queue and printers, from its socket or status file.
 
-use crate::farm::config::Config;
-use crate::farm::status::read_status;
+use lampshade::farm::config::Config;
+use lampshade::farm::status::read_status;
 use std::path::PathBuf;
 
 /// Arguments of `lampshade status`.

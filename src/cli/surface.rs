@@ -1,7 +1,7 @@
 //! `lampshade surface`: make an open lampshade surface without CAD.
 
-use crate::mesh::{io, shapes, TriMesh};
 use anyhow::{bail, Context};
+use lampshade::mesh::{io, shapes, TriMesh};
 use std::path::{Path, PathBuf};
 
 /// Which surface to make.

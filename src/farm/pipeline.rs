@@ -2,7 +2,7 @@
 //! one printer profile. The scheduler only knows this trait; [`RealPipeline`] calls litho and slice.
 
 use super::config::{Limits, ResolvedJob};
-use super::spool::StageError;
+use super::spool::{JobStage, StageError};
 use std::path::{Path, PathBuf};
 
 /// One generation request.
@@ -103,8 +103,9 @@ pub fn write_then_rename(
     let tmp: PathBuf =
         path.with_extension(format!("{}.part", path.extension().and_then(|e| e.to_str()).unwrap_or("out")));
     write(&tmp)?;
-    std::fs::rename(&tmp, path)
-        .map_err(|e| StageError::new("spool", format!("{}: {e}", path.display()), "check the spool's disk"))
+    std::fs::rename(&tmp, path).map_err(|e| {
+        StageError::new(JobStage::Spool, format!("{}: {e}", path.display()), "check the spool's disk")
+    })
 }
 
 /// The real stages: `mesh::io`, `litho::image`, `litho::generate`, `slice`, `preview`.
@@ -163,21 +164,21 @@ fn file_name(path: &Path) -> String {
 }
 
 fn spool_err(path: &Path, e: impl std::fmt::Display) -> StageError {
-    StageError::new("spool", format!("{}: {e}", path.display()), "check the spool's disk")
+    StageError::new(JobStage::Spool, format!("{}: {e}", path.display()), "check the spool's disk")
 }
 
 impl JobPipeline for RealPipeline {
     fn generate(&self, req: &GenerateRequest<'_>) -> Result<(), StageError> {
         let surface = crate::mesh::io::read_mesh(req.surface).map_err(|e| {
             StageError::new(
-                "read-surface",
+                JobStage::ReadSurface,
                 e.to_string(),
                 "export the shade as STL, OBJ or PLY in millimetres",
             )
         })?;
         let image = crate::litho::image::load_gray(req.image, req.limits.max_pixels).map_err(|e| {
             StageError::new(
-                "read-image",
+                JobStage::ReadImage,
                 e.to_string(),
                 "use a PNG, JPEG, WebP, TIFF or BMP photo within limits.max_pixels",
             )
@@ -185,7 +186,7 @@ impl JobPipeline for RealPipeline {
         let params = req.settings.litho_params(req.limits);
         let litho = crate::litho::generate(&surface, &image, &params).map_err(|e| {
             StageError::new(
-                "generate",
+                JobStage::Generate,
                 format!("{}: {e}", req.surface.display()),
                 "the surface must be an open shade (a top and a bottom rim); settings must be in range",
             )
@@ -230,11 +231,15 @@ impl JobPipeline for RealPipeline {
 
     fn fit(&self, stl: &Path, targets: &[SliceTarget]) -> Result<Vec<TargetFit>, StageError> {
         let hint = "scale the shade to the printer's build volume, or fix the mesh problem named";
-        let mut mesh =
-            crate::mesh::io::read_mesh(stl).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+        let mut mesh = crate::mesh::io::read_mesh(stl)
+            .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
         crate::slice::upright::stand_upright(&mut mesh);
         let Some((lo, hi)) = mesh.bounds() else {
-            return Err(StageError::new("slice", format!("{}: the mesh is empty", stl.display()), hint));
+            return Err(StageError::new(
+                JobStage::Slice,
+                format!("{}: the mesh is empty", stl.display()),
+                hint,
+            ));
         };
         // The slicer's plate frame before any turn: mesh (x, −z, y).
         let size = [hi[0] - lo[0], hi[2] - lo[2], hi[1] - lo[1]];
@@ -244,7 +249,7 @@ impl JobPipeline for RealPipeline {
                 let p = self
                     .profiles
                     .printer(&t.profile)
-                    .map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+                    .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
                 let build = [p.display_mm[0], p.display_mm[1], p.z_max_mm];
                 Ok(match crate::slice::plate_fit(size, build) {
                     Ok(turn) => TargetFit::Fits { turn_deg: turn.degrees() },
@@ -275,13 +280,13 @@ impl JobPipeline for RealPipeline {
         let printer = self
             .profiles
             .printer(&target.profile)
-            .map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+            .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
         let material = self
             .profiles
             .material(&target.material)
-            .map_err(|e| StageError::new("slice", e.to_string(), hint))?;
-        let mut mesh =
-            crate::mesh::io::read_mesh(stl).map_err(|e| StageError::new("slice", e.to_string(), hint))?;
+            .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
+        let mut mesh = crate::mesh::io::read_mesh(stl)
+            .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
         // `lampshade.stl` keeps the input's frame; a CAD shade standing on z is printed upright too.
         crate::slice::upright::stand_upright(&mut mesh);
         let thumbnails = std::fs::read(thumbnails_path(stl)).ok().and_then(|b| thumbnails_from_bytes(&b));
@@ -300,7 +305,7 @@ impl JobPipeline for RealPipeline {
                 tmp,
                 |_| Ok(()),
             )
-            .map_err(|e| StageError::new("slice", format!("{}: {e}", stl.display()), hint))?;
+            .map_err(|e| StageError::new(JobStage::Slice, format!("{}: {e}", stl.display()), hint))?;
             summary = Some(s);
             Ok(())
         })?;

@@ -10,7 +10,7 @@ use super::printers::{
     control_channel, Backoff, Control as PrintControl, DriverError, DriverEvent, DriverFactory, ErrorKind,
     JobFile, Outcome, PrinterDriver, Proof, Start,
 };
-use super::spool::{ClaimedJob, Ending, JobState, Spool, SpoolError, StageError, Unfinished};
+use super::spool::{ClaimedJob, Ending, JobStage, JobState, Spool, SpoolError, StageError, Unfinished};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
 use super::watch::{watch_inbox, Scanner};
@@ -176,7 +176,11 @@ impl Farm {
                 }
             }
             JobState::Failed => {
-                let err = job.record.error.clone().unwrap_or_else(|| StageError::new("spool", "failed", ""));
+                let err = job
+                    .record
+                    .error
+                    .clone()
+                    .unwrap_or_else(|| StageError::new(JobStage::Spool, "failed", ""));
                 if let Err(u) = job.finish_failed(&self.spool, err) {
                     self.hold_unfinished(*u);
                 }
@@ -209,7 +213,7 @@ impl Farm {
         tracing::warn!(job = job.id(), "interrupted: {reason}");
         job.record.last_finished_layer = last;
         job.record.error = Some(StageError::new(
-            "print",
+            JobStage::Print,
             reason.clone(),
             format!(
                 "check the printer and plate; to print it again from layer 0, create {}",
@@ -314,7 +318,7 @@ impl Farm {
             Ok(()) if operator::take(&job.dir, Request::Cancel) => self.fail(
                 job,
                 StageError::new(
-                    "cancel",
+                    JobStage::Cancel,
                     "cancelled by the operator before printing",
                     "drop the inputs again to print it",
                 ),
@@ -594,7 +598,7 @@ impl Farm {
                     self.fail(
                         job,
                         StageError::new(
-                            "print",
+                            JobStage::Print,
                             reason,
                             "the sliced file is unreadable: drop the inputs again",
                         ),
@@ -699,7 +703,7 @@ impl Farm {
                     self.fail(
                         job,
                         StageError::new(
-                            "print",
+                            JobStage::Print,
                             reason,
                             "clear the plate; drop the inputs again to print it",
                         ),
@@ -748,7 +752,7 @@ impl Farm {
                         } else {
                             "check the printer, then drop the inputs again".to_string()
                         };
-                        self.fail(job, StageError::new("print", reason, hint));
+                        self.fail(job, StageError::new(JobStage::Print, reason, hint));
                     }
                     // Give a failing printer a moment before it takes the next job.
                     tokio::select! {
@@ -1021,7 +1025,7 @@ impl Farm {
             self.fail(
                 job,
                 StageError::new(
-                    "cancel",
+                    JobStage::Cancel,
                     format!("cancelled by the operator while {state}"),
                     "drop the inputs again to print it",
                 ),
@@ -1165,7 +1169,7 @@ fn prepare_job(
         (job.input(&job.record.inputs.image), job.input(&job.record.inputs.surface))
     else {
         return Err(StageError::new(
-            "pair",
+            JobStage::Pair,
             format!(
                 "job {} lacks {}",
                 job.id(),
@@ -1180,7 +1184,7 @@ fn prepare_job(
     let targets = slice_targets(cfg, &settings);
     if targets.is_empty() {
         return Err(StageError::new(
-            "settings",
+            JobStage::Settings,
             format!(
                 "no configured printer fits (printer {:?}, material {:?})",
                 settings.printer.as_deref().unwrap_or("any"),
@@ -1222,7 +1226,7 @@ fn prepare_job(
     }
     let Some((target, s)) = sliced else {
         return Err(StageError::new(
-            "slice",
+            JobStage::Slice,
             errors.join("; "),
             "scale the shade to fit a configured printer, or fix the mesh problems named",
         ));
@@ -1236,7 +1240,8 @@ fn prepare_job(
 }
 
 fn transition(job: &mut ClaimedJob, s: JobState, note: &str, status: &StatusBoard) -> Result<(), StageError> {
-    job.transition(s, note).map_err(|e| StageError::new("spool", e.to_string(), "check the spool's disk"))?;
+    job.transition(s, note)
+        .map_err(|e| StageError::new(JobStage::Spool, e.to_string(), "check the spool's disk"))?;
     status.job(&job.record);
     Ok(())
 }
@@ -1267,16 +1272,17 @@ fn resolve_settings(job: &ClaimedJob, cfg: &Config) -> Result<ResolvedJob, Stage
     match job.input(&job.record.inputs.settings) {
         None => JobSettings::default()
             .resolve(cfg, Path::new("-"), "")
-            .map_err(|e| StageError::new("settings", e.to_string(), hint)),
+            .map_err(|e| StageError::new(JobStage::Settings, e.to_string(), hint)),
         Some(p) => {
             let bytes = read_capped(&p, cfg.limits.max_settings_bytes, "limits.max_settings_bytes")
-                .map_err(|e| StageError::new("settings", format!("{}: {e}", p.display()), hint))?;
-            let text = String::from_utf8(bytes)
-                .map_err(|_| StageError::new("settings", format!("{}: not UTF-8 text", p.display()), hint))?;
+                .map_err(|e| StageError::new(JobStage::Settings, format!("{}: {e}", p.display()), hint))?;
+            let text = String::from_utf8(bytes).map_err(|_| {
+                StageError::new(JobStage::Settings, format!("{}: not UTF-8 text", p.display()), hint)
+            })?;
             let name = PathBuf::from(p.file_name().unwrap_or_default());
             JobSettings::parse(&name, &text)
                 .and_then(|s| s.resolve(cfg, &name, &text))
-                .map_err(|e| StageError::new("settings", e.to_string(), hint))
+                .map_err(|e| StageError::new(JobStage::Settings, e.to_string(), hint))
         }
     }
 }
@@ -1308,7 +1314,11 @@ fn fitting_targets(targets: &[SliceTarget], fits: &[TargetFit]) -> Result<Vec<Sl
         }
         None => "no configured printer to fit the part to".into(),
     };
-    Err(StageError::new("slice", reason, "scale the shade down or add a larger printer to lampshade.toml"))
+    Err(StageError::new(
+        JobStage::Slice,
+        reason,
+        "scale the shade down or add a larger printer to lampshade.toml",
+    ))
 }
 
 /// Every input a regular file (opened without following links) within its size cap: the scanner
@@ -1320,7 +1330,7 @@ fn check_inputs(job: &ClaimedJob, cfg: &Config) -> Result<(), StageError> {
         let path = job.inputs_dir().join(name);
         let refused = |reason: String| {
             StageError::new(
-                "intake",
+                JobStage::Intake,
                 reason,
                 "drop regular files (not links) within the sizes [limits] allows",
             )

@@ -17,12 +17,68 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use super::config::ResolvedJob;
 
+/// The stage of a job that failed, as `error.json` names it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JobStage {
+    /// `pair`.
+    Pair,
+    /// `intake`.
+    Intake,
+    /// `settings`.
+    Settings,
+    /// `read-surface`.
+    ReadSurface,
+    /// `read-image`.
+    ReadImage,
+    /// `generate`.
+    Generate,
+    /// `slice`.
+    Slice,
+    /// `print`.
+    Print,
+    /// `spool`.
+    Spool,
+    /// `cancel`.
+    Cancel,
+}
+
+impl JobStage {
+    /// The stage's name in `error.json` and the log.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStage::Pair => "pair",
+            JobStage::Intake => "intake",
+            JobStage::Settings => "settings",
+            JobStage::ReadSurface => "read-surface",
+            JobStage::ReadImage => "read-image",
+            JobStage::Generate => "generate",
+            JobStage::Slice => "slice",
+            JobStage::Print => "print",
+            JobStage::Spool => "spool",
+            JobStage::Cancel => "cancel",
+        }
+    }
+}
+
+impl std::fmt::Display for JobStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl PartialEq<&str> for JobStage {
+    fn eq(&self, other: &&str) -> bool {
+        self.as_str() == *other
+    }
+}
+
 /// Why a job stopped: which stage, what went wrong, what to do about it (`error.json`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, thiserror::Error)]
 #[error("{stage}: {reason}")]
 pub struct StageError {
-    /// Stage that failed: pair, settings, read-surface, read-image, generate, slice, print, spool.
-    pub stage: String,
+    /// Stage that failed.
+    pub stage: JobStage,
     /// What went wrong, naming the file.
     pub reason: String,
     /// What the operator can do.
@@ -31,8 +87,8 @@ pub struct StageError {
 
 impl StageError {
     /// A stage error from its parts.
-    pub fn new(stage: &str, reason: impl Into<String>, hint: impl Into<String>) -> Self {
-        Self { stage: stage.into(), reason: reason.into(), hint: hint.into() }
+    pub fn new(stage: JobStage, reason: impl Into<String>, hint: impl Into<String>) -> Self {
+        Self { stage, reason: reason.into(), hint: hint.into() }
     }
 }
 
@@ -225,7 +281,7 @@ pub fn rename_noreplace(from: &Path, to: &Path) -> io::Result<bool> {
 
 /// What the watcher hands over for claiming.
 #[derive(Clone, Debug, PartialEq)]
-pub enum Drop {
+pub enum Dropped {
     /// Loose files sharing a stem: `key` first (its rename decides who owns the job).
     Files {
         /// The stem, as dropped.
@@ -242,11 +298,11 @@ pub enum Drop {
     },
 }
 
-impl Drop {
+impl Dropped {
     /// The stem the job was dropped under.
     pub fn stem(&self) -> &str {
         match self {
-            Drop::Files { stem, .. } | Drop::Folder { stem, .. } => stem,
+            Dropped::Files { stem, .. } | Dropped::Folder { stem, .. } => stem,
         }
     }
 }
@@ -392,7 +448,7 @@ impl Spool {
 
     /// Claim a drop exactly once: make `work/<id>/` with its lock held, then move the inputs in by
     /// renames that cannot clobber. `Ok(None)` when another daemon got there first.
-    pub fn claim(&self, drop: &Drop) -> Result<Option<ClaimedJob>, SpoolError> {
+    pub fn claim(&self, drop: &Dropped) -> Result<Option<ClaimedJob>, SpoolError> {
         let (dir, lock) = loop {
             let n = COUNTER.fetch_add(1, Ordering::Relaxed);
             let secs = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
@@ -417,7 +473,7 @@ impl Spool {
         };
         let mut names = Vec::new();
         match drop {
-            Drop::Files { files, .. } => {
+            Dropped::Files { files, .. } => {
                 fs::create_dir(&inputs_dir).map_err(io_err("creating", &inputs_dir))?;
                 for (k, f) in files.iter().enumerate() {
                     let name = f.file_name().unwrap().to_string_lossy().into_owned();
@@ -432,7 +488,7 @@ impl Spool {
                     }
                 }
             }
-            Drop::Folder { dir: src, .. } => {
+            Dropped::Folder { dir: src, .. } => {
                 if !rename_noreplace(src, &inputs_dir).map_err(io_err("claiming", src))? {
                     abandon(&dir);
                     return Ok(None);
@@ -717,7 +773,7 @@ mod tests {
         let img = touch(&s.inbox.join("Anna.JPG"), "i");
         let stl = touch(&s.inbox.join("anna.stl"), "s");
         let job =
-            s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img.clone(), stl] }).unwrap().unwrap();
+            s.claim(&Dropped::Files { stem: "Anna".into(), files: vec![img.clone(), stl] }).unwrap().unwrap();
         assert!(!img.exists());
         assert_eq!(job.record.inputs.image.as_deref(), Some("Anna.JPG"));
         assert_eq!(job.record.inputs.surface.as_deref(), Some("anna.stl"));
@@ -725,7 +781,7 @@ mod tests {
             serde_json::from_slice(&fs::read(job.dir.join("state.json")).unwrap()).unwrap();
         assert_eq!(on_disk, job.record);
         // A second claim of the same (gone) key file gets nothing and leaves no directory behind.
-        let again = s.claim(&Drop::Files { stem: "Anna".into(), files: vec![img] }).unwrap();
+        let again = s.claim(&Dropped::Files { stem: "Anna".into(), files: vec![img] }).unwrap();
         assert!(again.is_none());
         assert_eq!(fs::read_dir(&s.work).unwrap().count(), 1);
     }
@@ -735,11 +791,11 @@ mod tests {
         let t = tempfile::tempdir().unwrap();
         let s = Spool::open(t.path()).unwrap();
         let n = 40;
-        let drops: Vec<Drop> = (0..n)
+        let drops: Vec<Dropped> = (0..n)
             .map(|i| {
                 let a = touch(&s.inbox.join(format!("j{i}.png")), "i");
                 let b = touch(&s.inbox.join(format!("j{i}.stl")), "s");
-                Drop::Files { stem: format!("j{i}"), files: vec![a, b] }
+                Dropped::Files { stem: format!("j{i}"), files: vec![a, b] }
             })
             .collect();
         let won: Vec<usize> = std::thread::scope(|sc| {
@@ -771,7 +827,7 @@ mod tests {
         let t = tempfile::tempdir().unwrap();
         let s = Spool::open(t.path()).unwrap();
         let a = touch(&s.inbox.join("a.png"), "i");
-        let held = s.claim(&Drop::Files { stem: "a".into(), files: vec![a] }).unwrap().unwrap();
+        let held = s.claim(&Dropped::Files { stem: "a".into(), files: vec![a] }).unwrap().unwrap();
         let id = held.record.id.clone();
         assert!(s.adopt_orphans().unwrap().is_empty(), "a held job is not an orphan");
         drop(held); // what a crash does to the lock
@@ -798,9 +854,9 @@ mod tests {
         let d = s.inbox.join("lamp");
         fs::create_dir(&d).unwrap();
         touch(&d.join("photo.jpg"), "not really a jpeg");
-        let job = s.claim(&Drop::Folder { stem: "lamp".into(), dir: d }).unwrap().unwrap();
+        let job = s.claim(&Dropped::Folder { stem: "lamp".into(), dir: d }).unwrap().unwrap();
         let out = job
-            .finish_failed(&s, StageError::new("read-image", "photo.jpg: not an image", "re-export"))
+            .finish_failed(&s, StageError::new(JobStage::ReadImage, "photo.jpg: not an image", "re-export"))
             .map_err(|u| u.cause)
             .unwrap();
         assert_eq!(fs::read_to_string(out.join("inputs/photo.jpg")).unwrap(), "not really a jpeg");

@@ -86,11 +86,13 @@ mod tests {
         let h = Heartbeats::default();
         h.beat("scan");
         h.beat("printer:a");
-        std::thread::sleep(Duration::from_millis(30));
+        // 5× margins both ways: "printer:a" is 500 ms old against a 100 ms limit, "scan" is checked
+        // at once after its beat and would need a 100 ms stall to look stale.
+        std::thread::sleep(Duration::from_millis(500));
         h.beat("scan");
-        assert_eq!(h.stale(Duration::from_millis(20)), vec!["printer:a".to_string()]);
+        assert_eq!(h.stale(Duration::from_millis(100)), vec!["printer:a".to_string()]);
         h.retire("printer:a");
-        assert!(h.stale(Duration::from_millis(20)).is_empty());
+        assert!(h.stale(Duration::from_millis(100)).is_empty());
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! mtime have not changed for the settle time; files are paired by stem, case-insensitively.
 
 use super::intake::{completeness, Completeness, SizeCaps};
-use super::spool::{Drop, StageError};
+use super::spool::{Dropped, JobStage, StageError};
 use std::collections::{BTreeMap, HashMap};
 use std::fs;
 use std::io;
@@ -67,10 +67,10 @@ enum FileState {
 #[derive(Debug, Default)]
 pub struct ScanResult {
     /// Complete jobs to claim.
-    pub ready: Vec<Drop>,
+    pub ready: Vec<Dropped>,
     /// Drops that cannot become jobs (unpaired after the timeout, ambiguous, links, too large):
     /// claim and fail them.
-    pub rejected: Vec<(Drop, StageError)>,
+    pub rejected: Vec<(Dropped, StageError)>,
     /// Top-level names the farm does not take, each with why ("notes.txt: not an image, …").
     pub ignored: Vec<String>,
     /// When to look again even without an event (a file about to settle, a pair about to time out).
@@ -285,12 +285,12 @@ impl Scanner {
         let mut still_waiting = HashMap::new();
         for (key, g) in groups {
             let drop = match &g.folder {
-                Some(dir) => Drop::Folder { stem: g.display.clone(), dir: dir.clone() },
+                Some(dir) => Dropped::Folder { stem: g.display.clone(), dir: dir.clone() },
                 None => {
                     // The image first: it is the key file whose rename decides who owns the job.
                     let mut files = g.files.clone();
                     files.sort_by_key(|f| (f.1 != FileKind::Image, f.1 != FileKind::Surface));
-                    Drop::Files { stem: g.display.clone(), files: of_all(&files) }
+                    Dropped::Files { stem: g.display.clone(), files: of_all(&files) }
                 }
             };
             if !g.all_stable {
@@ -301,7 +301,7 @@ impl Scanner {
             }
             if !g.refused.is_empty() {
                 let err = StageError::new(
-                    "intake",
+                    JobStage::Intake,
                     g.refused.join("; "),
                     "drop regular files (not links) within the sizes [limits] allows; the inputs are kept",
                 );
@@ -325,7 +325,7 @@ impl Scanner {
             };
             if images.len() > 1 || surfaces.len() > 1 || settings.len() > 1 {
                 let err = StageError::new(
-                    "pair",
+                    JobStage::Pair,
                     format!(
                         "{what} has more than one image, surface or settings file: {}",
                         names(&of_all(&g.files))
@@ -351,7 +351,7 @@ impl Scanner {
                     _ => "a surface (STL/OBJ/PLY)",
                 };
                 let err = StageError::new(
-                    "pair",
+                    JobStage::Pair,
                     format!(
                         "{what} ({}) is missing {missing} after waiting {:.0} s",
                         names(&of_all(&g.files)),
@@ -459,7 +459,7 @@ mod tests {
         assert!(s.scan(d, t0 + Duration::from_millis(800)).unwrap().ready.is_empty());
         let r = s.scan(d, t0 + Duration::from_millis(950)).unwrap();
         assert_eq!(r.ready.len(), 1);
-        let Drop::Files { stem, files } = &r.ready[0] else { panic!() };
+        let Dropped::Files { stem, files } = &r.ready[0] else { panic!() };
         assert_eq!(stem, "Anna");
         assert_eq!(files[0].file_name().unwrap(), "Anna.JPG", "the image is the key file");
         assert_eq!(files.len(), 2);
@@ -499,7 +499,7 @@ mod tests {
         let t0 = Instant::now();
         assert!(s.scan(d, t0).unwrap().ready.is_empty());
         let r = s.scan(d, t0 + Duration::from_millis(600)).unwrap();
-        assert_eq!(r.ready, vec![Drop::Folder { stem: "Lamp".into(), dir: job.clone() }]);
+        assert_eq!(r.ready, vec![Dropped::Folder { stem: "Lamp".into(), dir: job.clone() }]);
         // Two images in one folder is ambiguous: rejected with both names.
         fs::write(job.join("other.png"), "i").unwrap();
         let _ = s.scan(d, t0 + Duration::from_millis(700)).unwrap();

@@ -10,7 +10,6 @@ pub mod chitu;
 pub mod direct;
 pub mod driver;
 pub mod gcode;
-pub mod job;
 pub mod journal;
 pub mod lampshade;
 pub mod link;

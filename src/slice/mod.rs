@@ -13,9 +13,9 @@ pub mod section;
 pub mod thumbnail;
 pub mod upright;
 
+use crate::job::PrintLayer;
 use crate::litho::StageTime;
 use crate::mesh::TriMesh;
-use crate::printer::job::PrintLayer;
 use format::goo::{GooHeader, RleEncoder};
 use profile::{Material, PrinterProfile};
 use raster::{Quantiser, Rasteriser};
@@ -76,9 +76,21 @@ pub enum SliceError {
     /// The mesh file could not be read.
     #[error(transparent)]
     Read(#[from] crate::mesh::io::MeshIoError),
-    /// The layer sink failed (e.g. writing the printer file).
+    /// The printer file could not be written.
     #[error(transparent)]
-    Sink(#[from] anyhow::Error),
+    Goo(#[from] format::goo::GooError),
+    /// The caller's layer sink failed.
+    #[error("{0}")]
+    Sink(SinkError),
+}
+
+/// A layer sink's failure: whatever the caller's error was (the slicer only passes it on).
+pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
+
+impl From<SinkError> for SliceError {
+    fn from(e: SinkError) -> Self {
+        SliceError::Sink(e)
+    }
 }
 
 fn overflow_text(o: &[f64; 3]) -> String {
@@ -343,7 +355,7 @@ pub fn slice_mesh(
     printer: &PrinterProfile,
     material: &Material,
     opts: &SliceOptions,
-    mut sink: impl FnMut(SlicedLayer) -> anyhow::Result<()>,
+    mut sink: impl FnMut(SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<SliceSummary, SliceError> {
     slice_layers(mesh, printer, material, opts, |l| sink(l).map(|()| None))
 }
@@ -354,7 +366,7 @@ pub fn slice_mesh_borrowed(
     printer: &PrinterProfile,
     material: &Material,
     opts: &SliceOptions,
-    mut sink: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+    mut sink: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<SliceSummary, SliceError> {
     slice_layers(mesh, printer, material, opts, |l| {
         sink(&l)?;
@@ -368,7 +380,7 @@ fn slice_layers(
     printer: &PrinterProfile,
     material: &Material,
     opts: &SliceOptions,
-    mut sink: impl FnMut(SlicedLayer) -> anyhow::Result<Option<Vec<u8>>>,
+    mut sink: impl FnMut(SlicedLayer) -> Result<Option<Vec<u8>>, SinkError>,
 ) -> Result<SliceSummary, SliceError> {
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     if !(h.is_finite() && (0.005..=0.5).contains(&h)) {
@@ -525,7 +537,7 @@ pub fn slice_to_goo(
     opts: &SliceOptions,
     thumbnails: Option<GooThumbnails>,
     out: &std::path::Path,
-    also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+    also: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<SliceSummary, SliceError> {
     slice_to_goo_timed(mesh, printer, material_key, material, opts, thumbnails, out, also).map(|(s, _)| s)
 }
@@ -541,7 +553,7 @@ pub fn slice_to_goo_timed(
     opts: &SliceOptions,
     thumbnails: Option<GooThumbnails>,
     out: &std::path::Path,
-    mut also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+    mut also: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<(SliceSummary, Vec<StageTime>), SliceError> {
     use format::goo::{file_time_now, GooWriter, BIG_PREVIEW, SMALL_PREVIEW};
     use std::time::Instant;
@@ -563,7 +575,7 @@ pub fn slice_to_goo_timed(
         h
     };
     // The previews go in with the final header, so they are rendered while the layers are made.
-    let mut writer = GooWriter::create(out, header(None, given.as_ref())).map_err(anyhow::Error::from)?;
+    let mut writer = GooWriter::create(out, header(None, given.as_ref()))?;
     let started = Instant::now();
     let (summary, previews, preview_s) = std::thread::scope(|scope| {
         let previews = scope.spawn(|| {
@@ -580,7 +592,7 @@ pub fn slice_to_goo_timed(
     })?;
     let slice_s = started.elapsed().as_secs_f64();
     let t = Instant::now();
-    writer.finish(header(Some(&summary), Some(&previews))).map_err(anyhow::Error::from)?;
+    writer.finish(header(Some(&summary), Some(&previews)))?;
     let times = [("previews", preview_s), ("slice", slice_s), ("finish", t.elapsed().as_secs_f64())]
         .map(|(stage, seconds)| StageTime { stage: stage.into(), seconds })
         .to_vec();
@@ -699,7 +711,9 @@ mod tests {
         let mut seen = 0;
         let e = slice_mesh(&mesh, &small_printer(), &m, &SliceOptions::default(), |l| {
             seen += 1;
-            anyhow::ensure!(l.layer.index < 40, "disk full at layer {}", l.layer.index);
+            if l.layer.index >= 40 {
+                return Err(format!("disk full at layer {}", l.layer.index).into());
+            }
             Ok(())
         })
         .unwrap_err();

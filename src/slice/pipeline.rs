@@ -47,7 +47,7 @@ pub struct SliceRun {
 /// layer to `also` too (layer images, a printer link). The previews are rendered alongside the slice.
 pub fn slice_file(
     job: &SliceFile,
-    also: impl FnMut(&SlicedLayer) -> anyhow::Result<()>,
+    also: impl FnMut(&SlicedLayer) -> Result<(), super::SinkError>,
 ) -> Result<SliceRun, SliceError> {
     let mut stages = Vec::new();
     let mut clock = Instant::now();

@@ -3,9 +3,9 @@
 
 use super::session::{ConnectOptions, ControlCmd, ControlReceiver, EventSender, HostError, PrintEvent};
 use super::tracker::Tracker;
-use crate::printer::job::PrintLayer;
+use crate::job::PrintLayer;
 use crate::printer::lampshade::protocol::{
-    encode_frame, numbered_line, Capabilities, LayerAnnounce, PrinterMsg, PrinterStatus, FRAME_ABORT,
+    encode_frame, numbered_line, Capabilities, LayerAnnounce, PrinterMsg, StatusReply, FRAME_ABORT,
     FRAME_DATA, FRAME_HEADER_LEN, FRAME_TRAILER_LEN, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
 };
 use crate::printer::link::{self, LinkEvent, SerialLink};
@@ -273,7 +273,7 @@ impl Conn {
         &mut self,
         tr: &mut Tracker,
         opts: &ConnectOptions,
-    ) -> Result<PrinterStatus, HostError> {
+    ) -> Result<StatusReply, HostError> {
         let r = self.command("M6003", tr, opts).await?;
         r.lines
             .iter()

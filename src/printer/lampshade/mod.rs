@@ -87,7 +87,7 @@ impl LampshadeDriver {
             session.status().await
         }
         .map_err(|e| self.err(ErrorKind::Connect, e))?;
-        if st.job.as_deref() != Some(print_id) || st.state != "paused" {
+        if st.job.as_deref() != Some(print_id) || st.state != protocol::BoardState::Paused {
             return Ok(());
         }
         let session = self.session().await?;

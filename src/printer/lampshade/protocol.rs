@@ -181,13 +181,70 @@ impl Capabilities {
     }
 }
 
+/// What the board is doing with the job it holds, as its `status:` line says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BoardState {
+    /// No job.
+    Idle,
+    /// Exposing layers.
+    Printing,
+    /// Paused by the host (`M6005`).
+    Paused,
+    /// Stopped for a physical reason; goes on when cleared.
+    Fault,
+    /// Every layer exposed.
+    Finished,
+    /// Cancelled (`M6007`).
+    Cancelled,
+}
+
+impl BoardState {
+    /// The word on the `status:` line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BoardState::Idle => "idle",
+            BoardState::Printing => "printing",
+            BoardState::Paused => "paused",
+            BoardState::Fault => "fault",
+            BoardState::Finished => "finished",
+            BoardState::Cancelled => "cancelled",
+        }
+    }
+
+    /// The state a `status:` line's word names, `None` for a word the protocol does not have.
+    pub fn parse(word: &str) -> Option<BoardState> {
+        [
+            BoardState::Idle,
+            BoardState::Printing,
+            BoardState::Paused,
+            BoardState::Fault,
+            BoardState::Finished,
+            BoardState::Cancelled,
+        ]
+        .into_iter()
+        .find(|s| s.as_str() == word)
+    }
+}
+
+impl std::fmt::Display for BoardState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl PartialEq<&str> for BoardState {
+    fn eq(&self, word: &&str) -> bool {
+        self.as_str() == *word
+    }
+}
+
 /// The printer's job state (reply to `M6003`).
 #[derive(Debug, Clone, PartialEq)]
-pub struct PrinterStatus {
+pub struct StatusReply {
     /// Id of the job the printer holds, if any.
     pub job: Option<String>,
-    /// `idle`, `printing`, `paused`, `fault`, `finished`, `cancelled`.
-    pub state: String,
+    /// What the board is doing with it.
+    pub state: BoardState,
     /// Number of layers in the job.
     pub layers: u32,
     /// Last layer fully executed (exposed and lifted).
@@ -198,7 +255,7 @@ pub struct PrinterStatus {
     pub free: u32,
 }
 
-impl PrinterStatus {
+impl StatusReply {
     /// The `status:` line.
     pub fn to_line(&self) -> String {
         let opt = |v: Option<u32>| v.map_or("-".to_string(), |v| v.to_string());
@@ -220,9 +277,9 @@ impl PrinterStatus {
             rest.split_ascii_whitespace().find_map(|w| w.strip_prefix(key).and_then(|v| v.strip_prefix('=')))
         };
         let opt = |v: &str| if v == "-" { None } else { Some(v.to_string()) };
-        Some(PrinterStatus {
+        Some(StatusReply {
             job: opt(kv("job")?),
-            state: kv("state")?.to_string(),
+            state: BoardState::parse(kv("state")?)?,
             layers: kv("layers")?.parse().ok()?,
             last_finished: opt(kv("last")?).map(|v| v.parse()).transpose().ok()?,
             next: kv("next")?.parse().ok()?,
@@ -253,7 +310,7 @@ pub enum PrinterMsg {
     /// `cap: …`.
     Caps(Capabilities),
     /// `status: …`.
-    Status(PrinterStatus),
+    Status(StatusReply),
     /// `ack <seq> <have>`: frame seq arrived intact; the first `have` bytes of the layer are complete.
     Ack {
         /// Sequence id of the acknowledged frame.
@@ -324,7 +381,7 @@ impl PrinterMsg {
             }
         }
         if line.starts_with("status:") {
-            if let Some(s) = PrinterStatus::parse(line) {
+            if let Some(s) = StatusReply::parse(line) {
                 return PrinterMsg::Status(s);
             }
         }
@@ -733,9 +790,9 @@ mod tests {
         let square = caps.to_line().replace("pitch_um=19x24", "pitch_um=50");
         let PrinterMsg::Caps(sq) = PrinterMsg::parse(&square) else { panic!("{square}") };
         assert_eq!(sq.pitch_um, (50.0, 50.0));
-        let st = PrinterStatus {
+        let st = StatusReply {
             job: Some("j1".into()),
-            state: "printing".into(),
+            state: BoardState::Printing,
             layers: 9,
             last_finished: None,
             next: 3,

@@ -2,7 +2,7 @@
 //! survive line faults, and report progress.
 //!
 //! ```no_run
-//! # async fn demo(job: Box<dyn lampshade::printer::job::LayerSource>) -> anyhow::Result<()> {
+//! # async fn demo(job: Box<dyn lampshade::job::LayerSource>) -> anyhow::Result<()> {
 //! use lampshade::printer::lampshade::session::*;
 //! let mut session = PrintSession::connect("/tmp/printer0", 115200, ConnectOptions::default()).await?;
 //! let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel();
@@ -13,9 +13,10 @@
 
 use super::connection::Conn;
 use super::tracker::Tracker;
-use crate::printer::job::{LayerSource, PrintLayer};
+use crate::job::{LayerSource, PrintLayer};
 use crate::printer::lampshade::protocol::{
-    Capabilities, PrinterStatus, FRAME_HEADER_LEN, FRAME_TRAILER_LEN, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
+    BoardState, Capabilities, StatusReply, FRAME_HEADER_LEN, FRAME_TRAILER_LEN, MAX_FRAME_PAYLOAD,
+    PROTOCOL_VERSION,
 };
 use crate::printer::link::OpenError;
 use std::time::Duration;
@@ -308,7 +309,7 @@ impl PrintSession {
     }
 
     /// Ask the printer which job it holds and which layer it last finished (daemon restart).
-    pub async fn status(&mut self) -> Result<PrinterStatus, HostError> {
+    pub async fn status(&mut self) -> Result<StatusReply, HostError> {
         let mut tr = Tracker::detached();
         self.conn.status(&mut tr, &self.opts).await
     }
@@ -353,7 +354,7 @@ impl PrintSession {
                 if st.job.as_deref() != Some(job_id.as_str()) || st.layers != total {
                     return Err(HostError::ResumeRefused { job: job_id, printer: st.to_line() });
                 }
-                if matches!(st.state.as_str(), "cancelled") {
+                if st.state == BoardState::Cancelled {
                     return Err(HostError::ResumeRefused { job: job_id, printer: st.to_line() });
                 }
                 tr.sync(&st, slots);
@@ -498,7 +499,7 @@ impl PrintSession {
             let can_send = !paused && tr.fault.is_none() && tr.next_to_send < tr.total && in_printer < slots;
             if can_send {
                 let index = tr.next_to_send;
-                let layer = job.layer(index).map_err(|e| HostError::Job(format!("layer {index}: {e:#}")))?;
+                let layer = job.layer(index).map_err(|e| HostError::Job(e.to_string()))?;
                 if layer.index != index {
                     return Err(HostError::Job(format!(
                         "asked for layer {index}, got layer {}",
@@ -540,7 +541,7 @@ impl PrintSession {
             if tr.fault.is_some() && !paused && idle_since.elapsed() > Duration::from_secs(1) {
                 let st = self.conn.status(tr, &self.opts).await?;
                 idle_since = Instant::now();
-                if st.state == "printing" {
+                if st.state == BoardState::Printing {
                     tr.fault = None;
                     tr.sync(&st, slots);
                     tr.emit(PrintEvent::Resumed);
@@ -567,7 +568,7 @@ pub(super) fn link_check(
     let (mut bytes, mut wire, mut secs, mut worst) = (0f64, 0f64, 0f64, 0f64);
     for s in 0..samples {
         let i = (s as u64 * total as u64 / samples as u64) as u32;
-        let l = job.layer(i).map_err(|e| HostError::Job(format!("layer {i}: {e:#}")))?;
+        let l = job.layer(i).map_err(|e| HostError::Job(e.to_string()))?;
         let d = layer_seconds(&l).max(0.05);
         let m = l.mask.len() as f64;
         bytes += m;

@@ -2,7 +2,7 @@
 //! and finished, faults, reboots, and the ETA from the printer's own layer times.
 
 use super::session::{ControlCmd, EventSender, PrintEvent, Progress};
-use crate::printer::lampshade::protocol::{PrinterMsg, PrinterStatus};
+use crate::printer::lampshade::protocol::{BoardState, PrinterMsg, StatusReply};
 use std::collections::VecDeque;
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -107,16 +107,16 @@ impl Tracker {
         Some(Duration::from_secs_f64((left * rate).max(0.0)))
     }
 
-    pub(super) fn sync(&mut self, st: &PrinterStatus, slots: u32) {
+    pub(super) fn sync(&mut self, st: &StatusReply, slots: u32) {
         self.next_to_send = st.next;
         self.last_finished = st.last_finished;
         // Stored layers not yet started occupy slots.
         let stored = slots.saturating_sub(st.free);
         self.started = st.next.saturating_sub(stored);
-        if st.state == "fault" && self.fault.is_none() {
+        if st.state == BoardState::Fault && self.fault.is_none() {
             self.fault = Some("printer reports a fault".into());
         }
-        if st.state == "finished" {
+        if st.state == BoardState::Finished {
             self.job_done = true;
         }
     }

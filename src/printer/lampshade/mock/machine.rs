@@ -4,8 +4,8 @@
 use super::{GcodeEntry, MockOptions, MockStats};
 use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::protocol::{
-    parse_command_line, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce, ParsedLine,
-    PrinterStatus, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
+    parse_command_line, BoardState, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce,
+    ParsedLine, StatusReply, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
 };
 use crate::printer::pty::Pty;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
@@ -22,34 +22,13 @@ struct StoredLayer {
     crc: u32,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum JobState {
-    Printing,
-    Paused,
-    Fault,
-    Finished,
-    Cancelled,
-}
-
-impl JobState {
-    fn name(self) -> &'static str {
-        match self {
-            JobState::Printing => "printing",
-            JobState::Paused => "paused",
-            JobState::Fault => "fault",
-            JobState::Finished => "finished",
-            JobState::Cancelled => "cancelled",
-        }
-    }
-}
-
 struct Job {
     id: String,
     layers: u32,
     next_rx: u32,
     last_finished: Option<u32>,
     slots: VecDeque<StoredLayer>,
-    state: JobState,
+    state: BoardState,
 }
 
 struct Rx {
@@ -189,8 +168,8 @@ impl Machine {
             }
             if self.fault_clears_at.is_some_and(|t| Instant::now() >= t) {
                 self.fault_clears_at = None;
-                if let Some(j) = self.job.as_mut().filter(|j| j.state == JobState::Fault) {
-                    j.state = JobState::Printing;
+                if let Some(j) = self.job.as_mut().filter(|j| j.state == BoardState::Fault) {
+                    j.state = BoardState::Printing;
                     self.say("echo:fault cleared at the printer");
                 }
             }
@@ -408,19 +387,19 @@ impl Machine {
         }
     }
 
-    fn status(&self) -> PrinterStatus {
+    fn status(&self) -> StatusReply {
         match &self.job {
-            Some(j) => PrinterStatus {
+            Some(j) => StatusReply {
                 job: Some(j.id.clone()),
-                state: j.state.name().into(),
+                state: j.state,
                 layers: j.layers,
                 last_finished: j.last_finished,
                 next: j.next_rx,
                 free: self.o.slots - j.slots.len() as u32,
             },
-            None => PrinterStatus {
+            None => StatusReply {
                 job: None,
-                state: "idle".into(),
+                state: BoardState::Idle,
                 layers: 0,
                 last_finished: None,
                 next: 0,
@@ -476,7 +455,7 @@ impl Machine {
             return Err("M6000 L0: a job needs at least one layer".into());
         }
         if let Some(j) = &self.job {
-            let active = matches!(j.state, JobState::Printing | JobState::Paused | JobState::Fault);
+            let active = matches!(j.state, BoardState::Printing | BoardState::Paused | BoardState::Fault);
             let untouched = j.next_rx == 0 && j.last_finished.is_none();
             if active && !(j.id == id && untouched) {
                 return Err(format!(
@@ -493,7 +472,7 @@ impl Machine {
             next_rx: 0,
             last_finished: None,
             slots: VecDeque::new(),
-            state: JobState::Printing,
+            state: BoardState::Printing,
         });
         self.starving_since = None;
         Ok(())
@@ -504,8 +483,8 @@ impl Machine {
         let slots = self.o.slots as usize;
         let max_payload = self.o.max_payload;
         let j = self.job.as_mut().ok_or("no job: send M6000 first")?;
-        if matches!(j.state, JobState::Finished | JobState::Cancelled) {
-            return Err(format!("job {} is {}", j.id, j.state.name()));
+        if matches!(j.state, BoardState::Finished | BoardState::Cancelled) {
+            return Err(format!("job {} is {}", j.id, j.state));
         }
         if ann.index < j.next_rx {
             return Err(format!("layer {} already stored; next is {}", ann.index, j.next_rx));
@@ -545,18 +524,18 @@ impl Machine {
         let j = self.job.as_mut().ok_or("no job")?;
         match code {
             "M6005" => {
-                if j.state == JobState::Printing {
-                    j.state = JobState::Paused;
+                if j.state == BoardState::Printing {
+                    j.state = BoardState::Paused;
                 }
             }
             "M6006" => {
-                if matches!(j.state, JobState::Paused | JobState::Fault) {
-                    j.state = JobState::Printing;
+                if matches!(j.state, BoardState::Paused | BoardState::Fault) {
+                    j.state = BoardState::Printing;
                 }
             }
             _ => {
-                if matches!(j.state, JobState::Printing | JobState::Paused | JobState::Fault) {
-                    j.state = JobState::Cancelled;
+                if matches!(j.state, BoardState::Printing | BoardState::Paused | BoardState::Fault) {
+                    j.state = BoardState::Cancelled;
                     j.slots.clear();
                     // Stop at once: the layer exposing now is abandoned (not journaled if unexposed).
                     self.exec = None;
@@ -662,7 +641,7 @@ impl Machine {
                 continue;
             }
             let Some(j) = &mut self.job else { return };
-            if j.state != JobState::Printing {
+            if j.state != BoardState::Printing {
                 self.starving_since = None;
                 return;
             }
@@ -713,7 +692,7 @@ impl Machine {
         let free = slots - j.slots.len() as u32 - u32::from(self.rx.is_some());
         let done = index + 1 >= j.layers;
         if done {
-            j.state = JobState::Finished;
+            j.state = BoardState::Finished;
         }
         let id = j.id.clone();
         self.say(&format!("layer_done {index} free={free}"));
@@ -724,8 +703,8 @@ impl Machine {
         if f.error_at == Some(index) && !self.faults_fired.2 {
             self.faults_fired.2 = true;
             if let Some(j) = &mut self.job {
-                if j.state == JobState::Printing {
-                    j.state = JobState::Fault;
+                if j.state == BoardState::Printing {
+                    j.state = BoardState::Fault;
                 }
             }
             self.say("Error:fault resin low");

@@ -1,4 +1,6 @@
-//! What the host streams: a job as a sequence of layers with their exposure and motion.
+//! A print job as a sequence of layers with their exposure and motion: what the slicer makes and
+//! the printer streams. Neutral ground between [`crate::slice`] and [`crate::printer`], so neither
+//! imports the other's types for it.
 
 /// One layer as the printer executes it.
 #[derive(Clone, Debug, PartialEq)]
@@ -28,7 +30,17 @@ pub trait LayerSource: Send {
     /// Number of layers in the job.
     fn layer_count(&self) -> u32;
     /// Layer `index` (0-based).
-    fn layer(&mut self, index: u32) -> anyhow::Result<PrintLayer>;
+    fn layer(&mut self, index: u32) -> Result<PrintLayer, LayerError>;
+}
+
+/// A layer a [`LayerSource`] could not give.
+#[derive(Debug, thiserror::Error)]
+#[error("layer {index}: {reason}")]
+pub struct LayerError {
+    /// The layer asked for.
+    pub index: u32,
+    /// Why it could not be read, naming the file where there is one.
+    pub reason: String,
 }
 
 /// A job held in memory (tests, small jobs).
@@ -36,7 +48,7 @@ impl LayerSource for Vec<PrintLayer> {
     fn layer_count(&self) -> u32 {
         self.len() as u32
     }
-    fn layer(&mut self, index: u32) -> anyhow::Result<PrintLayer> {
-        self.get(index as usize).cloned().ok_or_else(|| anyhow::anyhow!("no layer {index}"))
+    fn layer(&mut self, index: u32) -> Result<PrintLayer, LayerError> {
+        self.get(index as usize).cloned().ok_or(LayerError { index, reason: "no such layer".into() })
     }
 }
