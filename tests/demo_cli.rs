@@ -2,16 +2,13 @@
 //! on the mock printer, every layer of the sliced file executed exactly once, outputs where it says.
 
 use std::path::Path;
-use std::process::Command;
+
+mod common;
 
 #[test]
 fn demo_prints_the_sample_end_to_end_and_shows_its_outputs() {
     let d = tempfile::tempdir().unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_lampshade"))
-        .args(["demo", "--timeout", "240", "--dir"])
-        .arg(d.path())
-        .output()
-        .unwrap();
+    let o = common::lampshade().args(["demo", "--timeout", "240", "--dir"]).arg(d.path()).output().unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "demo failed\nstdout:\n{stdout}\nstderr:\n{stderr}");

@@ -3,8 +3,10 @@
 
 use lampshade::farm::spool::{read_records, StageError};
 use std::fs;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
+
+mod common;
 
 /// A child process killed when dropped.
 struct Proc(Child);
@@ -44,7 +46,7 @@ fn a_shade_too_tall_for_every_printer_fails_naming_the_overflow_of_the_largest()
     fs::create_dir_all(&inbox).unwrap();
 
     let mut daemon = Proc(
-        Command::new(env!("CARGO_BIN_EXE_lampshade"))
+        common::lampshade()
             .args(["daemon", "--config"])
             .arg(&cfg_path)
             .env_remove("NOTIFY_SOCKET")

@@ -7,6 +7,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
 fn config(root: &Path, extra: &str) -> String {
     format!(
         "stop_timeout_secs = 5\n{extra}\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n[status]\nfile = {:?}\nsocket = {:?}\n",
@@ -40,7 +42,7 @@ fn daemon_speaks_sd_notify_reloads_and_stops_on_sigterm() {
     let sock_path = t.path().join("notify.sock");
     let sock = UnixDatagram::bind(&sock_path).unwrap();
     sock.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_lampshade"))
+    let mut child = common::lampshade()
         .args(["daemon", "--config"])
         .arg(&cfg)
         .env("NOTIFY_SOCKET", &sock_path)
@@ -54,11 +56,7 @@ fn daemon_speaks_sd_notify_reloads_and_stops_on_sigterm() {
     assert!(wait_msg(&sock, "WATCHDOG=1", 3, &mut seen), "no WATCHDOG=1: {seen:?}");
 
     // `lampshade status` reads the live socket.
-    let out = Command::new(env!("CARGO_BIN_EXE_lampshade"))
-        .args(["status", "--json", "--config"])
-        .arg(&cfg)
-        .output()
-        .unwrap();
+    let out = common::lampshade().args(["status", "--json", "--config"]).arg(&cfg).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let st: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(st["pid"].as_u64(), Some(child.id() as u64));
@@ -70,7 +68,7 @@ fn daemon_speaks_sd_notify_reloads_and_stops_on_sigterm() {
         .unwrap();
     let t0 = Instant::now();
     loop {
-        let out = Command::new(env!("CARGO_BIN_EXE_lampshade"))
+        let out = common::lampshade()
             .args(["status", "--json", "--socket"])
             .arg(root.join("status.sock"))
             .output()
@@ -104,11 +102,7 @@ fn bad_config_is_refused_at_start_with_line_and_column() {
     let t = tempfile::tempdir().unwrap();
     let cfg = t.path().join("l.toml");
     std::fs::write(&cfg, "[spool]\nroot = \"/tmp/x\"\nsettle_secs = \"soon\"\n").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_lampshade"))
-        .args(["daemon", "--config"])
-        .arg(&cfg)
-        .output()
-        .unwrap();
+    let out = common::lampshade().args(["daemon", "--config"]).arg(&cfg).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("l.toml:3:15"), "{err}");
@@ -174,7 +168,7 @@ fn unit_file_is_hardened_and_verifies() {
     // Verify checks that ExecStart exists: point it at the binary under test.
     let t = tempfile::tempdir().unwrap();
     let p = t.path().join("lampshade.service");
-    std::fs::write(&p, unit.replace("/usr/local/bin/lampshade", env!("CARGO_BIN_EXE_lampshade"))).unwrap();
+    std::fs::write(&p, unit.replace("/usr/local/bin/lampshade", common::BIN)).unwrap();
     let out = Command::new("systemd-analyze").arg("verify").arg(&p).output().unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success() && text.trim().is_empty(), "systemd-analyze verify: {text}");

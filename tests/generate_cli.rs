@@ -4,18 +4,13 @@
 use lampshade::mesh::{io, shapes, TriMesh};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_lampshade"))
-}
+mod common;
+use common::{lampshade, run};
 
 fn asset(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join(name)
-}
-
-fn run(args: &[&std::ffi::OsStr]) -> Output {
-    bin().args(args).output().expect("run lampshade")
 }
 
 fn stderr(o: &Output) -> String {
@@ -210,7 +205,7 @@ fn bad_settings_are_refused_before_reading() {
             out.clone().into(),
         ];
         a.extend(extra.iter().map(|x| x.into()));
-        bin().args(a).output().unwrap()
+        lampshade().args(a).output().unwrap()
     };
     for (extra, needle) in [
         (&["--tmin", "3", "--tmax", "2"][..], "--tmin"),
@@ -224,7 +219,7 @@ fn bad_settings_are_refused_before_reading() {
         assert!(!o.status.success() && e.contains(needle) && !e.contains("panicked"), "{extra:?}: {e}");
     }
     // The output may not overwrite an input.
-    let o = bin()
+    let o = lampshade()
         .args(["generate", "--surface"])
         .arg(&s)
         .arg("--image")
@@ -242,7 +237,7 @@ fn surface_writes_each_shape_and_the_z_axis_variant() {
     let d = tempfile::tempdir().unwrap();
     for shape in ["cylinder", "cone", "sphere", "vase", "freeform"] {
         let p = d.path().join(format!("{shape}.stl"));
-        let o = bin()
+        let o = lampshade()
             .args([
                 "surface",
                 "--shape",
@@ -267,7 +262,7 @@ fn surface_writes_each_shape_and_the_z_axis_variant() {
         assert!((hi[1] - lo[1] - 60.0).abs() < 1e-3, "{shape}: height along y {}", hi[1] - lo[1]);
     }
     let p = d.path().join("profile.stl");
-    let o = bin()
+    let o = lampshade()
         .args([
             "surface",
             "--shape",
@@ -287,7 +282,7 @@ fn surface_writes_each_shape_and_the_z_axis_variant() {
     let (lo, hi) = io::read_mesh(&p).unwrap().bounds().unwrap();
     assert!((hi[2] - lo[2] - 100.0).abs() < 1e-3 && lo[2].abs() < 1e-3, "axis z: {lo:?} {hi:?}");
     // A bad profile is an error, not a panic.
-    let o = bin()
+    let o = lampshade()
         .args(["surface", "--shape", "profile", "--profile", "40,0"])
         .arg("--out")
         .arg(&p)
@@ -317,7 +312,7 @@ fn edge_uses(m: &TriMesh) -> HashMap<[u32; 2], (u32, u32)> {
 fn surface_then_generate_makes_a_closed_lampshade() {
     let d = tempfile::tempdir().unwrap();
     let shade = d.path().join("shade.stl");
-    let o = bin()
+    let o = lampshade()
         .args([
             "surface",
             "--shape",
@@ -338,7 +333,7 @@ fn surface_then_generate_makes_a_closed_lampshade() {
     assert!(o.status.success(), "{}", stderr(&o));
     let out = d.path().join("lampshade.stl");
     let report = d.path().join("report.json");
-    let o = bin()
+    let o = lampshade()
         .arg("generate")
         .arg("--surface")
         .arg(&shade)
@@ -376,7 +371,7 @@ fn coarse_cad_surface_is_refined_to_the_spacing() {
     let shade = d.path().join("cad.stl");
     io::write_stl(&shade, &shapes::cylinder(30.0, 45.0, 24, 1)).unwrap();
     let out = d.path().join("lampshade.stl");
-    let o = bin()
+    let o = lampshade()
         .arg("generate")
         .arg("--surface")
         .arg(&shade)
@@ -401,7 +396,7 @@ fn preview_sheet_and_score_come_with_generate() {
     let out = d.path().join("lampshade.stl");
     let report = d.path().join("report.json");
     let preview = d.path().join("preview.png");
-    let o = bin()
+    let o = lampshade()
         .arg("generate")
         .arg("--surface")
         .arg(&shade)
@@ -433,7 +428,7 @@ fn preview_sheet_and_score_come_with_generate() {
 fn conformal_flattening_is_chosen_reported_and_keeps_angles_on_a_vase() {
     let d = tempfile::tempdir().unwrap();
     let shade = d.path().join("vase.stl");
-    let o = bin()
+    let o = lampshade()
         .args(["surface", "--shape", "vase", "--radius", "40", "--height", "100", "--segments", "96"])
         .args(["--rows", "30", "--out"])
         .arg(&shade)
@@ -443,7 +438,7 @@ fn conformal_flattening_is_chosen_reported_and_keeps_angles_on_a_vase() {
     let sigma = |flatten: &str| {
         let (out, report) =
             (d.path().join(format!("{flatten}.stl")), d.path().join(format!("{flatten}.json")));
-        let o = bin()
+        let o = lampshade()
             .arg("generate")
             .arg("--surface")
             .arg(&shade)
@@ -468,6 +463,6 @@ fn conformal_flattening_is_chosen_reported_and_keeps_angles_on_a_vase() {
         conformal < 1.05 && conformal - 1.0 < (paper - 1.0) / 3.0,
         "σ1/σ2 paper {paper}, conformal {conformal}"
     );
-    let o = bin().args(["generate", "--flatten", "sideways"]).output().unwrap();
+    let o = lampshade().args(["generate", "--flatten", "sideways"]).output().unwrap();
     assert!(!o.status.success() && stderr(&o).contains("sideways"), "{}", stderr(&o));
 }

@@ -13,7 +13,8 @@ use std::process::Command;
 mod geometry;
 use geometry::{max_distance_to, ray_triangle};
 
-const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
+mod common;
+use common::BIN;
 
 /// A band written as CAD revolves export it: `rings` heights, `segments` around, radius r(h),
 /// each quad split into two triangles, one STL facet each (nothing shared).

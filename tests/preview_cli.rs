@@ -1,15 +1,9 @@
 //! `lampshade preview` run as the real binary on a lampshade made by `lampshade generate`.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_lampshade"))
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("run lampshade")
-}
+mod common;
+use common::run;
 
 fn assets() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("assets")

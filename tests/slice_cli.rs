@@ -1,12 +1,11 @@
 //! `lampshade slice` and `lampshade printers` run as the real binary.
 
 use std::path::Path;
-use std::process::Command;
 
 mod common;
 
 fn lampshade(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_lampshade")).args(args).output().unwrap();
+    let out = common::lampshade().args(args).output().unwrap();
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into(),

@@ -5,7 +5,6 @@
 use lampshade::slice::format::goo::{decode_runs, GooReader};
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::process::Command;
 
 mod common;
 
@@ -62,7 +61,7 @@ fn printed(dir: &Path, config: &str, printer: &str) -> (Cells, bool, String) {
     let cfg = dir.join("lampshade.toml");
     std::fs::write(&cfg, config).unwrap();
     let out = dir.join(format!("{printer}.goo"));
-    let run = Command::new(env!("CARGO_BIN_EXE_lampshade"))
+    let run = common::lampshade()
         .args(["slice", "--mesh"])
         .arg(&stl)
         .args(["--printer", printer, "--layer-height", "0.1", "--aa", "1", "--config"])

@@ -23,6 +23,16 @@ pub fn expected_journal(job: &Path, name: &str) -> Vec<lampshade::printer::journ
 /// The binary under test.
 pub const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
 
+/// The binary under test as a command, ready for arguments.
+pub fn lampshade() -> Command {
+    Command::new(BIN)
+}
+
+/// Run the binary with `args` and wait for its output.
+pub fn run<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Output {
+    lampshade().args(args).output().expect("run lampshade")
+}
+
 /// A running `mock-printer`, stopped (SIGTERM) on drop.
 pub struct Mock(pub Child);
 
