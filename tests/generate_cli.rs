@@ -357,8 +357,11 @@ fn surface_then_generate_makes_a_closed_lampshade() {
     assert_eq!(json["surface"].as_str().unwrap(), shade.to_str().unwrap());
     assert_eq!(json["faces_out"].as_u64().unwrap() as usize, m.face_count());
     assert_eq!(json["faces_in"].as_u64().unwrap(), 48);
-    assert!(json["write_seconds"].as_f64().unwrap() >= 0.0);
-    assert!(json["read_surface_seconds"].as_f64().unwrap() >= 0.0);
+    // Measured, not left at a default: every timed step takes some time, and none took minutes.
+    for key in ["write_seconds", "read_surface_seconds"] {
+        let t = json[key].as_f64().unwrap();
+        assert!(t > 0.0 && t < 60.0, "{key} = {t}");
+    }
     let stages: Vec<&str> =
         json["stage_seconds"].as_array().unwrap().iter().map(|s| s["stage"].as_str().unwrap()).collect();
     assert!(stages.contains(&"flatten") && stages.contains(&"shell"), "{stages:?}");

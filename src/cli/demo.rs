@@ -210,8 +210,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     )
                 }
                 (Some(q), _) => {
-                    let st = serde_json::to_value(q.state)?.as_str().unwrap_or("?").to_string();
-                    (st.clone(), format!("{}: {st}", q.id))
+                    let st = q.state.as_str();
+                    (st.to_string(), format!("{}: {st}", q.id))
                 }
                 _ => ("waiting".into(), "waiting for the pair to settle".into()),
             };

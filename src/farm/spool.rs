@@ -118,6 +118,29 @@ pub enum JobState {
     Failed,
 }
 
+impl JobState {
+    /// The state's name, as `state.json` and the status write it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Claimed => "claimed",
+            JobState::Generating => "generating",
+            JobState::Slicing => "slicing",
+            JobState::Queued => "queued",
+            JobState::Printing => "printing",
+            JobState::Paused => "paused",
+            JobState::Interrupted => "interrupted",
+            JobState::Done => "done",
+            JobState::Failed => "failed",
+        }
+    }
+}
+
+impl std::fmt::Display for JobState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// The inputs of a job, as names inside `inputs/`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Inputs {

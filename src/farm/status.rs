@@ -28,6 +28,27 @@ pub enum PrinterState {
     Stopped,
 }
 
+impl PrinterState {
+    /// The state's name, as `state.json` and the status write it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PrinterState::Starting => "starting",
+            PrinterState::Idle => "idle",
+            PrinterState::Printing => "printing",
+            PrinterState::Paused => "paused",
+            PrinterState::Stopping => "stopping",
+            PrinterState::Error => "error",
+            PrinterState::Stopped => "stopped",
+        }
+    }
+}
+
+impl std::fmt::Display for PrinterState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// One printer's line in the status.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PrinterStatus {
@@ -115,7 +136,7 @@ impl FarmStatus {
             .map(|p| match (p.state, p.layer, p.layers) {
                 (PrinterState::Printing, Some(k), Some(n)) => format!("{} {}/{}", p.name, k + 1, n),
                 (s, _, _) => {
-                    format!("{} {}", p.name, serde_json::to_value(s).unwrap().as_str().unwrap_or("?"))
+                    format!("{} {s}", p.name)
                 }
             })
             .collect();
@@ -142,7 +163,7 @@ impl FarmStatus {
         }
         s += "printers:\n";
         for p in &self.printers {
-            let state = serde_json::to_value(p.state).unwrap().as_str().unwrap_or("?").to_string();
+            let state = p.state.as_str();
             s += &format!(
                 "  {:<12} {:<9} {} ({}, {})",
                 p.name,
@@ -168,7 +189,7 @@ impl FarmStatus {
         }
         s += &format!("queue ({}):\n", self.queue.len());
         for q in &self.queue {
-            let state = serde_json::to_value(q.state).unwrap().as_str().unwrap_or("?").to_string();
+            let state = q.state.as_str();
             s += &format!("  {:<40} {:<12} copies {}", q.id, state, q.copies);
             if let Some(p) = &q.printer {
                 s += &format!(" on {p}");

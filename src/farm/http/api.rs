@@ -127,11 +127,7 @@ pub(crate) fn web_status(st: &AppState) -> WebStatus {
     jobs.extend(finished);
     let mut by_state = BTreeMap::new();
     for j in &jobs {
-        let s = serde_json::to_value(j.state)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default();
-        *by_state.entry(s).or_insert(0) += 1;
+        *by_state.entry(j.state.as_str().to_string()).or_insert(0) += 1;
     }
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|h| h.trim().to_string())
