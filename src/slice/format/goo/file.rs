@@ -240,16 +240,10 @@ impl GooReader {
 
     /// Layer `index`: its definition and image data, every check done (delimiters, checksum, pixels).
     pub fn read_layer(&mut self, index: u32) -> Result<(LayerDef, Vec<u8>), GooError> {
+        // The definition leaves the file at the layer's data size field.
+        let def = self.layer_def(index)?;
         let fmt = |what: String| GooError::Format { path: self.path.clone(), what };
-        let Some(&at) = self.offsets.get(index as usize) else {
-            return Err(fmt(format!("no layer {index} (the file has {})", self.offsets.len())));
-        };
         let io = |source| GooError::Io { path: self.path.clone(), source };
-        self.file.seek(SeekFrom::Start(at)).map_err(io)?;
-        let mut def = [0u8; LAYER_DEF_SIZE];
-        self.file.read_exact(&mut def).map_err(io)?;
-        let def = LayerDef::from_bytes(&def)
-            .ok_or_else(|| fmt(format!("layer {index}: no 0d 0a after its definition (byte {at})")))?;
         let mut size = [0u8; 4];
         self.file.read_exact(&mut size).map_err(io)?;
         let mut data = vec![0u8; u32::from_be_bytes(size) as usize + 2];
