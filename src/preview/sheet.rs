@@ -10,7 +10,7 @@ use super::font::{draw_text, text_width, CELL};
 use super::render::{render_lit, View, BACKGROUND, UNMEASURED};
 use super::thickness::{measure_inner, measure_solid, ThicknessMap, WallProbe};
 use super::Optics;
-use crate::litho::flatten::sigma_ratios;
+use crate::litho::flatten::{sigma_ratios, Stats};
 use crate::litho::image::GrayImage;
 use crate::litho::mapping;
 use crate::mesh::TriMesh;
@@ -319,14 +319,8 @@ fn draw_shape_distortions(sheet: &mut RgbImage, inner: &TriMesh, maps: &[MapToCo
                 PANEL
             }
         });
-        let median = |v: &[f64]| {
-            let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-            if v.is_empty() {
-                return f64::NAN;
-            }
-            let k = (v.len() - 1) / 2;
-            *v.select_nth_unstable_by(k, f64::total_cmp).1
-        };
+        // The report's order statistics, over the faces that have a value.
+        let median = |v: &[f64]| Stats::of(v.iter().copied().filter(|x| x.is_finite()).collect()).median;
         let area_median = median(&area_ratios(inner, m.flat));
         let sigma_median = median(r);
         let sy = y + 4 + k as u32 * strip;
