@@ -88,6 +88,7 @@ fn main() {
         flat: &shell.flat,
         rect: None,
         image: Some(&img),
+        controls: Default::default(),
         optics,
         labels: &labels,
         compare: &[],

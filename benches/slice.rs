@@ -121,6 +121,7 @@ fn main() {
             material,
             opts: SliceOptions { layer_height_mm: Some(0.05), aa: 16 },
             out: &out,
+            plate: lampshade::litho::fitting::Rim::Bottom,
         };
         let (t, c) = (Instant::now(), cpu_seconds());
         let run = slice_file(&job, |_| Ok(())).expect("slice");

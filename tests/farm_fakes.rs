@@ -36,7 +36,14 @@ impl JobPipeline for FakePipeline {
         fs::write(req.report_out, "{}").unwrap();
         Ok(())
     }
-    fn slice(&self, stl: &Path, t: &SliceTarget, goo: &Path, _r: &Path) -> Result<Sliced, StageError> {
+    fn slice(
+        &self,
+        stl: &Path,
+        _plate: lampshade::litho::fitting::Rim,
+        t: &SliceTarget,
+        goo: &Path,
+        _r: &Path,
+    ) -> Result<Sliced, StageError> {
         assert!(fs::read_to_string(stl).unwrap().starts_with("stl of"));
         // A real (tiny) .goo: the printer side reads its header like any job file.
         let header = GooHeader {

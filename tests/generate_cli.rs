@@ -469,3 +469,74 @@ fn conformal_flattening_is_chosen_reported_and_keeps_angles_on_a_vase() {
     let o = lampshade().args(["generate", "--flatten", "sideways"]).output().unwrap();
     assert!(!o.status.success() && stderr(&o).contains("sideways"), "{}", stderr(&o));
 }
+
+/// Issue 14 end to end: a CAD shade standing on z gets an E27 fitting on its top rim, the report says
+/// so, and `slice --plate-rim top` prints the spider first, flat on the plate.
+#[test]
+fn a_fitting_is_generated_reported_and_printed_first() {
+    let d = tempfile::tempdir().unwrap();
+    let shade = d.path().join("drum.stl");
+    let o = lampshade()
+        .args(["surface", "--shape", "cylinder", "--radius", "40", "--height", "30", "--segments", "96"])
+        .args(["--rows", "6", "--axis", "z", "--out"])
+        .arg(&shade)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (out, report) = (d.path().join("lamp.stl"), d.path().join("lamp.json"));
+    let o = lampshade()
+        .args(["generate", "--surface"])
+        .arg(&shade)
+        .arg("--image")
+        .arg(asset("coffee.jpg"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--spacing", "1.0", "--fitting", "e27", "--spokes", "4", "--negative", "--report"])
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (e, uses) in edge_uses(&io::read_mesh(&out).unwrap()) {
+        assert_eq!(uses, (1, 1), "edge {e:?}");
+    }
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(json["fitting"]["genus"], 5);
+    assert_eq!(json["fitting"]["spec"]["socket"], "e27");
+    assert_eq!(json["plate_rim"], "top");
+    assert_eq!(json["image_controls"]["negative"], true);
+    assert_eq!(json["euler_characteristic"], -8);
+
+    let sliced = |rim: &str| {
+        let (goo, rep) = (d.path().join(format!("{rim}.goo")), d.path().join(format!("{rim}.json")));
+        let o = lampshade()
+            .args(["slice", "--printer", "generic-4k", "--layer-height", "0.2", "--plate-rim", rim, "--mesh"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&goo)
+            .arg("--report")
+            .arg(&rep)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{rim}: {}", stderr(&o));
+        let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&rep).unwrap()).unwrap();
+        json["lit_area_mm2"].as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect::<Vec<f64>>()
+    };
+    let (top, bottom) = (sliced("top"), sliced("bottom"));
+    // The spider (ring, four spokes, the rim's wall) is far larger than the wall's section; stood the
+    // other way it is the last layers instead.
+    let wall = top[top.len() / 2];
+    assert!(top[0] > 2.0 * wall, "layer 0 {:.0} mm², the wall {wall:.0} mm²", top[0]);
+    assert!(bottom[0] < 1.5 * wall && *bottom.last().unwrap() > 0.9 * top[0]);
+    let o = lampshade()
+        .args(["generate", "--surface"])
+        .arg(&shade)
+        .arg("--image")
+        .arg(asset("coffee.jpg"))
+        .arg("--out")
+        .arg(d.path().join("never.stl"))
+        .args(["--fitting", "e26"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("e26"), "{}", stderr(&o));
+    assert!(!d.path().join("never.stl").exists());
+}

@@ -66,6 +66,40 @@ pub struct Args {
     /// Write a preview sheet (PNG): the shade lit from inside, the unrolled wall, the maps, the score.
     #[arg(long)]
     pub preview: Option<PathBuf>,
+    /// Socket fitting joined to a rim by spokes: none, e27 (42 mm bore), e14 (28 mm), gu10 (25 mm)
+    /// or ring:D (a D mm bore). Slice the result with `--plate-rim` set to the fitting's rim.
+    #[arg(long, default_value = "none")]
+    pub fitting: String,
+    /// The rim the fitting joins.
+    #[arg(long, default_value_t = litho::fitting::Rim::Top)]
+    pub fitting_rim: litho::fitting::Rim,
+    /// Number of the fitting's spokes (1 to 12).
+    #[arg(long, default_value_t = litho::fitting::DEFAULT_SPOKES)]
+    pub spokes: u32,
+    /// Width of the fitting's spokes, mm.
+    #[arg(long, default_value_t = litho::fitting::DEFAULT_SPOKE_WIDTH_MM)]
+    pub spoke_width: f64,
+    /// A flat foot ring this many mm wide on the rim without the fitting (the bottom if none).
+    #[arg(long)]
+    pub brim: Option<f64>,
+    /// A plain band this many mm wide along both rims.
+    #[arg(long, default_value_t = 0.0)]
+    pub border: f64,
+    /// Plain wall (the border, a contained photo's margin): thick (tmax, dark) or thin (tmin, bright).
+    #[arg(long, default_value_t = litho::mapping::Plain::Thick)]
+    pub plain: litho::mapping::Plain,
+    /// Swap bright and dark.
+    #[arg(long)]
+    pub negative: bool,
+    /// Brightness s becomes s^G (after --contrast): above 1 darkens the mid-tones.
+    #[arg(long, default_value_t = 1.0)]
+    pub gamma: f64,
+    /// Brightness s becomes 0.5 + C (s - 0.5), clamped.
+    #[arg(long, default_value_t = 1.0)]
+    pub contrast: f64,
+    /// cover: the photo fills the wall, cropped; contain: all of it shows, a plain margin beside it.
+    #[arg(long, default_value_t = litho::mapping::Fit::Cover)]
+    pub fit: litho::mapping::Fit,
 }
 
 /// What `generate` measured, written with `--report`: the pipeline's report plus file names and
@@ -233,8 +267,43 @@ fn params_from(args: &Args) -> anyhow::Result<Params> {
     if !(args.min_spacing.is_finite() && args.min_spacing > 0.0) {
         bail!("--min-spacing must be a positive length in mm, got {}", args.min_spacing);
     }
+    let fitting = match args.fitting.as_str() {
+        "none" => None,
+        name => {
+            let socket: litho::fitting::Socket =
+                name.parse().map_err(|m: String| anyhow::anyhow!("--fitting: {m}"))?;
+            let spec = litho::fitting::FittingSpec {
+                rim: args.fitting_rim,
+                spokes: args.spokes,
+                spoke_width_mm: args.spoke_width,
+                ..litho::fitting::FittingSpec::new(socket)
+            };
+            spec.validate().map_err(|m| anyhow::anyhow!("--fitting {name}: {m}"))?;
+            Some(spec)
+        }
+    };
+    let brim = args.brim.map(|width_mm| litho::fitting::BrimSpec {
+        width_mm,
+        thickness_mm: litho::fitting::DEFAULT_BRIM_THICKNESS_MM,
+        rim: fitting.map_or(litho::fitting::Rim::Bottom, |f| f.rim.opposite()),
+    });
+    if let Some(b) = &brim {
+        b.validate().map_err(|m| anyhow::anyhow!("--brim: {m}"))?;
+    }
+    let image = litho::mapping::ImageControls {
+        negative: args.negative,
+        gamma: args.gamma,
+        contrast: args.contrast,
+        border_mm: args.border,
+        plain: args.plain,
+        fit: args.fit,
+    };
+    image.validate().map_err(|m| anyhow::anyhow!("{m}"))?;
     // `..Default` keeps fields this CLI does not set (they grow with the pipeline).
     let params = Params {
+        fitting,
+        brim,
+        image,
         tmin: args.tmin,
         tmax: args.tmax,
         curve,

@@ -126,6 +126,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         flat: &unrolled.flat,
         rect: Some(FlatRect { size: unrolled.size, centre: [0.0, 0.0] }),
         image: photo.as_ref(),
+        controls: Default::default(),
         optics,
         labels: &labels,
         compare: &compare,

@@ -38,6 +38,10 @@ pub struct Args {
     /// Config whose `[profiles.*]` and `[materials.*]` override and extend the built-ins.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The shade's rim that goes on the plate: `top` for a shade made with a fitting on its top rim
+    /// (the spider prints first), else `bottom`.
+    #[arg(long, default_value_t = lampshade::litho::fitting::Rim::Bottom)]
+    pub plate_rim: lampshade::litho::fitting::Rim,
 }
 
 /// Run `lampshade slice`.
@@ -59,6 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         material,
         opts: SliceOptions { layer_height_mm: Some(h), aa: args.aa },
         out: &args.out,
+        plate: args.plate_rim,
     };
     let run = slice_file(&job, |l| {
         if let Some(dir) = &args.png_dir {

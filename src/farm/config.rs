@@ -547,6 +547,18 @@ pub struct JobSettings {
     pub curve: Option<CurveName>,
     /// The flat map (`paper` or `conformal`).
     pub flatten: Option<crate::litho::Flattening>,
+    /// Socket fitting: `none`, `e27`, `e14`, `gu10` or `ring:D` (bore D mm).
+    pub fitting: Option<String>,
+    /// The rim the fitting joins (`top` or `bottom`); it goes on the build plate.
+    pub fitting_rim: Option<crate::litho::fitting::Rim>,
+    /// Number of the fitting's spokes.
+    pub spokes: Option<u32>,
+    /// Width of the fitting's spokes, mm.
+    pub spoke_width_mm: Option<f64>,
+    /// Width of a flat foot ring on the rim without the fitting, mm.
+    pub brim_mm: Option<f64>,
+    /// Tone, fit and border of the photo.
+    pub image: Option<crate::litho::mapping::ImageControls>,
     /// Print on this printer only.
     pub printer: Option<String>,
     /// Print in this material only.
@@ -573,6 +585,15 @@ pub struct ResolvedJob {
     /// The flat map.
     #[serde(default)]
     pub flatten: crate::litho::Flattening,
+    /// The socket fitting, if any.
+    #[serde(default)]
+    pub fitting: Option<crate::litho::fitting::FittingSpec>,
+    /// The foot ring, if any.
+    #[serde(default)]
+    pub brim: Option<crate::litho::fitting::BrimSpec>,
+    /// Tone, fit and border of the photo.
+    #[serde(default)]
+    pub image: crate::litho::mapping::ImageControls,
     /// Required printer, if any.
     pub printer: Option<String>,
     /// Required material, if any.
@@ -603,8 +624,20 @@ impl ResolvedJob {
             min_spacing_mm: self.min_spacing_mm,
             max_triangles: limits.max_triangles,
             flatten: self.flatten,
+            fitting: self.fitting,
+            brim: self.brim,
+            image: self.image,
             ..Default::default()
         }
+    }
+
+    /// The shade's rim that goes on the build plate (`litho::plate_rim`).
+    pub fn plate_rim(&self) -> crate::litho::fitting::Rim {
+        crate::litho::plate_rim(&crate::litho::Params {
+            fitting: self.fitting,
+            brim: self.brim,
+            ..Default::default()
+        })
     }
 }
 
@@ -661,7 +694,32 @@ impl JobSettings {
                 ));
             }
         }
+        let fitting = match self.fitting.as_deref() {
+            None | Some("none") => None,
+            Some(name) => {
+                let socket: crate::litho::fitting::Socket = name.parse().map_err(|m| at("fitting", m))?;
+                let mut spec = crate::litho::fitting::FittingSpec::new(socket);
+                spec.rim = self.fitting_rim.unwrap_or(spec.rim);
+                spec.spokes = self.spokes.unwrap_or(spec.spokes);
+                spec.spoke_width_mm = self.spoke_width_mm.unwrap_or(spec.spoke_width_mm);
+                spec.validate().map_err(|m| at("fitting", m))?;
+                Some(spec)
+            }
+        };
+        let brim = self.brim_mm.map(|width_mm| crate::litho::fitting::BrimSpec {
+            width_mm,
+            thickness_mm: crate::litho::fitting::DEFAULT_BRIM_THICKNESS_MM,
+            rim: fitting.map_or(crate::litho::fitting::Rim::Bottom, |f| f.rim.opposite()),
+        });
+        if let Some(b) = &brim {
+            b.validate().map_err(|m| at("brim_mm", m))?;
+        }
+        let image = self.image.unwrap_or_default();
+        image.validate().map_err(|m| at("image", m))?;
         Ok(ResolvedJob {
+            fitting,
+            brim,
+            image,
             tmin,
             tmax,
             curve: self.curve.unwrap_or(g.curve),
@@ -791,5 +849,41 @@ mod tests {
         assert_eq!(resolve(&conformal, "flatten = \"paper\"\n"), Flattening::Paper);
         let e = JobSettings::parse(Path::new("j.toml"), "flatten = \"sideways\"\n").unwrap_err().to_string();
         assert!(e.starts_with("j.toml:1:") && e.contains("sideways"), "{e}");
+    }
+
+    #[test]
+    fn a_job_asks_for_a_fitting_a_brim_and_image_controls() {
+        use crate::litho::fitting::{Rim, Socket};
+        let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"clear\"\n";
+        let cfg = Config::parse(Path::new("l.toml"), &format!("{MIN}{p}")).unwrap();
+        let resolve = |job: &str| {
+            JobSettings::parse(Path::new("j.toml"), job)
+                .and_then(|s| s.resolve(&cfg, Path::new("j.toml"), job))
+                .map_err(|e| e.to_string())
+        };
+        let plain = resolve("").unwrap();
+        assert_eq!((plain.fitting, plain.brim, plain.plate_rim()), (None, None, Rim::Bottom));
+        let job = "fitting = \"e14\"\nspokes = 4\nbrim_mm = 6.0\n[image]\nnegative = true\ngamma = 1.8\nfit = \"contain\"\n";
+        let r = resolve(job).unwrap();
+        let f = r.fitting.unwrap();
+        assert_eq!((f.socket, f.bore_mm, f.spokes, f.rim), (Socket::E14, 28.0, 4, Rim::Top));
+        let b = r.brim.unwrap();
+        assert_eq!((b.width_mm, b.rim), (6.0, Rim::Bottom));
+        assert_eq!(r.plate_rim(), Rim::Top);
+        assert!(r.image.negative && r.image.gamma == 1.8);
+        assert_eq!(r.image.fit, crate::litho::mapping::Fit::Contain);
+        let params = r.litho_params(&cfg.limits);
+        assert_eq!((params.fitting, params.brim, params.image), (r.fitting, r.brim, r.image));
+        let bottom = resolve("fitting = \"ring:30\"\nfitting_rim = \"bottom\"\n").unwrap();
+        assert_eq!((bottom.plate_rim(), bottom.fitting.unwrap().bore_mm), (Rim::Bottom, 30.0));
+        // Mistakes name the file, the line and the key.
+        let e = resolve("copies = 1\nfitting = \"e26\"\n").unwrap_err();
+        assert!(e.starts_with("j.toml:2:") && e.contains("e26"), "{e}");
+        let e = resolve("fitting = \"e27\"\nspokes = 40\n").unwrap_err();
+        assert!(e.contains("1 to 12 spokes"), "{e}");
+        let e = resolve("[image]\ngamma = -1.0\n").unwrap_err();
+        assert!(e.contains("gamma"), "{e}");
+        let e = resolve("[image]\nsaturation = 2.0\n").unwrap_err();
+        assert!(e.starts_with("j.toml:2:") && e.contains("saturation"), "{e}");
     }
 }

@@ -70,10 +70,12 @@ pub trait JobPipeline: Send + Sync + 'static {
     fn fit(&self, _stl: &Path, targets: &[SliceTarget]) -> Result<Vec<TargetFit>, StageError> {
         Ok(targets.iter().map(|_| TargetFit::Fits { turn_deg: 0 }).collect())
     }
-    /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`.
+    /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`, the
+    /// shade's rim `plate` on the build plate.
     fn slice(
         &self,
         stl: &Path,
+        plate: crate::litho::fitting::Rim,
         target: &SliceTarget,
         goo_out: &Path,
         report_out: &Path,
@@ -272,6 +274,7 @@ impl JobPipeline for RealPipeline {
     fn slice(
         &self,
         stl: &Path,
+        plate: crate::litho::fitting::Rim,
         target: &SliceTarget,
         goo_out: &Path,
         report_out: &Path,
@@ -287,8 +290,9 @@ impl JobPipeline for RealPipeline {
             .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
         let mut mesh = crate::mesh::io::read_mesh(stl)
             .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
-        // `lampshade.stl` keeps the input's frame; a CAD shade standing on z is printed upright too.
-        crate::slice::upright::stand_upright(&mut mesh);
+        // `lampshade.stl` keeps the input's frame; a CAD shade standing on z is printed upright too,
+        // and a fitting's rim goes on the plate.
+        crate::slice::upright::stand_for_print(&mut mesh, plate);
         let thumbnails = std::fs::read(thumbnails_path(stl)).ok().and_then(|b| thumbnails_from_bytes(&b));
         let h = material.layer_height_mm;
         let t0 = std::time::Instant::now();
@@ -317,6 +321,7 @@ impl JobPipeline for RealPipeline {
             "layer_height_mm": s.layer_height_mm,
             "size_mm": s.size_mm,
             "turn_deg": s.turn.degrees(),
+            "plate_rim": plate,
             "print_time_s": s.print_time_s,
             "resin_volume_mm3": s.resin_volume_mm3,
             "resin_weight_g": s.resin_weight_g,

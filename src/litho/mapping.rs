@@ -3,22 +3,160 @@
 use super::image::GrayImage;
 use super::{Curve, LithoError, Params};
 
-/// Cover fit of a `width` × `height` image over a flat rectangle, centred (Eq. 3.6–3.7).
+/// How the photo is fitted over the flat rectangle.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fit {
+    /// Eq. 3.6: the photo covers the rectangle, cropped on the longer side.
+    #[default]
+    Cover,
+    /// The whole photo shows, a plain margin beside it on the shorter side.
+    Contain,
+}
+
+impl std::str::FromStr for Fit {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cover" => Ok(Fit::Cover),
+            "contain" => Ok(Fit::Contain),
+            _ => Err(format!("unknown fit `{s}` (known: cover, contain)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Fit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Fit::Cover => "cover",
+            Fit::Contain => "contain",
+        })
+    }
+}
+
+/// The thickness of plain wall (the border, a contained photo's margin).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Plain {
+    /// `tmax`: dark under the lamp, a frame.
+    #[default]
+    Thick,
+    /// `tmin`: bright.
+    Thin,
+}
+
+impl std::str::FromStr for Plain {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "thick" => Ok(Plain::Thick),
+            "thin" => Ok(Plain::Thin),
+            _ => Err(format!("unknown plain wall `{s}` (known: thick, thin)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Plain {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Plain::Thick => "thick",
+            Plain::Thin => "thin",
+        })
+    }
+}
+
+/// What users set on the photo: tone (applied to brightness before Eq. 3.8 or Beer–Lambert), fit
+/// and a plain band at the rims.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImageControls {
+    /// Swap bright and dark.
+    pub negative: bool,
+    /// Brightness s becomes s^gamma (after contrast): above 1 darkens the mid-tones.
+    pub gamma: f64,
+    /// Brightness s becomes ½ + contrast · (s − ½), clamped to 0..1.
+    pub contrast: f64,
+    /// A plain band this many mm wide (on the flat map) along both rims.
+    pub border_mm: f64,
+    /// The border's and a contained photo's margin thickness.
+    pub plain: Plain,
+    /// Cover (crop) or contain (margin).
+    pub fit: Fit,
+}
+
+impl Default for ImageControls {
+    fn default() -> Self {
+        Self {
+            negative: false,
+            gamma: 1.0,
+            contrast: 1.0,
+            border_mm: 0.0,
+            plain: Plain::Thick,
+            fit: Fit::Cover,
+        }
+    }
+}
+
+impl ImageControls {
+    /// Check the numbers are usable.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.gamma.is_finite() && self.gamma > 0.0) {
+            return Err(format!("gamma must be a positive number, got {}", self.gamma));
+        }
+        if !(self.contrast.is_finite() && self.contrast >= 0.0) {
+            return Err(format!("contrast must be a number of at least 0, got {}", self.contrast));
+        }
+        if !(self.border_mm.is_finite() && self.border_mm >= 0.0) {
+            return Err(format!("the border must be a number of mm of at least 0, got {}", self.border_mm));
+        }
+        Ok(())
+    }
+
+    /// Brightness `s` (0 dark ..= 1 bright) after contrast, gamma and negative, in that order.
+    pub fn tone(&self, s: f64) -> f64 {
+        let s = (0.5 + self.contrast * (s - 0.5)).clamp(0.0, 1.0).powf(self.gamma);
+        if self.negative {
+            1.0 - s
+        } else {
+            s
+        }
+    }
+}
+
+/// Fit of a `width` × `height` image over a flat rectangle, centred (Eq. 3.6–3.7).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct Cover {
-    /// Pixels per millimetre, α = min(W / L, H / D) (Eq. 3.6): the image covers the rectangle.
+    /// Pixels per millimetre: α = min(W / L, H / D) (Eq. 3.6) when the image covers the rectangle,
+    /// max(W / L, H / D) when it is contained in it.
     pub alpha: f64,
     /// Image width W in pixels.
     pub width: u32,
     /// Image height H in pixels.
     pub height: u32,
+    /// Cover or contain.
+    pub fit: Fit,
 }
 
 impl Cover {
     /// Eq. 3.6 for an image over a rectangle of `size_mm` = (L, D).
     pub fn fit(width: u32, height: u32, size_mm: [f64; 2]) -> Self {
-        let alpha = (width as f64 / size_mm[0]).min(height as f64 / size_mm[1]);
-        Self { alpha, width, height }
+        Self::fit_as(Fit::Cover, width, height, size_mm)
+    }
+
+    /// Eq. 3.6, or its contain counterpart, for an image over a rectangle of `size_mm` = (L, D).
+    pub fn fit_as(fit: Fit, width: u32, height: u32, size_mm: [f64; 2]) -> Self {
+        let (a, b) = (width as f64 / size_mm[0], height as f64 / size_mm[1]);
+        let alpha = match fit {
+            Fit::Cover => a.min(b),
+            Fit::Contain => a.max(b),
+        };
+        Self { alpha, width, height, fit }
+    }
+
+    /// Whether continuous pixel coordinates `px` fall on the image (a covered rectangle always does).
+    pub fn holds(&self, px: [f64; 2]) -> bool {
+        self.fit == Fit::Cover
+            || (px[0] >= 0.0 && px[0] <= self.width as f64 && px[1] >= 0.0 && px[1] <= self.height as f64)
     }
 
     /// Eq. 3.7 without the rounding: continuous pixel coordinates (column, row) of a flat point,
@@ -112,19 +250,29 @@ pub struct ThicknessCurve {
     gmin: f64,
     gmax: f64,
     curve: Curve,
+    controls: ImageControls,
 }
 
 impl ThicknessCurve {
     /// The curve for `params` over an image whose grey spans `gmin..=gmax`.
     pub fn new(params: &Params, gmin: f64, gmax: f64) -> Self {
-        Self { tmin: params.tmin, tmax: params.tmax, gmin, gmax, curve: params.curve }
+        Self { tmin: params.tmin, tmax: params.tmax, gmin, gmax, curve: params.curve, controls: params.image }
+    }
+
+    /// The thickness of plain wall.
+    pub fn plain(&self, plain: Plain) -> f64 {
+        match plain {
+            Plain::Thick => self.tmax,
+            Plain::Thin => self.tmin,
+        }
     }
 
     /// Wall thickness in mm for grey `g`: bright is thin.
     pub fn thickness(&self, g: f64) -> f64 {
         let range = self.gmax - self.gmin;
-        // Brightness s in 0..1 (a flat image is all bright: thinnest wall).
+        // Brightness s in 0..1 (a flat image is all bright: thinnest wall), then the user's tone.
         let s = if range > 1e-12 { ((g - self.gmin) / range).clamp(0.0, 1.0) } else { 1.0 };
+        let s = self.controls.tone(s);
         match self.curve {
             // Eq. 3.8: d = Tmin + (Tmax − Tmin)(Gmax − G)/(Gmax − Gmin).
             Curve::Linear => self.tmin + (self.tmax - self.tmin) * (1.0 - s),

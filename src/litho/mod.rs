@@ -3,6 +3,7 @@
 //! Owner: lithophane work (issue 2). `generate` is the entry point the CLI and the farm call.
 
 pub mod cut;
+pub mod fitting;
 pub mod flatten;
 pub mod grid;
 pub mod image;
@@ -63,6 +64,12 @@ pub struct Params {
     pub check_self_intersections: bool,
     /// The flat map: the paper's (default) or the angle-preserving one.
     pub flatten: Flattening,
+    /// A socket fitting joined to one rim, if any.
+    pub fitting: Option<fitting::FittingSpec>,
+    /// A flat foot ring on a rim (the fitting's other rim), if any.
+    pub brim: Option<fitting::BrimSpec>,
+    /// What the photo's grey goes through before Eq. 3.8: tone, fit and a plain border.
+    pub image: mapping::ImageControls,
 }
 
 impl Default for Params {
@@ -76,6 +83,9 @@ impl Default for Params {
             max_triangles: 4_000_000,
             check_self_intersections: true,
             flatten: Flattening::Paper,
+            fitting: None,
+            brim: None,
+            image: mapping::ImageControls::default(),
         }
     }
 }
@@ -217,6 +227,12 @@ pub struct GenerateReport {
     pub euler_characteristic: i64,
     /// Intersecting face pairs found (up to 100), if checked.
     pub self_intersections: Option<usize>,
+    /// The socket fitting built onto a rim, if asked for.
+    pub fitting: Option<fitting::FittingReport>,
+    /// The rim to stand on the build plate (see [`plate_rim`]).
+    pub plate_rim: fitting::Rim,
+    /// Image controls applied before Eq. 3.8.
+    pub image_controls: mapping::ImageControls,
     /// Things the user should know.
     pub warnings: Vec<String>,
     /// Seconds per stage, in order.
@@ -290,6 +306,16 @@ fn validate(params: &Params) -> Result<(), LithoError> {
             return bad(format!("spacing must be a positive number of mm, got {s}"));
         }
     }
+    if let Some(f) = &params.fitting {
+        f.validate().map_err(LithoError::InvalidParams)?;
+    }
+    if let Some(b) = &params.brim {
+        b.validate().map_err(LithoError::InvalidParams)?;
+        if params.fitting.is_some_and(|f| f.rim == b.rim) {
+            return bad(format!("the brim and the fitting are both on the {} rim", b.rim));
+        }
+    }
+    params.image.validate().map_err(LithoError::InvalidParams)?;
     Ok(())
 }
 
@@ -302,6 +328,12 @@ fn bottom_top(mesh: &TriMesh, loops: [Vec<u32>; 2]) -> (Vec<u32>, Vec<u32>) {
     } else {
         (b, a)
     }
+}
+
+/// The rim to stand on the build plate: the fitting's (its flat spider prints first), else the
+/// brim's (a flat ring), else the bottom.
+pub fn plate_rim(params: &Params) -> fitting::Rim {
+    params.fitting.map(|f| f.rim).or(params.brim.map(|b| b.rim)).unwrap_or(fitting::Rim::Bottom)
 }
 
 /// Surfaces with more faces than this are flattened through a simplified copy: the flat map only
@@ -391,7 +423,7 @@ pub fn generate_with(
 
     stage(Stage::Map, &mut times, Some(Stage::Flatten), &mut clock);
     // Eq. 3.6 on the flat rectangle; the grid follows the mapped pixels down to the physical floor.
-    let cover = Cover::fit(image.width, image.height, flat.size);
+    let cover = Cover::fit_as(params.image.fit, image.width, image.height, flat.size);
     let pixel_mm = cover.pixel_mm();
     let spacing = params.spacing_mm.unwrap_or(pixel_mm.max(params.min_spacing_mm));
     let grid = grid::GridSize::for_spacing(flat.size, spacing);
@@ -402,12 +434,21 @@ pub fn generate_with(
     drop(cut);
     let curve = mapping::ThicknessCurve::new(params, gmin, gmax);
     let means = mapping::AreaMean::new(image);
-    // Each vertex takes the mean grey of its own cell (Eq. 3.7 over an area, then Eq. 3.8).
+    // Each vertex takes the mean grey of its own cell (Eq. 3.7 over an area, then Eq. 3.8); the border
+    // and, for a contained photo, the margin beside it are plain.
     let cell_px = grid.cell_mm.map(|c| c * cover.alpha);
+    let plain = curve.plain(params.image.plain);
+    let border = params.image.border_mm;
     let thickness: Vec<f64> = (0..grid.vertices())
         .map(|k| {
             let (i, j) = (k % grid.cols, k / grid.cols);
-            curve.thickness(means.box_mean(cover.pixel(grid.flat(flat.size, i, j)), cell_px))
+            let at = grid.flat(flat.size, i, j);
+            let px = cover.pixel(at);
+            if at[1].abs() > flat.size[1] / 2.0 - border || !cover.holds(px) {
+                plain
+            } else {
+                curve.thickness(means.box_mean(px, cell_px))
+            }
         })
         .collect();
     drop(means);
@@ -437,7 +478,27 @@ pub fn generate_with(
         .iter()
         .flat_map(|lp| (0..lp.len()).map(move |i| [lp[i], lp[(i + 1) % lp.len()]]))
         .collect();
-    let mut solid = shell::close(&band.mesh, &outer.positions, &boundary);
+    let loop_of = |rim: fitting::Rim| match rim {
+        fitting::Rim::Top => &band.top,
+        fitting::Rim::Bottom => &band.bottom,
+    };
+    // A rim that carries a fitting or a brim is left open for it; the others get the rim strip.
+    let mut kept = vec![true; band.mesh.vertex_count()];
+    for rim in params.fitting.map(|f| f.rim).into_iter().chain(params.brim.map(|b| b.rim)) {
+        for &v in loop_of(rim) {
+            kept[v as usize] = false;
+        }
+    }
+    let strips: Vec<[u32; 2]> = boundary.into_iter().filter(|e| kept[e[0] as usize]).collect();
+    let mut solid = shell::close(&band.mesh, &outer.positions, &strips);
+    let n_band = band.mesh.vertex_count() as u32;
+    let fitting_report = match params.fitting {
+        Some(spec) => Some(fitting::attach(&mut solid, loop_of(spec.rim), n_band, &spec)?),
+        None => None,
+    };
+    if let Some(b) = params.brim {
+        fitting::attach_brim(&mut solid, loop_of(b.rim), n_band, &b)?;
+    }
     let turn = oriented.turn;
     for p in &mut solid.positions {
         *p = turn.invert(*p);
@@ -502,6 +563,9 @@ pub fn generate_with(
         volume_mm3: volume,
         euler_characteristic: euler,
         self_intersections,
+        plate_rim: plate_rim(params),
+        fitting: fitting_report,
+        image_controls: params.image,
         warnings,
         stage_seconds: times,
     };

@@ -38,6 +38,7 @@ pub fn preview_lithophane(
         flat: &lith.flat,
         rect: Some(flatmap::FlatRect { size: lith.flat_size, centre: [0.0, 0.0] }),
         image,
+        controls: lith.report.image_controls,
         optics,
         labels,
         compare: &[],

@@ -12,7 +12,7 @@ use super::thickness::{measure_inner, measure_solid, ThicknessMap, WallProbe};
 use super::Optics;
 use crate::litho::flatten::{sigma_ratios, Stats};
 use crate::litho::image::GrayImage;
-use crate::litho::mapping;
+use crate::litho::mapping::{self, ImageControls};
 use crate::mesh::TriMesh;
 use image::{imageops, Rgb, RgbImage};
 
@@ -55,6 +55,8 @@ pub struct SheetInput<'a> {
     pub rect: Option<FlatRect>,
     /// The target image (grey 0..1), if known.
     pub image: Option<&'a GrayImage>,
+    /// How the image was fitted and toned (the target is drawn and scored as mapped).
+    pub controls: ImageControls,
     /// Material and thickness range.
     pub optics: Optics,
     /// Caption texts.
@@ -185,7 +187,7 @@ pub fn build_preview(input: &SheetInput) -> Preview {
         .iter()
         .map(|&d| if d.is_finite() { optics.normalised_light(d as f64) as f32 } else { f32::NAN })
         .collect();
-    let target = input.image.map(|img| target_grid(img, rect, &grid));
+    let target = input.image.map(|img| target_grid(img, rect, &grid, &input.controls));
     // A score needs most of the wall: with less, it would describe only the part that is there.
     let fidelity = target
         .as_ref()
@@ -232,7 +234,7 @@ pub fn build_preview(input: &SheetInput) -> Preview {
     let (ax, ay, aw, ah) =
         panel(&mut sheet, 0, 650, 800, 310, "Unrolled wall, light through measured thickness");
     blit_fit(&mut sheet, &unrolled, ax, ay, aw, ah);
-    let (ax, ay, aw, ah) = panel(&mut sheet, 800, 650, 800, 310, "Target image, cover-fit crop");
+    let (ax, ay, aw, ah) = panel(&mut sheet, 800, 650, 800, 310, &target_title(&input.controls));
     match &target {
         Some(t) => blit_fit(&mut sheet, &grid_image(t, &grid, grey), ax, ay, aw, ah),
         None => draw_text(&mut sheet, ax as i64 + 10, ay as i64 + 10, "no image given", 2, DIM),
@@ -352,13 +354,48 @@ fn grid_long_side(rect: FlatRect, mesh: &TriMesh, image: Option<&GrayImage>) -> 
     ((l.max(d) / px).round() as usize).clamp(32, MAX_GRID)
 }
 
-/// The target image over the grid: its cover-fit crop averaged to grid pixels, grey normalised
-/// between the image's darkest and brightest (as Eq. 3.8 does).
-fn target_grid(img: &GrayImage, rect: FlatRect, grid: &FlatGrid) -> Vec<f32> {
-    let fit = CoverFit::new(img.width, img.height, rect);
+/// The target image over the grid as the mapping saw it: its cover-fit crop (or its contained whole,
+/// plain beside it) averaged to grid pixels, grey normalised between the image's darkest and
+/// brightest (as Eq. 3.8 does), then toned, with the plain border along the rims.
+fn target_grid(img: &GrayImage, rect: FlatRect, grid: &FlatGrid, controls: &ImageControls) -> Vec<f32> {
+    let fit = mapping::Cover::fit_as(controls.fit, img.width, img.height, rect.size);
     let (gmin, gmax) = mapping::grey_range(img).map_or((0.0, 1.0), |(lo, hi)| (lo as f32, hi as f32));
     let span = (gmax - gmin).max(1e-6);
-    resample_area(img, fit.crop(), grid.width, grid.height).into_iter().map(|v| (v - gmin) / span).collect()
+    let (cw, ch) = (rect.size[0] * fit.alpha, rect.size[1] * fit.alpha);
+    let crop = [(img.width as f64 - cw) / 2.0, (img.height as f64 - ch) / 2.0, cw, ch];
+    let plain = match controls.plain {
+        mapping::Plain::Thick => 0.0,
+        mapping::Plain::Thin => 1.0,
+    };
+    let border_rows = (controls.border_mm / rect.size[1] * grid.height as f64) as usize;
+    resample_area(img, crop, grid.width, grid.height)
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let (x, y) = (i % grid.width, i / grid.width);
+            let px = [
+                crop[0] + (x as f64 + 0.5) / grid.width as f64 * cw,
+                crop[1] + (y as f64 + 0.5) / grid.height as f64 * ch,
+            ];
+            if y < border_rows || y >= grid.height.saturating_sub(border_rows) || !fit.holds(px) {
+                plain
+            } else {
+                controls.tone(((v - gmin) / span) as f64) as f32
+            }
+        })
+        .collect()
+}
+
+/// The target panel's title: how the photo was fitted and toned.
+fn target_title(c: &ImageControls) -> String {
+    let mut t = match c.fit {
+        mapping::Fit::Cover => "Target image, cover-fit crop".to_string(),
+        mapping::Fit::Contain => "Target image, contained, plain beside".to_string(),
+    };
+    if c.negative || c.gamma != 1.0 || c.contrast != 1.0 {
+        t.push_str(", toned");
+    }
+    t
 }
 
 fn finite_range(v: &[f32]) -> Option<(f32, f32)> {

@@ -25,6 +25,8 @@ pub struct SliceFile<'a> {
     pub opts: SliceOptions,
     /// The `.goo` file to write.
     pub out: &'a Path,
+    /// The shade's rim that goes on the plate (a fitting's rim).
+    pub plate: crate::litho::fitting::Rim,
 }
 
 /// What [`slice_file`] made and measured.
@@ -32,8 +34,8 @@ pub struct SliceFile<'a> {
 pub struct SliceRun {
     /// Totals of the slice.
     pub summary: SliceSummary,
-    /// How the part was stood upright, when it had to be.
-    pub upright: Option<&'static str>,
+    /// How the part was stood upright or turned over, when it had to be.
+    pub upright: Option<String>,
     /// Faces of the mesh as read.
     pub faces: usize,
     /// Vertices of the mesh as read.
@@ -57,7 +59,7 @@ pub fn slice_file(
     };
     let mut mesh = crate::mesh::io::read_mesh(job.mesh)?;
     lap("read", &mut stages);
-    let upright = super::upright::stand_upright(&mut mesh);
+    let upright = super::upright::stand_for_print(&mut mesh, job.plate);
     check_closed(&mesh)?;
     lap("check", &mut stages);
     let (summary, timed) = slice_to_goo_timed(
