@@ -89,6 +89,7 @@ fn main() {
         rect: None,
         image: Some(&img),
         controls: Default::default(),
+        fitting_from: None,
         optics,
         labels: &labels,
         compare: &[],

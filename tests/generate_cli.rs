@@ -540,3 +540,29 @@ fn a_fitting_is_generated_reported_and_printed_first() {
     assert!(!o.status.success() && stderr(&o).contains("e26"), "{}", stderr(&o));
     assert!(!d.path().join("never.stl").exists());
 }
+
+/// The shapes people buy, from `lampshade surface`: open bands with two rims; bad counts refused.
+#[test]
+fn surface_makes_drums_bells_and_panelled_prisms() {
+    let d = tempfile::tempdir().unwrap();
+    for args in [
+        &["--shape", "drum", "--radius", "60", "--ring-width", "15"][..],
+        &["--shape", "bell", "--radius", "55"][..],
+        &["--shape", "prism", "--sides", "8", "--axis", "z"][..],
+    ] {
+        let out = d.path().join(format!("{}.stl", args[1]));
+        let o = lampshade().arg("surface").args(args).arg("--out").arg(&out).output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        let m = io::read_mesh(&out).unwrap();
+        assert!(lampshade::mesh::topology::check_lampshade(&m).is_ok(), "{args:?} is not an open band");
+    }
+    for (args, needle) in [
+        (&["--shape", "prism", "--sides", "4"][..], "--sides"),
+        (&["--shape", "prism", "--sides", "13"][..], "--sides"),
+        (&["--shape", "drum", "--radius", "30", "--ring-width", "30"][..], "--ring-width"),
+    ] {
+        let o =
+            lampshade().arg("surface").args(args).arg("--out").arg(d.path().join("x.stl")).output().unwrap();
+        assert!(!o.status.success() && stderr(&o).contains(needle), "{args:?}: {}", stderr(&o));
+    }
+}

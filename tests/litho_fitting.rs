@@ -290,3 +290,44 @@ fn a_brim_is_a_flat_foot_ring_on_the_other_rim() {
     };
     assert!(litho::generate(&surface, &img, &both).is_err());
 }
+
+#[test]
+fn the_shapes_people_buy_take_a_photo_and_a_fitting() {
+    let img = photo(120, 60);
+    let drum = shapes::drum(60.0, 50.0, 18.0, 128, 10);
+    let bell = shapes::bell(60.0, 70.0, 128, 14);
+    let hexagon = shapes::prism(55.0, 60.0, 6, 120, 8);
+    let pentagon = shapes::prism(55.0, 60.0, 5, 120, 8);
+    // Each is an open band with two rims; the drum's top rim is its ring's inner edge, flat.
+    for (name, m) in [("drum", &drum), ("bell", &bell), ("hexagon", &hexagon), ("pentagon", &pentagon)] {
+        assert!(topology::check_lampshade(m).is_ok(), "{name} is not an open band");
+        let lit = litho::generate(m, &img, &params(None)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert!(topology::edge_report(&lit.mesh).is_closed_manifold(), "{name}");
+        assert_eq!(lit.report.euler_characteristic, 0, "{name}");
+        assert_eq!(lit.report.self_intersections, Some(0), "{name}");
+    }
+    let top_ring: Vec<f64> = drum
+        .positions
+        .iter()
+        .filter(|p| (p[1] - 50.0).abs() < 1e-9)
+        .map(|p| (p[0] * p[0] + p[2] * p[2]).sqrt())
+        .collect();
+    let (lo, hi) = top_ring.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &r| (a.min(r), b.max(r)));
+    assert!(lo < 42.1 && hi > 59.9, "drum ring spans {lo:.1}..{hi:.1} mm");
+    // Panels are flat: every hexagon vertex lies on one of six planes at the apothem.
+    let apothem = 55.0 * (std::f64::consts::PI / 6.0).cos();
+    for p in &hexagon.positions {
+        let a = p[0].atan2(p[2]);
+        let k = (a / (std::f64::consts::TAU / 6.0) - 0.5).round() + 0.5;
+        let mid = k * std::f64::consts::TAU / 6.0;
+        let d = p[0] * mid.sin() + p[2] * mid.cos();
+        assert!((d - apothem).abs() < 1e-9, "vertex {p:?} is {d} from the axis along its panel's normal");
+    }
+    for (name, m, socket) in
+        [("drum", &drum, Socket::E27), ("bell", &bell, Socket::Gu10), ("hexagon", &hexagon, Socket::E14)]
+    {
+        let spec = FittingSpec::new(socket);
+        let lit = litho::generate(m, &img, &params(Some(spec))).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_fitted(&lit, &spec);
+    }
+}

@@ -127,6 +127,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         rect: Some(FlatRect { size: unrolled.size, centre: [0.0, 0.0] }),
         image: photo.as_ref(),
         controls: Default::default(),
+        fitting_from: None,
         optics,
         labels: &labels,
         compare: &compare,

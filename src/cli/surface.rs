@@ -19,6 +19,12 @@ pub enum Shape {
     Profile,
     /// A non-rotational band (twisted three-lobed ellipse) for testing.
     Freeform,
+    /// Pendant drum: a cylinder with a flat ring `--ring-width` wide at its top.
+    Drum,
+    /// Bell: flared at the bottom (`--radius`), narrowing to 0.4 × radius at the top.
+    Bell,
+    /// Panelled prism: `--sides` flat panels (5 to 12) on a circle of `--radius`.
+    Prism,
 }
 
 /// Which axis the shade stands on in the written file.
@@ -57,6 +63,12 @@ pub struct Args {
     /// File of profile points, one "r,h" or "r h" per line, '#' comments (for `--shape profile`).
     #[arg(long)]
     pub profile_file: Option<PathBuf>,
+    /// Width of a drum's top ring in mm (default: 0.3 × radius).
+    #[arg(long)]
+    pub ring_width: Option<f64>,
+    /// Panels of a prism, 5 to 12.
+    #[arg(long, default_value_t = 6)]
+    pub sides: usize,
     /// Axis of the written shade.
     #[arg(long, value_enum, default_value = "y")]
     pub axis: Axis,
@@ -129,6 +141,28 @@ pub fn make_surface(args: &Args) -> anyhow::Result<TriMesh> {
             positive("radius", r)?;
             positive("height", h)?;
             shapes::freeform(r, h, n, rows)
+        }
+        Shape::Drum => {
+            positive("radius", r)?;
+            positive("height", h)?;
+            let w = args.ring_width.unwrap_or(0.3 * r);
+            if !(w.is_finite() && w > 0.0 && w < r) {
+                bail!("--ring-width must be between 0 and the radius {r} mm, got {w}");
+            }
+            shapes::drum(r, h, w, n, rows)
+        }
+        Shape::Bell => {
+            positive("radius", r)?;
+            positive("height", h)?;
+            shapes::bell(r, h, n, rows)
+        }
+        Shape::Prism => {
+            positive("radius", r)?;
+            positive("height", h)?;
+            if !(5..=12).contains(&args.sides) {
+                bail!("--sides must be 5 to 12, got {}", args.sides);
+            }
+            shapes::prism(r, h, args.sides, n, rows)
         }
         Shape::Profile => {
             let points = match (&args.profile, &args.profile_file) {

@@ -219,6 +219,8 @@ pub struct FittingReport {
 
 /// The rim's height may vary by this much, mm: the spider's faces are flat.
 pub const FLAT_RIM_MM: f64 = 0.5;
+/// The spider's face keeps at least this much of the rim's wall across, mm.
+const MIN_RING_MM: f64 = 0.8;
 /// Spokes shorter than this (hub to rim), mm, leave no window worth the name.
 const MIN_SPOKE_MM: f64 = 2.0;
 /// Chord length of the bore and hub circles, mm (sagitta under 2 µm on a 21 mm radius).
@@ -424,7 +426,19 @@ pub fn attach(
         (positions.len() - 1) as u32
     };
     let outer_top: Vec<u32> = (0..cols).map(|k| push(outer2[k], top)).collect();
-    let inner_top: Vec<Option<u32>> = (0..cols).map(|k| in_window[k].then(|| push(inner2[k], top))).collect();
+    // The windows' edge on the spider's face: above the rim's inner loop, moved in where the wall
+    // has less than MIN_RING_MM across there (a wall that meets the rim lying flat, as a drum's top
+    // ring does, has its outer loop right above the inner one).
+    let window_edge: Vec<[f64; 2]> = (0..cols)
+        .map(|k| {
+            let (ri, ro) = (dist(inner2[k]), dist(outer2[k]));
+            let inward = (MIN_RING_MM - (ro - ri)).max(0.0);
+            let f = (ri - inward).max(0.0) / ri.max(1e-12);
+            [c[0] + (inner2[k][0] - c[0]) * f, c[1] + (inner2[k][1] - c[1]) * f]
+        })
+        .collect();
+    let inner_top: Vec<Option<u32>> =
+        (0..cols).map(|k| in_window[k].then(|| push(window_edge[k], top))).collect();
     // Hub arcs, one per window: from spoke j's + side to spoke j+1's − side, counter-clockwise;
     // each point as (bottom, top, 2-D).
     let mut hub_arcs: Vec<Vec<(u32, u32, [f64; 2])>> = Vec::with_capacity(k_spokes);
@@ -466,7 +480,7 @@ pub fn attach(
         lp.extend(window.iter().rev().map(|&k| (ids[k], inner_top[k].expect("window vertex"))));
         wall(&mut tris, &lp);
         let mut hole: Vec<(u32, [f64; 2])> =
-            window.iter().map(|&k| (inner_top[k].expect("window vertex"), inner2[k])).collect();
+            window.iter().map(|&k| (inner_top[k].expect("window vertex"), window_edge[k])).collect();
         hole.extend(hub_arcs[j].iter().rev().map(|&(_, t, q)| (t, q)));
         top_loops.push(hole);
         // The spider's underside: spoke j's end along the rim, then the hub to the next spoke.

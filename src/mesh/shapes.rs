@@ -119,6 +119,53 @@ pub fn vase(r: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
     revolve(&profile, segments, 1)
 }
 
+/// A pendant drum: an open cylinder of radius `r` and height `h` with a flat ring `ring` mm wide at
+/// its top, reaching in toward the axis (the top rim is the ring's inner edge).
+pub fn drum(r: f64, h: f64, ring: f64, segments: usize, rows: usize) -> TriMesh {
+    assert!(ring > 0.0 && ring < r);
+    // The ring's rows in proportion to its width, so its faces are about as tall as the wall's.
+    let ring_rows = ((rows as f64 * ring / h).round() as usize).max(1);
+    let mut m = revolve(&[(r, 0.0), (r, h)], segments, rows);
+    let top = revolve(&[(r, h), (r - ring, h)], segments, ring_rows);
+    let n = m.positions.len() as u32 - segments as u32;
+    // The ring's first ring of points is the wall's last: share it.
+    let first_new = m.positions.len() as u32;
+    m.positions.extend_from_slice(&top.positions[segments..]);
+    let map = |v: u32| if (v as usize) < segments { n + v } else { first_new + v - segments as u32 };
+    // `revolve` turns faces of a span that does not rise; this one is level, so set them outward
+    // (up, continuing the wall's orientation) explicitly.
+    m.triangles.extend(top.triangles.iter().map(|t| {
+        let [a, b, c] = t.map(map);
+        [a, c, b]
+    }));
+    m
+}
+
+/// A bell: radius `r` at the bottom, flaring there and narrowing to 0.4 r at the top over height `h`.
+pub fn bell(r: f64, h: f64, segments: usize, rows: usize) -> TriMesh {
+    let profile: Vec<(f64, f64)> = (0..=rows)
+        .map(|k| {
+            let t = k as f64 / rows as f64;
+            (r * (0.4 + 0.6 * (1.0 - t).powi(2) + 0.06 * (std::f64::consts::PI * t).sin()), h * t)
+        })
+        .collect();
+    revolve(&profile, segments, 1)
+}
+
+/// A panelled prism: `sides` flat panels (a regular polygon of circumradius `r`) over height `h`,
+/// about `segments` columns in all (the same number on each panel, a column at every corner).
+pub fn prism(r: f64, h: f64, sides: usize, segments: usize, rows: usize) -> TriMesh {
+    assert!(sides >= 3 && rows >= 1 && r > 0.0 && h > 0.0);
+    let per = (segments / sides).max(1);
+    let cols = per * sides;
+    let corner = |s: usize| at(r, 0.0, TAU * (s % sides) as f64 / sides as f64);
+    ring_mesh(rows + 1, cols, Rings::Open { rising: true }, |i, j| {
+        let (s, t) = (j / per, (j % per) as f64 / per as f64);
+        let (a, b) = (corner(s), corner(s + 1));
+        [a[0] + (b[0] - a[0]) * t, h * i as f64 / rows as f64, a[2] + (b[2] - a[2]) * t]
+    })
+}
+
 /// A non-rotational band: radius `r` with three lobes that twist with height, over height `h`.
 ///
 /// Cross-sections stay star-shaped about the axis (lobe depth 15 %), so faces still point away

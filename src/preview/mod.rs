@@ -39,6 +39,7 @@ pub fn preview_lithophane(
         rect: Some(flatmap::FlatRect { size: lith.flat_size, centre: [0.0, 0.0] }),
         image,
         controls: lith.report.image_controls,
+        fitting_from: Some(2 * lith.report.vertices_wall),
         optics,
         labels,
         compare: &[],

@@ -57,6 +57,9 @@ pub struct SheetInput<'a> {
     pub image: Option<&'a GrayImage>,
     /// How the image was fitted and toned (the target is drawn and scored as mapped).
     pub controls: ImageControls,
+    /// Vertices of `mesh` from this index on are a fitting's or a brim's: thick, drawn dark rather
+    /// than measured as wall.
+    pub fitting_from: Option<usize>,
     /// Material and thickness range.
     pub optics: Optics,
     /// Caption texts.
@@ -173,10 +176,16 @@ pub fn build_preview(input: &SheetInput) -> Preview {
     let mesh = input.mesh;
     let probe = WallProbe::new(mesh, 3.0 * optics.tmax + 1.0);
     let solid = measure_solid(&probe, mesh);
+    let fitting_from = input.fitting_from.unwrap_or(usize::MAX);
     let vertex_light: Vec<f32> = solid
         .per_vertex
         .iter()
-        .map(|r| r.map(|d| optics.relative_light(d) as f32).unwrap_or(f32::NAN))
+        .enumerate()
+        .map(|(v, r)| match r {
+            _ if v >= fitting_from => 0.0,
+            Ok(d) => optics.relative_light(*d) as f32,
+            Err(_) => f32::NAN,
+        })
         .collect();
     let inner_thickness = measure_inner(&probe, input.inner);
 
