@@ -80,3 +80,70 @@ fn a_shade_too_tall_for_every_printer_fails_naming_the_overflow_of_the_largest()
     assert!(dir.join("inputs").join("tall.stl").exists(), "inputs kept");
     assert!(!dir.join("job.goo").exists(), "nothing sliced");
 }
+
+/// Issue 14 through the daemon: a job's `fitting = "e27"` is generated onto the shade and the job is
+/// sliced from that rim, the spider on the plate (`slice.json` names the rim).
+#[test]
+fn a_job_with_a_fitting_is_sliced_from_the_fitting_rim() {
+    let t = tempfile::tempdir().unwrap();
+    let root = t.path().join("spool");
+    let cfg = format!(
+        "[spool]\nroot = {root:?}\nsettle_secs = 0.2\npair_timeout_secs = 5.0\npoll_interval_secs = 0.5\n\
+         [generate]\ntmin = 0.8\ntmax = 2.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 1.5\n\
+         [materials.fast]\nbase = \"standard\"\nlayer_height_mm = 0.2\n\
+         [[printer]]\nname = \"small\"\nport = {:?}\nprofile = \"generic-4k\"\nmaterial = \"fast\"\n",
+        t.path().join("no-printer-0"),
+    );
+    let cfg_path = t.path().join("lampshade.toml");
+    fs::write(&cfg_path, cfg).unwrap();
+    let stage = t.path().join("stage");
+    fs::create_dir_all(&stage).unwrap();
+    let shade = lampshade::mesh::shapes::cylinder(40.0, 30.0, 64, 4);
+    lampshade::mesh::io::write_stl(&stage.join("hung.stl"), &shade).unwrap();
+    image::GrayImage::from_fn(48, 24, |x, y| image::Luma([((x * 5 + y * 3) % 256) as u8]))
+        .save(stage.join("hung.png"))
+        .unwrap();
+    fs::write(stage.join("hung.toml"), "fitting = \"e27\"\nspokes = 4\n").unwrap();
+    let inbox = root.join("inbox");
+    fs::create_dir_all(&inbox).unwrap();
+    let mut daemon = Proc(
+        common::lampshade()
+            .args(["daemon", "--config"])
+            .arg(&cfg_path)
+            .env_remove("NOTIFY_SOCKET")
+            .stderr(fs::File::create(t.path().join("daemon.log")).unwrap())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    for f in ["hung.toml", "hung.png", "hung.stl"] {
+        fs::rename(stage.join(f), inbox.join(f)).unwrap();
+    }
+    // The printer is never there: the job waits for it once sliced, which is all this needs.
+    let t0 = Instant::now();
+    let dir = loop {
+        let found = ["work", "done", "failed"].iter().find_map(|s| {
+            fs::read_dir(root.join(s))
+                .ok()?
+                .flatten()
+                .map(|e| e.path())
+                .find(|p| p.join("slice.json").exists())
+        });
+        if let Some(d) = found {
+            break d;
+        }
+        let log = fs::read_to_string(t.path().join("daemon.log")).unwrap_or_default();
+        assert!(daemon.0.try_wait().unwrap().is_none(), "the daemon exited; its log:\n{log}");
+        assert!(t0.elapsed() < Duration::from_secs(120), "the job was never sliced; daemon log:\n{log}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let json = |name: &str| -> serde_json::Value {
+        serde_json::from_slice(&fs::read(dir.join(name)).unwrap()).unwrap()
+    };
+    let (generate, slice) = (json("generate.json"), json("slice.json"));
+    assert_eq!(generate["fitting"]["genus"], 5, "{generate}");
+    assert_eq!(generate["plate_rim"], "top");
+    assert_eq!(slice["plate_rim"], "top", "{slice}");
+    let m = lampshade::mesh::io::read_mesh(&dir.join("lampshade.stl")).unwrap();
+    assert!(lampshade::mesh::topology::edge_report(&m).is_closed_manifold());
+}
