@@ -122,6 +122,11 @@ fn main() {
             opts: SliceOptions { layer_height_mm: Some(0.05), aa: 16 },
             out: &out,
             plate: lampshade::litho::fitting::Rim::Bottom,
+            // As `lampshade slice` renders them.
+            render: &|m| {
+                lampshade::farm::pipeline::goo_thumbnails(m, &lampshade::preview::Optics::default())
+                    .expect("preview sizes")
+            },
         };
         let (t, c) = (Instant::now(), cpu_seconds());
         let run = slice_file(&job, |_| Ok(())).expect("slice");

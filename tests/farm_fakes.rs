@@ -39,7 +39,7 @@ impl JobPipeline for FakePipeline {
     fn slice(
         &self,
         stl: &Path,
-        _plate: lampshade::litho::fitting::Rim,
+        _job: &lampshade::farm::config::ResolvedJob,
         t: &SliceTarget,
         goo: &Path,
         _r: &Path,

@@ -522,6 +522,20 @@ fn a_fitting_is_generated_reported_and_printed_first() {
         json["lit_area_mm2"].as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect::<Vec<f64>>()
     };
     let (top, bottom) = (sliced("top"), sliced("bottom"));
+    // One thumbnail path: the `.goo` previews are `preview`'s render of the shade standing as a lamp
+    // (not turned over), the same picture the daemon writes.
+    let mut upright = io::read_mesh(&out).unwrap();
+    lampshade::slice::upright::stand_upright(&mut upright);
+    let want =
+        lampshade::farm::pipeline::goo_thumbnails(&upright, &lampshade::preview::Optics::default()).unwrap();
+    for rim in ["top", "bottom"] {
+        let r = lampshade::slice::format::goo::GooReader::open(&d.path().join(format!("{rim}.goo"))).unwrap();
+        let h = r.header().clone();
+        assert!(
+            h.small_preview == want.small.pixels() && h.big_preview == want.big.pixels(),
+            "{rim}: other previews"
+        );
+    }
     // The spider (ring, four spokes, the rim's wall) is far larger than the wall's section; stood the
     // other way it is the last layers instead.
     let wall = top[top.len() / 2];

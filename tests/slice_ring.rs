@@ -1,7 +1,9 @@
 //! A closed ring (R = 50 mm, 2 mm wall) sliced at the Saturn 3 Ultra's full 11520 × 5120:
 //! coverage per layer, the `.goo` round trip, exposures, and a part too large for the printer.
 
+use lampshade::farm::pipeline::goo_thumbnails;
 use lampshade::job::PrintLayer;
+use lampshade::preview::Optics;
 use lampshade::slice::format::goo::{decode_runs, open_job, GooReader, GooWriter};
 use lampshade::slice::profile::{Material, Profiles};
 use lampshade::slice::{goo_header, layer_settings, slice_mesh, slice_to_goo, SliceError, SliceOptions};
@@ -172,7 +174,8 @@ fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
     let out = dir.path().join("ring.goo");
     let mesh = solids::closed_ring(50.0, 2.0, 0.2, 1024);
     let mut passed = Vec::new();
-    let s = slice_to_goo(&mesh, printer, "standard", m, &SliceOptions::default(), None, &out, |l| {
+    let render = || goo_thumbnails(&mesh, &Optics::default()).unwrap();
+    let s = slice_to_goo(&mesh, printer, "standard", m, &SliceOptions::default(), render, &out, |l| {
         passed.push(l.layer.clone());
         Ok(())
     })
@@ -191,7 +194,8 @@ fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
     }
     let big = solids::closed_ring(70.0, 2.0, 1.0, 64);
     let out2 = dir.path().join("big.goo");
-    let e = slice_to_goo(&big, printer, "standard", m, &SliceOptions::default(), None, &out2, |_| Ok(()))
+    let render = || goo_thumbnails(&big, &Optics::default()).unwrap();
+    let e = slice_to_goo(&big, printer, "standard", m, &SliceOptions::default(), render, &out2, |_| Ok(()))
         .unwrap_err();
     assert!(matches!(e, SliceError::TooLarge { .. }));
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "only ring.goo: no partial files");

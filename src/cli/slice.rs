@@ -64,6 +64,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         opts: SliceOptions { layer_height_mm: Some(h), aa: args.aa },
         out: &args.out,
         plate: args.plate_rim,
+        render: &|m| {
+            lampshade::farm::pipeline::goo_thumbnails(m, &lampshade::preview::Optics::default())
+                .expect("preview renders the .goo header's sizes")
+        },
     };
     let run = slice_file(&job, |l| {
         if let Some(dir) = &args.png_dir {

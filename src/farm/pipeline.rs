@@ -3,6 +3,7 @@
 
 use super::config::{Limits, ResolvedJob};
 use super::spool::{JobStage, StageError};
+use crate::mesh::TriMesh;
 use std::path::{Path, PathBuf};
 
 /// One generation request.
@@ -70,12 +71,12 @@ pub trait JobPipeline: Send + Sync + 'static {
     fn fit(&self, _stl: &Path, targets: &[SliceTarget]) -> Result<Vec<TargetFit>, StageError> {
         Ok(targets.iter().map(|_| TargetFit::Fits { turn_deg: 0 }).collect())
     }
-    /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`, the
-    /// shade's rim `plate` on the build plate.
+    /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`: the
+    /// job's plate rim on the build plate, its optics in the previews.
     fn slice(
         &self,
         stl: &Path,
-        plate: crate::litho::fitting::Rim,
+        job: &super::config::ResolvedJob,
         target: &SliceTarget,
         goo_out: &Path,
         report_out: &Path,
@@ -147,18 +148,15 @@ impl RealPipeline {
     }
 }
 
-/// Where the generate stage leaves the `.goo` thumbnails for the slice stage.
-fn thumbnails_path(stl: &Path) -> PathBuf {
-    stl.with_file_name("goo-thumbnails.rgb565")
-}
-
-/// The thumbnails file: small then big image, RGB565 big-endian; `None` if it is not that size.
-fn thumbnails_from_bytes(b: &[u8]) -> Option<crate::slice::GooThumbnails> {
-    use crate::slice::format::goo::{BIG_PREVIEW, SMALL_PREVIEW};
-    let words: Vec<u16> = b.chunks_exact(2).map(|w| u16::from_be_bytes([w[0], w[1]])).collect();
-    let n = SMALL_PREVIEW * SMALL_PREVIEW;
-    (b.len() == 2 * (n + BIG_PREVIEW * BIG_PREVIEW))
-        .then(|| crate::slice::GooThumbnails { small: words[..n].to_vec(), big: words[n..].to_vec() })
+/// The `.goo` previews of a closed shade standing upright (axis +y, front +z), lit from inside
+/// through `optics`: `preview` renders, the slicer writes. The one thumbnail path of the daemon,
+/// `lampshade slice` and the slice bench. `None` only if the two disagreed on the images' sizes.
+pub fn goo_thumbnails(
+    mesh: &TriMesh,
+    optics: &crate::preview::Optics,
+) -> Option<crate::slice::GooThumbnails> {
+    let p = crate::preview::goo_previews(mesh, optics);
+    crate::slice::GooThumbnails::from_pixels(p.small_words(), p.big_words())
 }
 
 fn file_name(path: &Path) -> String {
@@ -196,8 +194,7 @@ impl JobPipeline for RealPipeline {
         write_then_rename(req.stl_out, |tmp| {
             crate::mesh::io::write_stl(tmp, &litho.mesh).map_err(|e| spool_err(tmp, e))
         })?;
-        // The preview sheet (issue 6) measures the finished wall; its lit front view also becomes the
-        // `.goo` thumbnails, kept beside the STL for the slice stage.
+        // The preview sheet (issue 6) measures the finished wall.
         let optics = crate::preview::Optics {
             tmin: req.settings.tmin,
             tmax: req.settings.tmax,
@@ -211,11 +208,6 @@ impl JobPipeline for RealPipeline {
             material: req.first_target.map(|t| t.material.clone()).or_else(|| req.settings.material.clone()),
         };
         let preview = crate::preview::preview_lithophane(&litho, Some(&image), optics, &labels);
-        let thumbs = preview.goo_previews(&crate::preview::in_paper_frame(&litho, &litho.mesh));
-        let thumbs_path = thumbnails_path(req.stl_out);
-        write_then_rename(&thumbs_path, |tmp| {
-            std::fs::write(tmp, [thumbs.small, thumbs.big].concat()).map_err(|e| spool_err(tmp, e))
-        })?;
         if let Some(png) = req.preview_out {
             write_then_rename(png, |tmp| preview.write_png(tmp).map_err(|e| spool_err(tmp, e)))?;
         }
@@ -274,11 +266,12 @@ impl JobPipeline for RealPipeline {
     fn slice(
         &self,
         stl: &Path,
-        plate: crate::litho::fitting::Rim,
+        job: &super::config::ResolvedJob,
         target: &SliceTarget,
         goo_out: &Path,
         report_out: &Path,
     ) -> Result<Sliced, StageError> {
+        let plate = job.plate_rim();
         let hint = "scale the shade to the printer's build volume, or fix the mesh problem named";
         let printer = self
             .profiles
@@ -291,21 +284,36 @@ impl JobPipeline for RealPipeline {
         let mut mesh = crate::mesh::io::read_mesh(stl)
             .map_err(|e| StageError::new(JobStage::Slice, e.to_string(), hint))?;
         // `lampshade.stl` keeps the input's frame; a CAD shade standing on z is printed upright too,
-        // and a fitting's rim goes on the plate.
-        crate::slice::upright::stand_for_print(&mut mesh, plate);
-        let thumbnails = std::fs::read(thumbnails_path(stl)).ok().and_then(|b| thumbnails_from_bytes(&b));
+        // and a fitting's rim goes on the plate. The previews show it standing as a lamp.
+        crate::slice::upright::stand_upright(&mut mesh);
+        let printed = (plate == crate::litho::fitting::Rim::Top).then(|| {
+            let mut m = mesh.clone();
+            crate::slice::upright::turn_over(&mut m);
+            m
+        });
+        let optics = crate::preview::Optics {
+            tmin: job.tmin,
+            tmax: job.tmax,
+            transmission_per_mm: job.transmission_per_mm,
+        };
+        let render = || {
+            goo_thumbnails(&mesh, &optics).ok_or_else(|| {
+                StageError::new(JobStage::Slice, "the previews are not the .goo header's sizes", hint)
+            })
+        };
+        let previews = render()?;
         let h = material.layer_height_mm;
         let t0 = std::time::Instant::now();
         let mut summary = None;
         write_then_rename(goo_out, |tmp| {
             let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
             let s = crate::slice::slice_to_goo(
-                &mesh,
+                printed.as_ref().unwrap_or(&mesh),
                 printer,
                 &target.material,
                 material,
                 &opts,
-                thumbnails,
+                move || previews,
                 tmp,
                 |_| Ok(()),
             )

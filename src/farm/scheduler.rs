@@ -1216,7 +1216,7 @@ fn prepare_job(
     let mut errors = Vec::new();
     let mut sliced = None;
     for t in &targets {
-        match pipeline.slice(&stl, settings.plate_rim(), t, &goo, &job.dir.join("slice.json")) {
+        match pipeline.slice(&stl, &settings, t, &goo, &job.dir.join("slice.json")) {
             Ok(s) => {
                 sliced = Some((t.clone(), s));
                 break;

@@ -63,13 +63,14 @@ pub fn goo_preview_images(mesh: &TriMesh, vertex_light: &[f32]) -> (RgbImage, Rg
 }
 
 /// The `.goo` previews of a closed lampshade: measures its wall (ray casting, about a second for a
-/// million vertices on two cores), then renders the front lit from inside through `optics`.
+/// million vertices on two cores), then renders the front lit from inside through `optics`. What is
+/// not wall (a fitting's spider, too thick to measure) is drawn dark, as it is under the lamp.
 pub fn goo_previews(mesh: &TriMesh, optics: &Optics) -> GooPreviews {
     let probe = WallProbe::new(mesh, 3.0 * optics.tmax + 1.0);
     let light: Vec<f32> = measure_solid(&probe, mesh)
         .per_vertex
         .iter()
-        .map(|r| r.map(|d| optics.relative_light(d) as f32).unwrap_or(f32::NAN))
+        .map(|r| r.map(|d| optics.relative_light(d) as f32).unwrap_or(0.0))
         .collect();
     goo_previews_with_light(mesh, &light)
 }

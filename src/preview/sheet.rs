@@ -143,11 +143,6 @@ impl Preview {
         Ok(())
     }
 
-    /// The `.goo` preview images of `mesh` (the mesh this preview was built from), lit as here.
-    pub fn goo_previews(&self, mesh: &TriMesh) -> super::GooPreviews {
-        super::goo::goo_previews_with_light(mesh, &self.vertex_light)
-    }
-
     /// One line saying which inner-surface vertices could not be measured, `None` if all were.
     pub fn unmeasured_summary(&self) -> Option<String> {
         let (off, hole) = self.inner_thickness.unmeasured_counts();

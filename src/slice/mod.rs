@@ -10,7 +10,6 @@ pub mod pipeline;
 pub mod profile;
 pub mod raster;
 pub mod section;
-pub mod thumbnail;
 pub mod upright;
 
 use crate::job::PrintLayer;
@@ -516,18 +515,26 @@ fn slice_layers(
     Ok(summary)
 }
 
-/// The `.goo` header's two preview images as RGB565, rows top first.
+/// The `.goo` header's two preview images.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct GooThumbnails {
     /// 116 × 116.
-    pub small: Vec<u16>,
+    pub small: format::goo::SmallPreview,
     /// 290 × 290.
-    pub big: Vec<u16>,
+    pub big: format::goo::BigPreview,
+}
+
+impl GooThumbnails {
+    /// Both images from RGB565 pixels, rows top first; `None` unless each is its size.
+    pub fn from_pixels(small: Vec<u16>, big: Vec<u16>) -> Option<Self> {
+        Some(Self { small: format::goo::GooPreview::new(small)?, big: format::goo::GooPreview::new(big)? })
+    }
 }
 
 /// Slice `mesh` into the `.goo` file `out`, passing each layer to `also` as well (the printer link,
-/// layer images). The previews are `thumbnails` (a lit render from `preview`) or, without them, a
-/// shaded view of the part. The file appears under its name only when complete.
+/// layer images). `previews` renders the header's images (the caller's renderer, `preview` in the
+/// binary and the farm); it runs on its own thread while the layers are made. The file appears under
+/// its name only when complete.
 #[allow(clippy::too_many_arguments)]
 pub fn slice_to_goo(
     mesh: &TriMesh,
@@ -535,11 +542,11 @@ pub fn slice_to_goo(
     material_key: &str,
     material: &Material,
     opts: &SliceOptions,
-    thumbnails: Option<GooThumbnails>,
+    previews: impl FnOnce() -> GooThumbnails + Send,
     out: &std::path::Path,
     also: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<SliceSummary, SliceError> {
-    slice_to_goo_timed(mesh, printer, material_key, material, opts, thumbnails, out, also).map(|(s, _)| s)
+    slice_to_goo_timed(mesh, printer, material_key, material, opts, previews, out, also).map(|(s, _)| s)
 }
 
 /// [`slice_to_goo`], also returning wall seconds of its stages: previews (rendered on their own
@@ -551,36 +558,33 @@ pub fn slice_to_goo_timed(
     material_key: &str,
     material: &Material,
     opts: &SliceOptions,
-    thumbnails: Option<GooThumbnails>,
+    previews: impl FnOnce() -> GooThumbnails + Send,
     out: &std::path::Path,
     mut also: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<(SliceSummary, Vec<StageTime>), SliceError> {
-    use format::goo::{file_time_now, GooWriter, BIG_PREVIEW, SMALL_PREVIEW};
+    use format::goo::{file_time_now, GooWriter};
     use std::time::Instant;
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     // Fail on size before creating any file.
     place(mesh, printer, h)?;
-    let given = thumbnails.filter(|t| {
-        t.small.len() == SMALL_PREVIEW * SMALL_PREVIEW && t.big.len() == BIG_PREVIEW * BIG_PREVIEW
-    });
     let header = |summary, previews: Option<&GooThumbnails>| {
         let mut h = GooHeader {
             file_time: file_time_now(),
             ..goo_header(printer, material_key, material, h, opts.aa, summary)
         };
         if let Some(t) = previews {
-            h.small_preview = t.small.clone();
-            h.big_preview = t.big.clone();
+            h.small_preview = t.small.pixels().to_vec();
+            h.big_preview = t.big.pixels().to_vec();
         }
         h
     };
     // The previews go in with the final header, so they are rendered while the layers are made.
-    let mut writer = GooWriter::create(out, header(None, given.as_ref()))?;
+    let mut writer = GooWriter::create(out, header(None, None))?;
     let started = Instant::now();
     let (summary, previews, preview_s) = std::thread::scope(|scope| {
         let previews = scope.spawn(|| {
             let t = Instant::now();
-            let p = given.clone().unwrap_or_else(|| thumbnail::render_goo_previews(mesh));
+            let p = previews();
             (p, t.elapsed().as_secs_f64())
         });
         let summary = slice_mesh_borrowed(mesh, printer, material, opts, |l| {

@@ -7,11 +7,12 @@ use super::{
     check_closed, slice_to_goo_timed, GooThumbnails, SliceError, SliceOptions, SliceSummary, SlicedLayer,
 };
 use crate::litho::StageTime;
+use crate::mesh::TriMesh;
 use std::path::Path;
 use std::time::Instant;
 
 /// What to slice, for whom, and where the `.goo` goes.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct SliceFile<'a> {
     /// Closed mesh file (STL, OBJ or PLY).
     pub mesh: &'a Path,
@@ -27,6 +28,8 @@ pub struct SliceFile<'a> {
     pub out: &'a Path,
     /// The shade's rim that goes on the plate (a fitting's rim).
     pub plate: crate::litho::fitting::Rim,
+    /// Renders the header's previews of the part standing upright (axis +y, front +z).
+    pub render: &'a (dyn Fn(&TriMesh) -> GooThumbnails + Sync),
 }
 
 /// What [`slice_file`] made and measured.
@@ -59,16 +62,27 @@ pub fn slice_file(
     };
     let mut mesh = crate::mesh::io::read_mesh(job.mesh)?;
     lap("read", &mut stages);
-    let upright = super::upright::stand_for_print(&mut mesh, job.plate);
+    let mut upright = super::upright::stand_upright(&mut mesh).map(String::from);
     check_closed(&mesh)?;
+    // The previews show the part standing as a lamp, whichever rim it prints from.
+    let printed = match job.plate {
+        crate::litho::fitting::Rim::Bottom => None,
+        crate::litho::fitting::Rim::Top => {
+            let mut m = mesh.clone();
+            super::upright::turn_over(&mut m);
+            let note = "turned over to print from the top rim";
+            upright = Some(upright.map_or(note.into(), |u| format!("{u}, then {note}")));
+            Some(m)
+        }
+    };
     lap("check", &mut stages);
     let (summary, timed) = slice_to_goo_timed(
-        &mesh,
+        printed.as_ref().unwrap_or(&mesh),
         job.printer,
         job.material_key,
         job.material,
         &job.opts,
-        None::<GooThumbnails>,
+        || (job.render)(&mesh),
         job.out,
         also,
     )?;

@@ -72,16 +72,21 @@ pub fn stand_upright(mesh: &mut TriMesh) -> Option<&'static str> {
     Some(note)
 }
 
-/// [`stand_upright`], then turned over (half a turn about x) when the shade's top rim goes on the
-/// plate: a fitting's flat spider is then the first layers. Says what was done.
+/// Half a turn about x (a proper rotation): the upright part's top goes down onto the plate.
+pub fn turn_over(mesh: &mut TriMesh) {
+    for p in &mut mesh.positions {
+        *p = [p[0], -p[1], -p[2]];
+    }
+}
+
+/// [`stand_upright`], then [`turn_over`] when the shade's top rim goes on the plate: a fitting's
+/// flat spider is then the first layers. Says what was done.
 pub fn stand_for_print(mesh: &mut TriMesh, plate: crate::litho::fitting::Rim) -> Option<String> {
     let upright = stand_upright(mesh);
     if plate == crate::litho::fitting::Rim::Bottom {
         return upright.map(String::from);
     }
-    for p in &mut mesh.positions {
-        *p = [p[0], -p[1], -p[2]];
-    }
+    turn_over(mesh);
     Some(match upright {
         Some(u) => format!("{u}, then turned over to print from the top rim"),
         None => "turned over to print from the top rim".into(),

@@ -7,17 +7,20 @@
 //! truncated job under the requested name.
 //!
 //! Split as mslicer's `goo_format` is: the header ([`header`]), a layer's definition ([`layer`]),
-//! its run-length image data ([`rle`]), and the file written and read layer by layer ([`file`]).
+//! its run-length image data ([`rle`]), the preview images ([`preview`]), and the file written and read
+//! layer by layer ([`file`]).
 
 mod fields;
 pub mod file;
 pub mod header;
 pub mod layer;
+pub mod preview;
 pub mod rle;
 
 pub use file::{GooReader, GooWriter};
 pub use header::GooHeader;
 pub use layer::LayerDef;
+pub use preview::{BigPreview, GooPreview, SmallPreview};
 pub use rle::{check_image_data, decode_runs, verify_image_data, RleEncoder};
 
 use crate::job::LayerSource;
