@@ -23,12 +23,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{}: {e}", args.config.display()))?;
     let drivers = real_drivers(pipeline.profiles().clone());
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let result = rt.block_on(async {
+    let result: anyhow::Result<()> = rt.block_on(async {
         let farm = Farm::new(cfg, Some(args.config.clone()), Arc::new(pipeline), drivers)
             .context("starting the farm")?;
         let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
         spawn_signal_handlers(tx)?;
-        farm.run(rx).await
+        farm.run(rx).await.map_err(anyhow::Error::from)
     });
     // Generation/slicing threads still running are abandoned: their jobs' states are on disk and
     // the next start redoes them.

@@ -271,7 +271,7 @@ fn params_from(args: &Args) -> anyhow::Result<Params> {
         "none" => None,
         name => {
             let socket: litho::fitting::Socket =
-                name.parse().map_err(|m: String| anyhow::anyhow!("--fitting: {m}"))?;
+                name.parse().map_err(|m: litho::SettingError| anyhow::anyhow!("--fitting: {m}"))?;
             let spec = litho::fitting::FittingSpec {
                 rim: args.fitting_rim,
                 spokes: args.spokes,

@@ -697,12 +697,13 @@ impl JobSettings {
         let fitting = match self.fitting.as_deref() {
             None | Some("none") => None,
             Some(name) => {
-                let socket: crate::litho::fitting::Socket = name.parse().map_err(|m| at("fitting", m))?;
+                let socket: crate::litho::fitting::Socket =
+                    name.parse().map_err(|m: crate::litho::SettingError| at("fitting", m.0))?;
                 let mut spec = crate::litho::fitting::FittingSpec::new(socket);
                 spec.rim = self.fitting_rim.unwrap_or(spec.rim);
                 spec.spokes = self.spokes.unwrap_or(spec.spokes);
                 spec.spoke_width_mm = self.spoke_width_mm.unwrap_or(spec.spoke_width_mm);
-                spec.validate().map_err(|m| at("fitting", m))?;
+                spec.validate().map_err(|m| at("fitting", m.0))?;
                 Some(spec)
             }
         };
@@ -712,10 +713,10 @@ impl JobSettings {
             rim: fitting.map_or(crate::litho::fitting::Rim::Bottom, |f| f.rim.opposite()),
         });
         if let Some(b) = &brim {
-            b.validate().map_err(|m| at("brim_mm", m))?;
+            b.validate().map_err(|m| at("brim_mm", m.0))?;
         }
         let image = self.image.unwrap_or_default();
-        image.validate().map_err(|m| at("image", m))?;
+        image.validate().map_err(|m| at("image", m.0))?;
         Ok(ResolvedJob {
             fitting,
             brim,

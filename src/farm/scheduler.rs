@@ -65,6 +65,20 @@ fn budget_permits(mb: u64) -> u32 {
     mb.clamp(1, u32::MAX as u64 / 2) as u32
 }
 
+/// Why the farm could not start or run.
+#[derive(Debug, thiserror::Error)]
+pub enum FarmError {
+    /// The spool could not be opened, locked or recovered.
+    #[error(transparent)]
+    Spool(#[from] super::spool::SpoolError),
+    /// The web page's listener could not start.
+    #[error(transparent)]
+    Http(#[from] super::http::HttpError),
+    /// A start-up task died.
+    #[error("a start-up task failed: {0}")]
+    Task(#[from] tokio::task::JoinError),
+}
+
 impl Farm {
     /// A farm on `cfg`'s spool using these stages. `config_path` is re-read on [`Control::Reload`].
     pub fn new(
@@ -72,7 +86,7 @@ impl Farm {
         config_path: Option<PathBuf>,
         pipeline: Arc<dyn JobPipeline>,
         drivers: DriverFactory,
-    ) -> anyhow::Result<Arc<Self>> {
+    ) -> Result<Arc<Self>, FarmError> {
         let spool = Spool::open(&cfg.spool.root)?;
         let printers = cfg.printers.iter().map(printer_line).collect();
         let (w, m) = (cfg.limits.workers, budget_permits(cfg.limits.memory_budget_mb));
@@ -109,7 +123,10 @@ impl Farm {
     }
 
     /// Run until told to stop (or the control channel closes).
-    pub async fn run(self: Arc<Self>, mut control: mpsc::UnboundedReceiver<Control>) -> anyhow::Result<()> {
+    pub async fn run(
+        self: Arc<Self>,
+        mut control: mpsc::UnboundedReceiver<Control>,
+    ) -> Result<(), FarmError> {
         let cfg = self.config();
         // One daemon per spool: a second one refuses here, before it touches jobs or the socket.
         let _held = self.spool.lock_daemon()?;

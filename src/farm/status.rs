@@ -370,39 +370,80 @@ pub fn write_status_file(path: &Path, status: &FarmStatus) -> std::io::Result<()
     write_atomic(path, &serde_json::to_vec_pretty(status).expect("status serialises"))
 }
 
+/// Why the daemon's status could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum StatusReadError {
+    /// Reading the socket or the file failed part way.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// The socket or file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// What came back is not a status document.
+    #[error("{path}: not a status document: {source}")]
+    NotStatus {
+        /// The socket or file.
+        path: PathBuf,
+        /// The parse error.
+        source: serde_json::Error,
+    },
+    /// The socket exists but this user may not connect.
+    #[error("{path}: permission denied: {hint}")]
+    PermissionDenied {
+        /// The socket.
+        path: PathBuf,
+        /// Who may read it.
+        hint: String,
+    },
+    /// Neither a status file nor a socket is configured.
+    #[error("the config names no status file or socket ([status] file/socket)")]
+    NotConfigured,
+    /// Neither answered.
+    #[error("daemon status unavailable ({0}); is `lampshade daemon` running?")]
+    Unavailable(String),
+}
+
 /// Read the status from a socket (preferred, live) or the file.
-pub fn read_status(socket: Option<&Path>, file: Option<&Path>) -> anyhow::Result<FarmStatus> {
-    use anyhow::Context;
+pub fn read_status(socket: Option<&Path>, file: Option<&Path>) -> Result<FarmStatus, StatusReadError> {
     use std::io::Read;
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| StatusReadError::Io { path, source }
+    };
+    let parse = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| StatusReadError::NotStatus { path, source }
+    };
     let mut why = Vec::new();
     if let Some(sock) = socket {
         match std::os::unix::net::UnixStream::connect(sock) {
             Ok(mut s) => {
-                s.set_read_timeout(Some(std::time::Duration::from_secs(5)))?;
+                s.set_read_timeout(Some(std::time::Duration::from_secs(5))).map_err(io(sock))?;
                 let mut buf = Vec::new();
-                s.read_to_end(&mut buf).with_context(|| format!("reading {}", sock.display()))?;
-                return serde_json::from_slice(&buf)
-                    .with_context(|| format!("{}: not a status document", sock.display()));
+                s.read_to_end(&mut buf).map_err(io(sock))?;
+                return serde_json::from_slice(&buf).map_err(parse(sock));
             }
             Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {
-                anyhow::bail!("{}: permission denied: {}", sock.display(), socket_access_hint(sock))
+                return Err(StatusReadError::PermissionDenied {
+                    path: sock.to_path_buf(),
+                    hint: socket_access_hint(sock),
+                });
             }
             Err(e) => why.push(format!("{}: {e}", sock.display())),
         }
     }
     if let Some(f) = file {
         match std::fs::read(f) {
-            Ok(b) => {
-                return serde_json::from_slice(&b)
-                    .with_context(|| format!("{}: not a status document", f.display()))
-            }
+            Ok(b) => return serde_json::from_slice(&b).map_err(parse(f)),
             Err(e) => why.push(format!("{}: {e}", f.display())),
         }
     }
     if why.is_empty() {
-        anyhow::bail!("the config names no status file or socket ([status] file/socket)");
+        return Err(StatusReadError::NotConfigured);
     }
-    anyhow::bail!("daemon status unavailable ({}); is `lampshade daemon` running?", why.join("; "))
+    Err(StatusReadError::Unavailable(why.join("; ")))
 }
 
 /// Who may read the status socket: its group (the unit's group), named.

@@ -10,7 +10,7 @@
 //! two of its own vertices, so the solid is watertight without a boolean operation; the checker's
 //! genus of a solid with a fitting is 1 + spokes (each window between two spokes is a hole).
 
-use super::LithoError;
+use super::{LithoError, SettingError};
 use crate::mesh::TriMesh;
 use std::f64::consts::PI;
 
@@ -44,12 +44,12 @@ impl Rim {
 }
 
 impl std::str::FromStr for Rim {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = SettingError;
+    fn from_str(s: &str) -> Result<Self, SettingError> {
         match s {
             "top" => Ok(Rim::Top),
             "bottom" => Ok(Rim::Bottom),
-            _ => Err(format!("unknown rim `{s}` (known: top, bottom)")),
+            _ => Err(SettingError(format!("unknown rim `{s}` (known: top, bottom)"))),
         }
     }
 }
@@ -94,19 +94,21 @@ impl Socket {
 }
 
 impl std::str::FromStr for Socket {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = SettingError;
+    fn from_str(s: &str) -> Result<Self, SettingError> {
         match s {
             "e27" => Ok(Socket::E27),
             "e14" => Ok(Socket::E14),
             "gu10" => Ok(Socket::Gu10),
             _ => {
-                let d = s
-                    .strip_prefix("ring:")
-                    .ok_or_else(|| format!("unknown fitting `{s}` (known: none, e27, e14, gu10, ring:D)"))?;
+                let d = s.strip_prefix("ring:").ok_or_else(|| {
+                    SettingError(format!("unknown fitting `{s}` (known: none, e27, e14, gu10, ring:D)"))
+                })?;
                 match d.parse::<f64>() {
                     Ok(d) if d.is_finite() && d > 0.0 => Ok(Socket::Ring(d)),
-                    _ => Err(format!("`{s}`: a ring's bore must be a positive number of mm, as in ring:30")),
+                    _ => Err(SettingError(format!(
+                        "`{s}`: a ring's bore must be a positive number of mm, as in ring:30"
+                    ))),
                 }
             }
         }
@@ -180,20 +182,13 @@ impl FittingSpec {
     }
 
     /// Check the numbers make a fitting at all (whether it fits the rim is checked when built).
-    pub fn validate(&self) -> Result<(), String> {
-        let positive = |name: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(format!("the fitting's {name} must be a positive number of mm, got {v}"))
-            }
-        };
-        positive("bore", self.bore_mm)?;
-        positive("spoke width", self.spoke_width_mm)?;
-        positive("ring width", self.hub_width_mm)?;
-        positive("thickness", self.thickness_mm)?;
+    pub fn validate(&self) -> Result<(), SettingError> {
+        positive_mm("the fitting's bore", self.bore_mm)?;
+        positive_mm("the fitting's spoke width", self.spoke_width_mm)?;
+        positive_mm("the fitting's ring width", self.hub_width_mm)?;
+        positive_mm("the fitting's thickness", self.thickness_mm)?;
         if !(1..=12).contains(&self.spokes) {
-            return Err(format!("a fitting has 1 to 12 spokes, got {}", self.spokes));
+            return Err(SettingError(format!("a fitting has 1 to 12 spokes, got {}", self.spokes)));
         }
         Ok(())
     }
@@ -330,7 +325,7 @@ pub fn attach(
     n: u32,
     spec: &FittingSpec,
 ) -> Result<FittingReport, LithoError> {
-    spec.validate().map_err(LithoError::InvalidParams)?;
+    spec.validate().map_err(|e| LithoError::InvalidParams(e.0))?;
     let bad = |m: String| {
         LithoError::InvalidParams(format!("{} fitting on the {} rim: {m}", spec.socket, spec.rim))
     };
@@ -524,24 +519,24 @@ pub struct BrimSpec {
 
 impl BrimSpec {
     /// Check the numbers.
-    pub fn validate(&self) -> Result<(), String> {
-        if !(self.width_mm.is_finite() && self.width_mm > 0.0) {
-            return Err(format!("the brim's width must be a positive number of mm, got {}", self.width_mm));
-        }
-        if !(self.thickness_mm.is_finite() && self.thickness_mm > 0.0) {
-            return Err(format!(
-                "the brim's thickness must be a positive number of mm, got {}",
-                self.thickness_mm
-            ));
-        }
+    pub fn validate(&self) -> Result<(), SettingError> {
+        positive_mm("the brim's width", self.width_mm)?;
+        positive_mm("the brim's thickness", self.thickness_mm)
+    }
+}
+
+fn positive_mm(what: &str, v: f64) -> Result<(), SettingError> {
+    if v.is_finite() && v > 0.0 {
         Ok(())
+    } else {
+        Err(SettingError(format!("{what} must be a positive number of mm, got {v}")))
     }
 }
 
 /// Add a brim to `solid` on its open rim `rim` (as for [`attach`]). Returns the vertices added.
 pub fn attach_brim(solid: &mut TriMesh, rim: &[u32], n: u32, spec: &BrimSpec) -> Result<usize, LithoError> {
     let bad = |m: String| LithoError::InvalidParams(format!("brim on the {} rim: {m}", spec.rim));
-    spec.validate().map_err(bad)?;
+    spec.validate().map_err(|e| bad(e.0))?;
     let frame = RimFrame::new(solid, rim, n, spec.rim).map_err(bad)?;
     let (_, _, rim_top) = frame.heights();
     let foot = rim_top + spec.thickness_mm;

@@ -384,12 +384,12 @@ impl Flattening {
 }
 
 impl std::str::FromStr for Flattening {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = super::SettingError;
+    fn from_str(s: &str) -> Result<Self, super::SettingError> {
         match s {
             "paper" => Ok(Flattening::Paper),
             "conformal" => Ok(Flattening::Conformal),
-            _ => Err(format!("unknown flattening `{s}` (known: paper, conformal)")),
+            _ => Err(super::SettingError(format!("unknown flattening `{s}` (known: paper, conformal)"))),
         }
     }
 }

@@ -1,7 +1,7 @@
 //! §3.4: fit the image over the flat rectangle (Eq. 3.6–3.7) and turn grey into thickness (Eq. 3.8).
 
 use super::image::GrayImage;
-use super::{Curve, LithoError, Params};
+use super::{Curve, LithoError, Params, SettingError};
 
 /// How the photo is fitted over the flat rectangle.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -15,12 +15,12 @@ pub enum Fit {
 }
 
 impl std::str::FromStr for Fit {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = SettingError;
+    fn from_str(s: &str) -> Result<Self, SettingError> {
         match s {
             "cover" => Ok(Fit::Cover),
             "contain" => Ok(Fit::Contain),
-            _ => Err(format!("unknown fit `{s}` (known: cover, contain)")),
+            _ => Err(SettingError(format!("unknown fit `{s}` (known: cover, contain)"))),
         }
     }
 }
@@ -46,12 +46,12 @@ pub enum Plain {
 }
 
 impl std::str::FromStr for Plain {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = SettingError;
+    fn from_str(s: &str) -> Result<Self, SettingError> {
         match s {
             "thick" => Ok(Plain::Thick),
             "thin" => Ok(Plain::Thin),
-            _ => Err(format!("unknown plain wall `{s}` (known: thick, thin)")),
+            _ => Err(SettingError(format!("unknown plain wall `{s}` (known: thick, thin)"))),
         }
     }
 }
@@ -99,15 +99,16 @@ impl Default for ImageControls {
 
 impl ImageControls {
     /// Check the numbers are usable.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), SettingError> {
+        let bad = |m: String| Err(SettingError(m));
         if !(self.gamma.is_finite() && self.gamma > 0.0) {
-            return Err(format!("gamma must be a positive number, got {}", self.gamma));
+            return bad(format!("gamma must be a positive number, got {}", self.gamma));
         }
         if !(self.contrast.is_finite() && self.contrast >= 0.0) {
-            return Err(format!("contrast must be a number of at least 0, got {}", self.contrast));
+            return bad(format!("contrast must be a number of at least 0, got {}", self.contrast));
         }
         if !(self.border_mm.is_finite() && self.border_mm >= 0.0) {
-            return Err(format!("the border must be a number of mm of at least 0, got {}", self.border_mm));
+            return bad(format!("the border must be a number of mm of at least 0, got {}", self.border_mm));
         }
         Ok(())
     }

@@ -130,6 +130,11 @@ pub enum LithoError {
     Other(String),
 }
 
+/// A setting, given in words, that cannot be used: which and why.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct SettingError(pub String);
+
 /// Pipeline stages, in order, as reported to a progress callback.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -307,15 +312,15 @@ fn validate(params: &Params) -> Result<(), LithoError> {
         }
     }
     if let Some(f) = &params.fitting {
-        f.validate().map_err(LithoError::InvalidParams)?;
+        f.validate().map_err(|e| LithoError::InvalidParams(e.0))?;
     }
     if let Some(b) = &params.brim {
-        b.validate().map_err(LithoError::InvalidParams)?;
+        b.validate().map_err(|e| LithoError::InvalidParams(e.0))?;
         if params.fitting.is_some_and(|f| f.rim == b.rim) {
             return bad(format!("the brim and the fitting are both on the {} rim", b.rim));
         }
     }
-    params.image.validate().map_err(LithoError::InvalidParams)?;
+    params.image.validate().map_err(|e| LithoError::InvalidParams(e.0))?;
     Ok(())
 }
 
