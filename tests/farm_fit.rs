@@ -17,23 +17,48 @@ impl Drop for Proc {
     }
 }
 
+/// A daemon (real binary) on a spool under `dir` whose printers (profile names) are never reached,
+/// generating at 1.5–2 mm spacing; its stderr goes to `dir/daemon.log`. Returns it and the spool root.
+fn daemon_with_absent_printers(
+    dir: &std::path::Path,
+    spacing_mm: f64,
+    layer_mm: f64,
+    profiles: &[&str],
+) -> (Proc, std::path::PathBuf) {
+    let root = dir.join("spool");
+    let mut cfg = format!(
+        "[spool]\nroot = {root:?}\nsettle_secs = 0.2\npair_timeout_secs = 5.0\npoll_interval_secs = 0.5\n\
+         [generate]\ntmin = 0.8\ntmax = 2.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = {spacing_mm}\n\
+         [materials.fast]\nbase = \"standard\"\nlayer_height_mm = {layer_mm}\n"
+    );
+    for (i, p) in profiles.iter().enumerate() {
+        let port = dir.join(format!("no-printer-{i}"));
+        cfg += &format!(
+            "[[printer]]\nname = \"p{i}\"\nport = {port:?}\nprofile = \"{p}\"\nmaterial = \"fast\"\n"
+        );
+    }
+    let cfg_path = dir.join("lampshade.toml");
+    fs::write(&cfg_path, cfg).unwrap();
+    fs::create_dir_all(root.join("inbox")).unwrap();
+    let daemon = Proc(
+        common::lampshade()
+            .args(["daemon", "--config"])
+            .arg(&cfg_path)
+            .env_remove("NOTIFY_SOCKET")
+            .stderr(fs::File::create(dir.join("daemon.log")).unwrap())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    (daemon, root)
+}
+
 #[test]
 fn a_shade_too_tall_for_every_printer_fails_naming_the_overflow_of_the_largest() {
     let t = tempfile::tempdir().unwrap();
-    let root = t.path().join("spool");
     // Two printers that are never reached (the job fails before printing): a 4K one and the
     // Jupiter SE, the largest (277.848 × 156.264 × 300 mm).
-    let cfg = format!(
-        "[spool]\nroot = {root:?}\nsettle_secs = 0.2\npair_timeout_secs = 5.0\npoll_interval_secs = 0.5\n\
-         [generate]\ntmin = 0.8\ntmax = 2.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 2.0\n\
-         [materials.fast]\nbase = \"standard\"\nlayer_height_mm = 0.1\n\
-         [[printer]]\nname = \"small\"\nport = {:?}\nprofile = \"generic-4k\"\nmaterial = \"fast\"\n\
-         [[printer]]\nname = \"big\"\nport = {:?}\nprofile = \"jupiter-se\"\nmaterial = \"fast\"\n",
-        t.path().join("no-printer-0"),
-        t.path().join("no-printer-1"),
-    );
-    let cfg_path = t.path().join("lampshade.toml");
-    fs::write(&cfg_path, cfg).unwrap();
+    let (mut daemon, root) = daemon_with_absent_printers(t.path(), 2.0, 0.1, &["generic-4k", "jupiter-se"]);
     let stage = t.path().join("stage");
     fs::create_dir_all(&stage).unwrap();
     // 320 mm tall: 20 mm over the Jupiter's Z, far over the 4K printer's 200 mm.
@@ -43,18 +68,6 @@ fn a_shade_too_tall_for_every_printer_fails_naming_the_overflow_of_the_largest()
         .save(stage.join("tall.png"))
         .unwrap();
     let inbox = root.join("inbox");
-    fs::create_dir_all(&inbox).unwrap();
-
-    let mut daemon = Proc(
-        common::lampshade()
-            .args(["daemon", "--config"])
-            .arg(&cfg_path)
-            .env_remove("NOTIFY_SOCKET")
-            .stderr(fs::File::create(t.path().join("daemon.log")).unwrap())
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
     fs::rename(stage.join("tall.png"), inbox.join("tall.png")).unwrap();
     fs::rename(stage.join("tall.stl"), inbox.join("tall.stl")).unwrap();
 
@@ -86,16 +99,7 @@ fn a_shade_too_tall_for_every_printer_fails_naming_the_overflow_of_the_largest()
 #[test]
 fn a_job_with_a_fitting_is_sliced_from_the_fitting_rim() {
     let t = tempfile::tempdir().unwrap();
-    let root = t.path().join("spool");
-    let cfg = format!(
-        "[spool]\nroot = {root:?}\nsettle_secs = 0.2\npair_timeout_secs = 5.0\npoll_interval_secs = 0.5\n\
-         [generate]\ntmin = 0.8\ntmax = 2.0\ncurve = \"linear\"\ntransmission_per_mm = 0.5\nspacing_mm = 1.5\n\
-         [materials.fast]\nbase = \"standard\"\nlayer_height_mm = 0.2\n\
-         [[printer]]\nname = \"small\"\nport = {:?}\nprofile = \"generic-4k\"\nmaterial = \"fast\"\n",
-        t.path().join("no-printer-0"),
-    );
-    let cfg_path = t.path().join("lampshade.toml");
-    fs::write(&cfg_path, cfg).unwrap();
+    let (mut daemon, root) = daemon_with_absent_printers(t.path(), 1.5, 0.2, &["generic-4k"]);
     let stage = t.path().join("stage");
     fs::create_dir_all(&stage).unwrap();
     let shade = lampshade::mesh::shapes::cylinder(40.0, 30.0, 64, 4);
@@ -105,17 +109,6 @@ fn a_job_with_a_fitting_is_sliced_from_the_fitting_rim() {
         .unwrap();
     fs::write(stage.join("hung.toml"), "fitting = \"e27\"\nspokes = 4\n").unwrap();
     let inbox = root.join("inbox");
-    fs::create_dir_all(&inbox).unwrap();
-    let mut daemon = Proc(
-        common::lampshade()
-            .args(["daemon", "--config"])
-            .arg(&cfg_path)
-            .env_remove("NOTIFY_SOCKET")
-            .stderr(fs::File::create(t.path().join("daemon.log")).unwrap())
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
     for f in ["hung.toml", "hung.png", "hung.stl"] {
         fs::rename(stage.join(f), inbox.join(f)).unwrap();
     }
