@@ -88,33 +88,93 @@ pub struct FbGeometry {
     pub rgb_offsets: [u32; 3],
 }
 
+/// Why a framebuffer geometry, or a job's panel on it, cannot be used.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum GeometryError {
+    /// A `WxHxBPP` text that does not say one.
+    #[error("framebuffer geometry `{text}`: {why}")]
+    Unparsable {
+        /// The text as given.
+        text: String,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// A pixel format the driver cannot write.
+    #[error("{0} bits per pixel is not supported (8, 16, 24 or 32)")]
+    Bpp(u32),
+    /// No rows or columns, or absurdly many.
+    #[error("{0}x{1} is not a usable size")]
+    Size(u32, u32),
+    /// Rows shorter than their pixels.
+    #[error("a row of {stride} bytes cannot hold {width} pixels of {bpp} bits")]
+    Stride {
+        /// Bytes per row.
+        stride: u32,
+        /// Pixels per row.
+        width: u32,
+        /// Bits per pixel.
+        bpp: u32,
+    },
+    /// The job's rows hold neither one nor three panel pixels per framebuffer pixel.
+    #[error(
+        "{fb} ({panel} panel pixels per row at most) is {relation} the job's {job_w}x{job_h} px: neither one \
+         nor three panel pixels per framebuffer pixel"
+    )]
+    Width {
+        /// The framebuffer, `WxHxBPP`.
+        fb: String,
+        /// Panel pixels a row can show.
+        panel: u32,
+        /// "smaller than" or "does not match".
+        relation: &'static str,
+        /// The job's columns.
+        job_w: u32,
+        /// The job's rows.
+        job_h: u32,
+    },
+    /// Fewer framebuffer rows than the job has.
+    #[error("{fb} is smaller than the job's {job_w}x{job_h} px: {rows} rows, {job_h} needed")]
+    Height {
+        /// The framebuffer, `WxHxBPP`.
+        fb: String,
+        /// Its rows.
+        rows: u32,
+        /// The job's columns.
+        job_w: u32,
+        /// The job's rows.
+        job_h: u32,
+    },
+}
+
 impl FbGeometry {
     /// `WxHxBPP` with the common channel layout and rows packed without padding.
-    pub fn parse(s: &str) -> Result<FbGeometry, String> {
+    pub fn parse(s: &str) -> Result<FbGeometry, GeometryError> {
+        let bad = |why: String| GeometryError::Unparsable { text: s.to_string(), why };
         let parts: Vec<&str> = s.trim().split(['x', 'X']).collect();
         let [w, h, b] = parts.as_slice() else {
-            return Err(format!("framebuffer geometry `{s}`: expected WxHxBPP, e.g. 3840x5120x24"));
+            return Err(bad("expected WxHxBPP, e.g. 3840x5120x24".into()));
         };
         let num = |v: &str, what: &str| {
-            v.trim().parse::<u32>().ok().filter(|&n| n > 0).ok_or_else(|| {
-                format!("framebuffer geometry `{s}`: {what} `{v}` is not a positive whole number")
-            })
+            v.trim()
+                .parse::<u32>()
+                .ok()
+                .filter(|&n| n > 0)
+                .ok_or_else(|| bad(format!("{what} `{v}` is not a positive whole number")))
         };
         let (width, height, bpp) = (num(w, "width")?, num(h, "height")?, num(b, "bits per pixel")?);
-        FbGeometry::new(width, height, bpp, width * bpp.div_ceil(8))
-            .map_err(|e| format!("framebuffer geometry `{s}`: {e}"))
+        FbGeometry::new(width, height, bpp, width * bpp.div_ceil(8)).map_err(|e| bad(e.to_string()))
     }
 
     /// A geometry with the common channel layout; refuses pixel formats the driver cannot write.
-    pub fn new(width: u32, height: u32, bpp: u32, stride: u32) -> Result<FbGeometry, String> {
+    pub fn new(width: u32, height: u32, bpp: u32, stride: u32) -> Result<FbGeometry, GeometryError> {
         if ![8, 16, 24, 32].contains(&bpp) {
-            return Err(format!("{bpp} bits per pixel is not supported (8, 16, 24 or 32)"));
+            return Err(GeometryError::Bpp(bpp));
         }
         if width == 0 || height == 0 || width > 65_536 || height > 65_536 {
-            return Err(format!("{width}x{height} is not a usable size"));
+            return Err(GeometryError::Size(width, height));
         }
         if stride < width * (bpp / 8) {
-            return Err(format!("a row of {stride} bytes cannot hold {width} pixels of {bpp} bits"));
+            return Err(GeometryError::Stride { stride, width, bpp });
         }
         let rgb_offsets = if bpp == 16 { [11, 5, 0] } else { [16, 8, 0] };
         Ok(FbGeometry { width, height, bpp, stride, rgb_offsets })
@@ -150,28 +210,19 @@ pub enum Packing {
 
 impl Packing {
     /// The packing of a `job` (x, y) panel on `g`, or why the framebuffer cannot show it.
-    pub fn for_job(job: (u32, u32), g: &FbGeometry) -> Result<Packing, String> {
-        let (jw, jh) = job;
-        let packing = if jw == g.width {
+    pub fn for_job(job: (u32, u32), g: &FbGeometry) -> Result<Packing, GeometryError> {
+        let (job_w, job_h) = job;
+        let packing = if job_w == g.width {
             Packing::Grey
-        } else if g.bpp >= 24 && jw == 3 * g.width {
+        } else if g.bpp >= 24 && job_w == 3 * g.width {
             Packing::Mono3
         } else {
             let panel = if g.bpp >= 24 { 3 * g.width } else { g.width };
-            let what = if jw > panel { "smaller than" } else { "does not match" };
-            return Err(format!(
-                "{} ({} panel pixels per row at most) is {what} the job's {jw}x{jh} px: neither one nor \
-                 three panel pixels per framebuffer pixel",
-                g.describe(),
-                panel
-            ));
+            let relation = if job_w > panel { "smaller than" } else { "does not match" };
+            return Err(GeometryError::Width { fb: g.describe(), panel, relation, job_w, job_h });
         };
-        if jh > g.height {
-            return Err(format!(
-                "{} is smaller than the job's {jw}x{jh} px: {} rows, {jh} needed",
-                g.describe(),
-                g.height
-            ));
+        if job_h > g.height {
+            return Err(GeometryError::Height { fb: g.describe(), rows: g.height, job_w, job_h });
         }
         Ok(packing)
     }
@@ -201,7 +252,7 @@ pub struct FrameLayout {
 
 impl FrameLayout {
     /// The layout of a `panel`-sized job on `geometry`, or why it cannot be shown.
-    pub fn new(panel: (u32, u32), geometry: FbGeometry) -> Result<FrameLayout, String> {
+    pub fn new(panel: (u32, u32), geometry: FbGeometry) -> Result<FrameLayout, GeometryError> {
         Ok(FrameLayout { geometry, panel, packing: Packing::for_job(panel, &geometry)? })
     }
 
@@ -448,7 +499,7 @@ impl Framebuffer {
             Some(g) => g,
             None => match hint {
                 Some(h) => FbGeometry::parse(h)
-                    .map_err(|detail| FbError::Geometry { path: path.to_path_buf(), detail })?,
+                    .map_err(|e| FbError::Geometry { path: path.to_path_buf(), detail: e.to_string() })?,
                 None => {
                     return Err(FbError::Geometry {
                         path: path.to_path_buf(),
@@ -688,12 +739,12 @@ mod tests {
         let g = FbGeometry::parse("3840x5120x24").unwrap();
         assert_eq!(Packing::for_job((11520, 5120), &g), Ok(Packing::Mono3));
         assert_eq!(Packing::for_job((3840, 5120), &g), Ok(Packing::Grey));
-        let e = Packing::for_job((11520, 5200), &g).unwrap_err();
+        let e = Packing::for_job((11520, 5200), &g).unwrap_err().to_string();
         assert!(e.contains("smaller"), "{e}");
-        let e = Packing::for_job((12000, 5120), &g).unwrap_err();
+        let e = Packing::for_job((12000, 5120), &g).unwrap_err().to_string();
         assert!(e.contains("smaller"), "{e}");
         let g8 = FbGeometry::parse("3840x5120x8").unwrap();
-        assert!(Packing::for_job((11520, 5120), &g8).unwrap_err().contains("smaller"));
+        assert!(Packing::for_job((11520, 5120), &g8).unwrap_err().to_string().contains("smaller"));
         assert!(FbGeometry::parse("3840x5120").is_err());
         assert!(FbGeometry::parse("3840x5120x12").is_err());
     }

@@ -235,7 +235,7 @@ fn open_fb(path: &Path, g: FbGeometry, panel: (u32, u32)) -> Result<(Framebuffer
         let f = File::create(path).map_err(|e| fail(e.to_string()))?;
         f.set_len(g.frame_len() as u64).map_err(|e| fail(e.to_string()))?;
     }
-    let layout = FrameLayout::new(panel, g).map_err(fail)?;
+    let layout = FrameLayout::new(panel, g).map_err(|e| fail(e.to_string()))?;
     let fb =
         Framebuffer::open(path, Some(&g.describe())).map_err(|e| BoardError::Framebuffer(e.to_string()))?;
     Ok((fb, layout))

@@ -241,7 +241,8 @@ impl DirectDriver {
         let fb = Framebuffer::open(path, self.spec.fb_geometry.as_deref())
             .map_err(|e| self.err(ErrorKind::Display, e.to_string()))?;
         let layout = FrameLayout::new(job.resolution, fb.geometry()).map_err(|e| {
-            self.err(ErrorKind::Display, FbError::Geometry { path: path.clone(), detail: e }.to_string())
+            let detail = e.to_string();
+            self.err(ErrorKind::Display, FbError::Geometry { path: path.clone(), detail }.to_string())
         })?;
         let reader = GooReader::open(&job.path).map_err(|e| self.err(ErrorKind::Job, e.to_string()))?;
         Ok(Panel::new(fb, layout, reader))
