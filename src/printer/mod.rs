@@ -9,6 +9,7 @@
 pub mod chitu;
 pub mod direct;
 pub mod driver;
+pub mod faults;
 pub mod gcode;
 pub mod journal;
 pub mod lampshade;

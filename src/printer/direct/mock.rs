@@ -7,6 +7,8 @@
 //! panel pixels and remembers their CRC-32 and the plate's *current* Z (mid-move if the host did
 //! not wait); at light-off it journals one [`JournalEntry`] per exposure.
 
+use crate::printer::faults::{fault_list, FaultListError};
+
 use super::framebuffer::{FbGeometry, FrameLayout, Framebuffer};
 use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::mock::MockError;
@@ -41,30 +43,21 @@ pub struct BoardFaults {
 
 impl BoardFaults {
     /// Parse `disconnect-at=K,disconnect-lit=K,disconnect-on-light=K,error-at=K,drop-ok=P,bit-error=P`.
-    pub fn parse(s: &str) -> Result<BoardFaults, String> {
+    pub fn parse(s: &str) -> Result<BoardFaults, FaultListError> {
         let mut f = BoardFaults::default();
-        for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-            let (k, v) =
-                item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
-            let prob = |v: &str| -> Result<f64, String> {
-                let p: f64 = v.parse().map_err(|_| format!("fault {k}={v}: not a number"))?;
-                if (0.0..=1.0).contains(&p) {
-                    Ok(p)
-                } else {
-                    Err(format!("fault {k}={v}: a probability must lie in 0..=1"))
-                }
-            };
-            let layer = |v: &str| v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a layer index"));
-            match k {
-                "disconnect-at" => f.disconnect_at = Some(layer(v)?),
-                "disconnect-lit" => f.disconnect_lit = Some(layer(v)?),
-                "disconnect-on-light" => f.disconnect_on_light = Some(layer(v)?),
-                "error-at" => f.error_at = Some(layer(v)?),
-                "drop-ok" => f.drop_ok = prob(v)?,
-                "bit-error" => f.bit_error = prob(v)?,
+        for item in fault_list(s) {
+            let item = item?;
+            match item.name {
+                "disconnect-at" => f.disconnect_at = Some(item.layer()?),
+                "disconnect-lit" => f.disconnect_lit = Some(item.layer()?),
+                "disconnect-on-light" => f.disconnect_on_light = Some(item.layer()?),
+                "error-at" => f.error_at = Some(item.layer()?),
+                "drop-ok" => f.drop_ok = item.probability()?,
+                "bit-error" => f.bit_error = item.probability()?,
                 _ => {
-                    return Err(format!(
-                        "unknown fault `{k}` for the direct board (known: disconnect-at, disconnect-lit, disconnect-on-light, error-at, drop-ok, bit-error)"
+                    return Err(item.unknown(
+                        "for the direct board; known: disconnect-at, disconnect-lit, disconnect-on-light, \
+                         error-at, drop-ok, bit-error",
                     ))
                 }
             }
@@ -734,6 +727,6 @@ mod tests {
         assert_eq!(f.error_at, Some(3));
         assert_eq!(f.drop_ok, 0.01);
         assert!(BoardFaults::parse("drop-ok=3").is_err());
-        assert!(BoardFaults::parse("reboot-at=3").unwrap_err().contains("known: disconnect-at"));
+        assert!(BoardFaults::parse("reboot-at=3").unwrap_err().to_string().contains("known: disconnect-at"));
     }
 }

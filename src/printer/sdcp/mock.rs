@@ -4,6 +4,8 @@
 //! the other mocks. Faults on request: a dropped WebSocket, a chunk lost or corrupted, a printer
 //! error that pauses the print, a reboot.
 
+use crate::printer::faults::{fault_list, FaultListError};
+
 use super::protocol::{
     self, attributes_message, error_message, response_message, status_message, Attributes, Cmd,
     DiscoveryAnswer, DiscoveryData, PrintInfo, PrintState, Request, Status, UploadReply,
@@ -44,25 +46,22 @@ pub struct SdcpFaults {
 
 impl SdcpFaults {
     /// Parse `disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N`.
-    pub fn parse(s: &str) -> Result<SdcpFaults, String> {
+    pub fn parse(s: &str) -> Result<SdcpFaults, FaultListError> {
         let mut f = SdcpFaults::default();
-        for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-            let (k, v) =
-                item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
+        for item in fault_list(s) {
+            let item = item?;
             // The name first, so an unknown fault is named whatever its value.
-            let slot = match k {
+            let slot = match item.name {
                 "disconnect-at" => &mut f.disconnect_at,
                 "reboot-at" => &mut f.reboot_at,
                 "error-at" => &mut f.error_at,
                 "chunk-lost" => &mut f.chunk_lost,
                 "chunk-corrupt" => &mut f.chunk_corrupt,
-                _ => {
-                    return Err(format!(
-                        "unknown fault `{k}` (the sdcp dialect knows disconnect-at, reboot-at, error-at, chunk-lost, chunk-corrupt)"
-                    ))
-                }
+                _ => return Err(item.unknown(
+                    "the sdcp dialect knows disconnect-at, reboot-at, error-at, chunk-lost, chunk-corrupt",
+                )),
             };
-            *slot = Some(v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a whole number"))?);
+            *slot = Some(item.count()?);
         }
         Ok(f)
     }
@@ -924,7 +923,7 @@ mod tests {
             }
         );
         assert_eq!(SdcpFaults::parse("").unwrap(), SdcpFaults::default());
-        assert!(SdcpFaults::parse("bit-error=0.1").unwrap_err().contains("chunk-corrupt"));
+        assert!(SdcpFaults::parse("bit-error=0.1").unwrap_err().to_string().contains("chunk-corrupt"));
         assert!(SdcpFaults::parse("reboot-at=x").is_err());
     }
 }

@@ -1,5 +1,7 @@
 //! Faults a mock lampshade printer injects on request (`--faults name=value,…`).
 
+use crate::printer::faults::{fault_list, FaultListError};
+
 /// Faults to inject. Every layer-triggered fault fires once.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Faults {
@@ -32,54 +34,26 @@ pub struct Faults {
 impl Faults {
     /// Parse `bit-error=1e-5,drop-ack=0.01,disconnect-at=120,reboot-at=300,busy=0.02,...`
     /// (`stall-at=K` stalls 5 s unless `stall-s=S` says otherwise).
-    pub fn parse(s: &str) -> Result<Faults, String> {
+    pub fn parse(s: &str) -> Result<Faults, FaultListError> {
         let mut f = Faults { stall_s: 5.0, ..Faults::default() };
-        for item in s.split(',').map(str::trim).filter(|i| !i.is_empty()) {
-            let (k, v) =
-                item.split_once('=').ok_or_else(|| format!("fault `{item}`: expected name=value"))?;
-            let prob = |v: &str| -> Result<f64, String> {
-                let p: f64 = v.parse().map_err(|_| format!("fault {k}={v}: not a number"))?;
-                if (0.0..=1.0).contains(&p) {
-                    Ok(p)
-                } else {
-                    Err(format!("fault {k}={v}: a probability must lie in 0..=1"))
-                }
-            };
-            let layer = |v: &str| v.parse::<u32>().map_err(|_| format!("fault {k}={v}: not a layer index"));
-            match k {
-                "bit-error" => f.bit_error = prob(v)?,
-                "drop-ack" => f.drop_ack = prob(v)?,
-                "busy" => f.busy = prob(v)?,
-                "resend" => f.resend = prob(v)?,
-                "disconnect-at" => f.disconnect_at = Some(layer(v)?),
-                "reboot-at" => f.reboot_at = Some(layer(v)?),
-                "error-at" => f.error_at = Some(layer(v)?),
-                "stall-at" => f.stall_at = Some(layer(v)?),
-                "error-clear-s" => {
-                    f.error_clear_s = Some(
-                        v.parse::<f64>()
-                            .ok()
-                            .filter(|s| s.is_finite() && (0.0..=3600.0).contains(s))
-                            .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?,
-                    )
-                }
-                "slow-first-s" => {
-                    f.slow_first_s = v
-                        .parse::<f64>()
-                        .ok()
-                        .filter(|s| s.is_finite() && (0.0..=60.0).contains(s))
-                        .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=60"))?
-                }
-                "stall-s" => {
-                    f.stall_s = v
-                        .parse::<f64>()
-                        .ok()
-                        .filter(|s| s.is_finite() && (0.0..=3600.0).contains(s))
-                        .ok_or_else(|| format!("fault {k}={v}: seconds must lie in 0..=3600"))?
-                }
+        for item in fault_list(s) {
+            let item = item?;
+            match item.name {
+                "bit-error" => f.bit_error = item.probability()?,
+                "drop-ack" => f.drop_ack = item.probability()?,
+                "busy" => f.busy = item.probability()?,
+                "resend" => f.resend = item.probability()?,
+                "disconnect-at" => f.disconnect_at = Some(item.layer()?),
+                "reboot-at" => f.reboot_at = Some(item.layer()?),
+                "error-at" => f.error_at = Some(item.layer()?),
+                "stall-at" => f.stall_at = Some(item.layer()?),
+                "error-clear-s" => f.error_clear_s = Some(item.seconds(3600.0)?),
+                "slow-first-s" => f.slow_first_s = item.seconds(60.0)?,
+                "stall-s" => f.stall_s = item.seconds(3600.0)?,
                 _ => {
-                    return Err(format!(
-                        "unknown fault `{k}` (known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, error-clear-s, stall-at, stall-s, slow-first-s)"
+                    return Err(item.unknown(
+                        "known: bit-error, drop-ack, busy, resend, disconnect-at, reboot-at, error-at, \
+                         error-clear-s, stall-at, stall-s, slow-first-s",
                     ))
                 }
             }
