@@ -156,6 +156,16 @@ fn unit_file_is_hardened_and_verifies() {
     .unwrap();
     let live: Vec<&str> = http.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).collect();
     assert_eq!(live, ["[Service]", "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"], "{http}");
+    // A farm host opens TCP for the database the same way and takes the URL as a credential.
+    let farm = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/systemd/lampshade.service.d/farm.conf"
+    ))
+    .unwrap();
+    let families: Vec<&str> = farm.lines().filter(|l| l.starts_with("RestrictAddressFamilies=")).collect();
+    assert_eq!(families, ["RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"], "{farm}");
+    assert!(farm.lines().any(|l| l == "LoadCredential=queue-url:/etc/lampshade/queue-url"), "{farm}");
+    assert!(farm.lines().any(|l| l == "[Service]") && farm.lines().any(|l| l == "[Unit]"), "{farm}");
     let rules =
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/99-lampshade.rules")).unwrap();
     assert!(

@@ -12,12 +12,39 @@ pub struct Args {
     /// The daemon's configuration (names the spool).
     #[arg(long, default_value = "/etc/lampshade/lampshade.toml")]
     pub config: PathBuf,
+    /// (retry) An interrupted job of the farm's shared queue: it waits again for any host, from layer 0.
+    #[arg(long)]
+    pub farm: bool,
 }
 
 /// Record `request` for the job; the daemon acts on it within a second while it prints, else at its
 /// next scan.
 pub fn run(args: Args, request: Request) -> anyhow::Result<()> {
     let cfg = Config::load(&args.config)?;
+    if args.farm {
+        anyhow::ensure!(request == Request::Retry, "--farm goes with retry only");
+        let Some(url) = cfg.queue.resolved_url()? else {
+            anyhow::bail!("{}: no [queue] url: this host is not part of a farm", args.config.display());
+        };
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+        let retried = rt.block_on(async {
+            let lease = std::time::Duration::from_secs_f64(cfg.queue.lease_secs);
+            let q = lampshade::farm::queue::SharedQueue::connect(
+                &url,
+                &cfg.queue.schema,
+                &cfg.queue.host_name(),
+                lease,
+            )
+            .await?;
+            q.retry(&args.id).await
+        })?;
+        anyhow::ensure!(retried, "{}: no interrupted job of that id in the farm's queue", args.id);
+        println!(
+            "{}: retry requested on the farm's queue; the first host with a printer it fits prints it",
+            args.id
+        );
+        return Ok(());
+    }
     let rec = operator::request(&cfg.spool.root, &args.id, request)?;
     let state = format!("{:?}", rec.state).to_lowercase();
     println!("{}: {} requested (job was {state})", rec.id, request.as_str());

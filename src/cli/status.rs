@@ -1,6 +1,7 @@
 //! `lampshade status`: the daemon's queue and printers, from its socket or status file.
 
 use lampshade::farm::config::Config;
+use lampshade::farm::queue::SharedQueue;
 use lampshade::farm::status::read_status;
 use std::path::PathBuf;
 
@@ -19,10 +20,16 @@ pub struct Args {
     /// Read this status file instead of the config's.
     #[arg(long)]
     pub file: Option<PathBuf>,
+    /// Every host, printer, job and lease of the farm, from the shared queue's database.
+    #[arg(long)]
+    pub farm: bool,
 }
 
 /// Run `lampshade status`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.farm {
+        return farm(&args);
+    }
     let (socket, file) = if args.socket.is_some() || args.file.is_some() {
         (args.socket, args.file)
     } else {
@@ -34,6 +41,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&status)?);
     } else {
         print!("{}", status.render());
+    }
+    Ok(())
+}
+
+/// `lampshade status --farm`: the shared queue as the database holds it.
+fn farm(args: &Args) -> anyhow::Result<()> {
+    let cfg = Config::load(&args.config)?;
+    let Some(url) = cfg.queue.resolved_url()? else {
+        anyhow::bail!("{}: no [queue] url: this host is not part of a farm", args.config.display());
+    };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let board = rt.block_on(async {
+        let lease = std::time::Duration::from_secs_f64(cfg.queue.lease_secs);
+        let q = SharedQueue::connect(&url, &cfg.queue.schema, &cfg.queue.host_name(), lease).await?;
+        q.board().await
+    })?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&board)?);
+    } else {
+        print!("{}", board.render());
     }
     Ok(())
 }

@@ -81,6 +81,9 @@ pub struct Config {
     /// The web page and REST API.
     #[serde(default)]
     pub http: HttpConfig,
+    /// The shared job queue of a farm of several hosts (`[queue]`): off unless `url` or `url_file`.
+    #[serde(default)]
+    pub queue: QueueConfig,
     /// What happens when a printer fails mid-job.
     #[serde(default)]
     pub on_printer_failure: FailurePolicy,
@@ -261,6 +264,74 @@ pub struct HttpConfig {
     pub listen: Option<std::net::SocketAddr>,
     /// File holding the bearer token (absent: systemd's `$CREDENTIALS_DIRECTORY/http-token`, if any).
     pub token_file: Option<PathBuf>,
+}
+
+/// Where a farm's hosts share their jobs (`[queue]`). Absent, the daemon keeps its own spool queue.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct QueueConfig {
+    /// `postgres://user@host:port/db`; kept out of the config by `url_file` or systemd's
+    /// `LoadCredential=queue-url`.
+    pub url: Option<String>,
+    /// File holding the URL (absent: `$CREDENTIALS_DIRECTORY/queue-url`, if that exists).
+    pub url_file: Option<PathBuf>,
+    /// The database schema the farm's tables live in (several farms may share one database).
+    #[serde(default = "default_queue_schema")]
+    pub schema: String,
+    /// This host's name in the queue (absent: the machine's host name).
+    pub host: Option<String>,
+    /// How long a claim holds without a renewal; a host renews every third of it.
+    #[serde(default = "default_lease", deserialize_with = "positive_secs")]
+    pub lease_secs: f64,
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        QueueConfig {
+            url: None,
+            url_file: None,
+            schema: default_queue_schema(),
+            host: None,
+            lease_secs: default_lease(),
+        }
+    }
+}
+
+fn default_queue_schema() -> String {
+    "lampshade".into()
+}
+
+fn default_lease() -> f64 {
+    15.0
+}
+
+impl QueueConfig {
+    /// The database URL: `url`, else the contents of `url_file`, else systemd's credential; `None`
+    /// when the farm runs on its own spool queue.
+    pub fn resolved_url(&self) -> Result<Option<String>, ConfigError> {
+        if let Some(u) = &self.url {
+            return Ok(Some(u.clone()));
+        }
+        let path = match &self.url_file {
+            Some(p) => p.clone(),
+            None => match std::env::var_os("CREDENTIALS_DIRECTORY") {
+                Some(d) if Path::new(&d).join("queue-url").exists() => Path::new(&d).join("queue-url"),
+                _ => return Ok(None),
+            },
+        };
+        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read { path, source })?;
+        Ok(Some(text.trim().to_string()))
+    }
+
+    /// This host's name in the queue.
+    pub fn host_name(&self) -> String {
+        self.host.clone().unwrap_or_else(|| {
+            nix::unistd::gethostname()
+                .ok()
+                .and_then(|h| h.into_string().ok())
+                .unwrap_or_else(|| "host".into())
+        })
+    }
 }
 
 /// What a failed print does with its job.
@@ -502,6 +573,16 @@ impl Config {
                     "generate.tmin..tmax ({}..{}) lies outside limits {}..{} mm",
                     g.tmin, g.tmax, l.min_wall_mm, l.max_wall_mm
                 ),
+            ));
+        }
+        let q = &cfg.queue.schema;
+        let plain = q.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_');
+        if q.is_empty() || q.len() > 48 || !plain || q.starts_with(|c: char| c.is_ascii_digit()) {
+            return Err(error_at(
+                path,
+                text,
+                locate("schema"),
+                format!("queue.schema {q:?} must be lower-case letters, digits and '_', not starting with a digit"),
             ));
         }
         let mut names = std::collections::HashSet::new();

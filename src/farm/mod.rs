@@ -8,6 +8,7 @@ pub mod intake;
 pub mod operator;
 pub mod pipeline;
 pub mod printers;
+pub mod queue;
 pub mod scheduler;
 pub mod spool;
 pub mod status;

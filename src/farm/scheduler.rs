@@ -10,7 +10,11 @@ use super::printers::{
     control_channel, Backoff, Control as PrintControl, DriverError, DriverEvent, DriverFactory, ErrorKind,
     JobFile, Outcome, PrinterDriver, Proof, Start,
 };
-use super::spool::{ClaimedJob, Ending, JobStage, JobState, Spool, SpoolError, StageError, Unfinished};
+use super::queue::host::{HostQueue, Lost};
+use super::queue::{Claimed, IdlePrinter, QueueError, Submitted};
+use super::spool::{
+    ClaimedJob, Dropped, Ending, JobStage, JobState, Mirror, Spool, SpoolError, StageError, Unfinished,
+};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
 use super::watch::{watch_inbox, Scanner};
@@ -59,6 +63,8 @@ pub struct Farm {
     workers: Semaphore,
     memory: Semaphore,
     sizes: Mutex<(usize, u32)>,
+    /// The farm's shared queue, when `[queue]` names one (set once at start).
+    shared: std::sync::OnceLock<Arc<HostQueue>>,
 }
 
 fn budget_permits(mb: u64) -> u32 {
@@ -74,6 +80,12 @@ pub enum FarmError {
     /// The web page's listener could not start.
     #[error(transparent)]
     Http(#[from] super::http::HttpError),
+    /// The shared queue's URL could not be read.
+    #[error(transparent)]
+    QueueUrl(#[from] super::config::ConfigError),
+    /// The shared queue's database refused or could not be reached at start.
+    #[error(transparent)]
+    Queue(#[from] QueueError),
     /// A start-up task died.
     #[error("a start-up task failed: {0}")]
     Task(#[from] tokio::task::JoinError),
@@ -109,6 +121,7 @@ impl Farm {
             workers: Semaphore::new(w),
             memory: Semaphore::new(m as usize),
             sizes: Mutex::new((w, m)),
+            shared: std::sync::OnceLock::new(),
         }))
     }
 
@@ -130,11 +143,21 @@ impl Farm {
         let cfg = self.config();
         // One daemon per spool: a second one refuses here, before it touches jobs or the socket.
         let _held = self.spool.lock_daemon()?;
+        if let Some(url) = cfg.queue.resolved_url()? {
+            let q = &cfg.queue;
+            let lease = Duration::from_secs_f64(q.lease_secs);
+            let queue = super::queue::SharedQueue::connect(&url, &q.schema, &q.host_name(), lease).await?;
+            tracing::info!(host = queue.host(), schema = %q.schema, "on the farm's shared queue");
+            let _ = self.shared.set(HostQueue::new(queue));
+        }
         let orphans = {
             let spool = self.spool.clone();
             tokio::task::spawn_blocking(move || spool.adopt_orphans()).await??
         };
-        for job in orphans {
+        for mut job in orphans {
+            if !self.keep_shared_orphan(&mut job).await {
+                continue;
+            }
             self.recover(job);
         }
         // Bound before READY: a bad [http] (no token beyond loopback, a taken port) stops the start.
@@ -153,6 +176,23 @@ impl Farm {
         }
         tasks.spawn(self.clone().scan_loop());
         tasks.spawn(self.clone().watchdog());
+        let mirror_stop = CancellationToken::new();
+        let mut mirror = None;
+        if let Some(hq) = self.shared.get().cloned() {
+            let printers = cfg
+                .printers
+                .iter()
+                .map(|p| IdlePrinter { name: p.name.clone(), material: p.material.clone() })
+                .collect();
+            // The mirror outlives the printers' last layer so their last states are written.
+            mirror = Some(tokio::spawn(hq.clone().run_mirror(mirror_stop.clone())));
+            tasks.spawn(hq.clone().run_renewal(printers, self.shutdown.clone()));
+            let listener = hq.queue.listen(hq.wake.clone(), self.shutdown.clone());
+            tasks.spawn(async move {
+                let _ = listener.await;
+            });
+            tasks.spawn(self.clone().claim_loop(hq));
+        }
         systemd::notify(&[
             sd_notify::NotifyState::Ready,
             sd_notify::NotifyState::Status(&self.status.snapshot().summary()),
@@ -173,6 +213,12 @@ impl Farm {
             tracing::warn!("printers did not stop within {:.0} s; exiting anyway", limit.as_secs_f64());
         }
         tasks.abort_all();
+        if let Some(m) = mirror {
+            // What is still unsent has a second to go; a lease not ended simply runs out.
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            mirror_stop.cancel();
+            let _ = tokio::time::timeout(Duration::from_secs(1), m).await;
+        }
         self.remove_own_socket();
         if let Some(f) = &self.config().status.file {
             let _ = write_status_file(f, &self.status.snapshot());
@@ -188,8 +234,10 @@ impl Farm {
         job.log(&format!("found in state {state:?} after a restart"));
         match state {
             JobState::Done => {
-                if let Err(u) = job.finish_done(&self.spool) {
-                    self.hold_unfinished(*u);
+                let rec = job.record.clone();
+                match job.finish_done(&self.spool) {
+                    Ok(dir) => self.finished(&rec, &dir),
+                    Err(u) => self.hold_unfinished(*u),
                 }
             }
             JobState::Failed => {
@@ -198,8 +246,10 @@ impl Farm {
                     .error
                     .clone()
                     .unwrap_or_else(|| StageError::new(JobStage::Spool, "failed", ""));
-                if let Err(u) = job.finish_failed(&self.spool, err) {
-                    self.hold_unfinished(*u);
+                let rec = job.record.clone();
+                match job.finish_failed(&self.spool, err) {
+                    Ok(dir) => self.finished(&rec, &dir),
+                    Err(u) => self.hold_unfinished(*u),
                 }
             }
             JobState::Claimed | JobState::Generating | JobState::Slicing => self.submit(job),
@@ -349,11 +399,13 @@ impl Farm {
         let id = job.id().to_string();
         tracing::warn!(job = %id, stage = %err.stage, "failed: {}", err.reason);
         let mut rec = job.record.clone();
+        rec.error = Some(err.clone());
         match job.finish_failed(&self.spool, err) {
             Ok(dir) => {
                 tracing::info!(job = %id, "moved to {}", dir.display());
                 rec.state = JobState::Failed;
                 self.status.job(&rec);
+                self.finished(&rec, &dir);
             }
             Err(u) => self.hold_unfinished(*u),
         }
@@ -388,6 +440,7 @@ impl Farm {
                 Ok(dir) => {
                     tracing::info!(job = %id, "job finished at last: moved to {}", dir.display());
                     self.status.job(&rec);
+                    self.finished(&rec, &dir);
                 }
                 Err(u) => self.unfinished.lock().unwrap().push((u.job, u.ending)),
             }
@@ -575,6 +628,33 @@ impl Farm {
                 format!("{} copy {}/{} from layer {from}", pc.name, job.record.copies_done + 1, copies);
             job.log(&format!("printing on {note}"));
             let mut unsaved = Unsaved::default();
+            if let Some(hq) = self.shared.get() {
+                // A farm's print starts only once the queue took it under this host's lease.
+                if let Err(e) = hq.start_print(&job.record, &pc.name).await {
+                    let resuming = matches!(start, Start::Resume { .. });
+                    if resuming && !e.is_fenced() {
+                        // Already on the printer and still this host's: go on, the mirror catches up.
+                        tracing::warn!(job = job.id(), "resuming without the queue's word: {e}");
+                    } else {
+                        job.record = before;
+                        self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
+                        if resuming {
+                            let hint = "the farm's queue gave it to another host";
+                            self.fail(job, StageError::new(JobStage::Print, e.to_string(), hint));
+                        } else if e.is_fenced() {
+                            self.drop_lost(job, &e.to_string());
+                        } else {
+                            tracing::warn!(job = job.id(), printer = %pc.name, "not starting the print: {e}");
+                            self.enqueue(job);
+                            tokio::select! {
+                                _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+                                _ = self.shutdown.cancelled() => {}
+                            }
+                        }
+                        return;
+                    }
+                }
+            }
             if let Err(e) = job.transition(JobState::Printing, note) {
                 if start == Start::Beginning {
                     // Nothing is on the printer yet: a print the farm could not account for after a
@@ -788,6 +868,7 @@ impl Farm {
                 tracing::info!(job = %id, printer = %pc.name, "printed; outputs in {}", dir.display());
                 rec.state = JobState::Done;
                 self.status.job(&rec);
+                self.finished(&rec, &dir);
             }
             Err(u) => self.hold_unfinished(*u),
         }
@@ -902,6 +983,187 @@ impl Farm {
         self.status.printer(&pc.name, |p| p.last_error = None);
     }
 
+    /// Tell the shared queue what a saved record says (a no-op on a single host).
+    fn attach(&self, job: &mut ClaimedJob) {
+        let Some(hq) = self.shared.get().cloned() else { return };
+        job.set_mirror(Mirror(Arc::new(move |rec| {
+            let note = rec.history.last().map_or("", |t| t.note.as_str());
+            hq.mirror(rec, note);
+        })));
+    }
+
+    /// A job ended in `dir`: the shared queue records where its outputs are.
+    fn finished(&self, rec: &super::spool::JobRecord, dir: &Path) {
+        if let Some(hq) = self.shared.get() {
+            hq.finished(rec, dir);
+        }
+    }
+
+    /// A job whose lease another host now holds: forget it here, before anything is printed.
+    fn drop_lost(&self, job: ClaimedJob, why: &str) {
+        tracing::warn!(job = job.id(), "dropping the local copy: {why}");
+        self.status.forget(job.id());
+        let dir = job.dir.clone();
+        drop(job);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Whether a job found in work/ at start is still this host's in the shared queue; one that is
+    /// not is dropped here. Jobs with no lease (a refused drop) and a single host keep everything.
+    async fn keep_shared_orphan(&self, job: &mut ClaimedJob) -> bool {
+        let Some(hq) = self.shared.get() else { return true };
+        let Some(epoch) = HostQueue::recorded_epoch(&job.dir) else { return true };
+        let state = job.record.state;
+        let lease = super::queue::Lease { job: job.id().to_string(), epoch };
+        let started = matches!(state, JobState::Printing | JobState::Paused | JobState::Interrupted);
+        let kept = if started {
+            // Its printer is here: take the lease back under a new epoch, unless it was retried.
+            match hq.queue.reacquire(job.id(), state.as_str()).await {
+                Ok(Some(l)) => Some(l),
+                Ok(None) => None,
+                Err(e) => {
+                    tracing::warn!(job = job.id(), "cannot ask the queue about it yet: {e}");
+                    Some(lease)
+                }
+            }
+        } else if matches!(state, JobState::Done | JobState::Failed) {
+            Some(lease)
+        } else {
+            match hq.queue.renew(std::slice::from_ref(&lease)).await {
+                Ok(k) if k.contains(&lease) => Some(lease),
+                Ok(_) => None,
+                Err(_) => Some(lease),
+            }
+        };
+        match kept {
+            Some(l) => {
+                hq.hold(&l, &job.dir, state, started || state == JobState::Done);
+                self.attach(job);
+                true
+            }
+            None => {
+                let dir = job.dir.clone();
+                tracing::warn!(
+                    job = job.id(),
+                    ?state,
+                    "its lease went to another host while this one was down; dropping the local copy"
+                );
+                let _ = std::fs::remove_dir_all(&dir);
+                false
+            }
+        }
+    }
+
+    /// Claim jobs from the shared queue while a printer here is idle with nothing held for it; woken
+    /// by NOTIFY, by a printer going idle, and once a second.
+    async fn claim_loop(self: Arc<Self>, hq: Arc<HostQueue>) {
+        while !self.shutdown.is_cancelled() {
+            self.beats.beat("claim");
+            for lost in hq.take_lost() {
+                match lost {
+                    Lost::Unstarted(id) => {
+                        let found = {
+                            let mut q = self.queue.lock().unwrap();
+                            q.iter().position(|j| j.id() == id).map(|k| q.remove(k))
+                        };
+                        if let Some(job) = found {
+                            self.drop_lost(job, "its lease went to another host");
+                        }
+                    }
+                    Lost::Gone(id) => {
+                        let _ = std::fs::write(self.spool.work.join(&id).join(Request::Cancel.as_str()), b"");
+                    }
+                    Lost::Retaken(_) => {}
+                }
+            }
+            let cfg = self.config();
+            let idle: Vec<IdlePrinter> = self
+                .status
+                .snapshot()
+                .printers
+                .iter()
+                .filter(|p| p.state == PrinterState::Idle)
+                .filter_map(|p| cfg.printer(&p.name))
+                .map(|p| IdlePrinter { name: p.name.clone(), material: p.material.clone() })
+                .collect();
+            let mut want = idle.len().saturating_sub(hq.unstarted());
+            while want > 0 && !self.shutdown.is_cancelled() {
+                match hq.queue.claim(&idle).await {
+                    Ok(Some(c)) => {
+                        hq.set_up(true, &"");
+                        self.take_claimed(&hq, c).await;
+                        want -= 1;
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        hq.set_up(false, &e);
+                        break;
+                    }
+                }
+            }
+            tokio::select! {
+                _ = hq.wake.notified() => {}
+                _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                _ = self.shutdown.cancelled() => {}
+            }
+        }
+        self.beats.retire("claim");
+    }
+
+    /// Hold a job claimed from the shared queue in work/ and hand it to the pool.
+    async fn take_claimed(self: &Arc<Self>, hq: &Arc<HostQueue>, c: Claimed) {
+        let spool = self.spool.clone();
+        let (id, stem, files) = (c.lease.job.clone(), c.stem, c.files);
+        let held = tokio::task::spawn_blocking(move || spool.hold_shared(&id, &stem, &files)).await;
+        match held {
+            Ok(Ok(mut job)) => {
+                hq.hold(&c.lease, &job.dir, JobState::Claimed, false);
+                self.attach(&mut job);
+                tracing::info!(job = job.id(), epoch = c.lease.epoch, "claimed from the farm's queue");
+                job.log(&format!("claimed from the farm's queue under lease epoch {}", c.lease.epoch));
+                self.submit(job);
+            }
+            // Its lease runs out and another host (or this one) takes it again.
+            Ok(Err(e)) => tracing::error!(job = %c.lease.job, "cannot hold the claimed job here: {e}"),
+            Err(e) => tracing::error!(job = %c.lease.job, "cannot hold the claimed job here: {e}"),
+        }
+    }
+
+    /// Put ready drops into the shared queue, then take them out of the inbox (the database holds
+    /// them now); a drop the database did not take stays for the next rescan.
+    async fn submit_shared(&self, hq: &HostQueue, drops: Vec<SharedDrop>) {
+        for d in drops {
+            let r = hq
+                .queue
+                .submit(&d.stem, &d.files, d.want_printer.as_deref(), d.want_material.as_deref())
+                .await;
+            match r {
+                Ok(Submitted::New(id)) => {
+                    tracing::info!(stem = %d.stem, job = %id, "submitted to the farm's queue")
+                }
+                Ok(Submitted::Known { id, state }) => tracing::warn!(
+                    stem = %d.stem,
+                    job = %id,
+                    "the same inputs are job {id} already ({state}): not queued twice"
+                ),
+                Err(e) => {
+                    hq.set_up(false, &e);
+                    continue;
+                }
+            }
+            match &d.drop {
+                Dropped::Files { files, .. } => {
+                    for f in files {
+                        let _ = std::fs::remove_file(f);
+                    }
+                }
+                Dropped::Folder { dir, .. } => {
+                    let _ = std::fs::remove_dir_all(dir);
+                }
+            }
+        }
+    }
+
     async fn scan_loop(self: Arc<Self>) {
         let wake = Arc::new(Notify::new());
         let cfg = self.config();
@@ -941,8 +1203,10 @@ impl Farm {
             self.retry_unfinished();
             sc.caps = SizeCaps::from_limits(&cfg.limits);
             self.status.count_rescan();
+            let shared = self.shared.get().is_some();
             let r = tokio::task::spawn_blocking(move || {
                 let mut claimed = Vec::new();
+                let mut to_submit = Vec::new();
                 let mut unfinished = Vec::new();
                 let mut failed = 0u64;
                 let mut ignored = Vec::new();
@@ -950,6 +1214,15 @@ impl Farm {
                     Ok(r) => {
                         ignored = r.ignored;
                         for d in r.ready {
+                            if shared {
+                                match read_drop(d, &sc.caps) {
+                                    Ok(sd) => to_submit.push(sd),
+                                    Err((stem, e)) => {
+                                        tracing::error!("reading {stem} for the farm's queue: {e}")
+                                    }
+                                }
+                                continue;
+                            }
                             match spool.claim(&d) {
                                 Ok(Some(job)) => claimed.push(job),
                                 Ok(None) => {}
@@ -976,10 +1249,13 @@ impl Farm {
                         None
                     }
                 };
-                (sc, claimed, failed, unfinished, ignored, next)
+                (sc, claimed, failed, unfinished, ignored, next, to_submit)
             })
             .await;
-            let Ok((sc, claimed, failed, unfinished, ignored, next)) = r else { return };
+            let Ok((sc, claimed, failed, unfinished, ignored, next, to_submit)) = r else { return };
+            if let Some(hq) = self.shared.get() {
+                self.submit_shared(hq, to_submit).await;
+            }
             scanner = Some(sc);
             self.status.count_failed(failed);
             for u in unfinished {
@@ -1141,6 +1417,45 @@ fn resize(s: &Semaphore, old: usize, new: usize) {
     } else if new < old {
         s.forget_permits(old - new);
     }
+}
+
+/// A ready drop, read whole for the farm's shared queue.
+struct SharedDrop {
+    drop: Dropped,
+    stem: String,
+    files: Vec<(String, Vec<u8>)>,
+    want_printer: Option<String>,
+    want_material: Option<String>,
+}
+
+/// Read a drop's files (each within its cap) and the printer and material its settings ask for; a
+/// settings file that does not parse asks for nothing here and fails on the host that claims it.
+fn read_drop(drop: Dropped, caps: &SizeCaps) -> Result<SharedDrop, (String, std::io::Error)> {
+    let stem = drop.stem().to_string();
+    let paths: Vec<PathBuf> = match &drop {
+        Dropped::Files { files, .. } => files.clone(),
+        Dropped::Folder { dir, .. } => {
+            let rd = std::fs::read_dir(dir).map_err(|e| (stem.clone(), e))?;
+            let mut v: Vec<PathBuf> =
+                rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file()).collect();
+            v.sort();
+            v
+        }
+    };
+    let mut files = Vec::new();
+    for p in paths {
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let Some(kind) = super::watch::kind_of(&p) else { continue };
+        let (cap, key) = caps.of(kind);
+        let bytes = read_capped(&p, cap, key).map_err(|e| (format!("{stem}/{name}"), e))?;
+        files.push((name, bytes));
+    }
+    let settings: Option<JobSettings> = files
+        .iter()
+        .find(|(n, _)| n.to_ascii_lowercase().ends_with(".toml"))
+        .and_then(|(_, b)| toml::from_str(std::str::from_utf8(b).ok()?).ok());
+    let (want_printer, want_material) = settings.map_or((None, None), |s| (s.printer, s.material));
+    Ok(SharedDrop { drop, stem, files, want_printer, want_material })
 }
 
 /// The id the printer records for the current copy of a job.

@@ -400,6 +400,17 @@ pub struct ClaimedJob {
     /// The record as last saved.
     pub record: JobRecord,
     _lock: Flock<File>,
+    mirror: Option<Mirror>,
+}
+
+/// Told every record a job saves (a farm's shared queue copies them under the job's lease).
+#[derive(Clone)]
+pub struct Mirror(pub std::sync::Arc<dyn Fn(&JobRecord) + Send + Sync>);
+
+impl std::fmt::Debug for Mirror {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Mirror")
+    }
 }
 
 static COUNTER: AtomicU32 = AtomicU32::new(0);
@@ -542,10 +553,90 @@ impl Spool {
             error: None,
             history: vec![Transition { state: JobState::Claimed, at: unix_now(), note: names.join(", ") }],
         };
-        let mut job = ClaimedJob { dir, record, _lock: lock };
+        let mut job = ClaimedJob { dir, record, _lock: lock, mirror: None };
         job.save()?;
         fsync_dir(&self.work).map_err(io_err("syncing", &self.work))?;
         Ok(Some(job))
+    }
+
+    /// Hold job `id` of a farm's shared queue here: `work/<id>/` with its lock held and `files` as its
+    /// inputs. A folder left by an earlier hold of the same job (a lease since lost) is replaced.
+    pub fn hold_shared(
+        &self,
+        id: &str,
+        stem: &str,
+        files: &[(String, Vec<u8>)],
+    ) -> Result<ClaimedJob, SpoolError> {
+        if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            return Err(SpoolError::Io {
+                what: "holding",
+                path: self.work.join("?"),
+                source: io::Error::new(
+                    io::ErrorKind::InvalidInput,
+                    format!("job id {id:?} is not a plain name"),
+                ),
+            });
+        }
+        let dir = self.work.join(id);
+        if dir.exists() {
+            match lock_file(&dir.join("lock"), false) {
+                Ok(Some(_)) | Err(_) => {
+                    let _ = fs::remove_dir_all(&dir);
+                }
+                Ok(None) => {
+                    return Err(SpoolError::Io {
+                        what: "holding",
+                        path: dir,
+                        source: io::Error::new(io::ErrorKind::AlreadyExists, "this job is held here already"),
+                    })
+                }
+            }
+        }
+        fs::create_dir(&dir).map_err(io_err("creating", &dir))?;
+        let lock = match lock_file(&dir.join("lock"), true) {
+            Ok(Some(l)) => l,
+            Ok(None) => return Err(io_err("locking", &dir)(io::Error::from(io::ErrorKind::WouldBlock))),
+            Err(e) => return Err(io_err("locking", &dir)(e)),
+        };
+        let inputs = dir.join("inputs");
+        fs::create_dir(&inputs).map_err(io_err("creating", &inputs))?;
+        let mut names = Vec::new();
+        for (name, bytes) in files {
+            // Names came from a drop folder; never let one leave inputs/.
+            let safe =
+                Path::new(name).file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if safe.is_empty() || safe.starts_with('.') {
+                continue;
+            }
+            let p = inputs.join(&safe);
+            write_atomic(&p, bytes).map_err(io_err("writing", &p))?;
+            names.push(safe);
+        }
+        names.sort();
+        let record = JobRecord {
+            id: id.to_string(),
+            stem: stem.to_string(),
+            state: JobState::Claimed,
+            inputs: classify_inputs(&names),
+            settings: None,
+            profile: None,
+            material: None,
+            layers: None,
+            printer: None,
+            last_finished_layer: None,
+            copies_done: 0,
+            attempts: 0,
+            error: None,
+            history: vec![Transition {
+                state: JobState::Claimed,
+                at: unix_now(),
+                note: format!("from the farm's queue: {}", names.join(", ")),
+            }],
+        };
+        let mut job = ClaimedJob { dir, record, _lock: lock, mirror: None };
+        job.save()?;
+        fsync_dir(&self.work).map_err(io_err("syncing", &self.work))?;
+        Ok(job)
     }
 
     /// Jobs in work/ that no live daemon holds (after a crash or restart), now held by us. Directories
@@ -606,7 +697,7 @@ impl Spool {
                 }
                 Err(e) => return Err(io_err("reading", &state_path)(e)),
             };
-            let mut job = ClaimedJob { dir, record, _lock: lock };
+            let mut job = ClaimedJob { dir, record, _lock: lock, mirror: None };
             if !job.dir.join("state.json").exists() {
                 job.save()?;
             }
@@ -667,11 +758,20 @@ impl ClaimedJob {
         name.as_ref().map(|n| self.inputs_dir().join(n))
     }
 
-    /// Write `state.json` atomically.
+    /// Write `state.json` atomically, then tell the mirror.
     pub fn save(&mut self) -> Result<(), SpoolError> {
         let path = self.dir.join("state.json");
         let bytes = serde_json::to_vec_pretty(&self.record).expect("record serialises");
-        write_atomic(&path, &bytes).map_err(io_err("writing", &path))
+        write_atomic(&path, &bytes).map_err(io_err("writing", &path))?;
+        if let Some(m) = &self.mirror {
+            (m.0)(&self.record);
+        }
+        Ok(())
+    }
+
+    /// Tell `mirror` every record this job saves from now on.
+    pub fn set_mirror(&mut self, mirror: Mirror) {
+        self.mirror = Some(mirror);
     }
 
     /// Change state and save.

@@ -292,6 +292,13 @@ impl StatusBoard {
         });
     }
 
+    /// Drop a job from the queue without counting it (a farm's job now held by another host).
+    pub fn forget(&self, id: &str) {
+        self.edit(|i| {
+            i.jobs.remove(id);
+        });
+    }
+
     /// Count drops that failed before they became jobs (unpaired, ambiguous).
     pub fn count_failed(&self, n: u64) {
         if n > 0 {

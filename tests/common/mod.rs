@@ -3,6 +3,7 @@
 
 pub mod cylinder_shell;
 pub mod farm;
+pub mod pg;
 pub mod solids;
 
 use std::path::Path;

@@ -1,0 +1,355 @@
+//! One host's side of the shared queue: the leases it holds (each also in its job's folder, so a
+//! restart can name its epoch), the mirror that writes its jobs' states under those leases in the
+//! order they happened, and the renewal that finds the leases it lost.
+
+use super::{IdlePrinter, Lease, QueueError, SharedQueue, StateWrite};
+use crate::farm::spool::{JobRecord, JobState};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot, Notify};
+use tokio_util::sync::CancellationToken;
+
+/// The file in a job's folder that holds its lease epoch.
+pub const LEASE_FILE: &str = "lease";
+
+#[derive(Clone, Debug)]
+struct Held {
+    epoch: i64,
+    /// Its print began (an expiry interrupts it instead of freeing it).
+    started: bool,
+    /// Local state last mirrored.
+    state: JobState,
+    dir: PathBuf,
+}
+
+struct Write {
+    job: String,
+    write: StateWrite,
+    /// Ends the lease once written (done, failed, interrupted).
+    last: bool,
+    reply: Option<oneshot::Sender<Result<(), QueueError>>>,
+}
+
+/// What a host does when it finds a lease lost.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Lost {
+    /// Not started: another host may have it; drop the local copy before printing.
+    Unstarted(String),
+    /// Started and taken back under a new epoch: the print goes on.
+    Retaken(String),
+    /// Started, and an operator retried it elsewhere (or it ended): stop the local print.
+    Gone(String),
+}
+
+/// A host's leases and the task that mirrors its jobs' states into the queue.
+pub struct HostQueue {
+    /// The database.
+    pub queue: SharedQueue,
+    held: Mutex<HashMap<String, Held>>,
+    tx: mpsc::UnboundedSender<Write>,
+    rx: Mutex<Option<mpsc::UnboundedReceiver<Write>>>,
+    /// Woken by NOTIFY and by anything that frees a printer.
+    pub wake: Arc<Notify>,
+    up: AtomicBool,
+    /// Lost leases the scheduler has yet to act on.
+    lost: Mutex<Vec<Lost>>,
+}
+
+fn write_of(rec: &JobRecord, note: &str) -> StateWrite {
+    StateWrite {
+        state: rec.state.as_str().to_string(),
+        printer: rec.printer.clone(),
+        layers: rec.layers,
+        last_layer: rec.last_finished_layer,
+        copies_done: rec.copies_done,
+        error: rec.error.as_ref().map(|e| e.to_string()),
+        outputs: None,
+        note: note.to_string(),
+    }
+}
+
+/// Files under `dir` (two levels) with their sizes, as paths.
+fn outputs_of(dir: &Path) -> Vec<(String, u64)> {
+    let mut out = Vec::new();
+    let mut stack = vec![(dir.to_path_buf(), 0)];
+    while let Some((d, depth)) = stack.pop() {
+        let Ok(rd) = std::fs::read_dir(&d) else { continue };
+        for e in rd.filter_map(|e| e.ok()) {
+            let Ok(m) = e.metadata() else { continue };
+            if m.is_dir() && depth < 1 {
+                stack.push((e.path(), depth + 1));
+            } else if m.is_file() {
+                out.push((e.path().display().to_string(), m.len()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+impl HostQueue {
+    /// A host on `queue`, holding nothing yet.
+    pub fn new(queue: SharedQueue) -> Arc<Self> {
+        let (tx, rx) = mpsc::unbounded_channel();
+        Arc::new(HostQueue {
+            queue,
+            held: Mutex::new(HashMap::new()),
+            tx,
+            rx: Mutex::new(Some(rx)),
+            wake: Arc::new(Notify::new()),
+            up: AtomicBool::new(true),
+            lost: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// Whether the database answered the last time it was asked.
+    pub fn is_up(&self) -> bool {
+        self.up.load(Ordering::Relaxed)
+    }
+
+    /// Note whether the database answered (logged once per change).
+    pub fn set_up(&self, up: bool, why: &dyn std::fmt::Display) {
+        if self.up.swap(up, Ordering::Relaxed) != up {
+            if up {
+                tracing::info!("queue database is back; claiming again");
+            } else {
+                tracing::error!(
+                    "queue database unreachable: {why}; printing what this host holds, claiming nothing until it is back"
+                );
+            }
+        }
+    }
+
+    /// Hold `lease` for the job in `dir`, remembering its epoch there.
+    pub fn hold(&self, lease: &Lease, dir: &Path, state: JobState, started: bool) {
+        let _ = crate::farm::spool::write_atomic(&dir.join(LEASE_FILE), lease.epoch.to_string().as_bytes());
+        self.held
+            .lock()
+            .unwrap()
+            .insert(lease.job.clone(), Held { epoch: lease.epoch, started, state, dir: dir.to_path_buf() });
+    }
+
+    /// The lease epoch recorded in a job's folder by [`HostQueue::hold`].
+    pub fn recorded_epoch(dir: &Path) -> Option<i64> {
+        std::fs::read_to_string(dir.join(LEASE_FILE)).ok()?.trim().parse().ok()
+    }
+
+    /// Whether this host holds a lease on `job`.
+    pub fn holds(&self, job: &str) -> bool {
+        self.held.lock().unwrap().contains_key(job)
+    }
+
+    /// Leases held on jobs whose print has not begun (each waits for one of this host's printers).
+    pub fn unstarted(&self) -> usize {
+        self.held.lock().unwrap().values().filter(|h| !h.started).count()
+    }
+
+    /// Mirror a saved record (done and failed go through [`HostQueue::finished`]).
+    pub fn mirror(&self, rec: &JobRecord, note: &str) {
+        if matches!(rec.state, JobState::Done | JobState::Failed) {
+            return;
+        }
+        let mut held = self.held.lock().unwrap();
+        let Some(h) = held.get_mut(&rec.id) else { return };
+        h.state = rec.state;
+        let last = rec.state == JobState::Interrupted;
+        let _ = self.tx.send(Write { job: rec.id.clone(), write: write_of(rec, note), last, reply: None });
+    }
+
+    /// The job ended in `dir` (done/ or failed/): record its outputs and end the lease.
+    pub fn finished(&self, rec: &JobRecord, dir: &Path) {
+        if !self.holds(&rec.id) {
+            return;
+        }
+        let mut w = write_of(rec, "");
+        w.outputs = Some(outputs_of(dir));
+        let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: true, reply: None });
+    }
+
+    /// Record, and wait for the database to accept, that `rec`'s print starts on `printer`: the only
+    /// write a print waits for, so a host without its lease never starts one.
+    pub async fn start_print(&self, rec: &JobRecord, printer: &str) -> Result<(), QueueError> {
+        let (reply, answer) = oneshot::channel();
+        let mut w = write_of(rec, &format!("printing on {printer}"));
+        w.state = JobState::Printing.as_str().to_string();
+        w.printer = Some(printer.to_string());
+        let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: false, reply: Some(reply) });
+        let r = answer.await.unwrap_or_else(|_| Err(self.no_lease(&rec.id, "printing")));
+        if r.is_ok() {
+            if let Some(h) = self.held.lock().unwrap().get_mut(&rec.id) {
+                h.started = true;
+                h.state = JobState::Printing;
+            }
+        }
+        r
+    }
+
+    fn no_lease(&self, job: &str, state: &str) -> QueueError {
+        QueueError::Fenced { job: job.into(), held: -1, current: None, holder: None, state: state.into() }
+    }
+
+    /// Lost leases found since the last call.
+    pub fn take_lost(&self) -> Vec<Lost> {
+        std::mem::take(&mut *self.lost.lock().unwrap())
+    }
+
+    /// A lease of this host was superseded: take a started job back, drop an unstarted one.
+    async fn on_lost(&self, job: &str) -> Option<i64> {
+        let h = self.held.lock().unwrap().get(job).cloned()?;
+        if !h.started {
+            self.held.lock().unwrap().remove(job);
+            tracing::warn!(job, "lease lost before the print began; the job is another host's now");
+            self.lost.lock().unwrap().push(Lost::Unstarted(job.to_string()));
+            self.wake.notify_one();
+            return None;
+        }
+        match self.queue.reacquire(job, h.state.as_str()).await {
+            Ok(Some(l)) => {
+                tracing::warn!(
+                    job,
+                    epoch = l.epoch,
+                    "lease had lapsed mid-print; taken back (the printer holds the print)"
+                );
+                self.hold(&l, &h.dir, h.state, true);
+                self.lost.lock().unwrap().push(Lost::Retaken(job.to_string()));
+                Some(l.epoch)
+            }
+            Ok(None) => {
+                self.held.lock().unwrap().remove(job);
+                tracing::warn!(
+                    job,
+                    "lease lost mid-print and the job was retried elsewhere; stopping the print here"
+                );
+                self.lost.lock().unwrap().push(Lost::Gone(job.to_string()));
+                self.wake.notify_one();
+                None
+            }
+            Err(e) => {
+                self.set_up(false, &e);
+                None
+            }
+        }
+    }
+
+    /// Write the mirrored states in order, coalescing a job's unsent ones, until `stop`; a write the
+    /// database could not take waits and is tried again.
+    pub async fn run_mirror(self: Arc<Self>, stop: CancellationToken) {
+        let Some(mut rx) = self.rx.lock().unwrap().take() else { return };
+        let mut pending: Vec<Write> = Vec::new();
+        let push = |pending: &mut Vec<Write>, w: Write| match pending
+            .iter_mut()
+            .find(|p| p.job == w.job && p.reply.is_none())
+        {
+            // A newer state of the same job replaces one not yet sent; an end stays an end.
+            Some(p) if !p.last => {
+                *p = w;
+            }
+            _ => pending.push(w),
+        };
+        loop {
+            if pending.is_empty() {
+                tokio::select! {
+                    w = rx.recv() => match w { Some(w) => push(&mut pending, w), None => return },
+                    _ = stop.cancelled() => return,
+                }
+            }
+            while let Ok(w) = rx.try_recv() {
+                push(&mut pending, w);
+            }
+            let mut stalled = false;
+            while !pending.is_empty() {
+                let w = pending.remove(0);
+                let epoch = self.held.lock().unwrap().get(&w.job).map(|h| h.epoch);
+                let Some(mut epoch) = epoch else {
+                    if let Some(r) = w.reply {
+                        let _ = r.send(Err(self.no_lease(&w.job, &w.write.state)));
+                    }
+                    continue;
+                };
+                let mut r = self.queue.write(&Lease { job: w.job.clone(), epoch }, &w.write).await;
+                if matches!(&r, Err(e) if e.is_fenced()) {
+                    tracing::warn!(job = %w.job, "{}", r.as_ref().unwrap_err());
+                    if let Some(e2) = self.on_lost(&w.job).await {
+                        epoch = e2;
+                        r = self.queue.write(&Lease { job: w.job.clone(), epoch }, &w.write).await;
+                    }
+                }
+                match r {
+                    Err(e) if !e.is_fenced() => {
+                        self.set_up(false, &e);
+                        match w.reply {
+                            // A print waiting to start is told now; it asks again later.
+                            Some(reply) => {
+                                let _ = reply.send(Err(e));
+                            }
+                            None => {
+                                pending.insert(0, w);
+                                stalled = true;
+                                break;
+                            }
+                        }
+                    }
+                    r => {
+                        if r.is_ok() {
+                            self.set_up(true, &"");
+                            if w.last {
+                                self.held.lock().unwrap().remove(&w.job);
+                            }
+                        }
+                        if let Some(reply) = w.reply {
+                            let _ = reply.send(r);
+                        }
+                    }
+                }
+            }
+            if stalled {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = stop.cancelled() => return,
+                }
+            }
+        }
+    }
+
+    /// Renew every held lease each third of the lease, and this host's row; act on the lost ones.
+    pub async fn run_renewal(self: Arc<Self>, printers: Vec<IdlePrinter>, stop: CancellationToken) {
+        let period = self.queue.lease() / 3;
+        let mut registered = false;
+        while !stop.is_cancelled() {
+            if !registered {
+                registered = self.queue.register(&printers).await.is_ok();
+            }
+            let held: Vec<Lease> = self
+                .held
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|(_, h)| h.state != JobState::Interrupted)
+                .map(|(j, h)| Lease { job: j.clone(), epoch: h.epoch })
+                .collect();
+            match self.queue.renew(&held).await {
+                Ok(kept) => {
+                    self.set_up(true, &"");
+                    for l in held.iter().filter(|l| !kept.contains(l)) {
+                        // Written meanwhile under a newer epoch (a take-back): not lost.
+                        let now = self.held.lock().unwrap().get(&l.job).map(|h| h.epoch);
+                        if now == Some(l.epoch) {
+                            self.on_lost(&l.job).await;
+                        }
+                    }
+                    if let Err(e) = self.queue.sweep().await {
+                        self.set_up(false, &e);
+                    }
+                }
+                Err(e) => self.set_up(false, &e),
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(period) => {}
+                _ = stop.cancelled() => return,
+            }
+        }
+    }
+}
