@@ -6,6 +6,7 @@ mod common;
 
 use common::farm::{assert_journal_matches, kill9, FarmOptions, FarmRig, JournalLine};
 use common::pg::{sql, Schema, URL};
+use lampshade::farm::spool::JobState;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use std::fs;
@@ -17,7 +18,8 @@ const LEASE_S: f64 = 2.0;
 /// Put a rig's daemon on the shared queue as `host`.
 fn join_farm(rig: &FarmRig, s: &Schema, host: &str) {
     let mut f = fs::OpenOptions::new().append(true).open(&rig.cfg).unwrap();
-    write!(f, "\n[queue]\nurl = {URL:?}\nschema = {:?}\nhost = {host:?}\nlease_secs = {LEASE_S}\n", s.0).unwrap();
+    write!(f, "\n[queue]\nurl = {URL:?}\nschema = {:?}\nhost = {host:?}\nlease_secs = {LEASE_S}\n", s.0)
+        .unwrap();
 }
 
 fn jobs_where(s: &Schema, cond: &str) -> i64 {
@@ -36,7 +38,11 @@ fn wait_until(what: &str, secs: f64, rigs: &[FarmRig], s: &Schema, cond: impl Fn
             .map(|r| r.get::<_, String>(0))
             .collect();
             let logs: Vec<String> = rigs.iter().map(|r| r.log()).collect();
-            panic!("timed out waiting for {what}\njobs:\n{}\nlogs:\n{}", board.join("\n"), logs.join("\n-----\n"));
+            panic!(
+                "timed out waiting for {what}\njobs:\n{}\nlogs:\n{}",
+                board.join("\n"),
+                logs.join("\n-----\n")
+            );
         }
         std::thread::sleep(Duration::from_millis(100));
     }
@@ -81,7 +87,27 @@ fn three_hosts_print_every_pair_once_through_a_kill_and_a_stop_past_the_lease() 
     // h2 comes back: its printers prove where its prints stopped and it finishes them.
     std::thread::sleep(Duration::from_secs_f64((LEASE_S * 2.0 - killed_at.elapsed().as_secs_f64()).max(0.0)));
     daemons[2] = rigs[2].start();
-    wait_until("every job done", 300.0, &rigs, &s, || jobs_where(&s, "state = 'done'") == total);
+    // The database drops every connection of the farm's (as a restart of it does): pools and
+    // listeners connect again and the batch goes on.
+    let dropped = sql(
+        "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE application_name = 'lampshade'",
+    )[0]
+    .get::<_, i64>(0);
+    assert!(dropped >= 3, "each host had connections to drop: {dropped}");
+    // A print whose start the printer never took cannot be proven: its host's operator retries it,
+    // and it prints there again under a new lease.
+    wait_until("every job done", 300.0, &rigs, &s, || {
+        for r in &rigs {
+            for j in r.records("work").into_iter().filter(|j| j.state == JobState::Interrupted) {
+                let printed: Vec<JournalLine> =
+                    rigs.iter().flat_map(|r| r.journal()).filter(|l| l.1.starts_with(&j.id)).collect();
+                assert!(printed.is_empty(), "{}: interrupted after printing {} layers", j.id, printed.len());
+                let out = r.job(&["retry", &j.id]);
+                assert!(out.status.success(), "{out:?}");
+            }
+        }
+        jobs_where(&s, "state = 'done'") == total
+    });
     eprintln!("{total} jobs on 3 hosts in {:.1} s", t0.elapsed().as_secs_f64());
 
     let journal: Vec<JournalLine> = rigs.iter().flat_map(|r| r.journal()).collect();
@@ -108,7 +134,11 @@ fn three_hosts_print_every_pair_once_through_a_kill_and_a_stop_past_the_lease() 
     assert_eq!(board["jobs"].as_array().unwrap().len(), total as usize);
     assert!(board["refused"].as_i64().unwrap() >= 1);
     let text = rigs[0].job(&["status", "--farm"]);
-    assert!(String::from_utf8_lossy(&text.stdout).contains("h2"), "{}", String::from_utf8_lossy(&text.stdout));
+    assert!(
+        String::from_utf8_lossy(&text.stdout).contains("h2"),
+        "{}",
+        String::from_utf8_lossy(&text.stdout)
+    );
 }
 
 #[test]
@@ -116,11 +146,8 @@ fn a_daemon_whose_queue_database_is_unreachable_refuses_to_start_and_says_where(
     let rig = FarmRig::new(FarmOptions::default());
     let mut f = fs::OpenOptions::new().append(true).open(&rig.cfg).unwrap();
     write!(f, "\n[queue]\nurl = \"postgres://postgres@127.0.0.1:1/test\"\n").unwrap();
-    let out = std::process::Command::new(common::BIN)
-        .args(["daemon", "--config"])
-        .arg(&rig.cfg)
-        .output()
-        .unwrap();
+    let out =
+        std::process::Command::new(common::BIN).args(["daemon", "--config"]).arg(&rig.cfg).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(err.contains("queue database 127.0.0.1:1/test"), "{err}");

@@ -1186,6 +1186,22 @@ impl Farm {
             };
             for mut job in retry {
                 let _ = std::fs::remove_file(job.dir.join("retry"));
+                if let Some(hq) = self.shared.get() {
+                    // In a farm the job prints here again only under a new lease.
+                    match hq.queue.reacquire(job.id(), JobState::Queued.as_str()).await {
+                        Ok(Some(l)) => hq.hold(&l, &job.dir, JobState::Queued, false),
+                        Ok(None) => {
+                            self.drop_lost(job, "the farm's queue has given it to another host");
+                            continue;
+                        }
+                        Err(e) => {
+                            tracing::error!(job = job.id(), "retry postponed: {e}");
+                            let _ = std::fs::write(job.dir.join("retry"), b"");
+                            self.interrupted.lock().unwrap().push(job);
+                            continue;
+                        }
+                    }
+                }
                 let before = job.record.clone();
                 job.record.last_finished_layer = None;
                 job.record.error = None;

@@ -14,8 +14,9 @@ pub fn sql(sql: &str) -> Vec<tokio_postgres::Row> {
     std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
         rt.block_on(async {
-            let (c, conn) =
-                tokio_postgres::connect(URL, tokio_postgres::NoTls).await.expect("PostgreSQL on 127.0.0.1:5432");
+            let (c, conn) = tokio_postgres::connect(URL, tokio_postgres::NoTls)
+                .await
+                .expect("PostgreSQL on 127.0.0.1:5432");
             tokio::spawn(conn);
             c.query(&sql, &[]).await.unwrap_or_else(|e| panic!("{sql}: {e}"))
         })

@@ -576,12 +576,14 @@ impl SharedQueue {
     }
 
     /// Take back a started job this host's printer holds after its lease lapsed (or the sweep
-    /// interrupted it), as `state`; `None` when an operator retried it elsewhere or it ended.
+    /// interrupted it), as `state` (`queued`: an operator's retry here, from layer 0); `None` when an
+    /// operator retried it elsewhere or it ended.
     pub async fn reacquire(&self, job: &str, state: &str) -> Result<Option<Lease>, QueueError> {
         let c = self.pool.get().await?;
         let row = c
             .query_opt(
                 "UPDATE jobs SET epoch = epoch + 1, state = $3, error = NULL, updated_at = now(),
+                     started = $3 IN ('printing', 'paused', 'interrupted'),
                      lease_until = now() + $4 * interval '1 second'
                  WHERE id = $1 AND host = $2 AND started AND state IN ('printing', 'paused', 'interrupted')
                  RETURNING epoch",
