@@ -856,6 +856,33 @@ mod tests {
     }
 
     #[test]
+    fn the_queue_url_comes_from_the_config_or_its_file_and_the_schema_is_a_plain_name() {
+        let cfg = Config::parse(Path::new("l.toml"), MIN).unwrap();
+        assert_eq!(cfg.queue.schema, "lampshade");
+        assert_eq!(cfg.queue.lease_secs, 15.0);
+        let t = tempfile::tempdir().unwrap();
+        let file = t.path().join("queue-url");
+        std::fs::write(&file, "postgres://farm@db/lampshade\n").unwrap();
+        let text = format!("{MIN}[queue]\nurl_file = {file:?}\nhost = \"h1\"\n");
+        let cfg = Config::parse(Path::new("l.toml"), &text).unwrap();
+        assert_eq!(cfg.queue.resolved_url().unwrap().as_deref(), Some("postgres://farm@db/lampshade"));
+        assert_eq!(cfg.queue.host_name(), "h1");
+        let text = format!("{MIN}[queue]\nurl = \"postgres://x@y/z\"\nurl_file = \"/nonexistent\"\n");
+        let cfg = Config::parse(Path::new("l.toml"), &text).unwrap();
+        assert_eq!(cfg.queue.resolved_url().unwrap().as_deref(), Some("postgres://x@y/z"), "url wins");
+        let text = format!("{MIN}[queue]\nurl_file = \"/nonexistent/queue-url\"\n");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap().queue.resolved_url().unwrap_err();
+        assert!(e.to_string().contains("/nonexistent/queue-url"), "{e}");
+        for bad in ["Farm", "a;drop", "1x", ""] {
+            let text = format!("{MIN}[queue]\nschema = {bad:?}\n");
+            let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+            assert!(e.contains("queue.schema"), "{bad}: {e}");
+        }
+        let text = format!("{MIN}[queue]\nlease_secs = 0\n");
+        assert!(Config::parse(Path::new("l.toml"), &text).is_err());
+    }
+
+    #[test]
     fn duplicate_printer_names_are_refused() {
         let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"m\"\n";
         let text = format!("{MIN}{p}{p}");

@@ -1054,8 +1054,8 @@ impl Farm {
         }
     }
 
-    /// Claim jobs from the shared queue while a printer here is idle with nothing held for it; woken
-    /// by NOTIFY, by a printer going idle, and once a second.
+    /// Claim jobs from the shared queue while a working printer here has no job held ready for it;
+    /// woken by NOTIFY, by a lease lost, and once a second.
     async fn claim_loop(self: Arc<Self>, hq: Arc<HostQueue>) {
         while !self.shutdown.is_cancelled() {
             self.beats.beat("claim");
@@ -1076,19 +1076,23 @@ impl Farm {
                     Lost::Retaken(_) => {}
                 }
             }
+            // One job held ready per working printer: it is generated and sliced while the printer
+            // prints the one before, as on a single host.
             let cfg = self.config();
-            let idle: Vec<IdlePrinter> = self
+            let working: Vec<IdlePrinter> = self
                 .status
                 .snapshot()
                 .printers
                 .iter()
-                .filter(|p| p.state == PrinterState::Idle)
+                .filter(|p| {
+                    matches!(p.state, PrinterState::Idle | PrinterState::Printing | PrinterState::Paused)
+                })
                 .filter_map(|p| cfg.printer(&p.name))
                 .map(|p| IdlePrinter { name: p.name.clone(), material: p.material.clone() })
                 .collect();
-            let mut want = idle.len().saturating_sub(hq.unstarted());
+            let mut want = working.len().saturating_sub(hq.unstarted());
             while want > 0 && !self.shutdown.is_cancelled() {
-                match hq.queue.claim(&idle).await {
+                match hq.queue.claim(&working).await {
                     Ok(Some(c)) => {
                         hq.set_up(true, &"");
                         self.take_claimed(&hq, c).await;

@@ -111,7 +111,7 @@ pub enum Submitted {
     },
 }
 
-/// A printer of this host that may take a job now.
+/// A working printer of this host, which a claimed job may be for.
 #[derive(Clone, Debug)]
 pub struct IdlePrinter {
     /// Its name.
@@ -393,8 +393,8 @@ impl SharedQueue {
         Ok(Submitted::New(id))
     }
 
-    /// Claim the oldest job one of `idle` fits: one waiting, or unstarted on a host whose lease ran
-    /// out. Skips rows another host is claiming at this instant (`FOR UPDATE SKIP LOCKED`).
+    /// Claim the oldest job one of `idle` (this host's working printers) fits: one waiting, or
+    /// unstarted on a host whose lease ran out. Skips rows another host is claiming at this instant (`FOR UPDATE SKIP LOCKED`).
     pub async fn claim(&self, idle: &[IdlePrinter]) -> Result<Option<Claimed>, QueueError> {
         if idle.is_empty() {
             return Ok(None);
