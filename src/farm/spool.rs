@@ -199,6 +199,26 @@ pub struct JobRecord {
 }
 
 impl JobRecord {
+    /// The record of a job just claimed with these input names.
+    pub fn claimed(id: &str, stem: &str, names: &[String], note: String) -> Self {
+        JobRecord {
+            id: id.to_string(),
+            stem: stem.to_string(),
+            state: JobState::Claimed,
+            inputs: classify_inputs(names),
+            settings: None,
+            profile: None,
+            material: None,
+            layers: None,
+            printer: None,
+            last_finished_layer: None,
+            copies_done: 0,
+            attempts: 0,
+            error: None,
+            history: vec![Transition { state: JobState::Claimed, at: unix_now(), note }],
+        }
+    }
+
     /// Move to `state`, remembering when and why.
     pub fn set_state(&mut self, state: JobState, note: impl Into<String>) {
         self.state = state;
@@ -537,22 +557,7 @@ impl Spool {
             }
         }
         fsync_dir(&self.inbox).map_err(io_err("syncing", &self.inbox))?;
-        let record = JobRecord {
-            id: id.clone(),
-            stem: drop.stem().to_string(),
-            state: JobState::Claimed,
-            inputs: classify_inputs(&names),
-            settings: None,
-            profile: None,
-            material: None,
-            layers: None,
-            printer: None,
-            last_finished_layer: None,
-            copies_done: 0,
-            attempts: 0,
-            error: None,
-            history: vec![Transition { state: JobState::Claimed, at: unix_now(), note: names.join(", ") }],
-        };
+        let record = JobRecord::claimed(&id, drop.stem(), &names, names.join(", "));
         let mut job = ClaimedJob { dir, record, _lock: lock, mirror: None };
         job.save()?;
         fsync_dir(&self.work).map_err(io_err("syncing", &self.work))?;
@@ -613,26 +618,8 @@ impl Spool {
             names.push(safe);
         }
         names.sort();
-        let record = JobRecord {
-            id: id.to_string(),
-            stem: stem.to_string(),
-            state: JobState::Claimed,
-            inputs: classify_inputs(&names),
-            settings: None,
-            profile: None,
-            material: None,
-            layers: None,
-            printer: None,
-            last_finished_layer: None,
-            copies_done: 0,
-            attempts: 0,
-            error: None,
-            history: vec![Transition {
-                state: JobState::Claimed,
-                at: unix_now(),
-                note: format!("from the farm's queue: {}", names.join(", ")),
-            }],
-        };
+        let note = format!("from the farm's queue: {}", names.join(", "));
+        let record = JobRecord::claimed(id, stem, &names, note);
         let mut job = ClaimedJob { dir, record, _lock: lock, mirror: None };
         job.save()?;
         fsync_dir(&self.work).map_err(io_err("syncing", &self.work))?;
@@ -674,26 +661,7 @@ impl Spool {
                     }
                     let id = dir.file_name().unwrap().to_string_lossy().into_owned();
                     let stem = id.rsplitn(3, '-').last().unwrap_or(&id).to_string();
-                    JobRecord {
-                        id,
-                        stem,
-                        state: JobState::Claimed,
-                        inputs: classify_inputs(&names),
-                        settings: None,
-                        profile: None,
-                        material: None,
-                        layers: None,
-                        printer: None,
-                        last_finished_layer: None,
-                        copies_done: 0,
-                        attempts: 0,
-                        error: None,
-                        history: vec![Transition {
-                            state: JobState::Claimed,
-                            at: unix_now(),
-                            note: "claim completed after a restart".into(),
-                        }],
-                    }
+                    JobRecord::claimed(&id, &stem, &names, "claim completed after a restart".into())
                 }
                 Err(e) => return Err(io_err("reading", &state_path)(e)),
             };
