@@ -5,7 +5,7 @@
 mod common;
 
 use common::pg::{Schema, URL};
-use lampshade::farm::queue::{IdlePrinter, QueueError, SharedQueue, StateWrite, Submitted};
+use lampshade::farm::queue::{QueueError, SharedQueue, StateWrite, Submitted, WorkingPrinter};
 use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -18,8 +18,8 @@ fn pair(stem: &str, salt: u8) -> Vec<(String, Vec<u8>)> {
     vec![(format!("{stem}.png"), vec![salt; 1000]), (format!("{stem}.stl"), vec![salt ^ 0x5a; 3000])]
 }
 
-fn printers(names: &[&str]) -> Vec<IdlePrinter> {
-    names.iter().map(|n| IdlePrinter { name: n.to_string(), material: "standard".into() }).collect()
+fn printers(names: &[&str]) -> Vec<WorkingPrinter> {
+    names.iter().map(|n| WorkingPrinter { name: n.to_string(), material: "standard".into() }).collect()
 }
 
 fn state(s: &str) -> StateWrite {
@@ -127,7 +127,7 @@ async fn claims_take_only_jobs_an_idle_printer_fits() {
     a.submit("tough", &pair("tough", 1), None, Some("Tough")).await.unwrap();
     a.submit("p9", &pair("p9", 2), Some("p9"), None).await.unwrap();
     assert!(a.claim(&printers(&["p0"])).await.unwrap().is_none(), "standard p0 fits neither");
-    let tough = vec![IdlePrinter { name: "p1".into(), material: "tough".into() }];
+    let tough = vec![WorkingPrinter { name: "p1".into(), material: "tough".into() }];
     assert!(a.claim(&tough).await.unwrap().unwrap().lease.job.starts_with("tough-"));
     assert!(a.claim(&printers(&["P9"])).await.unwrap().unwrap().lease.job.starts_with("p9-"));
     assert!(a.claim(&[]).await.unwrap().is_none());

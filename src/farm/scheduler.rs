@@ -2,6 +2,7 @@
 //! generate and slice on a bounded pool off the async runtime, and keep one task per printer taking
 //! jobs it fits. Every transition is saved before it is acted on.
 
+use super::book::JobBook;
 use super::config::{Config, JobSettings, PrinterConfig, ResolvedJob};
 use super::intake::{open_no_follow, read_capped, SizeCaps};
 use super::operator::{self, Request};
@@ -11,14 +12,12 @@ use super::printers::{
     JobFile, Outcome, PrinterDriver, Proof, Start,
 };
 use super::queue::host::{HostQueue, Lost};
-use super::queue::{Claimed, IdlePrinter, QueueError, Submitted};
-use super::spool::{
-    ClaimedJob, Dropped, Ending, JobStage, JobState, Mirror, Spool, SpoolError, StageError, Unfinished,
-};
+use super::queue::local::LocalQueue;
+use super::queue::{JobQueue, QueueError, WorkingPrinter};
+use super::spool::{ClaimedJob, Ending, JobStage, JobState, Spool, SpoolError, StageError, Unfinished};
 use super::status::{write_status_file, PrinterState, PrinterStatus, StatusBoard};
 use super::systemd::{self, Heartbeats};
 use super::watch::{watch_inbox, Scanner};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
@@ -49,22 +48,17 @@ pub struct Farm {
     /// Live status.
     pub status: Arc<StatusBoard>,
     beats: Arc<Heartbeats>,
-    queue: Mutex<Vec<ClaimedJob>>,
-    queue_changed: Notify,
-    recovering: Mutex<HashMap<String, Vec<ClaimedJob>>>,
-    interrupted: Mutex<Vec<ClaimedJob>>,
-    parked: Mutex<Vec<ClaimedJob>>,
-    /// Failed jobs whose move to failed/ could not be completed yet (a full disk): retried on every
-    /// rescan, so freeing space recovers them without a restart.
-    unfinished: Mutex<Vec<(ClaimedJob, Ending)>>,
+    /// Every job this host holds, by why it waits.
+    book: JobBook,
+    /// Where jobs come from: the spool's inbox, or the farm's database when `[queue]` names one
+    /// (chosen once at start).
+    queue: RwLock<Arc<dyn JobQueue>>,
     /// The status socket this daemon bound (device, inode), removed at exit if still the same.
     socket_id: Mutex<Option<(u64, u64)>>,
     shutdown: CancellationToken,
     workers: Semaphore,
     memory: Semaphore,
     sizes: Mutex<(usize, u32)>,
-    /// The farm's shared queue, when `[queue]` names one (set once at start).
-    shared: std::sync::OnceLock<Arc<HostQueue>>,
 }
 
 fn budget_permits(mb: u64) -> u32 {
@@ -101,6 +95,7 @@ impl Farm {
     ) -> Result<Arc<Self>, FarmError> {
         let spool = Spool::open(&cfg.spool.root)?;
         let printers = cfg.printers.iter().map(printer_line).collect();
+        let local = LocalQueue::new(spool.clone());
         let (w, m) = (cfg.limits.workers, budget_permits(cfg.limits.memory_budget_mb));
         Ok(Arc::new(Farm {
             cfg: RwLock::new(Arc::new(cfg)),
@@ -110,18 +105,13 @@ impl Farm {
             drivers,
             status: Arc::new(StatusBoard::new(printers)),
             beats: Arc::new(Heartbeats::default()),
-            queue: Mutex::new(Vec::new()),
-            queue_changed: Notify::new(),
-            recovering: Mutex::new(HashMap::new()),
-            interrupted: Mutex::new(Vec::new()),
-            parked: Mutex::new(Vec::new()),
-            unfinished: Mutex::new(Vec::new()),
+            book: JobBook::new(),
+            queue: RwLock::new(Arc::new(local)),
             socket_id: Mutex::new(None),
             shutdown: CancellationToken::new(),
             workers: Semaphore::new(w),
             memory: Semaphore::new(m as usize),
             sizes: Mutex::new((w, m)),
-            shared: std::sync::OnceLock::new(),
         }))
     }
 
@@ -135,6 +125,11 @@ impl Farm {
         &self.spool
     }
 
+    /// The queue jobs come from.
+    fn queue(&self) -> Arc<dyn JobQueue> {
+        self.queue.read().unwrap().clone()
+    }
+
     /// Run until told to stop (or the control channel closes).
     pub async fn run(
         self: Arc<Self>,
@@ -143,22 +138,25 @@ impl Farm {
         let cfg = self.config();
         // One daemon per spool: a second one refuses here, before it touches jobs or the socket.
         let _held = self.spool.lock_daemon()?;
+        let mut farm_queue = None;
         if let Some(url) = cfg.queue.resolved_url()? {
             let q = &cfg.queue;
             let lease = Duration::from_secs_f64(q.lease_secs);
             let queue = super::queue::SharedQueue::connect(&url, &q.schema, &q.host_name(), lease).await?;
             tracing::info!(host = queue.host(), schema = %q.schema, "on the farm's shared queue");
-            let _ = self.shared.set(HostQueue::new(queue));
+            let hq = HostQueue::new(queue, self.spool.clone());
+            *self.queue.write().unwrap() = hq.clone();
+            farm_queue = Some(hq);
         }
         let orphans = {
             let spool = self.spool.clone();
             tokio::task::spawn_blocking(move || spool.adopt_orphans()).await??
         };
+        let queue = self.queue();
         for mut job in orphans {
-            if !self.keep_shared_orphan(&mut job).await {
-                continue;
+            if queue.keep_found(&mut job).await {
+                self.recover(job);
             }
-            self.recover(job);
         }
         // Bound before READY: a bad [http] (no token beyond loopback, a taken port) stops the start.
         let http = super::http::Server::bind(&cfg.http, self.clone(), self.shutdown.clone()).await?;
@@ -178,11 +176,11 @@ impl Farm {
         tasks.spawn(self.clone().watchdog());
         let mirror_stop = CancellationToken::new();
         let mut mirror = None;
-        if let Some(hq) = self.shared.get().cloned() {
+        if let Some(hq) = farm_queue {
             let printers = cfg
                 .printers
                 .iter()
-                .map(|p| IdlePrinter { name: p.name.clone(), material: p.material.clone() })
+                .map(|p| WorkingPrinter { name: p.name.clone(), material: p.material.clone() })
                 .collect();
             // The mirror outlives the printers' last layer so their last states are written.
             mirror = Some(tokio::spawn(hq.clone().run_mirror(mirror_stop.clone())));
@@ -191,8 +189,8 @@ impl Farm {
             tasks.spawn(async move {
                 let _ = listener.await;
             });
-            tasks.spawn(self.clone().claim_loop(hq));
         }
+        tasks.spawn(self.clone().claim_loop());
         systemd::notify(&[
             sd_notify::NotifyState::Ready,
             sd_notify::NotifyState::Status(&self.status.snapshot().summary()),
@@ -205,7 +203,7 @@ impl Farm {
         systemd::notify(&[sd_notify::NotifyState::Stopping]);
         self.shutdown.cancel();
         self.status.set_accepting(false);
-        self.queue_changed.notify_waiters();
+        self.book.wake();
         let limit = Duration::from_secs_f64(self.config().stop_timeout_secs);
         let drained =
             tokio::time::timeout(limit, async { while printer_tasks.join_next().await.is_some() {} }).await;
@@ -264,14 +262,14 @@ impl Farm {
                 let printer = job.record.printer.clone().unwrap_or_default();
                 if self.config().printer(&printer).is_some() {
                     self.status.job(&job.record);
-                    self.recovering.lock().unwrap().entry(printer.to_lowercase()).or_default().push(job);
+                    self.book.recovering(&printer, job);
                 } else {
                     self.interrupt(job, None, format!("printer {printer:?} is not configured any more"));
                 }
             }
             JobState::Interrupted => {
                 self.status.job(&job.record);
-                self.interrupted.lock().unwrap().push(job);
+                self.book.interrupted(job);
             }
         }
     }
@@ -292,7 +290,7 @@ impl Farm {
             tracing::error!("{e}");
         }
         self.status.job(&job.record);
-        self.interrupted.lock().unwrap().push(job);
+        self.book.interrupted(job);
     }
 
     fn reload(&self) {
@@ -339,8 +337,7 @@ impl Farm {
 
     fn enqueue(&self, job: ClaimedJob) {
         self.status.job(&job.record);
-        self.queue.lock().unwrap().push(job);
-        self.queue_changed.notify_waiters();
+        self.book.ready(job);
     }
 
     async fn prepare(self: Arc<Self>, job: ClaimedJob) {
@@ -423,13 +420,12 @@ impl Farm {
             u.cause
         );
         self.status.job(&u.job.record);
-        self.unfinished.lock().unwrap().push((u.job, u.ending));
+        self.book.unfinished(u.job, u.ending);
     }
 
     /// Try again to move the jobs that could not be moved (space may have been freed).
     fn retry_unfinished(&self) {
-        let held: Vec<_> = std::mem::take(&mut *self.unfinished.lock().unwrap());
-        for (job, ending) in held {
+        for (job, ending) in self.book.take_unfinished() {
             let id = job.id().to_string();
             let mut rec = job.record.clone();
             rec.state = match ending {
@@ -442,7 +438,7 @@ impl Farm {
                     self.status.job(&rec);
                     self.finished(&rec, &dir);
                 }
-                Err(u) => self.unfinished.lock().unwrap().push((u.job, u.ending)),
+                Err(u) => self.book.unfinished(u.job, u.ending),
             }
         }
     }
@@ -527,17 +523,10 @@ impl Farm {
         }
     }
 
-    /// Take the first queued job this printer fits.
-    fn take_job_for(&self, pc: &PrinterConfig) -> Option<ClaimedJob> {
-        let mut q = self.queue.lock().unwrap();
-        let k = q.iter().position(|j| job_fits(j, pc))?;
-        Some(q.remove(k))
-    }
-
     async fn printer_loop(self: Arc<Self>, pc: PrinterConfig) {
         let beat = format!("printer:{}", pc.name);
         self.beats.beat(&beat);
-        let found = self.recovering.lock().unwrap().remove(&pc.name.to_lowercase()).unwrap_or_default();
+        let found = self.book.take_recovering(&pc.name);
         let mut driver = match (self.drivers)(&pc) {
             Ok(d) => d,
             Err(e) => {
@@ -558,7 +547,7 @@ impl Farm {
             let last = job.record.last_finished_layer;
             let Some(proof) = self.proof_after_restart(&pc, driver.as_mut(), &job).await else {
                 // Shut down while asking: the job stays `printing` for the next start to ask again.
-                self.parked.lock().unwrap().push(job);
+                self.book.park(job);
                 continue;
             };
             match proof {
@@ -587,11 +576,11 @@ impl Farm {
         self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
         while !self.shutdown.is_cancelled() {
             self.beats.beat(&beat);
-            match self.take_job_for(&pc) {
+            match self.book.take_ready(|j| job_fits(j, &pc)) {
                 Some(job) => self.print_job(&pc, driver.as_mut(), job, Start::Beginning).await,
                 None => {
                     tokio::select! {
-                        _ = tokio::time::timeout(Duration::from_secs(1), self.queue_changed.notified()) => {}
+                        _ = tokio::time::timeout(Duration::from_secs(1), self.book.ready_changed()) => {}
                         _ = self.shutdown.cancelled() => {}
                     }
                 }
@@ -628,31 +617,29 @@ impl Farm {
                 format!("{} copy {}/{} from layer {from}", pc.name, job.record.copies_done + 1, copies);
             job.log(&format!("printing on {note}"));
             let mut unsaved = Unsaved::default();
-            if let Some(hq) = self.shared.get() {
-                // A farm's print starts only once the queue took it under this host's lease.
-                if let Err(e) = hq.start_print(&job.record, &pc.name).await {
-                    let resuming = matches!(start, Start::Resume { .. });
-                    if resuming && !e.is_fenced() {
-                        // Already on the printer and still this host's: go on, the mirror catches up.
-                        tracing::warn!(job = job.id(), "resuming without the queue's word: {e}");
+            // A farm's print starts only once the queue took it under this host's lease.
+            if let Err(e) = self.queue().start_print(&job.record, &pc.name).await {
+                let resuming = matches!(start, Start::Resume { .. });
+                if resuming && !e.is_fenced() {
+                    // Already on the printer and still this host's: go on, the mirror catches up.
+                    tracing::warn!(job = job.id(), "resuming without the queue's word: {e}");
+                } else {
+                    job.record = before;
+                    self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
+                    if resuming {
+                        let hint = "the farm's queue gave it to another host";
+                        self.fail(job, StageError::new(JobStage::Print, e.to_string(), hint));
+                    } else if e.is_fenced() {
+                        self.drop_lost(job, &e.to_string());
                     } else {
-                        job.record = before;
-                        self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
-                        if resuming {
-                            let hint = "the farm's queue gave it to another host";
-                            self.fail(job, StageError::new(JobStage::Print, e.to_string(), hint));
-                        } else if e.is_fenced() {
-                            self.drop_lost(job, &e.to_string());
-                        } else {
-                            tracing::warn!(job = job.id(), printer = %pc.name, "not starting the print: {e}");
-                            self.enqueue(job);
-                            tokio::select! {
-                                _ = tokio::time::sleep(Duration::from_secs(2)) => {}
-                                _ = self.shutdown.cancelled() => {}
-                            }
+                        tracing::warn!(job = job.id(), printer = %pc.name, "not starting the print: {e}");
+                        self.enqueue(job);
+                        tokio::select! {
+                            _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+                            _ = self.shutdown.cancelled() => {}
                         }
-                        return;
                     }
+                    return;
                 }
             }
             if let Err(e) = job.transition(JobState::Printing, note) {
@@ -781,7 +768,7 @@ impl Farm {
                     self.status.printer(&pc.name, |p| p.state = PrinterState::Stopping);
                     // The job stays `printing` on disk; the next start asks the printer where it is.
                     // Hold its lock for as long as this farm lives.
-                    self.parked.lock().unwrap().push(job);
+                    self.book.park(job);
                     return;
                 }
                 Ok(Outcome::Stopped { last_finished }) => {
@@ -983,20 +970,9 @@ impl Farm {
         self.status.printer(&pc.name, |p| p.last_error = None);
     }
 
-    /// Tell the shared queue what a saved record says (a no-op on a single host).
-    fn attach(&self, job: &mut ClaimedJob) {
-        let Some(hq) = self.shared.get().cloned() else { return };
-        job.set_mirror(Mirror(Arc::new(move |rec| {
-            let note = rec.history.last().map_or("", |t| t.note.as_str());
-            hq.mirror(rec, note);
-        })));
-    }
-
-    /// A job ended in `dir`: the shared queue records where its outputs are.
+    /// A job ended in `dir`: the queue records where its outputs are.
     fn finished(&self, rec: &super::spool::JobRecord, dir: &Path) {
-        if let Some(hq) = self.shared.get() {
-            hq.finished(rec, dir);
-        }
+        self.queue().finished(rec, dir);
     }
 
     /// A job whose lease another host now holds: forget it here, before anything is printed.
@@ -1008,65 +984,16 @@ impl Farm {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
-    /// Whether a job found in work/ at start is still this host's in the shared queue; one that is
-    /// not is dropped here. Jobs with no lease (a refused drop) and a single host keep everything.
-    async fn keep_shared_orphan(&self, job: &mut ClaimedJob) -> bool {
-        let Some(hq) = self.shared.get() else { return true };
-        let Some(epoch) = HostQueue::recorded_epoch(&job.dir) else { return true };
-        let state = job.record.state;
-        let lease = super::queue::Lease { job: job.id().to_string(), epoch };
-        let started = matches!(state, JobState::Printing | JobState::Paused | JobState::Interrupted);
-        let kept = if started {
-            // Its printer is here: take the lease back under a new epoch, unless it was retried.
-            match hq.queue.reacquire(job.id(), state.as_str()).await {
-                Ok(Some(l)) => Some(l),
-                Ok(None) => None,
-                Err(e) => {
-                    tracing::warn!(job = job.id(), "cannot ask the queue about it yet: {e}");
-                    Some(lease)
-                }
-            }
-        } else if matches!(state, JobState::Done | JobState::Failed) {
-            Some(lease)
-        } else {
-            match hq.queue.renew(std::slice::from_ref(&lease)).await {
-                Ok(k) if k.contains(&lease) => Some(lease),
-                Ok(_) => None,
-                Err(_) => Some(lease),
-            }
-        };
-        match kept {
-            Some(l) => {
-                hq.hold(&l, &job.dir, state, started || state == JobState::Done);
-                self.attach(job);
-                true
-            }
-            None => {
-                let dir = job.dir.clone();
-                tracing::warn!(
-                    job = job.id(),
-                    ?state,
-                    "its lease went to another host while this one was down; dropping the local copy"
-                );
-                let _ = std::fs::remove_dir_all(&dir);
-                false
-            }
-        }
-    }
-
-    /// Claim jobs from the shared queue while a working printer here has no job held ready for it;
-    /// woken by NOTIFY, by a lease lost, and once a second.
-    async fn claim_loop(self: Arc<Self>, hq: Arc<HostQueue>) {
+    /// Claim jobs while a working printer here has no job held ready for it (a queue that claims
+    /// at intake has none to give); woken by the queue, by a job lost, and once a second.
+    async fn claim_loop(self: Arc<Self>) {
+        let queue = self.queue();
         while !self.shutdown.is_cancelled() {
             self.beats.beat("claim");
-            for lost in hq.take_lost() {
+            for lost in queue.take_lost() {
                 match lost {
                     Lost::Unstarted(id) => {
-                        let found = {
-                            let mut q = self.queue.lock().unwrap();
-                            q.iter().position(|j| j.id() == id).map(|k| q.remove(k))
-                        };
-                        if let Some(job) = found {
+                        if let Some(job) = self.book.take_ready_id(&id) {
                             self.drop_lost(job, "its lease went to another host");
                         }
                     }
@@ -1079,7 +1006,7 @@ impl Farm {
             // One job held ready per working printer: it is generated and sliced while the printer
             // prints the one before, as on a single host.
             let cfg = self.config();
-            let working: Vec<IdlePrinter> = self
+            let working: Vec<WorkingPrinter> = self
                 .status
                 .snapshot()
                 .printers
@@ -1088,84 +1015,21 @@ impl Farm {
                     matches!(p.state, PrinterState::Idle | PrinterState::Printing | PrinterState::Paused)
                 })
                 .filter_map(|p| cfg.printer(&p.name))
-                .map(|p| IdlePrinter { name: p.name.clone(), material: p.material.clone() })
+                .map(|p| WorkingPrinter { name: p.name.clone(), material: p.material.clone() })
                 .collect();
-            let mut want = working.len().saturating_sub(hq.unstarted());
-            while want > 0 && !self.shutdown.is_cancelled() {
-                match hq.queue.claim(&working).await {
-                    Ok(Some(c)) => {
-                        hq.set_up(true, &"");
-                        self.take_claimed(&hq, c).await;
-                        want -= 1;
-                    }
-                    Ok(None) => break,
-                    Err(e) => {
-                        hq.set_up(false, &e);
-                        break;
-                    }
+            let want = working.len().saturating_sub(queue.unstarted());
+            if want > 0 {
+                for job in queue.claim(&working, want).await {
+                    self.submit(job);
                 }
             }
             tokio::select! {
-                _ = hq.wake.notified() => {}
+                _ = queue.claimable() => {}
                 _ = tokio::time::sleep(Duration::from_secs(1)) => {}
                 _ = self.shutdown.cancelled() => {}
             }
         }
         self.beats.retire("claim");
-    }
-
-    /// Hold a job claimed from the shared queue in work/ and hand it to the pool.
-    async fn take_claimed(self: &Arc<Self>, hq: &Arc<HostQueue>, c: Claimed) {
-        let spool = self.spool.clone();
-        let (id, stem, files) = (c.lease.job.clone(), c.stem, c.files);
-        let held = tokio::task::spawn_blocking(move || spool.hold_shared(&id, &stem, &files)).await;
-        match held {
-            Ok(Ok(mut job)) => {
-                hq.hold(&c.lease, &job.dir, JobState::Claimed, false);
-                self.attach(&mut job);
-                tracing::info!(job = job.id(), epoch = c.lease.epoch, "claimed from the farm's queue");
-                job.log(&format!("claimed from the farm's queue under lease epoch {}", c.lease.epoch));
-                self.submit(job);
-            }
-            // Its lease runs out and another host (or this one) takes it again.
-            Ok(Err(e)) => tracing::error!(job = %c.lease.job, "cannot hold the claimed job here: {e}"),
-            Err(e) => tracing::error!(job = %c.lease.job, "cannot hold the claimed job here: {e}"),
-        }
-    }
-
-    /// Put ready drops into the shared queue, then take them out of the inbox (the database holds
-    /// them now); a drop the database did not take stays for the next rescan.
-    async fn submit_shared(&self, hq: &HostQueue, drops: Vec<SharedDrop>) {
-        for d in drops {
-            let r = hq
-                .queue
-                .submit(&d.stem, &d.files, d.want_printer.as_deref(), d.want_material.as_deref())
-                .await;
-            match r {
-                Ok(Submitted::New(id)) => {
-                    tracing::info!(stem = %d.stem, job = %id, "submitted to the farm's queue")
-                }
-                Ok(Submitted::Known { id, state }) => tracing::warn!(
-                    stem = %d.stem,
-                    job = %id,
-                    "the same inputs are job {id} already ({state}): not queued twice"
-                ),
-                Err(e) => {
-                    hq.set_up(false, &e);
-                    continue;
-                }
-            }
-            match &d.drop {
-                Dropped::Files { files, .. } => {
-                    for f in files {
-                        let _ = std::fs::remove_file(f);
-                    }
-                }
-                Dropped::Folder { dir, .. } => {
-                    let _ = std::fs::remove_dir_all(dir);
-                }
-            }
-        }
     }
 
     async fn scan_loop(self: Arc<Self>) {
@@ -1182,28 +1046,21 @@ impl Farm {
             sc.pair_timeout = cfg.spool.pair_timeout();
             let spool = self.spool.clone();
             self.take_cancelled();
-            let retry: Vec<ClaimedJob> = {
-                let mut held = self.interrupted.lock().unwrap();
-                let (go, stay): (Vec<_>, Vec<_>) = held.drain(..).partition(|j| j.dir.join("retry").exists());
-                *held = stay;
-                go
-            };
-            for mut job in retry {
+            let queue = self.queue();
+            for mut job in self.book.take_interrupted(|j| j.dir.join("retry").exists()) {
                 let _ = std::fs::remove_file(job.dir.join("retry"));
-                if let Some(hq) = self.shared.get() {
-                    // In a farm the job prints here again only under a new lease.
-                    match hq.queue.reacquire(job.id(), JobState::Queued.as_str()).await {
-                        Ok(Some(l)) => hq.hold(&l, &job.dir, JobState::Queued, false),
-                        Ok(None) => {
-                            self.drop_lost(job, "the farm's queue has given it to another host");
-                            continue;
-                        }
-                        Err(e) => {
-                            tracing::error!(job = job.id(), "retry postponed: {e}");
-                            let _ = std::fs::write(job.dir.join("retry"), b"");
-                            self.interrupted.lock().unwrap().push(job);
-                            continue;
-                        }
+                // In a farm the job prints here again only under a new lease.
+                match queue.retake(&job).await {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        self.drop_lost(job, "the farm's queue has given it to another host");
+                        continue;
+                    }
+                    Err(e) => {
+                        tracing::error!(job = job.id(), "retry postponed: {e}");
+                        let _ = std::fs::write(job.dir.join("retry"), b"");
+                        self.book.interrupted(job);
+                        continue;
                     }
                 }
                 let before = job.record.clone();
@@ -1214,7 +1071,7 @@ impl Farm {
                     tracing::error!(job = job.id(), "retry postponed: {e}");
                     job.record = before;
                     let _ = std::fs::write(job.dir.join("retry"), b"");
-                    self.interrupted.lock().unwrap().push(job);
+                    self.book.interrupted(job);
                     continue;
                 }
                 job.log("operator asked for a retry from layer 0");
@@ -1223,32 +1080,16 @@ impl Farm {
             self.retry_unfinished();
             sc.caps = SizeCaps::from_limits(&cfg.limits);
             self.status.count_rescan();
-            let shared = self.shared.get().is_some();
             let r = tokio::task::spawn_blocking(move || {
-                let mut claimed = Vec::new();
-                let mut to_submit = Vec::new();
+                let mut ready = Vec::new();
                 let mut unfinished = Vec::new();
                 let mut failed = 0u64;
                 let mut ignored = Vec::new();
                 let next = match sc.scan(&spool.inbox, Instant::now()) {
                     Ok(r) => {
                         ignored = r.ignored;
-                        for d in r.ready {
-                            if shared {
-                                match read_drop(d, &sc.caps) {
-                                    Ok(sd) => to_submit.push(sd),
-                                    Err((stem, e)) => {
-                                        tracing::error!("reading {stem} for the farm's queue: {e}")
-                                    }
-                                }
-                                continue;
-                            }
-                            match spool.claim(&d) {
-                                Ok(Some(job)) => claimed.push(job),
-                                Ok(None) => {}
-                                Err(e) => tracing::error!("claiming {}: {e}", d.stem()),
-                            }
-                        }
+                        ready = r.ready;
+                        // A drop that cannot become a job fails here, on the host that saw it.
                         for (d, err) in r.rejected {
                             match spool.claim(&d) {
                                 Ok(Some(job)) => {
@@ -1269,13 +1110,11 @@ impl Farm {
                         None
                     }
                 };
-                (sc, claimed, failed, unfinished, ignored, next, to_submit)
+                (sc, ready, failed, unfinished, ignored, next)
             })
             .await;
-            let Ok((sc, claimed, failed, unfinished, ignored, next, to_submit)) = r else { return };
-            if let Some(hq) = self.shared.get() {
-                self.submit_shared(hq, to_submit).await;
-            }
+            let Ok((sc, ready, failed, unfinished, ignored, next)) = r else { return };
+            let claimed = queue.intake(ready, &sc.caps).await;
             scanner = Some(sc);
             self.status.count_failed(failed);
             for u in unfinished {
@@ -1324,15 +1163,7 @@ impl Farm {
 
     /// Fail the queued and interrupted jobs an operator cancelled (`lampshade cancel ID`).
     fn take_cancelled(&self) {
-        let pick = |v: &mut Vec<ClaimedJob>| {
-            let (go, stay): (Vec<_>, Vec<_>) =
-                v.drain(..).partition(|j| operator::take(&j.dir, Request::Cancel));
-            *v = stay;
-            go
-        };
-        let mut gone = pick(&mut self.queue.lock().unwrap());
-        gone.extend(pick(&mut self.interrupted.lock().unwrap()));
-        for job in gone {
+        for job in self.book.take_cancelled(|j| operator::take(&j.dir, Request::Cancel)) {
             let state = format!("{:?}", job.record.state).to_lowercase();
             job.log(&format!("cancelled by the operator while {state}"));
             self.fail(
@@ -1437,45 +1268,6 @@ fn resize(s: &Semaphore, old: usize, new: usize) {
     } else if new < old {
         s.forget_permits(old - new);
     }
-}
-
-/// A ready drop, read whole for the farm's shared queue.
-struct SharedDrop {
-    drop: Dropped,
-    stem: String,
-    files: Vec<(String, Vec<u8>)>,
-    want_printer: Option<String>,
-    want_material: Option<String>,
-}
-
-/// Read a drop's files (each within its cap) and the printer and material its settings ask for; a
-/// settings file that does not parse asks for nothing here and fails on the host that claims it.
-fn read_drop(drop: Dropped, caps: &SizeCaps) -> Result<SharedDrop, (String, std::io::Error)> {
-    let stem = drop.stem().to_string();
-    let paths: Vec<PathBuf> = match &drop {
-        Dropped::Files { files, .. } => files.clone(),
-        Dropped::Folder { dir, .. } => {
-            let rd = std::fs::read_dir(dir).map_err(|e| (stem.clone(), e))?;
-            let mut v: Vec<PathBuf> =
-                rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file()).collect();
-            v.sort();
-            v
-        }
-    };
-    let mut files = Vec::new();
-    for p in paths {
-        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let Some(kind) = super::watch::kind_of(&p) else { continue };
-        let (cap, key) = caps.of(kind);
-        let bytes = read_capped(&p, cap, key).map_err(|e| (format!("{stem}/{name}"), e))?;
-        files.push((name, bytes));
-    }
-    let settings: Option<JobSettings> = files
-        .iter()
-        .find(|(n, _)| n.to_ascii_lowercase().ends_with(".toml"))
-        .and_then(|(_, b)| toml::from_str(std::str::from_utf8(b).ok()?).ok());
-    let (want_printer, want_material) = settings.map_or((None, None), |s| (s.printer, s.material));
-    Ok(SharedDrop { drop, stem, files, want_printer, want_material })
 }
 
 /// The id the printer records for the current copy of a job.

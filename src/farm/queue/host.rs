@@ -2,12 +2,14 @@
 //! restart can name its epoch), the mirror that writes its jobs' states under those leases in the
 //! order they happened, and the renewal that finds the leases it lost.
 
-use super::{IdlePrinter, Lease, QueueError, SharedQueue, StateWrite};
-use crate::farm::spool::{JobRecord, JobState};
+use super::{Claimed, JobQueue, Lease, QueueError, SharedQueue, StateWrite, Submitted, WorkingPrinter};
+use crate::farm::config::JobSettings;
+use crate::farm::intake::{read_capped, SizeCaps};
+use crate::farm::spool::{ClaimedJob, Dropped, JobRecord, JobState, Mirror, Spool};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 use tokio::sync::{mpsc, oneshot, Notify};
 use tokio_util::sync::CancellationToken;
@@ -48,6 +50,10 @@ pub enum Lost {
 pub struct HostQueue {
     /// The database.
     pub queue: SharedQueue,
+    /// Where claimed jobs are held.
+    spool: Spool,
+    /// This host queue itself, for the mirror hooks its jobs carry.
+    me: Weak<HostQueue>,
     held: Mutex<HashMap<String, Held>>,
     tx: mpsc::UnboundedSender<Write>,
     rx: Mutex<Option<mpsc::UnboundedReceiver<Write>>>,
@@ -91,11 +97,13 @@ fn outputs_of(dir: &Path) -> Vec<(String, u64)> {
 }
 
 impl HostQueue {
-    /// A host on `queue`, holding nothing yet.
-    pub fn new(queue: SharedQueue) -> Arc<Self> {
+    /// A host on `queue` holding its jobs in `spool`, holding nothing yet.
+    pub fn new(queue: SharedQueue, spool: Spool) -> Arc<Self> {
         let (tx, rx) = mpsc::unbounded_channel();
-        Arc::new(HostQueue {
+        Arc::new_cyclic(|me| HostQueue {
             queue,
+            spool,
+            me: me.clone(),
             held: Mutex::new(HashMap::new()),
             tx,
             rx: Mutex::new(Some(rx)),
@@ -188,7 +196,43 @@ impl HostQueue {
     }
 
     fn no_lease(&self, job: &str, state: &str) -> QueueError {
-        QueueError::Fenced { job: job.into(), held: -1, current: None, holder: None, state: state.into() }
+        QueueError::NotHeld { job: job.into(), state: state.into() }
+    }
+
+    /// Let every save of `job`'s record tell the queue what it says.
+    fn attach(&self, job: &mut ClaimedJob) {
+        let me = self.me.clone();
+        job.set_mirror(Mirror(Arc::new(move |rec| {
+            if let Some(hq) = me.upgrade() {
+                let note = rec.history.last().map_or("", |t| t.note.as_str());
+                hq.mirror(rec, note);
+            }
+        })));
+    }
+
+    /// Hold a job claimed from the queue in work/.
+    async fn take_claimed(&self, c: Claimed) -> Option<ClaimedJob> {
+        let spool = self.spool.clone();
+        let (id, stem, files) = (c.lease.job.clone(), c.stem, c.files);
+        let held = tokio::task::spawn_blocking(move || spool.hold_shared(&id, &stem, &files)).await;
+        match held {
+            Ok(Ok(mut job)) => {
+                self.hold(&c.lease, &job.dir, JobState::Claimed, false);
+                self.attach(&mut job);
+                tracing::info!(job = job.id(), epoch = c.lease.epoch, "claimed from the farm's queue");
+                job.log(&format!("claimed from the farm's queue under lease epoch {}", c.lease.epoch));
+                Some(job)
+            }
+            // Its lease runs out and another host (or this one) takes it again.
+            Ok(Err(e)) => {
+                tracing::error!(job = %c.lease.job, "cannot hold the claimed job here: {e}");
+                None
+            }
+            Err(e) => {
+                tracing::error!(job = %c.lease.job, "cannot hold the claimed job here: {e}");
+                None
+            }
+        }
     }
 
     /// Lost leases found since the last call.
@@ -314,8 +358,36 @@ impl HostQueue {
         }
     }
 
+    /// Put a ready drop into the queue, then take it out of the inbox (the database holds it now);
+    /// a drop the database did not take stays for the next rescan.
+    async fn submit_drop(&self, d: SharedDrop) {
+        let r =
+            self.queue.submit(&d.stem, &d.files, d.want_printer.as_deref(), d.want_material.as_deref()).await;
+        match r {
+            Ok(Submitted::New(id)) => {
+                tracing::info!(stem = %d.stem, job = %id, "submitted to the farm's queue")
+            }
+            Ok(Submitted::Known { id, state }) => tracing::warn!(
+                stem = %d.stem,
+                job = %id,
+                "the same inputs are job {id} already ({state}): not queued twice"
+            ),
+            Err(e) => return self.set_up(false, &e),
+        }
+        match &d.drop {
+            Dropped::Files { files, .. } => {
+                for f in files {
+                    let _ = std::fs::remove_file(f);
+                }
+            }
+            Dropped::Folder { dir, .. } => {
+                let _ = std::fs::remove_dir_all(dir);
+            }
+        }
+    }
+
     /// Renew every held lease each third of the lease, and this host's row; act on the lost ones.
-    pub async fn run_renewal(self: Arc<Self>, printers: Vec<IdlePrinter>, stop: CancellationToken) {
+    pub async fn run_renewal(self: Arc<Self>, printers: Vec<WorkingPrinter>, stop: CancellationToken) {
         let period = self.queue.lease() / 3;
         let mut registered = false;
         while !stop.is_cancelled() {
@@ -352,4 +424,160 @@ impl HostQueue {
             }
         }
     }
+}
+
+#[async_trait::async_trait]
+impl JobQueue for HostQueue {
+    async fn intake(&self, ready: Vec<Dropped>, caps: &SizeCaps) -> Vec<ClaimedJob> {
+        let caps = *caps;
+        let read = tokio::task::spawn_blocking(move || {
+            ready
+                .into_iter()
+                .filter_map(|d| {
+                    read_drop(d, &caps)
+                        .map_err(|(stem, e)| tracing::error!("reading {stem} for the farm's queue: {e}"))
+                        .ok()
+                })
+                .collect::<Vec<_>>()
+        })
+        .await
+        .unwrap_or_default();
+        for d in read {
+            self.submit_drop(d).await;
+        }
+        Vec::new()
+    }
+
+    async fn claim(&self, working: &[WorkingPrinter], want: usize) -> Vec<ClaimedJob> {
+        let mut out = Vec::new();
+        while out.len() < want {
+            match self.queue.claim(working).await {
+                Ok(Some(c)) => {
+                    self.set_up(true, &"");
+                    if let Some(job) = self.take_claimed(c).await {
+                        out.push(job);
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    self.set_up(false, &e);
+                    break;
+                }
+            }
+        }
+        out
+    }
+
+    async fn claimable(&self) {
+        self.wake.notified().await
+    }
+
+    fn unstarted(&self) -> usize {
+        HostQueue::unstarted(self)
+    }
+
+    async fn start_print(&self, rec: &JobRecord, printer: &str) -> Result<(), QueueError> {
+        HostQueue::start_print(self, rec, printer).await
+    }
+
+    /// Jobs with no lease recorded (a refused drop, failed here) are kept; a started one takes its
+    /// lease back under a new epoch unless an operator retried it elsewhere; an unstarted one is kept
+    /// only if its lease is still this host's.
+    async fn keep_found(&self, job: &mut ClaimedJob) -> bool {
+        let Some(epoch) = HostQueue::recorded_epoch(&job.dir) else { return true };
+        let state = job.record.state;
+        let lease = Lease { job: job.id().to_string(), epoch };
+        let started = matches!(state, JobState::Printing | JobState::Paused | JobState::Interrupted);
+        let kept = if started {
+            match self.queue.reacquire(job.id(), state.as_str()).await {
+                Ok(Some(l)) => Some(l),
+                Ok(None) => None,
+                Err(e) => {
+                    tracing::warn!(job = job.id(), "cannot ask the queue about it yet: {e}");
+                    Some(lease)
+                }
+            }
+        } else if matches!(state, JobState::Done | JobState::Failed) {
+            Some(lease)
+        } else {
+            match self.queue.renew(std::slice::from_ref(&lease)).await {
+                Ok(k) if k.contains(&lease) => Some(lease),
+                Ok(_) => None,
+                Err(_) => Some(lease),
+            }
+        };
+        match kept {
+            Some(l) => {
+                self.hold(&l, &job.dir, state, started || state == JobState::Done);
+                self.attach(job);
+                true
+            }
+            None => {
+                tracing::warn!(
+                    job = job.id(),
+                    ?state,
+                    "its lease went to another host while this one was down; dropping the local copy"
+                );
+                let _ = std::fs::remove_dir_all(&job.dir);
+                false
+            }
+        }
+    }
+
+    async fn retake(&self, job: &ClaimedJob) -> Result<bool, QueueError> {
+        match self.queue.reacquire(job.id(), JobState::Queued.as_str()).await? {
+            Some(l) => {
+                self.hold(&l, &job.dir, JobState::Queued, false);
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    fn finished(&self, rec: &JobRecord, dir: &Path) {
+        HostQueue::finished(self, rec, dir)
+    }
+
+    fn take_lost(&self) -> Vec<Lost> {
+        HostQueue::take_lost(self)
+    }
+}
+
+/// A ready drop, read whole for the farm's queue.
+struct SharedDrop {
+    drop: Dropped,
+    stem: String,
+    files: Vec<(String, Vec<u8>)>,
+    want_printer: Option<String>,
+    want_material: Option<String>,
+}
+
+/// Read a drop's files (each within its cap) and the printer and material its settings ask for; a
+/// settings file that does not parse asks for nothing here and fails on the host that claims it.
+fn read_drop(drop: Dropped, caps: &SizeCaps) -> Result<SharedDrop, (String, std::io::Error)> {
+    let stem = drop.stem().to_string();
+    let paths: Vec<PathBuf> = match &drop {
+        Dropped::Files { files, .. } => files.clone(),
+        Dropped::Folder { dir, .. } => {
+            let rd = std::fs::read_dir(dir).map_err(|e| (stem.clone(), e))?;
+            let mut v: Vec<PathBuf> =
+                rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file()).collect();
+            v.sort();
+            v
+        }
+    };
+    let mut files = Vec::new();
+    for p in paths {
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let Some(kind) = crate::farm::watch::kind_of(&p) else { continue };
+        let (cap, key) = caps.of(kind);
+        let bytes = read_capped(&p, cap, key).map_err(|e| (format!("{stem}/{name}"), e))?;
+        files.push((name, bytes));
+    }
+    let settings: Option<JobSettings> = files
+        .iter()
+        .find(|(n, _)| n.to_ascii_lowercase().ends_with(".toml"))
+        .and_then(|(_, b)| toml::from_str(std::str::from_utf8(b).ok()?).ok());
+    let (want_printer, want_material) = settings.map_or((None, None), |s| (s.printer, s.material));
+    Ok(SharedDrop { drop, stem, files, want_printer, want_material })
 }

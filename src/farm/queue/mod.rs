@@ -9,7 +9,12 @@
 //! `interrupted` until its own host proves the print again or an operator retries it.
 
 pub mod host;
+pub mod local;
 mod migrate;
+
+use crate::farm::intake::SizeCaps;
+use crate::farm::spool::{ClaimedJob, Dropped, JobRecord};
+use std::path::Path;
 
 use deadpool_postgres::{Manager, ManagerConfig, Pool, RecyclingMethod, Runtime};
 use sha2::{Digest, Sha256};
@@ -68,12 +73,20 @@ pub enum QueueError {
         /// The state this host tried to write.
         state: String,
     },
+    /// This host holds no lease on the job (lost, ended, or never claimed here): nothing was written.
+    #[error("job {job}: this host holds no lease on it: write of {state:?} refused")]
+    NotHeld {
+        /// The job.
+        job: String,
+        /// The state this host tried to write.
+        state: String,
+    },
 }
 
 impl QueueError {
-    /// Whether this is a fencing refusal (as opposed to the database being away).
+    /// Whether the job is not this host's to write (as opposed to the database being away).
     pub fn is_fenced(&self) -> bool {
-        matches!(self, QueueError::Fenced { .. })
+        matches!(self, QueueError::Fenced { .. } | QueueError::NotHeld { .. })
     }
 }
 
@@ -111,13 +124,44 @@ pub enum Submitted {
     },
 }
 
-/// A working printer of this host, which a claimed job may be for.
+/// A working printer of this host (idle, printing or paused), which a claimed job may be for.
 #[derive(Clone, Debug)]
-pub struct IdlePrinter {
+pub struct WorkingPrinter {
     /// Its name.
     pub name: String,
     /// Its material.
     pub material: String,
+}
+
+/// What the scheduler asks of the queue its jobs come from: the spool's own inbox on one host
+/// ([`local::LocalQueue`]), the farm's database on several ([`host::HostQueue`]).
+///
+/// Architecture invariant: past start the scheduler names no implementation. Whatever a queue
+/// tells the outside world (leases, fencing, the farm's board) happens in these calls; the jobs a
+/// host holds meanwhile are on its [`crate::farm::book::JobBook`], the same for both.
+#[async_trait::async_trait]
+pub trait JobQueue: Send + Sync {
+    /// Take in drops the watcher found complete; the jobs this host claimed from them at once (one
+    /// host claims at intake; a farm submits, deletes the inbox copies once the database has them,
+    /// and claims later).
+    async fn intake(&self, ready: Vec<Dropped>, caps: &SizeCaps) -> Vec<ClaimedJob>;
+    /// Claim up to `want` waiting jobs these working printers fit, held in work/.
+    async fn claim(&self, working: &[WorkingPrinter], want: usize) -> Vec<ClaimedJob>;
+    /// Wait until a claim may find something new (never, for a queue that claims at intake).
+    async fn claimable(&self);
+    /// Claimed jobs whose print has not begun: a farm claims no more than its printers can start.
+    fn unstarted(&self) -> usize;
+    /// Whether `rec`'s print may start on `printer` now; a fenced error means it is another host's.
+    async fn start_print(&self, rec: &JobRecord, printer: &str) -> Result<(), QueueError>;
+    /// Whether a job found in work/ at start is still this host's (one that is not is removed).
+    async fn keep_found(&self, job: &mut ClaimedJob) -> bool;
+    /// Take an interrupted job back for the operator's retry here: `Ok(false)` if it is another
+    /// host's now.
+    async fn retake(&self, job: &ClaimedJob) -> Result<bool, QueueError>;
+    /// A job ended in `dir` (done/ or failed/).
+    fn finished(&self, rec: &JobRecord, dir: &Path);
+    /// Jobs this host held and no longer does, found since the last call.
+    fn take_lost(&self) -> Vec<host::Lost>;
 }
 
 /// One fenced state write.
@@ -335,7 +379,7 @@ impl SharedQueue {
     }
 
     /// Record this host and its printers (also its heartbeat).
-    pub async fn register(&self, printers: &[IdlePrinter]) -> Result<(), QueueError> {
+    pub async fn register(&self, printers: &[WorkingPrinter]) -> Result<(), QueueError> {
         let list: Vec<serde_json::Value> =
             printers.iter().map(|p| serde_json::json!({"name": p.name, "material": p.material})).collect();
         let c = self.pool.get().await?;
@@ -395,7 +439,7 @@ impl SharedQueue {
 
     /// Claim the oldest job one of `idle` (this host's working printers) fits: one waiting, or
     /// unstarted on a host whose lease ran out. Skips rows another host is claiming at this instant (`FOR UPDATE SKIP LOCKED`).
-    pub async fn claim(&self, idle: &[IdlePrinter]) -> Result<Option<Claimed>, QueueError> {
+    pub async fn claim(&self, idle: &[WorkingPrinter]) -> Result<Option<Claimed>, QueueError> {
         if idle.is_empty() {
             return Ok(None);
         }
