@@ -1,6 +1,7 @@
 //! A farm of three daemon processes, each on its own spool with two mock printers, sharing one
 //! PostgreSQL queue: pairs dropped across their inboxes are each printed exactly once, though one
-//! host is `kill -9`'d mid-print and another is stopped past its lease.
+//! host is `kill -9`'d mid-print and another is stopped past its lease; a job interrupted on one host
+//! and retried on the farm prints once, and its first host drops its copy.
 
 mod common;
 
@@ -151,4 +152,39 @@ fn a_daemon_whose_queue_database_is_unreachable_refuses_to_start_and_says_where(
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(err.contains("queue database 127.0.0.1:1/test"), "{err}");
+}
+
+#[test]
+fn a_job_interrupted_on_one_host_and_retried_on_the_farm_prints_once_and_leaves_no_copy_behind() {
+    let s = Schema::new("farmr");
+    // h0's printer reboots at layer 3 of its first print: that print cannot be proven.
+    let h0 = FarmRig::new(FarmOptions { printers: 1, faults: "reboot-at=3", ..Default::default() });
+    let h1 = FarmRig::new(FarmOptions { printers: 1, ..Default::default() });
+    join_farm(&h0, &s, "h0");
+    join_farm(&h1, &s, "h1");
+    let rigs = [h0, h1];
+    let _d0 = rigs[0].start();
+    rigs[0].drop_pair("lamp", 3.0, false);
+    wait_until("the print interrupted on h0", 90.0, &rigs, &s, || {
+        rigs[0].records("work").iter().any(|j| j.state == JobState::Interrupted)
+            && jobs_where(&s, "state = 'interrupted' AND host = 'h0'") == 1
+    });
+    let id = rigs[0].records("work")[0].id.clone();
+    let _d1 = rigs[1].start();
+    // The operator gives it to the farm rather than to h0's printer.
+    let out = rigs[0].job(&["retry", "--farm", &id]);
+    assert!(out.status.success(), "{out:?}");
+    wait_until("printed again", 120.0, &rigs, &s, || jobs_where(&s, "state = 'done'") == 1);
+    wait_until("h0 dropped its interrupted copy", 30.0, &rigs, &s, || rigs[0].records("work").is_empty());
+    let homes: Vec<&FarmRig> = rigs.iter().filter(|r| r.root.join("done").join(&id).exists()).collect();
+    assert_eq!(homes.len(), 1, "{id} finished on exactly one host");
+    let goo = homes[0].root.join("done").join(&id).join("job.goo");
+    // The print that finished is whole, from its layer 0 on; on h0 the rebooted attempt's first
+    // layers come before it in the same journal.
+    let mine: Vec<JournalLine> = homes[0].journal().into_iter().filter(|l| l.1.starts_with(&id)).collect();
+    let from = mine.iter().rposition(|l| l.2 == 0).expect("a layer 0 printed");
+    assert_journal_matches(&mine[from..], &goo, &id);
+    let before: Vec<u32> = rigs[0].journal().iter().filter(|l| l.1.starts_with(&id)).map(|l| l.2).collect();
+    eprintln!("printed on {}; h0's journal of it: {before:?}", if from > 0 { "h0" } else { "h1" });
+    assert!(rigs[0].records("failed").is_empty() && rigs[1].records("failed").is_empty());
 }

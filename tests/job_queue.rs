@@ -29,6 +29,8 @@ struct Bench {
     again: Box<dyn Fn(usize) -> Host + Send>,
     _keep: Vec<Box<dyn std::any::Any + Send>>,
     stop: CancellationToken,
+    /// The database schema, for the PostgreSQL queue.
+    schema: Option<String>,
 }
 
 impl Drop for Bench {
@@ -59,7 +61,7 @@ async fn bench(kind: Kind) -> Bench {
                 Host { queue: Arc::new(LocalQueue::new(spool.clone())), spool }
             };
             let hosts = vec![make(0), make(1)];
-            Bench { hosts, again: Box::new(make), _keep: vec![Box::new(tmp)], stop }
+            Bench { hosts, again: Box::new(make), _keep: vec![Box::new(tmp)], stop, schema: None }
         }
         Kind::Postgres => {
             let schema = Schema::new("jq");
@@ -87,7 +89,9 @@ async fn bench(kind: Kind) -> Bench {
                 .unwrap()
             };
             let hosts = vec![make(0), make(1)];
-            Bench { hosts, again: Box::new(make), _keep: vec![Box::new(schema), Box::new(tmps)], stop }
+            let name = Some(schema.0.clone());
+            let keep: Vec<Box<dyn std::any::Any + Send>> = vec![Box::new(schema), Box::new(tmps)];
+            Bench { hosts, again: Box::new(make), _keep: keep, stop, schema: name }
         }
     }
 }
@@ -202,6 +206,36 @@ async fn a_restarted_host_keeps_its_jobs_and_retakes_a_started_print(kind: Kind)
     assert!(other.is_empty(), "{kind:?}: another host claimed a held job");
 }
 
+async fn an_interrupted_job_stays_this_hosts_until_an_operator_retries_it(kind: Kind) {
+    let b = bench(kind).await;
+    let d = drop_pair(&b.hosts[0], "cone");
+    let mut job = take_all(&b.hosts[0], vec![d]).await.pop().expect("claimed");
+    let q = b.hosts[0].queue.clone();
+    q.start_print(&job.record, "vat-1").await.unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    job.transition(JobState::Printing, "printing on vat-1").unwrap();
+    job.transition(JobState::Interrupted, "vat-1: the printer stopped answering").unwrap();
+    let id = job.id().to_string();
+    if let Some(s) = &b.schema {
+        // The interruption reaches the database through the host's mirror.
+        let t = std::time::Instant::now();
+        let interrupted = format!("SELECT count(*) FROM {s}.jobs WHERE state = 'interrupted'");
+        while common::pg::sql(&interrupted)[0].get::<_, i64>(0) != 1 {
+            assert!(t.elapsed() < Duration::from_secs(10), "interrupted state never written");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+    assert!(q.released(std::slice::from_ref(&id)).await.is_empty(), "{kind:?}: released unasked");
+    assert!(take_all(&b.hosts[1], vec![]).await.is_empty(), "{kind:?}: taken while interrupted");
+    let Some(s) = &b.schema else { return }; // one host: only its own operator retries it
+    let op = SharedQueue::connect(URL, s, "operator", Duration::from_secs(5)).await.unwrap();
+    assert!(op.retry(&id).await.unwrap());
+    assert_eq!(q.released(std::slice::from_ref(&id)).await, vec![id.clone()], "{kind:?}");
+    let other = take_all(&b.hosts[1], vec![]).await;
+    assert_eq!(other.iter().map(|j| j.id()).collect::<Vec<_>>(), [id.as_str()]);
+    // Claimed elsewhere now: still not the first host's.
+    assert_eq!(q.released(std::slice::from_ref(&id)).await, vec![id.clone()], "{kind:?}");
+}
+
 macro_rules! both {
     ($($name:ident),*) => {
         mod local {
@@ -218,5 +252,6 @@ macro_rules! both {
 both!(
     each_pair_seen_by_both_hosts_is_claimed_once,
     a_printed_job_is_never_claimed_again,
-    a_restarted_host_keeps_its_jobs_and_retakes_a_started_print
+    a_restarted_host_keeps_its_jobs_and_retakes_a_started_print,
+    an_interrupted_job_stays_this_hosts_until_an_operator_retries_it
 );

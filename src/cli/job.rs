@@ -23,20 +23,12 @@ pub fn run(args: Args, request: Request) -> anyhow::Result<()> {
     let cfg = Config::load(&args.config)?;
     if args.farm {
         anyhow::ensure!(request == Request::Retry, "--farm goes with retry only");
-        let Some(url) = cfg.queue.resolved_url()? else {
-            anyhow::bail!("{}: no [queue] url: this host is not part of a farm", args.config.display());
-        };
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
         let retried = rt.block_on(async {
-            let lease = std::time::Duration::from_secs_f64(cfg.queue.lease_secs);
-            let q = lampshade::farm::queue::SharedQueue::connect(
-                &url,
-                &cfg.queue.schema,
-                &cfg.queue.host_name(),
-                lease,
-            )
-            .await?;
-            q.retry(&args.id).await
+            let Some(q) = lampshade::farm::queue::SharedQueue::open(&cfg.queue).await? else {
+                anyhow::bail!("{}: no [queue] url: this host is not part of a farm", args.config.display());
+            };
+            Ok(q.retry(&args.id).await?)
         })?;
         anyhow::ensure!(retried, "{}: no interrupted job of that id in the farm's queue", args.id);
         println!(

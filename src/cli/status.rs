@@ -48,14 +48,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// `lampshade status --farm`: the shared queue as the database holds it.
 fn farm(args: &Args) -> anyhow::Result<()> {
     let cfg = Config::load(&args.config)?;
-    let Some(url) = cfg.queue.resolved_url()? else {
-        anyhow::bail!("{}: no [queue] url: this host is not part of a farm", args.config.display());
-    };
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let board = rt.block_on(async {
-        let lease = std::time::Duration::from_secs_f64(cfg.queue.lease_secs);
-        let q = SharedQueue::connect(&url, &cfg.queue.schema, &cfg.queue.host_name(), lease).await?;
-        q.board().await
+        let Some(q) = SharedQueue::open(&cfg.queue).await? else {
+            anyhow::bail!("{}: no [queue] url: this host is not part of a farm", args.config.display());
+        };
+        Ok(q.board().await?)
     })?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&board)?);

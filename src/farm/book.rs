@@ -97,6 +97,11 @@ impl JobBook {
         pick_out(&mut self.shelves.lock().unwrap().interrupted, pick)
     }
 
+    /// The ids of the interrupted jobs.
+    pub fn interrupted_ids(&self) -> Vec<String> {
+        self.shelves.lock().unwrap().interrupted.iter().map(|j| j.id().to_string()).collect()
+    }
+
     /// Hold a job detached at shutdown for as long as the daemon lives.
     pub fn park(&self, job: ClaimedJob) {
         self.shelves.lock().unwrap().parked.push(job);
@@ -156,6 +161,7 @@ mod tests {
         assert_eq!(book.counts(), [2, 0, 0, 0, 0]);
         book.interrupted(b);
         assert_eq!(book.counts(), [2, 0, 1, 0, 0]);
+        assert_eq!(book.interrupted_ids(), ["b"]);
         // Cancel picks from ready and interrupted alike.
         let gone = book.take_cancelled(|j| j.id() == "b" || j.id() == "c");
         let mut ids: Vec<_> = gone.iter().map(|j| j.id().to_string()).collect();

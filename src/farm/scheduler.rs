@@ -74,9 +74,6 @@ pub enum FarmError {
     /// The web page's listener could not start.
     #[error(transparent)]
     Http(#[from] super::http::HttpError),
-    /// The shared queue's URL could not be read.
-    #[error(transparent)]
-    QueueUrl(#[from] super::config::ConfigError),
     /// The shared queue's database refused or could not be reached at start.
     #[error(transparent)]
     Queue(#[from] QueueError),
@@ -139,11 +136,8 @@ impl Farm {
         // One daemon per spool: a second one refuses here, before it touches jobs or the socket.
         let _held = self.spool.lock_daemon()?;
         let mut farm_queue = None;
-        if let Some(url) = cfg.queue.resolved_url()? {
-            let q = &cfg.queue;
-            let lease = Duration::from_secs_f64(q.lease_secs);
-            let queue = super::queue::SharedQueue::connect(&url, &q.schema, &q.host_name(), lease).await?;
-            tracing::info!(host = queue.host(), schema = %q.schema, "on the farm's shared queue");
+        if let Some(queue) = super::queue::SharedQueue::open(&cfg.queue).await? {
+            tracing::info!(host = queue.host(), schema = %cfg.queue.schema, "on the farm's shared queue");
             let hq = HostQueue::new(queue, self.spool.clone());
             *self.queue.write().unwrap() = hq.clone();
             farm_queue = Some(hq);
@@ -1076,6 +1070,12 @@ impl Farm {
                 }
                 job.log("operator asked for a retry from layer 0");
                 self.enqueue(job);
+            }
+            // Retried by an operator on the farm's queue (and maybe printed elsewhere): not ours now.
+            for id in queue.released(&self.book.interrupted_ids()).await {
+                for job in self.book.take_interrupted(|j| j.id() == id) {
+                    self.drop_lost(job, "an operator retried it on the farm's queue");
+                }
             }
             self.retry_unfinished();
             sc.caps = SizeCaps::from_limits(&cfg.limits);

@@ -446,7 +446,8 @@ fn lock_file(path: &Path, create_new: bool) -> io::Result<Option<Flock<File>>> {
 }
 
 /// A filesystem-safe version of a stem for job ids.
-fn id_safe(stem: &str) -> String {
+/// A stem as it may appear in a job id: letters, digits, '-' and '_', at most 48.
+pub(crate) fn id_safe(stem: &str) -> String {
     let s: String = stem
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
@@ -575,7 +576,7 @@ impl Spool {
         if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
             return Err(SpoolError::Io {
                 what: "holding",
-                path: self.work.join("?"),
+                path: self.work.clone(),
                 source: io::Error::new(
                     io::ErrorKind::InvalidInput,
                     format!("job id {id:?} is not a plain name"),

@@ -541,6 +541,16 @@ impl JobQueue for HostQueue {
     fn take_lost(&self) -> Vec<Lost> {
         HostQueue::take_lost(self)
     }
+
+    async fn released(&self, interrupted: &[String]) -> Vec<String> {
+        match self.queue.released(interrupted).await {
+            Ok(v) => v,
+            Err(e) => {
+                self.set_up(false, &e);
+                Vec::new()
+            }
+        }
+    }
 }
 
 /// A ready drop, read whole for the farm's queue.

@@ -72,4 +72,8 @@ impl JobQueue for LocalQueue {
     fn take_lost(&self) -> Vec<Lost> {
         Vec::new()
     }
+
+    async fn released(&self, _interrupted: &[String]) -> Vec<String> {
+        Vec::new()
+    }
 }

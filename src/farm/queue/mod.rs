@@ -51,6 +51,9 @@ pub enum QueueError {
         /// Ours.
         known: i32,
     },
+    /// The configured URL could not be read (its `url_file` or credential).
+    #[error(transparent)]
+    Config(#[from] crate::farm::config::ConfigError),
     /// A statement failed (the database went away, a timeout).
     #[error("queue database: {0}")]
     Db(#[from] tokio_postgres::Error),
@@ -162,6 +165,8 @@ pub trait JobQueue: Send + Sync {
     fn finished(&self, rec: &JobRecord, dir: &Path);
     /// Jobs this host held and no longer does, found since the last call.
     fn take_lost(&self) -> Vec<host::Lost>;
+    /// Of these interrupted jobs held here, those an operator has since given to another host.
+    async fn released(&self, interrupted: &[String]) -> Vec<String>;
 }
 
 /// One fenced state write.
@@ -328,6 +333,13 @@ fn secs(d: Duration) -> f64 {
 }
 
 impl SharedQueue {
+    /// The queue `[queue]` names, connected; `None` when it names none (the host's own spool queue).
+    pub async fn open(q: &crate::farm::config::QueueConfig) -> Result<Option<Self>, QueueError> {
+        let Some(url) = q.resolved_url()? else { return Ok(None) };
+        let lease = Duration::from_secs_f64(q.lease_secs);
+        Self::connect(&url, &q.schema, &q.host_name(), lease).await.map(Some)
+    }
+
     /// Connect to `url` as `host` and bring `schema` to this binary's version.
     /// An unreachable database is [`QueueError::Unreachable`], naming it.
     pub async fn connect(url: &str, schema: &str, host: &str, lease: Duration) -> Result<Self, QueueError> {
@@ -403,12 +415,7 @@ impl SharedQueue {
         want_material: Option<&str>,
     ) -> Result<Submitted, QueueError> {
         let key = intake_key(stem, files);
-        let safe: String = stem
-            .chars()
-            .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
-            .take(48)
-            .collect();
-        let id = format!("{safe}-{}", &key[..12]);
+        let id = format!("{}-{}", crate::farm::spool::id_safe(stem), &key[..12]);
         let mut c = self.pool.get().await?;
         let tx = c.transaction().await?;
         let n = tx
@@ -659,6 +666,23 @@ impl SharedQueue {
             c.execute("SELECT pg_notify($1, $2)", &[&self.channel(), &job]).await?;
         }
         Ok(n == 1)
+    }
+
+    /// Of `jobs` (interrupted here), those that are no longer this host's: retried by an operator
+    /// and waiting, or taken by another host since.
+    pub async fn released(&self, jobs: &[String]) -> Result<Vec<String>, QueueError> {
+        if jobs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let c = self.pool.get().await?;
+        let rows = c
+            .query(
+                "SELECT q.id FROM unnest($1::text[]) AS q(id) LEFT JOIN jobs j ON j.id = q.id
+                 WHERE j.id IS NULL OR j.host IS DISTINCT FROM $2 OR j.state <> 'interrupted'",
+                &[&jobs, &self.host],
+            )
+            .await?;
+        Ok(rows.iter().map(|r| r.get(0)).collect())
     }
 
     /// Hosts, jobs and leases, as `lampshade status --farm` shows them.
