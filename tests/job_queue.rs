@@ -213,8 +213,10 @@ async fn an_interrupted_job_stays_this_hosts_until_an_operator_retries_it(kind: 
     let q = b.hosts[0].queue.clone();
     q.start_print(&job.record, "vat-1").await.unwrap_or_else(|e| panic!("{kind:?}: {e}"));
     job.transition(JobState::Printing, "printing on vat-1").unwrap();
-    job.transition(JobState::Interrupted, "vat-1: the printer stopped answering").unwrap();
     let id = job.id().to_string();
+    // Interrupted here before the database hears of it (it still says printing, on this host).
+    assert!(q.released(std::slice::from_ref(&id)).await.is_empty(), "{kind:?}: released while printing");
+    job.transition(JobState::Interrupted, "vat-1: the printer stopped answering").unwrap();
     if let Some(s) = &b.schema {
         // The interruption reaches the database through the host's mirror.
         let t = std::time::Instant::now();

@@ -669,7 +669,9 @@ impl SharedQueue {
     }
 
     /// Of `jobs` (interrupted here), those that are no longer this host's: retried by an operator
-    /// and waiting, or taken by another host since.
+    /// (which clears the host) and waiting, or taken by another host since. A job the database
+    /// still gives this host stays, whatever state it shows: the host's own write of `interrupted`
+    /// may not have reached it yet.
     pub async fn released(&self, jobs: &[String]) -> Result<Vec<String>, QueueError> {
         if jobs.is_empty() {
             return Ok(Vec::new());
@@ -678,7 +680,7 @@ impl SharedQueue {
         let rows = c
             .query(
                 "SELECT q.id FROM unnest($1::text[]) AS q(id) LEFT JOIN jobs j ON j.id = q.id
-                 WHERE j.id IS NULL OR j.host IS DISTINCT FROM $2 OR j.state <> 'interrupted'",
+                 WHERE j.id IS NULL OR j.host IS DISTINCT FROM $2",
                 &[&jobs, &self.host],
             )
             .await?;
