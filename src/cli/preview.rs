@@ -58,7 +58,7 @@ pub struct Args {
 /// Run `lampshade preview`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let optics = Optics { tmin: args.tmin, tmax: args.tmax, transmission_per_mm: args.transmission_per_mm };
-    optics.validate().map_err(anyhow::Error::msg)?;
+    optics.validate()?;
     for input in [Some(&args.mesh), Some(&args.surface), args.image.as_ref()].into_iter().flatten() {
         if same_file(input, &args.out) {
             bail!("{}: --out would overwrite an input", args.out.display());

@@ -100,12 +100,19 @@ impl Optics {
     }
 
     /// Check the numbers make sense (0 < tmin < tmax, 0 < T < 1).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::litho::SettingError> {
+        use crate::litho::SettingError;
         if !(self.tmin > 0.0 && self.tmax > self.tmin && self.tmax.is_finite()) {
-            return Err(format!("need 0 < tmin < tmax, got tmin {} tmax {}", self.tmin, self.tmax));
+            return Err(SettingError(format!(
+                "need 0 < tmin < tmax, got tmin {} tmax {}",
+                self.tmin, self.tmax
+            )));
         }
         if !(self.transmission_per_mm > 0.0 && self.transmission_per_mm < 1.0) {
-            return Err(format!("transmission per mm must be in (0, 1), got {}", self.transmission_per_mm));
+            return Err(SettingError(format!(
+                "transmission per mm must be in (0, 1), got {}",
+                self.transmission_per_mm
+            )));
         }
         Ok(())
     }

@@ -104,11 +104,35 @@ impl<'a> CommandWords<'a> {
         self.params.iter().find(|(l, _)| *l == letter).map(|(_, v)| *v)
     }
 
-    /// Parameter `letter` parsed as `T`, or a message naming what is missing or wrong.
-    pub fn req<T: std::str::FromStr>(&self, letter: char) -> Result<T, String> {
-        let v = self.get(letter).ok_or_else(|| format!("{} needs {letter}", self.code))?;
-        v.parse().map_err(|_| format!("{} {letter}{v}: not a valid value", self.code))
+    /// Parameter `letter` parsed as `T`, or what is missing or wrong.
+    pub fn req<T: std::str::FromStr>(&self, letter: char) -> Result<T, WordError> {
+        let code = self.code.to_string();
+        let v = self.get(letter).ok_or_else(|| WordError::Missing { code: code.clone(), letter })?;
+        v.parse().map_err(|_| WordError::Invalid { code, letter, value: v.to_string() })
     }
+}
+
+/// A command's parameter that is missing or does not parse.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum WordError {
+    /// The command needs this parameter.
+    #[error("{code} needs {letter}")]
+    Missing {
+        /// The command (`M6001`, …).
+        code: String,
+        /// The parameter's letter.
+        letter: char,
+    },
+    /// The parameter's value is not one the command takes.
+    #[error("{code} {letter}{value}: not a valid value")]
+    Invalid {
+        /// The command.
+        code: String,
+        /// The parameter's letter.
+        letter: char,
+        /// The value as sent.
+        value: String,
+    },
 }
 
 /// What the printer announces on connect (reply to `M115`, and after `start`).
@@ -459,13 +483,18 @@ impl LayerAnnounce {
     }
 
     /// Read an `M6001` command's words.
-    pub fn from_words(w: &CommandWords<'_>) -> Result<Self, String> {
-        let crc = w.get('C').ok_or("M6001 needs C")?;
+    pub fn from_words(w: &CommandWords<'_>) -> Result<Self, WordError> {
+        let code = w.code.to_string();
+        let crc = w.get('C').ok_or_else(|| WordError::Missing { code: code.clone(), letter: 'C' })?;
         Ok(LayerAnnounce {
             index: w.req('L')?,
             size: w.req('S')?,
             frame_payload: w.req('F')?,
-            crc: u32::from_str_radix(crc, 16).map_err(|_| format!("M6001 C{crc}: not hex"))?,
+            crc: u32::from_str_radix(crc, 16).map_err(|_| WordError::Invalid {
+                code,
+                letter: 'C',
+                value: crc.to_string(),
+            })?,
             z_mm: w.req('Z')?,
             exposure_s: w.req('E')?,
             light_off_delay_s: w.req('D')?,

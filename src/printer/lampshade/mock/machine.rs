@@ -449,8 +449,8 @@ impl Machine {
     }
 
     fn start_job(&mut self, w: &CommandWords<'_>) -> Result<(), String> {
-        let id: String = w.req('J')?;
-        let layers: u32 = w.req('L')?;
+        let id: String = w.req('J').map_err(|e| e.to_string())?;
+        let layers: u32 = w.req('L').map_err(|e| e.to_string())?;
         if layers == 0 {
             return Err("M6000 L0: a job needs at least one layer".into());
         }
@@ -479,7 +479,7 @@ impl Machine {
     }
 
     fn announce_layer(&mut self, w: &CommandWords<'_>) -> Result<(), String> {
-        let ann = LayerAnnounce::from_words(w)?;
+        let ann = LayerAnnounce::from_words(w).map_err(|e| e.to_string())?;
         let slots = self.o.slots as usize;
         let max_payload = self.o.max_payload;
         let j = self.job.as_mut().ok_or("no job: send M6000 first")?;

@@ -178,7 +178,7 @@ impl GooReader {
                 io(e)
             }
         })?;
-        let header = GooHeader::from_bytes(&head).map_err(fmt)?;
+        let header = GooHeader::from_bytes(&head).map_err(|e| fmt(e.to_string()))?;
         let mut at = header.layer_content_offset as u64;
         // Trust the layer count only as far as the file could hold that many layers.
         let room = file_len / (LAYER_DEF_SIZE as u64 + 4 + 2 + 2);

@@ -3,6 +3,28 @@
 use super::fields::{Get, Put};
 use super::*;
 
+/// Why bytes are not a `.goo` header.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum HeaderError {
+    /// Fewer bytes than a header has.
+    #[error("header is {0} bytes, a .goo header has {HEADER_SIZE}")]
+    Short(usize),
+    /// Not version "V3.0".
+    #[error("version is {0:?}, expected \"V3.0\"")]
+    Version(String),
+    /// The magic tag is wrong.
+    #[error("magic tag at byte 4 is not 07 00 00 00 44 4C 50 00")]
+    Magic,
+    /// A preview is not followed by its `0d 0a` delimiter.
+    #[error("no 0d 0a after the {after} preview (byte {at})")]
+    Delimiter {
+        /// Which preview: "small" or "big".
+        after: &'static str,
+        /// Where the delimiter should be.
+        at: usize,
+    },
+}
+
 /// Every header field of spec V1.2, in file order (version, magic tag and delimiters are fixed).
 #[derive(Clone, Debug, PartialEq)]
 #[allow(missing_docs)] // Field names follow the spec table one to one.
@@ -219,15 +241,15 @@ impl GooHeader {
     }
 
     /// Parse a header from its `HEADER_SIZE` bytes.
-    pub fn from_bytes(b: &[u8]) -> Result<Self, String> {
+    pub fn from_bytes(b: &[u8]) -> Result<Self, HeaderError> {
         if b.len() < HEADER_SIZE {
-            return Err(format!("header is {} bytes, a .goo header has {HEADER_SIZE}", b.len()));
+            return Err(HeaderError::Short(b.len()));
         }
         if &b[0..4] != VERSION {
-            return Err(format!("version is {:?}, expected \"V3.0\"", String::from_utf8_lossy(&b[0..4])));
+            return Err(HeaderError::Version(String::from_utf8_lossy(&b[0..4]).into_owned()));
         }
         if b[4..12] != MAGIC {
-            return Err("magic tag at byte 4 is not 07 00 00 00 44 4C 50 00".into());
+            return Err(HeaderError::Magic);
         }
         let mut g = Get { b, at: 12 };
         let mut h = GooHeader {
@@ -244,11 +266,11 @@ impl GooHeader {
         };
         h.small_preview = (0..SMALL_PREVIEW * SMALL_PREVIEW).map(|_| g.u16()).collect();
         if !g.delim() {
-            return Err(format!("no 0d 0a after the small preview (byte {})", g.at - 2));
+            return Err(HeaderError::Delimiter { after: "small", at: g.at - 2 });
         }
         h.big_preview = (0..BIG_PREVIEW * BIG_PREVIEW).map(|_| g.u16()).collect();
         if !g.delim() {
-            return Err(format!("no 0d 0a after the big preview (byte {})", g.at - 2));
+            return Err(HeaderError::Delimiter { after: "big", at: g.at - 2 });
         }
         h.total_layers = g.u32();
         h.x_resolution = g.u16();

@@ -18,7 +18,7 @@ pub mod preview;
 pub mod rle;
 
 pub use file::{GooReader, GooWriter};
-pub use header::GooHeader;
+pub use header::{GooHeader, HeaderError};
 pub use layer::LayerDef;
 pub use preview::{BigPreview, GooPreview, SmallPreview};
 pub use rle::{check_image_data, decode_runs, verify_image_data, RleEncoder};
