@@ -62,11 +62,6 @@ impl JobBook {
         self.take_ready(|j| j.id() == id)
     }
 
-    /// How many jobs wait for a printer.
-    pub fn ready_len(&self) -> usize {
-        self.shelves.lock().unwrap().ready.len()
-    }
-
     /// Wait until a job is shelved ready (or the book is woken); callers bound it with a timeout.
     pub async fn ready_changed(&self) {
         self.ready_changed.notified().await
@@ -126,7 +121,8 @@ impl JobBook {
     }
 
     /// How many jobs are on each shelf: ready, recovering, interrupted, parked, unfinished.
-    pub fn counts(&self) -> [usize; 5] {
+    #[cfg(test)]
+    fn counts(&self) -> [usize; 5] {
         let s = self.shelves.lock().unwrap();
         [
             s.ready.len(),

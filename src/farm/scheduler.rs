@@ -183,8 +183,9 @@ impl Farm {
             tasks.spawn(async move {
                 let _ = listener.await;
             });
+            // Only a queue that claims after intake needs the loop (one host claims at intake).
+            tasks.spawn(self.clone().claim_loop());
         }
-        tasks.spawn(self.clone().claim_loop());
         systemd::notify(&[
             sd_notify::NotifyState::Ready,
             sd_notify::NotifyState::Status(&self.status.snapshot().summary()),
@@ -978,8 +979,8 @@ impl Farm {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
-    /// Claim jobs while a working printer here has no job held ready for it (a queue that claims
-    /// at intake has none to give); woken by the queue, by a job lost, and once a second.
+    /// Claim jobs while a working printer here has no job held ready for it; woken by the queue, by
+    /// a job lost, and once a second. Run only for a queue that claims after intake (the farm's).
     async fn claim_loop(self: Arc<Self>) {
         let queue = self.queue();
         while !self.shutdown.is_cancelled() {
