@@ -466,48 +466,11 @@ fn shutdown_lets_go_at_once_and_a_new_driver_proves_and_follows_the_print() {
 /// the printer and both displays, before anything is copied to the drive, and the job is kept.
 #[test]
 fn the_daemon_refuses_a_job_for_another_display_before_the_copy() {
-    use lampshade::farm::config::{CurveName, ResolvedJob};
-    use lampshade::farm::spool::{read_records, Inputs, JobRecord, JobState};
+    use lampshade::farm::spool::read_records;
     let r = Rig::new(&[]);
     let root = r.dir.path().join("spool");
     let id = "ring-20261216-1";
-    let job_dir = root.join("work").join(id);
-    std::fs::create_dir_all(job_dir.join("inputs")).unwrap();
-    std::fs::copy(&r.job, job_dir.join("job.goo")).unwrap();
-    // The user's files (their content does not matter once sliced).
-    std::fs::write(job_dir.join("inputs/ring.png"), b"png").unwrap();
-    std::fs::write(job_dir.join("inputs/ring.stl"), b"stl").unwrap();
-    let record = JobRecord {
-        id: id.into(),
-        stem: "ring".into(),
-        state: JobState::Queued,
-        inputs: Inputs { image: Some("ring.png".into()), surface: Some("ring.stl".into()), settings: None },
-        settings: Some(ResolvedJob {
-            tmin: 0.8,
-            tmax: 2.0,
-            curve: CurveName::Linear,
-            transmission_per_mm: 0.5,
-            spacing_mm: Some(1.0),
-            min_spacing_mm: 0.2,
-            flatten: Default::default(),
-            fitting: None,
-            brim: None,
-            image: Default::default(),
-            printer: None,
-            material: None,
-            copies: 1,
-        }),
-        profile: Some("tiny-chitu".into()),
-        material: Some("standard".into()),
-        layers: Some(LAYERS),
-        printer: None,
-        last_finished_layer: None,
-        copies_done: 0,
-        attempts: 0,
-        error: None,
-        history: Vec::new(),
-    };
-    std::fs::write(job_dir.join("state.json"), serde_json::to_vec_pretty(&record).unwrap()).unwrap();
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-chitu", LAYERS);
     let pid = r.mock.as_ref().unwrap().0.id();
     let cfg = format!(
         "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\

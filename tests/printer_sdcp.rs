@@ -320,47 +320,11 @@ fn discovery_on_a_loopback_port_lists_the_printer() {
 /// job's `.goo` layer for layer, the job is done, and its file is gone from the printer.
 #[test]
 fn the_daemon_prints_a_queued_job_on_an_sdcp_printer() {
-    use lampshade::farm::config::{CurveName, ResolvedJob};
-    use lampshade::farm::spool::{read_records, Inputs, JobRecord, JobState};
+    use lampshade::farm::spool::{read_records, JobState};
     let r = Rig::new(&[]);
     let root = r.dir.path().join("spool");
     let id = "ring-20261216-1";
-    let job_dir = root.join("work").join(id);
-    std::fs::create_dir_all(job_dir.join("inputs")).unwrap();
-    std::fs::copy(&r.job, job_dir.join("job.goo")).unwrap();
-    std::fs::write(job_dir.join("inputs/ring.png"), b"png").unwrap();
-    std::fs::write(job_dir.join("inputs/ring.stl"), b"stl").unwrap();
-    let record = JobRecord {
-        id: id.into(),
-        stem: "ring".into(),
-        state: JobState::Queued,
-        inputs: Inputs { image: Some("ring.png".into()), surface: Some("ring.stl".into()), settings: None },
-        settings: Some(ResolvedJob {
-            tmin: 0.8,
-            tmax: 2.0,
-            curve: CurveName::Linear,
-            transmission_per_mm: 0.5,
-            spacing_mm: Some(1.0),
-            min_spacing_mm: 0.2,
-            flatten: Default::default(),
-            fitting: None,
-            brim: None,
-            image: Default::default(),
-            printer: None,
-            material: None,
-            copies: 1,
-        }),
-        profile: Some("tiny-sdcp".into()),
-        material: Some("standard".into()),
-        layers: Some(LAYERS),
-        printer: None,
-        last_finished_layer: None,
-        copies_done: 0,
-        attempts: 0,
-        error: None,
-        history: Vec::new(),
-    };
-    std::fs::write(job_dir.join("state.json"), serde_json::to_vec_pretty(&record).unwrap()).unwrap();
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-sdcp", LAYERS);
     let cfg = format!(
         "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
          {PROFILE}[[printer]]\nname = \"net-1\"\ndriver = \"sdcp\"\naddress = \"{}\"\ntime_scale = 0.02\n\

@@ -165,7 +165,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     std::fs::write(&cfg_path, &cfg_text)?;
     let cfg = Config::parse(&cfg_path, &cfg_text)?;
-    let pipeline = RealPipeline::new(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let pipeline = RealPipeline::new(&cfg)?;
     let drivers = real_drivers(pipeline.profiles().clone());
 
     // The sample pair, written beside the inbox and moved in, as a user's file manager would.

@@ -1,6 +1,7 @@
 //! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal (or, `--dialect sdcp`,
 //! on a loopback network address).
 
+use anyhow::Context;
 use lampshade::printer::lampshade::mock::{Faults, MockModel, MockOptions, MockPrinter};
 use lampshade::slice::profile::PrinterProfile;
 use std::path::PathBuf;
@@ -201,7 +202,7 @@ fn run_direct(args: Args, link: PathBuf, model: &MockModel) -> anyhow::Result<()
 /// `lampshade mock-printer --dialect chitu`: a mock ChiTu board printing from `--storage`, until
 /// SIGINT or SIGTERM; SIGUSR1 re-attaches its drive (it re-reads the directory).
 fn run_chitu(args: Args, link: PathBuf) -> anyhow::Result<()> {
-    use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions, Quirk};
+    use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions};
     let storage = args.storage.ok_or_else(|| anyhow::anyhow!("--dialect chitu needs --storage DIR"))?;
     if !storage.is_dir() {
         anyhow::bail!("--storage {}: not a directory", storage.display());
@@ -227,8 +228,7 @@ fn run_chitu(args: Args, link: PathBuf) -> anyhow::Result<()> {
     o.time_scale = args.time_scale;
     o.journal = args.journal;
     o.command_log = args.command_log;
-    o.quirk = Quirk::parse(args.firmware_quirk.as_deref().unwrap_or("none"))
-        .map_err(|e| anyhow::anyhow!("--firmware-quirk: {e}"))?;
+    o.quirk = args.firmware_quirk.as_deref().unwrap_or("none").parse().context("--firmware-quirk")?;
     o.faults = faults;
     let stop = Arc::new(AtomicBool::new(false));
     let reattach = Arc::new(AtomicBool::new(false));

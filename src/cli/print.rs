@@ -36,7 +36,7 @@ pub struct Args {
     pub resume: bool,
     /// Back end: lampshade (framed protocol), chitu-serial (ChiTu UART + USB storage), direct
     /// (framebuffer + G-code board), sdcp (Elegoo network printer). See `lampshade printers`.
-    #[arg(long, default_value = "lampshade", value_parser = parse_driver)]
+    #[arg(long, default_value = "lampshade")]
     pub driver: DriverKind,
     /// chitu-serial: the directory the printer sees as its USB drive.
     #[arg(long)]
@@ -59,13 +59,6 @@ pub struct Args {
     /// Config whose `[profiles.*]` extend the built-in printer profiles (for --printer).
     #[arg(long)]
     pub config: Option<PathBuf>,
-}
-
-fn parse_driver(s: &str) -> Result<DriverKind, String> {
-    DriverKind::parse(s).ok_or_else(|| {
-        let known: Vec<_> = DriverKind::ALL.iter().map(|k| k.as_str()).collect();
-        format!("unknown driver `{s}` (known: {})", known.join(", "))
-    })
 }
 
 /// Run `lampshade print`.

@@ -39,6 +39,45 @@ pub enum ConfigError {
     },
 }
 
+/// A printer's keys that do not fit its driver.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum KeyError {
+    /// An sdcp printer given a serial port.
+    #[error("printer {0:?}: an sdcp printer is reached by `address` or `mainboard_id`, not `port`")]
+    PortOnNetwork(String),
+    /// An sdcp printer with no way to reach it.
+    #[error(
+        "printer {0:?}: driver \"sdcp\" needs `address` (host or host:port) or `mainboard_id` (found by `lampshade discover`)"
+    )]
+    NoAddress(String),
+    /// An address that is not a host or host:port.
+    #[error("printer {printer:?}: address {address:?} is not a host or host:port")]
+    BadAddress {
+        /// The printer's name.
+        printer: String,
+        /// The address as written.
+        address: String,
+    },
+    /// A serial back end without its port.
+    #[error("printer {printer:?}: driver \"{driver}\" needs `port` (its serial port)")]
+    NoPort {
+        /// The printer's name.
+        printer: String,
+        /// Its driver.
+        driver: crate::printer::driver::DriverKind,
+    },
+    /// Network keys on a serial back end.
+    #[error(
+        "printer {printer:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\", not \"{driver}\""
+    )]
+    NetworkKeys {
+        /// The printer's name.
+        printer: String,
+        /// Its driver.
+        driver: crate::printer::driver::DriverKind,
+    },
+}
+
 /// 1-based (line, column) of byte offset `at` in `text`.
 pub fn line_column(text: &str, at: usize) -> (usize, usize) {
     let at = at.min(text.len());
@@ -415,8 +454,9 @@ impl PrinterConfig {
     }
 
     /// Whether the keys fit the driver: what it needs is there, what belongs to another is not.
-    pub fn check_keys(&self) -> Result<(), String> {
+    pub fn check_keys(&self) -> Result<(), KeyError> {
         use crate::printer::driver::DriverKind;
+        let name = || self.name.clone();
         let network = self.address.is_some()
             || self.mainboard_id.is_some()
             || self.discovery_port.is_some()
@@ -424,38 +464,23 @@ impl PrinterConfig {
         match self.driver {
             DriverKind::Sdcp => {
                 if self.port.is_some() {
-                    return Err(format!(
-                        "printer {:?}: an sdcp printer is reached by `address` or `mainboard_id`, not `port`",
-                        self.name
-                    ));
+                    return Err(KeyError::PortOnNetwork(name()));
                 }
                 if self.address.is_none() && self.mainboard_id.is_none() {
-                    return Err(format!(
-                        "printer {:?}: driver \"sdcp\" needs `address` (host or host:port) or `mainboard_id` (found by `lampshade discover`)",
-                        self.name
-                    ));
+                    return Err(KeyError::NoAddress(name()));
                 }
                 if let Some(a) = &self.address {
                     if a.trim().is_empty() || a.contains(['/', ' ']) {
-                        return Err(format!(
-                            "printer {:?}: address {a:?} is not a host or host:port",
-                            self.name
-                        ));
+                        return Err(KeyError::BadAddress { printer: name(), address: a.clone() });
                     }
                 }
             }
-            other => {
+            driver => {
                 if self.port.as_ref().is_none_or(|p| p.as_os_str().is_empty()) {
-                    return Err(format!(
-                        "printer {:?}: driver \"{other}\" needs `port` (its serial port)",
-                        self.name
-                    ));
+                    return Err(KeyError::NoPort { printer: name(), driver });
                 }
                 if network {
-                    return Err(format!(
-                        "printer {:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\", not \"{other}\"",
-                        self.name
-                    ));
+                    return Err(KeyError::NetworkKeys { printer: name(), driver });
                 }
             }
         }
@@ -596,7 +621,7 @@ impl Config {
                 ));
             }
             if let Err(e) = p.check_keys() {
-                return Err(error_at(path, text, locate(&format!("\"{}\"", p.name)), e));
+                return Err(error_at(path, text, locate(&format!("\"{}\"", p.name)), e.to_string()));
             }
             if !names.insert(p.name.to_lowercase()) {
                 return Err(error_at(

@@ -111,6 +111,25 @@ pub fn write_then_rename(
     })
 }
 
+/// Why the config's profiles and materials cannot slice its printers' jobs.
+#[derive(Debug, thiserror::Error)]
+pub enum ProfileSetupError {
+    /// The tables, gathered into one document, do not encode as TOML.
+    #[error("[profiles]/[materials]: {0}")]
+    Encode(#[from] toml::ser::Error),
+    /// The `[profiles]` / `[materials]` tables are wrong.
+    #[error("[profiles]/[materials]: {0}")]
+    Tables(crate::slice::profile::ProfileError),
+    /// A printer names a profile or material that is not there.
+    #[error("printer {printer:?}: {source}")]
+    Printer {
+        /// The printer's name.
+        printer: String,
+        /// What is missing.
+        source: crate::slice::profile::ProfileError,
+    },
+}
+
 /// The real stages: `mesh::io`, `litho::image`, `litho::generate`, `slice`, `preview`.
 #[derive(Clone, Debug)]
 pub struct RealPipeline {
@@ -122,7 +141,7 @@ pub struct RealPipeline {
 impl RealPipeline {
     /// Built-in printer profiles and materials, overridden by the config's `[profiles]`,
     /// `[materials]` and each printer's `overrides` (which become a profile `profile@printer`).
-    pub fn new(cfg: &super::config::Config) -> Result<Self, String> {
+    pub fn new(cfg: &super::config::Config) -> Result<Self, ProfileSetupError> {
         let mut profiles = cfg.profiles.clone();
         for p in cfg.printers.iter().filter(|p| !p.overrides.is_empty()) {
             let mut t = p.overrides.clone();
@@ -132,12 +151,13 @@ impl RealPipeline {
         let mut doc = toml::Table::new();
         doc.insert("profiles".into(), toml::Value::Table(profiles));
         doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
-        let text = toml::to_string(&doc).map_err(|e| e.to_string())?;
-        let profiles = crate::slice::profile::load_profiles(Some(&text))
-            .map_err(|e| format!("[profiles]/[materials]: {e}"))?;
+        let text = toml::to_string(&doc)?;
+        let profiles =
+            crate::slice::profile::load_profiles(Some(&text)).map_err(ProfileSetupError::Tables)?;
         for p in &cfg.printers {
-            profiles.printer(&p.slice_profile()).map_err(|e| format!("printer {:?}: {e}", p.name))?;
-            profiles.material(&p.material).map_err(|e| format!("printer {:?}: {e}", p.name))?;
+            let on_printer = |source| ProfileSetupError::Printer { printer: p.name.clone(), source };
+            profiles.printer(&p.slice_profile()).map_err(on_printer)?;
+            profiles.material(&p.material).map_err(on_printer)?;
         }
         Ok(Self { profiles, aa: 16 })
     }
@@ -358,6 +378,6 @@ mod tests {
         assert_eq!(p.profiles.material("clear").unwrap().exposure_s, 2.8);
         let mut bad = cfg.clone();
         bad.printers[1].material = "unobtainium".into();
-        assert!(RealPipeline::new(&bad).unwrap_err().contains("mars-1"));
+        assert!(RealPipeline::new(&bad).unwrap_err().to_string().contains("mars-1"));
     }
 }

@@ -33,32 +33,9 @@ impl Rim {
             Rim::Bottom => Rim::Top,
         }
     }
-
-    /// The name used on the command line and in settings files.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Rim::Top => "top",
-            Rim::Bottom => "bottom",
-        }
-    }
 }
 
-impl std::str::FromStr for Rim {
-    type Err = SettingError;
-    fn from_str(s: &str) -> Result<Self, SettingError> {
-        match s {
-            "top" => Ok(Rim::Top),
-            "bottom" => Ok(Rim::Bottom),
-            _ => Err(SettingError(format!("unknown rim `{s}` (known: top, bottom)"))),
-        }
-    }
-}
-
-impl std::fmt::Display for Rim {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
+setting_words!(Rim, "rim", { Top => "top", Bottom => "bottom" });
 
 /// The lamp holder a fitting is made for, or a ring of any bore.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -247,14 +224,19 @@ fn signed_area(pts: &[[f64; 2]]) -> f64 {
         / 2.0
 }
 
+/// A rim too short to fit anything to: it has this many vertices.
+#[derive(Debug, thiserror::Error)]
+#[error("the rim has {0} vertices, fewer than three")]
+struct ShortRim(usize);
+
 impl RimFrame {
-    fn new(solid: &TriMesh, rim: &[u32], n: u32, side: Rim) -> Result<Self, String> {
+    fn new(solid: &TriMesh, rim: &[u32], n: u32, side: Rim) -> Result<Self, ShortRim> {
         let s = match side {
             Rim::Top => 1.0,
             Rim::Bottom => -1.0,
         };
         if rim.len() < 3 {
-            return Err("the rim has fewer than three vertices".into());
+            return Err(ShortRim(rim.len()));
         }
         let flat = |v: u32| {
             let p = solid.positions[v as usize];
@@ -329,7 +311,7 @@ pub fn attach(
     let bad = |m: String| {
         LithoError::InvalidParams(format!("{} fitting on the {} rim: {m}", spec.socket, spec.rim))
     };
-    let frame = RimFrame::new(solid, rim, n, spec.rim).map_err(bad)?;
+    let frame = RimFrame::new(solid, rim, n, spec.rim).map_err(|e| bad(e.to_string()))?;
     let RimFrame { ids, inner2, inner_h, outer2, centre: c, .. } = &frame;
     let cols = ids.len();
     let (hlo, hhi, rim_top) = frame.heights();
@@ -537,7 +519,7 @@ fn positive_mm(what: &str, v: f64) -> Result<(), SettingError> {
 pub fn attach_brim(solid: &mut TriMesh, rim: &[u32], n: u32, spec: &BrimSpec) -> Result<usize, LithoError> {
     let bad = |m: String| LithoError::InvalidParams(format!("brim on the {} rim: {m}", spec.rim));
     spec.validate().map_err(|e| bad(e.0))?;
-    let frame = RimFrame::new(solid, rim, n, spec.rim).map_err(bad)?;
+    let frame = RimFrame::new(solid, rim, n, spec.rim).map_err(|e| bad(e.to_string()))?;
     let (_, _, rim_top) = frame.heights();
     let foot = rim_top + spec.thickness_mm;
     let c = frame.centre;

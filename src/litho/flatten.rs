@@ -373,32 +373,7 @@ pub enum Flattening {
     Conformal,
 }
 
-impl Flattening {
-    /// The name used on the command line and in settings files.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Flattening::Paper => "paper",
-            Flattening::Conformal => "conformal",
-        }
-    }
-}
-
-impl std::str::FromStr for Flattening {
-    type Err = super::SettingError;
-    fn from_str(s: &str) -> Result<Self, super::SettingError> {
-        match s {
-            "paper" => Ok(Flattening::Paper),
-            "conformal" => Ok(Flattening::Conformal),
-            _ => Err(super::SettingError(format!("unknown flattening `{s}` (known: paper, conformal)"))),
-        }
-    }
-}
-
-impl std::fmt::Display for Flattening {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
+setting_words!(Flattening, "flattening", { Paper => "paper", Conformal => "conformal" });
 
 /// The flat map `how` of the cut band: the paper's (Eq. 3.1–3.5, [`flatten`]) or [`conformal`].
 pub fn flat_map(

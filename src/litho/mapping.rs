@@ -14,25 +14,7 @@ pub enum Fit {
     Contain,
 }
 
-impl std::str::FromStr for Fit {
-    type Err = SettingError;
-    fn from_str(s: &str) -> Result<Self, SettingError> {
-        match s {
-            "cover" => Ok(Fit::Cover),
-            "contain" => Ok(Fit::Contain),
-            _ => Err(SettingError(format!("unknown fit `{s}` (known: cover, contain)"))),
-        }
-    }
-}
-
-impl std::fmt::Display for Fit {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Fit::Cover => "cover",
-            Fit::Contain => "contain",
-        })
-    }
-}
+setting_words!(Fit, "fit", { Cover => "cover", Contain => "contain" });
 
 /// The thickness of plain wall (the border, a contained photo's margin).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -45,25 +27,7 @@ pub enum Plain {
     Thin,
 }
 
-impl std::str::FromStr for Plain {
-    type Err = SettingError;
-    fn from_str(s: &str) -> Result<Self, SettingError> {
-        match s {
-            "thick" => Ok(Plain::Thick),
-            "thin" => Ok(Plain::Thin),
-            _ => Err(SettingError(format!("unknown plain wall `{s}` (known: thick, thin)"))),
-        }
-    }
-}
-
-impl std::fmt::Display for Plain {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Plain::Thick => "thick",
-            Plain::Thin => "thin",
-        })
-    }
-}
+setting_words!(Plain, "plain wall", { Thick => "thick", Thin => "thin" });
 
 /// What users set on the photo: tone (applied to brightness before Eq. 3.8 or Beer–Lambert), fit
 /// and a plain band at the rims.

@@ -2,6 +2,41 @@
 //!
 //! Owner: lithophane work (issue 2). `generate` is the entry point the CLI and the farm call.
 
+/// `as_str`, `FromStr` (errors name the known words) and `Display` for a setting enum, from one
+/// table of its words: `setting_words!(Fit, "fit", { Cover => "cover", Contain => "contain" });`.
+macro_rules! setting_words {
+    ($ty:ident, $what:literal, { $($variant:ident => $word:literal),+ $(,)? }) => {
+        impl $ty {
+            /// The name used on the command line and in settings files.
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($ty::$variant => $word),+
+                }
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = $crate::litho::SettingError;
+            fn from_str(s: &str) -> Result<Self, Self::Err> {
+                match s {
+                    $($word => Ok($ty::$variant),)+
+                    _ => Err($crate::litho::SettingError(format!(
+                        concat!("unknown ", $what, " `{}` (known: {})"),
+                        s,
+                        [$($word),+].join(", ")
+                    ))),
+                }
+            }
+        }
+
+        impl std::fmt::Display for $ty {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+    };
+}
+
 pub mod cut;
 pub mod fitting;
 pub mod flatten;

@@ -58,15 +58,23 @@ impl DriverKind {
             }
         }
     }
+}
 
-    /// Parse a name as written in the config or on the command line (`chitu` is `chitu-serial`).
-    pub fn parse(s: &str) -> Option<DriverKind> {
+/// A driver name no back end has.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("unknown driver `{0}` (known: lampshade, chitu-serial, direct, sdcp)")]
+pub struct UnknownDriver(pub String);
+
+impl std::str::FromStr for DriverKind {
+    type Err = UnknownDriver;
+    /// A name as written in the config or on the command line (`chitu` is `chitu-serial`).
+    fn from_str(s: &str) -> Result<DriverKind, UnknownDriver> {
         match s.to_ascii_lowercase().as_str() {
-            "lampshade" => Some(DriverKind::Lampshade),
-            "chitu-serial" | "chitu" => Some(DriverKind::ChituSerial),
-            "direct" => Some(DriverKind::Direct),
-            "sdcp" => Some(DriverKind::Sdcp),
-            _ => None,
+            "lampshade" => Ok(DriverKind::Lampshade),
+            "chitu-serial" | "chitu" => Ok(DriverKind::ChituSerial),
+            "direct" => Ok(DriverKind::Direct),
+            "sdcp" => Ok(DriverKind::Sdcp),
+            _ => Err(UnknownDriver(s.to_string())),
         }
     }
 }
@@ -287,9 +295,9 @@ pub fn control_channel() -> (mpsc::UnboundedSender<Control>, ControlReceiver) {
     mpsc::unbounded_channel()
 }
 
-/// The reconnect schedule every back end follows after a lost link: each attempt announced as
-/// [`DriverEvent::LinkLost`], waits doubling from the first up to 2 s, given up after the spec's
-/// `reconnect_for`.
+/// The reconnect schedule every back end (and the lampshade session under its driver) follows after
+/// a lost link: each attempt announced (as [`DriverEvent::LinkLost`]), waits doubling from the first
+/// up to 2 s, given up after the spec's `reconnect_for`.
 #[derive(Debug)]
 pub struct Backoff {
     since: tokio::time::Instant,
@@ -304,10 +312,16 @@ impl Backoff {
         Backoff { since: tokio::time::Instant::now(), wait: first, limit, attempt: 0 }
     }
 
+    /// Count the next attempt; its number, from 1.
+    pub fn next_attempt(&mut self) -> u32 {
+        self.attempt += 1;
+        self.attempt
+    }
+
     /// Count the next attempt and tell the farm why the link is down.
     pub fn announce(&mut self, events: &EventSender, reason: &str) {
-        self.attempt += 1;
-        let _ = events.send(DriverEvent::LinkLost { attempt: self.attempt, reason: reason.to_string() });
+        let attempt = self.next_attempt();
+        let _ = events.send(DriverEvent::LinkLost { attempt, reason: reason.to_string() });
     }
 
     /// True once the time for reconnecting has run out.
@@ -318,11 +332,15 @@ impl Backoff {
     /// Wait before the next attempt; false when `shutdown` fired first.
     pub async fn pause(&mut self, shutdown: &CancellationToken) -> bool {
         tokio::select! {
-            _ = shutdown.cancelled() => return false,
-            _ = tokio::time::sleep(self.wait) => {}
+            _ = shutdown.cancelled() => false,
+            _ = self.wait() => true,
         }
+    }
+
+    /// Wait before the next attempt, where the caller's own cancellation covers shutdown.
+    pub async fn wait(&mut self) {
+        tokio::time::sleep(self.wait).await;
         self.wait = (self.wait * 2).min(Duration::from_secs(2));
-        true
     }
 }
 

@@ -86,12 +86,12 @@ macro_rules! patchable {
             fn apply(&self, target: &mut $name) {
                 $( if let Some(v) = &self.$f { target.$f = v.clone(); } )*
             }
-            /// Build a complete entry from this patch alone, or name the missing fields.
-            fn build(&self) -> Result<$name, String> {
-                let mut missing: Vec<&str> = Vec::new();
+            /// Build a complete entry from this patch alone, or the names of the missing fields.
+            fn build(&self) -> Result<$name, Vec<&'static str>> {
+                let mut missing: Vec<&'static str> = Vec::new();
                 $( if self.$f.is_none() { missing.push(stringify!($f)); } )*
                 if !missing.is_empty() {
-                    return Err(missing.join(", "));
+                    return Err(missing);
                 }
                 Ok($name { $( $f: self.$f.clone().unwrap() ),* })
             }
@@ -418,7 +418,7 @@ fn merge<T: Clone, P>(
     patches: BTreeMap<String, P>,
     name: &'static str,
     apply: impl Fn(&P, &mut T),
-    build: impl Fn(&P) -> Result<T, String>,
+    build: impl Fn(&P) -> Result<T, Vec<&'static str>>,
     base: impl Fn(&P) -> Option<String>,
 ) -> Result<(), ProfileError> {
     for (key, patch) in patches {
@@ -438,7 +438,7 @@ fn merge<T: Clone, P>(
             None => build(&patch).map_err(|missing| ProfileError::Incomplete {
                 table: name,
                 key: key.clone(),
-                missing,
+                missing: missing.join(", "),
             })?,
         };
         table.insert(key, entry);

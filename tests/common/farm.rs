@@ -302,3 +302,47 @@ impl Drop for Tmpfs {
         let _ = Command::new("umount").arg("-l").arg(&self.0).status();
     }
 }
+
+/// A job as the daemon leaves it once sliced and queued: `<root>/work/<id>/` with the user's
+/// `ring.png` / `ring.stl` (their content does not matter once sliced), `job.goo` copied from `goo`
+/// and a `queued` record for `profile`, material `standard`, `layers` layers.
+pub fn queue_sliced_job(root: &Path, id: &str, goo: &Path, profile: &str, layers: u32) {
+    use lampshade::farm::config::{CurveName, ResolvedJob};
+    use lampshade::farm::spool::{Inputs, JobState};
+    let job_dir = root.join("work").join(id);
+    fs::create_dir_all(job_dir.join("inputs")).unwrap();
+    fs::copy(goo, job_dir.join("job.goo")).unwrap();
+    fs::write(job_dir.join("inputs/ring.png"), b"png").unwrap();
+    fs::write(job_dir.join("inputs/ring.stl"), b"stl").unwrap();
+    let record = JobRecord {
+        id: id.into(),
+        stem: "ring".into(),
+        state: JobState::Queued,
+        inputs: Inputs { image: Some("ring.png".into()), surface: Some("ring.stl".into()), settings: None },
+        settings: Some(ResolvedJob {
+            tmin: 0.8,
+            tmax: 2.0,
+            curve: CurveName::Linear,
+            transmission_per_mm: 0.5,
+            spacing_mm: Some(1.0),
+            min_spacing_mm: 0.2,
+            flatten: Default::default(),
+            fitting: None,
+            brim: None,
+            image: Default::default(),
+            printer: None,
+            material: None,
+            copies: 1,
+        }),
+        profile: Some(profile.into()),
+        material: Some("standard".into()),
+        layers: Some(layers),
+        printer: None,
+        last_finished_layer: None,
+        copies_done: 0,
+        attempts: 0,
+        error: None,
+        history: Vec::new(),
+    };
+    fs::write(job_dir.join("state.json"), serde_json::to_vec_pretty(&record).unwrap()).unwrap();
+}

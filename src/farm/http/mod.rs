@@ -203,21 +203,31 @@ async fn authorize(State(st): State<Arc<AppState>>, req: Request, next: Next) ->
             } else {
                 "Basic realm=\"lampshade\", charset=\"UTF-8\""
             };
-            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, why).into_response();
+            let mut r = ApiError::new(StatusCode::UNAUTHORIZED, why.to_string()).into_response();
             r.headers_mut().insert(header::WWW_AUTHENTICATE, header::HeaderValue::from_static(challenge));
             r
         }
     }
 }
 
+/// Why a request may not go on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+enum AuthError {
+    /// The daemon has no token, so nothing may be changed.
+    #[error("this daemon has no [http] token_file, so nothing may be changed over HTTP")]
+    NoToken,
+    /// The request carries no usable token.
+    #[error("this request needs the token: Authorization: Bearer <token>")]
+    Missing,
+    /// The request carries another token.
+    #[error("wrong token")]
+    Wrong,
+}
+
 /// Whether `headers` carry `token`: as a Bearer token, or (reads only) as HTTP Basic's password.
-fn check_token(token: Option<&str>, headers: &HeaderMap, changing: bool) -> Result<(), String> {
-    let Some(token) = token else {
-        return Err("this daemon has no [http] token_file, so nothing may be changed over HTTP".into());
-    };
-    let Some(given) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) else {
-        return Err("this request needs the token: Authorization: Bearer <token>".into());
-    };
+fn check_token(token: Option<&str>, headers: &HeaderMap, changing: bool) -> Result<(), AuthError> {
+    let token = token.ok_or(AuthError::NoToken)?;
+    let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).ok_or(AuthError::Missing)?;
     let offered = if let Some(t) = given.strip_prefix("Bearer ") {
         Some(t.trim().to_string())
     } else if let (Some(b), false) = (given.strip_prefix("Basic "), changing) {
@@ -232,8 +242,8 @@ fn check_token(token: Option<&str>, headers: &HeaderMap, changing: bool) -> Resu
     };
     match offered {
         Some(t) if same(t.as_bytes(), token.as_bytes()) => Ok(()),
-        Some(_) => Err("wrong token".into()),
-        None => Err("this request needs the token: Authorization: Bearer <token>".into()),
+        Some(_) => Err(AuthError::Wrong),
+        None => Err(AuthError::Missing),
     }
 }
 
@@ -259,10 +269,14 @@ mod tests {
             base64::engine::general_purpose::STANDARD.encode("op:s3cret")
         });
         assert!(check_token(Some("s3cret"), &headers("Bearer s3cret"), true).is_ok());
-        assert!(check_token(Some("s3cret"), &headers("Bearer s3cre"), true).is_err());
+        assert_eq!(check_token(Some("s3cret"), &headers("Bearer s3cre"), true), Err(AuthError::Wrong));
         assert!(check_token(Some("s3cret"), &headers(&basic), false).is_ok());
         assert!(check_token(Some("s3cret"), &headers(&basic), true).is_err(), "Basic never changes anything");
-        assert!(check_token(None, &headers("Bearer s3cret"), true).is_err(), "no token configured");
-        assert!(check_token(Some("s3cret"), &HeaderMap::new(), false).is_err());
+        assert_eq!(
+            check_token(None, &headers("Bearer s3cret"), true),
+            Err(AuthError::NoToken),
+            "no token configured"
+        );
+        assert_eq!(check_token(Some("s3cret"), &HeaderMap::new(), false), Err(AuthError::Missing));
     }
 }

@@ -33,14 +33,20 @@ pub enum Quirk {
     BrokenM4000,
 }
 
-impl Quirk {
-    /// Parse `bytes-remaining` / `broken-m4000` (`none` for none).
-    pub fn parse(s: &str) -> Result<Quirk, String> {
+/// A firmware quirk the mock does not know.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("unknown firmware quirk `{0}` (known: bytes-remaining, broken-m4000)")]
+pub struct UnknownQuirk(pub String);
+
+impl std::str::FromStr for Quirk {
+    type Err = UnknownQuirk;
+    /// `bytes-remaining` / `broken-m4000` (`none` for none).
+    fn from_str(s: &str) -> Result<Quirk, UnknownQuirk> {
         match s {
             "none" | "" => Ok(Quirk::None),
             "bytes-remaining" => Ok(Quirk::BytesRemaining),
             "broken-m4000" => Ok(Quirk::BrokenM4000),
-            _ => Err(format!("unknown firmware quirk `{s}` (known: bytes-remaining, broken-m4000)")),
+            _ => Err(UnknownQuirk(s.to_string())),
         }
     }
 }

@@ -24,7 +24,7 @@ use crate::printer::driver::{
 };
 use crate::printer::link::OpenError;
 use crate::printer::marlin::{MarlinClient, MarlinError, MarlinOptions, Reply};
-use crate::slice::format::goo::{GooReader, LayerDef};
+use crate::slice::format::goo::{GooError, GooReader, LayerDef, RleError};
 use framebuffer::{changed_spans, lit_spans, FbError, FrameLayout, Framebuffer};
 use std::ops::Range;
 use std::sync::{Arc, Mutex};
@@ -99,17 +99,19 @@ impl Panel {
     }
 
     /// Decode layer `k` into the next frame and find what showing it changes; its definition.
-    fn prepare(&mut self, k: u32) -> Result<LayerDef, String> {
-        let (def, rle) = self.reader.read_layer(k).map_err(|e| e.to_string())?;
+    fn prepare(&mut self, k: u32) -> Result<LayerDef, PanelError> {
+        let (def, rle) = self.reader.read_layer(k)?;
         self.holds = None;
-        self.layout.write_mask(&rle, &mut self.next).map_err(|e| format!("layer {k}: {e}"))?;
+        self.layout
+            .write_mask(&rle, &mut self.next)
+            .map_err(|source| PanelError::Mask { layer: k, source })?;
         self.diff_next();
         self.holds = Some((k, def.clone()));
         Ok(def)
     }
 
     /// Layer `k`'s definition, its mask on the screen or in the next frame (decoded unless it is).
-    fn layer(&mut self, k: u32) -> Result<LayerDef, String> {
+    fn layer(&mut self, k: u32) -> Result<LayerDef, PanelError> {
         match (&self.shown, &self.holds) {
             (Some((s, def)), _) if *s == k => Ok(def.clone()),
             (_, Some((h, def))) if *h == k => Ok(def.clone()),
@@ -118,7 +120,7 @@ impl Panel {
     }
 
     /// Put layer `k` on the screen: only the bytes that differ from what it shows are written.
-    fn show(&mut self, k: u32) -> Result<(), String> {
+    fn show(&mut self, k: u32) -> Result<(), PanelError> {
         if self.shown.as_ref().is_some_and(|(s, _)| *s == k) {
             return Ok(());
         }
@@ -128,7 +130,7 @@ impl Panel {
         if let Err(e) = self.fb.write_spans(&self.next, &self.spans) {
             self.screen_known = false;
             self.shown = None;
-            return Err(e.to_string());
+            return Err(e.into());
         }
         // The written frame is the screen now; the old one is the buffer the next mask goes into.
         std::mem::swap(&mut self.screen, &mut self.next);
@@ -139,7 +141,7 @@ impl Panel {
     }
 
     /// Black screen (only what is lit is written).
-    fn blank(&mut self) -> Result<(), String> {
+    fn blank(&mut self) -> Result<(), PanelError> {
         self.shown = None;
         let stride = self.layout.geometry.stride as usize;
         let r = if self.screen_known {
@@ -158,11 +160,28 @@ impl Panel {
         if self.holds.is_some() {
             self.diff_next();
         }
-        r.map_err(|e| e.to_string())
+        Ok(r?)
     }
 }
 
 type SharedPanel = Arc<Mutex<Panel>>;
+
+/// Why the panel could not show or decode a layer.
+#[derive(Debug, thiserror::Error)]
+enum PanelError {
+    /// The `.goo` could not give the layer.
+    #[error(transparent)]
+    Read(#[from] GooError),
+    /// The layer's mask does not decode into the frame.
+    #[error("layer {layer}: {source}")]
+    Mask { layer: u32, source: RleError },
+    /// Writing the framebuffer failed.
+    #[error(transparent)]
+    Framebuffer(#[from] FbError),
+    /// The thread decoding ahead died.
+    #[error("decoding the next layer failed: {0}")]
+    Task(#[from] tokio::task::JoinError),
+}
 
 /// Run `f` on the panel off the async threads (decoding and writing a 12K frame takes tens of ms).
 async fn on_panel<T: Send + 'static>(
@@ -398,7 +417,7 @@ impl DirectDriver {
     ) -> Result<(), Fail> {
         let panel_light = self.spec.light_on.trim().is_empty();
         let name = self.spec.name.clone();
-        let fatal = |e: String| Fail::Fatal(DriverError::new(&name, ErrorKind::Display, e));
+        let fatal = |e: PanelError| Fail::Fatal(DriverError::new(&name, ErrorKind::Display, e.to_string()));
         // The light-off delay lets the resin settle after the moves: nothing is lit during it.
         let off_delay = self.scaled(def.off_time_s);
         self.wait_listening(off_delay, control, pause, open).await?;
@@ -448,7 +467,7 @@ impl DirectDriver {
         }
         let off_at = Instant::now();
         if let (Some(n), Some(prep)) = (next, prepare) {
-            let r = prep.await.map_err(|e| after_light_on(fatal(e.to_string())))?;
+            let r = prep.await.map_err(|e| after_light_on(fatal(e.into())))?;
             r.map_err(|e| after_light_on(fatal(e)))?;
             if !panel_light {
                 on_panel(panel, move |p| p.show(n)).await.map_err(|e| after_light_on(fatal(e)))?;
@@ -608,15 +627,15 @@ impl DirectDriver {
                     self.cmd(&off, None).await?;
                     light_unsure = false;
                 }
-                let def = on_panel(&panel, move |p| p.layer(k))
-                    .await
-                    .map_err(|e| Fail::Fatal(DriverError::new(&self.spec.name, ErrorKind::Job, e)))?;
+                let def = on_panel(&panel, move |p| p.layer(k)).await.map_err(|e| {
+                    Fail::Fatal(DriverError::new(&self.spec.name, ErrorKind::Job, e.to_string()))
+                })?;
                 if !panel_light {
                     // With the light off the mask may go up before the moves.
                     let name = self.spec.name.clone();
-                    on_panel(&panel, move |p| p.show(k))
-                        .await
-                        .map_err(|e| Fail::Fatal(DriverError::new(&name, ErrorKind::Display, e)))?;
+                    on_panel(&panel, move |p| p.show(k)).await.map_err(|e| {
+                        Fail::Fatal(DriverError::new(&name, ErrorKind::Display, e.to_string()))
+                    })?;
                 }
                 self.move_to_layer(&def, home).await?;
                 home = false;

@@ -14,6 +14,7 @@
 use super::connection::Conn;
 use super::tracker::Tracker;
 use crate::job::{LayerSource, PrintLayer};
+use crate::printer::driver::Backoff;
 use crate::printer::lampshade::protocol::{
     BoardState, Capabilities, StatusReply, FRAME_HEADER_LEN, FRAME_TRAILER_LEN, MAX_FRAME_PAYLOAD,
     PROTOCOL_VERSION,
@@ -407,14 +408,11 @@ impl PrintSession {
     /// Reopen the port with back-off; `Err` is the job's final outcome.
     async fn reconnect(&mut self, tr: &mut Tracker, job_id: &str, why: String) -> Result<(), PrintOutcome> {
         let boot = self.conn.caps.boot_id;
-        let deadline = Instant::now() + self.opts.reconnect_for;
-        let mut delay = Duration::from_millis(100);
-        let mut attempt = 0;
+        let mut backoff = Backoff::new(Duration::from_millis(100), self.opts.reconnect_for);
         let mut last_err = why.clone();
         loop {
-            attempt += 1;
-            tr.emit(PrintEvent::Reconnecting { attempt, reason: last_err.clone() });
-            tokio::time::sleep(delay).await;
+            tr.emit(PrintEvent::Reconnecting { attempt: backoff.next_attempt(), reason: last_err.clone() });
+            backoff.wait().await;
             // Close the dead link first: the port is opened exclusively.
             self.conn.link.close().await;
             match Conn::open(&self.port, self.baud, &self.opts).await {
@@ -449,13 +447,12 @@ impl PrintSession {
                 }
                 Err(e) => last_err = e.to_string(),
             }
-            if Instant::now() + delay > deadline {
+            if backoff.exhausted() {
                 return Err(PrintOutcome::Failed {
                     reason: format!("link lost ({why}); reconnecting gave up: {last_err}"),
                     last_finished: tr.last_finished,
                 });
             }
-            delay = (delay * 2).min(Duration::from_secs(2));
         }
     }
 

@@ -46,7 +46,7 @@ pub struct Link {
     url: String,
     mainboard: String,
     sink: Sink,
-    rx: mpsc::UnboundedReceiver<Result<Incoming, String>>,
+    rx: mpsc::UnboundedReceiver<Result<Incoming, LinkError>>,
     reader: JoinHandle<()>,
     backlog: VecDeque<Incoming>,
     seq: u64,
@@ -90,7 +90,7 @@ impl Link {
                     Some(Err(e)) => format!("WebSocket failed: {e}"),
                     None => "the WebSocket ended".to_string(),
                 };
-                let _ = tx.send(Err(why));
+                let _ = tx.send(Err(LinkError::Closed(why)));
                 return;
             }
         });
@@ -167,7 +167,7 @@ impl Link {
                 self.last_heard = Instant::now();
                 Ok(m)
             }
-            Some(Err(why)) => Err(LinkError::Closed(why)),
+            Some(Err(closed)) => Err(closed),
             None => Err(LinkError::Closed("the WebSocket reader stopped".into())),
         }
     }
@@ -184,7 +184,7 @@ impl Link {
                 self.last_heard = Instant::now();
                 Ok(m)
             }
-            Ok(Some(Err(why))) => Err(LinkError::Closed(why)),
+            Ok(Some(Err(closed))) => Err(closed),
             Ok(None) => Err(LinkError::Closed("the WebSocket reader stopped".into())),
         }
     }

@@ -5,7 +5,7 @@ use super::{GcodeEntry, MockOptions, MockStats};
 use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::protocol::{
     parse_command_line, BoardState, Capabilities, CommandWords, Inbound, InboundParser, LayerAnnounce,
-    ParsedLine, StatusReply, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
+    ParsedLine, StatusReply, WordError, FRAME_ABORT, FRAME_DATA, MAX_FRAME_PAYLOAD, PROTOCOL_VERSION,
 };
 use crate::printer::pty::Pty;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
@@ -16,6 +16,37 @@ use std::os::fd::AsFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+/// Why the board refuses a command: the text it answers after `Error:`.
+#[derive(Debug, thiserror::Error)]
+enum Refusal {
+    #[error("unknown command \"{0}\"")]
+    Unknown(String),
+    #[error(transparent)]
+    Words(#[from] WordError),
+    #[error("M6000 L0: a job needs at least one layer")]
+    NoLayers,
+    #[error("printer busy with job {job} (layer {layer} of {of}); cancel it first (M6007)")]
+    Busy { job: String, layer: u32, of: u32 },
+    #[error("no job: send M6000 first")]
+    NoJob,
+    #[error("no job")]
+    NoJobToControl,
+    #[error("job {job} is {state}")]
+    Ended { job: String, state: BoardState },
+    #[error("layer {layer} already stored; next is {next}")]
+    Stored { layer: u32, next: u32 },
+    #[error("layer {layer} out of order; next is {next}")]
+    OutOfOrder { layer: u32, next: u32 },
+    #[error("layer {layer} beyond the job's {layers} layers")]
+    Beyond { layer: u32, layers: u32 },
+    #[error("no free layer slot")]
+    NoSlot,
+    #[error("frame payload {payload} outside 1..={max}")]
+    Payload { payload: u32, max: u32 },
+    #[error("layer of {0} bytes is too large")]
+    TooLarge(u32),
+}
 
 struct StoredLayer {
     ann: LayerAnnounce,
@@ -414,7 +445,7 @@ impl Machine {
             return;
         };
         let code = w.code.to_ascii_uppercase();
-        let result: Result<(), String> = match code.as_str() {
+        let result: Result<(), Refusal> = match code.as_str() {
             "M115" => {
                 let c = self.caps().to_line();
                 self.say(&c);
@@ -440,7 +471,7 @@ impl Machine {
                     Ok(())
                 }
             }
-            _ => Err(format!("unknown command \"{cmd}\"")),
+            _ => Err(Refusal::Unknown(cmd.to_string())),
         };
         if let Err(e) = result {
             self.say(&format!("Error:{e}"));
@@ -448,22 +479,21 @@ impl Machine {
         self.ok();
     }
 
-    fn start_job(&mut self, w: &CommandWords<'_>) -> Result<(), String> {
-        let id: String = w.req('J').map_err(|e| e.to_string())?;
-        let layers: u32 = w.req('L').map_err(|e| e.to_string())?;
+    fn start_job(&mut self, w: &CommandWords<'_>) -> Result<(), Refusal> {
+        let id: String = w.req('J')?;
+        let layers: u32 = w.req('L')?;
         if layers == 0 {
-            return Err("M6000 L0: a job needs at least one layer".into());
+            return Err(Refusal::NoLayers);
         }
         if let Some(j) = &self.job {
             let active = matches!(j.state, BoardState::Printing | BoardState::Paused | BoardState::Fault);
             let untouched = j.next_rx == 0 && j.last_finished.is_none();
             if active && !(j.id == id && untouched) {
-                return Err(format!(
-                    "printer busy with job {} (layer {} of {}); cancel it first (M6007)",
-                    j.id,
-                    j.last_finished.map_or(0, |l| l + 1),
-                    j.layers
-                ));
+                return Err(Refusal::Busy {
+                    job: j.id.clone(),
+                    layer: j.last_finished.map_or(0, |l| l + 1),
+                    of: j.layers,
+                });
             }
         }
         self.job = Some(Job {
@@ -478,31 +508,31 @@ impl Machine {
         Ok(())
     }
 
-    fn announce_layer(&mut self, w: &CommandWords<'_>) -> Result<(), String> {
-        let ann = LayerAnnounce::from_words(w).map_err(|e| e.to_string())?;
+    fn announce_layer(&mut self, w: &CommandWords<'_>) -> Result<(), Refusal> {
+        let ann = LayerAnnounce::from_words(w)?;
         let slots = self.o.slots as usize;
         let max_payload = self.o.max_payload;
-        let j = self.job.as_mut().ok_or("no job: send M6000 first")?;
+        let j = self.job.as_mut().ok_or(Refusal::NoJob)?;
         if matches!(j.state, BoardState::Finished | BoardState::Cancelled) {
-            return Err(format!("job {} is {}", j.id, j.state));
+            return Err(Refusal::Ended { job: j.id.clone(), state: j.state });
         }
         if ann.index < j.next_rx {
-            return Err(format!("layer {} already stored; next is {}", ann.index, j.next_rx));
+            return Err(Refusal::Stored { layer: ann.index, next: j.next_rx });
         }
         if ann.index != j.next_rx {
-            return Err(format!("layer {} out of order; next is {}", ann.index, j.next_rx));
+            return Err(Refusal::OutOfOrder { layer: ann.index, next: j.next_rx });
         }
         if ann.index >= j.layers {
-            return Err(format!("layer {} beyond the job's {} layers", ann.index, j.layers));
+            return Err(Refusal::Beyond { layer: ann.index, layers: j.layers });
         }
         if j.slots.len() >= slots {
-            return Err("no free layer slot".into());
+            return Err(Refusal::NoSlot);
         }
         if ann.frame_payload == 0 || ann.frame_payload > max_payload {
-            return Err(format!("frame payload {} outside 1..={max_payload}", ann.frame_payload));
+            return Err(Refusal::Payload { payload: ann.frame_payload, max: max_payload });
         }
         if ann.size > 256 << 20 {
-            return Err(format!("layer of {} bytes is too large", ann.size));
+            return Err(Refusal::TooLarge(ann.size));
         }
         let frames = (ann.size as usize).div_ceil(ann.frame_payload as usize).max(1);
         self.rx = Some(Rx {
@@ -520,8 +550,8 @@ impl Machine {
         Ok(())
     }
 
-    fn control(&mut self, code: &str) -> Result<(), String> {
-        let j = self.job.as_mut().ok_or("no job")?;
+    fn control(&mut self, code: &str) -> Result<(), Refusal> {
+        let j = self.job.as_mut().ok_or(Refusal::NoJobToControl)?;
         match code {
             "M6005" => {
                 if j.state == BoardState::Printing {
