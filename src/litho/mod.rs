@@ -459,15 +459,7 @@ pub fn generate_with(
     drop(means);
 
     stage(Stage::Shell, &mut times, Some(Stage::Map), &mut clock);
-    let band_weights = laplacian::cotangent_weights(&band.mesh);
-    let band_pattern = laplacian::Pattern::new(&band_weights, &band.mesh.positions)?;
-    let mut rims = vec![false; band.mesh.vertex_count()];
-    for &v in band.bottom.iter().chain(&band.top) {
-        rims[v as usize] = true;
-    }
-    let band_system = laplacian::System::new(&band_weights, &band_pattern, rims)?;
-    let outer = shell::outer_wall(&band.mesh, &thickness, &band_system, &[&band.bottom, &band.top]);
-    drop(band_system);
+    let outer = shell::outer_wall(&band.mesh, &thickness, &[&band.bottom, &band.top])?;
     if outer.poisson_vertices > 0 {
         warnings.push(format!(
             "{} outer vertices follow the Poisson direction (Eq. 3.11) where the normal offset would fold",

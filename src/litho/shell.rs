@@ -1,7 +1,8 @@
 //! §3.5: the outer wall by Poisson reconstruction (Eq. 3.9–3.10), exact offsets (Eq. 3.11–3.12), and
 //! the closed solid (rims filled, inner wall reversed).
 
-use super::laplacian::System;
+use super::laplacian::{cotangent_weights, Pattern, System};
+use super::LithoError;
 use crate::mesh::vector::{cross, dot, norm, sub};
 use crate::mesh::TriMesh;
 
@@ -43,7 +44,7 @@ const MIN_LEAN_COS: f64 = 0.5;
 /// the inner face's, or turns over, counts as folded.
 const FOLD_AREA_RATIO: f64 = 0.05;
 
-/// Eq. 3.9–3.12 on the uncut `surface`. `system` is its Laplacian with the top and bottom loops fixed.
+/// Eq. 3.9–3.12 on the uncut `surface`, whose boundary loops are `rims`.
 ///
 /// The wall is measured along the inner wall's normal, so each outer vertex goes `thickness[i]` along
 /// its vertex normal. That straight offset can only cross itself where the surface curves tighter
@@ -52,7 +53,8 @@ const FOLD_AREA_RATIO: f64 = 0.05;
 /// translation), so the right-hand side of Eq. 3.9 is L·x0 and u = x − x0 solves L u = 0 with the rim
 /// values of Eq. 3.10, a smooth field that cannot fold. Its unit direction ê (Eq. 3.11) is stretched
 /// by 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
-pub fn outer_wall(surface: &TriMesh, thickness: &[f64], system: &System, rims: &[&[u32]]) -> OuterWall {
+/// The Laplacian is only built and factored when some face folds: a smooth shade never needs it.
+pub fn outer_wall(surface: &TriMesh, thickness: &[f64], rims: &[&[u32]]) -> Result<OuterWall, LithoError> {
     let n = surface.positions.len();
     let normals = vertex_normals(surface);
     let offset = |dirs: &[[f64; 3]]| -> Vec<[f64; 3]> {
@@ -88,7 +90,13 @@ pub fn outer_wall(surface: &TriMesh, thickness: &[f64], system: &System, rims: &
                 }
             }
         }
-        let u = system.solve(&cols, None);
+        let weights = cotangent_weights(surface);
+        let pattern = Pattern::new(&weights, &surface.positions)?;
+        let mut fixed = vec![false; n];
+        for &v in rims.iter().flat_map(|r| r.iter()) {
+            fixed[v as usize] = true;
+        }
+        let u = System::new(&weights, &pattern, fixed)?.solve(&cols, None);
         for i in (0..n).filter(|&i| folded[i]) {
             let e = [u[0][i], u[1][i], u[2][i]]; // Eq. 3.11
             let el = norm(e);
@@ -100,7 +108,7 @@ pub fn outer_wall(surface: &TriMesh, thickness: &[f64], system: &System, rims: &
         }
     }
     let positions = if poisson_vertices > 0 { offset(&directions) } else { straight };
-    OuterWall { positions, directions, poisson_vertices }
+    Ok(OuterWall { positions, directions, poisson_vertices })
 }
 
 /// The ray x + t·d (t ≥ 0) against triangle (a, b, c): the t of the hit, with a little slack at the
