@@ -1,35 +1,14 @@
-//! Binary STL through `stl_io` (welded as it streams), ASCII STL by hand, and writing binary STL.
+//! Binary STL from a memory map (parsed and welded in parallel runs), ASCII STL by hand, and writing
+//! binary STL through `stl_io`.
 
 use super::weld::PositionMap;
 use super::{parse_error, parse_f64, Format, Lines};
 use super::{MeshIoError, RawMesh, ReadOptions};
 use crate::mesh::TriMesh;
 use std::fs::File;
+use rayon::prelude::*;
 use std::io::{BufReader, Read, Seek, SeekFrom, Write};
 use std::path::Path;
-
-/// Hides a leading "solid" in a binary STL header so `stl_io` does not take it for ASCII.
-struct MaskedHeader<R> {
-    inner: R,
-    pos: u64,
-}
-
-impl<R: Read> Read for MaskedHeader<R> {
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        let n = self.inner.read(buf)?;
-        let masked = (80u64.saturating_sub(self.pos) as usize).min(n);
-        buf[..masked].fill(0);
-        self.pos += n as u64;
-        Ok(n)
-    }
-}
-
-impl<R: Seek> Seek for MaskedHeader<R> {
-    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
-        self.pos = self.inner.seek(to)?;
-        Ok(self.pos)
-    }
-}
 
 pub(super) fn read_stl(
     path: &Path,
@@ -78,68 +57,63 @@ pub(super) fn read_stl(
     if format == Format::AsciiStl {
         return read_ascii_stl(path, file, opts);
     }
-    let reader = MaskedHeader { inner: BufReader::with_capacity(1 << 16, file), pos: 0 };
-    // Parsing (stl_io, one thread) and welding take about as long each: one thread parses chunks
-    // of triangles while this one welds them, a few chunks in flight at most.
-    const CHUNK: usize = 1 << 14;
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<[[f32; 3]; 3]>, (usize, std::io::Error)>>(4);
-    let mut positions = Vec::with_capacity(capacity / 2 + 16);
-    let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(capacity);
-    std::thread::scope(|scope| -> Result<(), MeshIoError> {
-        scope.spawn(move || {
-            let mut reader = reader;
-            let iter = match stl_io::create_stl_reader(&mut reader) {
-                Ok(it) => it,
-                Err(e) => {
-                    let _ = tx.send(Err((0, e)));
-                    return;
-                }
-            };
-            let mut chunk = Vec::with_capacity(CHUNK);
-            for (t, tri) in iter.enumerate() {
-                match tri {
-                    Ok(tri) => chunk.push(tri.vertices.map(|v| v.0)),
-                    Err(e) => {
-                        let _ = tx.send(Err((t, e)));
-                        return;
-                    }
-                }
-                if chunk.len() == CHUNK
-                    && tx.send(Ok(std::mem::replace(&mut chunk, Vec::with_capacity(CHUNK)))).is_err()
-                {
-                    return; // the welder gave up
-                }
-            }
-            let _ = tx.send(Ok(chunk));
-        });
-        // A closed or open triangle soup has about one distinct position per six corners.
-        let mut corners = CornerIndex::new(capacity / 2 + 16);
-        for chunk in rx {
-            let chunk = chunk.map_err(|(t, e)| stl_error(path, e, t))?;
-            for tri in chunk {
-                let t = triangles.len();
+    let declared = capacity;
+    // SAFETY: the map is only read, and only while this function runs; a file truncated under it
+    // meanwhile is the one way this can fault, as it would for any reader of a changing file.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err)?;
+    let records = map.get(84..84 + 50 * declared).unwrap_or(&[]);
+    // Binary STL is fixed 50-byte records: each core parses and welds its own run of triangles, and
+    // the runs' positions are then merged into one table in run order (about one lookup per
+    // distinct position), so ids come out in order of first use exactly as one pass would give.
+    let runs = rayon::current_num_threads().clamp(1, 16).min(declared.max(1));
+    let per = declared.div_ceil(runs).max(1);
+    let welded: Vec<Result<(CornerIndex, Vec<[f64; 3]>, Vec<[u32; 3]>), usize>> = records
+        .par_chunks(50 * per)
+        .enumerate()
+        .map(|(r, run)| {
+            let n = run.len() / 50;
+            let mut corners = CornerIndex::new(n / 2 + 16);
+            let mut positions = Vec::with_capacity(n / 2 + 16);
+            let mut faces = Vec::with_capacity(n);
+            for (t, rec) in run.chunks_exact(50).enumerate() {
                 let mut face = [0u32; 3];
-                for (k, v) in tri.iter().enumerate() {
-                    if !v.iter().all(|c| c.is_finite()) {
-                        return Err(MeshIoError::NotFinite {
-                            path: path.to_path_buf(),
-                            at: format!("triangle {t}"),
-                        });
-                    }
-                    face[k] = corners.id(*v, &mut positions);
-                }
-                triangles.push(face);
-                if triangles.len() as u64 > opts.max_triangles {
-                    return Err(MeshIoError::TooLarge {
-                        path: path.to_path_buf(),
-                        count: triangles.len() as u64,
-                        limit: opts.max_triangles,
+                for (k, id) in face.iter_mut().enumerate() {
+                    // Record: normal (12 bytes), three corners (12 bytes each), attribute (2 bytes).
+                    let at = 12 + 12 * k;
+                    let v: [f32; 3] = [0, 1, 2].map(|c| {
+                        let b = &rec[at + 4 * c..at + 4 * c + 4];
+                        f32::from_le_bytes([b[0], b[1], b[2], b[3]])
                     });
+                    if !v.iter().all(|c| c.is_finite()) {
+                        return Err(r * per + t);
+                    }
+                    *id = corners.id(v, &mut positions);
                 }
+                faces.push(face);
+            }
+            Ok((corners, positions, faces))
+        })
+        .collect();
+    let mut positions: Vec<[f64; 3]> = Vec::new();
+    let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(declared);
+    let mut global: Option<CornerIndex> = None;
+    for run in welded {
+        let (corners, local_positions, faces) =
+            run.map_err(|t| MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") })?;
+        match &mut global {
+            None => {
+                // The first run's ids are already global.
+                positions = local_positions;
+                triangles.extend_from_slice(&faces);
+                global = Some(corners);
+            }
+            Some(g) => {
+                let remap: Vec<u32> =
+                    local_positions.iter().map(|p| g.id(p.map(|c| c as f32), &mut positions)).collect();
+                triangles.par_extend(faces.par_iter().map(|t| t.map(|v| remap[v as usize])));
             }
         }
-        Ok(())
-    })?;
+    }
     Ok(RawMesh { positions, triangles, distinct: true })
 }
 
@@ -192,15 +166,6 @@ pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Res
         return Err(parse_error(path, "STL", lines.number, "file ends inside a facet (truncated?)"));
     }
     Ok(RawMesh { positions, triangles, distinct: false })
-}
-
-fn stl_error(path: &Path, e: std::io::Error, triangle: usize) -> MeshIoError {
-    MeshIoError::Parse {
-        path: path.to_path_buf(),
-        format: "STL",
-        at: format!("triangle {triangle}"),
-        reason: e.to_string(),
-    }
 }
 
 /// Slots of [`CornerIndex`]'s cache: more than the distinct corners between a vertex's uses in
