@@ -392,7 +392,7 @@ pub fn generate_with(
     };
     let (m0, bottom, top) = match &simplified {
         Some(s) => {
-            let (b, t) = bottom_top(&s.mesh, topology::check_lampshade(&s.mesh)?);
+            let (b, t) = bottom_top(&s.mesh, s.loops.clone());
             (&s.mesh, b, t)
         }
         None => (&oriented.mesh, oriented.bottom.clone(), oriented.top.clone()),

@@ -1,6 +1,7 @@
 //! Bring a surface into the paper's frame: axis +y, front +z, normals pointing away from the axis.
 
 use crate::mesh::TriMesh;
+use rayon::prelude::*;
 
 /// A quarter turn that maps the surface's axis onto +y (CAD exports usually stand on +z).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -125,30 +126,29 @@ pub fn orient(mesh: &TriMesh, loops: &[Vec<u32>; 2]) -> Oriented {
         AxisTurn::XToY
     };
     let positions: Vec<[f64; 3]> =
-        source_vertex.iter().map(|&v| turn.apply(mesh.positions[v as usize])).collect();
-    let mut triangles: Vec<[u32; 3]> = mesh.triangles.iter().map(|t| t.map(|v| map[v as usize])).collect();
+        source_vertex.par_iter().map(|&v| turn.apply(mesh.positions[v as usize])).collect();
+    let triangles: Vec<[u32; 3]> = mesh.triangles.par_iter().map(|t| t.map(|v| map[v as usize])).collect();
     let mut lps = [0, 1].map(|i| loops[i].iter().map(|&v| map[v as usize]).collect::<Vec<u32>>());
-    let mut out = TriMesh::new(positions, triangles.clone());
+    let mut out = TriMesh::new(positions, triangles);
     let (mut c0, mut c1) = (centroid(&out, &lps[0]), centroid(&out, &lps[1]));
     if c0[1] > c1[1] {
         lps.swap(0, 1);
         std::mem::swap(&mut c0, &mut c1);
     }
     // Outward test: face normals against the direction away from the axis, area weighted.
-    let mut outward = 0.0;
-    for f in 0..out.triangles.len() {
-        let [a, b, c] = out.corners(f);
-        let n = cross(sub(b, a), sub(c, a));
-        let m = [(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0];
-        let ap = axis_point(c0, c1, m[1]);
-        outward += n[0] * (m[0] - ap[0]) + n[2] * (m[2] - ap[2]);
-    }
+    let outward: f64 = (0..out.triangles.len())
+        .into_par_iter()
+        .map(|f| {
+            let [a, b, c] = out.corners(f);
+            let n = cross(sub(b, a), sub(c, a));
+            let m = [(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0];
+            let ap = axis_point(c0, c1, m[1]);
+            n[0] * (m[0] - ap[0]) + n[2] * (m[2] - ap[2])
+        })
+        .sum();
     let flipped = outward < 0.0;
     if flipped {
-        for t in &mut triangles {
-            t.swap(1, 2);
-        }
-        out.triangles = triangles;
+        out.triangles.par_iter_mut().for_each(|t| t.swap(1, 2));
         for lp in &mut lps {
             lp.reverse();
         }

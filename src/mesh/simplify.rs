@@ -16,12 +16,14 @@ pub struct Simplified {
     pub mesh: TriMesh,
     /// Cluster cell size used, mm.
     pub cell_mm: f64,
+    /// The copy's two boundary loops, as [`topology::check_lampshade`] found them.
+    pub loops: [Vec<u32>; 2],
 }
 
 /// Rim clusters have this bit set, interior ones not.
 const RIM: u64 = 1 << 63;
 
-fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<TriMesh> {
+fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<(TriMesh, [Vec<u32>; 2])> {
     let n = mesh.vertex_count();
     let (lo, _) = mesh.bounds()?;
     let mut key = vec![0u64; n];
@@ -101,10 +103,9 @@ fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<TriMesh>
         }
     }
     let copy = TriMesh::new(positions, faces);
-    let sound = topology::check_lampshade(&copy).is_ok()
-        && topology::euler_characteristic(&copy) == 0
-        && topology::face_components(&copy) == 1;
-    sound.then_some(copy)
+    // One piece, two loops, χ = 0: check_lampshade tests all three.
+    let loops = topology::check_lampshade(&copy).ok()?;
+    Some((copy, loops))
 }
 
 /// A copy of the band `mesh` (rims `rims`) with about `target_faces` faces, or `None` when it has
@@ -126,7 +127,7 @@ pub fn simplify_band(mesh: &TriMesh, rims: [&[u32]; 2], target_faces: usize) -> 
     let first = (2.0 * area / target_faces as f64).sqrt();
     [1.0, 0.5, 0.25].iter().find_map(|&f| {
         let cell = first * f;
-        cluster_once(mesh, rims, cell).map(|mesh| Simplified { mesh, cell_mm: cell })
+        cluster_once(mesh, rims, cell).map(|(mesh, loops)| Simplified { mesh, cell_mm: cell, loops })
     })
 }
 

@@ -241,6 +241,10 @@ fn finish(path: &Path, raw: RawMesh, opts: &ReadOptions) -> Result<TriMesh, Mesh
     let before = raw.triangles.len();
     // Exact duplicates welded while reading need no second pass over a position table.
     let mesh = match opts.weld_tolerance {
+        // Nothing to drop (the usual case): the arrays are the mesh already, in first-use order.
+        None if raw.distinct && !weld::any_degenerate(&raw.positions, &raw.triangles) => {
+            TriMesh::new(raw.positions, raw.triangles)
+        }
         None if raw.distinct => weld::compact(&raw.positions, &raw.triangles),
         tol => weld(&raw.positions, &raw.triangles, tol),
     };

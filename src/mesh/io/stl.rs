@@ -60,7 +60,8 @@ pub(super) fn read_stl(
     let declared = capacity;
     // SAFETY: the map is only read, and only while this function runs; a file truncated under it
     // meanwhile is the one way this can fault, as it would for any reader of a changing file.
-    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err)?;
+    // Populated up front: one read-ahead instead of a page fault per 4 KiB as the runs parse.
+    let map = unsafe { memmap2::MmapOptions::new().populate().map(&file) }.map_err(io_err)?;
     let records = map.get(84..84 + 50 * declared).unwrap_or(&[]);
     // Binary STL is fixed 50-byte records: each core parses and welds its own run of triangles, and
     // the runs' positions are then merged into one table in run order (about one lookup per
