@@ -1,7 +1,7 @@
 //! §3.3.2–3.3.3: flatten the opened band onto a rectangle (Eq. 3.1–3.5) and measure the distortion.
 
 use super::cut::Cut;
-use super::laplacian::{cotangent_weights, dirichlet_rhs, Pattern, System, Weights};
+use super::laplacian::{dirichlet_rhs, Pattern, System, Weights};
 use super::orient::axis_point;
 use super::LithoError;
 use crate::mesh::vector::{cross, dot, norm, sub};
@@ -318,20 +318,15 @@ pub fn flatten<'w>(
         let distortion = distortion(m, &uv);
         return Ok((Flat { uv, size, flipped, fallback: false, distortion }, surface_system));
     }
-    let uv = fixed_boundary_map(cut, &cotangent_weights(m), half_l, half_d)?;
+    let uv = fixed_boundary_on_surface(cut, surface_weights, pattern, half_l, half_d)?;
     let flipped = flipped_count(m, &uv);
     let distortion = distortion(m, &uv);
     Ok((Flat { uv, size, flipped, fallback: true, distortion }, surface_system))
 }
 
-/// Fallback: the whole boundary pinned to the rectangle by chord length, positive weights inside.
-/// With a convex boundary and positive weights the map cannot fold (Tutte, Floater).
-pub fn fixed_boundary_map(
-    cut: &Cut,
-    weights: &Weights,
-    half_l: f64,
-    half_d: f64,
-) -> Result<Vec<[f64; 2]>, LithoError> {
+/// The fallback's boundary: which cut-mesh vertices are pinned, and their x and y on the rectangle
+/// (chord length along each side).
+fn boundary_on_rectangle(cut: &Cut, half_l: f64, half_d: f64) -> (Vec<bool>, Vec<f64>, Vec<f64>) {
     let m = &cut.mesh;
     let n = m.positions.len();
     let mut fixed = vec![false; n];
@@ -356,10 +351,54 @@ pub fn fixed_boundary_map(
     place(&cut.top, [-half_l, half_d], [half_l, half_d]);
     place(&cut.left, [-half_l, -half_d], [-half_l, half_d]);
     place(&cut.right, [half_l, -half_d], [half_l, half_d]);
+    (fixed, xv, yv)
+}
+
+/// Fallback: the whole boundary pinned to the rectangle by chord length, positive weights inside.
+/// With a convex boundary and positive weights the map cannot fold (Tutte, Floater).
+pub fn fixed_boundary_map(
+    cut: &Cut,
+    weights: &Weights,
+    half_l: f64,
+    half_d: f64,
+) -> Result<Vec<[f64; 2]>, LithoError> {
+    let m = &cut.mesh;
+    let n = m.positions.len();
+    let (fixed, xv, yv) = boundary_on_rectangle(cut, half_l, half_d);
     let pattern = Pattern::new(weights, &m.positions)?;
     let sys = System::new(weights, &pattern, fixed)?;
     let sol = sys.solve(&[xv, yv], None);
     Ok((0..n).map(|i| [sol[0][i], sol[1][i]]).collect())
+}
+
+/// [`fixed_boundary_map`] solved on the uncut surface with its analysed `pattern`: with the rims and
+/// the seam pinned, the free vertices' rows of the cut Laplacian are the uncut surface's (the same
+/// faces, the same weights), so only the seam copies' values reach the right-hand side differently.
+fn fixed_boundary_on_surface(
+    cut: &Cut,
+    surface_weights: &Weights,
+    pattern: &Pattern,
+    half_l: f64,
+    half_d: f64,
+) -> Result<Vec<[f64; 2]>, LithoError> {
+    let ns = surface_weights.row.len() - 1;
+    let (fixed, xv, yv) = boundary_on_rectangle(cut, half_l, half_d);
+    // Copies come after the surface's vertices: the first ns flags are the rims and the seam.
+    let surface_fixed = fixed[..ns].to_vec();
+    let mut rhs = dirichlet_rhs(surface_weights, &surface_fixed, &[xv.clone(), yv.clone()], None);
+    // As in Eq. 3.1's solve: a free neighbour the cut attached to a seam copy sees the copy's value.
+    for (i, o, c) in edges_to_seam_copies(cut, ns) {
+        if !surface_fixed[i as usize] {
+            let w = surface_weights.between(i, o);
+            for (col, val) in rhs.iter_mut().zip([&xv, &yv]) {
+                col[i as usize] += w * (val[c as usize] - val[o as usize]);
+            }
+        }
+    }
+    let sol = System::new(surface_weights, pattern, surface_fixed)?.solve_rhs(rhs);
+    Ok((0..cut.mesh.positions.len())
+        .map(|c| if c < ns { [sol[0][c], sol[1][c]] } else { [xv[c], yv[c]] })
+        .collect())
 }
 
 /// Which flat map the band gets.
