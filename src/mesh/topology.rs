@@ -3,6 +3,7 @@
 //! Owner: lithophane work (issue 2). The signatures here are what the rest of the crate calls.
 
 use super::TriMesh;
+use rayon::prelude::*;
 
 /// Where a mesh's edges are not those of a clean oriented 2-manifold.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -69,9 +70,22 @@ fn sorted_half_edges(mesh: &TriMesh) -> Vec<HalfEdge> {
             *at += 1;
         }
     }
-    for v in 0..n {
-        h[start[v] as usize..start[v + 1] as usize].sort_unstable_by_key(|e| e.key);
+    // The rows are disjoint: cut them into blocks of vertices, one sorting task per block.
+    const BLOCK: usize = 1 << 14;
+    let mut blocks: Vec<(usize, &mut [HalfEdge])> = Vec::with_capacity(n / BLOCK + 1);
+    let mut rest: &mut [HalfEdge] = &mut h;
+    for v0 in (0..n).step_by(BLOCK) {
+        let v1 = (v0 + BLOCK).min(n);
+        let (block, tail) = rest.split_at_mut((start[v1] - start[v0]) as usize);
+        blocks.push((v0, block));
+        rest = tail;
     }
+    blocks.into_par_iter().for_each(|(v0, block)| {
+        let base = start[v0] as usize;
+        for v in v0..(v0 + BLOCK).min(n) {
+            block[start[v] as usize - base..start[v + 1] as usize - base].sort_unstable_by_key(|e| e.key);
+        }
+    });
     h
 }
 
@@ -313,14 +327,14 @@ pub fn check_lampshade(mesh: &TriMesh) -> Result<[Vec<u32>; 2], TopologyError> {
     if mesh.triangles.is_empty() {
         return Err(TopologyError::Empty);
     }
-    if let Some(vertex) = mesh.positions.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+    if let Some(vertex) = mesh.positions.par_iter().position_first(|p| p.iter().any(|c| !c.is_finite())) {
         return Err(TopologyError::NonFinite { vertex });
     }
     let n = mesh.positions.len() as u32;
     if let Some(face) = mesh
         .triangles
-        .iter()
-        .position(|t| t.iter().any(|&v| v >= n) || t[0] == t[1] || t[1] == t[2] || t[0] == t[2])
+        .par_iter()
+        .position_first(|t| t.iter().any(|&v| v >= n) || t[0] == t[1] || t[1] == t[2] || t[0] == t[2])
     {
         return Err(TopologyError::BadFace { face });
     }

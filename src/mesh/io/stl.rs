@@ -5,8 +5,8 @@ use super::weld::PositionMap;
 use super::{parse_error, parse_f64, Format, Lines};
 use super::{MeshIoError, RawMesh, ReadOptions};
 use crate::mesh::TriMesh;
-use std::fs::File;
 use rayon::prelude::*;
+use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom, Write};
 use std::path::Path;
 
@@ -99,8 +99,8 @@ pub(super) fn read_stl(
     let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(declared);
     let mut global: Option<CornerIndex> = None;
     for run in welded {
-        let (corners, local_positions, faces) =
-            run.map_err(|t| MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") })?;
+        let (corners, local_positions, faces) = run
+            .map_err(|t| MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") })?;
         match &mut global {
             None => {
                 // The first run's ids are already global.

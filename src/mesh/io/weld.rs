@@ -133,7 +133,10 @@ fn compact_with(positions: &[[f64; 3]], triangles: &[[u32; 3]], canon: &[u32]) -
 pub(super) fn any_degenerate(positions: &[[f64; 3]], triangles: &[[u32; 3]]) -> bool {
     use rayon::prelude::*;
     triangles.par_iter().any(|&[a, b, c]| {
-        a == b || b == c || a == c || zero_area(positions[a as usize], positions[b as usize], positions[c as usize])
+        a == b
+            || b == c
+            || a == c
+            || zero_area(positions[a as usize], positions[b as usize], positions[c as usize])
     })
 }
 
