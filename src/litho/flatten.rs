@@ -209,8 +209,8 @@ fn arg_best(mesh: &TriMesh, chain: &[u32], key: impl Fn([f64; 3]) -> f64) -> u32
 /// Flatten `cut` (paper frame). `surface_weights` and `pattern` are the uncut surface's Laplacian
 /// weights and analysed pattern. Both systems live on the uncut band: Eq. 3.1 with the seam vertices
 /// fixed (the cut mesh's couplings give each side its own value), and Eq. 3.3 with the loops fixed, so
-/// the two copies of a seam vertex get one height. The loop-fixed system is returned because the shell
-/// solves with it again.
+/// the two copies of a seam vertex get one height. The loop-fixed system is returned for callers that
+/// solve on it again.
 pub fn flatten<'w>(
     cut: &Cut,
     surface: &TriMesh,

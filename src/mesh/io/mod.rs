@@ -1,9 +1,10 @@
 //! Reading surfaces (STL binary/ASCII, OBJ, PLY) and writing binary STL.
 //!
-//! Binary STL goes through `stl_io` ([`stl`]); ASCII STL, OBJ ([`obj`]) and PLY ([`ply`]) have small
-//! readers here. Every reader streams through a `BufReader` into flat corner or index arrays, then
-//! one pass ([`weld`]) welds equal positions (STL carries no connectivity), drops degenerate and
-//! zero-area faces and compacts the vertex list. Errors name the file.
+//! Binary STL is parsed from a memory map and welded as it is parsed, one run of records per core
+//! ([`stl`]); ASCII STL, OBJ ([`obj`]) and PLY ([`ply`]) have small readers here that stream through a
+//! `BufReader` into flat corner or index arrays. Then one pass ([`weld`]) welds equal positions (STL
+//! carries no connectivity), drops degenerate and zero-area faces and compacts the vertex list.
+//! Errors name the file.
 
 mod obj;
 mod ply;
