@@ -68,7 +68,7 @@ pub(super) fn read_stl(
     // distinct position), so ids come out in order of first use exactly as one pass would give.
     let runs = rayon::current_num_threads().clamp(1, 16).min(declared.max(1));
     let per = declared.div_ceil(runs).max(1);
-    let welded: Vec<Result<(CornerIndex, Vec<[f64; 3]>, Vec<[u32; 3]>), usize>> = records
+    let welded: Vec<Result<WeldedRun, usize>> = records
         .par_chunks(50 * per)
         .enumerate()
         .map(|(r, run)| {
@@ -117,6 +117,10 @@ pub(super) fn read_stl(
     }
     Ok(RawMesh { positions, triangles, distinct: true })
 }
+
+/// One run of binary STL records welded on its own: its index, its positions in order of first use
+/// (ids local to the run) and its faces.
+type WeldedRun = (CornerIndex, Vec<[f64; 3]>, Vec<[u32; 3]>);
 
 /// ASCII STL by hand: `stl_io`'s reader needs "solid " with a space, allocates per line and
 /// reports NaN as a generic parse error; this one takes any `solid` line and names the line.
