@@ -26,7 +26,7 @@ struct Shelves {
 
 /// Every job this host holds, by why it waits.
 #[derive(Default)]
-pub struct JobBook {
+pub(crate) struct JobBook {
     shelves: Mutex<Shelves>,
     ready_changed: Notify,
 }
@@ -51,19 +51,19 @@ impl JobBook {
     }
 
     /// Take the oldest ready job `fits` accepts.
-    pub fn take_ready(&self, fits: impl Fn(&ClaimedJob) -> bool) -> Option<ClaimedJob> {
+    pub(crate) fn take_ready(&self, fits: impl Fn(&ClaimedJob) -> bool) -> Option<ClaimedJob> {
         let mut s = self.shelves.lock().unwrap();
         let k = s.ready.iter().position(fits)?;
         Some(s.ready.remove(k))
     }
 
     /// Take ready job `id` out (its lease went elsewhere).
-    pub fn take_ready_id(&self, id: &str) -> Option<ClaimedJob> {
+    pub(crate) fn take_ready_id(&self, id: &str) -> Option<ClaimedJob> {
         self.take_ready(|j| j.id() == id)
     }
 
     /// Wait until a job is shelved ready (or the book is woken); callers bound it with a timeout.
-    pub async fn ready_changed(&self) {
+    pub(crate) async fn ready_changed(&self) {
         self.ready_changed.notified().await
     }
 
@@ -73,12 +73,12 @@ impl JobBook {
     }
 
     /// Shelve a job found printing on `printer` at start.
-    pub fn recovering(&self, printer: &str, job: ClaimedJob) {
+    pub(crate) fn recovering(&self, printer: &str, job: ClaimedJob) {
         self.shelves.lock().unwrap().recovering.entry(printer.to_lowercase()).or_default().push(job);
     }
 
     /// Take the jobs found printing on `printer`.
-    pub fn take_recovering(&self, printer: &str) -> Vec<ClaimedJob> {
+    pub(crate) fn take_recovering(&self, printer: &str) -> Vec<ClaimedJob> {
         self.shelves.lock().unwrap().recovering.remove(&printer.to_lowercase()).unwrap_or_default()
     }
 
@@ -88,32 +88,32 @@ impl JobBook {
     }
 
     /// Take the interrupted jobs `pick` chooses (those with a retry request).
-    pub fn take_interrupted(&self, pick: impl FnMut(&ClaimedJob) -> bool) -> Vec<ClaimedJob> {
+    pub(crate) fn take_interrupted(&self, pick: impl FnMut(&ClaimedJob) -> bool) -> Vec<ClaimedJob> {
         pick_out(&mut self.shelves.lock().unwrap().interrupted, pick)
     }
 
     /// The ids of the interrupted jobs.
-    pub fn interrupted_ids(&self) -> Vec<String> {
+    pub(crate) fn interrupted_ids(&self) -> Vec<String> {
         self.shelves.lock().unwrap().interrupted.iter().map(|j| j.id().to_string()).collect()
     }
 
     /// Hold a job detached at shutdown for as long as the daemon lives.
-    pub fn park(&self, job: ClaimedJob) {
+    pub(crate) fn park(&self, job: ClaimedJob) {
         self.shelves.lock().unwrap().parked.push(job);
     }
 
     /// Shelve a job whose move to done/ or failed/ must be tried again.
-    pub fn unfinished(&self, job: ClaimedJob, ending: Ending) {
+    pub(crate) fn unfinished(&self, job: ClaimedJob, ending: Ending) {
         self.shelves.lock().unwrap().unfinished.push((job, ending));
     }
 
     /// Take every job whose move must be tried again.
-    pub fn take_unfinished(&self) -> Vec<(ClaimedJob, Ending)> {
+    pub(crate) fn take_unfinished(&self) -> Vec<(ClaimedJob, Ending)> {
         std::mem::take(&mut self.shelves.lock().unwrap().unfinished)
     }
 
     /// Take the ready and interrupted jobs `pick` chooses (those the operator cancelled).
-    pub fn take_cancelled(&self, mut pick: impl FnMut(&ClaimedJob) -> bool) -> Vec<ClaimedJob> {
+    pub(crate) fn take_cancelled(&self, mut pick: impl FnMut(&ClaimedJob) -> bool) -> Vec<ClaimedJob> {
         let mut s = self.shelves.lock().unwrap();
         let mut gone = pick_out(&mut s.ready, &mut pick);
         gone.extend(pick_out(&mut s.interrupted, &mut pick));

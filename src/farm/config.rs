@@ -41,7 +41,7 @@ pub enum ConfigError {
 
 /// A printer's keys that do not fit its driver.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-pub enum KeyError {
+pub(crate) enum KeyError {
     /// An sdcp printer given a serial port.
     #[error("printer {0:?}: an sdcp printer is reached by `address` or `mainboard_id`, not `port`")]
     PortOnNetwork(String),
@@ -79,7 +79,7 @@ pub enum KeyError {
 }
 
 /// 1-based (line, column) of byte offset `at` in `text`.
-pub fn line_column(text: &str, at: usize) -> (usize, usize) {
+pub(crate) fn line_column(text: &str, at: usize) -> (usize, usize) {
     let at = at.min(text.len());
     let before = &text[..at];
     let line = before.matches('\n').count() + 1;
@@ -166,11 +166,11 @@ impl SpoolConfig {
         Duration::from_secs_f64(self.settle_secs)
     }
     /// Pair timeout.
-    pub fn pair_timeout(&self) -> Duration {
+    pub(crate) fn pair_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.pair_timeout_secs)
     }
     /// Poll interval.
-    pub fn poll_interval(&self) -> Duration {
+    pub(crate) fn poll_interval(&self) -> Duration {
         Duration::from_secs_f64(self.poll_interval_secs)
     }
 }
@@ -347,7 +347,7 @@ fn default_lease() -> f64 {
 impl QueueConfig {
     /// The database URL: `url`, else the contents of `url_file`, else systemd's credential; `None`
     /// when the farm runs on its own spool queue.
-    pub fn resolved_url(&self) -> Result<Option<String>, ConfigError> {
+    pub(crate) fn resolved_url(&self) -> Result<Option<String>, ConfigError> {
         if let Some(u) = &self.url {
             return Ok(Some(u.clone()));
         }
@@ -363,7 +363,7 @@ impl QueueConfig {
     }
 
     /// This host's name in the queue.
-    pub fn host_name(&self) -> String {
+    pub(crate) fn host_name(&self) -> String {
         self.host.clone().unwrap_or_else(|| {
             nix::unistd::gethostname()
                 .ok()
@@ -444,7 +444,7 @@ pub struct PrinterConfig {
 
 impl PrinterConfig {
     /// What reaches the printer, for status lines and logs: its serial port or network address.
-    pub fn endpoint(&self) -> PathBuf {
+    pub(crate) fn endpoint(&self) -> PathBuf {
         match (&self.port, &self.address, &self.mainboard_id) {
             (Some(p), _, _) => p.clone(),
             (None, Some(a), _) => PathBuf::from(crate::printer::sdcp::server_of(a)),
@@ -454,7 +454,7 @@ impl PrinterConfig {
     }
 
     /// Whether the keys fit the driver: what it needs is there, what belongs to another is not.
-    pub fn check_keys(&self) -> Result<(), KeyError> {
+    pub(crate) fn check_keys(&self) -> Result<(), KeyError> {
         use crate::printer::driver::DriverKind;
         let name = || self.name.clone();
         let network = self.address.is_some()
@@ -489,7 +489,7 @@ impl PrinterConfig {
 
     /// The profile key jobs for this printer are sliced with: the profile itself, or, when this
     /// printer overrides it, a profile of its own named after the printer.
-    pub fn slice_profile(&self) -> String {
+    pub(crate) fn slice_profile(&self) -> String {
         if self.overrides.is_empty() {
             self.profile.clone()
         } else {
@@ -644,7 +644,7 @@ impl Config {
 /// Per-job settings from `<stem>.toml` or `job.toml`; every field optional.
 #[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
-pub struct JobSettings {
+pub(crate) struct JobSettings {
     /// Thinnest wall, mm.
     pub tmin: Option<f64>,
     /// Thickest wall, mm.
@@ -716,7 +716,7 @@ impl ResolvedJob {
     }
 
     /// The generation parameters for the lithophane stage.
-    pub fn litho_params(&self, limits: &Limits) -> crate::litho::Params {
+    pub(crate) fn litho_params(&self, limits: &Limits) -> crate::litho::Params {
         crate::litho::Params {
             tmin: self.tmin,
             tmax: self.tmax,
@@ -754,7 +754,7 @@ impl JobSettings {
     }
 
     /// Merge with the config's defaults and check limits, printer and material.
-    pub fn resolve(&self, cfg: &Config, path: &Path, text: &str) -> Result<ResolvedJob, ConfigError> {
+    pub(crate) fn resolve(&self, cfg: &Config, path: &Path, text: &str) -> Result<ResolvedJob, ConfigError> {
         let g = &cfg.generate;
         let l = &cfg.limits;
         let at = |key: &str, message: String| {

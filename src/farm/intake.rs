@@ -11,7 +11,7 @@ use std::path::Path;
 
 /// Whether a still file is whole.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub enum Completeness {
+pub(crate) enum Completeness {
     /// Whole by its format (or a format the farm cannot judge: then stillness decides).
     Complete,
     /// Its format says more is to come: why.
@@ -32,7 +32,7 @@ pub struct SizeCaps {
 impl SizeCaps {
     /// The caps `limits` sets: a surface may hold at most `max_triangles` binary-STL triangles
     /// (84 + 50·n bytes) unless `max_surface_bytes` says otherwise.
-    pub fn from_limits(l: &Limits) -> Self {
+    pub(crate) fn from_limits(l: &Limits) -> Self {
         Self {
             settings: l.max_settings_bytes,
             surface: l.max_surface_bytes.unwrap_or(84 + 50 * l.max_triangles as u64),
@@ -50,7 +50,7 @@ impl SizeCaps {
     }
 
     /// Why a file of `len` bytes is refused, if it is.
-    pub fn refusal(&self, name: &str, kind: FileKind, len: u64) -> Option<String> {
+    pub(crate) fn refusal(&self, name: &str, kind: FileKind, len: u64) -> Option<String> {
         let (cap, key) = self.of(kind);
         (len > cap).then(|| format!("{name} is {len} bytes, over {key} ({cap} bytes); it was not read"))
     }
@@ -64,7 +64,7 @@ impl Default for SizeCaps {
 
 /// Open `path` for reading without following a symbolic link (`O_NOFOLLOW`): a link is refused
 /// with an error, so nothing outside the spool is ever read through one.
-pub fn open_no_follow(path: &Path) -> io::Result<File> {
+pub(crate) fn open_no_follow(path: &Path) -> io::Result<File> {
     let f = OpenOptions::new().read(true).custom_flags(nix::libc::O_NOFOLLOW).open(path)?;
     if !f.metadata()?.is_file() {
         return Err(io::Error::new(io::ErrorKind::InvalidInput, "not a regular file"));
@@ -73,7 +73,7 @@ pub fn open_no_follow(path: &Path) -> io::Result<File> {
 }
 
 /// Read a whole small file, refusing links and anything over `cap` bytes before reading it.
-pub fn read_capped(path: &Path, cap: u64, key: &str) -> io::Result<Vec<u8>> {
+pub(crate) fn read_capped(path: &Path, cap: u64, key: &str) -> io::Result<Vec<u8>> {
     let f = open_no_follow(path)?;
     let len = f.metadata()?.len();
     if len > cap {
@@ -90,7 +90,7 @@ pub fn read_capped(path: &Path, cap: u64, key: &str) -> io::Result<Vec<u8>> {
 /// Judge whether the still file at `path` (a `kind` by extension) is complete by its format.
 /// Reads only its first and last bytes, except OBJ/PLY/TOML, which are parsed through to the end
 /// without being kept (callers judge a file once per size and mtime).
-pub fn completeness(path: &Path, kind: FileKind) -> io::Result<Completeness> {
+pub(crate) fn completeness(path: &Path, kind: FileKind) -> io::Result<Completeness> {
     let mut f = open_no_follow(path)?;
     let len = f.metadata()?.len();
     if len == 0 {
@@ -119,7 +119,7 @@ pub fn completeness(path: &Path, kind: FileKind) -> io::Result<Completeness> {
 /// The drop folder's own checks: its size cap, its format's completeness (here "more is to come"
 /// means cut off, since nothing more will come), the image's content and header as the generator
 /// reads them, and settings as the job would resolve them. `shown` names the file in the reason.
-pub fn refusal_of_whole(path: &Path, shown: &str, kind: FileKind, cfg: &Config) -> Option<String> {
+pub(crate) fn refusal_of_whole(path: &Path, shown: &str, kind: FileKind, cfg: &Config) -> Option<String> {
     let caps = SizeCaps::from_limits(&cfg.limits);
     let len = match std::fs::symlink_metadata(path) {
         Ok(m) => m.len(),

@@ -2,7 +2,7 @@
 //!
 //! Owner: farm work (issue 5). The only part of the crate that touches the drop folder.
 
-pub mod book;
+pub(crate) mod book;
 pub mod config;
 pub mod http;
 pub mod intake;

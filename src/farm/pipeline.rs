@@ -90,7 +90,7 @@ pub trait JobPipeline: Send + Sync + 'static {
 /// Memory estimate from the image's pixel count and the input files' sizes: the refined mesh has
 /// about one vertex per mapped pixel, and the solver and shell need a few hundred bytes per vertex;
 /// the surface is held as read (about 20 bytes per file byte) and the image file once while decoded.
-pub fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
+pub(crate) fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
     let pixels = ::image::image_dimensions(image).map_or(4_000_000, |(w, h)| w as u64 * h as u64);
     let surface_bytes = std::fs::metadata(surface).map_or(0, |m| m.len());
     let image_bytes = std::fs::metadata(image).map_or(0, |m| m.len());
@@ -99,7 +99,7 @@ pub fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
 
 /// Write to a temp name next to `path` via `write`, then rename into place: a crash leaves no
 /// half-written output that a restart would mistake for a finished one.
-pub fn write_then_rename(
+pub(crate) fn write_then_rename(
     path: &Path,
     write: impl FnOnce(&Path) -> Result<(), StageError>,
 ) -> Result<(), StageError> {

@@ -2,10 +2,10 @@
 //! each configured printer by a [`DriverFactory`]. The scheduler only knows [`PrinterDriver`].
 
 use super::config::PrinterConfig;
+pub(crate) use crate::printer::driver::Backoff;
 pub use crate::printer::driver::{
-    control_channel, Backoff, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent,
-    DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress,
-    Proof, Start,
+    control_channel, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind,
+    DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
 use crate::slice::profile::Profiles;
 use std::sync::Arc;
@@ -15,7 +15,7 @@ pub type DriverFactory =
     Arc<dyn Fn(&PrinterConfig) -> Result<Box<dyn PrinterDriver>, DriverError> + Send + Sync>;
 
 /// What the back end of `p` needs, from its `[[printer]]` entry and its profile in `profiles`.
-pub fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec {
+pub(crate) fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec {
     let mut s = DriverSpec::new(&p.name, p.driver, p.port.clone().unwrap_or_default());
     s.address = p.address.clone();
     s.mainboard_id = p.mainboard_id.clone();

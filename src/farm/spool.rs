@@ -220,7 +220,7 @@ impl JobRecord {
     }
 
     /// Move to `state`, remembering when and why.
-    pub fn set_state(&mut self, state: JobState, note: impl Into<String>) {
+    pub(crate) fn set_state(&mut self, state: JobState, note: impl Into<String>) {
         self.state = state;
         self.history.push(Transition { state, at: unix_now(), note: note.into() });
     }
@@ -268,7 +268,7 @@ fn io_err<'a>(what: &'static str, path: &'a Path) -> impl FnOnce(io::Error) -> S
 
 /// Write `bytes` to `path` so that a crash leaves either the old or the new content: write a temp
 /// file, fsync it, rename over, fsync the directory.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
@@ -282,14 +282,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
 }
 
 /// fsync a directory so a rename or create in it survives a crash.
-pub fn fsync_dir(dir: &Path) -> io::Result<()> {
+pub(crate) fn fsync_dir(dir: &Path) -> io::Result<()> {
     File::open(dir)?.sync_all()
 }
 
 /// Rename that never replaces an existing `to`: `renameat2(RENAME_NOREPLACE)`, or where the
 /// filesystem lacks it, link + unlink for files (only one of two racing unlinks succeeds).
 /// `Ok(false)` means `from` was gone: someone else took it.
-pub fn rename_noreplace(from: &Path, to: &Path) -> io::Result<bool> {
+pub(crate) fn rename_noreplace(from: &Path, to: &Path) -> io::Result<bool> {
     match nix::fcntl::renameat2(AT_FDCWD, from, AT_FDCWD, to, RenameFlags::RENAME_NOREPLACE) {
         Ok(()) => Ok(true),
         Err(Errno::ENOENT) => Ok(false),
@@ -368,7 +368,7 @@ pub struct Spool {
 /// The spool's `daemon.lock`, flocked for as long as one daemon runs on it (released by the
 /// kernel when the process dies, even by `kill -9`).
 #[derive(Debug)]
-pub struct DaemonLock {
+pub(crate) struct DaemonLock {
     _lock: Flock<File>,
 }
 
@@ -425,7 +425,7 @@ pub struct ClaimedJob {
 
 /// Told every record a job saves (a farm's shared queue copies them under the job's lease).
 #[derive(Clone)]
-pub struct Mirror(pub std::sync::Arc<dyn Fn(&JobRecord) + Send + Sync>);
+pub(crate) struct Mirror(pub std::sync::Arc<dyn Fn(&JobRecord) + Send + Sync>);
 
 impl std::fmt::Debug for Mirror {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -473,7 +473,7 @@ impl Spool {
 
     /// Hold the spool for this daemon: one daemon per spool, so two never share the status socket
     /// or the printers. Refused, naming the holder's pid, while another daemon runs on it.
-    pub fn lock_daemon(&self) -> Result<DaemonLock, SpoolError> {
+    pub(crate) fn lock_daemon(&self) -> Result<DaemonLock, SpoolError> {
         use std::io::{Read, Seek};
         let path = self.root.join("daemon.lock");
         let f = OpenOptions::new()
@@ -567,7 +567,7 @@ impl Spool {
 
     /// Hold job `id` of a farm's shared queue here: `work/<id>/` with its lock held and `files` as its
     /// inputs. A folder left by an earlier hold of the same job (a lease since lost) is replaced.
-    pub fn hold_shared(
+    pub(crate) fn hold_shared(
         &self,
         id: &str,
         stem: &str,
@@ -675,8 +675,9 @@ impl Spool {
         Ok(out)
     }
 
+    #[cfg(test)]
     /// Records of every job in work/ (held by anyone), for status.
-    pub fn work_records(&self) -> Vec<JobRecord> {
+    pub(crate) fn work_records(&self) -> Vec<JobRecord> {
         read_records(&self.work)
     }
 }
@@ -694,7 +695,7 @@ pub fn read_records(dir: &Path) -> Vec<JobRecord> {
 }
 
 /// Sort input names into image, surface and settings by extension (case-insensitive).
-pub fn classify_inputs(names: &[String]) -> Inputs {
+pub(crate) fn classify_inputs(names: &[String]) -> Inputs {
     let mut inputs = Inputs::default();
     for n in names {
         match super::watch::kind_of(Path::new(n)) {
@@ -718,7 +719,7 @@ impl ClaimedJob {
     }
 
     /// Where the inputs are.
-    pub fn inputs_dir(&self) -> PathBuf {
+    pub(crate) fn inputs_dir(&self) -> PathBuf {
         self.dir.join("inputs")
     }
 
@@ -739,7 +740,7 @@ impl ClaimedJob {
     }
 
     /// Tell `mirror` every record this job saves from now on.
-    pub fn set_mirror(&mut self, mirror: Mirror) {
+    pub(crate) fn set_mirror(&mut self, mirror: Mirror) {
         self.mirror = Some(mirror);
     }
 
@@ -779,7 +780,11 @@ impl ClaimedJob {
     /// Mark failed and move to failed/<id>/ with the inputs untouched and `error.json`; outputs are
     /// removed first (they are what fills a disk). Paths in the error name the job where it ends up,
     /// and a full disk says so. If it cannot be finished, the job comes back still held.
-    pub fn finish_failed(mut self, spool: &Spool, error: StageError) -> Result<PathBuf, Box<Unfinished>> {
+    pub(crate) fn finish_failed(
+        mut self,
+        spool: &Spool,
+        error: StageError,
+    ) -> Result<PathBuf, Box<Unfinished>> {
         if let Ok(rd) = fs::read_dir(&self.dir) {
             for e in rd.filter_map(|e| e.ok()) {
                 if KEPT_WHEN_FAILED.contains(&e.file_name().to_string_lossy().as_ref()) {

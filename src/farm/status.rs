@@ -201,7 +201,7 @@ impl FarmStatus {
 }
 
 /// Seconds as h:mm:ss.
-pub fn format_secs(s: f64) -> String {
+pub(crate) fn format_secs(s: f64) -> String {
     let s = s.max(0.0).round() as u64;
     format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
@@ -257,7 +257,7 @@ impl StatusBoard {
     }
 
     /// A receiver that sees every later change (its value is a change counter).
-    pub fn subscribe(&self) -> tokio::sync::watch::Receiver<u64> {
+    pub(crate) fn subscribe(&self) -> tokio::sync::watch::Receiver<u64> {
         self.version.subscribe()
     }
 
@@ -293,14 +293,14 @@ impl StatusBoard {
     }
 
     /// Drop a job from the queue without counting it (a farm's job now held by another host).
-    pub fn forget(&self, id: &str) {
+    pub(crate) fn forget(&self, id: &str) {
         self.edit(|i| {
             i.jobs.remove(id);
         });
     }
 
     /// Count drops that failed before they became jobs (unpaired, ambiguous).
-    pub fn count_failed(&self, n: u64) {
+    pub(crate) fn count_failed(&self, n: u64) {
         if n > 0 {
             self.edit(|i| i.status.failed += n);
         }
@@ -316,7 +316,7 @@ impl StatusBoard {
     }
 
     /// A printer finished layer `k` of `n`: update %, ETA from the pace since the print started.
-    pub fn layer_finished(&self, name: &str, k: u32, n: u32) {
+    pub(crate) fn layer_finished(&self, name: &str, k: u32, n: u32) {
         self.printer(name, |p| {
             p.layer = Some(k);
             p.layers = Some(n);
@@ -332,31 +332,31 @@ impl StatusBoard {
     }
 
     /// Set whether the daemon is taking new jobs.
-    pub fn set_accepting(&self, yes: bool) {
+    pub(crate) fn set_accepting(&self, yes: bool) {
         self.edit(|i| i.status.accepting = yes);
     }
 
     /// Record (or clear) a refused config reload.
-    pub fn set_config_error(&self, e: Option<String>) {
+    pub(crate) fn set_config_error(&self, e: Option<String>) {
         self.edit(|i| i.status.config_error = e);
     }
 
     /// Record the inbox names ignored at the last rescan.
-    pub fn set_ignored(&self, names: Vec<String>) {
+    pub(crate) fn set_ignored(&self, names: Vec<String>) {
         if self.inner.lock().unwrap().status.ignored != names {
             self.edit(|i| i.status.ignored = names);
         }
     }
 
     /// Record (or clear) why jobs wait for disk space.
-    pub fn set_disk(&self, why: Option<String>) {
+    pub(crate) fn set_disk(&self, why: Option<String>) {
         if self.inner.lock().unwrap().status.disk != why {
             self.edit(|i| i.status.disk = why);
         }
     }
 
     /// Count one rescan (not a change worth rewriting status.json for).
-    pub fn count_rescan(&self) {
+    pub(crate) fn count_rescan(&self) {
         self.inner.lock().unwrap().status.rescans += 1;
     }
 
@@ -370,7 +370,7 @@ impl StatusBoard {
 }
 
 /// Write `status` to `path` atomically.
-pub fn write_status_file(path: &Path, status: &FarmStatus) -> std::io::Result<()> {
+pub(crate) fn write_status_file(path: &Path, status: &FarmStatus) -> std::io::Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d)?;
     }

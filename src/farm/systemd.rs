@@ -41,18 +41,18 @@ fn send_nonblocking(path: &std::ffi::OsStr, msg: &[u8]) -> std::io::Result<()> {
 /// Heartbeats of the working loops. WATCHDOG=1 goes out only when every registered loop beat within
 /// the watchdog period, so a wedged printer task or scanner gets the service restarted.
 #[derive(Debug, Default)]
-pub struct Heartbeats {
+pub(crate) struct Heartbeats {
     beats: Mutex<HashMap<String, Instant>>,
 }
 
 impl Heartbeats {
     /// Loop `name` is alive (registers it on first call).
-    pub fn beat(&self, name: &str) {
+    pub(crate) fn beat(&self, name: &str) {
         self.beats.lock().unwrap().insert(name.to_string(), Instant::now());
     }
 
     /// Loop `name` ended on purpose; stop expecting beats from it.
-    pub fn retire(&self, name: &str) {
+    pub(crate) fn retire(&self, name: &str) {
         self.beats.lock().unwrap().remove(name);
     }
 
@@ -73,7 +73,7 @@ impl Heartbeats {
 }
 
 /// The watchdog period systemd asked for (`WATCHDOG_USEC`), if any.
-pub fn watchdog_period() -> Option<Duration> {
+pub(crate) fn watchdog_period() -> Option<Duration> {
     sd_notify::watchdog_enabled()
 }
 

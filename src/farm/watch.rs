@@ -23,7 +23,7 @@ pub enum FileKind {
 }
 
 /// The kind of file `path` names, or `None` for files the farm does not use.
-pub fn kind_of(path: &Path) -> Option<FileKind> {
+pub(crate) fn kind_of(path: &Path) -> Option<FileKind> {
     let ext = path.extension()?.to_str()?.to_ascii_lowercase();
     match ext.as_str() {
         "png" | "jpg" | "jpeg" | "webp" | "tif" | "tiff" | "bmp" => Some(FileKind::Image),
@@ -35,7 +35,7 @@ pub fn kind_of(path: &Path) -> Option<FileKind> {
 
 /// Names still being written or private to an editor: dotfiles, `~*`, `*.part`, `*.tmp`,
 /// `*.crdownload`, `*.swp`.
-pub fn is_ignored(name: &str) -> bool {
+pub(crate) fn is_ignored(name: &str) -> bool {
     let lower = name.to_ascii_lowercase();
     name.starts_with('.')
         || name.starts_with('~')
@@ -65,7 +65,7 @@ enum FileState {
 
 /// What one rescan found.
 #[derive(Debug, Default)]
-pub struct ScanResult {
+pub(crate) struct ScanResult {
     /// Complete jobs to claim.
     pub ready: Vec<Dropped>,
     /// Drops that cannot become jobs (unpaired after the timeout, ambiguous, links, too large):
@@ -79,7 +79,7 @@ pub struct ScanResult {
 
 /// Remembers what the inbox looked like, to tell complete files from ones still being written.
 #[derive(Debug)]
-pub struct Scanner {
+pub(crate) struct Scanner {
     /// Settle time.
     pub settle: Duration,
     /// Pair timeout; also how long a still but incomplete file waits before it is taken as it is.
@@ -380,7 +380,7 @@ fn of_all(files: &[(PathBuf, FileKind)]) -> Vec<PathBuf> {
 /// filesystem gives no events (then the poll interval alone drives rescans). Only changes count:
 /// opening and reading (the daemon's own rescans among them) are not asked for, so a rescan never
 /// triggers the next one.
-pub fn watch_inbox(
+pub(crate) fn watch_inbox(
     inbox: &Path,
     poll: bool,
     wake: Arc<tokio::sync::Notify>,

@@ -38,7 +38,7 @@ fn off_back(p: [f64; 3], c0: [f64; 3], c1: [f64; 3]) -> f64 {
 }
 
 /// Loop centroids (bottom, top).
-pub fn loop_centroids(mesh: &TriMesh, bottom: &[u32], top: &[u32]) -> ([f64; 3], [f64; 3]) {
+pub(crate) fn loop_centroids(mesh: &TriMesh, bottom: &[u32], top: &[u32]) -> ([f64; 3], [f64; 3]) {
     (super::orient::centroid(mesh, bottom), super::orient::centroid(mesh, top))
 }
 

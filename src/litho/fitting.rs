@@ -52,11 +52,11 @@ pub enum Socket {
 
 /// Bore of an E27 fitting, mm: the clearance hole a shade ring clamps on an E27 holder's ~40 mm
 /// thread (the public OpenSCAD shade designs use 42).
-pub const E27_BORE_MM: f64 = 42.0;
+pub(crate) const E27_BORE_MM: f64 = 42.0;
 /// Bore of an E14 fitting, mm (shade-ring thread of E14 holders, as the same designs use).
-pub const E14_BORE_MM: f64 = 28.0;
+pub(crate) const E14_BORE_MM: f64 = 28.0;
 /// Bore of a GU10 fitting, mm: over the lamp's cap, trapped by its 50 mm face.
-pub const GU10_BORE_MM: f64 = 25.0;
+pub(crate) const GU10_BORE_MM: f64 = 25.0;
 
 impl Socket {
     /// The bore diameter in mm.
@@ -121,9 +121,9 @@ pub const DEFAULT_SPOKES: u32 = 3;
 /// Default spoke width, mm.
 pub const DEFAULT_SPOKE_WIDTH_MM: f64 = 6.0;
 /// Default radial width of the ring around the bore, mm.
-pub const DEFAULT_HUB_WIDTH_MM: f64 = 5.0;
+pub(crate) const DEFAULT_HUB_WIDTH_MM: f64 = 5.0;
 /// Default thickness of the spider (ring and spokes) along the axis, mm.
-pub const DEFAULT_THICKNESS_MM: f64 = 3.0;
+pub(crate) const DEFAULT_THICKNESS_MM: f64 = 3.0;
 
 /// Everything that shapes a fitting.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -190,7 +190,7 @@ pub struct FittingReport {
 }
 
 /// The rim's height may vary by this much, mm: the spider's faces are flat.
-pub const FLAT_RIM_MM: f64 = 0.5;
+pub(crate) const FLAT_RIM_MM: f64 = 0.5;
 /// The spider's face keeps at least this much of the rim's wall across, mm.
 const MIN_RING_MM: f64 = 0.8;
 /// Spokes shorter than this (hub to rim), mm, leave no window worth the name.
@@ -516,7 +516,12 @@ fn positive_mm(what: &str, v: f64) -> Result<(), SettingError> {
 }
 
 /// Add a brim to `solid` on its open rim `rim` (as for [`attach`]). Returns the vertices added.
-pub fn attach_brim(solid: &mut TriMesh, rim: &[u32], n: u32, spec: &BrimSpec) -> Result<usize, LithoError> {
+pub(crate) fn attach_brim(
+    solid: &mut TriMesh,
+    rim: &[u32],
+    n: u32,
+    spec: &BrimSpec,
+) -> Result<usize, LithoError> {
     let bad = |m: String| LithoError::InvalidParams(format!("brim on the {} rim: {m}", spec.rim));
     spec.validate().map_err(|e| bad(e.0))?;
     let frame = RimFrame::new(solid, rim, n, spec.rim).map_err(|e| bad(e.to_string()))?;

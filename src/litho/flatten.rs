@@ -79,7 +79,7 @@ fn chord(mesh: &TriMesh, chain: &[u32], axes: [usize; 2]) -> f64 {
 }
 
 /// Eq. 3.2 (S_a, S_b: top and bottom lengths in x–z) and Eq. 3.4 (S_l, S_r: seam lengths in y–z).
-pub fn boundary_lengths(cut: &Cut) -> [f64; 4] {
+pub(crate) fn boundary_lengths(cut: &Cut) -> [f64; 4] {
     let m = &cut.mesh;
     [
         chord(m, &cut.top, [0, 2]),
@@ -121,7 +121,7 @@ pub fn distortion(mesh: &TriMesh, uv: &[[f64; 2]]) -> Distortion {
 }
 
 /// σ1/σ2 of each triangle's surface → flat map (1 = shape kept), `NaN` for a degenerate triangle.
-pub fn sigma_ratios(mesh: &TriMesh, uv: &[[f64; 2]]) -> Vec<f64> {
+pub(crate) fn sigma_ratios(mesh: &TriMesh, uv: &[[f64; 2]]) -> Vec<f64> {
     (0..mesh.face_count())
         .map(|f| match face_stretch(mesh, uv, f) {
             Some([_, a, b]) if b > 0.0 => a / b,

@@ -19,7 +19,7 @@ pub struct GridSize {
 
 impl GridSize {
     /// The grid closest to `spacing` mm over a `size` = (L, D) rectangle.
-    pub fn for_spacing(size: [f64; 2], spacing: f64) -> Self {
+    pub(crate) fn for_spacing(size: [f64; 2], spacing: f64) -> Self {
         let cols = ((size[0] / spacing).round() as usize).max(3);
         let cells_up = ((size[1] / spacing).round() as usize).max(1);
         Self { cols, rows: cells_up + 1, cell_mm: [size[0] / cols as f64, size[1] / cells_up as f64] }

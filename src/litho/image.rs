@@ -88,7 +88,7 @@ pub fn load_gray(path: &Path, max_pixels: u64) -> Result<GrayImage, ImageError> 
 
 /// Check that `path` is an image within `max_pixels` from its content and header alone, decoding
 /// no pixel: the farm's upload refuses what `load_gray` would, before the job is queued.
-pub fn check_header(path: &Path, max_pixels: u64) -> Result<(u32, u32), ImageError> {
+pub(crate) fn check_header(path: &Path, max_pixels: u64) -> Result<(u32, u32), ImageError> {
     open_checked(path, max_pixels).map(|(_, size)| size)
 }
 

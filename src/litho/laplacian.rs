@@ -214,11 +214,6 @@ impl Pattern {
         .map_err(|e| LithoError::Solve(format!("sparse Cholesky analysis failed on {n} unknowns: {e:?}")))?;
         Ok(Self { symbolic, col_ptr, row_idx, source })
     }
-
-    /// Stored entries of the factor L.
-    pub fn factor_entries(&self) -> usize {
-        self.symbolic.len_val()
-    }
 }
 
 /// A factored Dirichlet problem on a weighted graph Laplacian.
@@ -278,7 +273,7 @@ impl<'a> System<'a> {
 
     /// Solve with full right-hand sides: constrained rows hold their values, free rows the source plus
     /// the couplings to constrained neighbours. Returns every vertex's value per column.
-    pub fn solve_rhs(&self, rhs: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
+    pub(crate) fn solve_rhs(&self, rhs: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
         let n = self.constrained.len();
         let nc = rhs.len();
         let mut mat = Mat::<f64>::zeros(n, nc);
@@ -307,7 +302,7 @@ impl<'a> System<'a> {
     /// Solve L u = source for several columns at once. `values[c][i]` gives the Dirichlet value of
     /// constrained vertex i in column c (ignored elsewhere); `source[c]`, if given, is the right-hand side
     /// (divergence) per vertex. Returns every vertex's value per column.
-    pub fn solve(&self, values: &[Vec<f64>], source: Option<&[Vec<f64>]>) -> Vec<Vec<f64>> {
+    pub(crate) fn solve(&self, values: &[Vec<f64>], source: Option<&[Vec<f64>]>) -> Vec<Vec<f64>> {
         let rhs = dirichlet_rhs(self.weights, &self.constrained, values, source);
         self.solve_rhs(rhs)
     }
@@ -316,7 +311,7 @@ impl<'a> System<'a> {
 /// Right-hand sides for [`System::solve_rhs`] from Dirichlet values and sources, coupling through
 /// `weights` (which may belong to a mesh with extra vertices, e.g. the cut band's seam copies: only the
 /// first `constrained.len()` rows are formed).
-pub fn dirichlet_rhs(
+pub(crate) fn dirichlet_rhs(
     weights: &Weights,
     constrained: &[bool],
     values: &[Vec<f64>],

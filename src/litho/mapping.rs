@@ -109,7 +109,7 @@ impl Cover {
     }
 
     /// Eq. 3.6, or its contain counterpart, for an image over a rectangle of `size_mm` = (L, D).
-    pub fn fit_as(fit: Fit, width: u32, height: u32, size_mm: [f64; 2]) -> Self {
+    pub(crate) fn fit_as(fit: Fit, width: u32, height: u32, size_mm: [f64; 2]) -> Self {
         let (a, b) = (width as f64 / size_mm[0], height as f64 / size_mm[1]);
         let alpha = match fit {
             Fit::Cover => a.min(b),
@@ -155,7 +155,7 @@ pub fn sample_bilinear(image: &GrayImage, at: [f64; 2]) -> f64 {
 ///
 /// The table is bilinear between its knots, which is exact for an image constant on each pixel, so a
 /// box with fractional corners gets its exact area average.
-pub struct AreaMean {
+pub(crate) struct AreaMean {
     width: usize,
     height: usize,
     /// (width + 1) × (height + 1) prefix sums, row-major.
@@ -194,7 +194,7 @@ impl AreaMean {
 
     /// Mean grey over the box centred at `at` (pixel coordinates) with sides `size` pixels, the part
     /// outside the image moved inside (a box is never averaged with nothing).
-    pub fn box_mean(&self, at: [f64; 2], size: [f64; 2]) -> f64 {
+    pub(crate) fn box_mean(&self, at: [f64; 2], size: [f64; 2]) -> f64 {
         let (w, h) = (self.width as f64, self.height as f64);
         let sx = size[0].clamp(1e-9, w);
         let sy = size[1].clamp(1e-9, h);
@@ -209,7 +209,7 @@ impl AreaMean {
 
 /// Grey → thickness with the image's grey range (`gmin`, `gmax`).
 #[derive(Clone, Copy, Debug)]
-pub struct ThicknessCurve {
+pub(crate) struct ThicknessCurve {
     tmin: f64,
     tmax: f64,
     gmin: f64,
@@ -273,16 +273,6 @@ pub fn grey_range(image: &GrayImage) -> Result<(f64, f64), LithoError> {
         hi = hi.max(p as f64);
     }
     Ok((lo, hi))
-}
-
-/// Eq. 3.6–3.8 for every flat point: bilinear grey at its pixel, then thickness.
-pub fn thickness_map(
-    flat: &[[f64; 2]],
-    image: &GrayImage,
-    cover: &Cover,
-    curve: &ThicknessCurve,
-) -> Vec<f64> {
-    flat.iter().map(|&f| curve.thickness(sample_bilinear(image, cover.pixel(f)))).collect()
 }
 
 #[cfg(test)]

@@ -26,7 +26,7 @@ impl AxisTurn {
     }
 
     /// Undo the turn.
-    pub fn invert(self, p: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn invert(self, p: [f64; 3]) -> [f64; 3] {
         match self {
             AxisTurn::None => p,
             AxisTurn::ZToY => [p[0], -p[2], p[1]],
@@ -88,7 +88,7 @@ fn loop_normal(mesh: &TriMesh, lp: &[u32]) -> [f64; 3] {
 }
 
 /// Point on the axis line (through the two loop centroids) at height `y`.
-pub fn axis_point(c0: [f64; 3], c1: [f64; 3], y: f64) -> [f64; 3] {
+pub(crate) fn axis_point(c0: [f64; 3], c1: [f64; 3], y: f64) -> [f64; 3] {
     let dy = c1[1] - c0[1];
     let t = if dy.abs() > 1e-12 { (y - c0[1]) / dy } else { 0.5 };
     [c0[0] + t * (c1[0] - c0[0]), y, c0[2] + t * (c1[2] - c0[2])]

@@ -7,7 +7,7 @@ use crate::mesh::vector::{cross, dot, norm, sub};
 use crate::mesh::TriMesh;
 
 /// Area-weighted unit vertex normals.
-pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
+pub(crate) fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
     let mut n = vec![[0.0; 3]; mesh.positions.len()];
     for (f, t) in mesh.triangles.iter().enumerate() {
         let [a, b, c] = mesh.corners(f);
@@ -54,7 +54,11 @@ const FOLD_AREA_RATIO: f64 = 0.05;
 /// values of Eq. 3.10, a smooth field that cannot fold. Its unit direction ê (Eq. 3.11) is stretched
 /// by 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
 /// The Laplacian is only built and factored when some face folds: a smooth shade never needs it.
-pub fn outer_wall(surface: &TriMesh, thickness: &[f64], rims: &[&[u32]]) -> Result<OuterWall, LithoError> {
+pub(crate) fn outer_wall(
+    surface: &TriMesh,
+    thickness: &[f64],
+    rims: &[&[u32]],
+) -> Result<OuterWall, LithoError> {
     let n = surface.positions.len();
     let normals = vertex_normals(surface);
     let offset = |dirs: &[[f64; 3]]| -> Vec<[f64; 3]> {
@@ -157,9 +161,9 @@ pub struct WallError {
 }
 
 /// The wall error bound: 2 % of the mapped thickness.
-pub const WALL_ERROR_BOUND: f64 = 0.02;
+pub(crate) const WALL_ERROR_BOUND: f64 = 0.02;
 /// Rim margin of the wall measurement, mm.
-pub const RIM_MARGIN_MM: f64 = 1.0;
+pub(crate) const RIM_MARGIN_MM: f64 = 1.0;
 
 /// Measure the wall of a grid band: from each inner vertex along its normal to the first outer face
 /// in the grid cells around it (enough cells to reach as far as its offset leans).

@@ -87,7 +87,7 @@ fn crossing_interval(p: [f64; 3], d: [f64; 3]) -> (f64, f64) {
 
 /// Whether triangles `t` and `u` overlap. Contact within a relative tolerance (touching at a vertex or
 /// edge) does not count; coplanar triangles are tested in 2-D.
-pub fn triangles_intersect(t: &[P; 3], u: &[P; 3]) -> bool {
+pub(crate) fn triangles_intersect(t: &[P; 3], u: &[P; 3]) -> bool {
     let scale = t.iter().chain(u).flat_map(|p| p.iter()).fold(0.0f64, |m, c| m.max(c.abs())).max(1e-300);
     let tol = 1e-10 * scale;
     let (Some(du), Some(dt)) = (plane_distances(t, u, tol), plane_distances(u, t, tol)) else {
@@ -251,8 +251,9 @@ fn self_intersections_brute(mesh: &TriMesh, boxes: &[(P, P)], limit: usize) -> V
     out
 }
 
+#[cfg(test)]
 /// Whether any two faces not sharing a vertex intersect.
-pub fn has_self_intersection(mesh: &TriMesh) -> bool {
+pub(crate) fn has_self_intersection(mesh: &TriMesh) -> bool {
     !self_intersections(mesh, 1).is_empty()
 }
 

@@ -4,9 +4,9 @@ pub mod intersect;
 pub mod io;
 pub mod refine;
 pub mod shapes;
-pub mod simplify;
+pub(crate) mod simplify;
 pub mod topology;
-pub mod vector;
+pub(crate) mod vector;
 
 /// An indexed triangle mesh in millimetres, f64 positions, counter-clockwise faces.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -40,7 +40,7 @@ impl TriMesh {
     }
 
     /// The axis-aligned bounding box (min corner, max corner) of face `f`.
-    pub fn face_bounds(&self, f: usize) -> ([f64; 3], [f64; 3]) {
+    pub(crate) fn face_bounds(&self, f: usize) -> ([f64; 3], [f64; 3]) {
         let c = self.corners(f);
         let lo = [0, 1, 2].map(|k| c[0][k].min(c[1][k]).min(c[2][k]));
         let hi = [0, 1, 2].map(|k| c[0][k].max(c[1][k]).max(c[2][k]));

@@ -274,7 +274,7 @@ fn zip_rungs(pos: &[[f64; 3]], p: &[u32], q: &[u32], out: &mut Vec<[u32; 3]>) {
 
 /// A lower bound on the triangles needed: every final triangle has edges ≤ `spacing`, hence area
 /// ≤ √3/4 · spacing², and no triangle disappears.
-pub fn min_triangles_for_spacing(mesh: &TriMesh, spacing_mm: f64) -> u64 {
+pub(crate) fn min_triangles_for_spacing(mesh: &TriMesh, spacing_mm: f64) -> u64 {
     let cap = 3f64.sqrt() / 4.0 * spacing_mm * spacing_mm;
     (0..mesh.face_count())
         .map(|f| {

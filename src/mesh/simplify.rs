@@ -11,11 +11,9 @@ use rayon::prelude::*;
 
 /// The simplified copy.
 #[derive(Clone, Debug)]
-pub struct Simplified {
+pub(crate) struct Simplified {
     /// The copy: an oriented band with two boundary loops.
     pub mesh: TriMesh,
-    /// Cluster cell size used, mm.
-    pub cell_mm: f64,
     /// The copy's two boundary loops, as [`topology::check_lampshade`] found them.
     pub loops: [Vec<u32>; 2],
 }
@@ -110,7 +108,7 @@ fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<(TriMesh
 
 /// A copy of the band `mesh` (rims `rims`) with about `target_faces` faces, or `None` when it has
 /// no more than that already or no clustering down to a quarter of the first cell gave a clean band.
-pub fn simplify_band(mesh: &TriMesh, rims: [&[u32]; 2], target_faces: usize) -> Option<Simplified> {
+pub(crate) fn simplify_band(mesh: &TriMesh, rims: [&[u32]; 2], target_faces: usize) -> Option<Simplified> {
     if mesh.face_count() <= target_faces || target_faces < 8 {
         return None;
     }
@@ -127,7 +125,7 @@ pub fn simplify_band(mesh: &TriMesh, rims: [&[u32]; 2], target_faces: usize) -> 
     let first = (2.0 * area / target_faces as f64).sqrt();
     [1.0, 0.5, 0.25].iter().find_map(|&f| {
         let cell = first * f;
-        cluster_once(mesh, rims, cell).map(|(mesh, loops)| Simplified { mesh, cell_mm: cell, loops })
+        cluster_once(mesh, rims, cell).map(|(mesh, loops)| Simplified { mesh, loops })
     })
 }
 

@@ -115,7 +115,7 @@ pub fn edge_report(mesh: &TriMesh) -> EdgeReport {
 }
 
 /// Number of distinct undirected edges.
-pub fn edge_count(mesh: &TriMesh) -> usize {
+pub(crate) fn edge_count(mesh: &TriMesh) -> usize {
     let h = sorted_half_edges(mesh);
     let mut n = 0;
     for (i, e) in h.iter().enumerate() {
@@ -141,7 +141,7 @@ fn used_vertices(mesh: &TriMesh) -> i64 {
 
 /// Euler characteristic from an [`EdgeReport`] of the same mesh, without another pass over the edges
 /// (exact when no edge is non-manifold: then E = (3F + boundary edges) / 2).
-pub fn euler_with_report(mesh: &TriMesh, report: &EdgeReport) -> i64 {
+pub(crate) fn euler_with_report(mesh: &TriMesh, report: &EdgeReport) -> i64 {
     if !report.nonmanifold_edges.is_empty() {
         return euler_characteristic(mesh);
     }
@@ -197,7 +197,7 @@ pub fn face_components(mesh: &TriMesh) -> usize {
 
 /// Boundary loops in order, each following the faces' orientation (a face's boundary edge a→b is
 /// followed by the boundary edge leaving b). Errors on a vertex where two boundary loops touch.
-pub fn boundary_loops(mesh: &TriMesh) -> Result<Vec<Vec<u32>>, TopologyError> {
+pub(crate) fn boundary_loops(mesh: &TriMesh) -> Result<Vec<Vec<u32>>, TopologyError> {
     let report = edge_report(mesh);
     loops_from_edges(&report.boundary_edges)
 }

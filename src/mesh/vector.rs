@@ -4,7 +4,7 @@
 //! operations geometry needs on them.
 
 /// A point or direction in mm.
-pub type Vec3 = [f64; 3];
+pub(crate) type Vec3 = [f64; 3];
 
 /// a − b.
 #[inline]
@@ -12,12 +12,14 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+#[cfg(test)]
 /// a + b.
 #[inline]
-pub fn add(a: Vec3, b: Vec3) -> Vec3 {
+pub(crate) fn add(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
+#[cfg(test)]
 /// s · a.
 #[inline]
 pub fn scale(a: Vec3, s: f64) -> Vec3 {
@@ -38,7 +40,7 @@ pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
 
 /// |a|.
 #[inline]
-pub fn norm(a: Vec3) -> f64 {
+pub(crate) fn norm(a: Vec3) -> f64 {
     dot(a, a).sqrt()
 }
 

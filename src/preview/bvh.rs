@@ -6,9 +6,10 @@ use rayon::prelude::*;
 /// Leaves hold at most this many triangles.
 const LEAF_SIZE: usize = 4;
 
+#[cfg(test)]
 /// Which faces a ray query accepts, by how the ray crosses them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Crossing {
+pub(crate) enum Crossing {
     /// Any face.
     Any,
     /// Faces whose normal points against the ray (the ray enters the solid).
@@ -19,7 +20,7 @@ pub enum Crossing {
 
 /// Where a ray met a face.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Hit {
+pub(crate) struct Hit {
     /// Distance along the (unit) ray direction.
     pub t: f64,
     /// Face index in the mesh the hierarchy was built on.
@@ -39,7 +40,7 @@ struct Node {
 }
 
 /// A binned-SAH BVH; triangles are copied in leaf order so a query touches contiguous memory.
-pub struct TriangleBvh {
+pub(crate) struct TriangleBvh {
     nodes: Vec<Node>,
     /// Face index of each triangle in leaf order.
     order: Vec<u32>,
@@ -71,9 +72,10 @@ impl TriangleBvh {
         Self { nodes, order, tris }
     }
 
+    #[cfg(test)]
     /// Nearest face crossed by the ray `origin + t·dir` (dir of unit length) with `t_min < t ≤ t_max`
     /// whose crossing matches `want`.
-    pub fn closest_hit(
+    pub(crate) fn closest_hit(
         &self,
         origin: [f64; 3],
         dir: [f64; 3],
@@ -100,7 +102,7 @@ impl TriangleBvh {
 
     /// In one pass: the nearest face entered, and the nearest face left (exiting) beyond
     /// `exit_after`, both within `(t_min, t_max]`.
-    pub fn entry_and_exit(
+    pub(crate) fn entry_and_exit(
         &self,
         origin: [f64; 3],
         dir: [f64; 3],

@@ -35,12 +35,12 @@ fn lookup(table: &[[f32; 3]], t: f32) -> [u8; 3] {
 }
 
 /// Sequential colour for `t` in 0..1 (dark purple → yellow).
-pub fn sequential(t: f32) -> [u8; 3] {
+pub(crate) fn sequential(t: f32) -> [u8; 3] {
     lookup(&VIRIDIS, t)
 }
 
 /// Diverging colour for `t` in −1..1 (blue → white at 0 → red).
-pub fn diverging(t: f32) -> [u8; 3] {
+pub(crate) fn diverging(t: f32) -> [u8; 3] {
     lookup(&DIVERGING, (t + 1.0) / 2.0)
 }
 

@@ -62,8 +62,9 @@ impl CoverFit {
         [x * self.alpha + self.image_size[0] / 2.0, self.image_size[1] / 2.0 - y * self.alpha]
     }
 
+    #[cfg(test)]
     /// The part of the image the rectangle shows: (x0, y0, width, height) in continuous pixels.
-    pub fn crop(&self) -> [f64; 4] {
+    pub(crate) fn crop(&self) -> [f64; 4] {
         let (cw, ch) = (self.rect.size[0] * self.alpha, self.rect.size[1] * self.alpha);
         [(self.image_size[0] - cw) / 2.0, (self.image_size[1] - ch) / 2.0, cw, ch]
     }
@@ -83,7 +84,7 @@ pub fn sample_bilinear(img: &GrayImage, p: [f64; 2]) -> f32 {
 
 /// The region `[x0, y0, w, h]` (continuous pixels) of `img` averaged down (box filter over exact
 /// pixel overlaps) or spread up to `out_w × out_h`.
-pub fn resample_area(img: &GrayImage, region: [f64; 4], out_w: usize, out_h: usize) -> Vec<f32> {
+pub(crate) fn resample_area(img: &GrayImage, region: [f64; 4], out_w: usize, out_h: usize) -> Vec<f32> {
     let weights = |start: f64, len: f64, n_out: usize, n_src: u32| -> Vec<Vec<(u32, f32)>> {
         (0..n_out)
             .map(|i| {
@@ -127,7 +128,7 @@ pub fn resample_area(img: &GrayImage, region: [f64; 4], out_w: usize, out_h: usi
 
 /// A pixel grid laid over the flat rectangle, `mm_per_px` per pixel, y up on the wall = up in the grid.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct FlatGrid {
+pub(crate) struct FlatGrid {
     /// Columns.
     pub width: usize,
     /// Rows.
@@ -156,7 +157,7 @@ impl FlatGrid {
     }
 
     /// Which inner face covers each grid pixel, and where.
-    pub fn rasterize(&self, inner: &TriMesh, flat: &[[f64; 2]]) -> super::raster::VisBuffer {
+    pub(crate) fn rasterize(&self, inner: &TriMesh, flat: &[[f64; 2]]) -> super::raster::VisBuffer {
         let verts: Vec<ScreenVertex> = flat
             .iter()
             .map(|&p| {
@@ -170,7 +171,7 @@ impl FlatGrid {
 
 /// Measured wall thickness (mm) at each grid pixel's point on the inner surface, along the surface
 /// normal there (interpolated vertex normals); `NaN` off the flat map or where not measured.
-pub fn measured_thickness(
+pub(crate) fn measured_thickness(
     grid: &FlatGrid,
     inner: &TriMesh,
     flat: &[[f64; 2]],
@@ -207,7 +208,7 @@ pub fn measured_thickness(
 
 /// Per inner face: its flat area over its 3-D area, divided by the same ratio for the whole surface
 /// (1 = no distortion; Fig. 4 of the paper).
-pub fn area_ratios(inner: &TriMesh, flat: &[[f64; 2]]) -> Vec<f64> {
+pub(crate) fn area_ratios(inner: &TriMesh, flat: &[[f64; 2]]) -> Vec<f64> {
     let (mut a3, mut a2) = (Vec::with_capacity(inner.face_count()), Vec::with_capacity(inner.face_count()));
     for (f, t) in inner.triangles.iter().enumerate() {
         let [a, b, c] = inner.corners(f);
@@ -221,7 +222,12 @@ pub fn area_ratios(inner: &TriMesh, flat: &[[f64; 2]]) -> Vec<f64> {
 }
 
 /// Grid image of a per-face value over the flat map (`NaN` off the map).
-pub fn per_face_grid(grid: &FlatGrid, inner: &TriMesh, flat: &[[f64; 2]], per_face: &[f64]) -> Vec<f32> {
+pub(crate) fn per_face_grid(
+    grid: &FlatGrid,
+    inner: &TriMesh,
+    flat: &[[f64; 2]],
+    per_face: &[f64],
+) -> Vec<f32> {
     let vb = grid.rasterize(inner, flat);
     vb.face.iter().map(|&f| if f == NO_FACE { f32::NAN } else { per_face[f as usize] as f32 }).collect()
 }

@@ -4,7 +4,7 @@ use font8x8::legacy::{BASIC_LEGACY, LATIN_LEGACY};
 use image::{Rgb, RgbImage};
 
 /// Glyph cell size at scale 1 (the font is 8 × 8; characters advance by 8).
-pub const CELL: u32 = 8;
+pub(crate) const CELL: u32 = 8;
 
 /// The 8 rows of a character's glyph (bit 0 = leftmost pixel); `?` for characters the font lacks.
 fn glyph(c: char) -> [u8; 8] {
@@ -17,12 +17,12 @@ fn glyph(c: char) -> [u8; 8] {
 }
 
 /// Width in pixels of `text` drawn at `scale`.
-pub fn text_width(text: &str, scale: u32) -> u32 {
+pub(crate) fn text_width(text: &str, scale: u32) -> u32 {
     text.chars().count() as u32 * CELL * scale
 }
 
 /// Draw `text` with its top-left corner at (x, y), clipped to the image.
-pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, colour: [u8; 3]) {
+pub(crate) fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, colour: [u8; 3]) {
     let s = scale.max(1) as i64;
     for (k, c) in text.chars().enumerate() {
         let g = glyph(c);

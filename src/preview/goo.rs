@@ -24,12 +24,12 @@ pub struct GooPreviews {
 
 impl GooPreviews {
     /// The small image as RGB565 values, one per pixel (for a header that writes u16 big-endian).
-    pub fn small_words(&self) -> Vec<u16> {
+    pub(crate) fn small_words(&self) -> Vec<u16> {
         words(&self.small)
     }
 
     /// The big image as RGB565 values, one per pixel.
-    pub fn big_words(&self) -> Vec<u16> {
+    pub(crate) fn big_words(&self) -> Vec<u16> {
         words(&self.big)
     }
 }
@@ -39,19 +39,19 @@ fn words(bytes: &[u8]) -> Vec<u16> {
 }
 
 /// One pixel as RGB565: red in the top 5 bits, green the middle 6, blue the low 5.
-pub fn rgb565(rgb: [u8; 3]) -> u16 {
+pub(crate) fn rgb565(rgb: [u8; 3]) -> u16 {
     let [r, g, b] = rgb;
     (u16::from(r >> 3) << 11) | (u16::from(g >> 2) << 5) | u16::from(b >> 3)
 }
 
 /// Pack an RGB image as big-endian RGB565, rows top first.
-pub fn encode_rgb565(img: &RgbImage) -> Vec<u8> {
+pub(crate) fn encode_rgb565(img: &RgbImage) -> Vec<u8> {
     img.pixels().flat_map(|p| rgb565(p.0).to_be_bytes()).collect()
 }
 
 /// The `.goo` previews of `mesh` lit from inside, given the light at each vertex (as in
 /// [`super::Preview::vertex_light`]).
-pub fn goo_previews_with_light(mesh: &TriMesh, vertex_light: &[f32]) -> GooPreviews {
+pub(crate) fn goo_previews_with_light(mesh: &TriMesh, vertex_light: &[f32]) -> GooPreviews {
     let (small, big) = goo_preview_images(mesh, vertex_light);
     GooPreviews { small: encode_rgb565(&small), big: encode_rgb565(&big) }
 }

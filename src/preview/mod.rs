@@ -7,12 +7,12 @@
 //! ([`sheet`]); the same front render fills the `.goo` preview images ([`goo`]).
 
 pub mod bvh;
-pub mod colormap;
+pub(crate) mod colormap;
 pub mod fidelity;
 pub mod flatmap;
-pub mod font;
+pub(crate) mod font;
 pub mod goo;
-pub mod raster;
+pub(crate) mod raster;
 pub mod render;
 pub mod sheet;
 pub mod thickness;
@@ -48,7 +48,10 @@ pub fn preview_lithophane(
 
 /// `m` (the lithophane's solid or inner surface) turned into the paper's frame, as the previews see
 /// it: render or fill `.goo` previews from this mesh.
-pub fn in_paper_frame(lith: &crate::litho::Lithophane, m: &crate::mesh::TriMesh) -> crate::mesh::TriMesh {
+pub(crate) fn in_paper_frame(
+    lith: &crate::litho::Lithophane,
+    m: &crate::mesh::TriMesh,
+) -> crate::mesh::TriMesh {
     crate::mesh::TriMesh::new(m.positions.iter().map(|&p| lith.turn.apply(p)).collect(), m.triangles.clone())
 }
 
@@ -82,7 +85,7 @@ impl Optics {
     }
 
     /// Light relative to the thinnest wall's: T^d / T^tmin (1 at tmin; what the renders show).
-    pub fn relative_light(&self, d: f64) -> f64 {
+    pub(crate) fn relative_light(&self, d: f64) -> f64 {
         self.transmission_per_mm.powf(d - self.tmin)
     }
 

@@ -8,21 +8,15 @@ use rayon::prelude::*;
 const BAND_ROWS: usize = 16;
 
 /// Marks a pixel no face covers.
-pub const NO_FACE: u32 = u32::MAX;
+pub(crate) const NO_FACE: u32 = u32::MAX;
 
 /// A vertex on screen: pixel x (right), pixel y (down), depth (smaller is nearer) and 1/w for
 /// perspective-correct interpolation (1 for orthographic or 2-D drawing).
-pub type ScreenVertex = [f32; 4];
+pub(crate) type ScreenVertex = [f32; 4];
 
 /// Per pixel: the nearest face and where on it.
 #[derive(Clone, Debug)]
-pub struct VisBuffer {
-    /// Width in pixels.
-    pub width: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Depth of the nearest face, `INFINITY` where empty.
-    pub depth: Vec<f32>,
+pub(crate) struct VisBuffer {
     /// Nearest face, [`NO_FACE`] where empty.
     pub face: Vec<u32>,
     /// Perspective-correct barycentric weights of the face's second and third corner.
@@ -31,7 +25,7 @@ pub struct VisBuffer {
 
 impl VisBuffer {
     /// Barycentric weights of all three corners at pixel `i`.
-    pub fn weights(&self, i: usize) -> [f32; 3] {
+    pub(crate) fn weights(&self, i: usize) -> [f32; 3] {
         let [b1, b2] = self.bary[i];
         [1.0 - b1 - b2, b1, b2]
     }
@@ -40,7 +34,7 @@ impl VisBuffer {
 /// Draw `tris` (indices into `verts`) into a `width × height` buffer. Pixel centres sit at
 /// (x + 0.5, y + 0.5). With `cull_back`, faces wound clockwise on screen are skipped. Triangles with a
 /// non-finite vertex or one behind the camera (1/w ≤ 0) are skipped.
-pub fn rasterize(
+pub(crate) fn rasterize(
     width: usize,
     height: usize,
     verts: &[ScreenVertex],
@@ -113,7 +107,7 @@ pub fn rasterize(
                 draw_triangle(width, row0, rows, verts, t, f, depth, face, bary);
             }
         });
-    VisBuffer { width, height, depth, face, bary }
+    VisBuffer { face, bary }
 }
 
 /// Draw one triangle into the rows `row0..row0 + rows` of the buffer (slices hold just those rows).

@@ -19,7 +19,7 @@ pub enum View {
 /// Colour of the dark room behind the lamp.
 pub const BACKGROUND: [u8; 3] = [16, 16, 22];
 /// Colour of a point whose wall could not be measured.
-pub const UNMEASURED: [u8; 3] = [230, 0, 200];
+pub(crate) const UNMEASURED: [u8; 3] = [230, 0, 200];
 /// Warm white of the lamp's bulb, multiplied by the light let through.
 const LAMP: [f32; 3] = [255.0, 222.0, 178.0];
 /// The camera looks slightly down onto the shade so its top rim reads as a ring.

@@ -48,7 +48,7 @@ impl WallProbe {
 
 /// Unit vertex normals, angle-weighted from the faces, shared by vertices at the same point (zero
 /// vector for an isolated vertex).
-pub fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
+pub(crate) fn vertex_normals(mesh: &TriMesh) -> Vec<[f64; 3]> {
     let mut n = vec![[0.0f64; 3]; mesh.vertex_count()];
     for (f, t) in mesh.triangles.iter().enumerate() {
         let c = mesh.corners(f);
@@ -111,11 +111,6 @@ pub struct ThicknessMap {
 }
 
 impl ThicknessMap {
-    /// Per-vertex thickness, `NaN` where not measured.
-    pub fn values_or_nan(&self) -> Vec<f64> {
-        self.per_vertex.iter().map(|r| r.unwrap_or(f64::NAN)).collect()
-    }
-
     /// Number of vertices not measured for each reason: (not on the mesh, no outer wall).
     pub fn unmeasured_counts(&self) -> (usize, usize) {
         let off = self.per_vertex.iter().filter(|r| **r == Err(Unmeasured::NotOnMesh)).count();

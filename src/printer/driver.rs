@@ -299,7 +299,7 @@ pub fn control_channel() -> (mpsc::UnboundedSender<Control>, ControlReceiver) {
 /// a lost link: each attempt announced (as [`DriverEvent::LinkLost`]), waits doubling from the first
 /// up to 2 s, given up after the spec's `reconnect_for`.
 #[derive(Debug)]
-pub struct Backoff {
+pub(crate) struct Backoff {
     since: tokio::time::Instant,
     wait: Duration,
     limit: Duration,
@@ -313,19 +313,19 @@ impl Backoff {
     }
 
     /// Count the next attempt; its number, from 1.
-    pub fn next_attempt(&mut self) -> u32 {
+    pub(crate) fn next_attempt(&mut self) -> u32 {
         self.attempt += 1;
         self.attempt
     }
 
     /// Count the next attempt and tell the farm why the link is down.
-    pub fn announce(&mut self, events: &EventSender, reason: &str) {
+    pub(crate) fn announce(&mut self, events: &EventSender, reason: &str) {
         let attempt = self.next_attempt();
         let _ = events.send(DriverEvent::LinkLost { attempt, reason: reason.to_string() });
     }
 
     /// True once the time for reconnecting has run out.
-    pub fn exhausted(&self) -> bool {
+    pub(crate) fn exhausted(&self) -> bool {
         self.since.elapsed() >= self.limit
     }
 
@@ -345,7 +345,7 @@ impl Backoff {
 }
 
 /// Refuse a job sliced for another display, naming both resolutions.
-pub fn check_resolution(printer: &str, info: &PrinterInfo, job: &JobFile) -> Result<(), DriverError> {
+pub(crate) fn check_resolution(printer: &str, info: &PrinterInfo, job: &JobFile) -> Result<(), DriverError> {
     match info.resolution {
         Some(r) if r != job.resolution => Err(DriverError::new(
             printer,
@@ -366,7 +366,7 @@ pub fn check_resolution(printer: &str, info: &PrinterInfo, job: &JobFile) -> Res
 
 /// Refuse a job sliced for another display than the one `spec` is configured with (for back ends
 /// whose printer cannot tell its own: ChiTu boards, G-code boards).
-pub fn check_configured_resolution(spec: &DriverSpec, job: &JobFile) -> Result<(), DriverError> {
+pub(crate) fn check_configured_resolution(spec: &DriverSpec, job: &JobFile) -> Result<(), DriverError> {
     let configured = PrinterInfo {
         model: spec.expected_model.clone().unwrap_or_else(|| "configured profile".into()),
         resolution: spec.expected_resolution,

@@ -29,7 +29,7 @@ pub enum FaultListError {
 
 /// One `name=value` of a fault list.
 #[derive(Clone, Copy, Debug)]
-pub struct Fault<'a> {
+pub(crate) struct Fault<'a> {
     /// The fault's name.
     pub name: &'a str,
     /// Its value, unparsed.
@@ -77,7 +77,7 @@ impl Fault<'_> {
 }
 
 /// The items of `list` (comma-separated, blanks ignored), each split at its `=`.
-pub fn fault_list(list: &str) -> impl Iterator<Item = Result<Fault<'_>, FaultListError>> {
+pub(crate) fn fault_list(list: &str) -> impl Iterator<Item = Result<Fault<'_>, FaultListError>> {
     list.split(',').map(str::trim).filter(|i| !i.is_empty()).map(|item| {
         let (name, value) = item.split_once('=').ok_or_else(|| FaultListError::NotNameValue(item.into()))?;
         Ok(Fault { name: name.trim(), value: value.trim() })

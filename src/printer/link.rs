@@ -4,7 +4,7 @@
 //! mode (TIOCEXCL + flock), so a port held by another process is refused at once.
 
 use std::io::{Read, Write};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -47,11 +47,9 @@ pub enum LinkEvent {
 
 /// An open serial link.
 pub struct SerialLink {
-    port_name: String,
     tx: Option<std::sync::mpsc::Sender<Vec<u8>>>,
     rx: mpsc::UnboundedReceiver<LinkEvent>,
     stop: Arc<AtomicBool>,
-    written: Arc<AtomicU64>,
     closed: bool,
     threads: Vec<std::thread::JoinHandle<()>>,
 }
@@ -93,7 +91,6 @@ pub fn open(port: &str, baud: u32) -> Result<SerialLink, OpenError> {
     let reader = p.try_clone_native().map_err(|e| classify_open_error(port, e))?;
     let mut writer = p;
     let stop = Arc::new(AtomicBool::new(false));
-    let written = Arc::new(AtomicU64::new(0));
     let (ev_tx, ev_rx) = mpsc::unbounded_channel();
     let (wr_tx, wr_rx) = std::sync::mpsc::channel::<Vec<u8>>();
 
@@ -104,7 +101,6 @@ pub fn open(port: &str, baud: u32) -> Result<SerialLink, OpenError> {
         .name(format!("serial-rx {name}"))
         .spawn(move || read_loop(reader, ev_tx_r, stop_r))
         .map_err(|e| OpenError::Other { port: port.to_string(), detail: e.to_string() })?;
-    let written_w = written.clone();
     let stop_w = stop.clone();
     let writer = std::thread::Builder::new()
         .name(format!("serial-tx {name}"))
@@ -114,19 +110,10 @@ pub fn open(port: &str, baud: u32) -> Result<SerialLink, OpenError> {
                     let _ = ev_tx.send(LinkEvent::Closed(format!("write failed: {e}")));
                     return;
                 }
-                written_w.fetch_add(buf.len() as u64, Ordering::Relaxed);
             }
         })
         .map_err(|e| OpenError::Other { port: port.to_string(), detail: e.to_string() })?;
-    Ok(SerialLink {
-        port_name: port.to_string(),
-        tx: Some(wr_tx),
-        rx: ev_rx,
-        stop,
-        written,
-        closed: false,
-        threads: vec![reader, writer],
-    })
+    Ok(SerialLink { tx: Some(wr_tx), rx: ev_rx, stop, closed: false, threads: vec![reader, writer] })
 }
 
 fn classify_open_error(port: &str, e: serialport::Error) -> OpenError {
@@ -181,11 +168,6 @@ fn read_loop(mut port: serialport::TTYPort, tx: mpsc::UnboundedSender<LinkEvent>
 }
 
 impl SerialLink {
-    /// The port path this link was opened on.
-    pub fn port_name(&self) -> &str {
-        &self.port_name
-    }
-
     /// Queue bytes for the writer thread (never blocks the runtime).
     pub fn send(&mut self, bytes: Vec<u8>) {
         if let Some(tx) = &self.tx {
@@ -196,7 +178,7 @@ impl SerialLink {
     }
 
     /// Queue a text line; `\n` is appended.
-    pub fn send_line(&mut self, line: &str) {
+    pub(crate) fn send_line(&mut self, line: &str) {
         let mut b = Vec::with_capacity(line.len() + 1);
         b.extend_from_slice(line.as_bytes());
         b.push(b'\n');
@@ -204,7 +186,7 @@ impl SerialLink {
     }
 
     /// Next event, or `None` after `deadline`.
-    pub async fn recv_until(&mut self, deadline: tokio::time::Instant) -> Option<LinkEvent> {
+    pub(crate) async fn recv_until(&mut self, deadline: tokio::time::Instant) -> Option<LinkEvent> {
         if self.closed {
             return Some(LinkEvent::Closed("link closed".into()));
         }
@@ -228,11 +210,6 @@ impl SerialLink {
         self.rx.try_recv().ok()
     }
 
-    /// Bytes the writer thread has handed to the OS.
-    pub fn bytes_written(&self) -> u64 {
-        self.written.load(Ordering::Relaxed)
-    }
-
     /// Stop both threads and wait until they have closed the port (so it can be reopened at once).
     /// Idempotent.
     pub async fn close(&mut self) {
@@ -249,7 +226,7 @@ impl SerialLink {
     }
 
     /// True once the link reported a failure.
-    pub fn is_closed(&self) -> bool {
+    pub(crate) fn is_closed(&self) -> bool {
         self.closed
     }
 }

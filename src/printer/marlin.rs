@@ -88,16 +88,9 @@ pub enum MarlinError {
     },
 }
 
-impl MarlinError {
-    /// True when the link itself is gone (reconnecting may help).
-    pub fn is_link_lost(&self) -> bool {
-        matches!(self, MarlinError::Lost { .. } | MarlinError::Open(_))
-    }
-}
-
 /// What the board said to one command besides its `ok`.
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct Reply {
+pub(crate) struct Reply {
     /// Informational lines before the `ok` (`X:0.00 Y:0.00 Z:1.00 …`, `FIRMWARE_NAME:…`).
     pub lines: Vec<String>,
     /// `Error:` lines about the command (not about transport), in the board's words.
@@ -106,7 +99,7 @@ pub struct Reply {
 
 /// Counters of what the line protocol recovered from.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct LinkStats {
+pub(crate) struct LinkStats {
     /// Lines sent again on the board's request.
     pub resends: u32,
     /// Lost `ok`s recovered by timeout.
@@ -119,7 +112,7 @@ pub struct LinkStats {
 ///
 /// Architecture invariant: numbering, checksums, `Resend:`, `busy:` and lost `ok`s are handled in
 /// [`LineBook::exchange`] only; a client adds what its printer says besides (status reports, frames).
-pub trait LineIo {
+pub(crate) trait LineIo {
     /// Why the transport stopped (the link is gone, or a hook refused to go on).
     type Error;
     /// Send one line (a newline is added).
@@ -141,7 +134,7 @@ pub trait LineIo {
 
 /// Why a line exchange stopped.
 #[derive(Debug)]
-pub enum LineFailure<E> {
+pub(crate) enum LineFailure<E> {
     /// The transport failed.
     Io(E),
     /// The line was not accepted after the allowed tries.
@@ -170,7 +163,7 @@ impl<E> From<E> for LineFailure<E> {
 
 /// The host side of Marlin's numbered-line protocol, independent of the transport.
 #[derive(Debug)]
-pub struct LineBook {
+pub(crate) struct LineBook {
     opts: MarlinOptions,
     /// Number of the last line sent.
     last: u32,
@@ -193,7 +186,7 @@ impl LineBook {
     }
 
     /// Number of the last line sent (`N`).
-    pub fn last_line(&self) -> u32 {
+    pub(crate) fn last_line(&self) -> u32 {
         self.last
     }
 
@@ -209,7 +202,7 @@ impl LineBook {
 
     /// Send `cmd` as the next numbered line over `io` and wait up to `timeout` (restarted by each
     /// `busy:`) for its `ok` before sending it again.
-    pub async fn exchange<L: LineIo>(
+    pub(crate) async fn exchange<L: LineIo>(
         &mut self,
         io: &mut L,
         cmd: &str,
@@ -393,7 +386,7 @@ impl LineIo for PortIo<'_> {
 }
 
 /// A Marlin host-protocol connection.
-pub struct MarlinClient {
+pub(crate) struct MarlinClient {
     link: SerialLink,
     port: String,
     book: LineBook,
@@ -451,18 +444,13 @@ impl MarlinClient {
         Ok(MarlinClient { link, port: port.to_string(), book: LineBook::new(opts, 0) })
     }
 
-    /// The port this client talks on.
-    pub fn port(&self) -> &str {
-        &self.port
-    }
-
     /// What the protocol recovered from so far.
     pub fn stats(&self) -> LinkStats {
         self.book.stats()
     }
 
     /// Number of the last line sent (`N`).
-    pub fn last_line(&self) -> u32 {
+    pub(crate) fn last_line(&self) -> u32 {
         self.book.last_line()
     }
 
@@ -474,7 +462,11 @@ impl MarlinClient {
 
     /// Send `cmd` and wait up to `timeout` (restarted by each `busy:`) for its `ok` before sending
     /// it again: long for `M400` and `G28`, whose `ok` comes when the motion is done.
-    pub async fn command_within(&mut self, cmd: &str, timeout: Duration) -> Result<Reply, MarlinError> {
+    pub(crate) async fn command_within(
+        &mut self,
+        cmd: &str,
+        timeout: Duration,
+    ) -> Result<Reply, MarlinError> {
         let line = self.book.last_line() + 1;
         let mut io = PortIo { link: &mut self.link, port: &self.port, line };
         match self.book.exchange(&mut io, cmd, timeout).await {
@@ -489,7 +481,7 @@ impl MarlinClient {
 
     /// Listen without sending until `deadline`: returns early with the board's words when it
     /// reports an error on its own (a halt, a thermal fault), and fails when the link is lost.
-    pub async fn listen_until(&mut self, deadline: Instant) -> Result<Option<String>, MarlinError> {
+    pub(crate) async fn listen_until(&mut self, deadline: Instant) -> Result<Option<String>, MarlinError> {
         loop {
             match self.link.recv_until(deadline).await {
                 None => return Ok(None),

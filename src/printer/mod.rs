@@ -14,7 +14,7 @@ pub mod gcode;
 pub mod journal;
 pub mod lampshade;
 pub mod link;
-pub mod marlin;
+pub(crate) mod marlin;
 pub mod pty;
 pub mod sdcp;
 

@@ -23,7 +23,7 @@ pub enum PtyError {
 }
 
 /// The pty pair and the symlink pointing at its slave.
-pub struct Pty {
+pub(crate) struct Pty {
     /// The master end the mock reads and writes (non-blocking).
     pub master: OwnedFd,
     _slave: OwnedFd,
@@ -73,7 +73,7 @@ impl Pty {
 }
 
 /// The thread a mock printer runs on: stopped, and its link removed, when dropped.
-pub struct MockThread {
+pub(crate) struct MockThread {
     link: PathBuf,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,

@@ -8,7 +8,7 @@
 pub mod format;
 pub mod pipeline;
 pub mod profile;
-pub mod raster;
+pub(crate) mod raster;
 pub mod section;
 pub mod upright;
 
@@ -84,7 +84,7 @@ pub enum SliceError {
 }
 
 /// A layer sink's failure: whatever the caller's error was (the slicer only passes it on).
-pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
+pub(crate) type SinkError = Box<dyn std::error::Error + Send + Sync>;
 
 impl From<SinkError> for SliceError {
     fn from(e: SinkError) -> Self {
@@ -146,7 +146,7 @@ impl PlateTurn {
 
     /// Mesh coordinates in the plate's frame before centring. Both are proper rotations (an axis
     /// permutation with determinant +1), so faces keep their orientation and the part its handedness.
-    pub fn to_plate(self, p: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn to_plate(self, p: [f64; 3]) -> [f64; 3] {
         match self {
             PlateTurn::None => [p[0], -p[2], p[1]],
             PlateTurn::Quarter => [p[2], p[0], p[1]],
@@ -165,7 +165,10 @@ impl PlateTurn {
 ///
 /// `Err` carries the turn that overflows least (by total mm; no turn on a tie), its size and the
 /// overflow per axis.
-pub fn plate_fit(size: [f64; 3], build: [f64; 3]) -> Result<PlateTurn, (PlateTurn, [f64; 3], [f64; 3])> {
+pub(crate) fn plate_fit(
+    size: [f64; 3],
+    build: [f64; 3],
+) -> Result<PlateTurn, (PlateTurn, [f64; 3], [f64; 3])> {
     let turned = [size[1], size[0], size[2]];
     let over = |s: [f64; 3]| [0, 1, 2].map(|k| (s[k] - build[k]).max(0.0));
     let (o0, o1) = (over(size), over(turned));
@@ -360,7 +363,7 @@ pub fn slice_mesh(
 }
 
 /// [`slice_mesh`] with a sink that only borrows each layer, so its mask buffer is reused.
-pub fn slice_mesh_borrowed(
+pub(crate) fn slice_mesh_borrowed(
     mesh: &TriMesh,
     printer: &PrinterProfile,
     material: &Material,
@@ -526,7 +529,7 @@ pub struct GooThumbnails {
 
 impl GooThumbnails {
     /// Both images from RGB565 pixels, rows top first; `None` unless each is its size.
-    pub fn from_pixels(small: Vec<u16>, big: Vec<u16>) -> Option<Self> {
+    pub(crate) fn from_pixels(small: Vec<u16>, big: Vec<u16>) -> Option<Self> {
         Some(Self { small: format::goo::GooPreview::new(small)?, big: format::goo::GooPreview::new(big)? })
     }
 }
@@ -552,7 +555,7 @@ pub fn slice_to_goo(
 /// [`slice_to_goo`], also returning wall seconds of its stages: previews (rendered on their own
 /// thread while slicing runs), slice (sections to written layers) and finish (header, sync, rename).
 #[allow(clippy::too_many_arguments)]
-pub fn slice_to_goo_timed(
+pub(crate) fn slice_to_goo_timed(
     mesh: &TriMesh,
     printer: &PrinterProfile,
     material_key: &str,

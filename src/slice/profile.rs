@@ -191,7 +191,7 @@ impl PrinterProfile {
 
 impl Material {
     /// Exposure of layer `index` (0-based): bottom, then a linear transition, then normal.
-    pub fn exposure_for_layer(&self, index: u32) -> f64 {
+    pub(crate) fn exposure_for_layer(&self, index: u32) -> f64 {
         if index < self.bottom_layers {
             return self.bottom_exposure_s;
         }
@@ -205,7 +205,7 @@ impl Material {
     }
 
     /// Whether layer `index` uses the bottom motion and power settings.
-    pub fn is_bottom_layer(&self, index: u32) -> bool {
+    pub(crate) fn is_bottom_layer(&self, index: u32) -> bool {
         index < self.bottom_layers
     }
 

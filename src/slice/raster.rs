@@ -19,7 +19,7 @@
 
 /// Coverage → grey, quantised to `aa` steps (1 = threshold at one half, no anti-aliasing).
 #[derive(Clone, Debug)]
-pub struct Quantiser {
+pub(crate) struct Quantiser {
     steps: f32,
     grey: Vec<u8>,
 }
@@ -58,7 +58,7 @@ struct Piece {
 /// by row at emission; each row's pieces are deposited as cells into a dense scratch row, whose
 /// touched column spans are swept in order.
 #[derive(Debug)]
-pub struct Rasteriser {
+pub(crate) struct Rasteriser {
     width: u32,
     height: u32,
     pieces: Vec<Piece>,
@@ -97,7 +97,7 @@ impl Rasteriser {
     }
 
     /// Add the oriented edge from (x0, y0) to (x1, y1), in pixel units (x right, y = row down).
-    pub fn add_line(&mut self, x0: f64, y0: f64, x1: f64, y1: f64) {
+    pub(crate) fn add_line(&mut self, x0: f64, y0: f64, x1: f64, y1: f64) {
         // Horizontal edges carry no cover; the comparisons also drop NaNs.
         let (sign, xa, ya, xb, yb) = if y0 < y1 {
             (1.0, x0, y0, x1, y1)
@@ -134,7 +134,7 @@ impl Rasteriser {
     }
 
     /// Emit the whole image as runs `(grey, length)`, top row first, and clear for the next layer.
-    pub fn drain_runs(&mut self, q: &Quantiser, mut run: impl FnMut(u8, u32)) {
+    pub(crate) fn drain_runs(&mut self, q: &Quantiser, mut run: impl FnMut(u8, u32)) {
         let w = self.width;
         let last = w as usize - 1;
         // Counting sort by row: two sequential passes over a compact buffer.

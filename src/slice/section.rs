@@ -11,7 +11,7 @@
 //! polygons for checks and callers that want them.
 
 /// A mesh edge, as (smaller vertex index) << 32 | (larger vertex index).
-pub type EdgeKey = u64;
+pub(crate) type EdgeKey = u64;
 
 /// One oriented piece of a section contour, from the crossing of edge `from` to that of `to`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -27,7 +27,7 @@ pub struct Segment {
 }
 
 /// The two vertices of an edge key.
-pub fn edge_vertices(key: EdgeKey) -> [u32; 2] {
+pub(crate) fn edge_vertices(key: EdgeKey) -> [u32; 2] {
     [(key >> 32) as u32, key as u32]
 }
 
@@ -39,7 +39,7 @@ fn edge_key(a: u32, b: u32) -> EdgeKey {
 
 /// Which layers each triangle crosses, bucketed by its first layer.
 #[derive(Clone, Debug)]
-pub struct LayerBuckets {
+pub(crate) struct LayerBuckets {
     /// Triangles ordered by first crossed layer.
     order: Vec<u32>,
     /// `order[starts[i]..starts[i + 1]]` are the triangles whose first layer is `i`.
@@ -52,7 +52,7 @@ pub struct LayerBuckets {
 
 /// Height of layer `i`'s mid-plane for layer height `h`; the one formula used everywhere.
 #[inline]
-pub fn mid_plane(i: u32, h: f64) -> f64 {
+pub(crate) fn mid_plane(i: u32, h: f64) -> f64 {
     (i as f64 + 0.5) * h
 }
 
@@ -112,7 +112,7 @@ impl LayerBuckets {
     }
 
     /// Triangles whose first crossed layer lies in `layers`.
-    pub fn starting_in(&self, layers: std::ops::Range<u32>) -> &[u32] {
+    pub(crate) fn starting_in(&self, layers: std::ops::Range<u32>) -> &[u32] {
         &self.order[self.starts[layers.start as usize] as usize..self.starts[layers.end as usize] as usize]
     }
 
@@ -176,7 +176,7 @@ fn mix(mut x: u64) -> u64 {
 ///
 /// The fast path is one pass of hashed sums; only a layer that fails it is sorted to find the
 /// breaks. A break comes from an open edge (a hole) or a flipped face (two contours meeting head on).
-pub fn contour_breaks(segments: &[Segment]) -> Option<Vec<EdgeKey>> {
+pub(crate) fn contour_breaks(segments: &[Segment]) -> Option<Vec<EdgeKey>> {
     let (mut sum, mut xor) = (0u64, 0u64);
     for s in segments {
         let (f, t) = (mix(s.from), mix(s.to));

@@ -29,7 +29,7 @@ impl Axis {
 
 /// The axis of the shade's hole: the first of y, z, x along which the line through the bounding box's
 /// middle meets no triangle. `None` if every such line meets the wall (not a lampshade-like part).
-pub fn hole_axis(mesh: &TriMesh) -> Option<Axis> {
+pub(crate) fn hole_axis(mesh: &TriMesh) -> Option<Axis> {
     let (lo, hi) = mesh.bounds()?;
     let mid = [0, 1, 2].map(|k| (lo[k] + hi[k]) / 2.0);
     [Axis::Y, Axis::Z, Axis::X].into_iter().find(|&a| !line_meets_mesh(mesh, a.index(), mid))
@@ -73,7 +73,7 @@ pub fn stand_upright(mesh: &mut TriMesh) -> Option<&'static str> {
 }
 
 /// Half a turn about x (a proper rotation): the upright part's top goes down onto the plate.
-pub fn turn_over(mesh: &mut TriMesh) {
+pub(crate) fn turn_over(mesh: &mut TriMesh) {
     for p in &mut mesh.positions {
         *p = [p[0], -p[1], -p[2]];
     }

@@ -27,7 +27,7 @@ const RECENT_FINISHED: usize = 50;
 
 /// The status as the page shows it.
 #[derive(Debug, Serialize)]
-pub struct WebStatus {
+pub(crate) struct WebStatus {
     /// This host.
     pub host: String,
     /// The daemon's live status (printers, queue, counts).
@@ -41,7 +41,7 @@ pub struct WebStatus {
 
 /// One job as the page lists it.
 #[derive(Debug, Serialize)]
-pub struct JobSummary {
+pub(crate) struct JobSummary {
     /// Job id.
     pub id: String,
     /// The name it was dropped or uploaded under.

@@ -24,7 +24,7 @@ use std::sync::Arc;
 use tokio_util::sync::CancellationToken;
 
 /// The name systemd's `LoadCredential=` gives the token when `token_file` is not set.
-pub const CREDENTIAL_NAME: &str = "http-token";
+pub(crate) const CREDENTIAL_NAME: &str = "http-token";
 
 /// Why the HTTP server could not start.
 #[derive(Debug, thiserror::Error)]
@@ -71,7 +71,7 @@ pub(crate) struct AppState {
 }
 
 /// A bound, not yet serving, HTTP server.
-pub struct Server {
+pub(crate) struct Server {
     listener: tokio::net::TcpListener,
     state: Arc<AppState>,
 }
@@ -95,13 +95,8 @@ impl Server {
         Ok(Some(Server { listener, state: Arc::new(AppState { farm, token, loopback, shutdown }) }))
     }
 
-    /// The address actually bound (port 0 picks one).
-    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
-        self.listener.local_addr()
-    }
-
     /// Serve until the shutdown token is cancelled.
-    pub async fn serve(self) {
+    pub(crate) async fn serve(self) {
         let shutdown = self.state.shutdown.clone();
         let app = router(self.state);
         if let Ok(a) = self.listener.local_addr() {
@@ -167,7 +162,7 @@ fn router(state: Arc<AppState>) -> axum::Router {
 /// An answer that is not a success: a status and a reason, as `{"error": reason}`.
 #[derive(Debug, thiserror::Error)]
 #[error("{status}: {message}")]
-pub struct ApiError {
+pub(crate) struct ApiError {
     /// The HTTP status.
     pub status: StatusCode,
     /// What went wrong, for the operator.

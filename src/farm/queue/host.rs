@@ -15,7 +15,7 @@ use tokio::sync::{mpsc, oneshot, Notify};
 use tokio_util::sync::CancellationToken;
 
 /// The file in a job's folder that holds its lease epoch.
-pub const LEASE_FILE: &str = "lease";
+pub(crate) const LEASE_FILE: &str = "lease";
 
 #[derive(Clone, Debug)]
 struct Held {
@@ -113,13 +113,8 @@ impl HostQueue {
         })
     }
 
-    /// Whether the database answered the last time it was asked.
-    pub fn is_up(&self) -> bool {
-        self.up.load(Ordering::Relaxed)
-    }
-
     /// Note whether the database answered (logged once per change).
-    pub fn set_up(&self, up: bool, why: &dyn std::fmt::Display) {
+    pub(crate) fn set_up(&self, up: bool, why: &dyn std::fmt::Display) {
         if self.up.swap(up, Ordering::Relaxed) != up {
             if up {
                 tracing::info!("queue database is back; claiming again");
@@ -141,7 +136,7 @@ impl HostQueue {
     }
 
     /// The lease epoch recorded in a job's folder by [`HostQueue::hold`].
-    pub fn recorded_epoch(dir: &Path) -> Option<i64> {
+    pub(crate) fn recorded_epoch(dir: &Path) -> Option<i64> {
         std::fs::read_to_string(dir.join(LEASE_FILE)).ok()?.trim().parse().ok()
     }
 
@@ -236,7 +231,7 @@ impl HostQueue {
     }
 
     /// Lost leases found since the last call.
-    pub fn take_lost(&self) -> Vec<Lost> {
+    pub(crate) fn take_lost(&self) -> Vec<Lost> {
         std::mem::take(&mut *self.lost.lock().unwrap())
     }
 
@@ -387,7 +382,7 @@ impl HostQueue {
     }
 
     /// Renew every held lease each third of the lease, and this host's row; act on the lost ones.
-    pub async fn run_renewal(self: Arc<Self>, printers: Vec<WorkingPrinter>, stop: CancellationToken) {
+    pub(crate) async fn run_renewal(self: Arc<Self>, printers: Vec<WorkingPrinter>, stop: CancellationToken) {
         let period = self.queue.lease() / 3;
         let mut registered = false;
         while !stop.is_cancelled() {

@@ -301,7 +301,7 @@ pub struct SharedQueue {
 const UNSTARTED: &str = "('claimed', 'generating', 'slicing', 'queued')";
 
 /// The intake key of a drop: its stem and every file's name, length and bytes, in name order.
-pub fn intake_key(stem: &str, files: &[(String, Vec<u8>)]) -> String {
+pub(crate) fn intake_key(stem: &str, files: &[(String, Vec<u8>)]) -> String {
     let mut sorted: Vec<&(String, Vec<u8>)> = files.iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(&b.0));
     let mut h = Sha256::new();

@@ -95,7 +95,7 @@ pub fn weld(positions: &[[f64; 3]], triangles: &[[u32; 3]], tolerance: Option<f6
 
 /// Drop faces that repeat a vertex or have zero area, and unreferenced vertices, of a mesh whose
 /// positions are already distinct. Face orientation is kept.
-pub fn compact(positions: &[[f64; 3]], triangles: &[[u32; 3]]) -> TriMesh {
+pub(crate) fn compact(positions: &[[f64; 3]], triangles: &[[u32; 3]]) -> TriMesh {
     let identity: Vec<u32> = (0..positions.len() as u32).collect();
     compact_with(positions, triangles, &identity)
 }

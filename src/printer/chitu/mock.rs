@@ -86,7 +86,7 @@ impl ChituMockOptions {
 }
 
 /// The firmware version the mock reports (a real board's, from mariner's tests).
-pub const FIRMWARE: &str = "V4.3.4_LCDC";
+pub(crate) const FIRMWARE: &str = "V4.3.4_LCDC";
 /// Printer seconds a board homes before the first layer (it reports `D:0/size` meanwhile).
 pub const HOMING_S: f64 = 2.0;
 /// What the board says when the `error-at` fault pauses it.

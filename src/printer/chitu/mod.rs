@@ -8,7 +8,7 @@
 pub mod mock;
 pub mod status;
 pub mod storage;
-pub mod uart;
+pub(crate) mod uart;
 
 use crate::printer::driver::{
     check_configured_resolution, Backoff, CancellationToken, Control, ControlReceiver, DriverError,

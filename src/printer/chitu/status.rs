@@ -10,7 +10,7 @@ use std::path::Path;
 
 /// The `D:` field of an `M4000` reply.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum BoardStatus {
+pub(crate) enum BoardStatus {
     /// `b = 0`: no file is printing.
     Idle,
     /// A file of `total` bytes is printing; `counter` is as the firmware reports it.
@@ -26,7 +26,7 @@ pub enum BoardStatus {
 
 /// The `D:a/b/paused` field of an `M4000` reply, or `None` when the reply has none (broken firmware,
 /// or one of the board's unsolicited `ok`s answered in its place).
-pub fn parse_m4000(reply: &str) -> Option<BoardStatus> {
+pub(crate) fn parse_m4000(reply: &str) -> Option<BoardStatus> {
     let d = reply.split_whitespace().find_map(|w| w.strip_prefix("D:"))?;
     let mut it = d.split('/');
     let counter: u64 = it.next()?.parse().ok()?;
@@ -43,7 +43,7 @@ pub fn parse_m4000(reply: &str) -> Option<BoardStatus> {
 }
 
 /// The file name in an `M4006` reply (`ok 'name'`, sometimes `ok '/name'`); `None` when it names none.
-pub fn parse_m4006(reply: &str) -> Option<String> {
+pub(crate) fn parse_m4006(reply: &str) -> Option<String> {
     let start = reply.find('\'')? + 1;
     let end = start + reply[start..].find('\'')?;
     let name = reply[start..end].trim_start_matches('/');
@@ -51,7 +51,7 @@ pub fn parse_m4006(reply: &str) -> Option<String> {
 }
 
 /// The firmware version in an `M4002` reply (`ok V4.3.4_LCDC`).
-pub fn parse_m4002(reply: &str) -> Option<String> {
+pub(crate) fn parse_m4002(reply: &str) -> Option<String> {
     let v = reply.trim().strip_prefix("ok ")?.trim();
     (!v.is_empty() && v.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '.'))
         .then(|| v.to_string())
@@ -59,7 +59,7 @@ pub fn parse_m4002(reply: &str) -> Option<String> {
 
 /// How the firmware counts the `D:` bytes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Counting {
+pub(crate) enum Counting {
     /// Not known yet (no two distinct samples).
     Unknown,
     /// `a` grows from 0 to the file size.
@@ -70,7 +70,7 @@ pub enum Counting {
 
 /// Tells bytes-read from bytes-remaining firmware from successive samples of one print.
 #[derive(Clone, Debug)]
-pub struct CounterSense {
+pub(crate) struct CounterSense {
     counting: Counting,
     last: Option<u64>,
 }
@@ -78,7 +78,7 @@ pub struct CounterSense {
 impl CounterSense {
     /// For a print just started by the host: the first sample alone decides when it is at an end
     /// (0 means read, the file size means remaining: a new print is at its beginning).
-    pub fn new_print() -> CounterSense {
+    pub(crate) fn new_print() -> CounterSense {
         CounterSense { counting: Counting::Unknown, last: None }
     }
 
@@ -88,12 +88,12 @@ impl CounterSense {
     }
 
     /// How the firmware counts, as far as the samples so far tell.
-    pub fn counting(&self) -> Counting {
+    pub(crate) fn counting(&self) -> Counting {
         self.counting
     }
 
     /// Take one sample (`fresh`: the host just started this print) and return the bytes read, once known.
-    pub fn bytes_read(&mut self, counter: u64, total: u64, fresh: bool) -> Option<u64> {
+    pub(crate) fn bytes_read(&mut self, counter: u64, total: u64, fresh: bool) -> Option<u64> {
         if self.counting == Counting::Unknown {
             match self.last {
                 Some(prev) if counter > prev => self.counting = Counting::Read,
@@ -114,7 +114,7 @@ impl CounterSense {
 
 /// The job's layer table: where each layer lies in the file and how long the printer takes for it.
 #[derive(Clone, Debug, PartialEq)]
-pub struct LayerTable {
+pub(crate) struct LayerTable {
     spans: Vec<Range<u64>>,
     seconds: Vec<f64>,
     /// The file's size in bytes.
@@ -134,8 +134,9 @@ impl LayerTable {
         Ok(LayerTable { spans, seconds, file_len })
     }
 
+    #[cfg(test)]
     /// A table from spans and layer times (for tests).
-    pub fn from_parts(spans: Vec<Range<u64>>, seconds: Vec<f64>, file_len: u64) -> LayerTable {
+    pub(crate) fn from_parts(spans: Vec<Range<u64>>, seconds: Vec<f64>, file_len: u64) -> LayerTable {
         LayerTable { spans, seconds, file_len }
     }
 
@@ -147,7 +148,7 @@ impl LayerTable {
     /// The layer the printer is on after reading `bytes_read` bytes: the layer whose data holds the
     /// last byte read (`None` before the first layer's data). The board reads a layer whole before
     /// exposing it, so the layers before it are finished.
-    pub fn layer_at(&self, bytes_read: u64) -> Option<u32> {
+    pub(crate) fn layer_at(&self, bytes_read: u64) -> Option<u32> {
         if bytes_read == 0 {
             return None;
         }
@@ -163,7 +164,7 @@ impl LayerTable {
 
     /// How a lone counter sample counts, when it falls exactly on a layer's end one way and not the
     /// other (boards report the offset after the layer they read, as mariner's lookup relies on).
-    pub fn counting_of(&self, counter: u64, total: u64) -> Counting {
+    pub(crate) fn counting_of(&self, counter: u64, total: u64) -> Counting {
         let at_end = |b: u64| self.spans.binary_search_by_key(&b, |s| s.end).is_ok();
         match (at_end(counter), at_end(total.saturating_sub(counter))) {
             (true, false) => Counting::Read,

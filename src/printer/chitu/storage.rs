@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// Every job file this driver writes starts with this, so it removes only its own files.
-pub const FILE_PREFIX: &str = "lampshade-";
+pub(crate) const FILE_PREFIX: &str = "lampshade-";
 
 /// How long the re-attach command may take (re-binding a USB gadget takes about a second).
-pub const REATTACH_TIMEOUT: Duration = Duration::from_secs(30);
+pub(crate) const REATTACH_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// Why the storage cannot take a job.
 #[derive(Debug, thiserror::Error)]
@@ -74,7 +74,7 @@ pub fn file_name_for(print_id: &str) -> String {
 
 /// Refuse storage that is missing, not a directory, not writable (read-only mounts too, even for
 /// root: a probe file is created), or has less than `need` bytes free.
-pub fn check_usable(dir: &Path, need: u64) -> Result<(), StorageError> {
+pub(crate) fn check_usable(dir: &Path, need: u64) -> Result<(), StorageError> {
     let unusable = |what: String| StorageError::Unusable { path: dir.to_path_buf(), what };
     match std::fs::metadata(dir) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -109,7 +109,7 @@ pub fn check_usable(dir: &Path, need: u64) -> Result<(), StorageError> {
 
 /// Copy `job` into `dir` as `name`: written under a temporary name, synced, read back and compared
 /// by size and CRC-32, then renamed and the directory synced. Nothing is left behind on failure.
-pub fn put(dir: &Path, job: &Path, name: &str) -> Result<PathBuf, StorageError> {
+pub(crate) fn put(dir: &Path, job: &Path, name: &str) -> Result<PathBuf, StorageError> {
     let io = |path: &Path, what: &str| {
         let path = path.to_path_buf();
         let what = what.to_string();
@@ -173,7 +173,7 @@ fn sync_dir(dir: &Path) -> Result<(), StorageError> {
 }
 
 /// Size and CRC-32 of a file.
-pub fn size_and_crc(path: &Path) -> std::io::Result<(u64, u32)> {
+pub(crate) fn size_and_crc(path: &Path) -> std::io::Result<(u64, u32)> {
     let mut f = std::fs::File::open(path)?;
     let mut h = crc32fast::Hasher::new();
     let mut buf = vec![0u8; 1 << 20];
@@ -189,7 +189,7 @@ pub fn size_and_crc(path: &Path) -> std::io::Result<(u64, u32)> {
 }
 
 /// Remove this driver's job files (and stale temporaries) except `keep`; returns the names removed.
-pub fn remove_ended(dir: &Path, keep: Option<&str>) -> Result<Vec<String>, StorageError> {
+pub(crate) fn remove_ended(dir: &Path, keep: Option<&str>) -> Result<Vec<String>, StorageError> {
     let io = |what: &str| {
         let what = what.to_string();
         move |source| StorageError::Io { path: dir.to_path_buf(), what, source }

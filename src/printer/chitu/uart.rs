@@ -6,7 +6,7 @@ use std::time::Duration;
 
 /// Why a command got no reply.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum UartError {
+pub(crate) enum UartError {
     /// The link hung up or failed.
     #[error("link lost: {0}")]
     Closed(String),
@@ -23,7 +23,7 @@ pub enum UartError {
 }
 
 /// An open UART to a ChiTu board.
-pub struct Uart {
+pub(crate) struct Uart {
     link: SerialLink,
     /// `Error…` lines the board sent on its own (between commands), oldest first.
     unsolicited: Vec<String>,
@@ -76,12 +76,12 @@ impl Uart {
     }
 
     /// Keep an `Error…` line that came inside another command's reply as the board's own words.
-    pub fn note_error(&mut self, line: &str) {
+    pub(crate) fn note_error(&mut self, line: &str) {
         self.unsolicited.push(line.to_string());
     }
 
     /// The latest `Error…` line the board sent on its own since the last call, if any.
-    pub fn take_unsolicited_error(&mut self) -> Option<String> {
+    pub(crate) fn take_unsolicited_error(&mut self) -> Option<String> {
         let last = self.unsolicited.pop();
         self.unsolicited.clear();
         last
@@ -94,6 +94,6 @@ impl Uart {
 }
 
 /// The first line of a reply that says an error, if any.
-pub fn error_in(reply: &[String]) -> Option<&str> {
+pub(crate) fn error_in(reply: &[String]) -> Option<&str> {
     reply.iter().map(String::as_str).find(|l| l.contains("Error"))
 }

@@ -26,7 +26,7 @@ const PWRITE_GAP: usize = 64 * 1024;
 
 /// Byte ranges of two equally long frames (rows of `stride` bytes) where `new` differs from
 /// `old`, ascending, at [`CHUNK`] granularity; ranges closer than [`MERGE_GAP`] are joined.
-pub fn changed_spans(old: &[u8], new: &[u8], stride: usize, out: &mut Vec<Range<usize>>) {
+pub(crate) fn changed_spans(old: &[u8], new: &[u8], stride: usize, out: &mut Vec<Range<usize>>) {
     assert_eq!(old.len(), new.len(), "frames of different sizes");
     out.clear();
     let stride = stride.max(1);
@@ -47,7 +47,7 @@ pub fn changed_spans(old: &[u8], new: &[u8], stride: usize, out: &mut Vec<Range<
 
 /// Byte ranges of `frame` (rows of `stride` bytes) that are not black, as [`changed_spans`]
 /// against an all-zero frame.
-pub fn lit_spans(frame: &[u8], stride: usize, out: &mut Vec<Range<usize>>) {
+pub(crate) fn lit_spans(frame: &[u8], stride: usize, out: &mut Vec<Range<usize>>) {
     out.clear();
     let stride = stride.max(1);
     for row in (0..frame.len()).step_by(stride) {
@@ -181,7 +181,7 @@ impl FbGeometry {
     }
 
     /// Bytes of one whole frame.
-    pub fn frame_len(&self) -> usize {
+    pub(crate) fn frame_len(&self) -> usize {
         self.stride as usize * self.height as usize
     }
 
@@ -201,7 +201,7 @@ impl FbGeometry {
 /// sub-pixel stripe order), so an 11520-wide mono panel appears as a 3840-wide 24-bit framebuffer.
 /// The framebuffer may have more rows than the job (they stay black), never fewer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Packing {
+pub(crate) enum Packing {
     /// One panel pixel per framebuffer pixel.
     Grey,
     /// Three panel pixels per framebuffer pixel (R, G, B left to right).
@@ -210,7 +210,7 @@ pub enum Packing {
 
 impl Packing {
     /// The packing of a `job` (x, y) panel on `g`, or why the framebuffer cannot show it.
-    pub fn for_job(job: (u32, u32), g: &FbGeometry) -> Result<Packing, GeometryError> {
+    pub(crate) fn for_job(job: (u32, u32), g: &FbGeometry) -> Result<Packing, GeometryError> {
         let (job_w, job_h) = job;
         let packing = if job_w == g.width {
             Packing::Grey
@@ -241,7 +241,7 @@ fn rgb565(v: u8, off: [u32; 3]) -> [u8; 2] {
 
 /// Writes `.goo` masks into a frame laid out as the framebuffer wants it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct FrameLayout {
+pub(crate) struct FrameLayout {
     /// Framebuffer geometry.
     pub geometry: FbGeometry,
     /// Panel pixels (x, y) of the job.
@@ -304,7 +304,7 @@ impl FrameLayout {
     }
 
     /// Decode a layer's `.goo` image data straight into `frame` (every panel pixel is written).
-    pub fn write_mask(&self, rle: &[u8], frame: &mut [u8]) -> Result<(), RleError> {
+    pub(crate) fn write_mask(&self, rle: &[u8], frame: &mut [u8]) -> Result<(), RleError> {
         debug_assert_eq!(frame.len(), self.geometry.frame_len());
         let w = self.panel.0;
         let total = self.panel.0 as u64 * self.panel.1 as u64;
@@ -329,7 +329,7 @@ impl FrameLayout {
 
     /// The 8-bit panel pixels a frame shows, row-major (what the panel's mask is): the inverse of
     /// [`FrameLayout::write_mask`] (RGB565 keeps 6 bits of grey: its green channel).
-    pub fn panel_pixels(&self, frame: &[u8], out: &mut Vec<u8>) {
+    pub(crate) fn panel_pixels(&self, frame: &[u8], out: &mut Vec<u8>) {
         let g = &self.geometry;
         let (pw, ph) = self.panel;
         out.clear();
@@ -356,7 +356,7 @@ impl FrameLayout {
 
 /// Why a framebuffer cannot be used (the driver turns it into a `Display` error naming the printer).
 #[derive(Debug, thiserror::Error)]
-pub enum FbError {
+pub(crate) enum FbError {
     /// The device or file is not there.
     #[error("framebuffer {0} does not exist")]
     Missing(PathBuf),
@@ -470,7 +470,7 @@ fn geometry_from_sysfs(sysfs: &Path, device: &Path) -> Option<FbGeometry> {
 }
 
 /// An open framebuffer.
-pub struct Framebuffer {
+pub(crate) struct Framebuffer {
     file: File,
     path: PathBuf,
     geometry: FbGeometry,
@@ -518,13 +518,9 @@ impl Framebuffer {
         self.geometry
     }
 
-    /// Its path.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
+    #[cfg(test)]
     /// Whether writes go through a mapping (after the first write; `false` before it).
-    pub fn is_mapped(&self) -> bool {
+    pub(crate) fn is_mapped(&self) -> bool {
         matches!(self.map, Some(Some(_)))
     }
 
@@ -557,7 +553,7 @@ impl Framebuffer {
     }
 
     /// Put the bytes `spans` of `frame` (a whole frame) on the screen; the rest stays as it is.
-    pub fn write_spans(&mut self, frame: &[u8], spans: &[Range<usize>]) -> Result<(), FbError> {
+    pub(crate) fn write_spans(&mut self, frame: &[u8], spans: &[Range<usize>]) -> Result<(), FbError> {
         debug_assert_eq!(frame.len(), self.geometry.frame_len());
         if let Some(map) = self.mapping() {
             for s in spans {
@@ -576,7 +572,7 @@ impl Framebuffer {
     }
 
     /// Black out the bytes `spans` of the screen.
-    pub fn zero_spans(&mut self, spans: &[Range<usize>]) -> Result<(), FbError> {
+    pub(crate) fn zero_spans(&mut self, spans: &[Range<usize>]) -> Result<(), FbError> {
         if let Some(map) = self.mapping() {
             for s in spans {
                 map[s.clone()].fill(0);
@@ -599,6 +595,7 @@ impl Framebuffer {
         Ok(())
     }
 
+    #[cfg(test)]
     /// Put a whole frame on the screen.
     pub fn show(&mut self, frame: &[u8]) -> Result<(), FbError> {
         let all = 0..self.geometry.frame_len();
@@ -606,7 +603,7 @@ impl Framebuffer {
     }
 
     /// Black screen.
-    pub fn blank(&mut self) -> Result<(), FbError> {
+    pub(crate) fn blank(&mut self) -> Result<(), FbError> {
         let all = 0..self.geometry.frame_len();
         self.zero_spans(&[all])
     }

@@ -282,7 +282,7 @@ struct Board {
 }
 
 /// Board seconds into an exposure at which `disconnect-lit` hangs up.
-pub const LIT_CUT_S: f64 = 0.5;
+pub(crate) const LIT_CUT_S: f64 = 0.5;
 
 const STOPPED: &str = "Printer stopped due to errors. Fix the error and use M999 to restart.";
 

@@ -10,7 +10,7 @@ pub mod connection;
 pub mod mock;
 pub mod protocol;
 pub mod session;
-pub mod tracker;
+pub(crate) mod tracker;
 
 use crate::printer::link::OpenError;
 use session::{self as host, ConnectOptions, HostError, PrintSession};
@@ -22,7 +22,7 @@ pub fn driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverError> {
 }
 
 /// A printer speaking the framed protocol on a serial port.
-pub struct LampshadeDriver {
+pub(crate) struct LampshadeDriver {
     spec: DriverSpec,
     session: Option<PrintSession>,
 }

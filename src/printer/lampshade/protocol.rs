@@ -4,19 +4,19 @@
 use std::fmt::Write as _;
 
 /// Protocol version announced in the capability line.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub(crate) const PROTOCOL_VERSION: u32 = 1;
 /// First two bytes of every binary frame. 0xB5 never starts an ASCII command line.
-pub const FRAME_TOKEN: [u8; 2] = [0xB5, 0xAD];
+pub(crate) const FRAME_TOKEN: [u8; 2] = [0xB5, 0xAD];
 /// Bytes before the payload: token 2, seq 2, type 1, flags 1, offset 4, length 2, header checksum 2.
-pub const FRAME_HEADER_LEN: usize = 14;
+pub(crate) const FRAME_HEADER_LEN: usize = 14;
 /// Bytes after the payload: CRC-32 of the payload.
-pub const FRAME_TRAILER_LEN: usize = 4;
+pub(crate) const FRAME_TRAILER_LEN: usize = 4;
 /// Frame type: a slice of the layer being transferred.
-pub const FRAME_DATA: u8 = 1;
+pub(crate) const FRAME_DATA: u8 = 1;
 /// Frame type: abandon the layer transfer in progress and return to command mode.
-pub const FRAME_ABORT: u8 = 2;
+pub(crate) const FRAME_ABORT: u8 = 2;
 /// Largest payload the protocol allows in one frame.
-pub const MAX_FRAME_PAYLOAD: usize = 16384;
+pub(crate) const MAX_FRAME_PAYLOAD: usize = 16384;
 
 /// Marlin line checksum: XOR of every byte before the `*`.
 pub fn line_checksum(body: &str) -> u8 {
@@ -24,7 +24,7 @@ pub fn line_checksum(body: &str) -> u8 {
 }
 
 /// `N<n> <cmd>*<xor>` without the newline.
-pub fn numbered_line(n: u32, cmd: &str) -> String {
+pub(crate) fn numbered_line(n: u32, cmd: &str) -> String {
     let body = format!("N{n} {cmd}");
     let cs = line_checksum(&body);
     format!("{body}*{cs}")
@@ -32,7 +32,7 @@ pub fn numbered_line(n: u32, cmd: &str) -> String {
 
 /// A command line as the printer receives it.
 #[derive(Debug, Clone, PartialEq)]
-pub enum ParsedLine<'a> {
+pub(crate) enum ParsedLine<'a> {
     /// `N<n> <cmd>*<cs>` with a correct checksum.
     Numbered {
         /// Line number.
@@ -50,7 +50,7 @@ pub enum ParsedLine<'a> {
 ///
 /// A line carrying a `*` checksum is checked before anything else is read, so a flipped bit
 /// anywhere in it, even in the `N`, makes it [`ParsedLine::Corrupt`] (a resend), never a command.
-pub fn parse_command_line(line: &str) -> ParsedLine<'_> {
+pub(crate) fn parse_command_line(line: &str) -> ParsedLine<'_> {
     let line = line.trim();
     let number = |body: &str| -> (Option<u32>, usize) {
         let Some(rest) = body.strip_prefix('N') else { return (None, 0) };
@@ -76,7 +76,7 @@ pub fn parse_command_line(line: &str) -> ParsedLine<'_> {
 
 /// A command's word letter → value pairs, e.g. `M6001 L3 S100` → code `M6001`, `L`→`3`, `S`→`100`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct CommandWords<'a> {
+pub(crate) struct CommandWords<'a> {
     /// `G1`, `M6001`, … upper-cased as sent.
     pub code: &'a str,
     /// The remaining words as (letter, value text).
@@ -114,7 +114,7 @@ impl<'a> CommandWords<'a> {
 
 /// A command's parameter that is missing or does not parse.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-pub enum WordError {
+pub(crate) enum WordError {
     /// The command needs this parameter.
     #[error("{code} needs {letter}")]
     Missing {
@@ -314,7 +314,7 @@ impl StatusReply {
 
 /// One line from the printer, classified.
 #[derive(Debug, Clone, PartialEq)]
-pub enum PrinterMsg {
+pub(crate) enum PrinterMsg {
     /// `ok`: the last command line was consumed.
     Ok,
     /// `Resend: <n>` (or `rs <n>`): resend from line n.
@@ -435,7 +435,7 @@ impl PrinterMsg {
 
 /// The motion and exposure parameters of a layer announcement (`M6001`), without the mask.
 #[derive(Debug, Clone, PartialEq)]
-pub struct LayerAnnounce {
+pub(crate) struct LayerAnnounce {
     /// Layer index.
     pub index: u32,
     /// Mask bytes.
@@ -462,7 +462,7 @@ pub struct LayerAnnounce {
 
 impl LayerAnnounce {
     /// The `M6001` command (without line number).
-    pub fn to_command(&self) -> String {
+    pub(crate) fn to_command(&self) -> String {
         let mut s = String::with_capacity(96);
         let _ = write!(
             s,
@@ -483,7 +483,7 @@ impl LayerAnnounce {
     }
 
     /// Read an `M6001` command's words.
-    pub fn from_words(w: &CommandWords<'_>) -> Result<Self, WordError> {
+    pub(crate) fn from_words(w: &CommandWords<'_>) -> Result<Self, WordError> {
         let code = w.code.to_string();
         let crc = w.get('C').ok_or_else(|| WordError::Missing { code: code.clone(), letter: 'C' })?;
         Ok(LayerAnnounce {
@@ -504,21 +504,10 @@ impl LayerAnnounce {
             pwm: w.req('P')?,
         })
     }
-
-    /// Real (unscaled) time the printer needs for this layer: light-off, exposure, lift and retract.
-    pub fn duration_s(&self) -> f64 {
-        layer_duration_s(
-            self.light_off_delay_s,
-            self.exposure_s,
-            self.lift_mm,
-            self.lift_speed_mm_min,
-            self.retract_speed_mm_min,
-        )
-    }
 }
 
 /// Seconds a layer takes on the printer: light-off delay + exposure + lift up + retract down.
-pub fn layer_duration_s(
+pub(crate) fn layer_duration_s(
     light_off: f32,
     exposure: f32,
     lift_mm: f32,
@@ -530,7 +519,7 @@ pub fn layer_duration_s(
 }
 
 /// Fletcher-16 over the frame header bytes after the token.
-pub fn fletcher16(data: &[u8]) -> u16 {
+pub(crate) fn fletcher16(data: &[u8]) -> u16 {
     let (mut a, mut b) = (0u16, 0u16);
     for &x in data {
         a = (a + x as u16) % 255;
@@ -541,7 +530,7 @@ pub fn fletcher16(data: &[u8]) -> u16 {
 
 /// A decoded frame header.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct FrameHeader {
+pub(crate) struct FrameHeader {
     /// Sequence id of this transmission (every send, including a resend, takes a new one).
     pub seq: u16,
     /// `FRAME_DATA` or `FRAME_ABORT`.
@@ -553,7 +542,7 @@ pub struct FrameHeader {
 }
 
 /// Append one frame (header, payload, CRC-32) to `out`.
-pub fn encode_frame(out: &mut Vec<u8>, seq: u16, kind: u8, offset: u32, payload: &[u8]) {
+pub(crate) fn encode_frame(out: &mut Vec<u8>, seq: u16, kind: u8, offset: u32, payload: &[u8]) {
     let start = out.len();
     out.extend_from_slice(&FRAME_TOKEN);
     out.extend_from_slice(&seq.to_le_bytes());
@@ -568,7 +557,7 @@ pub fn encode_frame(out: &mut Vec<u8>, seq: u16, kind: u8, offset: u32, payload:
 }
 
 /// Decode a 14-byte header; `None` when the token or header checksum is wrong.
-pub fn decode_header(h: &[u8]) -> Option<FrameHeader> {
+pub(crate) fn decode_header(h: &[u8]) -> Option<FrameHeader> {
     if h.len() < FRAME_HEADER_LEN || h[..2] != FRAME_TOKEN {
         return None;
     }
@@ -586,7 +575,7 @@ pub fn decode_header(h: &[u8]) -> Option<FrameHeader> {
 
 /// What the printer-side byte parser produced.
 #[derive(Debug, Clone, PartialEq)]
-pub enum Inbound {
+pub(crate) enum Inbound {
     /// A text line (command mode only), without newline.
     Line(String),
     /// A frame whose header and payload CRC verified.
@@ -601,7 +590,7 @@ pub enum Inbound {
 /// dropped). A frame token is recognised in both modes. In binary mode (a layer transfer is
 /// open), bytes outside a frame are discarded until the next token.
 #[derive(Debug, Default)]
-pub struct InboundParser {
+pub(crate) struct InboundParser {
     buf: Vec<u8>,
     /// True while a layer transfer is open: no text lines are recognised.
     pub binary: bool,
@@ -629,7 +618,7 @@ impl InboundParser {
     }
 
     /// Take the next complete item, if any. Call until `None` after every `push`.
-    pub fn next_item(&mut self) -> Option<Inbound> {
+    pub(crate) fn next_item(&mut self) -> Option<Inbound> {
         loop {
             let tok = self.buf.iter().position(|&b| b == FRAME_TOKEN[0]);
             if !self.binary {

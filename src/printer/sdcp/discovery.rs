@@ -7,9 +7,6 @@ use std::time::Duration;
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
 
-/// The limited broadcast address: every host on the local segment.
-pub const BROADCAST: IpAddr = IpAddr::V4(std::net::Ipv4Addr::BROADCAST);
-
 /// A printer that answered.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Found {

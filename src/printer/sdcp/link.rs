@@ -112,12 +112,12 @@ impl Link {
     }
 
     /// Address requests to `mainboard` from now on.
-    pub fn set_mainboard(&mut self, mainboard: &str) {
+    pub(crate) fn set_mainboard(&mut self, mainboard: &str) {
         self.mainboard = mainboard.to_string();
     }
 
     /// When the printer last said anything.
-    pub fn last_heard(&self) -> Instant {
+    pub(crate) fn last_heard(&self) -> Instant {
         self.last_heard
     }
 
@@ -139,7 +139,7 @@ impl Link {
     }
 
     /// Forget the pushes queued so far (news of an earlier print); a closed link stays noticed.
-    pub fn discard_queued(&mut self) {
+    pub(crate) fn discard_queued(&mut self) {
         self.backlog.clear();
         while let Ok(m) = self.rx.try_recv() {
             if let Err(why) = m {
@@ -153,7 +153,7 @@ impl Link {
     }
 
     /// The heartbeat.
-    pub async fn ping(&mut self) -> Result<(), LinkError> {
+    pub(crate) async fn ping(&mut self) -> Result<(), LinkError> {
         self.send_text("ping".into()).await
     }
 

@@ -119,13 +119,13 @@ impl SdcpMockOptions {
 /// The mainboard id the mock reports unless told otherwise.
 pub const MAINBOARD_ID: &str = "000000000001d354";
 /// The firmware version the mock reports.
-pub const FIRMWARE: &str = "V1.0.0";
+pub(crate) const FIRMWARE: &str = "V1.0.0";
 /// Printer seconds of homing before the first layer.
 pub const HOMING_S: f64 = 2.0;
 /// Printer seconds a reboot takes (the server refuses meanwhile).
-pub const BOOT_S: f64 = 5.0;
+pub(crate) const BOOT_S: f64 = 5.0;
 /// The cause (`ErrorStatusReason`) the `error-at` fault pauses with: resin level low.
-pub const ERROR_CAUSE: u32 = 3;
+pub(crate) const ERROR_CAUSE: u32 = 3;
 
 /// One chunk as the mock received it.
 #[derive(Clone, Debug, PartialEq)]

@@ -91,7 +91,7 @@ impl Follow {
 }
 
 /// `host` or `host:port` → `host:port` (port 3030 when left out; IPv6 in brackets).
-pub fn server_of(address: &str) -> String {
+pub(crate) fn server_of(address: &str) -> String {
     let a = address.trim();
     if a.parse::<SocketAddr>().is_ok() {
         return a.to_string();

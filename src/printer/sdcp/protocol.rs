@@ -10,15 +10,15 @@ pub const DISCOVERY_PORT: u16 = 3000;
 /// The port of the printer's WebSocket and HTTP upload server.
 pub const CONTROL_PORT: u16 = 3030;
 /// What a client broadcasts to find printers.
-pub const DISCOVERY_PROBE: &str = "M99999";
+pub(crate) const DISCOVERY_PROBE: &str = "M99999";
 /// The WebSocket path.
 pub const WEBSOCKET_PATH: &str = "/websocket";
 /// The upload path (multipart POST, one chunk per request).
-pub const UPLOAD_PATH: &str = "/uploadFile/upload";
+pub(crate) const UPLOAD_PATH: &str = "/uploadFile/upload";
 /// Chunk size the specification asks for.
-pub const CHUNK: usize = 1024 * 1024;
+pub(crate) const CHUNK: usize = 1024 * 1024;
 /// `From` of every request: a PC on the local network.
-pub const FROM_PC: u32 = 0;
+pub(crate) const FROM_PC: u32 = 0;
 
 /// Command numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -60,7 +60,7 @@ impl Cmd {
     }
 
     /// The command with number `code`.
-    pub fn from_code(code: u32) -> Option<Cmd> {
+    pub(crate) fn from_code(code: u32) -> Option<Cmd> {
         Some(match code {
             0 => Cmd::Status,
             1 => Cmd::Attributes,
@@ -132,7 +132,7 @@ impl Request {
 }
 
 /// Seconds since the epoch.
-pub fn now_s() -> u64 {
+pub(crate) fn now_s() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
 }
 
@@ -177,7 +177,7 @@ impl Attributes {
 }
 
 /// `"11520x5120"` → (11520, 5120).
-pub fn parse_resolution(s: &str) -> Option<(u32, u32)> {
+pub(crate) fn parse_resolution(s: &str) -> Option<(u32, u32)> {
     let (x, y) = s.trim().split_once(['x', 'X', '*'])?;
     Some((x.trim().parse().ok()?, y.trim().parse().ok()?))
 }
@@ -185,11 +185,11 @@ pub fn parse_resolution(s: &str) -> Option<(u32, u32)> {
 /// The machine's top-level states (`CurrentStatus`).
 pub mod machine {
     /// Idle.
-    pub const IDLE: u32 = 0;
+    pub(crate) const IDLE: u32 = 0;
     /// Executing a print.
-    pub const PRINTING: u32 = 1;
+    pub(crate) const PRINTING: u32 = 1;
     /// Receiving a file.
-    pub const FILE_TRANSFERRING: u32 = 2;
+    pub(crate) const FILE_TRANSFERRING: u32 = 2;
 }
 
 /// The print sub-state (`PrintInfo.Status`).
@@ -223,7 +223,7 @@ pub enum PrintState {
 
 impl PrintState {
     /// From the number on the wire.
-    pub fn from_code(c: u32) -> PrintState {
+    pub(crate) fn from_code(c: u32) -> PrintState {
         match c {
             0 => PrintState::Idle,
             1 => PrintState::Homing,
@@ -342,7 +342,7 @@ pub enum Incoming {
 
 /// Why a text frame is not an SDCP message.
 #[derive(Debug, thiserror::Error)]
-pub enum ParseError {
+pub(crate) enum ParseError {
     /// Not JSON.
     #[error("not JSON: {0}")]
     Json(#[from] serde_json::Error),
@@ -352,7 +352,7 @@ pub enum ParseError {
 }
 
 /// Parse one text frame from the printer.
-pub fn parse_incoming(text: &str) -> Result<Incoming, ParseError> {
+pub(crate) fn parse_incoming(text: &str) -> Result<Incoming, ParseError> {
     if text.trim() == "pong" {
         return Ok(Incoming::Pong);
     }
@@ -385,7 +385,7 @@ pub fn parse_incoming(text: &str) -> Result<Incoming, ParseError> {
 }
 
 /// A status push as the printer sends it.
-pub fn status_message(mainboard: &str, s: &Status) -> Value {
+pub(crate) fn status_message(mainboard: &str, s: &Status) -> Value {
     serde_json::json!({
         "Status": s,
         "MainboardID": mainboard,
@@ -395,7 +395,7 @@ pub fn status_message(mainboard: &str, s: &Status) -> Value {
 }
 
 /// An attributes push as the printer sends it.
-pub fn attributes_message(mainboard: &str, a: &Attributes) -> Value {
+pub(crate) fn attributes_message(mainboard: &str, a: &Attributes) -> Value {
     serde_json::json!({
         "Attributes": a,
         "MainboardID": mainboard,
@@ -405,7 +405,7 @@ pub fn attributes_message(mainboard: &str, a: &Attributes) -> Value {
 }
 
 /// A response to `req` with `data` (an `Ack` and whatever the command returns).
-pub fn response_message(mainboard: &str, req: &RequestData, data: Value) -> Value {
+pub(crate) fn response_message(mainboard: &str, req: &RequestData, data: Value) -> Value {
     serde_json::json!({
         "Id": mainboard,
         "Data": {
@@ -420,7 +420,7 @@ pub fn response_message(mainboard: &str, req: &RequestData, data: Value) -> Valu
 }
 
 /// An error push with `code`.
-pub fn error_message(mainboard: &str, code: u32) -> Value {
+pub(crate) fn error_message(mainboard: &str, code: u32) -> Value {
     serde_json::json!({
         "Id": mainboard,
         "Data": { "Data": { "ErrorCode": code.to_string() }, "MainboardID": mainboard, "TimeStamp": now_s() },
@@ -429,12 +429,12 @@ pub fn error_message(mainboard: &str, code: u32) -> Value {
 }
 
 /// The `Ack` of a response's data (`None` without one).
-pub fn ack_of(data: &Value) -> Option<u64> {
+pub(crate) fn ack_of(data: &Value) -> Option<u64> {
     data.get("Ack").and_then(Value::as_u64)
 }
 
 /// What a start-print (and pause, stop, resume) `Ack` means.
-pub fn print_ack_words(ack: u64) -> &'static str {
+pub(crate) fn print_ack_words(ack: u64) -> &'static str {
     match ack {
         0 => "OK",
         1 => "busy",
@@ -449,12 +449,12 @@ pub fn print_ack_words(ack: u64) -> &'static str {
 }
 
 /// True when a start `Ack` says the file is not for this printer (resolution, format, model).
-pub fn print_ack_is_mismatch(ack: u64) -> bool {
+pub(crate) fn print_ack_is_mismatch(ack: u64) -> bool {
     matches!(ack, 5..=7)
 }
 
 /// What `PrintInfo.ErrorNumber` means.
-pub fn print_error_words(n: u32) -> &'static str {
+pub(crate) fn print_error_words(n: u32) -> &'static str {
     match n {
         0 => "normal",
         1 => "file MD5 check failed",
@@ -467,7 +467,7 @@ pub fn print_error_words(n: u32) -> &'static str {
 }
 
 /// What an `sdcp/error` code means.
-pub fn error_code_words(n: u32) -> &'static str {
+pub(crate) fn error_code_words(n: u32) -> &'static str {
     match n {
         1 => "file transfer MD5 check failed",
         2 => "file format is incorrect",
@@ -476,7 +476,7 @@ pub fn error_code_words(n: u32) -> &'static str {
 }
 
 /// What a cause code (`ErrorStatusReason`) means, in the specification's words.
-pub fn cause_words(n: u32) -> &'static str {
+pub(crate) fn cause_words(n: u32) -> &'static str {
     match n {
         0 => "normal",
         1 => "over-temperature",
@@ -532,7 +532,7 @@ pub struct DiscoveryData {
 
 /// A discovery answer.
 #[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
-pub struct DiscoveryAnswer {
+pub(crate) struct DiscoveryAnswer {
     /// Brand identifier.
     #[serde(rename = "Id", default)]
     pub id: String,
@@ -544,7 +544,7 @@ pub struct DiscoveryAnswer {
 /// What a chunk upload answered.
 #[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default)]
-pub struct UploadReply {
+pub(crate) struct UploadReply {
     /// `000000` on success.
     pub code: String,
     /// Why it failed: `{field, message}` pairs.
@@ -556,7 +556,7 @@ pub struct UploadReply {
 /// One reason an upload failed.
 #[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default)]
-pub struct UploadMessage {
+pub(crate) struct UploadMessage {
     /// The form field, or `common_field` for an error code.
     pub field: String,
     /// The reason or the code.
@@ -610,7 +610,7 @@ impl UploadReply {
     }
 
     /// True when the printer says the file's MD5 did not check.
-    pub fn is_md5_failure(&self) -> bool {
+    pub(crate) fn is_md5_failure(&self) -> bool {
         self.messages
             .as_deref()
             .unwrap_or_default()
@@ -619,7 +619,7 @@ impl UploadReply {
     }
 
     /// True when the printer says the file is not for it (resolution, model, format).
-    pub fn is_mismatch(&self) -> bool {
+    pub(crate) fn is_mismatch(&self) -> bool {
         self.messages.as_deref().unwrap_or_default().iter().any(|m| {
             m.message.as_str().is_some_and(|s| {
                 let s = s.to_ascii_lowercase();

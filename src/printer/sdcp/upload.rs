@@ -70,7 +70,7 @@ pub enum UploadError {
 }
 
 /// The MD5 of the file at `path`, lower-case hex.
-pub fn file_md5(path: &Path) -> std::io::Result<String> {
+pub(crate) fn file_md5(path: &Path) -> std::io::Result<String> {
     let mut f = std::fs::File::open(path)?;
     let mut h = Md5::new();
     let mut buf = vec![0u8; 1 << 20];

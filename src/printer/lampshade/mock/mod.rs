@@ -88,7 +88,7 @@ impl MockOptions {
 
 /// One executed G-code line (G-code mode), as journaled.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct GcodeEntry {
+pub(crate) struct GcodeEntry {
     /// Line number it arrived with.
     pub line: u32,
     /// The command.

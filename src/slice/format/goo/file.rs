@@ -219,13 +219,13 @@ impl GooReader {
     }
 
     /// Byte span of each layer in the file (definition, image data and delimiters), in order.
-    pub fn layer_spans(&self) -> Vec<std::ops::Range<u64>> {
+    pub(crate) fn layer_spans(&self) -> Vec<std::ops::Range<u64>> {
         let ends = self.offsets.iter().skip(1).copied().chain(std::iter::once(self.layers_end));
         self.offsets.iter().zip(ends).map(|(&a, b)| a..b).collect()
     }
 
     /// Layer `index`'s definition alone (its image data is not read).
-    pub fn layer_def(&mut self, index: u32) -> Result<LayerDef, GooError> {
+    pub(crate) fn layer_def(&mut self, index: u32) -> Result<LayerDef, GooError> {
         let fmt = |what: String| GooError::Format { path: self.path.clone(), what };
         let Some(&at) = self.offsets.get(index as usize) else {
             return Err(fmt(format!("no layer {index} (the file has {})", self.offsets.len())));

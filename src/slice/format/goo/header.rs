@@ -160,7 +160,7 @@ impl Default for GooHeader {
 
 impl GooHeader {
     /// The header's bytes, exactly `HEADER_SIZE` long.
-    pub fn to_bytes(&self) -> Vec<u8> {
+    pub(crate) fn to_bytes(&self) -> Vec<u8> {
         let mut p = Put(Vec::with_capacity(HEADER_SIZE));
         p.0.extend_from_slice(VERSION);
         p.0.extend_from_slice(&MAGIC);
@@ -241,7 +241,7 @@ impl GooHeader {
     }
 
     /// Parse a header from its `HEADER_SIZE` bytes.
-    pub fn from_bytes(b: &[u8]) -> Result<Self, HeaderError> {
+    pub(crate) fn from_bytes(b: &[u8]) -> Result<Self, HeaderError> {
         if b.len() < HEADER_SIZE {
             return Err(HeaderError::Short(b.len()));
         }

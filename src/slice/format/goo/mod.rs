@@ -21,27 +21,28 @@ pub use file::{GooReader, GooWriter};
 pub use header::{GooHeader, HeaderError};
 pub use layer::LayerDef;
 pub use preview::{BigPreview, GooPreview, SmallPreview};
-pub use rle::{check_image_data, decode_runs, verify_image_data, RleEncoder};
+pub(crate) use rle::{check_image_data, verify_image_data};
+pub use rle::{decode_runs, RleEncoder};
 
 use crate::job::LayerSource;
 use std::path::{Path, PathBuf};
 
 /// The format version string written and expected.
-pub const VERSION: &[u8; 4] = b"V3.0";
+pub(crate) const VERSION: &[u8; 4] = b"V3.0";
 /// The fixed magic tag after the version.
-pub const MAGIC: [u8; 8] = [0x07, 0x00, 0x00, 0x00, 0x44, 0x4C, 0x50, 0x00];
+pub(crate) const MAGIC: [u8; 8] = [0x07, 0x00, 0x00, 0x00, 0x44, 0x4C, 0x50, 0x00];
 /// The file's last 11 bytes.
-pub const ENDING: [u8; 11] = [0x00, 0x00, 0x00, 0x07, 0x00, 0x00, 0x00, 0x44, 0x4C, 0x50, 0x00];
+pub(crate) const ENDING: [u8; 11] = [0x00, 0x00, 0x00, 0x07, 0x00, 0x00, 0x00, 0x44, 0x4C, 0x50, 0x00];
 /// Side of the small preview, pixels.
-pub const SMALL_PREVIEW: usize = 116;
+pub(crate) const SMALL_PREVIEW: usize = 116;
 /// Side of the big preview, pixels.
-pub const BIG_PREVIEW: usize = 290;
+pub(crate) const BIG_PREVIEW: usize = 290;
 /// Size of the header in bytes (where the first layer starts).
-pub const HEADER_SIZE: usize = 195_477;
+pub(crate) const HEADER_SIZE: usize = 195_477;
 /// Size of one layer definition (before its data size field).
-pub const LAYER_DEF_SIZE: usize = 66;
+pub(crate) const LAYER_DEF_SIZE: usize = 66;
 /// First byte of every layer's image data.
-pub const IMAGE_MAGIC: u8 = 0x55;
+pub(crate) const IMAGE_MAGIC: u8 = 0x55;
 
 /// What is wrong with a `.goo` file or layer.
 #[derive(Debug, thiserror::Error)]
@@ -95,7 +96,7 @@ pub enum RleError {
 }
 
 /// Now in UTC as `YYYY-MM-DD HH:MM:SS` (the `.goo` file time).
-pub fn file_time_now() -> String {
+pub(crate) fn file_time_now() -> String {
     let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
     let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
     // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).

@@ -27,7 +27,7 @@ impl RleEncoder {
     }
 
     /// An empty layer writing into `buf` (cleared; its capacity is reused).
-    pub fn with_buffer(mut buf: Vec<u8>) -> Self {
+    pub(crate) fn with_buffer(mut buf: Vec<u8>) -> Self {
         buf.clear();
         buf.push(IMAGE_MAGIC);
         RleEncoder { out: buf, value: 0, len: 0, pixels: 0 }
@@ -113,7 +113,7 @@ impl RleEncoder {
 }
 
 /// Check a layer's image data for its leading 0x55 and its checksum.
-pub fn check_image_data(data: &[u8]) -> Result<(), RleError> {
+pub(crate) fn check_image_data(data: &[u8]) -> Result<(), RleError> {
     if data.len() < 2 || data[0] != IMAGE_MAGIC {
         return Err(RleError::NoMagic);
     }
@@ -127,7 +127,7 @@ pub fn check_image_data(data: &[u8]) -> Result<(), RleError> {
 }
 
 /// Check a layer's image data: magic, checksum and that the runs cover exactly `pixels` pixels.
-pub fn verify_image_data(data: &[u8], pixels: u64) -> Result<(), RleError> {
+pub(crate) fn verify_image_data(data: &[u8], pixels: u64) -> Result<(), RleError> {
     let mut n = 0u64;
     decode_runs(data, |_, len| n += len as u64)?;
     if n != pixels {
