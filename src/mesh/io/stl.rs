@@ -1,5 +1,6 @@
-//! Binary STL from a memory map (parsed and welded in parallel runs), ASCII STL by hand, and writing
-//! binary STL through `stl_io`.
+//! Binary STL read whole, then parsed and welded in parallel runs (`stl_io`'s reader parses one field
+//! at a time on one thread: half the time of a 2M-vertex generate); ASCII STL by hand; writing binary
+//! STL through `stl_io`.
 
 use super::weld::PositionMap;
 use super::{parse_error, parse_f64, Format, Lines};
@@ -58,11 +59,12 @@ pub(super) fn read_stl(
         return read_ascii_stl(path, file, opts);
     }
     let declared = capacity;
-    // SAFETY: the map is only read, and only while this function runs; a file truncated under it
-    // meanwhile is the one way this can fault, as it would for any reader of a changing file.
-    // Populated up front: one read-ahead instead of a page fault per 4 KiB as the runs parse.
-    let map = unsafe { memmap2::MmapOptions::new().populate().map(&file) }.map_err(io_err)?;
-    let records = map.get(84..84 + 50 * declared).unwrap_or(&[]);
+    // Read into memory in one call, not memory-mapped: a mapped file that a user truncates or
+    // rewrites meanwhile would kill the daemon (SIGBUS); a read sees an error with the file's name.
+    let mut records = vec![0u8; 50 * declared];
+    let mut f = &file;
+    f.seek(SeekFrom::Start(84)).map_err(io_err)?;
+    f.read_exact(&mut records).map_err(io_err)?;
     // Binary STL is fixed 50-byte records: each core parses and welds its own run of triangles, and
     // the runs' positions are then merged into one table in run order (about one lookup per
     // distinct position), so ids come out in order of first use exactly as one pass would give.
