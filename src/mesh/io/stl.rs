@@ -1,6 +1,6 @@
-//! Binary STL read whole, then parsed and welded in parallel runs (`stl_io`'s reader parses one field
-//! at a time on one thread: half the time of a 2M-vertex generate); ASCII STL by hand; writing binary
-//! STL through `stl_io`.
+//! Binary STL parsed and welded in parallel runs (`stl_io`'s reader parses one field at a time on one
+//! thread: half the time of a 2M-vertex generate); ASCII STL by hand; writing binary STL through
+//! `stl_io`.
 
 use super::weld::PositionMap;
 use super::{parse_error, parse_f64, Format, Lines};
@@ -9,6 +9,7 @@ use crate::mesh::TriMesh;
 use rayon::prelude::*;
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom, Write};
+use std::os::unix::fs::FileExt;
 use std::path::Path;
 
 pub(super) fn read_stl(
@@ -59,40 +60,46 @@ pub(super) fn read_stl(
         return read_ascii_stl(path, file, opts);
     }
     let declared = capacity;
-    // Read into memory in one call, not memory-mapped: a mapped file that a user truncates or
-    // rewrites meanwhile would kill the daemon (SIGBUS); a read sees an error with the file's name.
-    let mut records = vec![0u8; 50 * declared];
-    let mut f = &file;
-    f.seek(SeekFrom::Start(84)).map_err(io_err)?;
-    f.read_exact(&mut records).map_err(io_err)?;
     // Binary STL is fixed 50-byte records: each core parses and welds its own run of triangles, and
     // the runs' positions are then merged into one table in run order (about one lookup per
     // distinct position), so ids come out in order of first use exactly as one pass would give.
+    // Each run reads its records in blocks into one small buffer (positioned reads), not through a
+    // memory map: a mapped file that its owner truncates or rewrites meanwhile would kill the daemon
+    // (SIGBUS); a read fails with the file's name instead.
+    const BLOCK: usize = 1 << 14; // records a read
     let runs = rayon::current_num_threads().clamp(1, 16).min(declared.max(1));
     let per = declared.div_ceil(runs).max(1);
-    let welded: Vec<Result<WeldedRun, usize>> = records
-        .par_chunks(50 * per)
-        .enumerate()
-        .map(|(r, run)| {
-            let n = run.len() / 50;
+    let welded: Vec<Result<WeldedRun, MeshIoError>> = (0..runs)
+        .into_par_iter()
+        .map(|r| {
+            let (start, end) = (r * per, ((r + 1) * per).min(declared));
+            let n = end.saturating_sub(start);
             let mut corners = CornerIndex::new(n / 2 + 16);
             let mut positions = Vec::with_capacity(n / 2 + 16);
             let mut faces = Vec::with_capacity(n);
-            for (t, rec) in run.chunks_exact(50).enumerate() {
-                let mut face = [0u32; 3];
-                for (k, id) in face.iter_mut().enumerate() {
-                    // Record: normal (12 bytes), three corners (12 bytes each), attribute (2 bytes).
-                    let at = 12 + 12 * k;
-                    let v: [f32; 3] = [0, 1, 2].map(|c| {
-                        let b = &rec[at + 4 * c..at + 4 * c + 4];
-                        f32::from_le_bytes([b[0], b[1], b[2], b[3]])
-                    });
-                    if !v.iter().all(|c| c.is_finite()) {
-                        return Err(r * per + t);
+            let mut buf = vec![0u8; 50 * BLOCK.min(n)];
+            let mut first = start;
+            while first < end {
+                let block = &mut buf[..50 * BLOCK.min(end - first)];
+                file.read_exact_at(block, 84 + 50 * first as u64).map_err(io_err)?;
+                for (t, rec) in block.chunks_exact(50).enumerate() {
+                    let mut face = [0u32; 3];
+                    for (k, id) in face.iter_mut().enumerate() {
+                        // Record: normal (12 bytes), three corners (12 bytes each), attribute (2 bytes).
+                        let at = 12 + 12 * k;
+                        let v: [f32; 3] = [0, 1, 2].map(|c| {
+                            let b = &rec[at + 4 * c..at + 4 * c + 4];
+                            f32::from_le_bytes([b[0], b[1], b[2], b[3]])
+                        });
+                        if !v.iter().all(|c| c.is_finite()) {
+                            let at = format!("triangle {}", first + t);
+                            return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at });
+                        }
+                        *id = corners.id(v, &mut positions);
                     }
-                    *id = corners.id(v, &mut positions);
+                    faces.push(face);
                 }
-                faces.push(face);
+                first += block.len() / 50;
             }
             Ok((corners, positions, faces))
         })
@@ -101,8 +108,7 @@ pub(super) fn read_stl(
     let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(declared);
     let mut global: Option<CornerIndex> = None;
     for run in welded {
-        let (corners, local_positions, faces) = run
-            .map_err(|t| MeshIoError::NotFinite { path: path.to_path_buf(), at: format!("triangle {t}") })?;
+        let (corners, local_positions, faces) = run?;
         match &mut global {
             None => {
                 // The first run's ids are already global.
