@@ -313,6 +313,25 @@ mod tests {
     }
 
     #[test]
+    fn binary_stl_of_disjoint_triangles_keeps_every_corner_in_first_use_order() {
+        // Three new positions a triangle: six times the reader's estimate, so its index must grow,
+        // and the runs the cores read share nothing, so each run's ids follow the previous run's.
+        let n = 5000u32;
+        let positions: Vec<[f64; 3]> = (0..3 * n)
+            .map(|i| [(i / 3) as f64, (i % 3 == 1) as u8 as f64, (i % 3 == 2) as u8 as f64])
+            .collect();
+        let faces: Vec<[u32; 3]> = (0..n).map(|f| [3 * f, 3 * f + 1, 3 * f + 2]).collect();
+        let soup = TriMesh::new(positions, faces);
+        let d = dir();
+        let path = d.path().join("soup.stl");
+        write_stl(&path, &soup).unwrap();
+        let back = read_mesh(&path).unwrap();
+        assert_eq!(back.vertex_count(), soup.vertex_count());
+        assert_eq!(back.triangles, soup.triangles, "ids in order of first use");
+        assert_same_faces(&back, &soup);
+    }
+
+    #[test]
     fn binary_stl_corners_far_apart_and_signed_zeros_are_one_vertex() {
         // Faces shuffled: a vertex's uses lie far beyond the reader's cache of recent corners.
         let m = shapes::cylinder(10.0, 20.0, 3000, 10);

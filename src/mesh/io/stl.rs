@@ -2,7 +2,6 @@
 //! thread: half the time of a 2M-vertex generate); ASCII STL by hand; writing binary STL through
 //! `stl_io`.
 
-use super::weld::PositionMap;
 use super::{parse_error, parse_f64, Format, Lines};
 use super::{MeshIoError, RawMesh, ReadOptions};
 use crate::mesh::TriMesh;
@@ -78,13 +77,16 @@ pub(super) fn read_stl(
             let mut positions = Vec::with_capacity(n / 2 + 16);
             let mut faces = Vec::with_capacity(n);
             let mut buf = vec![0u8; 50 * BLOCK.min(n)];
+            // A block's corners as keys and hashes first, so the table slot of a corner a few
+            // ahead can be fetched from memory while this one is looked up.
+            let mut keyed: Vec<([u32; 3], u64)> = Vec::with_capacity(3 * BLOCK.min(n));
             let mut first = start;
             while first < end {
                 let block = &mut buf[..50 * BLOCK.min(end - first)];
                 file.read_exact_at(block, 84 + 50 * first as u64).map_err(io_err)?;
+                keyed.clear();
                 for (t, rec) in block.chunks_exact(50).enumerate() {
-                    let mut face = [0u32; 3];
-                    for (k, id) in face.iter_mut().enumerate() {
+                    for k in 0..3 {
                         // Record: normal (12 bytes), three corners (12 bytes each), attribute (2 bytes).
                         let at = 12 + 12 * k;
                         let v: [f32; 3] = [0, 1, 2].map(|c| {
@@ -95,33 +97,84 @@ pub(super) fn read_stl(
                             let at = format!("triangle {}", first + t);
                             return Err(MeshIoError::NotFinite { path: path.to_path_buf(), at });
                         }
-                        *id = corners.id(v, &mut positions);
+                        let key = CornerIndex::key(v);
+                        keyed.push((key, CornerIndex::hash(key)));
                     }
-                    faces.push(face);
+                }
+                const AHEAD: usize = 12;
+                for (i, face) in keyed.chunks_exact(3).enumerate() {
+                    for k in 0..3 {
+                        if let Some(&(key, h)) = keyed.get(3 * i + k + AHEAD) {
+                            corners.prefetch(key, h);
+                        }
+                    }
+                    faces.push([0, 1, 2].map(|k| corners.id(face[k].0, face[k].1, &mut positions)));
                 }
                 first += block.len() / 50;
             }
             Ok((corners, positions, faces))
         })
         .collect();
-    let mut positions: Vec<[f64; 3]> = Vec::new();
-    let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(declared);
-    let mut global: Option<CornerIndex> = None;
+    let mut maps = Vec::with_capacity(runs);
+    let mut run_positions = Vec::with_capacity(runs);
+    let mut run_faces = Vec::with_capacity(runs);
     for run in welded {
         let (corners, local_positions, faces) = run?;
-        match &mut global {
-            None => {
-                // The first run's ids are already global.
-                positions = local_positions;
-                triangles.extend_from_slice(&faces);
-                global = Some(corners);
-            }
-            Some(g) => {
-                let remap: Vec<u32> =
-                    local_positions.iter().map(|p| g.id(p.map(|c| c as f32), &mut positions)).collect();
-                triangles.par_extend(faces.par_iter().map(|t| t.map(|v| remap[v as usize])));
+        maps.push(corners);
+        run_positions.push(local_positions);
+        run_faces.push(faces);
+    }
+    // Global ids per run's local ids. A run's position takes the id the earliest run that holds it
+    // gave it; one no earlier run holds takes the next free id, in the run's order of first use.
+    // The runs' indexes are read-only now, so the lookups run on every core and no global index is
+    // built (a serial insert per distinct position, and the rehash of a table that doubles).
+    let mut positions: Vec<[f64; 3]> = Vec::with_capacity(run_positions.iter().map(Vec::len).sum());
+    let mut remaps: Vec<Vec<u32>> = Vec::with_capacity(runs);
+    for (r, local) in run_positions.iter().enumerate() {
+        if r == 0 {
+            // The first run's ids are already global.
+            positions.extend_from_slice(local);
+            remaps.push((0..local.len() as u32).collect());
+            continue;
+        }
+        // Chunks of positions, each one's slots in the earlier runs fetched a few lookups ahead.
+        const AHEAD: usize = 8;
+        let (earlier, earlier_remaps) = (&maps[..r], &remaps);
+        let mut remap: Vec<u32> = local
+            .par_chunks(1 << 12)
+            .flat_map_iter(|chunk| {
+                let keyed: Vec<([u32; 3], u64)> = chunk
+                    .iter()
+                    .map(|p| {
+                        let key = CornerIndex::key(p.map(|c| c as f32));
+                        (key, CornerIndex::hash(key))
+                    })
+                    .collect();
+                (0..keyed.len()).map(move |i| {
+                    if let Some(&(_, h)) = keyed.get(i + AHEAD) {
+                        earlier.iter().for_each(|m| m.prefetch_slot(h));
+                    }
+                    let (key, h) = keyed[i];
+                    earlier
+                        .iter()
+                        .zip(earlier_remaps)
+                        .find_map(|(m, ids)| m.get(key, h).map(|l| ids[l as usize]))
+                        .unwrap_or(u32::MAX)
+                })
+            })
+            .collect();
+        for (id, p) in remap.iter_mut().zip(local) {
+            if *id == u32::MAX {
+                *id = positions.len() as u32;
+                positions.push(*p);
             }
         }
+        remaps.push(remap);
+    }
+    drop(maps);
+    let mut triangles: Vec<[u32; 3]> = Vec::with_capacity(declared);
+    for (faces, remap) in run_faces.iter().zip(&remaps) {
+        triangles.par_extend(faces.par_iter().map(|t| t.map(|v| remap[v as usize])));
     }
     Ok(RawMesh { positions, triangles, distinct: true })
 }
@@ -183,47 +236,144 @@ pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Res
 
 /// Slots of [`CornerIndex`]'s cache: more than the distinct corners between a vertex's uses in
 /// a revolve written ring by ring (one ring of 1000–2000 segments), small enough for L2.
-const RECENT_SLOTS: usize = 1 << 14;
+const RECENT_BITS: u32 = 14;
+
+/// A key no position has: all-ones bits are a NaN, which the reader refuses before asking.
+const NO_KEY: [u32; 3] = [u32::MAX; 3];
 
 /// One id per distinct position while a binary STL streams by, so the reader never holds the
 /// soup (three positions per triangle: 290 MB for 4M triangles).
 ///
 /// Triangles arrive strip by strip, so most corners repeat one seen a ring or less before: a small
-/// direct-mapped cache answers those, and only the rest go to the map.
+/// direct-mapped cache answers those. The rest go to an open-addressed table with the keys in its
+/// slots, one cache line a lookup that the caller fetches ahead ([`CornerIndex::prefetch`]): with
+/// a general-purpose map the misses on a table of millions of positions were most of the read.
 struct CornerIndex {
     recent: Vec<([u32; 3], u32)>,
-    map: PositionMap<[u32; 3]>,
+    /// Linear probing; a slot is (key, id), empty when its key is [`NO_KEY`]; at most half full.
+    slots: Vec<([u32; 3], u32)>,
+    bits: u32,
+    len: usize,
 }
 
 impl CornerIndex {
+    /// An index that holds `capacity` positions before it grows.
     fn new(capacity: usize) -> Self {
-        let mut map = PositionMap::default();
-        map.reserve(capacity);
-        // All-ones bits are a NaN, which the reader refuses before asking: never a real key.
-        CornerIndex { recent: vec![([u32::MAX; 3], 0); RECENT_SLOTS], map }
+        let bits = (2 * capacity.max(8)).next_power_of_two().trailing_zeros();
+        CornerIndex {
+            recent: vec![(NO_KEY, 0); 1 << RECENT_BITS],
+            slots: vec![(NO_KEY, 0); 1 << bits],
+            bits,
+            len: 0,
+        }
     }
 
-    /// The id of `p` (pushed onto `positions` when it is new).
+    /// The key of `p`: + 0.0 turns -0.0 into 0.0, so both are one position.
     #[inline]
-    fn id(&mut self, p: [f32; 3], positions: &mut Vec<[f64; 3]>) -> u32 {
-        // + 0.0 turns -0.0 into 0.0, so both are one position.
-        let key = p.map(|c| (c + 0.0).to_bits());
-        let h = (key[0] as u64)
+    fn key(p: [f32; 3]) -> [u32; 3] {
+        p.map(|c| (c + 0.0).to_bits())
+    }
+
+    /// A well-mixed hash of `key`: the table takes its high bits, the cache its low ones.
+    #[inline]
+    fn hash(key: [u32; 3]) -> u64 {
+        let mut h = (key[0] as u64)
             .wrapping_mul(0x9e37_79b9_7f4a_7c15)
             .wrapping_add((key[1] as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f))
             .wrapping_add((key[2] as u64).wrapping_mul(0x1656_67b1_9e37_79f9));
-        let slot = (h >> (64 - RECENT_SLOTS.trailing_zeros())) as usize;
-        let cached = self.recent[slot];
+        h = (h ^ (h >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        h ^ (h >> 32)
+    }
+
+    #[inline]
+    fn home(&self, h: u64) -> usize {
+        (h >> (64 - self.bits)) as usize
+    }
+
+    #[inline]
+    fn recent_slot(h: u64) -> usize {
+        (h & ((1 << RECENT_BITS) - 1)) as usize
+    }
+
+    /// Ask the memory for `key`'s slot now, unless the cache will answer for it.
+    #[inline]
+    fn prefetch(&self, key: [u32; 3], h: u64) {
+        if self.recent[Self::recent_slot(h)].0 != key {
+            self.prefetch_slot(h);
+        }
+    }
+
+    /// Ask the memory for the home slot of hash `h` now.
+    #[inline]
+    fn prefetch_slot(&self, h: u64) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            // SAFETY: SSE is part of x86_64; a prefetch only hints the cache and never faults, and
+            // the address is inside the table.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(self.slots[self.home(h)..].as_ptr().cast()) };
+        }
+    }
+
+    /// The id of the position with `key` (hash `h`) if this index holds it.
+    fn get(&self, key: [u32; 3], h: u64) -> Option<u32> {
+        let mask = self.slots.len() - 1;
+        let mut i = self.home(h);
+        loop {
+            let (k, id) = self.slots[i];
+            if k == key {
+                return Some(id);
+            }
+            if k == NO_KEY {
+                return None;
+            }
+            i = (i + 1) & mask;
+        }
+    }
+
+    /// The id of the position with `key` (hash `h`), pushed onto `positions` when it is new.
+    #[inline]
+    fn id(&mut self, key: [u32; 3], h: u64, positions: &mut Vec<[f64; 3]>) -> u32 {
+        let r = Self::recent_slot(h);
+        let cached = self.recent[r];
         if cached.0 == key {
             return cached.1;
         }
-        let next = positions.len() as u32;
-        let id = *self.map.entry(key).or_insert(next);
-        if id == next {
-            positions.push(p.map(|c| c as f64));
-        }
-        self.recent[slot] = (key, id);
+        let mask = self.slots.len() - 1;
+        let mut i = self.home(h);
+        let id = loop {
+            let (k, id) = self.slots[i];
+            if k == key {
+                break id;
+            }
+            if k == NO_KEY {
+                let id = positions.len() as u32;
+                self.slots[i] = (key, id);
+                positions.push(key.map(|b| f32::from_bits(b) as f64));
+                self.len += 1;
+                if 2 * self.len > self.slots.len() {
+                    self.grow();
+                }
+                break id;
+            }
+            i = (i + 1) & mask;
+        };
+        self.recent[r] = (key, id);
         id
+    }
+
+    /// Twice the slots, every key placed again.
+    fn grow(&mut self) {
+        self.bits += 1;
+        let old = std::mem::replace(&mut self.slots, vec![(NO_KEY, 0); 1 << self.bits]);
+        let mask = self.slots.len() - 1;
+        for (key, id) in old.into_iter().filter(|s| s.0 != NO_KEY) {
+            let mut i = self.home(Self::hash(key));
+            while self.slots[i].0 != NO_KEY {
+                i = (i + 1) & mask;
+            }
+            self.slots[i] = (key, id);
+        }
     }
 }
 
