@@ -25,105 +25,112 @@ impl EdgeReport {
     }
 }
 
-/// One directed half-edge, keyed by its undirected edge so that sorting groups an edge's uses.
-#[derive(Clone, Copy)]
-struct HalfEdge {
-    key: u64,
-    /// True when the face traverses the edge from the smaller to the larger index.
-    forward: bool,
-}
-
-fn edge_key(a: u32, b: u32) -> u64 {
-    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-    ((lo as u64) << 32) | hi as u64
-}
-
-fn key_edge(key: u64) -> [u32; 2] {
-    [(key >> 32) as u32, key as u32]
-}
-
-/// All half-edges of `mesh`, sorted so that the uses of one undirected edge are adjacent.
+/// Each face's half-edges filed under their smaller vertex: `uses[row[v]..row[v + 1]]` are the
+/// edges from v to a larger vertex, each as `(larger << 1) | forward` (forward: the face goes from
+/// the smaller vertex to the larger), sorted, so the uses of one undirected edge are adjacent.
 ///
-/// A counting sort by the edge's smaller vertex, then each vertex's few edges sorted by the larger:
-/// two passes over the faces instead of a comparison sort of 3F keys (most of the time to check a
-/// 4M-triangle surface).
-fn sorted_half_edges(mesh: &TriMesh) -> Vec<HalfEdge> {
+/// A counting sort by the smaller vertex, then each row's few entries sorted, block by block on
+/// every core: two passes over the faces instead of a comparison sort of 3F keys, and four bytes a
+/// use (a 4M-triangle surface has 12M uses). Vertex ids are below 2^31: a mesh with more vertices
+/// would not fit in memory.
+fn edges_by_vertex<T: Send>(mesh: &TriMesh, per_block: impl Fn(usize, &[u32], &[u32]) -> T + Sync) -> Vec<T> {
     // Sized by the indices themselves: a malformed face must not make the check panic.
     let n = mesh.triangles.iter().flatten().map(|&v| v as usize + 1).max().unwrap_or(0);
-    let mut start = vec![0u32; n + 1];
+    let mut row = vec![0u32; n + 1];
     for t in &mesh.triangles {
         for k in 0..3 {
             let (a, b) = (t[k], t[(k + 1) % 3]);
-            start[a.min(b) as usize + 1] += 1;
+            row[a.min(b) as usize + 1] += 1;
         }
     }
     for v in 0..n {
-        start[v + 1] += start[v];
+        row[v + 1] += row[v];
     }
-    let mut fill = start.clone();
-    let mut h = vec![HalfEdge { key: 0, forward: false }; mesh.triangles.len() * 3];
+    let mut fill = row.clone();
+    let mut uses = vec![0u32; mesh.triangles.len() * 3];
     for t in &mesh.triangles {
         for k in 0..3 {
             let (a, b) = (t[k], t[(k + 1) % 3]);
             let at = &mut fill[a.min(b) as usize];
-            h[*at as usize] = HalfEdge { key: edge_key(a, b), forward: a < b };
+            uses[*at as usize] = (a.max(b) << 1) | (a < b) as u32;
             *at += 1;
         }
     }
-    // The rows are disjoint: cut them into blocks of vertices, one sorting task per block.
+    drop(fill);
+    // The rows are disjoint: cut them into blocks of vertices, one task per block.
     const BLOCK: usize = 1 << 14;
-    let mut blocks: Vec<(usize, &mut [HalfEdge])> = Vec::with_capacity(n / BLOCK + 1);
-    let mut rest: &mut [HalfEdge] = &mut h;
+    let mut blocks: Vec<(usize, &mut [u32])> = Vec::with_capacity(n / BLOCK + 1);
+    let mut rest: &mut [u32] = &mut uses;
     for v0 in (0..n).step_by(BLOCK) {
         let v1 = (v0 + BLOCK).min(n);
-        let (block, tail) = rest.split_at_mut((start[v1] - start[v0]) as usize);
+        let (block, tail) = rest.split_at_mut((row[v1] - row[v0]) as usize);
         blocks.push((v0, block));
         rest = tail;
     }
-    blocks.into_par_iter().for_each(|(v0, block)| {
-        let base = start[v0] as usize;
-        for v in v0..(v0 + BLOCK).min(n) {
-            block[start[v] as usize - base..start[v + 1] as usize - base].sort_unstable_by_key(|e| e.key);
+    blocks
+        .into_par_iter()
+        .map(|(v0, block)| {
+            let v1 = (v0 + BLOCK).min(n);
+            let base = row[v0] as usize;
+            let rows: Vec<u32> = row[v0..=v1].iter().map(|&r| r - base as u32).collect();
+            for v in 0..v1 - v0 {
+                block[rows[v] as usize..rows[v + 1] as usize].sort_unstable();
+            }
+            per_block(v0, &rows, block)
+        })
+        .collect()
+}
+
+/// Call `each(lo, hi, uses)` for every undirected edge of a block from [`edges_by_vertex`].
+fn for_each_edge(v0: usize, rows: &[u32], block: &[u32], mut each: impl FnMut(u32, u32, &[u32])) {
+    for v in 0..rows.len() - 1 {
+        let r = &block[rows[v] as usize..rows[v + 1] as usize];
+        let mut i = 0;
+        while i < r.len() {
+            let mut j = i + 1;
+            while j < r.len() && r[j] >> 1 == r[i] >> 1 {
+                j += 1;
+            }
+            each((v0 + v) as u32, r[i] >> 1, &r[i..j]);
+            i = j;
         }
-    });
-    h
+    }
 }
 
 /// Classify every edge of `mesh`.
 pub fn edge_report(mesh: &TriMesh) -> EdgeReport {
-    let h = sorted_half_edges(mesh);
-    let mut report = EdgeReport::default();
-    let mut i = 0;
-    while i < h.len() {
-        let mut j = i + 1;
-        while j < h.len() && h[j].key == h[i].key {
-            j += 1;
-        }
-        let [lo, hi] = key_edge(h[i].key);
-        match j - i {
-            1 => report.boundary_edges.push(if h[i].forward { [lo, hi] } else { [hi, lo] }),
+    let blocks = edges_by_vertex(mesh, |v0, rows, block| {
+        let mut report = EdgeReport::default();
+        for_each_edge(v0, rows, block, |lo, hi, uses| match uses.len() {
+            1 => report.boundary_edges.push(if uses[0] & 1 == 1 { [lo, hi] } else { [hi, lo] }),
             2 => {
-                if h[i].forward == h[i + 1].forward {
+                if uses[0] & 1 == uses[1] & 1 {
                     report.misoriented_edges.push([lo, hi]);
                 }
             }
             _ => report.nonmanifold_edges.push([lo, hi]),
-        }
-        i = j;
+        });
+        report
+    });
+    // Blocks in vertex order: the edges come out ordered by (smaller, larger) vertex.
+    let mut report = EdgeReport::default();
+    for b in blocks {
+        report.boundary_edges.extend(b.boundary_edges);
+        report.nonmanifold_edges.extend(b.nonmanifold_edges);
+        report.misoriented_edges.extend(b.misoriented_edges);
     }
     report
 }
 
 /// Number of distinct undirected edges.
 pub(crate) fn edge_count(mesh: &TriMesh) -> usize {
-    let h = sorted_half_edges(mesh);
-    let mut n = 0;
-    for (i, e) in h.iter().enumerate() {
-        if i == 0 || h[i - 1].key != e.key {
-            n += 1;
-        }
-    }
-    n
+    edges_by_vertex(mesh, |v0, rows, block| {
+        let mut n = 0;
+        for_each_edge(v0, rows, block, |_, _, _| n += 1);
+        n
+    })
+    .into_iter()
+    .sum()
 }
 
 /// Vertices some face uses.
