@@ -44,35 +44,31 @@ fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<(TriMesh
             key[v as usize] = RIM | ((l as u64) << 62) | chunk;
         }
     }
-    let mut order: Vec<u32> = (0..n as u32).collect();
-    order.par_sort_unstable_by_key(|&v| key[v as usize]);
+    // (key, vertex) pairs sorted as they are: no look-up through `key` per comparison, and a
+    // cluster's members come in vertex order.
+    let mut order: Vec<(u64, u32)> = key.into_par_iter().zip(0..n as u32).collect();
+    order.par_sort_unstable();
     // Cluster id per vertex, and one representative per cluster: the member nearest the mean
-    // (interior), or the first along the loop (rim, any member lies on the rim).
+    // (interior), or the first (rim, any member lies on the rim).
     let mut cluster = vec![0u32; n];
     let mut rep: Vec<u32> = Vec::new();
-    let mut s = 0;
-    while s < n {
-        let mut e = s + 1;
-        while e < n && key[order[e] as usize] == key[order[s] as usize] {
-            e += 1;
-        }
-        let members = &order[s..e];
+    for members in order.chunk_by(|a, b| a.0 == b.0) {
         let id = rep.len() as u32;
         let mut mean = [0.0; 3];
-        for &v in members {
+        for &(_, v) in members {
             cluster[v as usize] = id;
             for (m, x) in mean.iter_mut().zip(mesh.positions[v as usize]) {
                 *m += x / members.len() as f64;
             }
         }
-        let best = if key[members[0] as usize] & RIM != 0 {
-            members[0]
+        let first = members[0].1;
+        let best = if members[0].0 & RIM != 0 {
+            first
         } else {
             let d2 = |v: u32| (0..3).map(|d| (mesh.positions[v as usize][d] - mean[d]).powi(2)).sum::<f64>();
-            members.iter().copied().min_by(|&a, &b| d2(a).total_cmp(&d2(b))).unwrap_or(members[0])
+            members.iter().map(|m| m.1).min_by(|&a, &b| d2(a).total_cmp(&d2(b))).unwrap_or(first)
         };
         rep.push(best);
-        s = e;
     }
     let mut faces: Vec<[u32; 3]> = mesh
         .triangles
