@@ -127,7 +127,13 @@ pub fn orient(mesh: &TriMesh, loops: &[Vec<u32>; 2]) -> Oriented {
     };
     let positions: Vec<[f64; 3]> =
         source_vertex.par_iter().map(|&v| turn.apply(mesh.positions[v as usize])).collect();
-    let triangles: Vec<[u32; 3]> = mesh.triangles.par_iter().map(|t| t.map(|v| map[v as usize])).collect();
+    // A reader's mesh uses every vertex: then the ids stay and the faces are copied as they are.
+    let all_used = source_vertex.len() == mesh.positions.len();
+    let triangles: Vec<[u32; 3]> = if all_used {
+        mesh.triangles.clone()
+    } else {
+        mesh.triangles.par_iter().map(|t| t.map(|v| map[v as usize])).collect()
+    };
     let mut lps = [0, 1].map(|i| loops[i].iter().map(|&v| map[v as usize]).collect::<Vec<u32>>());
     let mut out = TriMesh::new(positions, triangles);
     let (mut c0, mut c1) = (centroid(&out, &lps[0]), centroid(&out, &lps[1]));

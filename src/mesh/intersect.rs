@@ -131,7 +131,8 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
         h = 1.0;
     }
     let max_cell = (1u64 << AXIS_BITS) - 1;
-    let cell = |x: f64, k: usize| (((x - glo[k]) / h).floor().max(0.0) as u64).min(max_cell);
+    // Truncation is the floor of a number made non-negative: no libm call per coordinate.
+    let cell = |x: f64, k: usize| (((x - glo[k]) / h).max(0.0) as u64).min(max_cell);
     let key = |i: u64, j: u64, k: u64| ((i << (2 * AXIS_BITS)) | (j << AXIS_BITS) | k) << FACE_BITS;
     let face_mask = (1u64 << FACE_BITS) - 1;
     // Faces spanning very many cells (coarse input) are tested against everything instead.

@@ -26,7 +26,8 @@ fn cluster_once(mesh: &TriMesh, rims: [&[u32]; 2], cell: f64) -> Option<(TriMesh
     let (lo, _) = mesh.bounds()?;
     let mut key = vec![0u64; n];
     key.par_iter_mut().zip(&mesh.positions).for_each(|(k, p)| {
-        let c = [0, 1, 2].map(|d| (((p[d] - lo[d]) / cell).floor().max(0.0) as u64).min((1 << 20) - 1));
+        // Truncation is the floor of a number made non-negative: no libm call per coordinate.
+        let c = [0, 1, 2].map(|d| (((p[d] - lo[d]) / cell).max(0.0) as u64).min((1 << 20) - 1));
         *k = (c[0] << 40) | (c[1] << 20) | c[2];
     });
     for (l, rim) in rims.iter().enumerate() {
