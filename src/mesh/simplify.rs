@@ -109,17 +109,19 @@ pub(crate) fn simplify_band(mesh: &TriMesh, rims: [&[u32]; 2], target_faces: usi
     if mesh.face_count() <= target_faces || target_faces < 8 {
         return None;
     }
-    let area: f64 = (0..mesh.face_count())
+    // A surface of area A with unit normal n meets about A (|nx| + |ny| + |nz|) / h² cubes of side
+    // h (a cylinder 1.27 A / h²): weighed so, the copy has about `target_faces` faces, two per
+    // cluster, where the bare area gave a third more.
+    let cubes_area: f64 = (0..mesh.face_count())
         .into_par_iter()
         .map(|f| {
             let [a, b, c] = mesh.corners(f);
             let (u, v) = ([0, 1, 2].map(|d| b[d] - a[d]), [0, 1, 2].map(|d| c[d] - a[d]));
             let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
-            0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+            0.5 * (n[0].abs() + n[1].abs() + n[2].abs())
         })
         .sum();
-    // About one cluster per cell² of surface, two faces per cluster.
-    let first = (2.0 * area / target_faces as f64).sqrt();
+    let first = (2.0 * cubes_area / target_faces as f64).sqrt();
     [1.0, 0.5, 0.25].iter().find_map(|&f| {
         let cell = first * f;
         cluster_once(mesh, rims, cell).map(|(mesh, loops)| Simplified { mesh, loops })
