@@ -247,3 +247,56 @@ pub fn close(surface: &TriMesh, outer: &[[f64; 3]], boundary_edges: &[[u32; 2]])
     }
     TriMesh::new(positions, triangles)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::{shapes, topology};
+
+    /// Faces of `surface` whose outer copy (vertex i at `outer[i]`) shrinks or turns over.
+    fn folded_faces(surface: &TriMesh, outer: &[[f64; 3]]) -> usize {
+        surface
+            .triangles
+            .iter()
+            .filter(|t| {
+                let [a, b, c] = t.map(|v| surface.positions[v as usize]);
+                let [p, q, r] = t.map(|v| outer[v as usize]);
+                let inner = cross(sub(b, a), sub(c, a));
+                dot(inner, cross(sub(q, p), sub(r, p))) <= FOLD_AREA_RATIO * dot(inner, inner)
+            })
+            .count()
+    }
+
+    #[test]
+    fn a_groove_tighter_than_the_wall_takes_the_poisson_direction_keeping_the_normal_thickness() {
+        // A V-groove 1.5 mm deep and 3 mm wide round a cylinder, walls 2.4 mm: the straight normal
+        // offset of its flanks crosses itself.
+        let profile = [(40.0, 0.0), (40.0, 30.0), (38.5, 31.5), (40.0, 33.0), (40.0, 60.0)];
+        let surface = shapes::revolve(&profile, 120, 8);
+        let [a, b] = topology::check_lampshade(&surface).unwrap();
+        let thickness = vec![2.4; surface.vertex_count()];
+        let normals = vertex_normals(&surface);
+        let straight: Vec<[f64; 3]> = (0..surface.vertex_count())
+            .map(|i| [0, 1, 2].map(|k| surface.positions[i][k] + 2.4 * normals[i][k]))
+            .collect();
+        assert!(folded_faces(&surface, &straight) > 0, "the groove should fold a straight offset");
+        let wall = outer_wall(&surface, &thickness, &[&a, &b]).unwrap();
+        assert!(wall.poisson_vertices > 0);
+        let mut turned = 0;
+        for (i, (&n, &d)) in normals.iter().zip(&wall.directions).enumerate() {
+            // Eq. 3.12 with the 1/(e·n) stretch: every offset's component along the normal is the wall.
+            let along = dot(sub(wall.positions[i], surface.positions[i]), n);
+            assert!((along - 2.4).abs() < 1e-9, "vertex {i}: {along} along the normal");
+            // A turned direction leans no more than 60° from the normal.
+            if norm(sub(d, n)) > 1e-12 {
+                turned += 1;
+                assert!(norm(d) <= 1.0 / MIN_LEAN_COS + 1e-9, "vertex {i}: stretch {}", norm(d));
+            }
+        }
+        assert_eq!(turned, wall.poisson_vertices);
+        // Not asserted: that the groove's outer wall no longer folds. With the thickness kept along
+        // the normal, a groove narrower than about √2 walls folds whatever the direction (each
+        // flank's copy lies in its own offset plane, and those planes cross inside the groove), so
+        // generate refuses such a shade with a wall error (73 % off here, at a 0.5 mm grid).
+    }
+}
