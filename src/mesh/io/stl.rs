@@ -60,8 +60,8 @@ pub(super) fn read_stl(
     }
     let declared = capacity;
     // Binary STL is fixed 50-byte records: each core parses and welds its own run of triangles, and
-    // the runs' positions are then merged into one table in run order (about one lookup per
-    // distinct position), so ids come out in order of first use exactly as one pass would give.
+    // the runs are then merged in run order (a look-up per distinct position in the earlier runs'
+    // tables), so ids come out in order of first use exactly as one pass would give.
     // Each run reads its records in blocks into one small buffer (positioned reads), not through a
     // memory map: a mapped file that its owner truncates or rewrites meanwhile would kill the daemon
     // (SIGBUS); a read fails with the file's name instead.
@@ -315,20 +315,22 @@ impl CornerIndex {
         }
     }
 
-    /// The id of the position with `key` (hash `h`) if this index holds it.
-    fn get(&self, key: [u32; 3], h: u64) -> Option<u32> {
+    /// The slot holding `key` (hash `h`), or the empty slot where it would go: the one probe that
+    /// look-ups, inserts and growing share.
+    #[inline]
+    fn slot_of(&self, key: [u32; 3], h: u64) -> usize {
         let mask = self.slots.len() - 1;
         let mut i = self.home(h);
-        loop {
-            let (k, id) = self.slots[i];
-            if k == key {
-                return Some(id);
-            }
-            if k == NO_KEY {
-                return None;
-            }
+        while self.slots[i].0 != key && self.slots[i].0 != NO_KEY {
             i = (i + 1) & mask;
         }
+        i
+    }
+
+    /// The id of the position with `key` (hash `h`) if this index holds it.
+    fn get(&self, key: [u32; 3], h: u64) -> Option<u32> {
+        let (k, id) = self.slots[self.slot_of(key, h)];
+        (k == key).then_some(id)
     }
 
     /// The id of the position with `key` (hash `h`), pushed onto `positions` when it is new.
@@ -339,24 +341,18 @@ impl CornerIndex {
         if cached.0 == key {
             return cached.1;
         }
-        let mask = self.slots.len() - 1;
-        let mut i = self.home(h);
-        let id = loop {
-            let (k, id) = self.slots[i];
-            if k == key {
-                break id;
+        let i = self.slot_of(key, h);
+        let id = if self.slots[i].0 == key {
+            self.slots[i].1
+        } else {
+            let id = positions.len() as u32;
+            self.slots[i] = (key, id);
+            positions.push(key.map(|b| f32::from_bits(b) as f64));
+            self.len += 1;
+            if 2 * self.len > self.slots.len() {
+                self.grow();
             }
-            if k == NO_KEY {
-                let id = positions.len() as u32;
-                self.slots[i] = (key, id);
-                positions.push(key.map(|b| f32::from_bits(b) as f64));
-                self.len += 1;
-                if 2 * self.len > self.slots.len() {
-                    self.grow();
-                }
-                break id;
-            }
-            i = (i + 1) & mask;
+            id
         };
         self.recent[r] = (key, id);
         id
@@ -366,12 +362,8 @@ impl CornerIndex {
     fn grow(&mut self) {
         self.bits += 1;
         let old = std::mem::replace(&mut self.slots, vec![(NO_KEY, 0); 1 << self.bits]);
-        let mask = self.slots.len() - 1;
         for (key, id) in old.into_iter().filter(|s| s.0 != NO_KEY) {
-            let mut i = self.home(Self::hash(key));
-            while self.slots[i].0 != NO_KEY {
-                i = (i + 1) & mask;
-            }
+            let i = self.slot_of(key, Self::hash(key));
             self.slots[i] = (key, id);
         }
     }
