@@ -150,3 +150,59 @@ fn ten_prints_in_a_row_on_a_noisy_line_expose_every_layer_once() {
         assert_eq!(got, want, "print {run_no}: every layer exactly once, intact");
     }
 }
+
+#[test]
+fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_once() {
+    // Seen in the three-host farm test: a host SIGSTOPped mid-transfer came back to `layer_abort`
+    // then `Error:transfer timeout`, took the error for the refusal of its new announcement,
+    // failed the job and left the printer holding it, busy for every later job.
+    use nix::sys::signal::{kill, Signal};
+    use nix::unistd::Pid;
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let goo = sliced_ring(dir.path(), "generic-4k");
+    let mut job = lampshade::slice::format::goo::open_job(&goo).unwrap();
+    let want: Vec<(u32, u32)> =
+        (0..job.layer_count()).map(|i| (i, crc32fast::hash(&job.layer(i).unwrap().mask))).collect();
+    let mean = (0..job.layer_count()).map(|i| job.layer(i).unwrap().mask.len()).sum::<usize>() / want.len();
+    // A line slow enough that one layer takes about two seconds: the host is almost always
+    // inside a transfer, so the stop lands in one.
+    let baud = ((mean * 10 / 2) as u32).max(1200).to_string();
+    let link = dir.path().join("p0");
+    let journal = dir.path().join("j.jsonl");
+    let _m = start_mock(
+        &link,
+        &[
+            "--printer",
+            "generic-4k",
+            "--time-scale",
+            "0",
+            "--baud-limit",
+            &baud,
+            "--journal",
+            journal.to_str().unwrap(),
+        ],
+    );
+    let host = Command::new(BIN)
+        .args(["print", "--port", link.to_str().unwrap(), "--baud", &baud, "--job", goo.to_str().unwrap()])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while read_journal(&journal).map_or(0, |j| j.len()) < 1 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "the first layer was never exposed");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let pid = Pid::from_raw(host.id() as i32);
+    kill(pid, Signal::SIGSTOP).unwrap();
+    // Longer than the printer's 5 s transfer timeout.
+    std::thread::sleep(Duration::from_millis(6500));
+    kill(pid, Signal::SIGCONT).unwrap();
+    let out = host.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("transfer timeout"), "the stop did not land in a transfer: {stderr}");
+    let got: Vec<(u32, u32)> = read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
+    assert_eq!(got, want, "every layer exactly once, intact");
+}

@@ -381,3 +381,57 @@ fn the_mock_answers_garbage_and_bad_commands_with_errors_and_keeps_working() {
     assert_eq!(out, PrintOutcome::Finished { layers: 5 });
     assert_eq!(read_journal(&dir.path().join("journal.jsonl")).unwrap(), want);
 }
+
+/// A job whose layer `fail_at` reads once (the link check) and then fails, as a file does whose
+/// drive went away mid-print.
+struct FailsMidJob {
+    layers: Vec<PrintLayer>,
+    fail_at: u32,
+    reads: u32,
+}
+
+impl lampshade::job::LayerSource for FailsMidJob {
+    fn layer_count(&self) -> u32 {
+        self.layers.len() as u32
+    }
+    fn layer(&mut self, index: u32) -> Result<PrintLayer, lampshade::job::LayerError> {
+        if index == self.fail_at {
+            self.reads += 1;
+            if self.reads > 1 {
+                return Err(lampshade::job::LayerError { index, reason: "job.goo: read error".into() });
+            }
+        }
+        Ok(self.layers[index as usize].clone())
+    }
+}
+
+#[test]
+fn a_job_the_host_gives_up_on_is_cancelled_so_the_next_job_prints() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = mock(dir.path(), Faults::default(), 5);
+    let port = m.link().to_str().unwrap().to_string();
+    let first = synthetic_job(12, 31);
+    let second = synthetic_job(6, 32);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut s = connect_retry(&port).await;
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        let job = FailsMidJob { layers: first.clone(), fail_at: 7, reads: 0 };
+        let out = s.print("first", Box::new(job), Start::Beginning, tx, crx).await.unwrap();
+        let PrintOutcome::Failed { reason, .. } = out else { panic!("{out:?}") };
+        assert!(reason.contains("job.goo") && reason.contains("cancelled on the printer"), "{reason}");
+        let st = s.status().await.unwrap();
+        assert_eq!((st.job.as_deref(), st.state.as_str()), (Some("first"), "cancelled"), "{st:?}");
+        // The printer takes the next job instead of answering "busy with job first".
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_c, crx) = control_channel();
+        let out = s.print("second", Box::new(second.clone()), Start::Beginning, tx, crx).await.unwrap();
+        assert_eq!(out, PrintOutcome::Finished { layers: 6 });
+    });
+    let got = read_journal(&dir.path().join("journal.jsonl")).unwrap();
+    let (a, b): (Vec<_>, Vec<_>) = got.into_iter().partition(|e| e.job == "first");
+    assert!(a.len() <= 7, "nothing of the first job past its unreadable layer: {}", a.len());
+    assert_eq!(a, expected_journal(&first, "first")[..a.len()].to_vec());
+    assert_eq!(b, expected_journal(&second, "second"));
+}

@@ -325,6 +325,9 @@ pub(crate) enum PrinterMsg {
     Wait,
     /// `Error:fault <reason>`: the printer stopped for a physical reason and paused the job.
     Fault(String),
+    /// `Error:transfer timeout`: the host went quiet mid-layer for 5 s; it follows the
+    /// `layer_abort` it explains and answers no command.
+    TransferTimeout,
     /// `Error:<text>` other than a fault: the command (or line) was refused.
     Error(String),
     /// `echo:<text>`.
@@ -393,6 +396,7 @@ impl PrinterMsg {
         if let Some(e) = line.strip_prefix("Error:") {
             return match e.strip_prefix("fault ") {
                 Some(reason) => PrinterMsg::Fault(reason.to_string()),
+                None if e.trim() == "transfer timeout" => PrinterMsg::TransferTimeout,
                 None => PrinterMsg::Error(e.trim().to_string()),
             };
         }

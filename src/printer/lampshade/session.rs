@@ -391,11 +391,31 @@ impl PrintSession {
                     Err(outcome) => return Ok(outcome),
                 },
                 Err(e) => {
-                    return Ok(PrintOutcome::Failed {
-                        reason: e.to_string(),
-                        last_finished: tr.last_finished,
-                    });
+                    let mut reason = e.to_string();
+                    if self.cancel_if_held(&mut tr, &job_id).await {
+                        reason.push_str("; cancelled on the printer, which is free for the next job");
+                    }
+                    return Ok(PrintOutcome::Failed { reason, last_finished: tr.last_finished });
                 }
+            }
+        }
+    }
+
+    /// Cancel `job_id` on the printer if its status shows it holds that job unfinished: a job the
+    /// host gives up on would otherwise keep the printer busy for every later one. A job the
+    /// printer holds for someone else (or none) is left alone.
+    async fn cancel_if_held(&mut self, tr: &mut Tracker, job_id: &str) -> bool {
+        match self.conn.status(tr, &self.opts).await {
+            Ok(st)
+                if st.job.as_deref() == Some(job_id)
+                    && !matches!(st.state, BoardState::Finished | BoardState::Cancelled | BoardState::Idle) =>
+            {
+                self.conn.command("M6007", tr, &self.opts).await.is_ok()
+            }
+            Ok(_) => false,
+            Err(e) => {
+                tracing::warn!(job = job_id, error = %e, "could not ask the printer whether it still holds the failed job");
+                false
             }
         }
     }
