@@ -580,3 +580,39 @@ fn surface_makes_drums_bells_and_panelled_prisms() {
         assert!(!o.status.success() && stderr(&o).contains(needle), "{args:?}: {}", stderr(&o));
     }
 }
+
+#[test]
+fn a_groove_tighter_than_the_wall_is_refused_saying_where() {
+    // A V-groove 1.5 mm deep and 3 mm wide at 30–33 mm up a cylinder, walls up to 2.4 mm: with the
+    // wall kept along the normal the groove's outer wall folds whatever the offset direction.
+    let d = tempfile::tempdir().unwrap();
+    let s = d.path().join("grooved.stl");
+    let profile = [(40.0, 0.0), (40.0, 30.0), (38.5, 31.5), (40.0, 33.0), (40.0, 60.0)];
+    io::write_stl(&s, &shapes::revolve(&profile, 120, 8)).unwrap();
+    let image = asset("coffee.jpg");
+    let before: Vec<Vec<u8>> = [&s, &image].iter().map(|p| std::fs::read(p).unwrap()).collect();
+    let out = d.path().join("out.stl");
+    let o = lampshade()
+        .args(["generate", "--spacing", "0.5", "--tmin", "2.4", "--tmax", "2.5", "--surface"])
+        .arg(&s)
+        .arg("--image")
+        .arg(&image)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert!(!o.status.success() && !err.contains("panicked"), "{err}");
+    assert!(err.contains("grooved.stl") && err.contains("misses its mapped thickness"), "{err}");
+    assert!(err.contains("crease or groove"), "says why: {err}");
+    // Where: the flat map's height runs along the profile, so the groove is 30–32.2 mm up.
+    let up: f64 = err
+        .split(" mm up from the bottom rim")
+        .next()
+        .and_then(|h| h.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no height in {err}"));
+    assert!((29.0..=33.5).contains(&up), "worst {up} mm up, not at the groove: {err}");
+    let after: Vec<Vec<u8>> = [&s, &image].iter().map(|p| std::fs::read(p).unwrap()).collect();
+    assert!(before == after && !out.exists());
+}

@@ -156,8 +156,8 @@ pub enum LithoError {
     Solve(String),
     /// The built wall is not as thick as mapped, measured along the inner wall's normal.
     #[error(
-        "the wall misses its mapped thickness by up to {:.1} % ({} of {} samples unmeasured), more than the bound of {:.1} %",
-        .0.worst_relative * 100.0, .0.unmeasured, .0.samples, .0.bound_relative * 100.0
+        "the wall misses its mapped thickness by up to {:.1} % ({} of {} samples unmeasured), more than the bound of {:.1} %; worst at {}",
+        .0.worst_relative * 100.0, .0.unmeasured, .0.samples, .0.bound_relative * 100.0, .0.worst_place()
     )]
     WallError(shell::WallError),
     /// Anything else.

@@ -158,6 +158,24 @@ pub struct WallError {
     pub bound_relative: f64,
     /// Samples closer than this to a rim are not counted (the rim strip closes the wall there).
     pub rim_margin_mm: f64,
+    /// Where the worst sample is on the flat map, mm: around from the seam, up from the bottom rim.
+    pub worst_at_mm: [f64; 2],
+    /// The worst sample's offset leans off its normal: the straight offset folded there, because
+    /// the surface bends tighter than the wall is thick.
+    pub worst_leans: bool,
+}
+
+impl WallError {
+    /// Where the worst sample is and, when the geometry says, why: for an error message.
+    pub fn worst_place(&self) -> String {
+        let [x, y] = self.worst_at_mm;
+        let why = if self.worst_leans {
+            ", where the surface bends tighter than the wall is thick (a crease or groove)"
+        } else {
+            ""
+        };
+        format!("{x:.1} mm around from the seam and {y:.1} mm up from the bottom rim of the flat map{why}")
+    }
 }
 
 /// The wall error bound: 2 % of the mapped thickness.
@@ -178,7 +196,7 @@ pub fn wall_error(
     let (cols, rows) = (grid.cols, grid.rows);
     let margin_rows = (RIM_MARGIN_MM / grid.cell_mm[1]).floor() as usize + 1;
     let cell = grid.cell_mm[0].min(grid.cell_mm[1]);
-    let measured: Vec<Option<(f64, f64)>> = (margin_rows..rows.saturating_sub(margin_rows))
+    let measured: Vec<(f64, f64, [f64; 2], bool)> = (margin_rows..rows.saturating_sub(margin_rows))
         .into_par_iter()
         .flat_map_iter(|j| (0..cols).map(move |i| (i, j)))
         .map(|(i, j)| {
@@ -201,13 +219,18 @@ pub fn wall_error(
                     }
                 }
             }
-            best.map(|t| (t - d, (t - d).abs() / d))
+            // An unmeasured sample is the worst there is.
+            let (error, relative) = best.map_or((f64::NAN, f64::INFINITY), |t| (t - d, (t - d).abs() / d));
+            (error, relative, [i as f64 * grid.cell_mm[0], j as f64 * grid.cell_mm[1]], lateral > 1e-3 * d)
         })
         .collect();
     let samples = measured.len();
-    let unmeasured = measured.iter().filter(|m| m.is_none()).count();
-    let mut err: Vec<f64> = measured.iter().flatten().map(|m| m.0).collect();
-    let worst_relative = measured.iter().flatten().map(|m| m.1).fold(0.0, f64::max);
+    let unmeasured = measured.iter().filter(|m| m.0.is_nan()).count();
+    let mut err: Vec<f64> = measured.iter().filter(|m| !m.0.is_nan()).map(|m| m.0).collect();
+    let worst = measured.iter().filter(|m| !m.0.is_nan()).max_by(|a, b| a.1.total_cmp(&b.1));
+    let worst_relative = worst.map_or(0.0, |m| m.1);
+    let (worst_at_mm, worst_leans) =
+        measured.iter().max_by(|a, b| a.1.total_cmp(&b.1)).map_or(([0.0; 2], false), |m| (m.2, m.3));
     let mut at = |p: f64| {
         if err.is_empty() {
             return 0.0;
@@ -226,6 +249,8 @@ pub fn wall_error(
         worst_relative,
         bound_relative: WALL_ERROR_BOUND,
         rim_margin_mm: RIM_MARGIN_MM,
+        worst_at_mm,
+        worst_leans,
     }
 }
 

@@ -408,7 +408,10 @@ impl PrintSession {
         match self.conn.status(tr, &self.opts).await {
             Ok(st)
                 if st.job.as_deref() == Some(job_id)
-                    && !matches!(st.state, BoardState::Finished | BoardState::Cancelled | BoardState::Idle) =>
+                    && !matches!(
+                        st.state,
+                        BoardState::Finished | BoardState::Cancelled | BoardState::Idle
+                    ) =>
             {
                 self.conn.command("M6007", tr, &self.opts).await.is_ok()
             }

@@ -74,7 +74,9 @@ impl Tracker {
             // The `layer_abort` before it already sent the layer again; taken for a reply, it
             // would fail that announcement (a host stopped past the timeout failed its job so).
             PrinterMsg::TransferTimeout => {
-                tracing::warn!("the printer dropped a layer half-sent: transfer timeout (the host was silent 5 s)")
+                tracing::warn!(
+                    "the printer dropped a layer half-sent: transfer timeout (the host was silent 5 s)"
+                )
             }
             PrinterMsg::Start => self.rebooted = true,
             PrinterMsg::Caps(c) if c.boot_id != boot_id => self.rebooted = true,
