@@ -203,6 +203,7 @@ fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("transfer timeout"), "the stop did not land in a transfer: {stderr}");
-    let got: Vec<(u32, u32)> = read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
+    let got: Vec<(u32, u32)> =
+        read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
     assert_eq!(got, want, "every layer exactly once, intact");
 }
