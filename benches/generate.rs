@@ -5,7 +5,10 @@
 //! Prints seconds per stage (read, each pipeline stage with verification, write) and peak memory
 //! (VmHWM). `LAMPSHADE_BENCH_VERTICES=2000000` runs the 2M-vertex case instead (rings and segments
 //! both closer by the same factor; one size per process so the peak memory is that size's own);
-//! `LAMPSHADE_BENCH_FLATTEN=conformal` flattens with the angle-preserving map.
+//! `LAMPSHADE_BENCH_FLATTEN=conformal` flattens with the angle-preserving map;
+//! `LAMPSHADE_BENCH_ORDER=shuffled` writes the faces in random order, each starting at a random
+//! corner, as an exporter that keeps edit order does (no ring-by-ring locality for the weld,
+//! topology and simplify to lean on).
 //! Target on 2 cores: ≤ 2 s read to write with verification, ≤ 1 GB peak.
 
 mod shared;
@@ -57,13 +60,22 @@ fn main() {
     let surface_path = dir.path().join("vase.stl");
     let out_path = dir.path().join("lampshade.stl");
     {
-        let vase = cad_vase(rings, segments);
+        let mut vase = cad_vase(rings, segments);
+        let shuffled = std::env::var("LAMPSHADE_BENCH_ORDER").is_ok_and(|s| s == "shuffled");
+        if shuffled {
+            let mut rng = fastrand::Rng::with_seed(10);
+            rng.shuffle(&mut vase.triangles);
+            for t in &mut vase.triangles {
+                t.rotate_left(rng.usize(0..3));
+            }
+        }
         io::write_stl(&surface_path, &vase).expect("write the input");
         println!(
-            "input: CAD vase {} vertices, {} faces, rings {:.3} mm apart, {} segments ({:.3} mm at r = 62); \
+            "input: CAD vase {} vertices, {} faces{}, rings {:.3} mm apart, {} segments ({:.3} mm at r = 62); \
              image 512 × 512",
             vase.vertex_count(),
             vase.face_count(),
+            if shuffled { " in random order" } else { "" },
             150.0 / (rings - 1) as f64,
             segments,
             TAU * 62.0 / segments as f64

@@ -254,3 +254,49 @@ fn coarse_cad_cylinder_is_refined_to_the_mapped_pixel_size() {
         assert!(rr >= inr - 1e-9 && rr <= r + 1e-9 && p[1] >= -1e-9 && p[1] <= h + 1e-9);
     }
 }
+
+/// `m` with its vertex ids and face order shuffled, as an exporter that keeps edit order writes.
+fn shuffled(m: &TriMesh, seed: u64) -> TriMesh {
+    let mut rng = fastrand::Rng::with_seed(seed);
+    let mut perm: Vec<u32> = (0..m.vertex_count() as u32).collect();
+    rng.shuffle(&mut perm);
+    let mut positions = vec![[0.0; 3]; m.vertex_count()];
+    for (old, &new) in perm.iter().enumerate() {
+        positions[new as usize] = m.positions[old];
+    }
+    let mut triangles: Vec<[u32; 3]> = m.triangles.iter().map(|t| t.map(|v| perm[v as usize])).collect();
+    rng.shuffle(&mut triangles);
+    TriMesh::new(positions, triangles)
+}
+
+#[test]
+fn a_surface_in_random_face_order_gives_the_same_shell_and_errors_in_its_own_ids() {
+    let image = photo(120, 160);
+    let params = unrefined();
+    let vase = twisted_vase();
+    let mixed = shuffled(&vase, 12);
+    let a = litho::generate(&vase, &image, &params).unwrap();
+    let b = litho::generate(&mixed, &image, &params).unwrap();
+    assert_sound(&mixed, &b, &params);
+    assert_eq!(b.report.vertices_in, mixed.vertex_count());
+    assert_eq!((a.report.grid.cols, a.report.grid.rows), (b.report.grid.cols, b.report.grid.rows));
+    let [lo, hi] = b.report.thickness_range_mm;
+    assert!(hi - lo > 0.5, "thickness barely varies ({lo}..{hi})");
+    // A fin on one edge makes it non-manifold; the error names that edge's vertices as the
+    // shuffled file numbers them, not as the locality copy does.
+    let mut finned = mixed.clone();
+    let [p, q, _] = finned.triangles[777];
+    finned.positions.push([0.0, 60.0, 0.0]);
+    finned.triangles.push([q, p, finned.positions.len() as u32 - 1]);
+    let e = litho::generate(&finned, &image, &params).unwrap_err();
+    match e {
+        litho::LithoError::Topology(topology::TopologyError::NonManifoldEdges { count: 1, example }) => {
+            let mut got = example;
+            got.sort_unstable();
+            let mut want = [p, q];
+            want.sort_unstable();
+            assert_eq!(got, want);
+        }
+        other => panic!("{other}"),
+    }
+}

@@ -408,8 +408,16 @@ pub fn generate_with(
     if surface.face_count() > params.max_triangles {
         return Err(LithoError::TooLarge { triangles: surface.face_count(), limit: params.max_triangles });
     }
-    let loops = topology::check_lampshade(surface)?;
-    let oriented = orient::orient(surface, &loops);
+    // An exporter's face order (edit order, shuffled) makes every pass below jump through memory:
+    // work on a copy numbered for locality, and tell errors in the input's ids.
+    let local = crate::mesh::reorder::local_order(surface);
+    let work = local.as_ref().map_or(surface, |r| &r.mesh);
+    let loops = topology::check_lampshade(work).map_err(|e| match &local {
+        Some(r) => e.renumbered(&r.vertex_from),
+        None => e,
+    })?;
+    let oriented = orient::orient(work, &loops);
+    drop(local);
     let mut warnings: Vec<String> = oriented.turn.warning().into_iter().collect();
     if oriented.flipped {
         warnings.push("surface normals pointed toward the axis; faces were flipped".into());

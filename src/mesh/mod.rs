@@ -1,8 +1,10 @@
-//! Indexed triangle meshes: the type, reading and writing, topology checks, refinement, shapes.
+//! Indexed triangle meshes: the type, reading and writing, topology checks, refinement, renumbering
+//! for locality, shapes.
 
 pub mod intersect;
 pub mod io;
 pub mod refine;
+pub mod reorder;
 pub mod shapes;
 pub(crate) mod simplify;
 pub mod topology;

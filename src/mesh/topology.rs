@@ -319,6 +319,27 @@ pub enum TopologyError {
     },
 }
 
+impl TopologyError {
+    /// The same error told in another numbering's vertex ids: `vertex_from[v]` is the id vertex v
+    /// had there (see [`super::reorder`], which keeps faces that name bad vertices unrenumbered).
+    pub fn renumbered(self, vertex_from: &[u32]) -> TopologyError {
+        let v = |x: u32| vertex_from.get(x as usize).copied().unwrap_or(x);
+        match self {
+            TopologyError::NonFinite { vertex } => {
+                TopologyError::NonFinite { vertex: v(vertex as u32) as usize }
+            }
+            TopologyError::NonManifoldEdges { count, example } => {
+                TopologyError::NonManifoldEdges { count, example: example.map(v) }
+            }
+            TopologyError::Misoriented { count, example } => {
+                TopologyError::Misoriented { count, example: example.map(v) }
+            }
+            TopologyError::PinchedVertex { vertex } => TopologyError::PinchedVertex { vertex: v(vertex) },
+            other => other,
+        }
+    }
+}
+
 fn loop_count_message(found: usize) -> String {
     let what = match found {
         0 => "no boundary loop found (the mesh is closed)".to_string(),
