@@ -196,8 +196,9 @@ fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_
     std::thread::sleep(Duration::from_millis(300));
     let pid = Pid::from_raw(host.id() as i32);
     kill(pid, Signal::SIGSTOP).unwrap();
-    // Longer than the printer's 5 s transfer timeout.
-    std::thread::sleep(Duration::from_millis(6500));
+    // Longer than the printer's 5 s transfer timeout, counted from the last frame it read: the
+    // line drains for up to a second after the stop.
+    std::thread::sleep(Duration::from_millis(8000));
     kill(pid, Signal::SIGCONT).unwrap();
     let out = host.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
