@@ -195,6 +195,9 @@ struct RawMesh {
     triangles: Vec<[u32; 3]>,
     /// Every position occurs once (the reader welded exact duplicates as it read).
     distinct: bool,
+    /// Whether some face repeats a position or has zero area, when the reader found out as it
+    /// read (then no second pass over faces and positions is needed).
+    degenerate: Option<bool>,
 }
 
 /// Reads lines into one reused buffer (no allocation per line).
@@ -243,7 +246,9 @@ fn finish(path: &Path, raw: RawMesh, opts: &ReadOptions) -> Result<TriMesh, Mesh
     // Exact duplicates welded while reading need no second pass over a position table.
     let mesh = match opts.weld_tolerance {
         // Nothing to drop (the usual case): the arrays are the mesh already, in first-use order.
-        None if raw.distinct && !weld::any_degenerate(&raw.positions, &raw.triangles) => {
+        None if raw.distinct
+            && !raw.degenerate.unwrap_or_else(|| weld::any_degenerate(&raw.positions, &raw.triangles)) =>
+        {
             TriMesh::new(raw.positions, raw.triangles)
         }
         None if raw.distinct => weld::compact(&raw.positions, &raw.triangles),
@@ -354,6 +359,28 @@ mod tests {
         write_stl(&path, &quad).unwrap();
         let back = read_mesh(&path).unwrap();
         assert_eq!(back.vertex_count(), 4, "0.0 and -0.0 are one position");
+    }
+
+    #[test]
+    fn binary_stl_drops_degenerate_faces_found_while_reading() {
+        // In both of two runs: a face that repeats a corner and one whose corners are collinear.
+        let m = shapes::cylinder(10.0, 20.0, 3000, 10);
+        let n = m.vertex_count() as u32;
+        let mut positions = m.positions.clone();
+        positions.push([30.0, 0.0, 0.0]);
+        positions.push([30.0, 1.0, 0.0]);
+        positions.push([30.0, 2.0, 0.0]);
+        let mut faces = m.triangles.clone();
+        for (at, bad) in [(10, [0, 0, 1]), (20_000, [n, n + 1, n + 2]), (50_000, [5, 6, 5])] {
+            faces.insert(at, bad);
+        }
+        let d = dir();
+        let path = d.path().join("with_slivers.stl");
+        write_stl(&path, &TriMesh::new(positions, faces)).unwrap();
+        let back = read_mesh(&path).unwrap();
+        assert_eq!(back.face_count(), m.face_count(), "the three degenerate faces are dropped");
+        assert_eq!(back.vertex_count(), m.vertex_count(), "and the positions only they used");
+        assert_same_faces(&back, &m);
     }
 
     #[test]

@@ -80,6 +80,9 @@ pub(super) fn read_stl(
             // A block's corners as keys and hashes first, so the table slot of a corner a few
             // ahead can be fetched from memory while this one is looked up.
             let mut keyed: Vec<([u32; 3], u64)> = Vec::with_capacity(3 * BLOCK.min(n));
+            // Checked here, where the corners are at hand, and not by a pass that looks every
+            // face's positions up again (a cache miss a corner on a file in random face order).
+            let mut degenerate = false;
             let mut first = start;
             while first < end {
                 let block = &mut buf[..50 * BLOCK.min(end - first)];
@@ -108,18 +111,32 @@ pub(super) fn read_stl(
                             corners.prefetch(key, h);
                         }
                     }
+                    let [a, b, c] = [0, 1, 2].map(|k| face[k].0);
+                    let at = |key: [u32; 3]| key.map(|bits| f32::from_bits(bits) as f64);
+                    degenerate |= a == b || b == c || a == c || super::weld::zero_area(at(a), at(b), at(c));
                     faces.push([0, 1, 2].map(|k| corners.id(face[k].0, face[k].1, &mut positions)));
+                }
+                if first == start && positions.len() > faces.len() * 3 / 2 {
+                    // Far more new positions than a strip-by-strip file has (about one per two
+                    // faces): the faces are in no spatial order, so this run will meet nearly
+                    // every position of the file. Size the table for them now, while it is small,
+                    // rather than rehash millions of positions later.
+                    let all = declared / 2 + 1024;
+                    corners.reserve(all);
+                    positions.reserve(all.saturating_sub(positions.len()));
                 }
                 first += block.len() / 50;
             }
-            Ok((corners, positions, faces))
+            Ok((corners, positions, faces, degenerate))
         })
         .collect();
     let mut maps = Vec::with_capacity(runs);
     let mut run_positions = Vec::with_capacity(runs);
     let mut run_faces = Vec::with_capacity(runs);
+    let mut degenerate = false;
     for run in welded {
-        let (corners, local_positions, faces) = run?;
+        let (corners, local_positions, faces, run_degenerate) = run?;
+        degenerate |= run_degenerate;
         maps.push(corners);
         run_positions.push(local_positions);
         run_faces.push(faces);
@@ -176,12 +193,12 @@ pub(super) fn read_stl(
     for (faces, remap) in run_faces.iter().zip(&remaps) {
         triangles.par_extend(faces.par_iter().map(|t| t.map(|v| remap[v as usize])));
     }
-    Ok(RawMesh { positions, triangles, distinct: true })
+    Ok(RawMesh { positions, triangles, distinct: true, degenerate: Some(degenerate) })
 }
 
 /// One run of binary STL records welded on its own: its index, its positions in order of first use
-/// (ids local to the run) and its faces.
-type WeldedRun = (CornerIndex, Vec<[f64; 3]>, Vec<[u32; 3]>);
+/// (ids local to the run), its faces, and whether a face repeats a position or has zero area.
+type WeldedRun = (CornerIndex, Vec<[f64; 3]>, Vec<[u32; 3]>, bool);
 
 /// ASCII STL by hand: `stl_io`'s reader needs "solid " with a space, allocates per line and
 /// reports NaN as a generic parse error; this one takes any `solid` line and names the line.
@@ -231,7 +248,7 @@ pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Res
     if in_loop != 0 {
         return Err(parse_error(path, "STL", lines.number, "file ends inside a facet (truncated?)"));
     }
-    Ok(RawMesh { positions, triangles, distinct: false })
+    Ok(RawMesh { positions, triangles, distinct: false, degenerate: None })
 }
 
 /// Slots of [`CornerIndex`]'s cache: more than the distinct corners between a vertex's uses in
@@ -358,9 +375,23 @@ impl CornerIndex {
         id
     }
 
+    /// Slots enough for `capacity` positions at most half full, every key placed again if that
+    /// is more than there are.
+    fn reserve(&mut self, capacity: usize) {
+        let bits = (2 * capacity.max(8)).next_power_of_two().trailing_zeros();
+        if bits > self.bits {
+            self.rehash(bits);
+        }
+    }
+
     /// Twice the slots, every key placed again.
     fn grow(&mut self) {
-        self.bits += 1;
+        self.rehash(self.bits + 1);
+    }
+
+    /// `1 << bits` slots, every key placed again.
+    fn rehash(&mut self, bits: u32) {
+        self.bits = bits;
         let old = std::mem::replace(&mut self.slots, vec![(NO_KEY, 0); 1 << self.bits]);
         for (key, id) in old.into_iter().filter(|s| s.0 != NO_KEY) {
             let i = self.slot_of(key, Self::hash(key));

@@ -141,7 +141,7 @@ pub(super) fn any_degenerate(positions: &[[f64; 3]], triangles: &[[u32; 3]]) -> 
 }
 
 /// A face whose area is zero up to rounding, relative to its size.
-fn zero_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> bool {
+pub(super) fn zero_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> bool {
     let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
     let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
     let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
