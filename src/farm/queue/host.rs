@@ -497,7 +497,11 @@ impl JobQueue for HostQueue {
         } else {
             match self.queue.renew(std::slice::from_ref(&lease)).await {
                 Ok(k) if k.contains(&lease) => Some(lease),
-                Ok(_) => None,
+                // The queue may have been told the print began while the local record was not:
+                // the host died between the two writes (a print reaches the printer only after
+                // both), and the sweep then interrupted it. The printer never had it, so take it
+                // back here from layer 0; a job an operator gave to another host stays there.
+                Ok(_) => self.queue.reacquire(job.id(), JobState::Queued.as_str()).await.ok().flatten(),
                 Err(_) => Some(lease),
             }
         };
