@@ -193,11 +193,9 @@ fn detect_format(path: &Path, head: &[u8], size: u64) -> Result<Format, MeshIoEr
 struct RawMesh {
     positions: Vec<[f64; 3]>,
     triangles: Vec<[u32; 3]>,
-    /// Every position occurs once (the reader welded exact duplicates as it read).
-    distinct: bool,
-    /// Whether some face repeats a position or has zero area, when the reader found out as it
-    /// read (then no second pass over faces and positions is needed).
-    degenerate: Option<bool>,
+    /// `Some` when the reader welded exact duplicates as it read (every position occurs once),
+    /// holding whether some face repeats a position or has zero area.
+    welded: Option<bool>,
 }
 
 /// Reads lines into one reused buffer (no allocation per line).
@@ -246,12 +244,8 @@ fn finish(path: &Path, raw: RawMesh, opts: &ReadOptions) -> Result<TriMesh, Mesh
     // Exact duplicates welded while reading need no second pass over a position table.
     let mesh = match opts.weld_tolerance {
         // Nothing to drop (the usual case): the arrays are the mesh already, in first-use order.
-        None if raw.distinct
-            && !raw.degenerate.unwrap_or_else(|| weld::any_degenerate(&raw.positions, &raw.triangles)) =>
-        {
-            TriMesh::new(raw.positions, raw.triangles)
-        }
-        None if raw.distinct => weld::compact(&raw.positions, &raw.triangles),
+        None if raw.welded == Some(false) => TriMesh::new(raw.positions, raw.triangles),
+        None if raw.welded.is_some() => weld::compact(&raw.positions, &raw.triangles),
         tol => weld(&raw.positions, &raw.triangles, tol),
     };
     if mesh.triangles.is_empty() {

@@ -55,5 +55,5 @@ pub(super) fn read_obj(path: &Path, file: File, opts: &ReadOptions) -> Result<Ra
             _ => {}
         }
     }
-    Ok(RawMesh { positions, triangles, distinct: false, degenerate: None })
+    Ok(RawMesh { positions, triangles, welded: None })
 }

@@ -267,5 +267,5 @@ pub(super) fn read_ply(path: &Path, file: File, opts: &ReadOptions) -> Result<Ra
         line_no += text.number;
         text.number = 0;
     }
-    Ok(RawMesh { positions, triangles, distinct: false, degenerate: None })
+    Ok(RawMesh { positions, triangles, welded: None })
 }

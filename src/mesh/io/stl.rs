@@ -193,7 +193,7 @@ pub(super) fn read_stl(
     for (faces, remap) in run_faces.iter().zip(&remaps) {
         triangles.par_extend(faces.par_iter().map(|t| t.map(|v| remap[v as usize])));
     }
-    Ok(RawMesh { positions, triangles, distinct: true, degenerate: Some(degenerate) })
+    Ok(RawMesh { positions, triangles, welded: Some(degenerate) })
 }
 
 /// One run of binary STL records welded on its own: its index, its positions in order of first use
@@ -248,7 +248,7 @@ pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Res
     if in_loop != 0 {
         return Err(parse_error(path, "STL", lines.number, "file ends inside a facet (truncated?)"));
     }
-    Ok(RawMesh { positions, triangles, distinct: false, degenerate: None })
+    Ok(RawMesh { positions, triangles, welded: None })
 }
 
 /// Slots of [`CornerIndex`]'s cache: more than the distinct corners between a vertex's uses in

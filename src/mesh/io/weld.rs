@@ -129,17 +129,6 @@ fn compact_with(positions: &[[f64; 3]], triangles: &[[u32; 3]], canon: &[u32]) -
     TriMesh::new(out_positions, out_triangles)
 }
 
-/// Whether [`compact`] would drop a face of these distinct positions (one check per core).
-pub(super) fn any_degenerate(positions: &[[f64; 3]], triangles: &[[u32; 3]]) -> bool {
-    use rayon::prelude::*;
-    triangles.par_iter().any(|&[a, b, c]| {
-        a == b
-            || b == c
-            || a == c
-            || zero_area(positions[a as usize], positions[b as usize], positions[c as usize])
-    })
-}
-
 /// A face whose area is zero up to rounding, relative to its size.
 pub(super) fn zero_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> bool {
     let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
