@@ -238,6 +238,67 @@ async fn an_interrupted_job_stays_this_hosts_until_an_operator_retries_it(kind: 
     assert_eq!(q.released(std::slice::from_ref(&id)).await, vec![id.clone()], "{kind:?}");
 }
 
+async fn a_retry_here_while_the_interruption_waits_for_the_database_prints_under_the_retrys_lease(
+    kind: Kind,
+) {
+    let b = bench(kind).await;
+    let d = drop_pair(&b.hosts[0], "vase");
+    let mut job = take_all(&b.hosts[0], vec![d]).await.pop().expect("claimed");
+    let q = b.hosts[0].queue.clone();
+    q.start_print(&job.record, "vat-1").await.unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    job.transition(JobState::Printing, "printing on vat-1").unwrap();
+    // The database refuses the host's write of `interrupted` for now (as when it drops every
+    // connection just as the print stops), so that write waits in the host's mirror.
+    if let Some(s) = &b.schema {
+        common::pg::sql(&format!("CREATE TABLE {s}.outage ()"));
+        common::pg::sql(&format!("INSERT INTO {s}.outage DEFAULT VALUES"));
+        common::pg::sql(&format!("CREATE SEQUENCE {s}.refusals"));
+        common::pg::sql(&format!(
+            "CREATE FUNCTION {s}.refuse() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN
+                 IF NEW.state = 'interrupted' AND EXISTS (SELECT 1 FROM {s}.outage) THEN
+                     PERFORM nextval('{s}.refusals');
+                     RAISE EXCEPTION 'the database is going away';
+                 END IF;
+                 RETURN NEW;
+             END $$"
+        ));
+        common::pg::sql(&format!(
+            "CREATE TRIGGER refuse BEFORE UPDATE ON {s}.jobs FOR EACH ROW EXECUTE FUNCTION {s}.refuse()"
+        ));
+    }
+    job.transition(JobState::Interrupted, "vat-1 cannot prove which layer it finished").unwrap();
+    if let Some(s) = &b.schema {
+        let t = std::time::Instant::now();
+        let tried = format!("SELECT count(*) FROM {s}.refusals WHERE is_called");
+        while common::pg::sql(&tried)[0].get::<_, i64>(0) == 0 {
+            assert!(t.elapsed() < Duration::from_secs(10), "the interruption was never written");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    // Meanwhile this host's operator retries it here, as the scheduler does, and the database is back.
+    assert!(q.retake(&job).await.unwrap_or_else(|e| panic!("{kind:?}: {e}")), "{kind:?}: retake refused");
+    job.record.last_finished_layer = None;
+    job.record.error = None;
+    job.transition(JobState::Queued, "retry requested by the operator").unwrap();
+    if let Some(s) = &b.schema {
+        common::pg::sql(&format!("DELETE FROM {s}.outage"));
+    }
+    // The old interruption must neither end the retry's lease nor overwrite its state.
+    q.start_print(&job.record, "vat-1")
+        .await
+        .unwrap_or_else(|e| panic!("{kind:?}: the retry cannot start: {e}"));
+    job.transition(JobState::Printing, "printing on vat-1").unwrap();
+    let Some(s) = &b.schema else { return };
+    // Past the mirror's next attempt (a second after a refusal), the database still has it printing.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let row = &common::pg::sql(&format!("SELECT state, host FROM {s}.jobs"))[0];
+    assert_eq!(
+        (row.get::<_, String>(0), row.get::<_, Option<String>>(1)),
+        ("printing".to_string(), Some("h0".to_string()))
+    );
+    assert!(q.released(std::slice::from_ref(&job.record.id)).await.is_empty(), "the retry was released");
+}
+
 macro_rules! both {
     ($($name:ident),*) => {
         mod local {
@@ -255,5 +316,6 @@ both!(
     each_pair_seen_by_both_hosts_is_claimed_once,
     a_printed_job_is_never_claimed_again,
     a_restarted_host_keeps_its_jobs_and_retakes_a_started_print,
-    an_interrupted_job_stays_this_hosts_until_an_operator_retries_it
+    an_interrupted_job_stays_this_hosts_until_an_operator_retries_it,
+    a_retry_here_while_the_interruption_waits_for_the_database_prints_under_the_retrys_lease
 );

@@ -8,7 +8,7 @@ use crate::farm::intake::{read_capped, SizeCaps};
 use crate::farm::spool::{ClaimedJob, Dropped, JobRecord, JobState, Mirror, Spool};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 use tokio::sync::{mpsc, oneshot, Notify};
@@ -25,6 +25,9 @@ struct Held {
     /// Local state last mirrored.
     state: JobState,
     dir: PathBuf,
+    /// Which span of the job's life here the mirrored states belong to: an operator's retry begins
+    /// a new one, and a state from an earlier span is never written (it would end the new lease).
+    era: u64,
 }
 
 struct Write {
@@ -32,6 +35,8 @@ struct Write {
     write: StateWrite,
     /// Ends the lease once written (done, failed, interrupted).
     last: bool,
+    /// The job's era when the state was recorded.
+    era: u64,
     reply: Option<oneshot::Sender<Result<(), QueueError>>>,
 }
 
@@ -62,6 +67,8 @@ pub struct HostQueue {
     up: AtomicBool,
     /// Lost leases the scheduler has yet to act on.
     lost: Mutex<Vec<Lost>>,
+    /// The next era to hand out.
+    eras: AtomicU64,
 }
 
 fn write_of(rec: &JobRecord, note: &str) -> StateWrite {
@@ -110,6 +117,7 @@ impl HostQueue {
             wake: Arc::new(Notify::new()),
             up: AtomicBool::new(true),
             lost: Mutex::new(Vec::new()),
+            eras: AtomicU64::new(1),
         })
     }
 
@@ -126,13 +134,21 @@ impl HostQueue {
         }
     }
 
-    /// Hold `lease` for the job in `dir`, remembering its epoch there.
+    /// Hold `lease` for the job in `dir`, remembering its epoch there; a job held already keeps its
+    /// era (a lease taken back mid-print goes on with the same print).
     pub fn hold(&self, lease: &Lease, dir: &Path, state: JobState, started: bool) {
         let _ = crate::farm::spool::write_atomic(&dir.join(LEASE_FILE), lease.epoch.to_string().as_bytes());
-        self.held
-            .lock()
-            .unwrap()
-            .insert(lease.job.clone(), Held { epoch: lease.epoch, started, state, dir: dir.to_path_buf() });
+        let mut held = self.held.lock().unwrap();
+        let era = held.get(&lease.job).map_or_else(|| self.eras.fetch_add(1, Ordering::Relaxed), |h| h.era);
+        held.insert(
+            lease.job.clone(),
+            Held { epoch: lease.epoch, started, state, dir: dir.to_path_buf(), era },
+        );
+    }
+
+    /// The era of a held job.
+    fn era_of(&self, job: &str) -> Option<u64> {
+        self.held.lock().unwrap().get(job).map(|h| h.era)
     }
 
     /// The lease epoch recorded in a job's folder by [`HostQueue::hold`].
@@ -159,17 +175,17 @@ impl HostQueue {
         let Some(h) = held.get_mut(&rec.id) else { return };
         h.state = rec.state;
         let last = rec.state == JobState::Interrupted;
-        let _ = self.tx.send(Write { job: rec.id.clone(), write: write_of(rec, note), last, reply: None });
+        let era = h.era;
+        let _ =
+            self.tx.send(Write { job: rec.id.clone(), write: write_of(rec, note), last, era, reply: None });
     }
 
     /// The job ended in `dir` (done/ or failed/): record its outputs and end the lease.
     pub fn finished(&self, rec: &JobRecord, dir: &Path) {
-        if !self.holds(&rec.id) {
-            return;
-        }
+        let Some(era) = self.era_of(&rec.id) else { return };
         let mut w = write_of(rec, "");
         w.outputs = Some(outputs_of(dir));
-        let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: true, reply: None });
+        let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: true, era, reply: None });
     }
 
     /// Record, and wait for the database to accept, that `rec`'s print starts on `printer`: the only
@@ -179,7 +195,8 @@ impl HostQueue {
         let mut w = write_of(rec, &format!("printing on {printer}"));
         w.state = JobState::Printing.as_str().to_string();
         w.printer = Some(printer.to_string());
-        let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: false, reply: Some(reply) });
+        let era = self.era_of(&rec.id).unwrap_or(0);
+        let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: false, era, reply: Some(reply) });
         let r = answer.await.unwrap_or_else(|_| Err(self.no_lease(&rec.id, "printing")));
         if r.is_ok() {
             if let Some(h) = self.held.lock().unwrap().get_mut(&rec.id) {
@@ -301,14 +318,26 @@ impl HostQueue {
             let mut stalled = false;
             while !pending.is_empty() {
                 let w = pending.remove(0);
-                let epoch = self.held.lock().unwrap().get(&w.job).map(|h| h.epoch);
-                let Some(mut epoch) = epoch else {
+                let held = self.held.lock().unwrap().get(&w.job).map(|h| (h.epoch, h.era));
+                let Some((mut epoch, era)) = held.filter(|&(_, era)| era == w.era) else {
+                    if held.is_some() {
+                        // Recorded before an operator's retry here: the retry's lease supersedes it.
+                        tracing::debug!(job = %w.job, state = %w.write.state, "not written: from before the retry");
+                    }
                     if let Some(r) = w.reply {
                         let _ = r.send(Err(self.no_lease(&w.job, &w.write.state)));
                     }
                     continue;
                 };
                 let mut r = self.queue.write(&Lease { job: w.job.clone(), epoch }, &w.write).await;
+                if matches!(&r, Err(e) if e.is_fenced()) && self.era_of(&w.job) != Some(era) {
+                    // Fenced by the retry's own take-back, which began while this was written.
+                    tracing::debug!(job = %w.job, state = %w.write.state, "not written: from before the retry");
+                    if let Some(reply) = w.reply {
+                        let _ = reply.send(r);
+                    }
+                    continue;
+                }
                 if matches!(&r, Err(e) if e.is_fenced()) {
                     tracing::warn!(job = %w.job, "{}", r.as_ref().unwrap_err());
                     if let Some(e2) = self.on_lost(&w.job).await {
@@ -334,8 +363,10 @@ impl HostQueue {
                     r => {
                         if r.is_ok() {
                             self.set_up(true, &"");
-                            if w.last {
-                                self.held.lock().unwrap().remove(&w.job);
+                            let mut held = self.held.lock().unwrap();
+                            // An end ends only its own era: a retry begun meanwhile keeps its lease.
+                            if w.last && held.get(&w.job).is_some_and(|h| h.era == era) {
+                                held.remove(&w.job);
                             }
                         }
                         if let Some(reply) = w.reply {
@@ -523,13 +554,27 @@ impl JobQueue for HostQueue {
         }
     }
 
+    /// The operator's retry here begins a new era before the take-back, so that the interruption
+    /// still waiting in the mirror (the database may have been away) can neither overwrite the retry
+    /// nor end its lease; if the take-back fails, the interruption is mirrored again in the new era.
     async fn retake(&self, job: &ClaimedJob) -> Result<bool, QueueError> {
-        match self.queue.reacquire(job.id(), JobState::Queued.as_str()).await? {
-            Some(l) => {
+        if let Some(h) = self.held.lock().unwrap().get_mut(job.id()) {
+            h.era = self.eras.fetch_add(1, Ordering::Relaxed);
+        }
+        match self.queue.reacquire(job.id(), JobState::Queued.as_str()).await {
+            Ok(Some(l)) => {
                 self.hold(&l, &job.dir, JobState::Queued, false);
                 Ok(true)
             }
-            None => Ok(false),
+            Ok(None) => {
+                self.held.lock().unwrap().remove(job.id());
+                Ok(false)
+            }
+            Err(e) => {
+                let note = job.record.history.last().map_or("", |t| t.note.as_str());
+                self.mirror(&job.record, note);
+                Err(e)
+            }
         }
     }
 
