@@ -168,43 +168,61 @@ fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_
     // A line slow enough that one layer takes about two seconds: the host is almost always
     // inside a transfer, so the stop lands in one.
     let baud = ((mean * 10 / 2) as u32).max(1200).to_string();
-    let link = dir.path().join("p0");
-    let journal = dir.path().join("j.jsonl");
-    let _m = start_mock(
-        &link,
-        &[
-            "--printer",
-            "generic-4k",
-            "--time-scale",
-            "0",
-            "--baud-limit",
-            &baud,
-            "--journal",
-            journal.to_str().unwrap(),
-        ],
-    );
-    let host = Command::new(BIN)
-        .args(["print", "--port", link.to_str().unwrap(), "--baud", &baud, "--job", goo.to_str().unwrap()])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    while read_journal(&journal).map_or(0, |j| j.len()) < 1 {
-        assert!(t0.elapsed() < Duration::from_secs(30), "the first layer was never exposed");
-        std::thread::sleep(Duration::from_millis(20));
+    // "Almost": on a loaded machine the stop can come while the host waits for a layer's acks,
+    // which the printer survives without a timeout. Every print must still be whole; the
+    // scenario is tried again until a stop lands in a transfer.
+    let mut missed = Vec::new();
+    for attempt in 0..3 {
+        let link = dir.path().join(format!("p{attempt}"));
+        let journal = dir.path().join(format!("j{attempt}.jsonl"));
+        let _m = start_mock(
+            &link,
+            &[
+                "--printer",
+                "generic-4k",
+                "--time-scale",
+                "0",
+                "--baud-limit",
+                &baud,
+                "--journal",
+                journal.to_str().unwrap(),
+            ],
+        );
+        let host = Command::new(BIN)
+            .args([
+                "print",
+                "--port",
+                link.to_str().unwrap(),
+                "--baud",
+                &baud,
+                "--job",
+                goo.to_str().unwrap(),
+            ])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let t0 = Instant::now();
+        while read_journal(&journal).map_or(0, |j| j.len()) < 1 {
+            assert!(t0.elapsed() < Duration::from_secs(30), "the first layer was never exposed");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        let pid = Pid::from_raw(host.id() as i32);
+        kill(pid, Signal::SIGSTOP).unwrap();
+        // Longer than the printer's 5 s transfer timeout, counted from the last frame it read: the
+        // line drains for up to a second after the stop.
+        std::thread::sleep(Duration::from_millis(8000));
+        kill(pid, Signal::SIGCONT).unwrap();
+        let out = host.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "attempt {attempt}: {stderr}");
+        let got: Vec<(u32, u32)> =
+            read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
+        assert_eq!(got, want, "attempt {attempt}: every layer exactly once, intact");
+        if stderr.contains("transfer timeout") {
+            return;
+        }
+        missed.push(stderr);
     }
-    std::thread::sleep(Duration::from_millis(300));
-    let pid = Pid::from_raw(host.id() as i32);
-    kill(pid, Signal::SIGSTOP).unwrap();
-    // Longer than the printer's 5 s transfer timeout, counted from the last frame it read: the
-    // line drains for up to a second after the stop.
-    std::thread::sleep(Duration::from_millis(8000));
-    kill(pid, Signal::SIGCONT).unwrap();
-    let out = host.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    assert!(stderr.contains("transfer timeout"), "the stop did not land in a transfer: {stderr}");
-    let got: Vec<(u32, u32)> =
-        read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
-    assert_eq!(got, want, "every layer exactly once, intact");
+    panic!("no stop landed in a transfer in 3 attempts:\n{}", missed.join("\n-----\n"));
 }
