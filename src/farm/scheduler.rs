@@ -637,27 +637,9 @@ impl Farm {
                     return;
                 }
             }
-            if let Err(e) = job.transition(JobState::Printing, note) {
-                if start == Start::Beginning {
-                    // Nothing is on the printer yet: a print the farm could not account for after a
-                    // crash must not start. The job waits in the queue until its state can be written.
-                    tracing::error!(job = job.id(), printer = %pc.name, "not starting the print: {e}");
-                    self.status.set_disk(Some(format!("cannot record job state: {e}")));
-                    job.record = before;
-                    self.enqueue(job);
-                    tokio::select! {
-                        _ = tokio::time::sleep(Duration::from_secs(5)) => {}
-                        _ = self.shutdown.cancelled() => {}
-                    }
-                    self.status.printer(&pc.name, |p| p.state = PrinterState::Idle);
-                    return;
-                }
-                // Resuming: the print is on the printer already. It stays paused until recorded.
-                unsaved.cause = Some(e.to_string());
-                unsaved.paused = true;
-            }
-            self.status.job(&job.record);
             let id = job.id().to_string();
+            // The status names the print before its record says printing: whoever sees the record
+            // printing can at once pause it by printer name (`POST /api/printers/{name}/pause`).
             self.status.printer(&pc.name, |p| {
                 p.state = PrinterState::Printing;
                 p.job = Some(id.clone());
@@ -669,6 +651,29 @@ impl Farm {
                 p.started_at = Some(super::spool::unix_now());
                 p.started_layer = Some(from);
             });
+            if let Err(e) = job.transition(JobState::Printing, note) {
+                if start == Start::Beginning {
+                    // Nothing is on the printer yet: a print the farm could not account for after a
+                    // crash must not start. The job waits in the queue until its state can be written.
+                    tracing::error!(job = job.id(), printer = %pc.name, "not starting the print: {e}");
+                    self.status.set_disk(Some(format!("cannot record job state: {e}")));
+                    self.status.printer(&pc.name, |p| {
+                        p.state = PrinterState::Idle;
+                        p.job = None;
+                    });
+                    job.record = before;
+                    self.enqueue(job);
+                    tokio::select! {
+                        _ = tokio::time::sleep(Duration::from_secs(5)) => {}
+                        _ = self.shutdown.cancelled() => {}
+                    }
+                    return;
+                }
+                // Resuming: the print is on the printer already. It stays paused until recorded.
+                unsaved.cause = Some(e.to_string());
+                unsaved.paused = true;
+            }
+            self.status.job(&job.record);
             let jf = match JobFile::open(&print_id(&job), &job.dir.join("job.goo")) {
                 Ok(jf) => jf,
                 Err(e) => {
@@ -894,21 +899,23 @@ impl Farm {
                     tracing::info!(job = job.id(), printer = %name, "paused: {reason}");
                     job.log(&format!("{name}: paused: {reason}"));
                 }
-                saved = job.transition(JobState::Paused, reason.clone());
-                self.status.job(&job.record);
+                // The printer's state first, as at the start: a record that says paused is always
+                // shown on a paused printer.
                 self.status.printer(name, |p| {
                     p.state = PrinterState::Paused;
-                    p.last_error = Some(reason);
+                    p.last_error = Some(reason.clone());
                 });
+                saved = job.transition(JobState::Paused, reason);
+                self.status.job(&job.record);
             }
             DriverEvent::Resumed => {
                 job.log(&format!("{name}: resumed"));
-                saved = job.transition(JobState::Printing, "resumed");
-                self.status.job(&job.record);
                 self.status.printer(name, |p| {
                     p.state = PrinterState::Printing;
                     p.last_error = None;
                 });
+                saved = job.transition(JobState::Printing, "resumed");
+                self.status.job(&job.record);
             }
             DriverEvent::LinkLost { attempt, reason } => {
                 tracing::warn!(printer = %name, "link lost (attempt {attempt}): {reason}");

@@ -67,7 +67,7 @@ pub struct HostQueue {
     up: AtomicBool,
     /// Lost leases the scheduler has yet to act on.
     lost: Mutex<Vec<Lost>>,
-    /// The next era to hand out.
+    /// The next era to hand out (from 1; 0 means no lease).
     eras: AtomicU64,
 }
 
@@ -195,6 +195,7 @@ impl HostQueue {
         let mut w = write_of(rec, &format!("printing on {printer}"));
         w.state = JobState::Printing.as_str().to_string();
         w.printer = Some(printer.to_string());
+        // Eras start at 1, so a job this host holds no lease on (era 0) is refused by the mirror.
         let era = self.era_of(&rec.id).unwrap_or(0);
         let _ = self.tx.send(Write { job: rec.id.clone(), write: w, last: false, era, reply: Some(reply) });
         let r = answer.await.unwrap_or_else(|_| Err(self.no_lease(&rec.id, "printing")));
@@ -330,15 +331,15 @@ impl HostQueue {
                     continue;
                 };
                 let mut r = self.queue.write(&Lease { job: w.job.clone(), epoch }, &w.write).await;
-                if matches!(&r, Err(e) if e.is_fenced()) && self.era_of(&w.job) != Some(era) {
-                    // Fenced by the retry's own take-back, which began while this was written.
-                    tracing::debug!(job = %w.job, state = %w.write.state, "not written: from before the retry");
-                    if let Some(reply) = w.reply {
-                        let _ = reply.send(r);
-                    }
-                    continue;
-                }
                 if matches!(&r, Err(e) if e.is_fenced()) {
+                    if self.era_of(&w.job) != Some(era) {
+                        // Fenced by the retry's own take-back, which began while this was written.
+                        tracing::debug!(job = %w.job, state = %w.write.state, "not written: from before the retry");
+                        if let Some(reply) = w.reply {
+                            let _ = reply.send(r);
+                        }
+                        continue;
+                    }
                     tracing::warn!(job = %w.job, "{}", r.as_ref().unwrap_err());
                     if let Some(e2) = self.on_lost(&w.job).await {
                         epoch = e2;
