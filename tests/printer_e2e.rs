@@ -165,12 +165,12 @@ fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_
     let want: Vec<(u32, u32)> =
         (0..job.layer_count()).map(|i| (i, crc32fast::hash(&job.layer(i).unwrap().mask))).collect();
     let mean = (0..job.layer_count()).map(|i| job.layer(i).unwrap().mask.len()).sum::<usize>() / want.len();
-    // A line slow enough that one layer takes about two seconds: the host is almost always
-    // inside a transfer, so the stop lands in one.
+    // A line slow enough that one layer takes about two seconds, and small frames (below): for the
+    // first 1.5 s of each layer the host holds frames it has not sent, so a stop lands in a transfer.
     let baud = ((mean * 10 / 2) as u32).max(1200).to_string();
-    // "Almost": on a loaded machine the stop can come while the host waits for a layer's acks,
-    // which the printer survives without a timeout. Every print must still be whole; the
-    // scenario is tried again until a stop lands in a transfer.
+    // A stop in the last half second of a layer leaves nothing unsent and the printer sees no
+    // timeout: on a machine so loaded that the stop comes that late, the scenario is tried again.
+    // Every print must be whole either way.
     let mut missed = Vec::new();
     for attempt in 0..3 {
         let link = dir.path().join(format!("p{attempt}"));
@@ -184,6 +184,12 @@ fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_
                 "0",
                 "--baud-limit",
                 &baud,
+                // Frames of 512 B, 8 in flight: 4 KB of a 15 KB layer, so for most of each layer the
+                // host holds frames it has not sent, and a stop leaves the printer waiting for them.
+                // (With 4 KB frames the whole layer sits in the pty's buffer at once, and the
+                // printer reads it all even while the host is stopped.)
+                "--max-payload",
+                "512",
                 "--journal",
                 journal.to_str().unwrap(),
             ],
@@ -220,6 +226,10 @@ fn a_host_stopped_mid_layer_past_the_printers_transfer_timeout_finishes_the_job_
             read_journal(&journal).unwrap().into_iter().map(|e| (e.index, e.crc)).collect();
         assert_eq!(got, want, "attempt {attempt}: every layer exactly once, intact");
         if stderr.contains("transfer timeout") {
+            eprintln!(
+                "the stop landed in a transfer on attempt {attempt}; missed:\n{}",
+                missed.join("\n-----\n")
+            );
             return;
         }
         missed.push(stderr);
