@@ -38,7 +38,8 @@ fn wait_until(what: &str, secs: f64, rigs: &[FarmRig], s: &Schema, cond: impl Fn
             .iter()
             .map(|r| r.get::<_, String>(0))
             .collect();
-            let logs: Vec<String> = rigs.iter().map(|r| r.log()).collect();
+            let logs: Vec<String> =
+                rigs.iter().map(|r| format!("{}\n{}", r.log(), r.earlier_logs())).collect();
             panic!(
                 "timed out waiting for {what}\njobs:\n{}\nlogs:\n{}",
                 board.join("\n"),

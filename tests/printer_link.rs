@@ -382,6 +382,36 @@ fn the_mock_answers_garbage_and_bad_commands_with_errors_and_keeps_working() {
     assert_eq!(read_journal(&dir.path().join("journal.jsonl")).unwrap(), want);
 }
 
+#[test]
+fn a_host_killed_mid_frame_leaves_a_printer_the_next_host_can_connect_to() {
+    // Seen in the three-host farm test: a daemon `kill -9`'d mid-frame left the printer waiting
+    // for the rest of a 4 KB payload, and it took the restarted daemon's handshakes for it: "no
+    // lampshade printer answered (heard nothing)" for a minute, and the print was lost.
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let m = mock(dir.path(), Faults::default(), 6);
+    {
+        let mut p = serialport::new(m.link().to_str().unwrap(), 115200).open_native().unwrap();
+        // A DATA frame header (protocol §4) promising 4096 bytes, and 300 of them.
+        let mut h = vec![0xB5, 0xAD, 7, 0, 1, 0, 0, 0, 0, 0];
+        h.extend_from_slice(&4096u16.to_le_bytes());
+        let (mut a, mut b) = (0u32, 0u32);
+        for &x in &h[2..12] {
+            a = (a + x as u32) % 255;
+            b = (b + a) % 255;
+        }
+        h.extend_from_slice(&(((b << 8) | a) as u16).to_le_bytes());
+        h.extend(std::iter::repeat_n(0x5A, 300));
+        p.write_all(&h).unwrap();
+        p.flush().unwrap();
+    }
+    // The next host at once, as a daemon restarted by systemd would be.
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let connected = rt.block_on(PrintSession::connect(m.link().to_str().unwrap(), 921600, fast_opts()));
+    assert!(connected.is_ok(), "{:?}", connected.err());
+    assert!(m.is_running());
+}
+
 /// A job whose layer `fail_at` reads once (the link check) and then fails, as a file does whose
 /// drive went away mid-print.
 struct FailsMidJob {

@@ -120,7 +120,9 @@ impl FarmRig {
             if !o.faults.is_empty() {
                 cmd.args(["--faults", o.faults]);
             }
-            let child = cmd.arg("--link").arg(&link).arg("--journal").arg(&journal).stderr(Stdio::null());
+            // Its log beside the journal: a failing farm test shows what each printer said.
+            let log = fs::File::create(t.path().join(format!("mock{k}.log"))).unwrap();
+            let child = cmd.arg("--link").arg(&link).arg("--journal").arg(&journal).stderr(log);
             let child = Proc(child.spawn().unwrap());
             let t0 = Instant::now();
             while !link.exists() {
@@ -151,8 +153,29 @@ impl FarmRig {
         fs::read_to_string(self.log_path()).unwrap_or_default()
     }
 
+    /// What the daemon logged before its last start (each earlier run in turn), and what each mock
+    /// printer logged: for a failing test's message.
+    pub fn earlier_logs(&self) -> String {
+        let mut out = fs::read_to_string(self.t.path().join("daemon.earlier.log")).unwrap_or_default();
+        for k in 0..self.mocks.len() {
+            let m = fs::read_to_string(self.t.path().join(format!("mock{k}.log"))).unwrap_or_default();
+            out += &format!("--- mock printer p{k}:\n{m}");
+        }
+        out
+    }
+
     /// Start the daemon and wait for READY=1.
     pub fn start(&self) -> Proc {
+        // The log is rewritten at each start: keep what the last run said.
+        if let Ok(old) = fs::read(self.log_path()) {
+            let mut f = fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(self.t.path().join("daemon.earlier.log"))
+                .unwrap();
+            f.write_all(&old).unwrap();
+            f.write_all(b"--- (restarted)\n").unwrap();
+        }
         let d = spawn_daemon(&self.cfg, self.t.path(), &self.log_path());
         wait_ready(&self.notify, &self.log_path());
         d

@@ -701,6 +701,18 @@ impl InboundParser {
         }
     }
 
+    /// Drop a frame whose bytes stopped coming before it was complete (its sender died or was
+    /// stopped mid-frame); true if there was one. Left in place, it would take the next host's
+    /// handshake, up to `max_payload` bytes of it, for the rest of its payload.
+    pub(crate) fn drop_partial_frame(&mut self) -> bool {
+        if self.buf.first() != Some(&FRAME_TOKEN[0]) {
+            return false;
+        }
+        self.noise_bytes += self.buf.len() as u64;
+        self.buf.clear();
+        true
+    }
+
     fn drop_one(&mut self) {
         self.noise_bytes += 1;
         self.buf.drain(..1);

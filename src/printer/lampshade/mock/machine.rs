@@ -120,6 +120,8 @@ pub(super) struct Machine {
 }
 
 const RX_TIMEOUT: Duration = Duration::from_secs(5);
+/// A frame whose bytes stop for this long before it is complete is dropped (protocol §4).
+const FRAME_GAP: Duration = Duration::from_millis(500);
 
 impl Machine {
     pub(super) fn new(
@@ -234,6 +236,9 @@ impl Machine {
                     && fds[0].revents().is_some_and(|r| r.contains(PollFlags::POLLIN))
             };
             if !ready {
+                if self.last_input.elapsed() > FRAME_GAP && self.parser.drop_partial_frame() {
+                    self.local.frames_bad += 1;
+                }
                 if self.o.gcode && self.last_input.elapsed() > Duration::from_secs(1) {
                     // Marlin says `wait` when its queue ran dry.
                     self.say("wait");
