@@ -95,8 +95,7 @@ fn main() {
     let read = t.elapsed().as_secs_f64();
     let mut stages: Vec<(Stage, f64)> = Vec::new();
     let lit =
-        generate_with(&surface, &image, &params, &mut |s| stages.push((s, cpu_seconds()))).expect("generate");
-    drop(surface);
+        generate_with(surface, &image, &params, &mut |s| stages.push((s, cpu_seconds()))).expect("generate");
     let cpu_gen_end = cpu_seconds();
     let tw = Instant::now();
     io::write_stl(&out_path, &lit.mesh).expect("write the output");

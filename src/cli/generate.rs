@@ -148,7 +148,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let photo = image::load_gray(&args.image, args.max_pixels)?;
     let read_image_seconds = t.elapsed().as_secs_f64();
 
-    let lithophane = litho::generate_with(&surface, &photo, &params, &mut |s| progress.stage(s.name()))
+    let lithophane = litho::generate_with(surface, &photo, &params, &mut |s| progress.stage(s.name()))
         .map_err(|e| {
             // Name the file the problem is in. Formatted once here, so a wrapped source error is
             // not printed twice by the error chain.

@@ -204,7 +204,8 @@ impl JobPipeline for RealPipeline {
             )
         })?;
         let params = req.settings.litho_params(req.limits);
-        let litho = crate::litho::generate(&surface, &image, &params).map_err(|e| {
+        // By value: generation turns the surface in place instead of copying it.
+        let litho = crate::litho::generate_with(surface, &image, &params, &mut |_| {}).map_err(|e| {
             StageError::new(
                 JobStage::Generate,
                 format!("{}: {e}", req.surface.display()),

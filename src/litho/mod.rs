@@ -385,9 +385,10 @@ pub fn generate(surface: &TriMesh, image: &GrayImage, params: &Params) -> Result
     generate_with(surface, image, params, &mut |_| {})
 }
 
-/// [`generate`], calling `progress` as each stage starts.
-pub fn generate_with(
-    surface: &TriMesh,
+/// [`generate`], calling `progress` as each stage starts. A surface given by value is worked on in
+/// place instead of copied.
+pub fn generate_with<'a>(
+    surface: impl Into<std::borrow::Cow<'a, TriMesh>>,
     image: &GrayImage,
     params: &Params,
     progress: &mut dyn FnMut(Stage),
@@ -405,19 +406,26 @@ pub fn generate_with(
     stage(Stage::Check, &mut times, None, &mut clock);
     validate(params)?;
     let (gmin, gmax) = mapping::grey_range(image)?;
+    let surface = surface.into();
+    let (vertices_in, faces_in) = (surface.vertex_count(), surface.face_count());
     if surface.face_count() > params.max_triangles {
         return Err(LithoError::TooLarge { triangles: surface.face_count(), limit: params.max_triangles });
     }
     // An exporter's face order (edit order, shuffled) makes every pass below jump through memory:
     // work on a copy numbered for locality, and tell errors in the input's ids.
-    let local = crate::mesh::reorder::local_order(surface);
-    let work = local.as_ref().map_or(surface, |r| &r.mesh);
-    let loops = topology::check_lampshade(work).map_err(|e| match &local {
-        Some(r) => e.renumbered(&r.vertex_from),
+    let (work, vertex_from) = match crate::mesh::reorder::local_order(&surface) {
+        Some(r) => {
+            drop(surface);
+            (std::borrow::Cow::Owned(r.mesh), Some(r.vertex_from))
+        }
+        None => (surface, None),
+    };
+    let loops = topology::check_lampshade(&work).map_err(|e| match &vertex_from {
+        Some(from) => e.renumbered(from),
         None => e,
     })?;
+    drop(vertex_from);
     let oriented = orient::orient(work, &loops);
-    drop(local);
     let mut warnings: Vec<String> = oriented.turn.warning().into_iter().collect();
     if oriented.flipped {
         warnings.push("surface normals pointed toward the axis; faces were flipped".into());
@@ -578,8 +586,8 @@ pub fn generate_with(
     let (tlo, thi) =
         thickness.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| (a.min(t), b.max(t)));
     let report = GenerateReport {
-        vertices_in: surface.vertex_count(),
-        faces_in: surface.face_count(),
+        vertices_in,
+        faces_in,
         vertices_flattened: flattened.0,
         faces_flattened: flattened.1,
         grid,

@@ -2,6 +2,7 @@
 
 use crate::mesh::TriMesh;
 use rayon::prelude::*;
+use std::borrow::Cow;
 
 /// A quarter turn that maps the surface's axis onto +y (CAD exports usually stand on +z).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -94,8 +95,11 @@ pub(crate) fn axis_point(c0: [f64; 3], c1: [f64; 3], y: f64) -> [f64; 3] {
     [c0[0] + t * (c1[0] - c0[0]), y, c0[2] + t * (c1[2] - c0[2])]
 }
 
-/// Turn `mesh` (with its two boundary `loops`) into the paper's frame.
-pub fn orient(mesh: &TriMesh, loops: &[Vec<u32>; 2]) -> Oriented {
+/// Turn `mesh` (with its two boundary `loops`) into the paper's frame. A mesh given by value is
+/// turned in place when every vertex is used, as in every reader's mesh: at 2M vertices the copy
+/// was 96 MB and a tenth of a second.
+pub fn orient<'a>(mesh: impl Into<Cow<'a, TriMesh>>, loops: &[Vec<u32>; 2]) -> Oriented {
+    let mesh = mesh.into();
     // Drop unused vertices: they would give empty Laplacian rows.
     let mut used = vec![false; mesh.positions.len()];
     for t in &mesh.triangles {
@@ -109,14 +113,14 @@ pub fn orient(mesh: &TriMesh, loops: &[Vec<u32>; 2]) -> Oriented {
         map[v] = source_vertex.len() as u32;
         source_vertex.push(v as u32);
     }
-    let c0 = centroid(mesh, &loops[0]);
-    let c1 = centroid(mesh, &loops[1]);
+    let c0 = centroid(&mesh, &loops[0]);
+    let c1 = centroid(&mesh, &loops[1]);
     let mut axis = [c1[0] - c0[0], c1[1] - c0[1], c1[2] - c0[2]];
     let (lo, hi) = mesh.bounds().unwrap_or(([0.0; 3], [1.0; 3]));
     let diag = (0..3).map(|k| (hi[k] - lo[k]).powi(2)).sum::<f64>().sqrt();
     if (axis.iter().map(|a| a * a).sum::<f64>()).sqrt() < 1e-6 * diag {
         // Concentric loops (a flat ring): the axis is the loops' plane normal.
-        axis = loop_normal(mesh, &loops[0]);
+        axis = loop_normal(&mesh, &loops[0]);
     }
     let turn = if axis[1].abs() >= axis[0].abs() && axis[1].abs() >= axis[2].abs() {
         AxisTurn::None
@@ -125,17 +129,28 @@ pub fn orient(mesh: &TriMesh, loops: &[Vec<u32>; 2]) -> Oriented {
     } else {
         AxisTurn::XToY
     };
-    let positions: Vec<[f64; 3]> =
-        source_vertex.par_iter().map(|&v| turn.apply(mesh.positions[v as usize])).collect();
-    // A reader's mesh uses every vertex: then the ids stay and the faces are copied as they are.
+    // A reader's mesh uses every vertex: then the ids stay and the faces are kept as they are.
     let all_used = source_vertex.len() == mesh.positions.len();
-    let triangles: Vec<[u32; 3]> = if all_used {
-        mesh.triangles.clone()
-    } else {
-        mesh.triangles.par_iter().map(|t| t.map(|v| map[v as usize])).collect()
-    };
     let mut lps = [0, 1].map(|i| loops[i].iter().map(|&v| map[v as usize]).collect::<Vec<u32>>());
-    let mut out = TriMesh::new(positions, triangles);
+    let mut out = match mesh {
+        Cow::Owned(mut m) if all_used => {
+            if turn != AxisTurn::None {
+                m.positions.par_iter_mut().for_each(|p| *p = turn.apply(*p));
+            }
+            m
+        }
+        m => {
+            let positions: Vec<[f64; 3]> =
+                source_vertex.par_iter().map(|&v| turn.apply(m.positions[v as usize])).collect();
+            let triangles: Vec<[u32; 3]> = if all_used {
+                m.triangles.clone()
+            } else {
+                m.triangles.par_iter().map(|t| t.map(|v| map[v as usize])).collect()
+            };
+            TriMesh::new(positions, triangles)
+        }
+    };
+    drop(map);
     let (mut c0, mut c1) = (centroid(&out, &lps[0]), centroid(&out, &lps[1]));
     if c0[1] > c1[1] {
         lps.swap(0, 1);

@@ -19,6 +19,18 @@ pub struct TriMesh {
     pub triangles: Vec<[u32; 3]>,
 }
 
+impl<'a> From<&'a TriMesh> for std::borrow::Cow<'a, TriMesh> {
+    fn from(m: &'a TriMesh) -> Self {
+        std::borrow::Cow::Borrowed(m)
+    }
+}
+
+impl From<TriMesh> for std::borrow::Cow<'_, TriMesh> {
+    fn from(m: TriMesh) -> Self {
+        std::borrow::Cow::Owned(m)
+    }
+}
+
 impl TriMesh {
     /// A mesh from positions and faces.
     pub fn new(positions: Vec<[f64; 3]>, triangles: Vec<[u32; 3]>) -> Self {
