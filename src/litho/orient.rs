@@ -205,5 +205,10 @@ mod tests {
         }
         assert_eq!(o.mesh.triangles, m.triangles);
         assert!(o.mesh.positions[o.top[0] as usize][1] > 29.0);
+        // Given by value, the same surface is turned in place to the same result.
+        let owned = orient(z.clone(), &loops);
+        assert_eq!(owned.mesh, o.mesh);
+        assert_eq!((owned.turn, owned.flipped), (o.turn, o.flipped));
+        assert_eq!((&owned.bottom, &owned.top, &owned.source_vertex), (&o.bottom, &o.top, &o.source_vertex));
     }
 }
