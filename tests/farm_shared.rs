@@ -105,7 +105,11 @@ fn three_hosts_print_every_pair_once_through_a_kill_and_a_stop_past_the_lease() 
                     rigs.iter().flat_map(|r| r.journal()).filter(|l| l.1.starts_with(&j.id)).collect();
                 assert!(printed.is_empty(), "{}: interrupted after printing {} layers", j.id, printed.len());
                 let out = r.job(&["retry", &j.id]);
-                assert!(out.status.success(), "{out:?}");
+                // The record read above can be older than the daemon's answer to the retry of the
+                // last poll: then the job is queued again already, and this retry is refused.
+                let retaken =
+                    String::from_utf8_lossy(&out.stderr).contains("applies to interrupted or paused jobs");
+                assert!(out.status.success() || retaken, "{out:?}");
             }
         }
         jobs_where(&s, "state = 'done'") == total
