@@ -89,20 +89,52 @@ fn slivers_and_obtuse_triangles_give_a_clean_map() {
 }
 
 #[test]
-fn fixed_boundary_fallback_fills_the_rectangle_without_folds() {
+fn periodic_fallback_maps_the_rims_to_the_rectangles_sides_without_folds() {
     let m = twisted_vase();
     let [a, b] = topology::check_lampshade(&m).unwrap();
     let (bottom, top) =
         if m.positions[a[0] as usize][1] < m.positions[b[0] as usize][1] { (a, b) } else { (b, a) };
     let c = cut::cut_along(&m, &cut::seam_path(&m, &bottom, &top).unwrap()).unwrap();
-    let uv = flatten::fixed_boundary_map(&c, &laplacian::cotangent_weights(&c.mesh), 150.0, 60.0).unwrap();
+    let weights = laplacian::cotangent_weights(&m);
+    let pattern = laplacian::Pattern::new(&weights, &m.positions).unwrap();
+    let mut rims = vec![false; m.vertex_count()];
+    for &v in bottom.iter().chain(&top) {
+        rims[v as usize] = true;
+    }
+    let system = laplacian::System::new(&weights, &pattern, rims.clone()).unwrap();
+    let (half_l, half_d) = (150.0, 60.0);
+    let uv = flatten::periodic_map(&c, &weights, &system, half_l, half_d);
     assert_eq!(flatten::flipped_count(&c.mesh, &uv), 0);
-    for p in &uv {
-        assert!(p[0].abs() <= 150.0 + 1e-9 && p[1].abs() <= 60.0 + 1e-9);
+    // The band fills the strip between the rims, which lie on the rectangle's bottom and top and
+    // run from its left side to its right.
+    for (k, p) in uv.iter().enumerate() {
+        assert!(p[1].abs() <= half_d + 1e-9, "vertex {k} at y {}", p[1]);
+        assert!(p[0].abs() <= 2.0 * half_l, "vertex {k} at x {}", p[0]);
+        if rims[c.original[k] as usize] {
+            assert!((p[1].abs() - half_d).abs() < 1e-9, "rim vertex {k} at y {}", p[1]);
+        }
     }
-    for &v in &c.right {
-        assert!((uv[v as usize][0] - 150.0).abs() < 1e-12);
+    for chain in [&c.bottom, &c.top] {
+        let x: Vec<f64> = chain.iter().map(|&v| uv[v as usize][0]).collect();
+        assert!((x[0] + half_l).abs() < 1e-9 && (x[x.len() - 1] - half_l).abs() < 1e-9, "{x:?}");
+        assert!(x.windows(2).all(|w| w[1] > w[0]), "a rim runs left to right");
     }
+    // A seam vertex and its copy are exactly one width apart at the same height.
+    for (&l, &r) in c.left.iter().zip(&c.right) {
+        let (p, q) = (uv[l as usize], uv[r as usize]);
+        assert!((q[0] - p[0] - 2.0 * half_l).abs() < 1e-9 && (q[1] - p[1]).abs() < 1e-12, "{p:?} {q:?}");
+    }
+    // Its area is the rectangle's: the strip is covered once.
+    let area: f64 = c
+        .mesh
+        .triangles
+        .iter()
+        .map(|t| {
+            let [a, b, d] = t.map(|v| uv[v as usize]);
+            0.5 * ((b[0] - a[0]) * (d[1] - a[1]) - (b[1] - a[1]) * (d[0] - a[0]))
+        })
+        .sum();
+    assert!((area / (4.0 * half_l * half_d) - 1.0).abs() < 1e-9, "area {area}");
 }
 
 #[test]

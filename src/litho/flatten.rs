@@ -62,7 +62,7 @@ pub struct Flat {
     pub size: [f64; 2],
     /// Triangles whose flat image is inverted or degenerate (0 after a successful flatten).
     pub flipped: usize,
-    /// Whether the fixed-boundary fallback was used because the paper's map inverted triangles.
+    /// Whether the periodic fallback ([`periodic_map`]) was used because the paper's map inverted triangles.
     pub fallback: bool,
     /// Distortion statistics.
     pub distortion: Distortion,
@@ -318,21 +318,20 @@ pub fn flatten<'w>(
         let distortion = distortion(m, &uv);
         return Ok((Flat { uv, size, flipped, fallback: false, distortion }, surface_system));
     }
-    let uv = fixed_boundary_on_surface(cut, surface_weights, pattern, half_l, half_d)?;
+    let uv = periodic_map(cut, surface_weights, &surface_system, half_l, half_d);
     let flipped = flipped_count(m, &uv);
     let distortion = distortion(m, &uv);
     Ok((Flat { uv, size, flipped, fallback: true, distortion }, surface_system))
 }
 
-/// The fallback's boundary: which cut-mesh vertices are pinned, and their x and y on the rectangle
-/// (chord length along each side).
-fn boundary_on_rectangle(cut: &Cut, half_l: f64, half_d: f64) -> (Vec<bool>, Vec<f64>, Vec<f64>) {
+/// x and y of the rims' vertices (cut-mesh indices) on the rectangle's bottom and top, by chord
+/// length from the left corner to the right; 0 elsewhere.
+fn rims_on_rectangle(cut: &Cut, half_l: f64, half_d: f64) -> (Vec<f64>, Vec<f64>) {
     let m = &cut.mesh;
     let n = m.positions.len();
-    let mut fixed = vec![false; n];
     let mut xv = vec![0.0; n];
     let mut yv = vec![0.0; n];
-    let mut place = |chain: &[u32], from: [f64; 2], to: [f64; 2]| {
+    for (chain, y) in [(&cut.bottom, -half_d), (&cut.top, half_d)] {
         let len: Vec<f64> = std::iter::once(0.0)
             .chain(chain.windows(2).scan(0.0, |s, w| {
                 *s += norm(sub(m.positions[w[1] as usize], m.positions[w[0] as usize]));
@@ -341,64 +340,50 @@ fn boundary_on_rectangle(cut: &Cut, half_l: f64, half_d: f64) -> (Vec<bool>, Vec
             .collect();
         let total = len.last().copied().unwrap_or(0.0).max(1e-300);
         for (i, &v) in chain.iter().enumerate() {
-            let t = len[i] / total;
-            fixed[v as usize] = true;
-            xv[v as usize] = from[0] + t * (to[0] - from[0]);
-            yv[v as usize] = from[1] + t * (to[1] - from[1]);
-        }
-    };
-    place(&cut.bottom, [-half_l, -half_d], [half_l, -half_d]);
-    place(&cut.top, [-half_l, half_d], [half_l, half_d]);
-    place(&cut.left, [-half_l, -half_d], [-half_l, half_d]);
-    place(&cut.right, [half_l, -half_d], [half_l, half_d]);
-    (fixed, xv, yv)
-}
-
-/// Fallback: the whole boundary pinned to the rectangle by chord length, positive weights inside.
-/// With a convex boundary and positive weights the map cannot fold (Tutte, Floater).
-pub fn fixed_boundary_map(
-    cut: &Cut,
-    weights: &Weights,
-    half_l: f64,
-    half_d: f64,
-) -> Result<Vec<[f64; 2]>, LithoError> {
-    let m = &cut.mesh;
-    let n = m.positions.len();
-    let (fixed, xv, yv) = boundary_on_rectangle(cut, half_l, half_d);
-    let pattern = Pattern::new(weights, &m.positions)?;
-    let sys = System::new(weights, &pattern, fixed)?;
-    let sol = sys.solve(&[xv, yv], None);
-    Ok((0..n).map(|i| [sol[0][i], sol[1][i]]).collect())
-}
-
-/// [`fixed_boundary_map`] solved on the uncut surface with its analysed `pattern`: with the rims and
-/// the seam pinned, the free vertices' rows of the cut Laplacian are the uncut surface's (the same
-/// faces, the same weights), so only the seam copies' values reach the right-hand side differently.
-fn fixed_boundary_on_surface(
-    cut: &Cut,
-    surface_weights: &Weights,
-    pattern: &Pattern,
-    half_l: f64,
-    half_d: f64,
-) -> Result<Vec<[f64; 2]>, LithoError> {
-    let ns = surface_weights.row.len() - 1;
-    let (fixed, xv, yv) = boundary_on_rectangle(cut, half_l, half_d);
-    // Copies come after the surface's vertices: the first ns flags are the rims and the seam.
-    let surface_fixed = fixed[..ns].to_vec();
-    let mut rhs = dirichlet_rhs(surface_weights, &surface_fixed, &[xv.clone(), yv.clone()], None);
-    // As in Eq. 3.1's solve: a free neighbour the cut attached to a seam copy sees the copy's value.
-    for (i, o, c) in edges_to_seam_copies(cut, ns) {
-        if !surface_fixed[i as usize] {
-            let w = surface_weights.between(i, o);
-            for (col, val) in rhs.iter_mut().zip([&xv, &yv]) {
-                col[i as usize] += w * (val[c as usize] - val[o as usize]);
-            }
+            xv[v as usize] = -half_l + 2.0 * half_l * len[i] / total;
+            yv[v as usize] = y;
         }
     }
-    let sol = System::new(surface_weights, pattern, surface_fixed)?.solve_rhs(rhs);
-    Ok((0..cut.mesh.positions.len())
-        .map(|c| if c < ns { [sol[0][c], sol[1][c]] } else { [xv[c], yv[c]] })
-        .collect())
+    (xv, yv)
+}
+
+/// Fallback when the paper's map folds: the rims pinned to the rectangle's bottom and top by chord
+/// length, the seam left free with a jump of one width L across it, positive weights inside. This is
+/// a periodic Tutte map of the band onto the L × D cylinder, which cannot fold (Gortler, Gotsman and
+/// Thurston 2006, discrete one-forms); its seam is a curve, as the conformal map's is, and
+/// [`super::grid::lift`] wraps across it. `rims_system` is the surface's Laplacian with the rims
+/// fixed, Eq. 3.3's system, already factored: the fallback costs a solve, not a factorisation.
+pub fn periodic_map(
+    cut: &Cut,
+    surface_weights: &Weights,
+    rims_system: &System,
+    half_l: f64,
+    half_d: f64,
+) -> Vec<[f64; 2]> {
+    let ns = surface_weights.row.len() - 1;
+    let (xv, yv) = rims_on_rectangle(cut, half_l, half_d);
+    let rims = rims_system.constrained();
+    let mut rhs = dirichlet_rhs(surface_weights, rims, &[xv, yv], None);
+    // x jumps by L from a seam vertex o to its copy: a vertex p the cut attached to the copy sees o
+    // at x_o + L, so the edge moves w·L to p's row and −w·L to o's (the same edge seen from o).
+    let width = 2.0 * half_l;
+    for (p, o, _) in edges_to_seam_copies(cut, ns) {
+        let w = surface_weights.between(p, o);
+        if !rims[p as usize] {
+            rhs[0][p as usize] += w * width;
+        }
+        if !rims[o as usize] {
+            rhs[0][o as usize] -= w * width;
+        }
+    }
+    let sol = rims_system.solve_rhs(rhs);
+    (0..cut.mesh.positions.len())
+        .map(|c| {
+            let o = cut.original[c] as usize;
+            let jump = if c >= ns { width } else { 0.0 };
+            [sol[0][o] + jump, sol[1][o]]
+        })
+        .collect()
 }
 
 /// Which flat map the band gets.

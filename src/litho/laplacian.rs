@@ -271,6 +271,11 @@ impl<'a> System<'a> {
         Ok(Self { weights, pattern, constrained, values })
     }
 
+    /// Which vertices are eliminated (held at their values).
+    pub(crate) fn constrained(&self) -> &[bool] {
+        &self.constrained
+    }
+
     /// Solve with full right-hand sides: constrained rows hold their values, free rows the source plus
     /// the couplings to constrained neighbours. Returns every vertex's value per column.
     pub(crate) fn solve_rhs(&self, rhs: Vec<Vec<f64>>) -> Vec<Vec<f64>> {

@@ -470,7 +470,7 @@ pub fn generate_with<'a>(
     };
     if flat.fallback && params.flatten == Flattening::Paper {
         warnings.push(format!(
-            "the paper's flattening inverted triangles; used a fixed-boundary harmonic map ({} inverted)",
+            "the paper's flattening inverted triangles; used a periodic harmonic map with the rims fixed ({} inverted)",
             flat.flipped
         ));
     } else if flat.flipped > 0 {
@@ -632,7 +632,7 @@ pub fn generate_with<'a>(
 
 /// The conformal map of a dense surface's simplified copy `m0`, computed on a regular grid of about
 /// half [`FLATTEN_MAX_FACES`] faces laid over the copy by the paper's map (which cannot fold: its
-/// fallback is Tutte's). Returns the map and the grid band opened at its own seam.
+/// fallback is a periodic Tutte map). Returns the map and the grid band opened at its own seam.
 fn conformal_through_grid(
     cut: &cut::Cut,
     m0: &TriMesh,
@@ -670,7 +670,10 @@ pub fn unroll_with(surface: &TriMesh, how: Flattening) -> Result<Unrolled, Litho
     let pattern = laplacian::Pattern::new(&weights, &m.positions)?;
     let flat = flatten::flat_map(how, &cut, m, &weights, &pattern, &oriented.bottom, &oriented.top)?;
     if flat.fallback {
-        warnings.push("the paper's flattening inverted triangles; used a fixed-boundary harmonic map".into());
+        warnings.push(
+            "the paper's flattening inverted triangles; used a periodic harmonic map with the rims fixed"
+                .into(),
+        );
     }
     let mut cut_mesh = cut.mesh;
     for p in &mut cut_mesh.positions {
