@@ -43,17 +43,137 @@ const MIN_LEAN_COS: f64 = 0.5;
 /// An outer face whose area (projected on the inner face's normal) shrinks below this fraction of
 /// the inner face's, or turns over, counts as folded.
 const FOLD_AREA_RATIO: f64 = 0.05;
+/// Rings of neighbours the first Poisson patch takes around the folded faces; a patch whose wall
+/// still folds is grown to four times as many rings.
+const POISSON_RINGS: usize = 8;
+
+/// Whether face `t`'s outer copy (corners in `outer`) folds against its inner face.
+fn folds(surface: &TriMesh, outer: &[[f64; 3]], t: [u32; 3]) -> bool {
+    let [a, b, c] = t.map(|v| surface.positions[v as usize]);
+    let [p, q, r] = t.map(|v| outer[v as usize]);
+    let inner = cross(sub(b, a), sub(c, a));
+    let outer = cross(sub(q, p), sub(r, p));
+    dot(inner, outer) <= FOLD_AREA_RATIO * dot(inner, inner)
+}
+
+/// The faces around each vertex, in compressed rows: `start[v]..start[v + 1]` indexes `face`.
+struct FacesAround {
+    start: Vec<usize>,
+    face: Vec<u32>,
+}
+
+impl FacesAround {
+    fn new(mesh: &TriMesh) -> Self {
+        let mut start = vec![0usize; mesh.vertex_count() + 1];
+        for t in &mesh.triangles {
+            for &v in t {
+                start[v as usize + 1] += 1;
+            }
+        }
+        for i in 0..mesh.vertex_count() {
+            start[i + 1] += start[i];
+        }
+        let mut fill = start.clone();
+        let mut face = vec![0u32; start[mesh.vertex_count()]];
+        for (f, t) in mesh.triangles.iter().enumerate() {
+            for &v in t {
+                face[fill[v as usize]] = f as u32;
+                fill[v as usize] += 1;
+            }
+        }
+        Self { start, face }
+    }
+
+    fn of(&self, v: u32) -> &[u32] {
+        &self.face[self.start[v as usize]..self.start[v as usize + 1]]
+    }
+}
+
+/// `seeds` and every vertex within `rings` face rings of them, as flags and a count.
+fn patch(mesh: &TriMesh, around: &FacesAround, seeds: &[u32], rings: usize) -> (Vec<bool>, usize) {
+    let mut inside = vec![false; mesh.vertex_count()];
+    let mut frontier: Vec<u32> = seeds.to_vec();
+    for &v in seeds {
+        inside[v as usize] = true;
+    }
+    let mut count = seeds.len();
+    for _ in 0..rings {
+        let mut next = Vec::new();
+        for &v in &frontier {
+            for &f in around.of(v) {
+                for w in mesh.triangles[f as usize] {
+                    if !inside[w as usize] {
+                        inside[w as usize] = true;
+                        next.push(w);
+                    }
+                }
+            }
+        }
+        count += next.len();
+        if next.is_empty() {
+            break;
+        }
+        frontier = next;
+    }
+    (inside, count)
+}
+
+/// Eq. 3.9–3.11 on the vertices flagged `free` of the faces `faces` of `surface`: u harmonic with
+/// every other vertex of those faces held at `fixed_value`. Returns (vertex, unit direction ê).
+fn poisson_directions(
+    surface: &TriMesh,
+    faces: &[usize],
+    free: &[bool],
+    fixed_value: impl Fn(usize) -> [f64; 3],
+) -> Result<Vec<(usize, [f64; 3])>, LithoError> {
+    let mut local = vec![u32::MAX; surface.vertex_count()];
+    let mut global: Vec<usize> = Vec::new();
+    let triangles: Vec<[u32; 3]> = faces
+        .iter()
+        .map(|&f| {
+            surface.triangles[f].map(|v| {
+                if local[v as usize] == u32::MAX {
+                    local[v as usize] = global.len() as u32;
+                    global.push(v as usize);
+                }
+                local[v as usize]
+            })
+        })
+        .collect();
+    let patch = TriMesh::new(global.iter().map(|&v| surface.positions[v]).collect(), triangles);
+    // Every face of a free vertex is in `faces`, so its row of the patch's Laplacian is the band's.
+    let fixed: Vec<bool> = global.iter().map(|&v| !free[v]).collect();
+    let mut cols = vec![vec![0.0; global.len()]; 3];
+    for (i, &v) in global.iter().enumerate() {
+        if fixed[i] {
+            let x = fixed_value(v);
+            for k in 0..3 {
+                cols[k][i] = x[k];
+            }
+        }
+    }
+    let weights = cotangent_weights(&patch);
+    let pattern = Pattern::new(&weights, &patch.positions)?;
+    let u = System::new(&weights, &pattern, fixed.clone())?.solve(&cols, None);
+    Ok((0..global.len())
+        .filter(|&i| !fixed[i])
+        .map(|i| (global[i], [u[0][i], u[1][i], u[2][i]])) // Eq. 3.11
+        .collect())
+}
 
 /// Eq. 3.9–3.12 on the uncut `surface`, whose boundary loops are `rims`.
 ///
 /// The wall is measured along the inner wall's normal, so each outer vertex goes `thickness[i]` along
 /// its vertex normal. That straight offset can only cross itself where the surface curves tighter
-/// than the wall is thick; there (the faces it would fold, and their corners) the direction is the
-/// paper's Poisson one instead: offsetting each triangle along its normal keeps its gradients (a
-/// translation), so the right-hand side of Eq. 3.9 is L·x0 and u = x − x0 solves L u = 0 with the rim
-/// values of Eq. 3.10, a smooth field that cannot fold. Its unit direction ê (Eq. 3.11) is stretched
-/// by 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
-/// The Laplacian is only built and factored when some face folds: a smooth shade never needs it.
+/// than the wall is thick; there the direction is the paper's Poisson one instead: offsetting each
+/// triangle along its normal keeps its gradients (a translation), so the right-hand side of Eq. 3.9
+/// is L·x0 and u = x − x0 solves L u = 0 with the rim values of Eq. 3.10, a smooth field that cannot
+/// fold. It is solved on a patch a few rings around the folded faces, whose border holds the straight
+/// offsets as boundary values beside the rims' (so the wall stays continuous where the two meet), and
+/// the patch grows while its wall still folds; past a quarter of the band the paper's solve over the
+/// whole band places every vertex. A 12 MP photo's million-vertex wall with a few folds costs a
+/// patch's solve, not the band's factorisation. The unit direction ê (Eq. 3.11) is stretched by
+/// 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
 pub(crate) fn outer_wall(
     surface: &TriMesh,
     thickness: &[f64],
@@ -61,57 +181,58 @@ pub(crate) fn outer_wall(
 ) -> Result<OuterWall, LithoError> {
     let n = surface.positions.len();
     let normals = vertex_normals(surface);
-    let offset = |dirs: &[[f64; 3]]| -> Vec<[f64; 3]> {
-        (0..n)
-            .map(|i| {
-                let p = surface.positions[i];
-                [0, 1, 2].map(|k| p[k] + dirs[i][k] * thickness[i])
-            })
-            .collect()
+    let offset = |i: usize, dir: [f64; 3]| {
+        let p = surface.positions[i];
+        [0, 1, 2].map(|k| p[k] + dir[k] * thickness[i])
     };
     let mut directions = normals.clone();
-    let straight = offset(&directions);
-    let mut folded = vec![false; n];
-    for t in &surface.triangles {
-        let [a, b, c] = t.map(|v| surface.positions[v as usize]);
-        let [p, q, r] = t.map(|v| straight[v as usize]);
-        let inner = cross(sub(b, a), sub(c, a));
-        let outer = cross(sub(q, p), sub(r, p));
-        if dot(inner, outer) <= FOLD_AREA_RATIO * dot(inner, inner) {
-            for &v in t {
-                folded[v as usize] = true;
-            }
+    let mut positions: Vec<[f64; 3]> = (0..n).map(|i| offset(i, normals[i])).collect();
+    let mut seeds = Vec::new();
+    let mut seeded = vec![false; n];
+    for t in surface.triangles.iter().filter(|&&t| folds(surface, &positions, t)) {
+        for v in t.iter().filter(|&&v| !std::mem::replace(&mut seeded[v as usize], true)) {
+            seeds.push(*v);
         }
     }
-    let mut poisson_vertices = 0;
-    if folded.iter().any(|&f| f) {
-        let mut cols = vec![vec![0.0; n]; 3];
-        for rim in rims {
-            for &v in *rim {
-                for (k, col) in cols.iter_mut().enumerate() {
-                    col[v as usize] = normals[v as usize][k] * thickness[v as usize];
-                    // Eq. 3.10
-                }
-            }
-        }
-        let weights = cotangent_weights(surface);
-        let pattern = Pattern::new(&weights, &surface.positions)?;
-        let mut fixed = vec![false; n];
-        for &v in rims.iter().flat_map(|r| r.iter()) {
-            fixed[v as usize] = true;
-        }
-        let u = System::new(&weights, &pattern, fixed)?.solve(&cols, None);
-        for i in (0..n).filter(|&i| folded[i]) {
-            let e = [u[0][i], u[1][i], u[2][i]]; // Eq. 3.11
+    drop(seeded);
+    if seeds.is_empty() {
+        return Ok(OuterWall { positions, directions, poisson_vertices: 0 });
+    }
+    let mut on_rim = vec![false; n];
+    for &v in rims.iter().flat_map(|r| r.iter()) {
+        on_rim[v as usize] = true;
+    }
+    let straight = |v: usize| normals[v].map(|c| c * thickness[v]); // Eq. 3.10 at the rims
+    let around = FacesAround::new(surface);
+    let mut rings = POISSON_RINGS;
+    loop {
+        let (inside, count) = patch(surface, &around, &seeds, rings);
+        let whole = 4 * count > n;
+        let free: Vec<bool> = if whole {
+            on_rim.iter().map(|&r| !r).collect()
+        } else {
+            (0..n).map(|v| inside[v] && !on_rim[v]).collect()
+        };
+        let faces: Vec<usize> = if whole {
+            (0..surface.face_count()).collect()
+        } else {
+            (0..surface.face_count())
+                .filter(|&f| surface.triangles[f].iter().any(|&v| free[v as usize]))
+                .collect()
+        };
+        for (v, e) in poisson_directions(surface, &faces, &free, straight)? {
             let el = norm(e);
-            let lean = if el > 1e-12 { dot(e, normals[i]) / el } else { 0.0 };
-            if lean >= MIN_LEAN_COS {
-                directions[i] = e.map(|c| c / el / lean);
-                poisson_vertices += 1;
-            }
+            let lean = if el > 1e-12 { dot(e, normals[v]) / el } else { 0.0 };
+            directions[v] = if lean >= MIN_LEAN_COS { e.map(|c| c / el / lean) } else { normals[v] };
+            positions[v] = offset(v, directions[v]);
         }
+        let still_folds = faces.iter().any(|&f| folds(surface, &positions, surface.triangles[f]));
+        if whole || !still_folds {
+            break;
+        }
+        rings *= 4;
     }
-    let positions = if poisson_vertices > 0 { offset(&directions) } else { straight };
+    let poisson_vertices = (0..n).filter(|&v| directions[v] != normals[v]).count();
     Ok(OuterWall { positions, directions, poisson_vertices })
 }
 
@@ -323,5 +444,41 @@ mod tests {
         // the normal, a groove narrower than about √2 walls folds whatever the direction (each
         // flank's copy lies in its own offset plane, and those planes cross inside the groove), so
         // generate refuses such a shade with a wall error (73 % off here, at a 0.5 mm grid).
+    }
+
+    #[test]
+    fn a_dent_folds_the_straight_wall_and_a_patch_around_it_unfolds_it() {
+        // A cylinder 0.5 mm a vertex, one vertex pushed 1 mm in: its neighbours' normals tilt toward
+        // it and their 2.4 mm offsets cross. The fold is local, so the fix must be too.
+        let mut surface = shapes::cylinder(40.0, 40.0, 500, 80);
+        let dent = (0..surface.vertex_count())
+            .min_by(|&a, &b| {
+                let d = |v: usize| norm(sub(surface.positions[v], [0.0, 20.0, 40.0]));
+                d(a).total_cmp(&d(b))
+            })
+            .unwrap();
+        surface.positions[dent][2] -= 1.0;
+        let [a, b] = topology::check_lampshade(&surface).unwrap();
+        let n = surface.vertex_count();
+        let thickness = vec![2.4; n];
+        let normals = vertex_normals(&surface);
+        let straight: Vec<[f64; 3]> =
+            (0..n).map(|i| [0, 1, 2].map(|k| surface.positions[i][k] + 2.4 * normals[i][k])).collect();
+        assert!(folded_faces(&surface, &straight) > 0, "the dent should fold a straight offset");
+        let wall = outer_wall(&surface, &thickness, &[&a, &b]).unwrap();
+        assert_eq!(folded_faces(&surface, &wall.positions), 0);
+        // A patch of a few rings turned, not the band: every other vertex keeps its normal exactly.
+        assert!(
+            wall.poisson_vertices > 0 && wall.poisson_vertices < n / 100,
+            "{} of {n}",
+            wall.poisson_vertices
+        );
+        for (i, &d) in wall.directions.iter().enumerate() {
+            let along = dot(sub(wall.positions[i], surface.positions[i]), normals[i]);
+            assert!((along - 2.4).abs() < 1e-9, "vertex {i}: {along} along the normal");
+            if norm(sub(surface.positions[i], surface.positions[dent])) > 10.0 {
+                assert_eq!(d, normals[i], "vertex {i}, far from the dent, was turned");
+            }
+        }
     }
 }
