@@ -8,23 +8,29 @@
 //! `LAMPSHADE_BENCH_FLATTEN=conformal` flattens with the angle-preserving map;
 //! `LAMPSHADE_BENCH_ORDER=shuffled` writes the faces in random order, each starting at a random
 //! corner, as an exporter that keeps edit order does (no ring-by-ring locality for the weld,
-//! topology and simplify to lean on).
+//! topology and simplify to lean on);
+//! `LAMPSHADE_BENCH_SHAPE=cone` takes a Blender-style cone instead (r 60 → 30 mm over 120 mm, 1800
+//! segments 0.21 mm apart at the base and 103 rings 1.18 mm apart: long thin faces the other way
+//! round, 185k vertices, scaled by `LAMPSHADE_BENCH_VERTICES`);
+//! `LAMPSHADE_BENCH_PHOTO=4032x3024` takes a phone-sized photo instead of 512 × 512. The photo is
+//! written as a JPEG and its decoding counts in the read, as a user's file does.
 //! Target on 2 cores: ≤ 2 s read to write with verification, ≤ 1 GB peak.
 
 mod shared;
 
+use lampshade::litho::image::load_gray;
 use lampshade::litho::{generate_with, Params, Stage};
 use lampshade::mesh::{io, TriMesh};
 use shared::{cpu_seconds, photo};
 use std::f64::consts::{PI, TAU};
 use std::time::Instant;
 
-/// The vase as a CAD revolve writes it: `rings` rings, `segments` around, quads split in two.
-fn cad_vase(rings: usize, segments: usize) -> TriMesh {
-    let radius = |h: f64| 45.0 + 17.0 * (PI * h / 150.0).sin() - 10.0 * (h / 150.0).powi(2);
+/// A surface of revolution as CAD and Blender write it: `rings` rings over `height` mm, `segments`
+/// around, radius r(h), quads split in two.
+fn revolve(rings: usize, segments: usize, height: f64, radius: impl Fn(f64) -> f64) -> TriMesh {
     let mut positions = Vec::with_capacity(rings * segments);
     for i in 0..rings {
-        let h = 150.0 * i as f64 / (rings - 1) as f64;
+        let h = height * i as f64 / (rings - 1) as f64;
         let r = radius(h);
         for j in 0..segments {
             let a = TAU * j as f64 / segments as f64;
@@ -50,17 +56,37 @@ fn peak_memory_mb() -> Option<f64> {
 }
 
 fn main() {
-    let target: usize =
-        std::env::var("LAMPSHADE_BENCH_VERTICES").ok().and_then(|s| s.parse().ok()).unwrap_or(400_000);
-    // 400k vertices: 790 rings 0.19 mm apart, 507 segments (0.73 mm at the widest radius).
-    let k = (target as f64 / 400_000.0).sqrt();
-    let rings = (790.0 * k).round() as usize;
-    let segments = target.div_ceil(rings);
+    let cone = std::env::var("LAMPSHADE_BENCH_SHAPE").is_ok_and(|s| s == "cone");
+    let target: usize = std::env::var("LAMPSHADE_BENCH_VERTICES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(if cone { 185_400 } else { 400_000 });
+    let (w, h): (u32, u32) = std::env::var("LAMPSHADE_BENCH_PHOTO")
+        .ok()
+        .and_then(|s| s.split_once('x').and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?))))
+        .unwrap_or((512, 512));
+    let (rings, segments, height) = if cone {
+        let k = (target as f64 / 185_400.0).sqrt();
+        let rings = (103.0 * k).round() as usize;
+        (rings, target.div_ceil(rings), 120.0)
+    } else {
+        // 400k vertices: 790 rings 0.19 mm apart, 507 segments (0.73 mm at the widest radius).
+        let k = (target as f64 / 400_000.0).sqrt();
+        let rings = (790.0 * k).round() as usize;
+        (rings, target.div_ceil(rings), 150.0)
+    };
     let dir = tempfile::tempdir().expect("temporary directory");
-    let surface_path = dir.path().join("vase.stl");
+    let surface_path = dir.path().join("surface.stl");
+    let photo_path = dir.path().join("photo.jpg");
     let out_path = dir.path().join("lampshade.stl");
     {
-        let mut vase = cad_vase(rings, segments);
+        let mut vase = if cone {
+            revolve(rings, segments, height, |h| 60.0 - 30.0 * h / height)
+        } else {
+            revolve(rings, segments, height, |h| {
+                45.0 + 17.0 * (PI * h / 150.0).sin() - 10.0 * (h / 150.0).powi(2)
+            })
+        };
         let shuffled = std::env::var("LAMPSHADE_BENCH_ORDER").is_ok_and(|s| s == "shuffled");
         if shuffled {
             let mut rng = fastrand::Rng::with_seed(10);
@@ -71,17 +97,27 @@ fn main() {
         }
         io::write_stl(&surface_path, &vase).expect("write the input");
         println!(
-            "input: CAD vase {} vertices, {} faces{}, rings {:.3} mm apart, {} segments ({:.3} mm at r = 62); \
-             image 512 × 512",
+            "input: {} {} vertices, {} faces{}, rings {:.3} mm apart, {} segments ({:.3} mm at r = {}); \
+             JPEG {w} × {h}",
+            if cone { "Blender-style cone" } else { "CAD vase" },
             vase.vertex_count(),
             vase.face_count(),
             if shuffled { " in random order" } else { "" },
-            150.0 / (rings - 1) as f64,
+            height / (rings - 1) as f64,
             segments,
-            TAU * 62.0 / segments as f64
+            TAU * if cone { 60.0 } else { 62.0 } / segments as f64,
+            if cone { 60 } else { 62 }
         );
+        let p = photo(w, h);
+        // In colour, as a phone writes it: the loader turns it grey (paper §3.4).
+        let tint = |v: f32, k: f32| (v * k * 255.0).round() as u8;
+        image::RgbImage::from_fn(w, h, |x, y| {
+            let v = p.get(x, y);
+            image::Rgb([tint(v, 1.0), tint(v, 0.9), tint(v, 0.8)])
+        })
+        .save(&photo_path)
+        .expect("write the photo");
     }
-    let image = photo(512, 512);
     println!("memory before read: {:.0} MB", peak_memory_mb().unwrap_or(f64::NAN));
     // `LAMPSHADE_BENCH_FLATTEN=conformal` runs the angle-preserving map instead of the paper's.
     let flatten = std::env::var("LAMPSHADE_BENCH_FLATTEN").ok().map_or(Ok(Default::default()), |s| s.parse());
@@ -92,6 +128,7 @@ fn main() {
     let cpu0 = cpu_seconds();
     let t = Instant::now();
     let surface = io::read_mesh(&surface_path).expect("read the input");
+    let image = load_gray(&photo_path, 100_000_000).expect("read the photo");
     let read = t.elapsed().as_secs_f64();
     let mut stages: Vec<(Stage, f64)> = Vec::new();
     let lit =
