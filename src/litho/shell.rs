@@ -169,11 +169,13 @@ fn poisson_directions(
 /// triangle along its normal keeps its gradients (a translation), so the right-hand side of Eq. 3.9
 /// is L·x0 and u = x − x0 solves L u = 0 with the rim values of Eq. 3.10, a smooth field that cannot
 /// fold. It is solved on a patch a few rings around the folded faces, whose border holds the straight
-/// offsets as boundary values beside the rims' (so the wall stays continuous where the two meet), and
-/// the patch grows while its wall still folds; past a quarter of the band the paper's solve over the
-/// whole band places every vertex. A 12 MP photo's million-vertex wall with a few folds costs a
-/// patch's solve, not the band's factorisation. The unit direction ê (Eq. 3.11) is stretched by
-/// 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
+/// offsets as boundary values beside the rims' where the patch reaches one, and the folded faces'
+/// corners take its direction. The patch grows fourfold while that lessens the faces still folded,
+/// and past a quarter of the band the solve spans the whole band, as the paper's does; faces no
+/// direction unfolds (a groove narrower than the wall, a crease the grid's lift left at a rim) stop
+/// the growth instead of paying for it. So a 12 MP photo's million-vertex wall with a few folds
+/// costs a patch's solve, not the band's factorisation. The unit direction ê (Eq. 3.11) is stretched
+/// by 1/(ê·n), so even there the offset's normal component is the mapped thickness (Eq. 3.12).
 pub(crate) fn outer_wall(
     surface: &TriMesh,
     thickness: &[f64],
@@ -194,7 +196,6 @@ pub(crate) fn outer_wall(
             seeds.push(*v);
         }
     }
-    drop(seeded);
     if seeds.is_empty() {
         return Ok(OuterWall { positions, directions, poisson_vertices: 0 });
     }
@@ -205,6 +206,7 @@ pub(crate) fn outer_wall(
     let straight = |v: usize| normals[v].map(|c| c * thickness[v]); // Eq. 3.10 at the rims
     let around = FacesAround::new(surface);
     let mut rings = POISSON_RINGS;
+    let mut before = usize::MAX;
     loop {
         let (inside, count) = patch(surface, &around, &seeds, rings);
         let whole = 4 * count > n;
@@ -221,15 +223,19 @@ pub(crate) fn outer_wall(
                 .collect()
         };
         for (v, e) in poisson_directions(surface, &faces, &free, straight)? {
+            if !seeded[v] {
+                continue;
+            }
             let el = norm(e);
             let lean = if el > 1e-12 { dot(e, normals[v]) / el } else { 0.0 };
             directions[v] = if lean >= MIN_LEAN_COS { e.map(|c| c / el / lean) } else { normals[v] };
             positions[v] = offset(v, directions[v]);
         }
-        let still_folds = faces.iter().any(|&f| folds(surface, &positions, surface.triangles[f]));
-        if whole || !still_folds {
+        let still_folds = faces.iter().filter(|&&f| folds(surface, &positions, surface.triangles[f])).count();
+        if whole || still_folds == 0 || still_folds >= before {
             break;
         }
+        before = still_folds;
         rings *= 4;
     }
     let poisson_vertices = (0..n).filter(|&v| directions[v] != normals[v]).count();
