@@ -1,6 +1,6 @@
 //! Issue 10 through the real binary: shades from `lampshade surface` and files written the way CAD
 //! and Blender write them (long thin faces, rings much closer than segments, dense meshes, 200-face
-//! coarse ones) each become a closed genus-1 shell whose size follows the photo, whose inner wall is
+//! coarse ones, needles, 4M-face dense ones) each become a closed genus-1 shell whose size follows the photo, whose inner wall is
 //! the input surface and whose wall, measured along the inner normal, is as thick as mapped.
 
 use lampshade::mesh::{io, TriMesh};
@@ -226,9 +226,22 @@ fn shades_from_surface_and_cad_files_follow_the_photo() {
     let dense = d.path().join("dense.stl");
     write_cad_band(&dense, &heights(40.0, 40.0 / 300.0), 600, |_| 30.0);
     cases.push(("dense", dense, 30.0));
+    // Denser: 4M faces, 0.04 mm rings and 0.094 mm segments round a vase profile.
+    let dense4m = d.path().join("dense4m.stl");
+    write_cad_band(&dense4m, &heights(40.0, 0.04), 2000, |h| 30.0 + 4.0 * (PI * h / 40.0).sin());
+    cases.push(("4M faces", dense4m, 30.0));
+    // Needles: 2000 faces 0.11 mm wide and 50 mm tall, as a cylinder with only its two rims has.
+    let needles = d.path().join("needles.stl");
+    write_cad_band(&needles, &[0.0, 50.0], 1000, |_| 35.0);
+    cases.push(("needles", needles, 35.0));
+    // Blender's cone: 1800 segments 0.14 mm apart at the base, rings 1.2 mm apart.
+    let cone = d.path().join("cone.stl");
+    write_cad_band(&cone, &heights(48.0, 1.2), 1800, |h| 40.0 - 12.0 * h / 48.0);
+    cases.push(("Blender cone", cone, 28.0));
     for (name, surface, r) in &cases {
         let out = d.path().join(format!("{}-out.stl", name.replace(' ', "-")));
         let report = generate(surface, &photo, &out, &[]);
+        eprintln!("{name}: {} faces in, {} out", report["faces_in"], report["faces_out"]);
         check_shell(name, surface, &out, &report, *r);
         std::fs::remove_file(&out).unwrap();
     }

@@ -42,16 +42,47 @@ pub fn point_triangle_distance(p: [f64; 3], t: [[f64; 3]; 3]) -> f64 {
     at([a[0] + ab[0] * v + ac[0] * w, a[1] + ab[1] * v + ac[1] * w, a[2] + ab[2] * v + ac[2] * w])
 }
 
-/// Largest distance from a spread of `points` (up to 400) to the surface `mesh`.
+/// Largest distance from a spread of `points` (up to 400) to the surface `mesh`: exact while it is
+/// under 1 mm, infinite for a point with no face within 1 mm. Faces are bucketed in 1 mm cells, so a
+/// 4M-face input costs one pass, not one per point.
 pub fn max_distance_to(points: &[[f64; 3]], mesh: &TriMesh) -> f64 {
+    const CELL: f64 = 1.0;
+    let key = |p: [f64; 3]| p.map(|c| (c / CELL).floor() as i64);
+    let mut cells: std::collections::HashMap<[i64; 3], Vec<u32>> = std::collections::HashMap::new();
+    for f in 0..mesh.face_count() {
+        let c = mesh.corners(f);
+        let lo = key([0, 1, 2].map(|k| c[0][k].min(c[1][k]).min(c[2][k])));
+        let hi = key([0, 1, 2].map(|k| c[0][k].max(c[1][k]).max(c[2][k])));
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    cells.entry([x, y, z]).or_default().push(f as u32);
+                }
+            }
+        }
+    }
     let step = (points.len() / 400).max(1);
     points
         .iter()
         .step_by(step)
         .map(|&p| {
-            (0..mesh.face_count())
-                .map(|f| point_triangle_distance(p, mesh.corners(f)))
-                .fold(f64::MAX, f64::min)
+            let [x, y, z] = key(p);
+            // Every face within one cell of p touches one of the 27 cells around it.
+            let mut best = f64::INFINITY;
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        for &f in cells.get(&[x + dx, y + dy, z + dz]).into_iter().flatten() {
+                            best = best.min(point_triangle_distance(p, mesh.corners(f as usize)));
+                        }
+                    }
+                }
+            }
+            if best <= CELL {
+                best
+            } else {
+                f64::INFINITY
+            }
         })
         .fold(0.0, f64::max)
 }
