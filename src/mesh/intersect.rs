@@ -187,21 +187,22 @@ pub fn self_intersections(mesh: &TriMesh, limit: usize) -> Vec<[u32; 2]> {
                 return out;
             }
             let this = entries[s] & !face_mask;
-            // The cell's faces and boxes side by side, so the all-pairs loop reads cached memory.
-            let cell_faces: Vec<(usize, (P, P))> = entries[s..e]
+            // The cell's faces, boxes and corners side by side, so the all-pairs loop (and its
+            // shared-corner test, which skips most pairs) reads cached memory.
+            let cell_faces: Vec<(usize, (P, P), [u32; 3])> = entries[s..e]
                 .iter()
                 .map(|&k| {
                     let f = (k & face_mask) as usize;
-                    (f, boxes[f])
+                    (f, boxes[f], mesh.triangles[f])
                 })
                 .collect();
-            for (x, &(f, bf)) in cell_faces.iter().enumerate() {
-                for &(g, bg) in &cell_faces[x + 1..] {
+            for (x, &(f, bf, tf)) in cell_faces.iter().enumerate() {
+                for &(g, bg, tg) in &cell_faces[x + 1..] {
                     if !(0..3).all(|k| bf.0[k] <= bg.1[k] && bg.0[k] <= bf.1[k]) {
                         continue;
                     }
                     // Neighbours (most overlapping pairs) are skipped before any float work.
-                    if shares_vertex(f, g) {
+                    if tf.iter().any(|v| tg.contains(v)) {
                         continue;
                     }
                     // Test a pair only in the cell holding the low corner of its boxes' overlap.
