@@ -20,32 +20,21 @@ mod shared;
 
 use lampshade::litho::image::load_gray;
 use lampshade::litho::{generate_with, Params, Stage};
-use lampshade::mesh::{io, TriMesh};
+use lampshade::mesh::{io, shapes, TriMesh};
 use shared::{cpu_seconds, photo};
 use std::f64::consts::{PI, TAU};
 use std::time::Instant;
 
 /// A surface of revolution as CAD and Blender write it: `rings` rings over `height` mm, `segments`
-/// around, radius r(h), quads split in two.
+/// around, radius r(h), quads split in two (the project's one ring builder, a ring per profile point).
 fn revolve(rings: usize, segments: usize, height: f64, radius: impl Fn(f64) -> f64) -> TriMesh {
-    let mut positions = Vec::with_capacity(rings * segments);
-    for i in 0..rings {
-        let h = height * i as f64 / (rings - 1) as f64;
-        let r = radius(h);
-        for j in 0..segments {
-            let a = TAU * j as f64 / segments as f64;
-            positions.push([r * a.sin(), h, r * a.cos()]);
-        }
-    }
-    let idx = |i: usize, j: usize| (i * segments + j % segments) as u32;
-    let mut triangles = Vec::with_capacity(2 * (rings - 1) * segments);
-    for i in 0..rings - 1 {
-        for j in 0..segments {
-            triangles.push([idx(i, j), idx(i, j + 1), idx(i + 1, j + 1)]);
-            triangles.push([idx(i, j), idx(i + 1, j + 1), idx(i + 1, j)]);
-        }
-    }
-    TriMesh::new(positions, triangles)
+    let profile: Vec<(f64, f64)> = (0..rings)
+        .map(|i| {
+            let h = height * i as f64 / (rings - 1) as f64;
+            (radius(h), h)
+        })
+        .collect();
+    shapes::revolve(&profile, segments, 1)
 }
 
 fn peak_memory_mb() -> Option<f64> {

@@ -3,7 +3,7 @@
 //! coarse ones, needles, 4M-face dense ones) each become a closed genus-1 shell whose size follows the photo, whose inner wall is
 //! the input surface and whose wall, measured along the inner normal, is as thick as mapped.
 
-use lampshade::mesh::{io, TriMesh};
+use lampshade::mesh::{io, shapes, TriMesh};
 use std::collections::HashMap;
 use std::f64::consts::{PI, TAU};
 use std::path::{Path, PathBuf};
@@ -19,22 +19,8 @@ use common::BIN;
 /// A band written as CAD revolves export it: `rings` heights, `segments` around, radius r(h),
 /// each quad split into two triangles, one STL facet each (nothing shared).
 fn write_cad_band(path: &Path, heights: &[f64], segments: usize, radius: impl Fn(f64) -> f64) {
-    let mut positions = Vec::new();
-    for &h in heights {
-        for j in 0..segments {
-            let a = TAU * j as f64 / segments as f64;
-            positions.push([radius(h) * a.sin(), h, radius(h) * a.cos()]);
-        }
-    }
-    let idx = |i: usize, j: usize| (i * segments + j % segments) as u32;
-    let mut triangles = Vec::new();
-    for i in 0..heights.len() - 1 {
-        for j in 0..segments {
-            triangles.push([idx(i, j), idx(i, j + 1), idx(i + 1, j + 1)]);
-            triangles.push([idx(i, j), idx(i + 1, j + 1), idx(i + 1, j)]);
-        }
-    }
-    io::write_stl(path, &TriMesh::new(positions, triangles)).unwrap();
+    let profile: Vec<(f64, f64)> = heights.iter().map(|&h| (radius(h), h)).collect();
+    io::write_stl(path, &shapes::revolve(&profile, segments, 1)).unwrap();
 }
 
 fn heights(h: f64, gap: f64) -> Vec<f64> {

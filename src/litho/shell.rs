@@ -1,6 +1,7 @@
 //! §3.5: the outer wall by Poisson reconstruction (Eq. 3.9–3.10), exact offsets (Eq. 3.11–3.12), and
 //! the closed solid (rims filled, inner wall reversed).
 
+use super::cut::vertex_faces;
 use super::laplacian::{cotangent_weights, Pattern, System};
 use super::LithoError;
 use crate::mesh::vector::{cross, dot, norm, sub};
@@ -56,41 +57,10 @@ fn folds(surface: &TriMesh, outer: &[[f64; 3]], t: [u32; 3]) -> bool {
     dot(inner, outer) <= FOLD_AREA_RATIO * dot(inner, inner)
 }
 
-/// The faces around each vertex, in compressed rows: `start[v]..start[v + 1]` indexes `face`.
-struct FacesAround {
-    start: Vec<usize>,
-    face: Vec<u32>,
-}
-
-impl FacesAround {
-    fn new(mesh: &TriMesh) -> Self {
-        let mut start = vec![0usize; mesh.vertex_count() + 1];
-        for t in &mesh.triangles {
-            for &v in t {
-                start[v as usize + 1] += 1;
-            }
-        }
-        for i in 0..mesh.vertex_count() {
-            start[i + 1] += start[i];
-        }
-        let mut fill = start.clone();
-        let mut face = vec![0u32; start[mesh.vertex_count()]];
-        for (f, t) in mesh.triangles.iter().enumerate() {
-            for &v in t {
-                face[fill[v as usize]] = f as u32;
-                fill[v as usize] += 1;
-            }
-        }
-        Self { start, face }
-    }
-
-    fn of(&self, v: u32) -> &[u32] {
-        &self.face[self.start[v as usize]..self.start[v as usize + 1]]
-    }
-}
-
-/// `seeds` and every vertex within `rings` face rings of them, as flags and a count.
-fn patch(mesh: &TriMesh, around: &FacesAround, seeds: &[u32], rings: usize) -> (Vec<bool>, usize) {
+/// `seeds` and every vertex within `rings` face rings of them, as flags and a count; `around` is
+/// [`vertex_faces`] of `mesh`.
+fn patch(mesh: &TriMesh, around: &(Vec<usize>, Vec<u32>), seeds: &[u32], rings: usize) -> (Vec<bool>, usize) {
+    let (start, faces) = around;
     let mut inside = vec![false; mesh.vertex_count()];
     let mut frontier: Vec<u32> = seeds.to_vec();
     for &v in seeds {
@@ -100,7 +70,7 @@ fn patch(mesh: &TriMesh, around: &FacesAround, seeds: &[u32], rings: usize) -> (
     for _ in 0..rings {
         let mut next = Vec::new();
         for &v in &frontier {
-            for &f in around.of(v) {
+            for &f in &faces[start[v as usize]..start[v as usize + 1]] {
                 for w in mesh.triangles[f as usize] {
                     if !inside[w as usize] {
                         inside[w as usize] = true;
@@ -204,7 +174,7 @@ pub(crate) fn outer_wall(
         on_rim[v as usize] = true;
     }
     let straight = |v: usize| normals[v].map(|c| c * thickness[v]); // Eq. 3.10 at the rims
-    let around = FacesAround::new(surface);
+    let around = vertex_faces(surface);
     let mut rings = POISSON_RINGS;
     let mut before = usize::MAX;
     loop {
