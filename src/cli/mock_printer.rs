@@ -84,7 +84,7 @@ pub struct Args {
     /// chitu: reproduce known firmware: bytes-remaining (M4000 counts down) or broken-m4000.
     #[arg(long)]
     pub firmware_quirk: Option<String>,
-    /// chitu: append every line the board receives to this file.
+    /// chitu, direct: append every line the board receives to this file.
     #[arg(long)]
     pub command_log: Option<PathBuf>,
 }
@@ -162,6 +162,7 @@ fn run_direct(args: Args, link: PathBuf, model: &MockModel) -> anyhow::Result<()
     let mut o = BoardOptions::new(&link);
     o.time_scale = args.time_scale;
     o.journal = args.journal;
+    o.command_log = args.command_log;
     o.framebuffer = args.framebuffer;
     o.fb_geometry = args
         .fb_geometry

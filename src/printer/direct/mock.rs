@@ -5,7 +5,9 @@
 //! `echo:busy: processing` every keep-alive interval meanwhile). At light-on (a configurable
 //! pair, `M106 S255` / `M107` by default) it reads the file-backed framebuffer, un-packs it to 8-bit
 //! panel pixels and remembers their CRC-32 and the plate's *current* Z (mid-move if the host did
-//! not wait); at light-off it journals one [`JournalEntry`] per exposure.
+//! not wait); at light-off it journals one [`JournalEntry`] per exposure, its `exposure` the time
+//! the light was on (÷ time scale), however many light-ons it took. With a command log it appends
+//! every line it takes, so a test can act at the instant a command arrives.
 
 use crate::printer::faults::{fault_list, FaultListError};
 
@@ -75,6 +77,8 @@ pub struct BoardOptions {
     pub time_scale: f64,
     /// One JSON line per exposure is appended here.
     pub journal: Option<PathBuf>,
+    /// Every command received (line number and checksum stripped) is appended here, one a line.
+    pub command_log: Option<PathBuf>,
     /// The file-backed framebuffer read at light-on (created, sparse, when missing).
     pub framebuffer: Option<PathBuf>,
     /// Its geometry.
@@ -102,6 +106,7 @@ impl BoardOptions {
             link: link.into(),
             time_scale: 1.0,
             journal: None,
+            command_log: None,
             framebuffer: None,
             fb_geometry: None,
             panel: (0, 0),
@@ -176,20 +181,21 @@ impl MockBoard {
             }
             _ => None,
         };
-        let journal_file = match &o.journal {
-            Some(p) => Some(
-                std::fs::OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(p)
-                    .map_err(|e| MockError::Journal { path: p.clone(), detail: e.to_string() })?,
-            ),
-            None => None,
+        let append = |p: &Option<PathBuf>| match p {
+            Some(p) => std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .map(Some)
+                .map_err(|e| MockError::Journal { path: p.clone(), detail: e.to_string() }),
+            None => Ok(None),
         };
+        let (journal_file, command_file) = (append(&o.journal)?, append(&o.command_log)?);
         let pty = Pty::open(&o.link)?;
         let stats = Arc::new(Mutex::new(BoardStats::default()));
         let journal = Arc::new(Mutex::new(Vec::new()));
         let mut b = Board::new(o.clone(), pty, panel, journal_file, stats.clone(), journal.clone());
+        b.command_file = command_file;
         let thread = MockThread::spawn("mock-board", &o.link, move |stop| b.run(stop))
             .map_err(|e| MockError::Thread(e.to_string()))?;
         Ok(MockBoard { stats, journal, thread })
@@ -256,6 +262,7 @@ struct Board {
     frame: Vec<u8>,
     pixels: Vec<u8>,
     journal_file: Option<File>,
+    command_file: Option<File>,
     stats_out: Arc<Mutex<BoardStats>>,
     journal: Arc<Mutex<Vec<JournalEntry>>>,
     stats: BoardStats,
@@ -302,6 +309,7 @@ impl Board {
             frame: Vec::new(),
             pixels: Vec::new(),
             journal_file,
+            command_file: None,
             stats_out,
             journal,
             stats: BoardStats::default(),
@@ -523,6 +531,11 @@ impl Board {
             }
             ParsedLine::Plain(cmd) => cmd.to_string(),
         };
+        if let Some(f) = self.command_file.as_mut() {
+            use std::io::Write;
+            // One write per line, unbuffered: a reader sees each command as it is taken.
+            let _ = f.write_all(format!("{cmd}\n").as_bytes());
+        }
         self.execute(&cmd);
     }
 
