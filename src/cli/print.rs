@@ -50,6 +50,11 @@ pub struct Args {
     /// direct: framebuffer geometry WxHxBPP (read from the device; needed for a plain file).
     #[arg(long)]
     pub fb_geometry: Option<String>,
+    /// direct: keep the print's light record in this file (fsynced before each light-on and after
+    /// each light-off); with --resume the print goes on after the last layer it proves finished,
+    /// and stops, interrupted, if a layer may have been lit when the last run died.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// direct: multiply the host's exposure clock (1 = real time; tests run faster).
     #[arg(long, default_value_t = 1.0)]
     pub time_scale: f64,
@@ -233,7 +238,14 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
         spec.expected_model = Some(key.clone());
         spec.expected_resolution = Some((p.resolution_px[0], p.resolution_px[1]));
     }
-    let job = JobFile::open(&job_id_for(&args.job), &args.job)?;
+    if args.driver == DriverKind::Direct && args.resume && args.record.is_none() {
+        // The host is the controller: without its record nothing proves where the print is.
+        anyhow::bail!("--driver direct --resume needs --record FILE, the record the first run kept");
+    }
+    let mut job = JobFile::open(&job_id_for(&args.job), &args.job)?;
+    if let Some(record) = &args.record {
+        job = job.with_record(record);
+    }
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
         let mut d = lampshade::printer::open_driver(spec)?;

@@ -37,6 +37,9 @@ pub enum Control {
 const MAX_ATTEMPTS: u32 = 3;
 /// How long a restarted farm keeps asking a printer that does not answer where its print is.
 const PROOF_WAIT: Duration = Duration::from_secs(60);
+/// The file in a job's folder where its printer's driver may keep a durable record of the print
+/// (`direct`: its light, written ahead of each light-on, the proof of the last layer after a crash).
+const PRINT_RECORD: &str = "print-record";
 
 /// The running farm.
 pub struct Farm {
@@ -674,7 +677,10 @@ impl Farm {
                 unsaved.paused = true;
             }
             self.status.job(&job.record);
-            let jf = match JobFile::open(&print_id(&job), &job.dir.join("job.goo")) {
+            // The print's record lives in the job's folder (the farm's, the driver never picks a
+            // place in the spool) and goes where the job goes.
+            let jf = JobFile::open(&print_id(&job), &job.dir.join("job.goo"));
+            let jf = match jf.map(|jf| jf.with_record(job.dir.join(PRINT_RECORD))) {
                 Ok(jf) => jf,
                 Err(e) => {
                     let reason = format!("{}: {}", pc.name, e.message);

@@ -99,6 +99,9 @@ pub struct JobFile {
     pub resolution: (u32, u32),
     /// Machine name in the file's header.
     pub machine: String,
+    /// Where a host-driven back end keeps its durable record of this print (given by the caller,
+    /// who owns the place; `None`: no record, and the caller's [`Start`] is the only proof).
+    pub record: Option<PathBuf>,
 }
 
 impl JobFile {
@@ -113,7 +116,14 @@ impl JobFile {
             layers: r.layer_count(),
             resolution: (h.x_resolution as u32, h.y_resolution as u32),
             machine: h.printer_name.clone(),
+            record: None,
         })
+    }
+
+    /// The same job, its print's record kept at `path`.
+    pub fn with_record(mut self, path: impl Into<PathBuf>) -> JobFile {
+        self.record = Some(path.into());
+        self
     }
 }
 

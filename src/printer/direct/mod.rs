@@ -13,9 +13,17 @@
 //! answers `ok` to numbered lines will do. A layer is *proven* once the board acknowledged its
 //! light-off; after a lost link the driver reconnects, homes (`G28`, which must home away from the
 //! vat) and goes on with the first unproven layer, so no layer is exposed twice and none skipped.
+//!
+//! Whatever the host before it left (a daemon killed mid-exposure leaves the light on: a G-code
+//! board holds its last command), every connect first turns the light off and waits for its `ok`
+//! (with the panel as the light, blanks it) before anything moves. Across a restart the proof is
+//! the print's [`record`], given by the caller in [`JobFile::record`]: written durably before each
+//! light-on and after each acknowledged light-off, it proves a layer the farm had no time to save,
+//! and a layer whose light-on may have reached the board is never exposed again.
 
 pub mod framebuffer;
 pub mod mock;
+pub mod record;
 
 use crate::printer::driver::{
     check_configured_resolution, Backoff, CancellationToken, Control, ControlReceiver, DriverError,
@@ -26,6 +34,7 @@ use crate::printer::link::OpenError;
 use crate::printer::marlin::{MarlinClient, MarlinError, MarlinOptions, Reply};
 use crate::slice::format::goo::{GooError, GooReader, LayerDef, RleError};
 use framebuffer::{changed_spans, lit_spans, FbError, FrameLayout, Framebuffer};
+use record::{LightRecord, LightState, RecordError};
 use std::ops::Range;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -49,6 +58,8 @@ pub struct DirectDriver {
     spec: DriverSpec,
     client: Option<MarlinClient>,
     timings: Arc<Mutex<Timings>>,
+    /// The running print's light record, when its caller keeps one.
+    record: Option<Arc<Mutex<LightRecord>>>,
 }
 
 /// The framebuffer, the job it shows, the frame on the screen and the next one decoded ahead:
@@ -217,6 +228,8 @@ enum Fail {
     },
     /// The link went while the light-on was on its way: whether the light went on is unknown.
     LightUnknown(String),
+    /// The print's record could not be written ahead of a light-on: nothing was lit; pause.
+    Record(String),
 }
 
 /// What to do after a pause.
@@ -229,7 +242,7 @@ enum AfterPause {
 impl DirectDriver {
     /// A driver for `spec` (nothing is opened yet).
     pub fn new(spec: DriverSpec) -> DirectDriver {
-        DirectDriver { spec, client: None, timings: Arc::new(Mutex::new(Timings::default())) }
+        DirectDriver { spec, client: None, timings: Arc::new(Mutex::new(Timings::default())), record: None }
     }
 
     /// What the host measured so far.
@@ -351,6 +364,115 @@ impl DirectDriver {
         }
     }
 
+    /// Light off, waiting for its `ok`; with the panel as the light (`light_on` empty), a black
+    /// panel (`panel`, or the configured framebuffer when no job is open). Whatever a host before
+    /// this one left lit goes dark here, before anything moves.
+    async fn darken(&mut self, panel: Option<&SharedPanel>) -> Result<(), Fail> {
+        if !self.spec.light_on.trim().is_empty() {
+            let off = self.spec.light_off.clone();
+            return self.cmd(&off, None).await.map(|_| ());
+        }
+        let blanked = match (panel, self.spec.framebuffer.clone()) {
+            (Some(p), _) => on_panel(p, |p| p.blank()).await.map_err(|e| e.to_string()),
+            (None, Some(path)) => {
+                let geometry = self.spec.fb_geometry.clone();
+                tokio::task::spawn_blocking(move || {
+                    Framebuffer::open(&path, geometry.as_deref()).and_then(|mut fb| fb.blank())
+                })
+                .await
+                .map_err(|e| e.to_string())
+                .and_then(|r| r.map_err(|e| e.to_string()))
+            }
+            (None, None) => Ok(()),
+        };
+        blanked.map_err(|e| Fail::Fatal(self.err(ErrorKind::Display, format!("cannot black the panel: {e}"))))
+    }
+
+    /// Write to the print's record off the async threads (an fsync takes milliseconds); `None`
+    /// when the print keeps none.
+    fn write_record(
+        &self,
+        f: impl FnOnce(&mut LightRecord) -> Result<(), RecordError> + Send + 'static,
+    ) -> Option<tokio::task::JoinHandle<Result<(), RecordError>>> {
+        let r = self.record.clone()?;
+        Some(tokio::task::spawn_blocking(move || f(&mut r.lock().unwrap_or_else(|e| e.into_inner()))))
+    }
+
+    /// Open the print's record ([`JobFile::record`]): afresh for a new print; for a resumed one,
+    /// first what it proves. `next` moves past layers it proves finished (reported finished, so
+    /// the caller saves them); a layer that may have been lit ends the print, the outcome returned.
+    /// `light` says whether the light is off now, for the reason.
+    async fn open_record(
+        &mut self,
+        job: &JobFile,
+        start: Start,
+        next: &mut u32,
+        light: &str,
+        events: &EventSender,
+    ) -> Result<Option<Outcome>, DriverError> {
+        self.record = None;
+        let Some(path) = job.record.clone() else { return Ok(None) };
+        let print = job.print_id.clone();
+        let opened = if start == Start::Beginning {
+            let p = path.clone();
+            let r = tokio::task::spawn_blocking(move || LightRecord::begin(&p, &print)).await;
+            match r.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string())) {
+                Ok(r) => r,
+                Err(e) => return Err(self.err(ErrorKind::Storage, format!("{e}; nothing was lit"))),
+            }
+        } else {
+            let from = *next;
+            let interrupted = |last: Option<u32>, why: String| {
+                Ok(Some(Outcome::Interrupted { last_finished: last, reason: format!("{why}; {light}") }))
+            };
+            let unknown = format!("whether layer {from} was lit is unknown, so it is not exposed again");
+            let p = path.clone();
+            let read = tokio::task::spawn_blocking(move || LightRecord::read(&p, &print)).await;
+            let state = match read.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string())) {
+                Ok(Some(s)) => s,
+                Ok(None) => {
+                    let why = format!("no light record of print {} in {}", job.print_id, path.display());
+                    return interrupted(from.checked_sub(1), format!("{why}: {unknown}"));
+                }
+                Err(e) => return interrupted(from.checked_sub(1), format!("{e}: {unknown}")),
+            };
+            if let LightState::MaybeLit(k) = state {
+                if k >= from {
+                    return interrupted(
+                        state.last_finished(),
+                        format!(
+                            "layer {k}'s light-on was sent before the host stopped and its light-off was \
+                             never acknowledged: it may have been exposed, so it is not exposed again"
+                        ),
+                    );
+                }
+            }
+            if let Some(k) = state.last_finished().filter(|&k| k >= from) {
+                let said = from.checked_sub(1).map_or("none".into(), |l| l.to_string());
+                let _ = events.send(DriverEvent::Note(format!(
+                    "the print's light record proves layer {k} finished (its light-off acknowledged; \
+                     the host's state said {said}): going on from layer {}",
+                    k + 1
+                )));
+                *next = (k + 1).min(job.layers);
+                let _ = events.send(DriverEvent::LayerFinished(Progress {
+                    layer: k + 1,
+                    total: job.layers,
+                    elapsed: Duration::ZERO,
+                    eta: None,
+                }));
+            }
+            let p = path.clone();
+            let r = tokio::task::spawn_blocking(move || LightRecord::reopen(&p)).await;
+            match r.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string())) {
+                Ok(r) => r,
+                Err(e) => return interrupted(next.checked_sub(1), format!("{e}: layers cannot be recorded")),
+            }
+        };
+        self.record = Some(Arc::new(Mutex::new(opened)));
+        Ok(None)
+    }
+
     /// Home, then go to layer `k`'s height: lift and retract as its definition says, `M400`.
     async fn move_to_layer(&mut self, def: &LayerDef, home: bool) -> Result<(), Fail> {
         if home {
@@ -421,6 +543,11 @@ impl DirectDriver {
         // The light-off delay lets the resin settle after the moves: nothing is lit during it.
         let off_delay = self.scaled(def.off_time_s);
         self.wait_listening(off_delay, control, pause, open).await?;
+        // Written ahead, durably: a crash from here on leaves layer k "may have been lit".
+        if let Some(w) = self.write_record(move |r| r.lit(k)) {
+            let r = w.await.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string()));
+            r.map_err(|e| Fail::Record(format!("{e}; layer {k} is not lit before it can be recorded")))?;
+        }
         if panel_light {
             on_panel(panel, move |p| p.show(k)).await.map_err(&fatal)?;
         } else {
@@ -442,8 +569,11 @@ impl DirectDriver {
         });
         let exposure = self.scaled(def.exposure_s);
         let waited = self.wait_listening(exposure.saturating_sub(lit.elapsed()), control, pause, open).await;
+        // Layer k's light-off is recorded as soon as it is done, while the next mask goes up.
+        let off_recorded;
         if panel_light {
             let r = on_panel(panel, |p| p.blank()).await;
+            off_recorded = r.as_ref().ok().and_then(|_| self.write_record(move |rec| rec.off(k)));
             waited.map_err(after_light_on)?;
             r.map_err(|e| after_light_on(fatal(e)))?;
         } else {
@@ -462,6 +592,7 @@ impl DirectDriver {
                 let _ = on_panel(panel, |p| p.blank()).await;
                 return Err(after_light_on(Fail::Link(why)));
             }
+            off_recorded = r.as_ref().ok().and_then(|_| self.write_record(move |rec| rec.off(k)));
             waited.map_err(after_light_on)?;
             r.map_err(after_light_on)?;
         }
@@ -474,6 +605,13 @@ impl DirectDriver {
                 if let Ok(mut t) = self.timings.lock() {
                     t.mask_after_light_off.push(off_at.elapsed());
                 }
+            }
+        }
+        if let Some(w) = off_recorded {
+            let r = w.await.map_err(|e| e.to_string()).and_then(|r| r.map_err(|e| e.to_string()));
+            if let Err(e) = r {
+                // Not a danger: lost, the record errs on the safe side (a crash now interrupts).
+                let _ = events.send(DriverEvent::Note(format!("layer {k}: {e}")));
             }
         }
         Ok(())
@@ -568,21 +706,35 @@ impl DirectDriver {
         let panel: SharedPanel = Arc::new(Mutex::new(self.open_panel(job)?));
         let info = self.connect().await?;
         let _ = events.send(DriverEvent::Connected(info));
+        let panel_light = self.spec.light_on.trim().is_empty();
+        // A host before this one (killed mid-exposure) may have left the light on: it goes off,
+        // acknowledged, before the record is read and before anything moves.
+        let dark = self.darken(Some(&panel)).await;
+        let light = match &dark {
+            Ok(()) if panel_light => "the panel is black now".to_string(),
+            Ok(()) => "the light is off now (the board acknowledged it)".to_string(),
+            Err(Fail::Board(words)) => format!("the board refused the light-off: {words}"),
+            Err(Fail::Link(why)) => format!("the light-off went unanswered ({why})"),
+            Err(Fail::Fatal(e)) => return Err(e.clone()),
+            Err(_) => "the light-off failed".to_string(),
+        };
+        // Until it is acknowledged the light may still be on: it goes off before any mask goes up.
+        let mut light_unsure = dark.is_err();
         let n = job.layers;
         let mut next = match start {
             Start::Beginning => 0,
             Start::Resume { next } => next.min(n),
         };
+        if let Some(out) = self.open_record(job, start, &mut next, &light, &events).await? {
+            return Ok(out);
+        }
         let mut last = next.checked_sub(1);
         let t0 = Instant::now();
         let first = next;
         let mut home = true;
         let mut pause = false;
         let mut open = true;
-        // After a reconnect the light may still be on: it goes off before any mask goes up.
-        let mut light_unsure = false;
         let mut current: Option<LayerDef> = None;
-        let panel_light = self.spec.light_on.trim().is_empty();
         let label: String =
             job.print_id.chars().filter(|c| c.is_ascii_graphic() && !matches!(c, '*' | ';')).collect();
         // Marlin shows it on its screen; the mock names its journal entries after it.
@@ -622,9 +774,8 @@ impl DirectDriver {
                 if self.client.is_none() {
                     return Err(Fail::Link("not connected".into()));
                 }
-                if light_unsure && !panel_light {
-                    let off = self.spec.light_off.clone();
-                    self.cmd(&off, None).await?;
+                if light_unsure {
+                    self.darken(Some(&panel)).await?;
                     light_unsure = false;
                 }
                 let def = on_panel(&panel, move |p| p.layer(k)).await.map_err(|e| {
@@ -706,6 +857,19 @@ impl DirectDriver {
                     home = true;
                     light_unsure = true;
                 }
+                Fail::Record(words) => {
+                    // Nothing was lit: wait for the operator (space freed), then try the layer again.
+                    self.go_dark(&panel).await;
+                    let _ = events.send(DriverEvent::Paused { reason: words, printer_error: false });
+                    match self.paused(&mut control, &mut open, &shutdown).await {
+                        AfterPause::Resume => {
+                            pause = false;
+                            let _ = events.send(DriverEvent::Resumed);
+                        }
+                        AfterPause::Stop => return Ok(Outcome::Stopped { last_finished: last }),
+                        AfterPause::Detach => return Ok(Outcome::Detached { last_finished: last }),
+                    }
+                }
                 Fail::Board(words) => {
                     self.go_dark(&panel).await;
                     let _ = events.send(DriverEvent::Paused { reason: words, printer_error: true });
@@ -783,13 +947,25 @@ impl PrinterDriver for DirectDriver {
     ) -> Result<Outcome, DriverError> {
         let out = self.run(job, start, events, control, shutdown).await;
         self.drop_client().await;
+        self.record = None;
         out
     }
 
     /// The host is the controller here: its own record of the last layer it saw the board finish
-    /// is the proof, once the board answers at all.
+    /// is the proof, once the board answers at all (and the print's light record, read when the
+    /// print resumes, may prove a layer more, or end it). Asked first after a restart, it turns off
+    /// the light a dead host may have left on.
     async fn proof_of(&mut self, _print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
         self.ensure_client().await?;
+        match self.darken(None).await {
+            Err(Fail::Link(why)) => {
+                let msg = format!("{}: the light-off went unanswered: {why}", self.port());
+                return Err(self.err(ErrorKind::Connect, msg));
+            }
+            Err(Fail::Fatal(e)) => return Err(e),
+            // A board in error refuses it: the print's start tries again, and pauses on it.
+            _ => {}
+        }
         Ok(Proof::Holds(recorded))
     }
 
