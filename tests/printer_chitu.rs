@@ -20,6 +20,12 @@ const SCALE: &str = "0.02";
 
 /// A small job whose layers differ (so their CRCs do): 16x8 px, 5 printer seconds a layer.
 fn small_job(dir: &Path) -> PathBuf {
+    job_with_tail(dir, 0)
+}
+
+/// The same job, its last `tail` layers 0.02 printer seconds each (no lift): shorter than the
+/// host's poll, so it rarely sees them printing.
+fn job_with_tail(dir: &Path, tail: u32) -> PathBuf {
     let path = dir.join("ring.goo");
     let header = GooHeader {
         printer_name: "test board".into(),
@@ -33,14 +39,18 @@ fn small_job(dir: &Path) -> PathBuf {
         let lit = 1 + (k * 7) % 120;
         e.run(0, 128 - lit);
         e.run(255, lit);
-        let def = LayerDef {
-            z_mm: 0.05 * (k + 1) as f32,
-            exposure_s: 3.0,
-            lift_mm: 2.0,
-            lift_speed: 120.0,
-            retract_mm: 2.0,
-            retract_speed: 120.0,
-            ..LayerDef::default()
+        let def = if k + tail >= LAYERS {
+            LayerDef { z_mm: 0.05 * (k + 1) as f32, exposure_s: 0.02, ..LayerDef::default() }
+        } else {
+            LayerDef {
+                z_mm: 0.05 * (k + 1) as f32,
+                exposure_s: 3.0,
+                lift_mm: 2.0,
+                lift_speed: 120.0,
+                retract_mm: 2.0,
+                retract_speed: 120.0,
+                ..LayerDef::default()
+            }
         };
         w.write_layer(&def, &e.finish()).unwrap();
     }
@@ -133,6 +143,54 @@ impl Rig {
     fn commands(&self) -> Vec<String> {
         std::fs::read_to_string(&self.log).unwrap_or_default().lines().map(str::to_string).collect()
     }
+
+    /// A daemon config for the spool at `root`: one printer `vat-1` on this board, its profile the
+    /// job's 16x8 display.
+    fn daemon_config(&self, root: &Path) -> PathBuf {
+        let pid = self.mock.as_ref().unwrap().0.id();
+        let cfg = format!(
+            "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
+             [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [16, 8]\ndisplay_mm = [1.6, 0.8]\n\
+             [[printer]]\nname = \"vat-1\"\ndriver = \"chitu-serial\"\nport = {link:?}\nstorage = {storage:?}\n\
+             storage_reattach = \"kill -USR1 {pid}\"\ntime_scale = {SCALE}\nprofile = \"tiny-chitu\"\nmaterial = \"standard\"\n",
+            link = self.link,
+            storage = self.storage,
+        );
+        let path = self.dir.path().join("lampshade.toml");
+        std::fs::write(&path, cfg).unwrap();
+        path
+    }
+
+    /// The layers the board exposed so far.
+    fn exposed(&self) -> usize {
+        read_journal(&self.journal).map_or(0, |j| j.len())
+    }
+}
+
+/// The job `id` in `root`'s done/, once there; panics at once if it was interrupted instead.
+fn wait_done(root: &Path, id: &str, log: &Path) -> lampshade::farm::spool::JobRecord {
+    use lampshade::farm::spool::{read_records, JobState};
+    common::farm::wait_until(30.0, "the job done", log, || {
+        let work = read_records(&root.join("work"));
+        if let Some(j) = work.iter().find(|j| j.id == id && j.state == JobState::Interrupted) {
+            panic!("interrupted: {:?}\n{}", j.error, common::farm::history_notes(j));
+        }
+        read_records(&root.join("done")).into_iter().find(|j| j.id == id)
+    })
+}
+
+/// Start the daemon on `cfg` (stderr to `log`) and `kill -9` it once the record of `id` says
+/// layer `k` finished, the board printing on.
+fn kill_daemon_after_layer(r: &Rig, cfg: &Path, root: &Path, id: &str, k: u32) {
+    use lampshade::farm::spool::read_records;
+    let log = r.dir.path().join("daemon-killed.log");
+    let mut d = common::farm::spawn_daemon(cfg, r.dir.path(), &log);
+    common::farm::wait_until(30.0, "a layer recorded finished", &log, || {
+        let work = read_records(&root.join("work"));
+        work.into_iter().find(|j| j.id == id && j.last_finished_layer >= Some(k)).map(|_| ())
+    });
+    common::farm::kill9(&mut d);
+    assert!(r.exposed() < LAYERS as usize, "the daemon was killed mid-print");
 }
 
 /// A finished print: the printer was shown the job byte for byte, started it with M6030, exposed
@@ -516,4 +574,85 @@ fn the_daemon_refuses_a_job_for_another_display_before_the_copy() {
     assert_eq!(std::fs::read(kept.join("inputs/ring.png")).unwrap(), b"png", "the inputs are kept");
     assert_eq!(std::fs::read(kept.join("inputs/ring.stl")).unwrap(), b"stl", "the inputs are kept");
     assert!(kept.join("error.json").exists());
+}
+
+/// Issue 33: the daemon is killed mid-print and the board finishes the print on its own, keeping
+/// the file selected and idle at the last layer's height. The daemon restarted judges the end from
+/// what the board tells: the job is done (not interrupted with a hint to print it again), its
+/// record says how that was judged, and the print was neither started again nor repeated.
+#[test]
+fn a_print_that_finished_while_the_daemon_was_down_is_done() {
+    let r = Rig::new(&[]);
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261216-2";
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-chitu", LAYERS);
+    let cfg = r.daemon_config(&root);
+    kill_daemon_after_layer(&r, &cfg, &root, id, 2);
+    let log = r.dir.path().join("daemon.log");
+    common::farm::wait_until(30.0, "the board to finish on its own", &log, || {
+        (r.exposed() == LAYERS as usize).then_some(())
+    });
+    // Past its end phase (2 printer s): idle, the file still selected.
+    std::thread::sleep(std::time::Duration::from_millis(400));
+    let _d = common::farm::spawn_daemon(&cfg, r.dir.path(), &log);
+    let done = wait_done(&root, id, &log);
+    let notes = common::farm::history_notes(&done);
+    assert!(notes.contains("vat-1: copy 1 finished while the daemon was down: idle with"), "{notes}");
+    assert!(notes.contains("selected"), "{notes}");
+    assert!(notes.contains("Z at the last layer's height (0.600 mm)"), "{notes}");
+    assert!(notes.contains("the remaining layers' time elapsed"), "{notes}");
+    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
+    assert_eq!(r.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1, "started once");
+    assert!(r.our_files(&r.storage).is_empty(), "the ended job's file stays on the drive");
+}
+
+/// Issue 33: a board that goes idle (`D:0/0`) the instant its last layer ends, its last layers
+/// shorter than the host's poll so it is not seen printing them, was called "interrupted after
+/// layer …: the printer went idle after layer 7 of 12" by the daemon following it. It is done:
+/// idle with the file selected, Z at the last layer and the remaining layers' time elapsed.
+#[test]
+fn a_board_that_goes_idle_the_instant_its_last_layer_ends_is_done() {
+    let mut r = Rig::new(&["--firmware-quirk", "idle-at-end"]);
+    std::fs::remove_file(&r.job).unwrap();
+    r.job = job_with_tail(r.dir.path(), 4);
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261216-3";
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-chitu", LAYERS);
+    let cfg = r.daemon_config(&root);
+    let log = r.dir.path().join("daemon.log");
+    let _d = common::farm::spawn_daemon(&cfg, r.dir.path(), &log);
+    let done = wait_done(&root, id, &log);
+    let notes = common::farm::history_notes(&done);
+    assert!(notes.contains("vat-1: the print ended: idle with"), "{notes}");
+    assert!(notes.contains("selected") && notes.contains("Z at the last layer's height"), "{notes}");
+    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
+}
+
+/// A real interruption stays one: the board reboots while the daemon is down (it forgets the
+/// print and the selected file); the daemon restarted records the job interrupted, printing nothing.
+#[test]
+fn a_board_that_rebooted_while_the_daemon_was_down_is_interrupted() {
+    use lampshade::farm::spool::{read_records, JobState};
+    let r = Rig::new(&["--faults", "reboot-at=8"]);
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261216-4";
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-chitu", LAYERS);
+    let cfg = r.daemon_config(&root);
+    kill_daemon_after_layer(&r, &cfg, &root, id, 2);
+    let log = r.dir.path().join("daemon.log");
+    common::farm::wait_until(30.0, "the board to reboot after layer 8", &log, || {
+        (r.exposed() == 9).then_some(())
+    });
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    let _d = common::farm::spawn_daemon(&cfg, r.dir.path(), &log);
+    let job = common::farm::wait_until(30.0, "the job interrupted", &log, || {
+        read_records(&root.join("work")).into_iter().find(|j| j.id == id && j.state == JobState::Interrupted)
+    });
+    let reason = job.error.map(|e| e.reason).unwrap_or_default();
+    assert!(reason.contains("vat-1 cannot prove which layer it finished"), "{reason}");
+    assert!(read_records(&root.join("done")).is_empty());
+    assert_eq!(r.exposed(), 9, "nothing printed after the reboot");
+    assert_eq!(r.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1, "not started again");
 }

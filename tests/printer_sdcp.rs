@@ -535,3 +535,60 @@ fn a_printer_named_by_mainboard_id_is_found_by_discovery_and_prints() {
     let name = lampshade::printer::chitu::storage::file_name_for("job-9");
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
 }
+
+/// Issue 33: the daemon is killed mid-print and the printer finishes the print on its own, then
+/// reports the job's file `Complete`. The daemon restarted takes that as the proof of a finished
+/// print: the job is done (not interrupted with a hint to print it again), its record says the
+/// printer reported the file complete, and the print was neither uploaded nor started again.
+#[test]
+fn a_print_that_finished_while_the_daemon_was_down_is_done() {
+    use common::farm::{history_notes, kill9, spawn_daemon, wait_until};
+    use lampshade::farm::spool::{read_records, JobState};
+    let r = Rig::new(&[]);
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261216-5";
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-sdcp", LAYERS);
+    let cfg = format!(
+        "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
+         {PROFILE}[[printer]]\nname = \"net-1\"\ndriver = \"sdcp\"\naddress = \"{}\"\ntime_scale = 0.02\n\
+         profile = \"tiny-sdcp\"\nmaterial = \"standard\"\n",
+        r.addr
+    );
+    let cfg_path = r.dir.path().join("lampshade.toml");
+    std::fs::write(&cfg_path, cfg).unwrap();
+    let exposed = || read_journal(&r.journal).map_or(0, |j| j.len());
+    let killed_log = r.dir.path().join("daemon-killed.log");
+    let mut d = spawn_daemon(&cfg_path, r.dir.path(), &killed_log);
+    wait_until(60.0, "layer 3 recorded finished", &killed_log, || {
+        let work = read_records(&root.join("work"));
+        work.into_iter().find(|j| j.id == id && j.last_finished_layer >= Some(3)).map(|_| ())
+    });
+    kill9(&mut d);
+    assert!(exposed() < LAYERS as usize, "the daemon was killed mid-print");
+    let log = r.dir.path().join("daemon.log");
+    wait_until(30.0, "the printer to finish on its own", &log, || {
+        (exposed() == LAYERS as usize).then_some(())
+    });
+    std::thread::sleep(Duration::from_millis(200));
+    let _d = spawn_daemon(&cfg_path, r.dir.path(), &log);
+    let done = wait_until(30.0, "the job done", &log, || {
+        let work = read_records(&root.join("work"));
+        if let Some(j) = work.iter().find(|j| j.id == id && j.state == JobState::Interrupted) {
+            panic!("interrupted: {:?}\n{}", j.error, history_notes(j));
+        }
+        read_records(&root.join("done")).into_iter().find(|j| j.id == id)
+    });
+    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    let notes = history_notes(&done);
+    assert!(
+        notes.contains(&format!(
+            "net-1: copy 1 finished while the daemon was down: the printer reported {name} complete"
+        )),
+        "{notes}"
+    );
+    let j = read_journal(&r.journal).unwrap();
+    assert_eq!(j, expected_journal(&root.join("done").join(id).join("job.goo"), &name), "each layer once");
+    let uuids: std::collections::BTreeSet<_> = r.chunks().into_iter().map(|c| c.0).collect();
+    assert_eq!(uuids.len(), 1, "uploaded once");
+    assert!(r.our_files().is_empty(), "the ended job's file stays on the printer: {:?}", r.our_files());
+}

@@ -81,7 +81,8 @@ pub struct Args {
     /// sdcp: where uploaded files are kept (a temporary directory when left out).
     #[arg(long)]
     pub storage: Option<PathBuf>,
-    /// chitu: reproduce known firmware: bytes-remaining (M4000 counts down) or broken-m4000.
+    /// chitu: reproduce known firmware: bytes-remaining (M4000 counts down), broken-m4000, or
+    /// idle-at-end (idle the instant the last layer ends).
     #[arg(long)]
     pub firmware_quirk: Option<String>,
     /// chitu: append every line the board receives to this file.

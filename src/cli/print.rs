@@ -307,6 +307,7 @@ fn report_driver(e: &DriverEvent) {
         }
         DriverEvent::Reconnected => eprintln!("reconnected"),
         DriverEvent::Note(what) => eprintln!("{what}"),
+        DriverEvent::Ended { how } => eprintln!("the print ended: {how}"),
         DriverEvent::Connected(_) | DriverEvent::LayerStarted(_) => {}
     }
 }

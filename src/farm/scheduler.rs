@@ -538,7 +538,7 @@ impl Farm {
                 return;
             }
         };
-        for job in found {
+        for mut job in found {
             let last = job.record.last_finished_layer;
             let Some(proof) = self.proof_after_restart(&pc, driver.as_mut(), &job).await else {
                 // Shut down while asking: the job stays `printing` for the next start to ask again.
@@ -561,6 +561,22 @@ impl Farm {
                         pc.name
                     ));
                     self.print_job(&pc, driver.as_mut(), job, Start::Resume { next: 0 }).await;
+                }
+                Ok(Proof::Finished { how }) => {
+                    let note = format!(
+                        "{}: copy {} finished while the daemon was down: {how}",
+                        pc.name,
+                        job.record.copies_done + 1
+                    );
+                    tracing::info!(job = job.id(), printer = %pc.name, "{note}");
+                    job.log(&note);
+                    job.record.copies_done += 1;
+                    job.record.last_finished_layer = None;
+                    if let Err(e) = job.transition(job.record.state, note) {
+                        tracing::error!(job = job.id(), "{e}");
+                    }
+                    // A normal finish: the copies left print from layer 0, then the job goes to done/.
+                    self.print_job(&pc, driver.as_mut(), job, Start::Beginning).await;
                 }
                 Ok(Proof::Nothing) => {
                     self.interrupt(job, last, format!("{} cannot prove which layer it finished", pc.name))
@@ -923,6 +939,12 @@ impl Farm {
             }
             DriverEvent::Reconnected => job.log(&format!("{name}: reconnected")),
             DriverEvent::Note(what) => job.log(&format!("{name}: {what}")),
+            DriverEvent::Ended { how } => {
+                // The record says how the end was judged: a printer that cannot say "complete".
+                let note = format!("{name}: the print ended: {how}");
+                job.log(&note);
+                saved = job.transition(job.record.state, note);
+            }
         }
         saved
     }

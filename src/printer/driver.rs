@@ -192,6 +192,12 @@ pub enum DriverEvent {
     Reconnected,
     /// Something worth a log line (resends, slow link, storage copy).
     Note(String),
+    /// The printer no longer prints the job and the driver judged it finished (the
+    /// [`Outcome::Finished`] follows); how it was judged, for the job's record.
+    Ended {
+        /// The evidence, in words.
+        how: String,
+    },
 }
 
 /// A request to a running print.
@@ -277,10 +283,15 @@ impl DriverError {
 }
 
 /// What a printer proves about a print after the daemon restarted.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Proof {
     /// It holds the print; the last layer it finished (`None`: none yet).
     Holds(Option<u32>),
+    /// The print finished while the daemon was down (judged by [`crate::printer::ends::judge`]).
+    Finished {
+        /// How the end was judged, for the job's record.
+        how: String,
+    },
     /// It does not hold the print (another job, rebooted since, unknown).
     Nothing,
 }

@@ -1,7 +1,8 @@
 //! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
 //! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
 //! [`chitu`] (ChiTu boards: UART + USB storage), [`direct`] (framebuffer + G-code board) and
-//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload).
+//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload); [`ends`] judges how a print on a
+//! file printer ended.
 //!
 //! Architecture invariant: this module knows job files, layers and masks, never meshes, and never
 //! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
@@ -9,6 +10,7 @@
 pub mod chitu;
 pub mod direct;
 pub mod driver;
+pub mod ends;
 pub mod faults;
 pub mod gcode;
 pub mod journal;

@@ -369,3 +369,24 @@ pub fn queue_sliced_job(root: &Path, id: &str, goo: &Path, profile: &str, layers
     };
     fs::write(job_dir.join("state.json"), serde_json::to_vec_pretty(&record).unwrap()).unwrap();
 }
+
+/// Poll `cond` every 50 ms until it gives a value; after `secs` panic naming `what`, with `log`.
+pub fn wait_until<T>(secs: f64, what: &str, log: &Path, mut cond: impl FnMut() -> Option<T>) -> T {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = cond() {
+            return v;
+        }
+        assert!(
+            t0.elapsed().as_secs_f64() < secs,
+            "timed out waiting for {what}\n{}",
+            fs::read_to_string(log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The notes of a record's history, one string (for asserting what it says).
+pub fn history_notes(r: &JobRecord) -> String {
+    r.history.iter().map(|t| format!("{:?}: {}\n", t.state, t.note)).collect()
+}

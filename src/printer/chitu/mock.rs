@@ -31,21 +31,25 @@ pub enum Quirk {
     BytesRemaining,
     /// `M4000` answers a bare `ok N:0` (no status), as the broken M400x replies of some firmware.
     BrokenM4000,
+    /// The board goes idle (`D:0/0`) the instant its last layer ends, with no end phase showing
+    /// the whole file read (`D:size/size`) first: a host that polls can miss the last layers.
+    IdleAtEnd,
 }
 
 /// A firmware quirk the mock does not know.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("unknown firmware quirk `{0}` (known: bytes-remaining, broken-m4000)")]
+#[error("unknown firmware quirk `{0}` (known: bytes-remaining, broken-m4000, idle-at-end)")]
 pub struct UnknownQuirk(pub String);
 
 impl std::str::FromStr for Quirk {
     type Err = UnknownQuirk;
-    /// `bytes-remaining` / `broken-m4000` (`none` for none).
+    /// `bytes-remaining` / `broken-m4000` / `idle-at-end` (`none` for none).
     fn from_str(s: &str) -> Result<Quirk, UnknownQuirk> {
         match s {
             "none" | "" => Ok(Quirk::None),
             "bytes-remaining" => Ok(Quirk::BytesRemaining),
             "broken-m4000" => Ok(Quirk::BrokenM4000),
+            "idle-at-end" => Ok(Quirk::IdleAtEnd),
             _ => Err(UnknownQuirk(s.to_string())),
         }
     }
@@ -89,6 +93,9 @@ impl ChituMockOptions {
 pub(crate) const FIRMWARE: &str = "V4.3.4_LCDC";
 /// Printer seconds a board homes before the first layer (it reports `D:0/size` meanwhile).
 pub const HOMING_S: f64 = 2.0;
+/// Printer seconds a board ends a print after its last layer (it reports the whole file read
+/// meanwhile), unless [`Quirk::IdleAtEnd`]; then it is idle, the file still selected.
+pub const ENDING_S: f64 = 2.0;
 /// What the board says when the `error-at` fault pauses it.
 pub const ERROR_WORDS: &str = "Error:Resin level low, print paused";
 
@@ -191,6 +198,8 @@ struct Print {
     size: u64,
     /// `None` while homing.
     layer: Option<u32>,
+    /// Every layer exposed: the board ends the print.
+    ending: bool,
     phase_end: Instant,
     paused: Option<Duration>,
 }
@@ -278,6 +287,11 @@ impl Board {
         match word.as_str() {
             "M4002" => self.say(&format!("ok {FIRMWARE}\r\n")),
             "M4000" => self.status(),
+            "M114" => {
+                // The state as of now, not as of the last loop turn.
+                self.tick();
+                self.say(&format!("ok X:0.000000 Y:0.000000 Z:{:.6} E:0.000000\r\n", self.z))
+            }
             "M4006" => self.say(&format!("ok '{}'\r\n", self.selected.as_deref().unwrap_or(""))),
             "M23" => {
                 let name = arg.trim_start_matches('/');
@@ -306,8 +320,16 @@ impl Board {
                         let spans = reader.layer_spans();
                         let size = self.listing[&name];
                         let phase_end = Instant::now() + self.scaled(HOMING_S);
-                        self.print =
-                            Some(Print { name, reader, spans, size, layer: None, phase_end, paused: None });
+                        self.print = Some(Print {
+                            name,
+                            reader,
+                            spans,
+                            size,
+                            layer: None,
+                            ending: false,
+                            phase_end,
+                            paused: None,
+                        });
                         self.say(OK);
                     }
                     Err(e) => self.say(&format!("Error:{e}\r\n{OK}")),
@@ -344,10 +366,12 @@ impl Board {
         if self.o.quirk == Quirk::BrokenM4000 {
             return self.say("ok N:0\r\n");
         }
+        // The state as of now: a layer shorter than a loop turn is not seen as still running.
+        self.tick();
         let (a, b, paused) = match &self.print {
             None => (0, 0, 0),
             Some(p) => {
-                let read = p.layer.map_or(0, |l| p.spans[l as usize].end);
+                let read = if p.ending { p.size } else { p.layer.map_or(0, |l| p.spans[l as usize].end) };
                 let a = if self.o.quirk == Quirk::BytesRemaining { p.size - read } else { read };
                 (a, p.size, u8::from(p.paused.is_some()))
             }
@@ -364,11 +388,21 @@ impl Board {
         self.z = 0.0;
     }
 
+    /// Run every phase that has ended by now (layers shorter than a loop turn included).
     fn tick(&mut self) {
+        while self.step() {}
+    }
+
+    /// End the phase running if its time is up; true when one ended.
+    fn step(&mut self) -> bool {
         let now = Instant::now();
-        let Some(p) = &self.print else { return };
+        let Some(p) = &self.print else { return false };
         if p.paused.is_some() || now < p.phase_end {
-            return;
+            return false;
+        }
+        if p.ending {
+            self.print = None;
+            return false;
         }
         let (finished, layers) = (p.layer, p.spans.len() as u32);
         if let Some(index) = finished {
@@ -376,11 +410,19 @@ impl Board {
         }
         let next = finished.map_or(0, |i| i + 1);
         if self.print.is_none() {
-            return;
+            return false;
         }
         if next >= layers {
-            self.print = None;
-            return;
+            if self.o.quirk == Quirk::IdleAtEnd {
+                self.print = None;
+                return false;
+            }
+            let end = Instant::now() + self.scaled(ENDING_S);
+            if let Some(p) = &mut self.print {
+                p.ending = true;
+                p.phase_end = end;
+            }
+            return true;
         }
         let d = self.layer_seconds(next);
         let end = Instant::now() + self.scaled(d);
@@ -391,6 +433,7 @@ impl Board {
         if let Some(index) = finished {
             self.faults_after(index);
         }
+        true
     }
 
     /// Layer `index` is exposed and lifted: journal it.

@@ -4,6 +4,8 @@
 //! The job is copied into the directory the board sees as its USB drive, the drive re-attached,
 //! the file selected with `M23` and started with `M6030`. The board prints on its own clock; the
 //! host follows it by polling `M4000` and mapping its byte counter through the `.goo` layer table.
+//! Stock firmware cannot say it completed a file: once the board is idle, the end is judged
+//! ([`crate::printer::ends`]) from the selected file (`M4006`), Z (`M114`) and the layer times.
 
 pub mod mock;
 pub mod status;
@@ -15,8 +17,11 @@ use crate::printer::driver::{
     DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver,
     PrinterInfo, Progress, Proof, Start,
 };
+use crate::printer::ends::{self, End, Seen, Since, Word};
 use crate::printer::link::OpenError;
-use status::{parse_m4000, parse_m4002, parse_m4006, BoardStatus, CounterSense, Counting, LayerTable};
+use status::{
+    parse_m4000, parse_m4002, parse_m4006, parse_z, BoardStatus, CounterSense, Counting, LayerTable,
+};
 use std::path::PathBuf;
 use std::time::Duration;
 use tokio::time::Instant;
@@ -78,6 +83,9 @@ struct Follow {
     started_at: Option<Instant>,
     since: Instant,
     fresh: bool,
+    /// The last status whose byte counter showed where the print was: the first layer not
+    /// started then, and when.
+    seen_at: Option<(u32, Instant)>,
 }
 
 impl Follow {
@@ -313,6 +321,66 @@ impl ChituDriver {
         Ok(outcome)
     }
 
+    /// Printer seconds since `t`.
+    fn printer_seconds_since(&self, t: Instant) -> f64 {
+        t.elapsed().as_secs_f64() / self.spec.time_scale.max(1e-9)
+    }
+
+    /// Since when the layers left are timed: the last status that showed where the print was, or
+    /// else the job's copy to the drive (the print cannot have started before it).
+    fn since(&self, name: &str, seen_at: Option<(u32, Instant)>) -> Option<Since> {
+        if let Some((unstarted, at)) = seen_at {
+            let what = match unstarted.checked_sub(1) {
+                Some(l) => format!("the last status showing layer {l} printing"),
+                None => "the last status showing no layer started".into(),
+            };
+            return Some(Since { unstarted, ago_s: self.printer_seconds_since(at), what });
+        }
+        let copied = std::fs::metadata(self.spec.storage.as_ref()?.join(name)).ok()?.modified().ok()?;
+        let ago = std::time::SystemTime::now().duration_since(copied).ok()?;
+        Some(Since {
+            unstarted: 0,
+            ago_s: ago.as_secs_f64() / self.spec.time_scale.max(1e-9),
+            what: format!("{name} was copied to the printer's drive"),
+        })
+    }
+
+    /// The board no longer prints `name`: judge the end from what it tells (the selected file, Z)
+    /// and the layer times since `seen_at` (`done` layers known finished).
+    async fn judge_end(
+        &mut self,
+        name: &str,
+        table: &LayerTable,
+        done: u32,
+        seen_at: Option<(u32, Instant)>,
+    ) -> Result<End, UartError> {
+        let sel = self.cmd("M4006", REPLY_TIMEOUT).await?.iter().find_map(|l| parse_m4006(l));
+        let z = self.cmd("M114", REPLY_TIMEOUT).await?.iter().find_map(|l| parse_z(l));
+        let seen = Seen {
+            file: name.to_string(),
+            word: Word::Silent,
+            selected: Some(sel.as_deref() == Some(name)),
+            z_mm: z,
+            done,
+            // The counter showed the last layer's data read (or the whole file).
+            last_layer_read: done + 1 >= table.layers() && seen_at.is_some(),
+            since: self.since(name, seen_at),
+        };
+        Ok(ends::judge(&table.plan(), &seen))
+    }
+
+    /// The outcome of a judged end: a finish reports the layers left and how it was judged.
+    fn judged(&self, f: &mut Follow, end: End, events: &EventSender) -> Outcome {
+        match end {
+            End::Finished { how } => {
+                self.advance(f, f.table.layers(), events);
+                let _ = events.send(DriverEvent::Ended { how });
+                Outcome::Finished
+            }
+            End::Interrupted { reason } => Outcome::Interrupted { last_finished: f.last_finished(), reason },
+        }
+    }
+
     /// Reconnect with back-off until `reconnect_for` runs out; `None` when shutdown fired first.
     async fn reconnect(
         &mut self,
@@ -382,7 +450,7 @@ impl ChituDriver {
                         if self.reconnect(why, &f, events, shutdown).await?.is_none() {
                             return Ok(Outcome::Detached { last_finished: f.last_finished() });
                         }
-                        if let Some(o) = self.after_reconnect(&f).await? {
+                        if let Some(o) = self.after_reconnect(&mut f, events).await? {
                             return self.ended(o, events).await;
                         }
                         continue;
@@ -436,7 +504,7 @@ impl ChituDriver {
                     if self.reconnect(why, &f, events, shutdown).await?.is_none() {
                         return Ok(Outcome::Detached { last_finished: f.last_finished() });
                     }
-                    if let Some(o) = self.after_reconnect(&f).await? {
+                    if let Some(o) = self.after_reconnect(&mut f, events).await? {
                         return self.ended(o, events).await;
                     }
                     continue;
@@ -480,26 +548,26 @@ impl ChituDriver {
                     }
                 }
                 Some(BoardStatus::Idle) => {
-                    let last_seen = f.done + u32::from(f.seen_printing);
-                    if f.seen_printing && last_seen >= total {
-                        self.advance(&mut f, total, events);
-                        return self.ended(Outcome::Finished, events).await;
-                    }
                     let waited = f.started_at.map_or(f64::INFINITY, |t| t.elapsed().as_secs_f64());
-                    if !f.seen_printing && waited < START_GRACE_S * self.spec.time_scale.max(0.0) {
-                        continue;
+                    if !f.seen_printing {
+                        if waited < START_GRACE_S * self.spec.time_scale.max(0.0) {
+                            continue;
+                        }
+                        let reason = "the printer did not start printing".to_string();
+                        return self
+                            .ended(Outcome::Interrupted { last_finished: f.last_finished(), reason }, events)
+                            .await;
                     }
-                    let reason = if f.seen_printing {
-                        format!(
-                            "the printer went idle after layer {} of {total} (stopped at the printer, or rebooted)",
-                            f.done
-                        )
-                    } else {
-                        "the printer did not start printing".to_string()
-                    };
-                    return self
-                        .ended(Outcome::Interrupted { last_finished: f.last_finished(), reason }, events)
-                        .await;
+                    // Stock firmware cannot say it completed the file: a board that goes idle the
+                    // moment its last layer ends looks like one stopped, unless what it tells says.
+                    match self.judge_end(&f.name, &f.table, f.done, f.seen_at).await {
+                        Ok(end) => {
+                            let o = self.judged(&mut f, end, events);
+                            return self.ended(o, events).await;
+                        }
+                        // The next poll finds the link lost and reconnects.
+                        Err(_) => continue,
+                    }
                 }
                 Some(BoardStatus::Printing { counter, total: size, paused }) => {
                     f.broken = 0;
@@ -523,9 +591,12 @@ impl ChituDriver {
                             }
                         }
                         self.counting = f.sense.counting();
-                        if let Some(layer) = f.table.layer_at(read) {
+                        let layer = f.table.layer_at(read);
+                        if let Some(layer) = layer {
                             self.advance(&mut f, layer, events);
                         }
+                        // The board reads a layer whole before exposing it: those after it had not started.
+                        f.seen_at = Some((layer.map_or(0, |l| l + 1), Instant::now()));
                     }
                     if paused && !f.host_paused && !f.printer_paused {
                         f.printer_paused = true;
@@ -545,8 +616,13 @@ impl ChituDriver {
         }
     }
 
-    /// After a reconnect: `Some(Interrupted)` when the board no longer holds the print.
-    async fn after_reconnect(&mut self, f: &Follow) -> Result<Option<Outcome>, DriverError> {
+    /// After a reconnect: `Some` when the board no longer prints the job (judged finished when it
+    /// is idle with the file and what it tells says so, interrupted otherwise).
+    async fn after_reconnect(
+        &mut self,
+        f: &mut Follow,
+        events: &EventSender,
+    ) -> Result<Option<Outcome>, DriverError> {
         let (sel, st) = match self.board_state().await {
             Ok(s) => s,
             Err(e) => return Err(self.err(ErrorKind::Link, e).after(f.last_finished())),
@@ -555,6 +631,13 @@ impl ChituDriver {
         match st {
             Some(BoardStatus::Printing { .. }) if holds => Ok(None),
             None if holds => Ok(None),
+            Some(BoardStatus::Idle) if holds && f.seen_printing => {
+                let end = self
+                    .judge_end(&f.name, &f.table, f.done, f.seen_at)
+                    .await
+                    .map_err(|e| self.err(ErrorKind::Link, e).after(f.last_finished()))?;
+                Ok(Some(self.judged(f, end, events)))
+            }
             _ => Ok(Some(Outcome::Interrupted {
                 last_finished: f.last_finished(),
                 reason: format!(
@@ -628,8 +711,20 @@ impl PrinterDriver for ChituDriver {
             started_at: None,
             since: Instant::now(),
             fresh: false,
+            seen_at: None,
         };
         if let Start::Resume { next } = start {
+            if !holds && sel.as_deref() == Some(name.as_str()) && st == Some(BoardStatus::Idle) {
+                // It finished (or stopped) since it proved the print: judge which.
+                f.done = next.min(f.table.layers());
+                f.seen_printing = true;
+                let end = self
+                    .judge_end(&name, &f.table, f.done, None)
+                    .await
+                    .map_err(|e| self.err(ErrorKind::Connect, e).after(f.last_finished()))?;
+                let o = self.judged(&mut f, end, &events);
+                return self.ended(o, &events).await;
+            }
             if !holds {
                 return Ok(Outcome::Interrupted {
                     last_finished: next.checked_sub(1),
@@ -659,17 +754,41 @@ impl PrinterDriver for ChituDriver {
         self.follow(f, &events, &mut control, &shutdown).await
     }
 
-    async fn proof_of(&mut self, print_id: &str, _recorded: Option<u32>) -> Result<Proof, DriverError> {
+    async fn proof_of(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
         self.open().await?;
         let name = storage::file_name_for(print_id);
         let (sel, st) = self.board_state().await.map_err(|e| self.err(ErrorKind::Connect, e))?;
-        let Some(BoardStatus::Printing { counter, total, .. }) = st else { return Ok(Proof::Nothing) };
         if sel.as_deref() != Some(name.as_str()) {
             return Ok(Proof::Nothing);
         }
-        // The layer needs the file's table (its copy on the drive) and the firmware's counting.
-        let Some(table) = self.spec.storage.as_ref().and_then(|d| LayerTable::open(&d.join(&name)).ok())
-        else {
+        // The layer and the end need the file's table (its copy on the drive).
+        let table = self.spec.storage.as_ref().and_then(|d| LayerTable::open(&d.join(&name)).ok());
+        let (counter, total) = match (st, table.as_ref()) {
+            (Some(BoardStatus::Printing { counter, total, .. }), _) => (counter, total),
+            (Some(BoardStatus::Idle), Some(table)) => {
+                // Idle with the job's file selected: it finished while the daemon was down, or
+                // was stopped; what it tells decides, else the print is not proven.
+                let done = recorded.map_or(0, |k| k + 1);
+                let end = self
+                    .judge_end(&name, table, done, None)
+                    .await
+                    .map_err(|e| self.err(ErrorKind::Connect, e))?;
+                return Ok(match end {
+                    End::Finished { how } => {
+                        // Its file goes from the drive, as after a finish followed to the end.
+                        let (quiet, _) = tokio::sync::mpsc::unbounded_channel();
+                        let _ = self.clean_storage(None, &quiet).await;
+                        Proof::Finished { how }
+                    }
+                    End::Interrupted { reason } => {
+                        tracing::warn!(printer = %self.spec.name, "{name} not proven finished: {reason}");
+                        Proof::Nothing
+                    }
+                });
+            }
+            _ => return Ok(Proof::Nothing),
+        };
+        let Some(table) = table else {
             return Ok(Proof::Holds(None));
         };
         if self.counting == Counting::Unknown {

@@ -4,6 +4,7 @@
 //! layer; the host maps it through the `.goo`'s own layer table. Some firmware counts bytes read,
 //! some bytes remaining: successive samples tell them apart.
 
+use crate::printer::ends::Plan;
 use crate::slice::format::goo::{GooError, GooReader, LayerDef};
 use std::ops::Range;
 use std::path::Path;
@@ -48,6 +49,12 @@ pub(crate) fn parse_m4006(reply: &str) -> Option<String> {
     let end = start + reply[start..].find('\'')?;
     let name = reply[start..end].trim_start_matches('/');
     (!name.is_empty()).then(|| name.to_string())
+}
+
+/// Z in an `M114` reply (`ok X:0.000 Y:0.000 Z:12.300 E:0.000`; the first `Z:`, before any
+/// step counts), `None` when it gives none.
+pub(crate) fn parse_z(reply: &str) -> Option<f32> {
+    reply.split_whitespace().find_map(|w| w.strip_prefix("Z:"))?.parse().ok().filter(|z: &f32| z.is_finite())
 }
 
 /// The firmware version in an `M4002` reply (`ok V4.3.4_LCDC`).
@@ -117,6 +124,8 @@ impl CounterSense {
 pub(crate) struct LayerTable {
     spans: Vec<Range<u64>>,
     seconds: Vec<f64>,
+    /// Z of the last layer and of the one below it (mm).
+    top_z: Option<(f32, f32)>,
     /// The file's size in bytes.
     pub file_len: u64,
 }
@@ -126,18 +135,34 @@ impl LayerTable {
     pub fn open(path: &Path) -> Result<LayerTable, GooError> {
         let mut r = GooReader::open(path)?;
         let spans = r.layer_spans();
+        let mut zs = Vec::with_capacity(r.layer_count() as usize);
         let seconds = (0..r.layer_count())
-            .map(|i| r.layer_def(i).map(|d| layer_seconds(&d)))
+            .map(|i| {
+                r.layer_def(i).map(|d| {
+                    zs.push(d.z_mm);
+                    layer_seconds(&d)
+                })
+            })
             .collect::<Result<_, _>>()?;
+        let top_z = match zs.as_slice() {
+            [] => None,
+            [top] => Some((*top, 0.0)),
+            [.., below, top] => Some((*top, *below)),
+        };
         let file_len =
             std::fs::metadata(path).map_err(|source| GooError::Io { path: path.into(), source })?.len();
-        Ok(LayerTable { spans, seconds, file_len })
+        Ok(LayerTable { spans, seconds, top_z, file_len })
     }
 
     #[cfg(test)]
     /// A table from spans and layer times (for tests).
     pub(crate) fn from_parts(spans: Vec<Range<u64>>, seconds: Vec<f64>, file_len: u64) -> LayerTable {
-        LayerTable { spans, seconds, file_len }
+        LayerTable { spans, seconds, top_z: None, file_len }
+    }
+
+    /// The job as the end-of-print judgement needs it.
+    pub(crate) fn plan(&self) -> Plan<'_> {
+        Plan { layers: self.layers(), seconds: &self.seconds, top_z: self.top_z }
     }
 
     /// Layers in the job.
@@ -220,6 +245,9 @@ mod tests {
         assert_eq!(parse_m4006("ok N:0"), None);
         assert_eq!(parse_m4002("ok V4.3.4_LCDC").as_deref(), Some("V4.3.4_LCDC"));
         assert_eq!(parse_m4002("ok N:0"), None);
+        assert_eq!(parse_z("ok X:0.000 Y:0.000 Z:12.300 E:0.000"), Some(12.3));
+        assert_eq!(parse_z("X:0.00 Y:0.00 Z:10.00 E:0.00 Count X:0 Y:0 Z:16000"), Some(10.0));
+        assert_eq!(parse_z("ok N:0"), None);
     }
 
     fn table() -> LayerTable {

@@ -5,7 +5,9 @@
 //! (display) against the job before anything is sent, uploads the `.goo` in 1 MB chunks by HTTP,
 //! starts it (Cmd 128) and follows the status pushes (current layer / total). A dropped WebSocket
 //! is reopened with back-off and the print followed on; a printer found idle afterwards rebooted
-//! (`interrupted`). SDCP has no authentication: printers belong on their own network segment.
+//! (`interrupted`). A printer that reports the job's file `Complete` finished it, also when it did
+//! so while the daemon was down ([`crate::printer::ends`] judges and words every end). SDCP has no
+//! authentication: printers belong on their own network segment.
 
 pub mod discovery;
 pub mod link;
@@ -18,6 +20,7 @@ use crate::printer::driver::{
     Backoff, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec,
     ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
+use crate::printer::ends::{self, End, Plan, Seen, Word};
 use link::{Link, LinkError};
 use protocol::{
     ack_of, print_ack_is_mismatch, print_ack_words, Attributes, Cmd, Incoming, PrintState, Status,
@@ -413,6 +416,44 @@ impl SdcpDriver {
         Progress { layer: f.done, total: f.total, elapsed, eta }
     }
 
+    /// How the print of `name` (`total` layers, `done` known finished) ended, judged from the
+    /// printer's word on its file (`pi`).
+    fn judge_end(name: &str, total: u32, done: u32, pi: &protocol::PrintInfo) -> End {
+        let ours = pi.filename.rsplit('/').next() == Some(name);
+        let word = match pi.state() {
+            PrintState::Complete if ours => Word::Complete,
+            PrintState::Stopping | PrintState::Stopped if ours => {
+                Word::Stopped(match pi.error_status_reason {
+                    0 => String::new(),
+                    c => format!(": {}", protocol::cause_words(c)),
+                })
+            }
+            _ => Word::Silent,
+        };
+        let seen = Seen {
+            file: name.to_string(),
+            word,
+            selected: Some(ours),
+            z_mm: None,
+            done,
+            last_layer_read: false,
+            since: None,
+        };
+        ends::judge(&Plan { layers: total, seconds: &[], top_z: None }, &seen)
+    }
+
+    /// The outcome of a judged end: a finish reports the layers left and how it was judged.
+    fn judged(&self, f: &mut Follow, end: End, events: &EventSender) -> Outcome {
+        match end {
+            End::Finished { how } => {
+                self.advance(f, f.total, events);
+                let _ = events.send(DriverEvent::Ended { how });
+                Outcome::Finished
+            }
+            End::Interrupted { reason } => Outcome::Interrupted { last_finished: f.last_finished(), reason },
+        }
+    }
+
     /// Report every layer up to `done` finished.
     fn advance(&self, f: &mut Follow, done: u32, events: &EventSender) {
         let done = done.min(f.total);
@@ -502,33 +543,16 @@ impl SdcpDriver {
                     let _ = events.send(DriverEvent::Paused { reason, printer_error: true });
                 }
             }
-            PrintState::Stopping | PrintState::Stopped
+            PrintState::Stopping | PrintState::Stopped | PrintState::Complete
                 if ours && (f.seen_printing || f.started_at.is_some()) =>
             {
-                let why = match pi.error_status_reason {
-                    0 => String::new(),
-                    c => format!(": {}", protocol::cause_words(c)),
-                };
-                return interrupted(
-                    f,
-                    format!(
-                        "the print was stopped at the printer after layer {} of {}{why}",
-                        f.done, f.total
-                    ),
-                );
-            }
-            PrintState::Complete if ours && (f.seen_printing || f.started_at.is_some()) => {
-                self.advance(f, f.total, events);
-                return Ok(Some(Outcome::Finished));
+                let end = Self::judge_end(&f.name, f.total, f.done, pi);
+                return Ok(Some(self.judged(f, end, events)));
             }
             _ if f.seen_printing => {
-                return interrupted(
-                    f,
-                    format!(
-                        "the printer is idle after layer {} of {} (its print of {} is gone: it rebooted or lost the job)",
-                        f.done, f.total, f.name
-                    ),
-                );
+                // Its print of our file is gone: it rebooted or lost the job.
+                let end = Self::judge_end(&f.name, f.total, f.done, pi);
+                return Ok(Some(self.judged(f, end, events)));
             }
             _ => {
                 let waited = f.started_at.map_or(f64::INFINITY, |t| t.elapsed().as_secs_f64());
@@ -788,6 +812,15 @@ impl PrinterDriver for SdcpDriver {
             since: Instant::now(),
         };
         if let Start::Resume { next } = start {
+            let ended =
+                matches!(pi.state(), PrintState::Complete | PrintState::Stopped | PrintState::Stopping);
+            if !holds && ended && pi.filename.rsplit('/').next() == Some(name.as_str()) {
+                // It ended since it proved the print: its word says how.
+                f.done = next.min(job.layers);
+                let end = Self::judge_end(&f.name, f.total, f.done, pi);
+                let o = self.judged(&mut f, end, &events);
+                return self.ended(o, &events).await;
+            }
             if !holds {
                 return Ok(Outcome::Interrupted {
                     last_finished: next.checked_sub(1),
@@ -823,17 +856,27 @@ impl PrinterDriver for SdcpDriver {
         self.follow(f, &events, &mut control, &shutdown).await
     }
 
-    async fn proof_of(&mut self, print_id: &str, _recorded: Option<u32>) -> Result<Proof, DriverError> {
+    async fn proof_of(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
         let name = file_name_for(print_id);
         let st = self.fresh_status().await?;
         let pi = &st.print_info;
         let printing =
             pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing);
-        if printing && pi.filename.rsplit('/').next() == Some(name.as_str()) {
-            Ok(Proof::Holds(pi.current_layer.checked_sub(1)))
-        } else {
-            Ok(Proof::Nothing)
+        let ours = pi.filename.rsplit('/').next() == Some(name.as_str());
+        if printing && ours {
+            return Ok(Proof::Holds(pi.current_layer.checked_sub(1)));
         }
+        // A file it reports complete is a print that finished while the daemon was down.
+        if ours && pi.state() == PrintState::Complete {
+            let done = recorded.map_or(0, |k| k + 1);
+            if let End::Finished { how } = Self::judge_end(&name, pi.total_layer, done, pi) {
+                // Its file goes from the printer, as after a finish followed to the end.
+                let (quiet, _) = tokio::sync::mpsc::unbounded_channel();
+                let _ = self.clean_storage(None, &quiet).await;
+                return Ok(Proof::Finished { how });
+            }
+        }
+        Ok(Proof::Nothing)
     }
 
     async fn close(&mut self) {
