@@ -10,12 +10,12 @@ use std::time::Duration;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Read {
         /// The file.
         path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
     /// A syntax error, unknown key or bad value at a place in the file.
     #[error("{path}:{line}:{column}: {message}")]
@@ -358,7 +358,7 @@ impl QueueConfig {
                 _ => return Ok(None),
             },
         };
-        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read { path, source })?;
+        let text = std::fs::read_to_string(&path).map_err(|error| ConfigError::Read { path, error })?;
         Ok(Some(text.trim().to_string()))
     }
 
@@ -559,8 +559,8 @@ fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
 impl Config {
     /// Read and check a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|error| ConfigError::Read { path: path.into(), error })?;
         Self::parse(path, &text)
     }
 

@@ -76,12 +76,12 @@ pub enum RequestError {
         applies: &'static str,
     },
     /// The marker could not be written.
-    #[error("{path}: cannot record the request: {source}")]
+    #[error("{path}: cannot record the request: {error}")]
     Io {
         /// The marker.
         path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
 }
 
@@ -119,7 +119,7 @@ pub fn request(spool_root: &Path, id: &str, request: Request) -> Result<JobRecor
         });
     }
     let path = work.join(&rec.id).join(request.as_str());
-    std::fs::write(&path, b"").map_err(|source| RequestError::Io { path, source })?;
+    std::fs::write(&path, b"").map_err(|error| RequestError::Io { path, error })?;
     Ok(rec)
 }
 

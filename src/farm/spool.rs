@@ -235,14 +235,14 @@ pub fn unix_now() -> f64 {
 #[derive(Debug, thiserror::Error)]
 pub enum SpoolError {
     /// A filesystem operation failed.
-    #[error("{what} {path}: {source}")]
+    #[error("{what} {path}: {error}")]
     Io {
         /// What was being done.
         what: &'static str,
         /// On which path.
         path: PathBuf,
-        /// The error.
-        source: io::Error,
+        /// The error (in the message, so not a `source` that a report would print again).
+        error: io::Error,
     },
     /// Another daemon holds the spool.
     #[error("{path}: the spool is in use by another lampshade daemon (pid {pid}); stop that one first, or give this one its own spool.root")]
@@ -263,7 +263,7 @@ pub enum SpoolError {
 }
 
 fn io_err<'a>(what: &'static str, path: &'a Path) -> impl FnOnce(io::Error) -> SpoolError + 'a {
-    move |source| SpoolError::Io { what, path: path.to_owned(), source }
+    move |error| SpoolError::Io { what, path: path.to_owned(), error }
 }
 
 /// Write `bytes` to `path` so that a crash leaves either the old or the new content: write a temp
@@ -577,7 +577,7 @@ impl Spool {
             return Err(SpoolError::Io {
                 what: "holding",
                 path: self.work.clone(),
-                source: io::Error::new(
+                error: io::Error::new(
                     io::ErrorKind::InvalidInput,
                     format!("job id {id:?} is not a plain name"),
                 ),
@@ -593,7 +593,7 @@ impl Spool {
                     return Err(SpoolError::Io {
                         what: "holding",
                         path: dir,
-                        source: io::Error::new(io::ErrorKind::AlreadyExists, "this job is held here already"),
+                        error: io::Error::new(io::ErrorKind::AlreadyExists, "this job is held here already"),
                     })
                 }
             }
@@ -832,7 +832,7 @@ impl ClaimedJob {
             return Err(SpoolError::Io {
                 what: "moving",
                 path: self.dir.clone(),
-                source: io::Error::from(io::ErrorKind::NotFound),
+                error: io::Error::from(io::ErrorKind::NotFound),
             });
         }
         let _ = fsync_dir(to_dir);

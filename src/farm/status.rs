@@ -381,20 +381,20 @@ pub(crate) fn write_status_file(path: &Path, status: &FarmStatus) -> std::io::Re
 #[derive(Debug, thiserror::Error)]
 pub enum StatusReadError {
     /// Reading the socket or the file failed part way.
-    #[error("reading {path}: {source}")]
+    #[error("reading {path}: {error}")]
     Io {
         /// The socket or file.
         path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
     /// What came back is not a status document.
-    #[error("{path}: not a status document: {source}")]
+    #[error("{path}: not a status document: {error}")]
     NotStatus {
         /// The socket or file.
         path: PathBuf,
-        /// The parse error.
-        source: serde_json::Error,
+        /// The parse error (in the message, so not a `source` that a report would print again).
+        error: serde_json::Error,
     },
     /// The socket exists but this user may not connect.
     #[error("{path}: permission denied: {hint}")]
@@ -417,11 +417,11 @@ pub fn read_status(socket: Option<&Path>, file: Option<&Path>) -> Result<FarmSta
     use std::io::Read;
     let io = |path: &Path| {
         let path = path.to_path_buf();
-        move |source| StatusReadError::Io { path, source }
+        move |error| StatusReadError::Io { path, error }
     };
     let parse = |path: &Path| {
         let path = path.to_path_buf();
-        move |source| StatusReadError::NotStatus { path, source }
+        move |error| StatusReadError::NotStatus { path, error }
     };
     let mut why = Vec::new();
     if let Some(sock) = socket {

@@ -39,12 +39,12 @@ pub enum HttpError {
         addr: SocketAddr,
     },
     /// The token file could not be read.
-    #[error("{}: cannot read the HTTP token: {source}", path.display())]
+    #[error("{}: cannot read the HTTP token: {error}", path.display())]
     Token {
         /// The token file.
         path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
     /// The token file holds nothing usable.
     #[error("{}: the HTTP token file is empty", path.display())]
@@ -53,12 +53,12 @@ pub enum HttpError {
         path: PathBuf,
     },
     /// The address could not be bound.
-    #[error("[http] listen = {addr}: {source}")]
+    #[error("[http] listen = {addr}: {error}")]
     Bind {
         /// The configured address.
         addr: SocketAddr,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
 }
 
@@ -90,7 +90,7 @@ impl Server {
             return Err(HttpError::NoTokenBeyondLoopback { addr });
         }
         let listener =
-            tokio::net::TcpListener::bind(addr).await.map_err(|source| HttpError::Bind { addr, source })?;
+            tokio::net::TcpListener::bind(addr).await.map_err(|error| HttpError::Bind { addr, error })?;
         api::clear_stale_uploads(farm.spool());
         Ok(Some(Server { listener, state: Arc::new(AppState { farm, token, loopback, shutdown }) }))
     }
@@ -122,7 +122,7 @@ fn read_token(cfg: &HttpConfig) -> Result<Option<String>, HttpError> {
         },
     };
     let text =
-        std::fs::read_to_string(&path).map_err(|source| HttpError::Token { path: path.clone(), source })?;
+        std::fs::read_to_string(&path).map_err(|error| HttpError::Token { path: path.clone(), error })?;
     let token = text.trim().to_string();
     if token.is_empty() {
         return Err(HttpError::EmptyToken { path });
