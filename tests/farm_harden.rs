@@ -373,3 +373,46 @@ fn half_written_files_wait_however_long_the_writer_pauses() {
     drop(f);
     rig.wait_for("generated and sliced once complete", 30.0, |r| r.reached_queue("slow"));
 }
+
+#[test]
+fn a_full_disk_while_slicing_names_the_file_being_written() {
+    // The outputs' sizes, from the same pair on an ordinary disk.
+    let probe = Rig::new(None, "", "");
+    let (png, stl) = (png_bytes(), stl_bytes(&probe.stage()));
+    let sizes = {
+        let _d = probe.start();
+        drop_files(&probe, &[("full.png", &png), ("full.stl", &stl)]);
+        let goo = |r: &Rig| {
+            r.records("work").iter().find_map(|j| {
+                let d = r.root.join("work").join(&j.id);
+                d.join("job.goo").exists().then_some(d)
+            })
+        };
+        probe.wait_for("the probe sliced", 60.0, |r| goo(r).is_some());
+        let dir = goo(&probe).unwrap();
+        let size = |n: &str| fs::metadata(dir.join(n)).map_or(0, |m| m.len());
+        (size("lampshade.stl") + size("preview.png") + size("generate.json"), size("job.goo"))
+    };
+    let (generated, goo) = sizes;
+    assert!(goo > 200 << 10, "the probe's job.goo is only {goo} bytes: too small to fill the disk part way");
+    let t = tempfile::tempdir().unwrap();
+    let mb = (generated + goo) / (1 << 20) + 8;
+    let Some(fs_) = Tmpfs::mount(&t.path().join("spool"), &format!("{mb}m")) else { return };
+    let rig = Rig::new(Some(fs_.0.clone()), "", "min_free_mb = 0\n");
+    let _d = rig.start();
+    fs::create_dir_all(rig.inbox()).unwrap();
+    let staged = fs_.0.join("staged");
+    fs::create_dir_all(&staged).unwrap();
+    fs::write(staged.join("full.png"), &png).unwrap();
+    fs::write(staged.join("full.stl"), &stl).unwrap();
+    // Room for what generation writes (and the records), not for the sliced file.
+    let _ballast = fs_.fill(generated + goo / 2 + (256 << 10));
+    fs::rename(staged.join("full.png"), rig.inbox().join("full.png")).unwrap();
+    fs::rename(staged.join("full.stl"), rig.inbox().join("full.stl")).unwrap();
+    rig.wait_for("the job failed", 60.0, |r| r.records("failed").len() == 1);
+    let e = rig.error_of("full");
+    assert!(e.reason.contains("job.goo"), "the slice stage ran out of room: {e:?}");
+    assert!(!e.reason.contains(".part.part"), "{e:?}");
+    assert_eq!(e.reason.matches("os error 28").count(), 1, "{e:?}");
+    assert!(e.hint.contains("no space left on"), "{e:?}");
+}

@@ -4,7 +4,7 @@
 use super::config::{Limits, ResolvedJob};
 use super::spool::{JobStage, StageError};
 use crate::mesh::TriMesh;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// One generation request.
 #[derive(Clone, Debug)]
@@ -95,20 +95,6 @@ pub(crate) fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
     let surface_bytes = std::fs::metadata(surface).map_or(0, |m| m.len());
     let image_bytes = std::fs::metadata(image).map_or(0, |m| m.len());
     64 + (pixels * 600 + surface_bytes * 20 + image_bytes) / (1 << 20)
-}
-
-/// Write to a temp name next to `path` via `write`, then rename into place: a crash leaves no
-/// half-written output that a restart would mistake for a finished one.
-pub(crate) fn write_then_rename(
-    path: &Path,
-    write: impl FnOnce(&Path) -> Result<(), StageError>,
-) -> Result<(), StageError> {
-    let tmp: PathBuf =
-        path.with_extension(format!("{}.part", path.extension().and_then(|e| e.to_str()).unwrap_or("out")));
-    write(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        StageError::new(JobStage::Spool, format!("{}: {e}", path.display()), "check the spool's disk")
-    })
 }
 
 /// Why the config's profiles and materials cannot slice its printers' jobs.
@@ -212,9 +198,9 @@ impl JobPipeline for RealPipeline {
                 "the surface must be an open shade (a top and a bottom rim); settings must be in range",
             )
         })?;
-        write_then_rename(req.stl_out, |tmp| {
-            crate::mesh::io::write_stl(tmp, &litho.mesh).map_err(|e| spool_err(tmp, e))
-        })?;
+        // Each writer below writes a temp file of its own and renames it into place: a crash leaves
+        // no half-written output that a restart would take for a finished one.
+        crate::mesh::io::write_stl(req.stl_out, &litho.mesh).map_err(|e| spool_err(req.stl_out, e))?;
         // The preview sheet (issue 6) measures the finished wall.
         let optics = crate::preview::Optics {
             tmin: req.settings.tmin,
@@ -230,7 +216,7 @@ impl JobPipeline for RealPipeline {
         };
         let preview = crate::preview::preview_lithophane(&litho, Some(&image), optics, &labels);
         if let Some(png) = req.preview_out {
-            write_then_rename(png, |tmp| preview.write_png(tmp).map_err(|e| spool_err(tmp, e)))?;
+            preview.write_png(png).map_err(|e| spool_err(png, e))?;
         }
         let mut report = serde_json::to_value(&litho.report).unwrap_or_default();
         if let Some(obj) = report.as_object_mut() {
@@ -325,24 +311,19 @@ impl JobPipeline for RealPipeline {
         let previews = render()?;
         let h = material.layer_height_mm;
         let t0 = std::time::Instant::now();
-        let mut summary = None;
-        write_then_rename(goo_out, |tmp| {
-            let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
-            let s = crate::slice::slice_to_goo(
-                printed.as_ref().unwrap_or(&mesh),
-                printer,
-                &target.material,
-                material,
-                &opts,
-                move || previews,
-                tmp,
-                |_| Ok(()),
-            )
-            .map_err(|e| StageError::new(JobStage::Slice, format!("{}: {e}", stl.display()), hint))?;
-            summary = Some(s);
-            Ok(())
-        })?;
-        let s = summary.expect("slice summary");
+        let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
+        // The .goo writer renames its own `job.goo.part` into place once whole.
+        let s = crate::slice::slice_to_goo(
+            printed.as_ref().unwrap_or(&mesh),
+            printer,
+            &target.material,
+            material,
+            &opts,
+            move || previews,
+            goo_out,
+            |_| Ok(()),
+        )
+        .map_err(|e| StageError::new(JobStage::Slice, format!("{}: {e}", stl.display()), hint))?;
         let report = serde_json::json!({
             "profile": target.profile,
             "material": target.material,
