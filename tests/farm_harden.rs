@@ -416,3 +416,32 @@ fn a_full_disk_while_slicing_names_the_file_being_written() {
     assert_eq!(e.reason.matches("os error 28").count(), 1, "{e:?}");
     assert!(e.hint.contains("no space left on"), "{e:?}");
 }
+
+#[test]
+fn config_and_token_errors_say_where_and_say_it_once() {
+    let t = tempfile::tempdir().unwrap();
+    let run = |cfg: &Path| {
+        let out = Command::new(BIN).args(["daemon", "--config"]).arg(cfg).output().unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let missing = t.path().join("missing.toml");
+    let err = run(&missing);
+    assert!(err.contains("missing.toml") && err.matches("os error 2").count() == 1, "{err}");
+    let spool = t.path().join("spool");
+    let token = format!(
+        "[spool]\nroot = {spool:?}\n[http]\nlisten = \"127.0.0.1:0\"\ntoken_file = {:?}\n",
+        t.path().join("no-token")
+    );
+    fs::write(t.path().join("token.toml"), token).unwrap();
+    let err = run(&t.path().join("token.toml"));
+    assert!(err.contains("no-token") && err.matches("os error 2").count() == 1, "{err}");
+    let text = format!(
+        "[spool]\nroot = {spool:?}\n\n[[printer]]\nname = \"p0\"\nport = \"/dev/null\"\n\
+         profile = \"no-such-printer\"\nmaterial = \"standard\"\n"
+    );
+    fs::write(t.path().join("profile.toml"), text).unwrap();
+    let err = run(&t.path().join("profile.toml"));
+    assert!(err.contains("profile.toml:7:11"), "line and column of the name: {err}");
+    assert_eq!(err.matches("no-such-printer").count(), 1, "{err}");
+}

@@ -20,7 +20,7 @@ pub struct Args {
 /// Run `lampshade daemon`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = Config::load(&args.config)?;
-    let pipeline = RealPipeline::new(&cfg).with_context(|| args.config.display().to_string())?;
+    let pipeline = RealPipeline::new(&cfg).map_err(|e| e.in_config(&args.config))?;
     let drivers = real_drivers(pipeline.profiles().clone());
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let result: anyhow::Result<()> = rt.block_on(async {

@@ -641,6 +641,34 @@ impl Config {
     }
 }
 
+/// Where each printer's `profile` and `material` are written (the rest of the file is ignored).
+#[derive(Deserialize)]
+struct PrinterSpans {
+    profile: toml::Spanned<String>,
+    material: toml::Spanned<String>,
+}
+
+/// The printers' [`PrinterSpans`], in order.
+#[derive(Deserialize)]
+struct Spans {
+    #[serde(default)]
+    printer: Vec<PrinterSpans>,
+}
+
+/// `message` about the `key` (`profile` or `material`) of the config's printer number `index`,
+/// placed at its line and column in the config file at `path` (re-read; without them if it cannot
+/// be).
+pub fn at_printer_key(path: &Path, index: usize, key: &str, message: String) -> ConfigError {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let spans: Option<Spans> = toml::from_str(&text).ok();
+    let span = spans.and_then(|s| s.printer.into_iter().nth(index)).and_then(|p| match key {
+        "profile" => Some(p.profile.span()),
+        "material" => Some(p.material.span()),
+        _ => None,
+    });
+    error_at(path, &text, span, message)
+}
+
 /// Per-job settings from `<stem>.toml` or `job.toml`; every field optional.
 #[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]

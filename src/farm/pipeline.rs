@@ -107,13 +107,32 @@ pub enum ProfileSetupError {
     #[error("[profiles]/[materials]: {0}")]
     Tables(crate::slice::profile::ProfileError),
     /// A printer names a profile or material that is not there.
-    #[error("printer {printer:?}: {source}")]
+    #[error("printer {printer:?}: {error}")]
     Printer {
         /// The printer's name.
         printer: String,
-        /// What is missing.
-        source: crate::slice::profile::ProfileError,
+        /// Its place among the config's `[[printer]]` tables.
+        index: usize,
+        /// The key naming what is missing: `profile` or `material`.
+        key: &'static str,
+        /// What is missing (in the message, so not a `source` that a report would print again).
+        error: Box<crate::slice::profile::ProfileError>,
     },
+}
+
+impl ProfileSetupError {
+    /// This error as one of the config file at `path`: a printer's unknown profile or material
+    /// at its line and column.
+    pub fn in_config(self, path: &Path) -> super::config::ConfigError {
+        match self {
+            ProfileSetupError::Printer { index, key, .. } => {
+                super::config::at_printer_key(path, index, key, self.to_string())
+            }
+            other => {
+                super::config::ConfigError::Invalid { path: path.to_owned(), message: other.to_string() }
+            }
+        }
+    }
 }
 
 /// The real stages: `mesh::io`, `litho::image`, `litho::generate`, `slice`, `preview`.
@@ -128,24 +147,33 @@ impl RealPipeline {
     /// Built-in printer profiles and materials, overridden by the config's `[profiles]`,
     /// `[materials]` and each printer's `overrides` (which become a profile `profile@printer`).
     pub fn new(cfg: &super::config::Config) -> Result<Self, ProfileSetupError> {
+        let load = |profiles: toml::Table| {
+            let mut doc = toml::Table::new();
+            doc.insert("profiles".into(), toml::Value::Table(profiles));
+            doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
+            let text = toml::to_string(&doc)?;
+            crate::slice::profile::load_profiles(Some(&text)).map_err(ProfileSetupError::Tables)
+        };
+        // The names first, without the printers' overrides: an unknown one is the printer's
+        // mistake (not an override's missing base).
+        let named = load(cfg.profiles.clone())?;
+        for (index, p) in cfg.printers.iter().enumerate() {
+            let on = |key, error| ProfileSetupError::Printer {
+                printer: p.name.clone(),
+                index,
+                key,
+                error: Box::new(error),
+            };
+            named.printer(&p.profile).map_err(|e| on("profile", e))?;
+            named.material(&p.material).map_err(|e| on("material", e))?;
+        }
         let mut profiles = cfg.profiles.clone();
         for p in cfg.printers.iter().filter(|p| !p.overrides.is_empty()) {
             let mut t = p.overrides.clone();
             t.insert("base".into(), toml::Value::String(p.profile.clone()));
             profiles.insert(p.slice_profile(), toml::Value::Table(t));
         }
-        let mut doc = toml::Table::new();
-        doc.insert("profiles".into(), toml::Value::Table(profiles));
-        doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
-        let text = toml::to_string(&doc)?;
-        let profiles =
-            crate::slice::profile::load_profiles(Some(&text)).map_err(ProfileSetupError::Tables)?;
-        for p in &cfg.printers {
-            let on_printer = |source| ProfileSetupError::Printer { printer: p.name.clone(), source };
-            profiles.printer(&p.slice_profile()).map_err(on_printer)?;
-            profiles.material(&p.material).map_err(on_printer)?;
-        }
-        Ok(Self { profiles, aa: 16 })
+        Ok(Self { profiles: load(profiles)?, aa: 16 })
     }
 
     /// The printer profiles and materials jobs are sliced with.
