@@ -265,6 +265,12 @@ fn bad_uploads_are_refused_naming_the_problem_and_nothing_is_written() {
             vec!["copies"],
         ),
         (
+            "a number beyond any float in settings",
+            pair("p", 6.0).part("settings", part(b"[image]\ngamma = 1e400\n".to_vec(), "job.toml")),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            vec!["job.toml:2:9", "1e400", "out of range"],
+        ),
+        (
             "an oversized image",
             multipart::Form::new()
                 .part("image", part(vec![0x89; 300_000], "huge.png"))
@@ -277,6 +283,9 @@ fn bad_uploads_are_refused_naming_the_problem_and_nothing_is_written() {
         let (code, body) = web.upload(form, Some(TOKEN));
         assert_eq!(code, want, "{what}: {body:#}");
         let msg = body["error"].as_str().unwrap_or_default();
+        if what.starts_with("a number") {
+            assert!(!msg.contains("truncated"), "{what}: {msg:?}");
+        }
         for w in words {
             assert!(msg.contains(w), "{what}: {msg:?} lacks {w:?}");
         }

@@ -99,7 +99,16 @@ fn error_at(path: &Path, text: &str, span: Option<Range<usize>>, message: String
 
 /// Parse TOML text into `T`, turning toml's errors into ones with line and column.
 fn parse_toml<T: serde::de::DeserializeOwned>(path: &Path, text: &str) -> Result<T, ConfigError> {
-    toml::from_str(text).map_err(|e| error_at(path, text, e.span(), e.message().trim().to_string()))
+    toml::from_str(text).map_err(|e| {
+        let mut message = e.message().trim().to_string();
+        // toml says "floating-point number overflowed" for 1e400: name the number and the problem.
+        if let Some(span) = e.span().filter(|_| message.ends_with("number overflowed")) {
+            let kind = if message.starts_with("integer") { "a 64-bit integer" } else { "a 64-bit float" };
+            let number = text.get(span).unwrap_or("").trim();
+            message = format!("{number} is out of range (beyond {kind})");
+        }
+        error_at(path, text, e.span(), message)
+    })
 }
 
 /// Whole daemon configuration.
@@ -883,6 +892,12 @@ mod tests {
         assert!(cfg.status.file.is_some() && cfg.status.socket.is_some());
         assert!(!cfg.materials.is_empty() && !cfg.profiles.is_empty());
         assert!(!cfg.printers[0].overrides.is_empty());
+    }
+
+    #[test]
+    fn a_number_beyond_its_type_is_out_of_range_at_its_place() {
+        let e = JobSettings::parse(Path::new("j.toml"), "[image]\ngamma = 1e400\n").unwrap_err().to_string();
+        assert_eq!(e, "j.toml:2:9: 1e400 is out of range (beyond a 64-bit float)");
     }
 
     #[test]

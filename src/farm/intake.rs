@@ -244,7 +244,9 @@ fn stl_completeness(head: &[u8], tail: &[u8], len: u64) -> Completeness {
 fn toml_completeness(f: &mut File, len: u64) -> io::Result<Completeness> {
     let bytes = read_at(f, 0, len as usize)?;
     let Ok(text) = String::from_utf8(bytes) else { return Ok(Completeness::Complete) };
-    Ok(match toml::from_str::<toml::Table>(&text) {
+    // The syntax alone: a value out of range (`gamma = 1e400`) on the last line is whole, and is
+    // refused as out of range when the settings are read.
+    Ok(match toml::de::DeTable::parse(&text) {
         Ok(_) => Completeness::Complete,
         Err(e) if e.span().is_some_and(|s| s.end >= text.trim_end().len()) => {
             incomplete("TOML cut off inside its last statement")
@@ -382,6 +384,13 @@ mod tests {
         let p = t.path().join(name);
         std::fs::write(&p, bytes).unwrap();
         completeness(&p, kind).unwrap()
+    }
+
+    #[test]
+    fn a_value_out_of_range_on_the_last_line_is_whole() {
+        let text = b"[image]\ngamma = 1e400\n";
+        assert_eq!(judge("j.toml", text, FileKind::Settings), Completeness::Complete);
+        assert!(judge("j.toml", b"[image]\ngamma = 1.", FileKind::Settings) != Completeness::Complete);
     }
 
     #[test]
