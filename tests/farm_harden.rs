@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::farm::{spawn_daemon, wait_ready, Proc, Tmpfs};
+use common::farm::{spawn_daemon, spawn_daemon_with, wait_ready, Proc, Tmpfs};
 use common::BIN;
 use lampshade::farm::spool::{read_records, JobRecord, JobState, StageError};
 use std::fs;
@@ -55,7 +55,12 @@ impl Rig {
 
     /// Start the daemon and wait for READY=1.
     fn start(&self) -> Proc {
-        let d = spawn_daemon(&self.cfg, self.t.path(), &self.log_path());
+        self.start_with(|_| {})
+    }
+
+    /// [`Rig::start`], with `prepare` given the daemon's command first.
+    fn start_with(&self, prepare: impl FnOnce(&mut Command)) -> Proc {
+        let d = spawn_daemon_with(&self.cfg, self.t.path(), &self.log_path(), prepare);
         wait_ready(&self.notify, &self.log_path());
         d
     }
@@ -444,4 +449,86 @@ fn config_and_token_errors_say_where_and_say_it_once() {
     let err = run(&t.path().join("profile.toml"));
     assert!(err.contains("profile.toml:7:11"), "line and column of the name: {err}");
     assert_eq!(err.matches("no-such-printer").count(), 1, "{err}");
+}
+
+/// Every path under `dir` (itself included) given to `uid`:`gid`.
+fn chown_all(dir: &Path, uid: u32, gid: u32) {
+    let (u, g) = (Some(nix::unistd::Uid::from_raw(uid)), Some(nix::unistd::Gid::from_raw(gid)));
+    nix::unistd::fchownat(nix::fcntl::AT_FDCWD, dir, u, g, nix::fcntl::AtFlags::AT_SYMLINK_NOFOLLOW).unwrap();
+    if fs::symlink_metadata(dir).unwrap().is_dir() {
+        for e in fs::read_dir(dir).unwrap() {
+            chown_all(&e.unwrap().path(), uid, gid);
+        }
+    }
+}
+
+/// Puts a folder's mode back when the test ends, so its temp dir can be removed.
+struct ModeBack(PathBuf);
+impl Drop for ModeBack {
+    fn drop(&mut self) {
+        let _ = fs::set_permissions(&self.0, fs::Permissions::from_mode(0o755));
+    }
+}
+
+#[test]
+fn an_unreadable_job_folder_is_reported_and_failed_once_it_can_be_moved() {
+    let rig = Rig::new(None, "pair_timeout_secs = 2.0\n", "");
+    // Root reads a folder of mode 000 anyway: run the daemon as `nobody`, on a spool it owns.
+    let nobody = nix::unistd::getuid().is_root().then_some(65534u32);
+    fs::create_dir_all(rig.inbox()).unwrap();
+    let (png, stl) = (png_bytes(), stl_bytes(&rig.stage()));
+    let mut back = Vec::new();
+    for name in ["locked", "wonly"] {
+        let dir = rig.stage().join(name);
+        fs::create_dir_all(&dir).unwrap();
+        fs::write(dir.join("img.png"), &png).unwrap();
+        fs::write(dir.join("shade.stl"), &stl).unwrap();
+        back.push(ModeBack(rig.inbox().join(name)));
+    }
+    if let Some(uid) = nobody {
+        fs::set_permissions(rig.t.path(), fs::Permissions::from_mode(0o755)).unwrap();
+        chown_all(rig.t.path(), uid, uid);
+    }
+    // Moved in complete, then closed to the daemon: "locked" cannot be read nor moved (renaming a
+    // folder to another parent writes its `..`), "wonly" cannot be read but can be moved.
+    for (name, mode) in [("locked", 0o000), ("wonly", 0o300)] {
+        fs::rename(rig.stage().join(name), rig.inbox().join(name)).unwrap();
+        fs::set_permissions(rig.inbox().join(name), fs::Permissions::from_mode(mode)).unwrap();
+    }
+    let _d = rig.start_with(|c| {
+        if let Some(uid) = nobody {
+            use std::os::unix::process::CommandExt;
+            c.uid(uid).gid(uid);
+        }
+    });
+    // READY=1 may come just before the status socket is bound: wait for it first.
+    rig.wait_for("the status socket", 10.0, |r| r.socket().exists());
+    let listed = |r: &Rig, name: &str| -> Option<String> {
+        r.status()["ignored"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|v| v.as_str())
+            .find(|l| l.starts_with(&format!("{name}/")))
+            .map(str::to_string)
+    };
+    rig.wait_for("the unreadable folders listed as ignored", 10.0, |r| {
+        listed(r, "locked").is_some() || r.records("failed").iter().any(|j| j.stem == "wonly")
+    });
+    rig.wait_for("the movable one failed", 20.0, |r| r.records("failed").iter().any(|j| j.stem == "wonly"));
+    let e = rig.error_of("wonly");
+    assert!(e.reason.contains("wonly/") && e.reason.contains("cannot be read"), "{e:?}");
+    assert!(!rig.inbox().join("wonly").exists());
+    // Several pair timeouts later, the other one is still there and still reported, logged once.
+    std::thread::sleep(Duration::from_secs(6));
+    let why = listed(&rig, "locked").expect("locked/ in the status's ignored list");
+    assert!(why.contains("cannot be read") && why.contains("permission denied"), "{why}");
+    assert!(why.contains("cannot be moved to failed/"), "{why}");
+    assert!(rig.inbox().join("locked").exists());
+    let log = rig.log();
+    assert_eq!(log.lines().filter(|l| l.contains("locked/")).count(), 1, "logged once:\n{log}");
+    // Nothing half-claimed is left behind in work/.
+    let work: Vec<_> = fs::read_dir(rig.root.join("work")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(work.is_empty(), "{work:?}\n{log}");
+    drop(back);
 }

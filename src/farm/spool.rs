@@ -529,11 +529,21 @@ impl Spool {
         let mut names = Vec::new();
         match drop {
             Dropped::Files { files, .. } => {
-                fs::create_dir(&inputs_dir).map_err(io_err("creating", &inputs_dir))?;
+                if let Err(e) = fs::create_dir(&inputs_dir) {
+                    abandon(&dir);
+                    return Err(io_err("creating", &inputs_dir)(e));
+                }
                 for (k, f) in files.iter().enumerate() {
                     let name = f.file_name().unwrap().to_string_lossy().into_owned();
-                    let moved =
-                        rename_noreplace(f, &inputs_dir.join(&name)).map_err(io_err("claiming", f))?;
+                    let moved = match rename_noreplace(f, &inputs_dir.join(&name)) {
+                        Ok(m) => m,
+                        // Before the first input is in, the job holds nothing yet.
+                        Err(e) if k == 0 => {
+                            abandon(&dir);
+                            return Err(io_err("claiming", f)(e));
+                        }
+                        Err(e) => return Err(io_err("claiming", f)(e)),
+                    };
                     if !moved && k == 0 {
                         abandon(&dir);
                         return Ok(None);
@@ -544,16 +554,27 @@ impl Spool {
                 }
             }
             Dropped::Folder { dir: src, .. } => {
-                if !rename_noreplace(src, &inputs_dir).map_err(io_err("claiming", src))? {
-                    abandon(&dir);
-                    return Ok(None);
+                match rename_noreplace(src, &inputs_dir) {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        abandon(&dir);
+                        return Ok(None);
+                    }
+                    // Nothing half-claimed stays in work/ (a folder it may not rename, say).
+                    Err(e) => {
+                        abandon(&dir);
+                        return Err(io_err("claiming", src)(e));
+                    }
                 }
+                // A folder the daemon cannot read is claimed to be failed: its names stay unknown.
                 names = fs::read_dir(&inputs_dir)
-                    .map_err(io_err("reading", &inputs_dir))?
-                    .filter_map(|e| e.ok())
-                    .filter(|e| e.path().is_file())
-                    .map(|e| e.file_name().to_string_lossy().into_owned())
-                    .collect();
+                    .map(|rd| {
+                        rd.filter_map(|e| e.ok())
+                            .filter(|e| e.path().is_file())
+                            .map(|e| e.file_name().to_string_lossy().into_owned())
+                            .collect()
+                    })
+                    .unwrap_or_default();
                 names.sort();
             }
         }

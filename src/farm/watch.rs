@@ -88,6 +88,8 @@ pub(crate) struct Scanner {
     pub caps: SizeCaps,
     seen: HashMap<PathBuf, Seen>,
     waiting: HashMap<String, Instant>,
+    /// Job folders the daemon cannot read, since when.
+    unreadable: HashMap<PathBuf, Instant>,
 }
 
 struct Group {
@@ -138,6 +140,7 @@ impl Scanner {
             caps: SizeCaps::default(),
             seen: HashMap::new(),
             waiting: HashMap::new(),
+            unreadable: HashMap::new(),
         }
     }
 
@@ -221,6 +224,7 @@ impl Scanner {
         let mut groups: BTreeMap<String, Group> = BTreeMap::new();
         let mut present: Vec<PathBuf> = Vec::new();
         let mut ignored = Vec::new();
+        let mut unreadable = Vec::new();
         let mut entries: Vec<_> = fs::read_dir(inbox)?.filter_map(|e| e.ok()).collect();
         entries.sort_by_key(|e| e.file_name());
         for e in entries {
@@ -241,7 +245,12 @@ impl Scanner {
                 }
                 let mut inner: Vec<_> = match fs::read_dir(&path) {
                     Ok(rd) => rd.filter_map(|e| e.ok()).collect(),
-                    Err(_) => continue,
+                    // Gone since it was listed: nothing to say.
+                    Err(e) if e.kind() == io::ErrorKind::NotFound => continue,
+                    Err(e) => {
+                        unreadable.push((name, path, e));
+                        continue;
+                    }
                 };
                 inner.sort_by_key(|e| e.file_name());
                 for f in inner {
@@ -282,6 +291,7 @@ impl Scanner {
         }
         self.seen.retain(|p, _| present.contains(p));
         let mut out = ScanResult { ignored, ..ScanResult::default() };
+        self.unreadable_folders(unreadable, now, &mut out, &mut wake);
         let mut still_waiting = HashMap::new();
         for (key, g) in groups {
             let drop = match &g.folder {
@@ -370,6 +380,59 @@ impl Scanner {
         out.next_check = wake;
         Ok(out)
     }
+}
+
+impl Scanner {
+    /// Job folders `read_dir` refused: the operator must see them. Each is listed as ignored,
+    /// with why; after the pair timeout one the daemon can move (it may write the folder, so
+    /// rename it) is failed with its files, one it cannot stays listed for as long as it is there.
+    fn unreadable_folders(
+        &mut self,
+        found: Vec<(String, PathBuf, io::Error)>,
+        now: Instant,
+        out: &mut ScanResult,
+        wake: &mut Option<Duration>,
+    ) {
+        let mut still = HashMap::new();
+        for (name, dir, e) in found {
+            let since = *self.unreadable.get(&dir).unwrap_or(&now);
+            let why = lower_first(&e.to_string());
+            let movable = nix::unistd::access(&dir, nix::unistd::AccessFlags::W_OK).is_ok();
+            let waited = now.saturating_duration_since(since);
+            if !movable {
+                out.ignored.push(format!(
+                    "{name}/: this job folder cannot be read by the daemon ({why}), and cannot be moved to \
+                     failed/ either (that needs write permission on it): give the daemon's user access \
+                     (chmod u+rwx) or remove it"
+                ));
+            } else if waited >= self.pair_timeout {
+                let err = StageError::new(
+                    JobStage::Intake,
+                    format!("job folder {name}/ cannot be read by the daemon ({why})"),
+                    "give the daemon's user read access to the job folder (chmod u+rwx), then drop the job \
+                     again; its files are kept in inputs/",
+                );
+                out.rejected.push((Dropped::Folder { stem: name, dir }, err));
+                continue;
+            } else {
+                out.ignored.push(format!(
+                    "{name}/: this job folder cannot be read by the daemon ({why}); it moves to failed/ \
+                     after the pair timeout ({:.0} s) unless its permissions are fixed",
+                    self.pair_timeout.as_secs_f64()
+                ));
+                let left = self.pair_timeout - waited;
+                *wake = Some(wake.map_or(left, |w| w.min(left)));
+            }
+            still.insert(dir, since);
+        }
+        self.unreadable = still;
+    }
+}
+
+/// `text` with its first letter in lower case ("Permission denied (os error 13)" inside a sentence).
+fn lower_first(text: &str) -> String {
+    let mut c = text.chars();
+    c.next().map_or_else(String::new, |f| f.to_lowercase().chain(c).collect())
 }
 
 fn of_all(files: &[(PathBuf, FileKind)]) -> Vec<PathBuf> {

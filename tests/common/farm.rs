@@ -22,17 +22,51 @@ impl Drop for Proc {
 
 /// Run `lampshade daemon --config CFG`, its NOTIFY_SOCKET `notify.sock` in `dir`, stderr to `log`.
 pub fn spawn_daemon(cfg: &Path, dir: &Path, log: &Path) -> Proc {
+    spawn_daemon_with(cfg, dir, log, |_| {})
+}
+
+/// [`spawn_daemon`], with `prepare` given the command first (a descriptor limit, another user).
+pub fn spawn_daemon_with(cfg: &Path, dir: &Path, log: &Path, prepare: impl FnOnce(&mut Command)) -> Proc {
+    let mut cmd = Command::new(BIN);
+    cmd.args(["daemon", "--config"])
+        .arg(cfg)
+        .env("NOTIFY_SOCKET", dir.join("notify.sock"))
+        .env("RUST_LOG", "info")
+        .stderr(fs::File::create(log).unwrap());
+    prepare(&mut cmd);
     // Wrapped in `Proc` at once: its Drop kills and waits, also when an assert fails.
-    Proc(
-        Command::new(BIN)
-            .args(["daemon", "--config"])
-            .arg(cfg)
-            .env("NOTIFY_SOCKET", dir.join("notify.sock"))
-            .env("RUST_LOG", "info")
-            .stderr(fs::File::create(log).unwrap())
-            .spawn()
-            .unwrap(),
-    )
+    Proc(cmd.spawn().unwrap())
+}
+
+/// Give the child `soft` and `hard` as its open-file limits, set between fork and exec.
+pub fn limit_open_files(cmd: &mut Command, soft: u64, hard: u64) {
+    use std::os::unix::process::CommandExt;
+    let set = move || {
+        nix::sys::resource::setrlimit(nix::sys::resource::Resource::RLIMIT_NOFILE, soft, hard)
+            .map_err(std::io::Error::from)
+    };
+    // SAFETY: setrlimit is async-signal-safe and the closure allocates nothing.
+    unsafe { cmd.pre_exec(set) };
+}
+
+/// Raise this process's soft open-file limit to its hard one (tests that hold many sockets).
+pub fn raise_own_open_files() {
+    use nix::sys::resource::{getrlimit, setrlimit, Resource};
+    let (_, hard) = getrlimit(Resource::RLIMIT_NOFILE).unwrap();
+    setrlimit(Resource::RLIMIT_NOFILE, hard, hard).unwrap();
+}
+
+/// The open-file limits (soft, hard) of process `pid`, from `/proc/PID/limits`.
+pub fn open_files_limit(pid: u32) -> (u64, u64) {
+    let text = fs::read_to_string(format!("/proc/{pid}/limits")).unwrap();
+    let line = text.lines().find(|l| l.starts_with("Max open files")).unwrap();
+    let v: Vec<u64> = line.split_whitespace().filter_map(|w| w.parse().ok()).collect();
+    (v[0], v[1])
+}
+
+/// How many descriptors process `pid` has open.
+pub fn open_files(pid: u32) -> usize {
+    fs::read_dir(format!("/proc/{pid}/fd")).map_or(0, |d| d.count())
 }
 
 /// Wait (15 s at most) for a daemon's READY=1 on `notify`; the panic shows `log`.
@@ -166,6 +200,11 @@ impl FarmRig {
 
     /// Start the daemon and wait for READY=1.
     pub fn start(&self) -> Proc {
+        self.start_with(|_| {})
+    }
+
+    /// [`FarmRig::start`], with `prepare` given the daemon's command first.
+    pub fn start_with(&self, prepare: impl FnOnce(&mut Command)) -> Proc {
         // The log is rewritten at each start: keep what the last run said.
         if let Ok(old) = fs::read(self.log_path()) {
             let mut f = fs::OpenOptions::new()
@@ -176,7 +215,7 @@ impl FarmRig {
             f.write_all(&old).unwrap();
             f.write_all(b"--- (restarted)\n").unwrap();
         }
-        let d = spawn_daemon(&self.cfg, self.t.path(), &self.log_path());
+        let d = spawn_daemon_with(&self.cfg, self.t.path(), &self.log_path(), prepare);
         wait_ready(&self.notify, &self.log_path());
         d
     }
