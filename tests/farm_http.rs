@@ -330,6 +330,23 @@ fn every_changing_request_without_the_token_is_401_and_changes_nothing() {
     assert!(body["error"].as_str().unwrap().contains("has no job"), "{body:#}");
     let (code, _) = web.post("/api/jobs/x/retry", Some(TOKEN));
     assert_eq!(code, StatusCode::NOT_FOUND);
+    // The scheme's name is case-insensitive (RFC 9110 §11.1); the token is not.
+    for scheme in ["bearer", "BEARER", "bEaReR"] {
+        let r = web
+            .http
+            .post(web.url("/api/printers/p0/pause"))
+            .header("Authorization", format!("{scheme} {TOKEN}"))
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::CONFLICT, "{scheme}: {:?}", r.text());
+    }
+    let r = web
+        .http
+        .post(web.url("/api/printers/p0/pause"))
+        .header("Authorization", format!("bearer {}", TOKEN.to_uppercase()))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
 }
 
 /// A raw request line, for paths a client library would normalise before sending.

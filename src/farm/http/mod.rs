@@ -223,12 +223,14 @@ enum AuthError {
 fn check_token(token: Option<&str>, headers: &HeaderMap, changing: bool) -> Result<(), AuthError> {
     let token = token.ok_or(AuthError::NoToken)?;
     let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).ok_or(AuthError::Missing)?;
-    let offered = if let Some(t) = given.strip_prefix("Bearer ") {
-        Some(t.trim().to_string())
-    } else if let (Some(b), false) = (given.strip_prefix("Basic "), changing) {
+    // The scheme's name is case-insensitive (RFC 9110 §11.1): `bearer` is `Bearer`.
+    let (scheme, credentials) = given.trim_start().split_once(' ').unwrap_or((given, ""));
+    let offered = if scheme.eq_ignore_ascii_case("bearer") {
+        Some(credentials.trim().to_string())
+    } else if scheme.eq_ignore_ascii_case("basic") && !changing {
         use base64::Engine;
         base64::engine::general_purpose::STANDARD
-            .decode(b.trim())
+            .decode(credentials.trim())
             .ok()
             .and_then(|raw| String::from_utf8(raw).ok())
             .and_then(|pair| pair.split_once(':').map(|(_, pw)| pw.to_string()))
@@ -264,6 +266,9 @@ mod tests {
             base64::engine::general_purpose::STANDARD.encode("op:s3cret")
         });
         assert!(check_token(Some("s3cret"), &headers("Bearer s3cret"), true).is_ok());
+        assert!(check_token(Some("s3cret"), &headers("bearer s3cret"), true).is_ok(), "RFC 9110 §11.1");
+        assert!(check_token(Some("s3cret"), &headers("BEARER  s3cret"), true).is_ok());
+        assert_eq!(check_token(Some("s3cret"), &headers("Bearers3cret"), true), Err(AuthError::Missing));
         assert_eq!(check_token(Some("s3cret"), &headers("Bearer s3cre"), true), Err(AuthError::Wrong));
         assert!(check_token(Some("s3cret"), &headers(&basic), false).is_ok());
         assert!(check_token(Some("s3cret"), &headers(&basic), true).is_err(), "Basic never changes anything");
