@@ -532,3 +532,10 @@ fn an_unreadable_job_folder_is_reported_and_failed_once_it_can_be_moved() {
     assert!(work.is_empty(), "{work:?}\n{log}");
     drop(back);
 }
+
+#[test]
+fn the_daemon_raises_its_open_file_limit_to_the_hard_one() {
+    let rig = Rig::new(None, "", "");
+    let d = rig.start_with(|c| common::farm::limit_open_files(c, 1024, 4096));
+    assert_eq!(common::farm::open_files_limit(d.0.id()), (4096, 4096));
+}

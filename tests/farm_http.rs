@@ -30,18 +30,28 @@ fn free_port() -> u16 {
 
 impl Web {
     fn new(o: FarmOptions) -> Web {
+        Web::with_http(o, "")
+    }
+
+    /// A rig whose `[http]` table also has `extra` lines.
+    fn with_http(o: FarmOptions, extra: &str) -> Web {
         let rig = FarmRig::new(o);
         let token = rig.t.path().join("http-token");
         fs::write(&token, format!("{TOKEN}\n")).unwrap();
         let port = free_port();
         let mut cfg = fs::OpenOptions::new().append(true).open(&rig.cfg).unwrap();
-        write!(cfg, "[http]\nlisten = \"127.0.0.1:{port}\"\ntoken_file = {token:?}\n").unwrap();
+        write!(cfg, "[http]\nlisten = \"127.0.0.1:{port}\"\ntoken_file = {token:?}\n{extra}\n").unwrap();
         let http = Client::builder().timeout(Duration::from_secs(60)).build().unwrap();
         Web { rig, base: format!("http://127.0.0.1:{port}"), http }
     }
 
     fn start(&self) -> Proc {
         self.rig.start()
+    }
+
+    /// Start the daemon with these open-file limits.
+    fn start_with_limit(&self, soft: u64, hard: u64) -> Proc {
+        self.rig.start_with(|c| common::farm::limit_open_files(c, soft, hard))
     }
 
     fn url(&self, path: &str) -> String {
@@ -564,4 +574,279 @@ fn a_browser_uploads_a_pair_through_the_page_and_sees_it_done() {
     fs::write(&out, &shot).unwrap();
     assert_eq!(web.rig.records("done").len(), 1);
     web.rig.assert_printed_once(&web.rig.records("done")[0]);
+}
+
+/// Connect to `addr` from the loopback address `from` (all of 127/8 is this host), or from any
+/// address when `None`.
+fn connect_from(from: Option<std::net::Ipv4Addr>, addr: std::net::SocketAddr) -> std::io::Result<TcpStream> {
+    let Some(ip) = from else { return TcpStream::connect_timeout(&addr, Duration::from_secs(2)) };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    rt.block_on(async {
+        let s = tokio::net::TcpSocket::new_v4()?;
+        s.bind((ip, 0).into())?;
+        let c = tokio::time::timeout(Duration::from_secs(2), s.connect(addr))
+            .await
+            .map_err(|_| std::io::Error::from(std::io::ErrorKind::TimedOut))??;
+        let c = c.into_std()?;
+        c.set_nonblocking(false)?;
+        Ok(c)
+    })
+}
+
+/// The head of a request that never ends: a client that does not finish its headers.
+const SLOW_HEAD: &[u8] = b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ";
+
+/// Whether the server has closed (or answered and closed) `s`, looking without waiting.
+fn closed(s: &TcpStream) -> bool {
+    s.set_nonblocking(true).unwrap();
+    let mut b = [0u8; 1];
+    let gone = !matches!(s.peek(&mut b), Err(e) if e.kind() == std::io::ErrorKind::WouldBlock);
+    s.set_nonblocking(false).unwrap();
+    gone
+}
+
+/// Whether an event stream is still open: what has come is read, without waiting for more.
+fn still_open(mut s: &TcpStream) -> bool {
+    s.set_nonblocking(true).unwrap();
+    let mut buf = [0u8; 4096];
+    let open = loop {
+        match s.read(&mut buf) {
+            Ok(0) => break false,
+            Ok(_) => continue,
+            Err(e) => break e.kind() == std::io::ErrorKind::WouldBlock,
+        }
+    };
+    s.set_nonblocking(false).unwrap();
+    open
+}
+
+/// Whether `s` is closed within `secs` (reading waits for it).
+fn closed_within(s: &mut TcpStream, secs: f64) -> bool {
+    s.set_read_timeout(Some(Duration::from_secs_f64(secs))).unwrap();
+    let mut sink = Vec::new();
+    match s.read_to_end(&mut sink) {
+        Ok(_) => true,
+        Err(e) => !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut),
+    }
+}
+
+/// A raw `GET path` with `Connection: close` from `from`: the status code, or `None` when the
+/// connection is refused or closed without an answer.
+fn raw_status(from: Option<std::net::Ipv4Addr>, addr: std::net::SocketAddr, path: &str) -> Option<u16> {
+    let mut s = connect_from(from, addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").ok()?;
+    let mut text = String::new();
+    let _ = s.read_to_string(&mut text);
+    text.split_whitespace().nth(1).and_then(|c| c.parse().ok())
+}
+
+/// An event stream held open on a raw connection from `from`, once its first event has come.
+fn raw_events(from: Option<std::net::Ipv4Addr>, addr: std::net::SocketAddr) -> Option<TcpStream> {
+    let mut s = connect_from(from, addr).ok()?;
+    write!(s, "GET /api/events HTTP/1.1\r\nHost: {addr}\r\n\r\n").ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut seen = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&seen).contains("event: status") {
+        match s.read(&mut buf) {
+            Ok(0) | Err(_) => return None,
+            Ok(n) => seen.extend_from_slice(&buf[..n]),
+        }
+    }
+    Some(s)
+}
+
+/// Clients that keep `n` connections open that never finish their headers, opening a new one
+/// for each the server closes (checked once a second), until stopped.
+struct Flood {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl Flood {
+    fn start(addr: std::net::SocketAddr, n: usize) -> Flood {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let halt = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let mut socks: Vec<Option<TcpStream>> = (0..n).map(|_| None).collect();
+            let mut opened = 0u64;
+            while !halt.load(std::sync::atomic::Ordering::Relaxed) {
+                for s in socks.iter_mut() {
+                    if s.as_ref().is_some_and(|s| !closed(s)) {
+                        continue;
+                    }
+                    *s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok().map(|mut c| {
+                        let _ = c.write_all(SLOW_HEAD);
+                        c
+                    });
+                    opened += 1;
+                }
+                std::thread::sleep(Duration::from_secs(1));
+            }
+            opened
+        });
+        Flood { stop, thread: Some(thread) }
+    }
+
+    /// Stop and close every connection; how many were opened in all.
+    fn stop(&mut self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.take().map_or(0, |t| t.join().unwrap())
+    }
+}
+
+impl Drop for Flood {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+#[test]
+fn slow_clients_without_a_token_cannot_stop_the_farm() {
+    common::farm::raise_own_open_files();
+    let web = Web::new(FarmOptions { time_scale: 0.02, ..FarmOptions::default() });
+    // systemd's default limit, and no room to raise it: the daemon must live within 1 024.
+    let d = web.start_with_limit(1024, 1024);
+    let pid = d.0.id();
+    let addr: std::net::SocketAddr = web.base.trim_start_matches("http://").parse().unwrap();
+    // Event streams opened before the flood go on through it.
+    let streams: Vec<_> = (0..10).map(|_| listen(web.url("/api/events"))).collect();
+    for s in &streams {
+        s.recv_timeout(Duration::from_secs(10)).expect("a first event");
+    }
+    let mut flood = Flood::start(addr, 1100);
+    std::thread::sleep(Duration::from_secs(3));
+    web.rig.drop_pair("flooded", 6.0, false);
+    let fresh = Client::builder().timeout(Duration::from_secs(10)).pool_max_idle_per_host(0).build().unwrap();
+    let (mut answers, mut most_fds) = (0, 0);
+    let t0 = Instant::now();
+    while web.rig.records("done").is_empty() {
+        most_fds = most_fds.max(common::farm::open_files(pid));
+        let r = fresh.get(web.url("/api/status")).send();
+        assert!(
+            r.as_ref().is_ok_and(|r| r.status() == StatusCode::OK),
+            "/api/status during the flood: {r:?}\nlog:\n{}",
+            web.rig.log()
+        );
+        answers += 1;
+        assert!(
+            t0.elapsed() < Duration::from_secs(150),
+            "the pair was not printed during the flood\nwork: {:#?}\nlog:\n{}",
+            web.rig.records("work"),
+            web.rig.log()
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let opened = flood.stop();
+    eprintln!(
+        "flood: {opened} slow connections opened in {:.0} s; the daemon held at most {most_fds} \
+         descriptors; /api/status answered {answers} times",
+        t0.elapsed().as_secs_f64()
+    );
+    let rec = web.rig.records("done").remove(0);
+    assert_eq!(rec.stem, "flooded");
+    web.rig.assert_printed_once(&rec);
+    let log = web.rig.log();
+    assert!(
+        !rec.history.iter().any(|t| t.state == lampshade::farm::spool::JobState::Paused),
+        "the print paused: {:#?}",
+        rec.history
+    );
+    assert!(!log.contains("pausing") && !log.contains("Too many open files"), "{log}");
+    // status.json kept being written.
+    web.rig.wait_for("status.json to count the job done", 10.0, |r| r.status()["done"] == 1);
+    // The flood was real: the daemon held hundreds of its connections, and stayed below its limit.
+    assert!(opened >= 1100 && most_fds > 300 && most_fds < 1024, "opened {opened}, fds {most_fds}");
+    assert!(answers > 0);
+    // The event streams saw the job done.
+    let done = |ev: &Value| {
+        ev["jobs"]
+            .as_array()
+            .is_some_and(|j| j.iter().any(|j| j["id"] == rec.id.as_str() && j["state"] == "done"))
+    };
+    for s in &streams {
+        let t = Instant::now();
+        let mut saw = false;
+        while !saw && t.elapsed() < Duration::from_secs(10) {
+            match s.recv_timeout(Duration::from_secs(1)) {
+                Ok(ev) => saw = done(&ev),
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(_) => break,
+            }
+        }
+        assert!(saw, "an event stream stopped during the flood");
+    }
+}
+
+#[test]
+fn connection_caps_count_event_streams_and_shed_slow_clients_first() {
+    let web =
+        Web::with_http(FarmOptions::default(), "max_connections = 6\nmax_connections_per_address = 4\n");
+    let _d = web.start();
+    let addr: std::net::SocketAddr = web.base.trim_start_matches("http://").parse().unwrap();
+    let (a, b, c) = ([127, 0, 0, 1].into(), [127, 0, 0, 2].into(), [127, 0, 0, 3].into());
+    let mut from_a: Vec<TcpStream> =
+        (0..4).map(|_| raw_events(Some(a), addr).expect("an event stream")).collect();
+    // The address has its four, all busy: a fifth is refused, another address is not.
+    assert_eq!(raw_status(Some(a), addr, "/api/status"), None, "a fifth connection from one address");
+    let from_b: Vec<TcpStream> =
+        (0..2).map(|_| raw_events(Some(b), addr).expect("an event stream")).collect();
+    // Six in all, all busy: a seventh from a third address is refused.
+    assert_eq!(raw_status(Some(c), addr, "/api/status"), None, "a seventh connection in all");
+    // One stream closed frees its place.
+    drop(from_a.pop());
+    std::thread::sleep(Duration::from_millis(300));
+    let mut slow = connect_from(Some(a), addr).unwrap();
+    slow.write_all(SLOW_HEAD).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(!closed(&slow), "a slow client within the caps is kept (for now)");
+    // At the cap again, a new client from that address takes the slow client's place.
+    assert_eq!(raw_status(Some(a), addr, "/api/status"), Some(200));
+    assert!(closed_within(&mut slow, 5.0), "the slow client was not shed");
+    for s in from_a.iter().chain(&from_b) {
+        assert!(still_open(s), "an event stream was shed");
+    }
+}
+
+#[test]
+fn slow_headers_and_bodies_time_out() {
+    let web = Web::with_http(FarmOptions::default(), "header_timeout_secs = 1.0\nbody_timeout_secs = 1.0\n");
+    let _d = web.start();
+    let addr: std::net::SocketAddr = web.base.trim_start_matches("http://").parse().unwrap();
+    let mut silent = TcpStream::connect(addr).unwrap();
+    let mut slow = TcpStream::connect(addr).unwrap();
+    slow.write_all(SLOW_HEAD).unwrap();
+    assert!(closed_within(&mut slow, 6.0), "a client that never finishes its headers stays connected");
+    assert!(closed_within(&mut silent, 6.0), "a client that sends nothing stays connected");
+    // A keep-alive connection idle after its answer is closed the same way.
+    let mut idle = TcpStream::connect(addr).unwrap();
+    write!(idle, "GET /api/status HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+    idle.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut buf = [0u8; 512];
+    assert!(idle.read(&mut buf).unwrap() > 0);
+    assert!(closed_within(&mut idle, 6.0), "an idle keep-alive connection stays connected");
+    // An upload whose body stops part way.
+    let mut up = TcpStream::connect(addr).unwrap();
+    write!(
+        up,
+        "POST /api/jobs HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {TOKEN}\r\n\
+         Content-Type: multipart/form-data; boundary=XyZ\r\nContent-Length: 100000\r\n\r\n\
+         --XyZ\r\nContent-Disposition: form-data; name=\"image\"; filename=\"a.png\"\r\n\r\n\x7f"
+    )
+    .unwrap();
+    up.set_read_timeout(Some(Duration::from_secs(8))).unwrap();
+    let mut answer = String::new();
+    let t0 = Instant::now();
+    let r = up.read_to_string(&mut answer);
+    assert!(
+        t0.elapsed() < Duration::from_secs(7)
+            && !matches!(&r, Err(e) if e.kind() == std::io::ErrorKind::WouldBlock),
+        "an upload whose body stalls is kept waiting: {r:?} {answer}"
+    );
+    if let Some(code) = answer.split_whitespace().nth(1) {
+        assert!(code.starts_with('4'), "{answer}");
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(web.spool_files().is_empty(), "{:?}", web.spool_files());
 }

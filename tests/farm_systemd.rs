@@ -135,6 +135,11 @@ fn unit_file_is_hardened_and_verifies() {
     ] {
         assert!(unit.lines().any(|l| l.starts_with(d)), "unit lacks {d}");
     }
+    // systemd's default soft limit of 1 024 descriptors is not the daemon's (issue 33): the unit
+    // sets a hard limit the daemon raises its soft one to.
+    let nofile: Vec<u64> =
+        unit.lines().filter_map(|l| l.strip_prefix("LimitNOFILE=")).filter_map(|v| v.parse().ok()).collect();
+    assert!(nofile.len() == 1 && nofile[0] >= 8192, "LimitNOFILE: {nofile:?}");
     // No network for serial printers; the drop-in for SDCP network printers opens IPv4 and IPv6 only.
     assert!(
         unit.lines().any(|l| l == "RestrictAddressFamilies=AF_UNIX"),

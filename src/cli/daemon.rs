@@ -19,6 +19,7 @@ pub struct Args {
 
 /// Run `lampshade daemon`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    lampshade::farm::descriptors::raise_limit_logged();
     let cfg = Config::load(&args.config)?;
     let pipeline = RealPipeline::new(&cfg).map_err(|e| e.in_config(&args.config))?;
     let drivers = real_drivers(pipeline.profiles().clone());

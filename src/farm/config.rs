@@ -305,13 +305,63 @@ pub struct StatusConfig {
 }
 
 /// The web page and REST API (`[http]`): off unless `listen` is set.
-#[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct HttpConfig {
     /// Address and port to listen on, e.g. `127.0.0.1:8420`; absent, no HTTP server runs.
     pub listen: Option<std::net::SocketAddr>,
     /// File holding the bearer token (absent: systemd's `$CREDENTIALS_DIRECTORY/http-token`, if any).
     pub token_file: Option<PathBuf>,
+    /// Seconds a client may take to send a request's headers, and may stay idle between requests.
+    #[serde(default = "default_header_timeout", deserialize_with = "positive_secs")]
+    pub header_timeout_secs: f64,
+    /// The longest pause inside a request body (an upload), seconds.
+    #[serde(default = "default_body_timeout", deserialize_with = "positive_secs")]
+    pub body_timeout_secs: f64,
+    /// Connections at once, event streams included (fewer if the daemon runs short of descriptors).
+    #[serde(default = "default_max_connections", deserialize_with = "positive_usize")]
+    pub max_connections: usize,
+    /// Connections at once from one client address (behind a reverse proxy: all of them).
+    #[serde(default = "default_max_connections_per_address", deserialize_with = "positive_usize")]
+    pub max_connections_per_address: usize,
+}
+
+impl Default for HttpConfig {
+    fn default() -> Self {
+        HttpConfig {
+            listen: None,
+            token_file: None,
+            header_timeout_secs: default_header_timeout(),
+            body_timeout_secs: default_body_timeout(),
+            max_connections: default_max_connections(),
+            max_connections_per_address: default_max_connections_per_address(),
+        }
+    }
+}
+
+impl HttpConfig {
+    /// `header_timeout_secs` as a duration.
+    pub fn header_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.header_timeout_secs)
+    }
+
+    /// `body_timeout_secs` as a duration.
+    pub fn body_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.body_timeout_secs)
+    }
+}
+
+fn default_header_timeout() -> f64 {
+    10.0
+}
+fn default_body_timeout() -> f64 {
+    30.0
+}
+fn default_max_connections() -> usize {
+    1024
+}
+fn default_max_connections_per_address() -> usize {
+    512
 }
 
 /// Where a farm's hosts share their jobs (`[queue]`). Absent, the daemon keeps its own spool queue.
@@ -898,6 +948,18 @@ mod tests {
     fn a_number_beyond_its_type_is_out_of_range_at_its_place() {
         let e = JobSettings::parse(Path::new("j.toml"), "[image]\ngamma = 1e400\n").unwrap_err().to_string();
         assert_eq!(e, "j.toml:2:9: 1e400 is out of range (beyond a 64-bit float)");
+    }
+
+    #[test]
+    fn http_defaults_cap_connections_and_time_out_slow_clients() {
+        let h = Config::parse(Path::new("l.toml"), MIN).unwrap().http;
+        assert_eq!((h.max_connections, h.max_connections_per_address), (1024, 512));
+        assert_eq!(
+            (h.header_timeout(), h.body_timeout()),
+            (Duration::from_secs(10), Duration::from_secs(30))
+        );
+        let e = Config::parse(Path::new("l.toml"), &format!("{MIN}[http]\nmax_connections = 0\n"));
+        assert!(e.unwrap_err().to_string().starts_with("l.toml:4:19:"));
     }
 
     #[test]

@@ -4,6 +4,7 @@
 
 pub(crate) mod book;
 pub mod config;
+pub mod descriptors;
 pub mod http;
 pub mod intake;
 pub mod operator;

@@ -305,6 +305,17 @@ struct Received {
 }
 
 fn form_error(e: axum::extract::multipart::MultipartError) -> ApiError {
+    // A body that paused past `[http] body_timeout_secs` is the client's delay, not a server error.
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+    while let Some(c) = cause {
+        if c.is::<tower_http::timeout::TimeoutError>() {
+            return ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "reading the upload: its body paused for longer than [http] body_timeout_secs",
+            );
+        }
+        cause = c.source();
+    }
     ApiError::new(e.status(), format!("reading the upload: {}", e.body_text()))
 }
 

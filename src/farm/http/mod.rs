@@ -7,8 +7,13 @@
 //! as the password of HTTP Basic for reads, so the page and its event stream load), and the server
 //! refuses to start without one. Request paths name jobs and printers only by validated names and
 //! never reach the filesystem outside the spool.
+//!
+//! Slow or many clients cannot stop the farm: headers must come within `header_timeout_secs`,
+//! bodies may pause at most `body_timeout_secs`, and connections are capped in all and per client
+//! address, with a reserve of descriptors kept for the spool and the printers ([`connections`]).
 
 mod api;
+mod connections;
 mod events;
 mod page;
 
@@ -74,6 +79,7 @@ pub(crate) struct AppState {
 pub(crate) struct Server {
     listener: tokio::net::TcpListener,
     state: Arc<AppState>,
+    limits: connections::Limits,
 }
 
 impl Server {
@@ -92,21 +98,31 @@ impl Server {
         let listener =
             tokio::net::TcpListener::bind(addr).await.map_err(|error| HttpError::Bind { addr, error })?;
         api::clear_stale_uploads(farm.spool());
-        Ok(Some(Server { listener, state: Arc::new(AppState { farm, token, loopback, shutdown }) }))
+        let limits = connections::Limits {
+            total: cfg.max_connections,
+            per_address: cfg.max_connections_per_address,
+            header_timeout: cfg.header_timeout(),
+            body_timeout: cfg.body_timeout(),
+        };
+        let state = Arc::new(AppState { farm, token, loopback, shutdown });
+        Ok(Some(Server { listener, state, limits }))
     }
 
     /// Serve until the shutdown token is cancelled.
     pub(crate) async fn serve(self) {
         let shutdown = self.state.shutdown.clone();
         let app = router(self.state);
+        let descriptors = crate::farm::descriptors::Budget::new();
         if let Ok(a) = self.listener.local_addr() {
-            tracing::info!("web page and API on http://{a}/");
+            let (limit, reserve) = descriptors.describe();
+            tracing::info!(
+                "web page and API on http://{a}/ (at most {} connections, {} per address; \
+                 {reserve} of {limit} descriptors kept for the farm)",
+                self.limits.total,
+                self.limits.per_address
+            );
         }
-        if let Err(e) =
-            axum::serve(self.listener, app).with_graceful_shutdown(shutdown.cancelled_owned()).await
-        {
-            tracing::error!("http server: {e}");
-        }
+        connections::serve(self.listener, app, self.limits, descriptors, shutdown).await;
     }
 }
 
