@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::farm::{spawn_daemon, wait_ready, Proc, Tmpfs};
+use common::farm::{spawn_daemon, spawn_daemon_with, wait_ready, Proc, Tmpfs};
 use common::BIN;
 use lampshade::farm::spool::{read_records, JobRecord, JobState, StageError};
 use std::fs;
@@ -55,7 +55,12 @@ impl Rig {
 
     /// Start the daemon and wait for READY=1.
     fn start(&self) -> Proc {
-        let d = spawn_daemon(&self.cfg, self.t.path(), &self.log_path());
+        self.start_with(|_| {})
+    }
+
+    /// [`Rig::start`], with `prepare` given the daemon's command first.
+    fn start_with(&self, prepare: impl FnOnce(&mut Command)) -> Proc {
+        let d = spawn_daemon_with(&self.cfg, self.t.path(), &self.log_path(), prepare);
         wait_ready(&self.notify, &self.log_path());
         d
     }
@@ -372,4 +377,165 @@ fn half_written_files_wait_however_long_the_writer_pauses() {
     f.write_all(&stl[stl.len() - 50..]).unwrap();
     drop(f);
     rig.wait_for("generated and sliced once complete", 30.0, |r| r.reached_queue("slow"));
+}
+
+#[test]
+fn a_full_disk_while_slicing_names_the_file_being_written() {
+    // The outputs' sizes, from the same pair on an ordinary disk.
+    let probe = Rig::new(None, "", "");
+    let (png, stl) = (png_bytes(), stl_bytes(&probe.stage()));
+    let sizes = {
+        let _d = probe.start();
+        drop_files(&probe, &[("full.png", &png), ("full.stl", &stl)]);
+        let goo = |r: &Rig| {
+            r.records("work").iter().find_map(|j| {
+                let d = r.root.join("work").join(&j.id);
+                d.join("job.goo").exists().then_some(d)
+            })
+        };
+        probe.wait_for("the probe sliced", 60.0, |r| goo(r).is_some());
+        let dir = goo(&probe).unwrap();
+        let size = |n: &str| fs::metadata(dir.join(n)).map_or(0, |m| m.len());
+        (size("lampshade.stl") + size("preview.png") + size("generate.json"), size("job.goo"))
+    };
+    let (generated, goo) = sizes;
+    assert!(goo > 200 << 10, "the probe's job.goo is only {goo} bytes: too small to fill the disk part way");
+    let t = tempfile::tempdir().unwrap();
+    let mb = (generated + goo) / (1 << 20) + 8;
+    let Some(fs_) = Tmpfs::mount(&t.path().join("spool"), &format!("{mb}m")) else { return };
+    let rig = Rig::new(Some(fs_.0.clone()), "", "min_free_mb = 0\n");
+    let _d = rig.start();
+    fs::create_dir_all(rig.inbox()).unwrap();
+    let staged = fs_.0.join("staged");
+    fs::create_dir_all(&staged).unwrap();
+    fs::write(staged.join("full.png"), &png).unwrap();
+    fs::write(staged.join("full.stl"), &stl).unwrap();
+    // Room for what generation writes (and the records), not for the sliced file.
+    let _ballast = fs_.fill(generated + goo / 2 + (256 << 10));
+    fs::rename(staged.join("full.png"), rig.inbox().join("full.png")).unwrap();
+    fs::rename(staged.join("full.stl"), rig.inbox().join("full.stl")).unwrap();
+    rig.wait_for("the job failed", 60.0, |r| r.records("failed").len() == 1);
+    let e = rig.error_of("full");
+    assert!(e.reason.contains("job.goo"), "the slice stage ran out of room: {e:?}");
+    assert!(!e.reason.contains(".part.part"), "{e:?}");
+    assert_eq!(e.reason.matches("os error 28").count(), 1, "{e:?}");
+    assert!(e.hint.contains("no space left on"), "{e:?}");
+}
+
+#[test]
+fn config_and_token_errors_say_where_and_say_it_once() {
+    let t = tempfile::tempdir().unwrap();
+    let run = |cfg: &Path| {
+        let out = Command::new(BIN).args(["daemon", "--config"]).arg(cfg).output().unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let missing = t.path().join("missing.toml");
+    let err = run(&missing);
+    assert!(err.contains("missing.toml") && err.matches("os error 2").count() == 1, "{err}");
+    let spool = t.path().join("spool");
+    let token = format!(
+        "[spool]\nroot = {spool:?}\n[http]\nlisten = \"127.0.0.1:0\"\ntoken_file = {:?}\n",
+        t.path().join("no-token")
+    );
+    fs::write(t.path().join("token.toml"), token).unwrap();
+    let err = run(&t.path().join("token.toml"));
+    assert!(err.contains("no-token") && err.matches("os error 2").count() == 1, "{err}");
+    let text = format!(
+        "[spool]\nroot = {spool:?}\n\n[[printer]]\nname = \"p0\"\nport = \"/dev/null\"\n\
+         profile = \"no-such-printer\"\nmaterial = \"standard\"\n"
+    );
+    fs::write(t.path().join("profile.toml"), text).unwrap();
+    let err = run(&t.path().join("profile.toml"));
+    assert!(err.contains("profile.toml:7:11"), "line and column of the name: {err}");
+    assert_eq!(err.matches("no-such-printer").count(), 1, "{err}");
+}
+
+/// Every path under `dir` (itself included) given to `uid`:`gid`.
+fn chown_all(dir: &Path, uid: u32, gid: u32) {
+    let (u, g) = (Some(nix::unistd::Uid::from_raw(uid)), Some(nix::unistd::Gid::from_raw(gid)));
+    nix::unistd::fchownat(nix::fcntl::AT_FDCWD, dir, u, g, nix::fcntl::AtFlags::AT_SYMLINK_NOFOLLOW).unwrap();
+    if fs::symlink_metadata(dir).unwrap().is_dir() {
+        for e in fs::read_dir(dir).unwrap() {
+            chown_all(&e.unwrap().path(), uid, gid);
+        }
+    }
+}
+
+/// Puts a folder's mode back when the test ends, so its temp dir can be removed.
+struct ModeBack(PathBuf);
+impl Drop for ModeBack {
+    fn drop(&mut self) {
+        let _ = fs::set_permissions(&self.0, fs::Permissions::from_mode(0o755));
+    }
+}
+
+#[test]
+fn an_unreadable_job_folder_is_reported_and_failed_once_it_can_be_moved() {
+    let rig = Rig::new(None, "pair_timeout_secs = 2.0\n", "");
+    // Root reads a folder of mode 000 anyway: run the daemon as `nobody`, on a spool it owns.
+    let nobody = nix::unistd::getuid().is_root().then_some(65534u32);
+    fs::create_dir_all(rig.inbox()).unwrap();
+    let (png, stl) = (png_bytes(), stl_bytes(&rig.stage()));
+    let mut back = Vec::new();
+    for name in ["locked", "wonly"] {
+        let dir = rig.stage().join(name);
+        fs::create_dir_all(&dir).unwrap();
+        fs::write(dir.join("img.png"), &png).unwrap();
+        fs::write(dir.join("shade.stl"), &stl).unwrap();
+        back.push(ModeBack(rig.inbox().join(name)));
+    }
+    if let Some(uid) = nobody {
+        fs::set_permissions(rig.t.path(), fs::Permissions::from_mode(0o755)).unwrap();
+        chown_all(rig.t.path(), uid, uid);
+    }
+    // Moved in complete, then closed to the daemon: "locked" cannot be read nor moved (renaming a
+    // folder to another parent writes its `..`), "wonly" cannot be read but can be moved.
+    for (name, mode) in [("locked", 0o000), ("wonly", 0o300)] {
+        fs::rename(rig.stage().join(name), rig.inbox().join(name)).unwrap();
+        fs::set_permissions(rig.inbox().join(name), fs::Permissions::from_mode(mode)).unwrap();
+    }
+    let _d = rig.start_with(|c| {
+        if let Some(uid) = nobody {
+            use std::os::unix::process::CommandExt;
+            c.uid(uid).gid(uid);
+        }
+    });
+    // READY=1 may come just before the status socket is bound: wait for it first.
+    rig.wait_for("the status socket", 10.0, |r| r.socket().exists());
+    let listed = |r: &Rig, name: &str| -> Option<String> {
+        r.status()["ignored"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|v| v.as_str())
+            .find(|l| l.starts_with(&format!("{name}/")))
+            .map(str::to_string)
+    };
+    rig.wait_for("the unreadable folders listed as ignored", 10.0, |r| {
+        listed(r, "locked").is_some() || r.records("failed").iter().any(|j| j.stem == "wonly")
+    });
+    rig.wait_for("the movable one failed", 20.0, |r| r.records("failed").iter().any(|j| j.stem == "wonly"));
+    let e = rig.error_of("wonly");
+    assert!(e.reason.contains("wonly/") && e.reason.contains("cannot be read"), "{e:?}");
+    assert!(!rig.inbox().join("wonly").exists());
+    // Several pair timeouts later, the other one is still there and still reported, logged once.
+    std::thread::sleep(Duration::from_secs(6));
+    let why = listed(&rig, "locked").expect("locked/ in the status's ignored list");
+    assert!(why.contains("cannot be read") && why.contains("permission denied"), "{why}");
+    assert!(why.contains("cannot be moved to failed/"), "{why}");
+    assert!(rig.inbox().join("locked").exists());
+    let log = rig.log();
+    assert_eq!(log.lines().filter(|l| l.contains("locked/")).count(), 1, "logged once:\n{log}");
+    // Nothing half-claimed is left behind in work/.
+    let work: Vec<_> = fs::read_dir(rig.root.join("work")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(work.is_empty(), "{work:?}\n{log}");
+    drop(back);
+}
+
+#[test]
+fn the_daemon_raises_its_open_file_limit_to_the_hard_one() {
+    let rig = Rig::new(None, "", "");
+    let d = rig.start_with(|c| common::farm::limit_open_files(c, 1024, 4096));
+    assert_eq!(common::farm::open_files_limit(d.0.id()), (4096, 4096));
 }

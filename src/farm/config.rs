@@ -10,12 +10,12 @@ use std::time::Duration;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Read {
         /// The file.
         path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
     /// A syntax error, unknown key or bad value at a place in the file.
     #[error("{path}:{line}:{column}: {message}")]
@@ -99,7 +99,16 @@ fn error_at(path: &Path, text: &str, span: Option<Range<usize>>, message: String
 
 /// Parse TOML text into `T`, turning toml's errors into ones with line and column.
 fn parse_toml<T: serde::de::DeserializeOwned>(path: &Path, text: &str) -> Result<T, ConfigError> {
-    toml::from_str(text).map_err(|e| error_at(path, text, e.span(), e.message().trim().to_string()))
+    toml::from_str(text).map_err(|e| {
+        let mut message = e.message().trim().to_string();
+        // toml says "floating-point number overflowed" for 1e400: name the number and the problem.
+        if let Some(span) = e.span().filter(|_| message.ends_with("number overflowed")) {
+            let kind = if message.starts_with("integer") { "a 64-bit integer" } else { "a 64-bit float" };
+            let number = text.get(span).unwrap_or("").trim();
+            message = format!("{number} is out of range (beyond {kind})");
+        }
+        error_at(path, text, e.span(), message)
+    })
 }
 
 /// Whole daemon configuration.
@@ -296,13 +305,63 @@ pub struct StatusConfig {
 }
 
 /// The web page and REST API (`[http]`): off unless `listen` is set.
-#[derive(Clone, Debug, PartialEq, Default, Deserialize, Serialize)]
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct HttpConfig {
     /// Address and port to listen on, e.g. `127.0.0.1:8420`; absent, no HTTP server runs.
     pub listen: Option<std::net::SocketAddr>,
     /// File holding the bearer token (absent: systemd's `$CREDENTIALS_DIRECTORY/http-token`, if any).
     pub token_file: Option<PathBuf>,
+    /// Seconds a client may take to send a request's headers, and may stay idle between requests.
+    #[serde(default = "default_header_timeout", deserialize_with = "positive_secs")]
+    pub header_timeout_secs: f64,
+    /// The longest pause inside a request body (an upload), seconds.
+    #[serde(default = "default_body_timeout", deserialize_with = "positive_secs")]
+    pub body_timeout_secs: f64,
+    /// Connections at once, event streams included (fewer if the daemon runs short of descriptors).
+    #[serde(default = "default_max_connections", deserialize_with = "positive_usize")]
+    pub max_connections: usize,
+    /// Connections at once from one client address (behind a reverse proxy: all of them).
+    #[serde(default = "default_max_connections_per_address", deserialize_with = "positive_usize")]
+    pub max_connections_per_address: usize,
+}
+
+impl Default for HttpConfig {
+    fn default() -> Self {
+        HttpConfig {
+            listen: None,
+            token_file: None,
+            header_timeout_secs: default_header_timeout(),
+            body_timeout_secs: default_body_timeout(),
+            max_connections: default_max_connections(),
+            max_connections_per_address: default_max_connections_per_address(),
+        }
+    }
+}
+
+impl HttpConfig {
+    /// `header_timeout_secs` as a duration.
+    pub fn header_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.header_timeout_secs)
+    }
+
+    /// `body_timeout_secs` as a duration.
+    pub fn body_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.body_timeout_secs)
+    }
+}
+
+fn default_header_timeout() -> f64 {
+    10.0
+}
+fn default_body_timeout() -> f64 {
+    30.0
+}
+fn default_max_connections() -> usize {
+    1024
+}
+fn default_max_connections_per_address() -> usize {
+    512
 }
 
 /// Where a farm's hosts share their jobs (`[queue]`). Absent, the daemon keeps its own spool queue.
@@ -358,7 +417,7 @@ impl QueueConfig {
                 _ => return Ok(None),
             },
         };
-        let text = std::fs::read_to_string(&path).map_err(|source| ConfigError::Read { path, source })?;
+        let text = std::fs::read_to_string(&path).map_err(|error| ConfigError::Read { path, error })?;
         Ok(Some(text.trim().to_string()))
     }
 
@@ -559,8 +618,8 @@ fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
 impl Config {
     /// Read and check a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|error| ConfigError::Read { path: path.into(), error })?;
         Self::parse(path, &text)
     }
 
@@ -639,6 +698,34 @@ impl Config {
     pub fn printer(&self, name: &str) -> Option<&PrinterConfig> {
         self.printers.iter().find(|p| p.name.eq_ignore_ascii_case(name))
     }
+}
+
+/// Where each printer's `profile` and `material` are written (the rest of the file is ignored).
+#[derive(Deserialize)]
+struct PrinterSpans {
+    profile: toml::Spanned<String>,
+    material: toml::Spanned<String>,
+}
+
+/// The printers' [`PrinterSpans`], in order.
+#[derive(Deserialize)]
+struct Spans {
+    #[serde(default)]
+    printer: Vec<PrinterSpans>,
+}
+
+/// `message` about the `key` (`profile` or `material`) of the config's printer number `index`,
+/// placed at its line and column in the config file at `path` (re-read; without them if it cannot
+/// be).
+pub fn at_printer_key(path: &Path, index: usize, key: &str, message: String) -> ConfigError {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let spans: Option<Spans> = toml::from_str(&text).ok();
+    let span = spans.and_then(|s| s.printer.into_iter().nth(index)).and_then(|p| match key {
+        "profile" => Some(p.profile.span()),
+        "material" => Some(p.material.span()),
+        _ => None,
+    });
+    error_at(path, &text, span, message)
 }
 
 /// Per-job settings from `<stem>.toml` or `job.toml`; every field optional.
@@ -855,6 +942,24 @@ mod tests {
         assert!(cfg.status.file.is_some() && cfg.status.socket.is_some());
         assert!(!cfg.materials.is_empty() && !cfg.profiles.is_empty());
         assert!(!cfg.printers[0].overrides.is_empty());
+    }
+
+    #[test]
+    fn a_number_beyond_its_type_is_out_of_range_at_its_place() {
+        let e = JobSettings::parse(Path::new("j.toml"), "[image]\ngamma = 1e400\n").unwrap_err().to_string();
+        assert_eq!(e, "j.toml:2:9: 1e400 is out of range (beyond a 64-bit float)");
+    }
+
+    #[test]
+    fn http_defaults_cap_connections_and_time_out_slow_clients() {
+        let h = Config::parse(Path::new("l.toml"), MIN).unwrap().http;
+        assert_eq!((h.max_connections, h.max_connections_per_address), (1024, 512));
+        assert_eq!(
+            (h.header_timeout(), h.body_timeout()),
+            (Duration::from_secs(10), Duration::from_secs(30))
+        );
+        let e = Config::parse(Path::new("l.toml"), &format!("{MIN}[http]\nmax_connections = 0\n"));
+        assert!(e.unwrap_err().to_string().starts_with("l.toml:4:19:"));
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use super::config::{Limits, ResolvedJob};
 use super::spool::{JobStage, StageError};
 use crate::mesh::TriMesh;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// One generation request.
 #[derive(Clone, Debug)]
@@ -97,20 +97,6 @@ pub(crate) fn estimate_from_inputs(image: &Path, surface: &Path) -> u64 {
     64 + (pixels * 600 + surface_bytes * 20 + image_bytes) / (1 << 20)
 }
 
-/// Write to a temp name next to `path` via `write`, then rename into place: a crash leaves no
-/// half-written output that a restart would mistake for a finished one.
-pub(crate) fn write_then_rename(
-    path: &Path,
-    write: impl FnOnce(&Path) -> Result<(), StageError>,
-) -> Result<(), StageError> {
-    let tmp: PathBuf =
-        path.with_extension(format!("{}.part", path.extension().and_then(|e| e.to_str()).unwrap_or("out")));
-    write(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        StageError::new(JobStage::Spool, format!("{}: {e}", path.display()), "check the spool's disk")
-    })
-}
-
 /// Why the config's profiles and materials cannot slice its printers' jobs.
 #[derive(Debug, thiserror::Error)]
 pub enum ProfileSetupError {
@@ -121,13 +107,32 @@ pub enum ProfileSetupError {
     #[error("[profiles]/[materials]: {0}")]
     Tables(crate::slice::profile::ProfileError),
     /// A printer names a profile or material that is not there.
-    #[error("printer {printer:?}: {source}")]
+    #[error("printer {printer:?}: {error}")]
     Printer {
         /// The printer's name.
         printer: String,
-        /// What is missing.
-        source: crate::slice::profile::ProfileError,
+        /// Its place among the config's `[[printer]]` tables.
+        index: usize,
+        /// The key naming what is missing: `profile` or `material`.
+        key: &'static str,
+        /// What is missing (in the message, so not a `source` that a report would print again).
+        error: Box<crate::slice::profile::ProfileError>,
     },
+}
+
+impl ProfileSetupError {
+    /// This error as one of the config file at `path`: a printer's unknown profile or material
+    /// at its line and column.
+    pub fn in_config(self, path: &Path) -> super::config::ConfigError {
+        match self {
+            ProfileSetupError::Printer { index, key, .. } => {
+                super::config::at_printer_key(path, index, key, self.to_string())
+            }
+            other => {
+                super::config::ConfigError::Invalid { path: path.to_owned(), message: other.to_string() }
+            }
+        }
+    }
 }
 
 /// The real stages: `mesh::io`, `litho::image`, `litho::generate`, `slice`, `preview`.
@@ -142,24 +147,33 @@ impl RealPipeline {
     /// Built-in printer profiles and materials, overridden by the config's `[profiles]`,
     /// `[materials]` and each printer's `overrides` (which become a profile `profile@printer`).
     pub fn new(cfg: &super::config::Config) -> Result<Self, ProfileSetupError> {
+        let load = |profiles: toml::Table| {
+            let mut doc = toml::Table::new();
+            doc.insert("profiles".into(), toml::Value::Table(profiles));
+            doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
+            let text = toml::to_string(&doc)?;
+            crate::slice::profile::load_profiles(Some(&text)).map_err(ProfileSetupError::Tables)
+        };
+        // The names first, without the printers' overrides: an unknown one is the printer's
+        // mistake (not an override's missing base).
+        let named = load(cfg.profiles.clone())?;
+        for (index, p) in cfg.printers.iter().enumerate() {
+            let on = |key, error| ProfileSetupError::Printer {
+                printer: p.name.clone(),
+                index,
+                key,
+                error: Box::new(error),
+            };
+            named.printer(&p.profile).map_err(|e| on("profile", e))?;
+            named.material(&p.material).map_err(|e| on("material", e))?;
+        }
         let mut profiles = cfg.profiles.clone();
         for p in cfg.printers.iter().filter(|p| !p.overrides.is_empty()) {
             let mut t = p.overrides.clone();
             t.insert("base".into(), toml::Value::String(p.profile.clone()));
             profiles.insert(p.slice_profile(), toml::Value::Table(t));
         }
-        let mut doc = toml::Table::new();
-        doc.insert("profiles".into(), toml::Value::Table(profiles));
-        doc.insert("materials".into(), toml::Value::Table(cfg.materials.clone()));
-        let text = toml::to_string(&doc)?;
-        let profiles =
-            crate::slice::profile::load_profiles(Some(&text)).map_err(ProfileSetupError::Tables)?;
-        for p in &cfg.printers {
-            let on_printer = |source| ProfileSetupError::Printer { printer: p.name.clone(), source };
-            profiles.printer(&p.slice_profile()).map_err(on_printer)?;
-            profiles.material(&p.material).map_err(on_printer)?;
-        }
-        Ok(Self { profiles, aa: 16 })
+        Ok(Self { profiles: load(profiles)?, aa: 16 })
     }
 
     /// The printer profiles and materials jobs are sliced with.
@@ -212,9 +226,9 @@ impl JobPipeline for RealPipeline {
                 "the surface must be an open shade (a top and a bottom rim); settings must be in range",
             )
         })?;
-        write_then_rename(req.stl_out, |tmp| {
-            crate::mesh::io::write_stl(tmp, &litho.mesh).map_err(|e| spool_err(tmp, e))
-        })?;
+        // Each writer below writes a temp file of its own and renames it into place: a crash leaves
+        // no half-written output that a restart would take for a finished one.
+        crate::mesh::io::write_stl(req.stl_out, &litho.mesh).map_err(|e| spool_err(req.stl_out, e))?;
         // The preview sheet (issue 6) measures the finished wall.
         let optics = crate::preview::Optics {
             tmin: req.settings.tmin,
@@ -230,7 +244,7 @@ impl JobPipeline for RealPipeline {
         };
         let preview = crate::preview::preview_lithophane(&litho, Some(&image), optics, &labels);
         if let Some(png) = req.preview_out {
-            write_then_rename(png, |tmp| preview.write_png(tmp).map_err(|e| spool_err(tmp, e)))?;
+            preview.write_png(png).map_err(|e| spool_err(png, e))?;
         }
         let mut report = serde_json::to_value(&litho.report).unwrap_or_default();
         if let Some(obj) = report.as_object_mut() {
@@ -325,24 +339,19 @@ impl JobPipeline for RealPipeline {
         let previews = render()?;
         let h = material.layer_height_mm;
         let t0 = std::time::Instant::now();
-        let mut summary = None;
-        write_then_rename(goo_out, |tmp| {
-            let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
-            let s = crate::slice::slice_to_goo(
-                printed.as_ref().unwrap_or(&mesh),
-                printer,
-                &target.material,
-                material,
-                &opts,
-                move || previews,
-                tmp,
-                |_| Ok(()),
-            )
-            .map_err(|e| StageError::new(JobStage::Slice, format!("{}: {e}", stl.display()), hint))?;
-            summary = Some(s);
-            Ok(())
-        })?;
-        let s = summary.expect("slice summary");
+        let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
+        // The .goo writer renames its own `job.goo.part` into place once whole.
+        let s = crate::slice::slice_to_goo(
+            printed.as_ref().unwrap_or(&mesh),
+            printer,
+            &target.material,
+            material,
+            &opts,
+            move || previews,
+            goo_out,
+            |_| Ok(()),
+        )
+        .map_err(|e| StageError::new(JobStage::Slice, format!("{}: {e}", stl.display()), hint))?;
         let report = serde_json::json!({
             "profile": target.profile,
             "material": target.material,

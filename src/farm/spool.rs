@@ -235,14 +235,14 @@ pub fn unix_now() -> f64 {
 #[derive(Debug, thiserror::Error)]
 pub enum SpoolError {
     /// A filesystem operation failed.
-    #[error("{what} {path}: {source}")]
+    #[error("{what} {path}: {error}")]
     Io {
         /// What was being done.
         what: &'static str,
         /// On which path.
         path: PathBuf,
-        /// The error.
-        source: io::Error,
+        /// The error (in the message, so not a `source` that a report would print again).
+        error: io::Error,
     },
     /// Another daemon holds the spool.
     #[error("{path}: the spool is in use by another lampshade daemon (pid {pid}); stop that one first, or give this one its own spool.root")]
@@ -263,7 +263,7 @@ pub enum SpoolError {
 }
 
 fn io_err<'a>(what: &'static str, path: &'a Path) -> impl FnOnce(io::Error) -> SpoolError + 'a {
-    move |source| SpoolError::Io { what, path: path.to_owned(), source }
+    move |error| SpoolError::Io { what, path: path.to_owned(), error }
 }
 
 /// Write `bytes` to `path` so that a crash leaves either the old or the new content: write a temp
@@ -529,11 +529,21 @@ impl Spool {
         let mut names = Vec::new();
         match drop {
             Dropped::Files { files, .. } => {
-                fs::create_dir(&inputs_dir).map_err(io_err("creating", &inputs_dir))?;
+                if let Err(e) = fs::create_dir(&inputs_dir) {
+                    abandon(&dir);
+                    return Err(io_err("creating", &inputs_dir)(e));
+                }
                 for (k, f) in files.iter().enumerate() {
                     let name = f.file_name().unwrap().to_string_lossy().into_owned();
-                    let moved =
-                        rename_noreplace(f, &inputs_dir.join(&name)).map_err(io_err("claiming", f))?;
+                    let moved = match rename_noreplace(f, &inputs_dir.join(&name)) {
+                        Ok(m) => m,
+                        // Before the first input is in, the job holds nothing yet.
+                        Err(e) if k == 0 => {
+                            abandon(&dir);
+                            return Err(io_err("claiming", f)(e));
+                        }
+                        Err(e) => return Err(io_err("claiming", f)(e)),
+                    };
                     if !moved && k == 0 {
                         abandon(&dir);
                         return Ok(None);
@@ -544,16 +554,27 @@ impl Spool {
                 }
             }
             Dropped::Folder { dir: src, .. } => {
-                if !rename_noreplace(src, &inputs_dir).map_err(io_err("claiming", src))? {
-                    abandon(&dir);
-                    return Ok(None);
+                match rename_noreplace(src, &inputs_dir) {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        abandon(&dir);
+                        return Ok(None);
+                    }
+                    // Nothing half-claimed stays in work/ (a folder it may not rename, say).
+                    Err(e) => {
+                        abandon(&dir);
+                        return Err(io_err("claiming", src)(e));
+                    }
                 }
+                // A folder the daemon cannot read is claimed to be failed: its names stay unknown.
                 names = fs::read_dir(&inputs_dir)
-                    .map_err(io_err("reading", &inputs_dir))?
-                    .filter_map(|e| e.ok())
-                    .filter(|e| e.path().is_file())
-                    .map(|e| e.file_name().to_string_lossy().into_owned())
-                    .collect();
+                    .map(|rd| {
+                        rd.filter_map(|e| e.ok())
+                            .filter(|e| e.path().is_file())
+                            .map(|e| e.file_name().to_string_lossy().into_owned())
+                            .collect()
+                    })
+                    .unwrap_or_default();
                 names.sort();
             }
         }
@@ -577,7 +598,7 @@ impl Spool {
             return Err(SpoolError::Io {
                 what: "holding",
                 path: self.work.clone(),
-                source: io::Error::new(
+                error: io::Error::new(
                     io::ErrorKind::InvalidInput,
                     format!("job id {id:?} is not a plain name"),
                 ),
@@ -593,7 +614,7 @@ impl Spool {
                     return Err(SpoolError::Io {
                         what: "holding",
                         path: dir,
-                        source: io::Error::new(io::ErrorKind::AlreadyExists, "this job is held here already"),
+                        error: io::Error::new(io::ErrorKind::AlreadyExists, "this job is held here already"),
                     })
                 }
             }
@@ -832,7 +853,7 @@ impl ClaimedJob {
             return Err(SpoolError::Io {
                 what: "moving",
                 path: self.dir.clone(),
-                source: io::Error::from(io::ErrorKind::NotFound),
+                error: io::Error::from(io::ErrorKind::NotFound),
             });
         }
         let _ = fsync_dir(to_dir);

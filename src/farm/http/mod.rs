@@ -7,8 +7,13 @@
 //! as the password of HTTP Basic for reads, so the page and its event stream load), and the server
 //! refuses to start without one. Request paths name jobs and printers only by validated names and
 //! never reach the filesystem outside the spool.
+//!
+//! Slow or many clients cannot stop the farm: headers must come within `header_timeout_secs`,
+//! bodies may pause at most `body_timeout_secs`, and connections are capped in all and per client
+//! address, with a reserve of descriptors kept for the spool and the printers ([`connections`]).
 
 mod api;
+mod connections;
 mod events;
 mod page;
 
@@ -39,12 +44,12 @@ pub enum HttpError {
         addr: SocketAddr,
     },
     /// The token file could not be read.
-    #[error("{}: cannot read the HTTP token: {source}", path.display())]
+    #[error("{}: cannot read the HTTP token: {error}", path.display())]
     Token {
         /// The token file.
         path: PathBuf,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
     /// The token file holds nothing usable.
     #[error("{}: the HTTP token file is empty", path.display())]
@@ -53,12 +58,12 @@ pub enum HttpError {
         path: PathBuf,
     },
     /// The address could not be bound.
-    #[error("[http] listen = {addr}: {source}")]
+    #[error("[http] listen = {addr}: {error}")]
     Bind {
         /// The configured address.
         addr: SocketAddr,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, so not a `source` that a report would print again).
+        error: std::io::Error,
     },
 }
 
@@ -74,6 +79,7 @@ pub(crate) struct AppState {
 pub(crate) struct Server {
     listener: tokio::net::TcpListener,
     state: Arc<AppState>,
+    limits: connections::Limits,
 }
 
 impl Server {
@@ -90,23 +96,33 @@ impl Server {
             return Err(HttpError::NoTokenBeyondLoopback { addr });
         }
         let listener =
-            tokio::net::TcpListener::bind(addr).await.map_err(|source| HttpError::Bind { addr, source })?;
+            tokio::net::TcpListener::bind(addr).await.map_err(|error| HttpError::Bind { addr, error })?;
         api::clear_stale_uploads(farm.spool());
-        Ok(Some(Server { listener, state: Arc::new(AppState { farm, token, loopback, shutdown }) }))
+        let limits = connections::Limits {
+            total: cfg.max_connections,
+            per_address: cfg.max_connections_per_address,
+            header_timeout: cfg.header_timeout(),
+            body_timeout: cfg.body_timeout(),
+        };
+        let state = Arc::new(AppState { farm, token, loopback, shutdown });
+        Ok(Some(Server { listener, state, limits }))
     }
 
     /// Serve until the shutdown token is cancelled.
     pub(crate) async fn serve(self) {
         let shutdown = self.state.shutdown.clone();
         let app = router(self.state);
+        let descriptors = crate::farm::descriptors::Budget::new();
         if let Ok(a) = self.listener.local_addr() {
-            tracing::info!("web page and API on http://{a}/");
+            let (limit, reserve) = descriptors.describe();
+            tracing::info!(
+                "web page and API on http://{a}/ (at most {} connections, {} per address; \
+                 {reserve} of {limit} descriptors kept for the farm)",
+                self.limits.total,
+                self.limits.per_address
+            );
         }
-        if let Err(e) =
-            axum::serve(self.listener, app).with_graceful_shutdown(shutdown.cancelled_owned()).await
-        {
-            tracing::error!("http server: {e}");
-        }
+        connections::serve(self.listener, app, self.limits, descriptors, shutdown).await;
     }
 }
 
@@ -122,7 +138,7 @@ fn read_token(cfg: &HttpConfig) -> Result<Option<String>, HttpError> {
         },
     };
     let text =
-        std::fs::read_to_string(&path).map_err(|source| HttpError::Token { path: path.clone(), source })?;
+        std::fs::read_to_string(&path).map_err(|error| HttpError::Token { path: path.clone(), error })?;
     let token = text.trim().to_string();
     if token.is_empty() {
         return Err(HttpError::EmptyToken { path });
@@ -223,12 +239,14 @@ enum AuthError {
 fn check_token(token: Option<&str>, headers: &HeaderMap, changing: bool) -> Result<(), AuthError> {
     let token = token.ok_or(AuthError::NoToken)?;
     let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).ok_or(AuthError::Missing)?;
-    let offered = if let Some(t) = given.strip_prefix("Bearer ") {
-        Some(t.trim().to_string())
-    } else if let (Some(b), false) = (given.strip_prefix("Basic "), changing) {
+    // The scheme's name is case-insensitive (RFC 9110 §11.1): `bearer` is `Bearer`.
+    let (scheme, credentials) = given.trim_start().split_once(' ').unwrap_or((given, ""));
+    let offered = if scheme.eq_ignore_ascii_case("bearer") {
+        Some(credentials.trim().to_string())
+    } else if scheme.eq_ignore_ascii_case("basic") && !changing {
         use base64::Engine;
         base64::engine::general_purpose::STANDARD
-            .decode(b.trim())
+            .decode(credentials.trim())
             .ok()
             .and_then(|raw| String::from_utf8(raw).ok())
             .and_then(|pair| pair.split_once(':').map(|(_, pw)| pw.to_string()))
@@ -264,6 +282,9 @@ mod tests {
             base64::engine::general_purpose::STANDARD.encode("op:s3cret")
         });
         assert!(check_token(Some("s3cret"), &headers("Bearer s3cret"), true).is_ok());
+        assert!(check_token(Some("s3cret"), &headers("bearer s3cret"), true).is_ok(), "RFC 9110 §11.1");
+        assert!(check_token(Some("s3cret"), &headers("BEARER  s3cret"), true).is_ok());
+        assert_eq!(check_token(Some("s3cret"), &headers("Bearers3cret"), true), Err(AuthError::Missing));
         assert_eq!(check_token(Some("s3cret"), &headers("Bearer s3cre"), true), Err(AuthError::Wrong));
         assert!(check_token(Some("s3cret"), &headers(&basic), false).is_ok());
         assert!(check_token(Some("s3cret"), &headers(&basic), true).is_err(), "Basic never changes anything");
