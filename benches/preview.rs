@@ -11,7 +11,7 @@ use cylinder_shell::{cylinder_shell, image_thickness};
 use lampshade::preview::flatmap::FlatRect;
 use lampshade::preview::render::{render_lit, View};
 use lampshade::preview::thickness::{measure_inner, measure_solid, WallProbe};
-use lampshade::preview::{build_preview, goo_previews, Labels, Optics, SheetInput};
+use lampshade::preview::{build_preview, file_previews, Labels, Optics, SheetInput};
 use std::f64::consts::PI;
 use std::time::Instant;
 
@@ -104,11 +104,13 @@ fn main() {
         p.fidelity
     );
     let t = Instant::now();
-    let g = goo_previews(mesh, &optics);
+    let g = file_previews(mesh, &optics, lampshade::slice::format::Format::Goo.preview_sizes());
     println!(
-        "goo previews (measure + 2 renders): {:.3} s, {} + {} bytes",
+        "goo previews (measure + 2 renders): {:.3} s, {}x{} and {}x{}",
         t.elapsed().as_secs_f64(),
-        g.small.len(),
-        g.big.len()
+        g[0].width(),
+        g[0].height(),
+        g[1].width(),
+        g[1].height()
     );
 }

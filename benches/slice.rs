@@ -123,9 +123,8 @@ fn main() {
             out: &out,
             plate: lampshade::litho::fitting::Rim::Bottom,
             // As `lampshade slice` renders them.
-            render: &|m| {
-                lampshade::farm::pipeline::goo_thumbnails(m, &lampshade::preview::Optics::default())
-                    .expect("preview sizes")
+            render: &|m, sizes| {
+                lampshade::farm::pipeline::file_thumbnails(m, &lampshade::preview::Optics::default(), sizes)
             },
         };
         let (t, c) = (Instant::now(), cpu_seconds());

@@ -25,6 +25,16 @@ pub struct PrintLayer {
     pub mask: Vec<u8>,
 }
 
+impl PrintLayer {
+    /// Seconds the layer takes: light-off delay, exposure, lift and retract over the lift distance.
+    pub fn seconds(&self) -> f64 {
+        let mv = |mm: f32, speed: f32| if speed > 0.0 { (mm.abs() / speed * 60.0) as f64 } else { 0.0 };
+        (self.light_off_delay_s + self.exposure_s).max(0.0) as f64
+            + mv(self.lift_mm, self.lift_speed_mm_min)
+            + mv(self.lift_mm, self.retract_speed_mm_min)
+    }
+}
+
 /// A source of layers that need not all be in memory at once.
 pub trait LayerSource: Send {
     /// Number of layers in the job.

@@ -526,15 +526,20 @@ fn a_fitting_is_generated_reported_and_printed_first() {
     // (not turned over), the same picture the daemon writes.
     let mut upright = io::read_mesh(&out).unwrap();
     lampshade::slice::upright::stand_upright(&mut upright);
+    let sizes = lampshade::slice::format::Format::Goo.preview_sizes();
     let want =
-        lampshade::farm::pipeline::goo_thumbnails(&upright, &lampshade::preview::Optics::default()).unwrap();
+        lampshade::farm::pipeline::file_thumbnails(&upright, &lampshade::preview::Optics::default(), sizes);
+    // What a .goo stores of them: RGB565, read back widened to 8 bits a channel.
+    let stored = |img: &image::RgbImage| -> Vec<u16> {
+        img.pixels().map(|p| lampshade::slice::format::goo::job::rgb565(p.0)).collect()
+    };
     for rim in ["top", "bottom"] {
-        let r = lampshade::slice::format::goo::GooReader::open(&d.path().join(format!("{rim}.goo"))).unwrap();
-        let h = r.header().clone();
-        assert!(
-            h.small_preview == want.small.pixels() && h.big_preview == want.big.pixels(),
-            "{rim}: other previews"
-        );
+        let mut r = lampshade::slice::format::open(&d.path().join(format!("{rim}.goo"))).unwrap();
+        let got = r.previews().unwrap();
+        assert_eq!(got.len(), 2, "{rim}");
+        for (g, w) in got.iter().zip(&want) {
+            assert!(g.dimensions() == w.dimensions() && stored(g) == stored(w), "{rim}: other previews");
+        }
     }
     // The spider (ring, four spokes, the rim's wall) is far larger than the wall's section; stood the
     // other way it is the last layers instead.

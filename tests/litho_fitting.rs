@@ -156,6 +156,8 @@ fn lit_areas(lit: &Lithophane, plate: Rim) -> (Vec<f64>, TriMesh) {
         z_max_mm: 200.0,
         mirror_x: true,
         mirror_y: false,
+        format: lampshade::slice::format::Format::Goo,
+        format_version: None,
     };
     let profiles = Profiles::builtin();
     let material = profiles.material("standard").unwrap();

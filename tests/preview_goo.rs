@@ -1,8 +1,9 @@
-//! The `.goo` preview images decode: sizes, byte count, and a lit lampshade on a dark background.
+//! The `.goo` preview images as written into a real file decode: sizes, and a lit lampshade on a
+//! dark background.
 
-use lampshade::preview::goo::{BIG_SIDE, SMALL_SIDE};
 use lampshade::preview::render::BACKGROUND;
-use lampshade::preview::{goo_previews, Optics};
+use lampshade::preview::{file_previews, Optics};
+use lampshade::slice::format::{self, Format};
 
 mod common;
 use common::cylinder_shell::cylinder_shell;
@@ -25,9 +26,22 @@ fn goo_previews_decode_to_a_lit_shade_on_the_dark_room() {
     let optics = Optics::default();
     // Thin (bright) on the left half of the front, thick (dark) on the right half.
     let sh = cylinder_shell(30.0, 60.0, 160, 40, &|q| if q[0] < 0.0 { optics.tmin } else { optics.tmax });
-    let g = goo_previews(&sh.mesh, &optics);
-    for (bytes, side) in [(&g.small, SMALL_SIDE as usize), (&g.big, BIG_SIDE as usize)] {
-        let px = decode_rgb565(bytes, side);
+    let profiles = lampshade::slice::profile::Profiles::builtin();
+    let printer = profiles.printer("saturn3-ultra").unwrap();
+    let material = profiles.material("standard").unwrap();
+    let header = lampshade::slice::job_header(printer, "standard", material, 0.05, 16, None);
+    let images = file_previews(&sh.mesh, &optics, Format::Goo.preview_sizes());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("previews.goo");
+    format::create(&path, &header).unwrap().finish(&header, &images).unwrap();
+    // Spec V1.2: the small preview at byte 194 (after the version, magic, software, time, printer
+    // and profile strings and three u16s), its 0d 0a, then the big one.
+    let bytes = std::fs::read(&path).unwrap();
+    let small_at = 4 + 8 + 32 + 24 + 24 + 32 + 32 + 32 + 2 + 2 + 2;
+    let big_at = small_at + 2 * 116 * 116 + 2;
+    assert_eq!(&bytes[big_at - 2..big_at], b"\r\n");
+    for (at, side) in [(small_at, 116usize), (big_at, 290usize)] {
+        let px = decode_rgb565(&bytes[at..at + 2 * side * side], side);
         let at = |x: usize, y: usize| px[y * side + x];
         // Corners: the room, within RGB565 rounding.
         let c = at(0, 0);

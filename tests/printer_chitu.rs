@@ -439,7 +439,7 @@ fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
         })
         .collect();
     assert_eq!(finished, (1..=LAYERS).collect::<Vec<_>>());
-    let name = lampshade::printer::chitu::storage::file_name_for("job-7");
+    let name = lampshade::printer::job_name::file_name_for("job-7", lampshade::slice::format::Format::Goo);
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     assert!(mock.commands().iter().any(|c| c == "M24"), "resumed with M24");
 }
@@ -514,7 +514,7 @@ fn shutdown_lets_go_at_once_and_a_new_driver_proves_and_follows_the_print() {
     assert_eq!(late.last(), Some(&LAYERS), "{late:?}");
     assert!(late.windows(2).all(|w| w[1] == w[0] + 1), "each layer once, in order: {late:?}");
     // The printer printed on its own meanwhile: every layer exposed once, and started once.
-    let name = lampshade::printer::chitu::storage::file_name_for("job-8");
+    let name = lampshade::printer::job_name::file_name_for("job-8", lampshade::slice::format::Format::Goo);
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     assert_eq!(mock.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1);
 }
@@ -601,7 +601,10 @@ fn a_print_that_finished_while_the_daemon_was_down_is_done() {
     assert!(notes.contains("selected"), "{notes}");
     assert!(notes.contains("Z at the last layer's height (0.600 mm)"), "{notes}");
     assert!(notes.contains("the remaining layers' time elapsed"), "{notes}");
-    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    let name = lampshade::printer::job_name::file_name_for(
+        &format!("{id}.c0"),
+        lampshade::slice::format::Format::Goo,
+    );
     assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
     assert_eq!(r.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1, "started once");
     assert!(r.our_files(&r.storage).is_empty(), "the ended job's file stays on the drive");
@@ -626,7 +629,10 @@ fn a_board_that_goes_idle_the_instant_its_last_layer_ends_is_done() {
     let notes = common::farm::history_notes(&done);
     assert!(notes.contains("vat-1: the print ended: idle with"), "{notes}");
     assert!(notes.contains("selected") && notes.contains("Z at the last layer's height"), "{notes}");
-    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    let name = lampshade::printer::job_name::file_name_for(
+        &format!("{id}.c0"),
+        lampshade::slice::format::Format::Goo,
+    );
     assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
 }
 

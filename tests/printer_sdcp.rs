@@ -360,7 +360,10 @@ fn the_daemon_prints_a_queued_job_on_an_sdcp_printer() {
     drop(daemon);
     assert_eq!(done.state, JobState::Done, "{done:?}");
     let j = read_journal(&r.journal).unwrap();
-    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    let name = lampshade::printer::job_name::file_name_for(
+        &format!("{id}.c0"),
+        lampshade::slice::format::Format::Goo,
+    );
     assert_eq!(j, expected_journal(&root.join("done").join(id).join("job.goo"), &name));
     assert!(r.our_files().is_empty(), "the ended job's file stays on the printer: {:?}", r.our_files());
 }
@@ -420,7 +423,7 @@ fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
         .filter_map(|e| if let DriverEvent::LayerFinished(p) = e { Some(p.layer) } else { None })
         .collect();
     assert_eq!(finished, (1..=LAYERS).collect::<Vec<_>>());
-    let name = lampshade::printer::chitu::storage::file_name_for("job-7");
+    let name = lampshade::printer::job_name::file_name_for("job-7", lampshade::slice::format::Format::Goo);
     assert_eq!(mock.journal(), expected_journal(&dir.path().join("ring.goo"), &name));
 }
 
@@ -475,7 +478,7 @@ fn shutdown_lets_go_and_a_new_driver_proves_and_follows_the_print() {
     assert!(task_before.lock().unwrap().is_some(), "the printer was printing when the driver let go");
     assert_eq!(resumed.unwrap(), Outcome::Finished);
     // Started once: every layer exposed once, and a single upload.
-    let name = lampshade::printer::chitu::storage::file_name_for("job-8");
+    let name = lampshade::printer::job_name::file_name_for("job-8", lampshade::slice::format::Format::Goo);
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     let uuids: std::collections::BTreeSet<_> = mock.chunks().into_iter().map(|c| c.uuid).collect();
     assert_eq!(uuids.len(), 1);
@@ -532,7 +535,7 @@ fn a_printer_named_by_mainboard_id_is_found_by_discovery_and_prints() {
         o
     });
     assert_eq!(outcome.unwrap(), Outcome::Finished);
-    let name = lampshade::printer::chitu::storage::file_name_for("job-9");
+    let name = lampshade::printer::job_name::file_name_for("job-9", lampshade::slice::format::Format::Goo);
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
 }
 
@@ -578,7 +581,10 @@ fn a_print_that_finished_while_the_daemon_was_down_is_done() {
         }
         read_records(&root.join("done")).into_iter().find(|j| j.id == id)
     });
-    let name = lampshade::printer::chitu::storage::file_name_for(&format!("{id}.c0"));
+    let name = lampshade::printer::job_name::file_name_for(
+        &format!("{id}.c0"),
+        lampshade::slice::format::Format::Goo,
+    );
     let notes = history_notes(&done);
     assert!(
         notes.contains(&format!(

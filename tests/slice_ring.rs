@@ -1,12 +1,12 @@
 //! A closed ring (R = 50 mm, 2 mm wall) sliced at the Saturn 3 Ultra's full 11520 × 5120:
 //! coverage per layer, the `.goo` round trip, exposures, and a part too large for the printer.
 
-use lampshade::farm::pipeline::goo_thumbnails;
+use lampshade::farm::pipeline::file_thumbnails;
 use lampshade::job::PrintLayer;
 use lampshade::preview::Optics;
-use lampshade::slice::format::goo::{decode_runs, open_job, GooReader, GooWriter};
+use lampshade::slice::format::goo::{decode_runs, open_job, GooHeader, GooReader, GooWriter};
 use lampshade::slice::profile::{Material, Profiles};
-use lampshade::slice::{goo_header, layer_settings, slice_mesh, slice_to_goo, SliceError, SliceOptions};
+use lampshade::slice::{job_header, layer_settings, slice_mesh, slice_to_file, SliceError, SliceOptions};
 use std::f64::consts::PI;
 
 mod common;
@@ -65,7 +65,9 @@ fn goo_round_trips_with_every_checksum_and_header_field() {
     let mesh = solids::closed_ring(50.0, 2.0, 0.6, 2048);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("ring.goo");
-    let mut w = GooWriter::create(&path, goo_header(printer, "standard", m, 0.05, 16, None)).unwrap();
+    let mut w =
+        GooWriter::create(&path, GooHeader::from_job(&job_header(printer, "standard", m, 0.05, 16, None)))
+            .unwrap();
     let mut made = Vec::new();
     let opts = SliceOptions { layer_height_mm: Some(0.05), aa: 16 };
     let s = slice_mesh(&mesh, printer, m, &opts, |l| {
@@ -75,7 +77,8 @@ fn goo_round_trips_with_every_checksum_and_header_field() {
     })
     .unwrap();
     assert!(!path.exists(), "the job appears under its name only when finished");
-    let written = w.finish(goo_header(printer, "standard", m, 0.05, 16, Some(&s))).unwrap();
+    let written =
+        w.finish(GooHeader::from_job(&job_header(printer, "standard", m, 0.05, 16, Some(&s)))).unwrap();
     assert!(!dir.path().join("ring.goo.part").exists());
 
     let mut r = GooReader::open(&path).unwrap();
@@ -167,15 +170,15 @@ fn a_part_too_large_fails_naming_the_overflow() {
 }
 
 #[test]
-fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
+fn slice_to_file_writes_previews_and_no_file_for_a_part_too_large() {
     let p = Profiles::builtin();
     let (printer, m) = (p.printer("saturn3-ultra").unwrap(), p.material("standard").unwrap());
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("ring.goo");
     let mesh = solids::closed_ring(50.0, 2.0, 0.2, 1024);
     let mut passed = Vec::new();
-    let render = || goo_thumbnails(&mesh, &Optics::default()).unwrap();
-    let s = slice_to_goo(&mesh, printer, "standard", m, &SliceOptions::default(), render, &out, |l| {
+    let render = |sizes: &[(u32, u32)]| file_thumbnails(&mesh, &Optics::default(), sizes);
+    let s = slice_to_file(&mesh, printer, "standard", m, &SliceOptions::default(), render, &out, |l| {
         passed.push(l.layer.clone());
         Ok(())
     })
@@ -194,8 +197,8 @@ fn slice_to_goo_writes_previews_and_no_file_for_a_part_too_large() {
     }
     let big = solids::closed_ring(70.0, 2.0, 1.0, 64);
     let out2 = dir.path().join("big.goo");
-    let render = || goo_thumbnails(&big, &Optics::default()).unwrap();
-    let e = slice_to_goo(&big, printer, "standard", m, &SliceOptions::default(), render, &out2, |_| Ok(()))
+    let render = |sizes: &[(u32, u32)]| file_thumbnails(&big, &Optics::default(), sizes);
+    let e = slice_to_file(&big, printer, "standard", m, &SliceOptions::default(), render, &out2, |_| Ok(()))
         .unwrap_err();
     assert!(matches!(e, SliceError::TooLarge { .. }));
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "only ring.goo: no partial files");

@@ -134,8 +134,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     p.write_png(&args.out).with_context(|| format!("{}: cannot write the preview", args.out.display()))?;
     if let Some(prefix) = &args.goo_png {
-        let (small, big) = preview::goo::goo_preview_images(&mesh, &p.vertex_light);
-        for (img, side) in [(small, preview::goo::SMALL_SIDE), (big, preview::goo::BIG_SIDE)] {
+        let sizes = lampshade::slice::format::Format::Goo.preview_sizes();
+        let images = preview::file_previews_with_light(&mesh, &p.vertex_light, sizes);
+        for (img, (side, _)) in images.into_iter().zip(sizes) {
             let path = PathBuf::from(format!("{}-{side}.png", prefix.display()));
             img.save(&path).with_context(|| format!("{}: cannot write", path.display()))?;
         }

@@ -78,9 +78,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.driver != DriverKind::Lampshade {
         return run_driver(args);
     }
-    let reader = lampshade::slice::format::goo::GooReader::open(&args.job)?;
-    let job_res = (reader.header().x_resolution as u32, reader.header().y_resolution as u32);
-    let job: Box<dyn lampshade::job::LayerSource> = Box::new(reader);
+    let reader = lampshade::slice::format::open(&args.job)?;
+    let job_res = (reader.header().resolution_px[0], reader.header().resolution_px[1]);
+    let job: Box<dyn lampshade::job::LayerSource> = reader;
     let job_id = job_id_for(&args.job);
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {

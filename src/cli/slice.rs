@@ -1,4 +1,4 @@
-//! `lampshade slice`: a closed mesh becomes a `.goo` job (and optionally layer PNGs and a report).
+//! `lampshade slice`: a closed mesh becomes a job file in the printer's format (and optionally layer PNGs and a report).
 
 use anyhow::Context;
 use lampshade::slice::format::png::write_layer_png;
@@ -20,7 +20,7 @@ pub struct Args {
     /// Material key.
     #[arg(long, default_value = DEFAULT_MATERIAL)]
     pub material: String,
-    /// The `.goo` file to write.
+    /// The job file to write; its extension must be the printer's format (`.goo`, `.ctb`, …).
     #[arg(long)]
     pub out: PathBuf,
     /// Layer height in mm (default: the material's).
@@ -51,6 +51,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let printer = profiles.printer(&args.printer)?;
     let material = profiles.material(&args.material)?;
     let h = args.layer_height.unwrap_or(material.layer_height_mm);
+    let wanted = printer.format;
+    match lampshade::slice::format::Format::from_path(&args.out) {
+        Some(f) if f == wanted => {}
+        named => anyhow::bail!(
+            "{}: {} ({}) opens {wanted} files, not {}; name the output *.{}",
+            args.out.display(),
+            printer.name,
+            args.printer,
+            named.map_or_else(|| "files without a job extension".to_string(), |f| f.to_string()),
+            wanted.extension()
+        ),
+    }
 
     if let Some(dir) = &args.png_dir {
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
@@ -64,9 +76,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         opts: SliceOptions { layer_height_mm: Some(h), aa: args.aa },
         out: &args.out,
         plate: args.plate_rim,
-        render: &|m| {
-            lampshade::farm::pipeline::goo_thumbnails(m, &lampshade::preview::Optics::default())
-                .expect("preview renders the .goo header's sizes")
+        render: &|m, sizes| {
+            lampshade::farm::pipeline::file_thumbnails(m, &lampshade::preview::Optics::default(), sizes)
         },
     };
     let run = slice_file(&job, |l| {
@@ -109,6 +120,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let report = serde_json::json!({
             "mesh": args.mesh,
             "out": args.out,
+            "format": printer.file_format().to_string(),
             "printer": args.printer,
             "material": args.material,
             "layer_height_mm": h,

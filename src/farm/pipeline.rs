@@ -1,5 +1,5 @@
-//! What the farm asks of the stages: turn a job's inputs into `lampshade.stl`, then into `job.goo` for
-//! one printer profile. The scheduler only knows this trait; [`RealPipeline`] calls litho and slice.
+//! What the farm asks of the stages: turn a job's inputs into `lampshade.stl`, then into the job file
+//! (`job.<ext>`, in the format of the printer profile it is sliced for). The scheduler only knows this trait; [`RealPipeline`] calls litho and slice.
 
 use super::config::{Limits, ResolvedJob};
 use super::spool::{JobStage, StageError};
@@ -39,7 +39,7 @@ pub struct SliceTarget {
 /// What slicing produced.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sliced {
-    /// Number of layers in `job.goo`.
+    /// Number of layers in the job file.
     pub layers: u32,
     /// Estimated print time, seconds (for ETA before the first layer).
     pub print_time_s: f64,
@@ -71,14 +71,19 @@ pub trait JobPipeline: Send + Sync + 'static {
     fn fit(&self, _stl: &Path, targets: &[SliceTarget]) -> Result<Vec<TargetFit>, StageError> {
         Ok(targets.iter().map(|_| TargetFit::Fits { turn_deg: 0 }).collect())
     }
-    /// Slice `stl` for `target` into `goo_out` (atomically), with a report at `report_out`: the
-    /// job's plate rim on the build plate, its optics in the previews.
+    /// The file format `target`'s printer opens (the job file's extension). The default is `.goo`,
+    /// for pipelines without profiles.
+    fn file_format(&self, _target: &SliceTarget) -> crate::slice::format::Format {
+        crate::slice::format::Format::Goo
+    }
+    /// Slice `stl` for `target` into `out` (atomically, in `target`'s format), with a report at
+    /// `report_out`: the job's plate rim on the build plate, its optics in the previews.
     fn slice(
         &self,
         stl: &Path,
         job: &super::config::ResolvedJob,
         target: &SliceTarget,
-        goo_out: &Path,
+        out: &Path,
         report_out: &Path,
     ) -> Result<Sliced, StageError>;
     /// Rough peak memory of generating and slicing these inputs, MiB (gates the worker pool).
@@ -182,15 +187,15 @@ impl RealPipeline {
     }
 }
 
-/// The `.goo` previews of a closed shade standing upright (axis +y, front +z), lit from inside
+/// The previews of a closed shade standing upright (axis +y, front +z) at `sizes`, lit from inside
 /// through `optics`: `preview` renders, the slicer writes. The one thumbnail path of the daemon,
-/// `lampshade slice` and the slice bench. `None` only if the two disagreed on the images' sizes.
-pub fn goo_thumbnails(
+/// `lampshade slice` and the slice bench.
+pub fn file_thumbnails(
     mesh: &TriMesh,
     optics: &crate::preview::Optics,
-) -> Option<crate::slice::GooThumbnails> {
-    let p = crate::preview::goo_previews(mesh, optics);
-    crate::slice::GooThumbnails::from_pixels(p.small_words(), p.big_words())
+    sizes: &[(u32, u32)],
+) -> Vec<::image::RgbImage> {
+    crate::preview::file_previews(mesh, optics, sizes)
 }
 
 fn file_name(path: &Path) -> String {
@@ -298,12 +303,16 @@ impl JobPipeline for RealPipeline {
             .collect()
     }
 
+    fn file_format(&self, target: &SliceTarget) -> crate::slice::format::Format {
+        self.profiles.printer(&target.profile).map_or(crate::slice::format::Format::Goo, |p| p.format)
+    }
+
     fn slice(
         &self,
         stl: &Path,
         job: &super::config::ResolvedJob,
         target: &SliceTarget,
-        goo_out: &Path,
+        out: &Path,
         report_out: &Path,
     ) -> Result<Sliced, StageError> {
         let plate = job.plate_rim();
@@ -331,24 +340,18 @@ impl JobPipeline for RealPipeline {
             tmax: job.tmax,
             transmission_per_mm: job.transmission_per_mm,
         };
-        let render = || {
-            goo_thumbnails(&mesh, &optics).ok_or_else(|| {
-                StageError::new(JobStage::Slice, "the previews are not the .goo header's sizes", hint)
-            })
-        };
-        let previews = render()?;
         let h = material.layer_height_mm;
         let t0 = std::time::Instant::now();
         let opts = crate::slice::SliceOptions { layer_height_mm: Some(h), aa: self.aa };
-        // The .goo writer renames its own `job.goo.part` into place once whole.
-        let s = crate::slice::slice_to_goo(
+        // The writer renames its own `job.<ext>.part` into place once whole.
+        let s = crate::slice::slice_to_file(
             printed.as_ref().unwrap_or(&mesh),
             printer,
             &target.material,
             material,
             &opts,
-            move || previews,
-            goo_out,
+            |sizes| file_thumbnails(&mesh, &optics, sizes),
+            out,
             |_| Ok(()),
         )
         .map_err(|e| StageError::new(JobStage::Slice, format!("{}: {e}", stl.display()), hint))?;

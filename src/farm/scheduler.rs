@@ -250,7 +250,7 @@ impl Farm {
             }
             JobState::Claimed | JobState::Generating | JobState::Slicing => self.submit(job),
             JobState::Queued => {
-                if job.dir.join("job.goo").exists() && job.record.layers.is_some() {
+                if job.dir.join(job.record.job_file_name()).exists() && job.record.layers.is_some() {
                     self.enqueue(job);
                 } else {
                     self.submit(job);
@@ -695,7 +695,7 @@ impl Farm {
             self.status.job(&job.record);
             // The print's record lives in the job's folder (the farm's, the driver never picks a
             // place in the spool) and goes where the job goes.
-            let jf = JobFile::open(&print_id(&job), &job.dir.join("job.goo"));
+            let jf = JobFile::open(&print_id(&job), &job.dir.join(job.record.job_file_name()));
             let jf = match jf.map(|jf| jf.with_record(job.dir.join(PRINT_RECORD))) {
                 Ok(jf) => jf,
                 Err(e) => {
@@ -1392,19 +1392,20 @@ fn prepare_job(
     transition(job, JobState::Slicing, "", status)?;
     let fits = pipeline.fit(&stl, &targets)?;
     let targets = fitting_targets(&targets, &fits)?;
-    let goo = job.dir.join("job.goo");
     let mut errors = Vec::new();
     let mut sliced = None;
     for t in &targets {
-        match pipeline.slice(&stl, &settings, t, &goo, &job.dir.join("slice.json")) {
+        // The job file is in the format of the printer it is sliced for.
+        let name = format!("job.{}", pipeline.file_format(t).extension());
+        match pipeline.slice(&stl, &settings, t, &job.dir.join(&name), &job.dir.join("slice.json")) {
             Ok(s) => {
-                sliced = Some((t.clone(), s));
+                sliced = Some((t.clone(), s, name));
                 break;
             }
             Err(e) => errors.push(format!("{}/{}: {}", t.profile, t.material, e.reason)),
         }
     }
-    let Some((target, s)) = sliced else {
+    let Some((target, s, name)) = sliced else {
         return Err(StageError::new(
             JobStage::Slice,
             errors.join("; "),
@@ -1415,6 +1416,7 @@ fn prepare_job(
     job.record.profile = Some(target.profile);
     job.record.material = Some(target.material);
     job.record.layers = Some(s.layers);
+    job.record.job_file = Some(name);
     write_report(job);
     transition(job, JobState::Queued, "", status)
 }

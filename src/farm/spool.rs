@@ -184,6 +184,10 @@ pub struct JobRecord {
     pub material: Option<String>,
     /// Number of layers once sliced.
     pub layers: Option<u32>,
+    /// The job file's name in the job's folder once sliced (`job.ctb`, …); records from before
+    /// formats were chosen per printer have none and mean `job.goo`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub job_file: Option<String>,
     /// Printer it is on or was last on.
     pub printer: Option<String>,
     /// Last layer the printer reported finished in the current copy.
@@ -210,6 +214,7 @@ impl JobRecord {
             profile: None,
             material: None,
             layers: None,
+            job_file: None,
             printer: None,
             last_finished_layer: None,
             copies_done: 0,
@@ -217,6 +222,11 @@ impl JobRecord {
             error: None,
             history: vec![Transition { state: JobState::Claimed, at: unix_now(), note }],
         }
+    }
+
+    /// The job file's name in the job's folder (`job.goo` for records that name none).
+    pub fn job_file_name(&self) -> &str {
+        self.job_file.as_deref().unwrap_or("job.goo")
     }
 
     /// Move to `state`, remembering when and why.

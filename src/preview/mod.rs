@@ -4,24 +4,24 @@
 //! the back seam lit from inside ([`render`]), the wall thickness measured on the final mesh by casting
 //! rays ([`thickness`]), the unrolled wall as the light will show it beside the target image after the
 //! cover-fit crop ([`flatmap`]), SSIM and PSNR between the two ([`fidelity`]), all laid out on one sheet
-//! ([`sheet`]); the same front render fills the `.goo` preview images ([`goo`]).
+//! ([`sheet`]); the same front render fills the job files' preview images ([`thumbnail`]).
 
 pub mod bvh;
 pub(crate) mod colormap;
 pub mod fidelity;
 pub mod flatmap;
 pub(crate) mod font;
-pub mod goo;
 pub(crate) mod raster;
 pub mod render;
 pub mod sheet;
 pub mod thickness;
+pub mod thumbnail;
 
 pub use fidelity::Fidelity;
-pub use goo::{goo_previews, GooPreviews};
 pub use sheet::{
     build_preview, ComparedMap, Labels, MapToCompare, Preview, SheetInput, SHEET_HEIGHT, SHEET_WIDTH,
 };
+pub use thumbnail::{file_previews, file_previews_with_light};
 
 /// The preview of a lampshade just generated: its refined inner surface and flat map come from the
 /// pipeline, the views are taken in the paper's frame (axis +y, front +z) whatever the input's axis.

@@ -5,7 +5,7 @@
 //! host is the controller: it shows each mask and moves Z itself: `direct`), or the project's own
 //! framed protocol (`lampshade`). The farm sees the same outcomes whatever the back end.
 //!
-//! Architecture invariant: drivers know job files (`.goo`) and layers, never meshes or the drop
+//! Architecture invariant: drivers know job files (through `slice::format`) and layers, never meshes or the drop
 //! folder. Everything here is async; shutdown is a [`CancellationToken`], never a polled flag.
 
 use std::path::{Path, PathBuf};
@@ -91,8 +91,10 @@ pub struct JobFile {
     /// Id of this print (job id plus copy), recorded by the printer where it can, so a restart can
     /// ask about exactly this print.
     pub print_id: String,
-    /// The `.goo` file.
+    /// The job file (any format [`crate::slice::format::open`] reads).
     pub path: PathBuf,
+    /// The file's format, as its bytes say.
+    pub format: crate::slice::format::FileFormat,
     /// Layers in the file.
     pub layers: u32,
     /// Display resolution the file was sliced for (x, y).
@@ -105,16 +107,17 @@ pub struct JobFile {
 }
 
 impl JobFile {
-    /// Read the header of the `.goo` at `path` (and index its layers).
+    /// Read the header of the job file at `path` (and index its layers).
     pub fn open(print_id: &str, path: &Path) -> Result<JobFile, DriverError> {
-        let r = crate::slice::format::goo::GooReader::open(path)
+        let r = crate::slice::format::open(path)
             .map_err(|e| DriverError::new("job", ErrorKind::Job, e.to_string()))?;
         let h = r.header();
         Ok(JobFile {
             print_id: print_id.to_string(),
             path: path.to_path_buf(),
+            format: h.format,
             layers: r.layer_count(),
-            resolution: (h.x_resolution as u32, h.y_resolution as u32),
+            resolution: (h.resolution_px[0], h.resolution_px[1]),
             machine: h.printer_name.clone(),
             record: None,
         })

@@ -20,19 +20,15 @@ pub struct JournalEntry {
 }
 
 impl JournalEntry {
-    /// The entry for layer `index` of `job` as its `.goo` definition and image data give it.
-    pub fn of_goo_layer(
-        job: &str,
-        index: u32,
-        def: &crate::slice::format::goo::LayerDef,
-        data: &[u8],
-    ) -> Self {
+    /// The entry for `layer` of `job` as a job file gives it (the CRC is of its `.goo` image data,
+    /// whatever the file's own encoding).
+    pub fn of_layer(job: &str, layer: &crate::job::PrintLayer) -> Self {
         JournalEntry {
             job: job.to_string(),
-            index,
-            z: def.z_mm,
-            exposure: def.exposure_s,
-            crc: crc32fast::hash(data),
+            index: layer.index,
+            z: layer.z_mm,
+            exposure: layer.exposure_s,
+            crc: crc32fast::hash(&layer.mask),
         }
     }
 }

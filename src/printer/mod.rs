@@ -13,6 +13,7 @@ pub mod driver;
 pub mod ends;
 pub mod faults;
 pub mod gcode;
+pub mod job_name;
 pub mod journal;
 pub mod lampshade;
 pub mod link;

@@ -15,7 +15,7 @@ pub mod upright;
 use crate::job::PrintLayer;
 use crate::litho::StageTime;
 use crate::mesh::TriMesh;
-use format::goo::{GooHeader, RleEncoder};
+use format::goo::RleEncoder;
 use profile::{Material, PrinterProfile};
 use raster::{Quantiser, Rasteriser};
 use rayon::prelude::*;
@@ -75,9 +75,9 @@ pub enum SliceError {
     /// The mesh file could not be read.
     #[error(transparent)]
     Read(#[from] crate::mesh::io::MeshIoError),
-    /// The printer file could not be written.
+    /// The job file could not be written.
     #[error(transparent)]
-    Goo(#[from] format::goo::GooError),
+    File(#[from] format::FormatError),
     /// The caller's layer sink failed.
     #[error("{0}")]
     Sink(SinkError),
@@ -294,9 +294,7 @@ pub fn layer_settings(material: &Material, index: u32, layer_height_mm: f64) -> 
 
 /// Seconds a layer takes: light-off delay, exposure, lift and retract over the lift distance.
 pub fn layer_seconds(l: &PrintLayer) -> f64 {
-    let moves = l.lift_mm as f64 * 60.0 / l.lift_speed_mm_min as f64
-        + l.lift_mm as f64 * 60.0 / l.retract_speed_mm_min as f64;
-    l.light_off_delay_s as f64 + l.exposure_s as f64 + moves
+    l.seconds()
 }
 
 /// Refuse meshes that are not closed, oriented 2-manifolds, naming where the problems are.
@@ -518,80 +516,58 @@ fn slice_layers(
     Ok(summary)
 }
 
-/// The `.goo` header's two preview images.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct GooThumbnails {
-    /// 116 × 116.
-    pub small: format::goo::SmallPreview,
-    /// 290 × 290.
-    pub big: format::goo::BigPreview,
-}
+/// Renders a job file's preview images at the given sizes (width, height), in that order.
+pub type PreviewRenderer<'a> = dyn Fn(&TriMesh, &[(u32, u32)]) -> Vec<image::RgbImage> + Sync + 'a;
 
-impl GooThumbnails {
-    /// Both images from RGB565 pixels, rows top first; `None` unless each is its size.
-    pub(crate) fn from_pixels(small: Vec<u16>, big: Vec<u16>) -> Option<Self> {
-        Some(Self { small: format::goo::GooPreview::new(small)?, big: format::goo::GooPreview::new(big)? })
-    }
-}
-
-/// Slice `mesh` into the `.goo` file `out`, passing each layer to `also` as well (the printer link,
-/// layer images). `previews` renders the header's images (the caller's renderer, `preview` in the
-/// binary and the farm); it runs on its own thread while the layers are made. The file appears under
-/// its name only when complete.
+/// Slice `mesh` into the job file `out` in `printer`'s format, passing each layer to `also` as well
+/// (the printer link, layer images). `previews` renders the file's images at the sizes it is given
+/// (the caller's renderer, `preview` in the binary and the farm); it runs on its own thread while the
+/// layers are made. The file appears under its name only when complete.
 #[allow(clippy::too_many_arguments)]
-pub fn slice_to_goo(
+pub fn slice_to_file(
     mesh: &TriMesh,
     printer: &PrinterProfile,
     material_key: &str,
     material: &Material,
     opts: &SliceOptions,
-    previews: impl FnOnce() -> GooThumbnails + Send,
+    previews: impl FnOnce(&[(u32, u32)]) -> Vec<image::RgbImage> + Send,
     out: &std::path::Path,
     also: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<SliceSummary, SliceError> {
-    slice_to_goo_timed(mesh, printer, material_key, material, opts, previews, out, also).map(|(s, _)| s)
+    slice_to_file_timed(mesh, printer, material_key, material, opts, previews, out, also).map(|(s, _)| s)
 }
 
-/// [`slice_to_goo`], also returning wall seconds of its stages: previews (rendered on their own
+/// [`slice_to_file`], also returning wall seconds of its stages: previews (rendered on their own
 /// thread while slicing runs), slice (sections to written layers) and finish (header, sync, rename).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn slice_to_goo_timed(
+pub(crate) fn slice_to_file_timed(
     mesh: &TriMesh,
     printer: &PrinterProfile,
     material_key: &str,
     material: &Material,
     opts: &SliceOptions,
-    previews: impl FnOnce() -> GooThumbnails + Send,
+    previews: impl FnOnce(&[(u32, u32)]) -> Vec<image::RgbImage> + Send,
     out: &std::path::Path,
     mut also: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<(SliceSummary, Vec<StageTime>), SliceError> {
-    use format::goo::{file_time_now, GooWriter};
     use std::time::Instant;
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     // Fail on size before creating any file.
-    place(mesh, printer, h)?;
-    let header = |summary, previews: Option<&GooThumbnails>| {
-        let mut h = GooHeader {
-            file_time: file_time_now(),
-            ..goo_header(printer, material_key, material, h, opts.aa, summary)
-        };
-        if let Some(t) = previews {
-            h.small_preview = t.small.pixels().to_vec();
-            h.big_preview = t.big.pixels().to_vec();
-        }
-        h
-    };
+    let placed = place(mesh, printer, h)?;
+    let mut header = job_header(printer, material_key, material, h, opts.aa, None);
+    header.layers = placed.layers;
+    let sizes = header.format.format.preview_sizes();
     // The previews go in with the final header, so they are rendered while the layers are made.
-    let mut writer = GooWriter::create(out, header(None, None))?;
+    let mut writer = format::create(out, &header)?;
     let started = Instant::now();
     let (summary, previews, preview_s) = std::thread::scope(|scope| {
         let previews = scope.spawn(|| {
             let t = Instant::now();
-            let p = previews();
+            let p = previews(sizes);
             (p, t.elapsed().as_secs_f64())
         });
         let summary = slice_mesh_borrowed(mesh, printer, material, opts, |l| {
-            writer.write_print_layer(&l.layer)?;
+            writer.write_layer(&l.layer)?;
             also(l)
         });
         let (p, s) = previews.join().expect("preview thread");
@@ -599,65 +575,62 @@ pub(crate) fn slice_to_goo_timed(
     })?;
     let slice_s = started.elapsed().as_secs_f64();
     let t = Instant::now();
-    writer.finish(header(Some(&summary), Some(&previews)))?;
+    writer.finish(&job_header(printer, material_key, material, h, opts.aa, Some(&summary)), &previews)?;
     let times = [("previews", preview_s), ("slice", slice_s), ("finish", t.elapsed().as_secs_f64())]
         .map(|(stage, seconds)| StageTime { stage: stage.into(), seconds })
         .to_vec();
     Ok((summary, times))
 }
 
-/// The `.goo` header for a job: display, material settings and, when known, the slice totals.
-pub fn goo_header(
+/// The job file's header: printer, format, material settings and, when known, the slice totals.
+pub fn job_header(
     printer: &PrinterProfile,
     material_key: &str,
     material: &Material,
     layer_height_mm: f64,
     aa: u8,
     summary: Option<&SliceSummary>,
-) -> GooHeader {
+) -> format::JobHeader {
     let m = material;
-    let mut h = GooHeader {
-        file_time: String::new(),
+    let mut h = format::JobHeader {
+        format: printer.file_format(),
         printer_name: printer.name.clone(),
-        printer_type: "MSLA".into(),
-        profile_name: material_key.into(),
-        anti_aliasing_level: aa as u16,
-        grey_level: if aa > 1 { 1 } else { 0 },
-        x_resolution: printer.resolution_px[0] as u16,
-        y_resolution: printer.resolution_px[1] as u16,
-        x_mirror: printer.mirror_x,
-        y_mirror: printer.mirror_y,
-        x_size_mm: printer.display_mm[0] as f32,
-        y_size_mm: printer.display_mm[1] as f32,
-        z_size_mm: printer.z_max_mm as f32,
-        layer_thickness_mm: layer_height_mm as f32,
-        exposure_s: m.exposure_s as f32,
-        exposure_delay_mode: false,
-        turn_off_time_s: m.light_off_delay_s as f32,
-        bottom_exposure_s: m.bottom_exposure_s as f32,
-        bottom_layers: m.bottom_layers,
-        bottom_lift_mm: m.bottom_lift_mm as f32,
-        bottom_lift_speed: m.bottom_lift_speed_mm_min as f32,
-        lift_mm: m.lift_mm as f32,
-        lift_speed: m.lift_speed_mm_min as f32,
-        bottom_retract_mm: m.bottom_lift_mm as f32,
-        bottom_retract_speed: m.bottom_retract_speed_mm_min as f32,
-        retract_mm: m.lift_mm as f32,
-        retract_speed: m.retract_speed_mm_min as f32,
-        bottom_pwm: m.bottom_pwm as u16,
-        pwm: m.pwm as u16,
-        // Per-layer definitions carry each layer's own exposure and motion (transition layers).
-        advance_mode: true,
-        grey_scale_8bit: true,
-        transition_layers: m.transition_layers.min(u16::MAX as u32) as u16,
-        ..GooHeader::default()
+        material_name: material_key.into(),
+        resolution_px: printer.resolution_px,
+        display_mm: [printer.display_mm[0] as f32, printer.display_mm[1] as f32],
+        z_max_mm: printer.z_max_mm as f32,
+        mirror_x: printer.mirror_x,
+        mirror_y: printer.mirror_y,
+        layer_height_mm: layer_height_mm as f32,
+        layers: 0,
+        aa,
+        settings: format::PrintSettings {
+            bottom_layers: m.bottom_layers,
+            transition_layers: m.transition_layers,
+            exposure_s: m.exposure_s as f32,
+            bottom_exposure_s: m.bottom_exposure_s as f32,
+            light_off_s: m.light_off_delay_s as f32,
+            bottom_light_off_s: m.bottom_light_off_delay_s as f32,
+            lift_mm: m.lift_mm as f32,
+            bottom_lift_mm: m.bottom_lift_mm as f32,
+            lift_speed_mm_min: m.lift_speed_mm_min as f32,
+            bottom_lift_speed_mm_min: m.bottom_lift_speed_mm_min as f32,
+            retract_speed_mm_min: m.retract_speed_mm_min as f32,
+            bottom_retract_speed_mm_min: m.bottom_retract_speed_mm_min as f32,
+            pwm: m.pwm,
+            bottom_pwm: m.bottom_pwm,
+        },
+        print_time_s: 0.0,
+        volume_mm3: 0.0,
+        weight_g: 0.0,
+        price: 0.0,
     };
     if let Some(s) = summary {
-        h.total_layers = s.layers;
-        h.printing_time_s = s.print_time_s.round() as u32;
-        h.total_volume_mm3 = s.resin_volume_mm3 as f32;
-        h.total_weight_g = s.resin_weight_g as f32;
-        h.total_price = s.resin_price as f32;
+        h.layers = s.layers;
+        h.print_time_s = s.print_time_s as f32;
+        h.volume_mm3 = s.resin_volume_mm3 as f32;
+        h.weight_g = s.resin_weight_g as f32;
+        h.price = s.resin_price as f32;
     }
     h
 }
@@ -677,6 +650,8 @@ mod tests {
             z_max_mm: 20.0,
             mirror_x: false,
             mirror_y: false,
+            format: format::Format::Goo,
+            format_version: None,
         }
     }
 

@@ -4,14 +4,13 @@
 
 use super::profile::{Material, PrinterProfile};
 use super::{
-    check_closed, slice_to_goo_timed, GooThumbnails, SliceError, SliceOptions, SliceSummary, SlicedLayer,
+    check_closed, slice_to_file_timed, PreviewRenderer, SliceError, SliceOptions, SliceSummary, SlicedLayer,
 };
 use crate::litho::StageTime;
-use crate::mesh::TriMesh;
 use std::path::Path;
 use std::time::Instant;
 
-/// What to slice, for whom, and where the `.goo` goes.
+/// What to slice, for whom, and where the job file goes.
 #[derive(Clone)]
 pub struct SliceFile<'a> {
     /// Closed mesh file (STL, OBJ or PLY).
@@ -24,12 +23,13 @@ pub struct SliceFile<'a> {
     pub material: &'a Material,
     /// Layer height and anti-aliasing.
     pub opts: SliceOptions,
-    /// The `.goo` file to write.
+    /// The job file to write (in the printer's format).
     pub out: &'a Path,
     /// The shade's rim that goes on the plate (a fitting's rim).
     pub plate: crate::litho::fitting::Rim,
-    /// Renders the header's previews of the part standing upright (axis +y, front +z).
-    pub render: &'a (dyn Fn(&TriMesh) -> GooThumbnails + Sync),
+    /// Renders the file's previews of the part standing upright (axis +y, front +z), at the sizes
+    /// it is given.
+    pub render: &'a PreviewRenderer<'a>,
 }
 
 /// What [`slice_file`] made and measured.
@@ -76,13 +76,13 @@ pub fn slice_file(
         }
     };
     lap("check", &mut stages);
-    let (summary, timed) = slice_to_goo_timed(
+    let (summary, timed) = slice_to_file_timed(
         printed.as_ref().unwrap_or(&mesh),
         job.printer,
         job.material_key,
         job.material,
         &job.opts,
-        || (job.render)(&mesh),
+        |sizes| (job.render)(&mesh, sizes),
         job.out,
         also,
     )?;

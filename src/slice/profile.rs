@@ -6,6 +6,7 @@
 //! unknown keys are errors (with line and column); other top-level sections belong to other stages
 //! of the same `lampshade.toml` and are left alone.
 
+use super::format::{FileFormat, Format};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 
@@ -66,25 +67,29 @@ pub enum ProfileError {
     },
 }
 
-/// Declares a profile struct, its all-optional TOML patch, and how a patch applies.
+/// Declares a profile struct, its all-optional TOML patch, and how a patch applies. Fields under
+/// `defaults` take their default in a new entry that does not name them.
 macro_rules! patchable {
-    ($(#[$sm:meta])* $name:ident, $patch:ident { $( $(#[$m:meta])* $f:ident : $t:ty ),* $(,)? }) => {
+    ($(#[$sm:meta])* $name:ident, $patch:ident { $( $(#[$m:meta])* $f:ident : $t:ty ),* $(,)? }
+        $(defaults { $( $(#[$dm:meta])* $df:ident : $dt:ty = $dv:expr ),* $(,)? })?) => {
         $(#[$sm])*
         #[derive(Clone, Debug, PartialEq, serde::Serialize)]
-        pub struct $name { $( $(#[$m])* pub $f: $t ),* }
+        pub struct $name { $( $(#[$m])* pub $f: $t, )* $($( $(#[$dm])* pub $df: $dt, )*)? }
 
         /// A TOML entry: any subset of the fields, optionally on top of `base`.
         #[derive(Clone, Debug, Default, Deserialize)]
         #[serde(deny_unknown_fields)]
         struct $patch {
             base: Option<String>,
-            $( $f: Option<$t> ),*
+            $( $f: Option<$t>, )*
+            $($( $df: Option<$dt>, )*)?
         }
 
         impl $patch {
             /// Overwrite the fields this patch sets.
             fn apply(&self, target: &mut $name) {
                 $( if let Some(v) = &self.$f { target.$f = v.clone(); } )*
+                $($( if let Some(v) = &self.$df { target.$df = v.clone(); } )*)?
             }
             /// Build a complete entry from this patch alone, or the names of the missing fields.
             fn build(&self) -> Result<$name, Vec<&'static str>> {
@@ -93,7 +98,10 @@ macro_rules! patchable {
                 if !missing.is_empty() {
                     return Err(missing);
                 }
-                Ok($name { $( $f: self.$f.clone().unwrap() ),* })
+                Ok($name {
+                    $( $f: self.$f.clone().unwrap(), )*
+                    $($( $df: self.$df.clone().unwrap_or_else(|| $dv), )*)?
+                })
             }
         }
     };
@@ -117,6 +125,12 @@ patchable! {
         mirror_x: bool,
         /// Mirror each layer image top to bottom (written to the `.goo` header's Y mirror flag).
         mirror_y: bool,
+    }
+    defaults {
+        /// The job file format the printer opens.
+        format: Format = Format::Goo,
+        /// The format's layout version, where it has several (`.ctb` 3 or 4); its default if unset.
+        format_version: Option<u32> = None,
     }
 }
 
@@ -168,6 +182,14 @@ impl PrinterProfile {
         [self.display_mm[0] / self.resolution_px[0] as f64, self.display_mm[1] / self.resolution_px[1] as f64]
     }
 
+    /// The file format and version this printer's jobs are written in.
+    pub fn file_format(&self) -> FileFormat {
+        match self.format_version {
+            Some(version) => FileFormat { format: self.format, version },
+            None => FileFormat::new(self.format),
+        }
+    }
+
     fn validate(&self, key: &str) -> Result<(), ProfileError> {
         let bad = |field, reason: &str| {
             Err(ProfileError::Invalid { table: "profiles", key: key.into(), field, reason: reason.into() })
@@ -184,6 +206,14 @@ impl PrinterProfile {
         }
         if !(self.z_max_mm.is_finite() && self.z_max_mm > 0.0 && self.z_max_mm < 5000.0) {
             return bad("z_max_mm", "must be a positive height in mm");
+        }
+        if let Some(v) = self.format_version {
+            if !self.format.versions().contains(&v) {
+                return bad(
+                    "format_version",
+                    &format!("{} has versions {:?}, not {v}", self.format, self.format.versions()),
+                );
+            }
         }
         Ok(())
     }
@@ -268,6 +298,8 @@ impl Profiles {
             z_max_mm: z,
             mirror_x: true,
             mirror_y: false,
+            format: Format::Goo,
+            format_version: None,
         };
         let mut printers = BTreeMap::new();
         printers.insert(

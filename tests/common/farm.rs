@@ -398,6 +398,7 @@ pub fn queue_sliced_job(root: &Path, id: &str, goo: &Path, profile: &str, layers
         }),
         profile: Some(profile.into()),
         material: Some("standard".into()),
+        job_file: None,
         layers: Some(layers),
         printer: None,
         last_finished_layer: None,

@@ -10,14 +10,11 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// What a mock's journal must hold after printing the `.goo` at `job` as `name`: every layer once.
+/// What a mock's journal must hold after printing the job file at `job` as `name`: every layer once.
 pub fn expected_journal(job: &Path, name: &str) -> Vec<lampshade::printer::journal::JournalEntry> {
-    let mut r = lampshade::slice::format::goo::GooReader::open(job).unwrap();
+    let mut r = lampshade::slice::format::open(job).unwrap();
     (0..r.layer_count())
-        .map(|i| {
-            let (def, data) = r.read_layer(i).unwrap();
-            lampshade::printer::journal::JournalEntry::of_goo_layer(name, i, &def, &data)
-        })
+        .map(|i| lampshade::printer::journal::JournalEntry::of_layer(name, &r.layer(i).unwrap()))
         .collect()
 }
 

@@ -9,7 +9,7 @@
 use crate::printer::journal::{self, JournalEntry};
 use crate::printer::lampshade::mock::{Faults, MockError};
 use crate::printer::pty::{MockThread, Pty};
-use crate::slice::format::goo::GooReader;
+use crate::slice::format::JobReader;
 use nix::poll::{PollFd, PollFlags, PollTimeout};
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -193,7 +193,7 @@ fn list(dir: &Path) -> BTreeMap<String, u64> {
 
 struct Print {
     name: String,
-    reader: GooReader,
+    reader: Box<dyn JobReader>,
     spans: Vec<Range<u64>>,
     size: u64,
     /// `None` while homing.
@@ -271,7 +271,7 @@ impl Board {
 
     fn layer_seconds(&mut self, index: u32) -> f64 {
         let p = self.print.as_mut().expect("printing");
-        p.reader.layer_def(index).map_or(0.0, |d| super::status::layer_seconds(&d))
+        p.reader.layer_settings(index).map_or(0.0, |l| l.seconds())
     }
 
     fn scaled(&self, printer_s: f64) -> Duration {
@@ -315,7 +315,7 @@ impl Board {
                 if self.selected.as_deref() != Some(name.as_str()) || !self.listing.contains_key(&name) {
                     return self.say(&format!("//############Error!cann't open file {name}!\r\n{OK}"));
                 }
-                match GooReader::open(&self.o.storage.join(&name)) {
+                match crate::slice::format::open(&self.o.storage.join(&name)) {
                     Ok(reader) => {
                         let spans = reader.layer_spans();
                         let size = self.listing[&name];
@@ -439,9 +439,9 @@ impl Board {
     /// Layer `index` is exposed and lifted: journal it.
     fn expose(&mut self, index: u32) {
         let Some(p) = &mut self.print else { return };
-        let Ok((def, data)) = p.reader.read_layer(index) else { return };
-        self.z = def.z_mm;
-        let e = JournalEntry::of_goo_layer(&p.name, index, &def, &data);
+        let Ok(layer) = p.reader.layer(index) else { return };
+        self.z = layer.z_mm;
+        let e = JournalEntry::of_layer(&p.name, &layer);
         journal::record(e, self.journal_file.as_mut(), &self.journal);
     }
 

@@ -693,7 +693,7 @@ impl PrinterDriver for ChituDriver {
             .await
             .map_err(|e| self.err(ErrorKind::Job, e))?
             .map_err(|e| self.err(ErrorKind::Job, e))?;
-        let name = storage::file_name_for(&job.print_id);
+        let name = crate::printer::job_name::file_name_for(&job.print_id, job.format.format);
         self.open().await?;
         let _ = events.send(DriverEvent::Connected(self.info()));
         let (sel, st) = self.board_state().await.map_err(|e| self.err(ErrorKind::Connect, e))?;
@@ -756,11 +756,10 @@ impl PrinterDriver for ChituDriver {
 
     async fn proof_of(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
         self.open().await?;
-        let name = storage::file_name_for(print_id);
         let (sel, st) = self.board_state().await.map_err(|e| self.err(ErrorKind::Connect, e))?;
-        if sel.as_deref() != Some(name.as_str()) {
+        let Some(name) = sel.filter(|s| crate::printer::job_name::is_file_of(print_id, s)) else {
             return Ok(Proof::Nothing);
-        }
+        };
         // The layer and the end need the file's table (its copy on the drive).
         let table = self.spec.storage.as_ref().and_then(|d| LayerTable::open(&d.join(&name)).ok());
         let (counter, total) = match (st, table.as_ref()) {

@@ -5,7 +5,7 @@
 //! some bytes remaining: successive samples tell them apart.
 
 use crate::printer::ends::Plan;
-use crate::slice::format::goo::{GooError, GooReader, LayerDef};
+use crate::slice::format::FormatError;
 use std::ops::Range;
 use std::path::Path;
 
@@ -131,16 +131,16 @@ pub(crate) struct LayerTable {
 }
 
 impl LayerTable {
-    /// Read the table of the `.goo` at `path` (layer definitions only).
-    pub fn open(path: &Path) -> Result<LayerTable, GooError> {
-        let mut r = GooReader::open(path)?;
+    /// Read the table of the job file at `path` (layer settings only, no masks).
+    pub fn open(path: &Path) -> Result<LayerTable, FormatError> {
+        let mut r = crate::slice::format::open(path)?;
         let spans = r.layer_spans();
         let mut zs = Vec::with_capacity(r.layer_count() as usize);
         let seconds = (0..r.layer_count())
             .map(|i| {
-                r.layer_def(i).map(|d| {
-                    zs.push(d.z_mm);
-                    layer_seconds(&d)
+                r.layer_settings(i).map(|l| {
+                    zs.push(l.z_mm);
+                    l.seconds()
                 })
             })
             .collect::<Result<_, _>>()?;
@@ -149,8 +149,7 @@ impl LayerTable {
             [top] => Some((*top, 0.0)),
             [.., below, top] => Some((*top, *below)),
         };
-        let file_len =
-            std::fs::metadata(path).map_err(|source| GooError::Io { path: path.into(), source })?.len();
+        let file_len = std::fs::metadata(path).map_err(FormatError::io(path))?.len();
         Ok(LayerTable { spans, seconds, top_z, file_len })
     }
 
@@ -204,16 +203,6 @@ impl LayerTable {
         let from = (from as usize).min(to);
         self.seconds[from..to].iter().sum()
     }
-}
-
-/// Printer seconds one layer takes: its waits, its exposure and its moves (mm/min speeds).
-pub fn layer_seconds(d: &LayerDef) -> f64 {
-    let mv = |mm: f32, speed: f32| if speed > 0.0 { (mm.abs() / speed * 60.0) as f64 } else { 0.0 };
-    (d.exposure_s + d.off_time_s + d.before_lift_s + d.after_lift_s + d.after_retract_s).max(0.0) as f64
-        + mv(d.lift_mm, d.lift_speed)
-        + mv(d.second_lift_mm, d.second_lift_speed)
-        + mv(d.retract_mm, d.retract_speed)
-        + mv(d.second_retract_mm, d.second_retract_speed)
 }
 
 #[cfg(test)]
@@ -295,19 +284,5 @@ mod tests {
         assert_eq!(s.bytes_read(36, 146, false), None);
         assert_eq!(s.bytes_read(16, 146, false), Some(130));
         assert_eq!(s.counting(), Counting::Remaining);
-    }
-
-    #[test]
-    fn a_layer_takes_its_waits_exposure_and_moves() {
-        let d = LayerDef {
-            exposure_s: 2.5,
-            off_time_s: 0.5,
-            lift_mm: 5.0,
-            lift_speed: 60.0,
-            retract_mm: 5.0,
-            retract_speed: 150.0,
-            ..LayerDef::default()
-        };
-        assert!((layer_seconds(&d) - (3.0 + 5.0 + 2.0)).abs() < 1e-9);
     }
 }

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// Every job file this driver writes starts with this, so it removes only its own files.
-pub(crate) const FILE_PREFIX: &str = "lampshade-";
+pub(crate) use crate::printer::job_name::FILE_PREFIX;
 
 /// How long the re-attach command may take (re-binding a USB gadget takes about a second).
 pub(crate) const REATTACH_TIMEOUT: Duration = Duration::from_secs(30);
@@ -60,16 +60,6 @@ pub enum StorageError {
         /// Exit status and stderr, or the timeout.
         what: String,
     },
-}
-
-/// The file name a print's job gets on the drive (`lampshade-<print id>.goo`, safe on FAT).
-pub fn file_name_for(print_id: &str) -> String {
-    let id: String = print_id
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
-        .take(48)
-        .collect();
-    format!("{FILE_PREFIX}{id}.goo")
 }
 
 /// Refuse storage that is missing, not a directory, not writable (read-only mounts too, even for
@@ -198,7 +188,7 @@ pub(crate) fn remove_ended(dir: &Path, keep: Option<&str>) -> Result<Vec<String>
     for entry in std::fs::read_dir(dir).map_err(io("listing"))? {
         let entry = entry.map_err(io("listing"))?;
         let name = entry.file_name().to_string_lossy().into_owned();
-        let ours = name.starts_with(FILE_PREFIX) || name.starts_with(&format!(".{FILE_PREFIX}"));
+        let ours = crate::printer::job_name::is_ours(&name);
         if !ours || Some(name.as_str()) == keep || !entry.file_type().map_err(io("listing"))?.is_file() {
             continue;
         }
@@ -236,6 +226,8 @@ pub async fn reattach(command: &str) -> Result<(), StorageError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::printer::job_name::file_name_for;
+    use crate::slice::format::Format;
 
     #[test]
     fn a_job_is_copied_whole_and_only_our_ended_files_are_removed() {
@@ -245,13 +237,13 @@ mod tests {
         let usb = d.path().join("usb");
         std::fs::create_dir(&usb).unwrap();
         std::fs::write(usb.join("user-model.ctb"), b"not ours").unwrap();
-        std::fs::write(usb.join(file_name_for("old-1")), b"ended print").unwrap();
-        let name = file_name_for("job 7/copy 1");
+        std::fs::write(usb.join(file_name_for("old-1", Format::Goo)), b"ended print").unwrap();
+        let name = file_name_for("job 7/copy 1", Format::Goo);
         assert_eq!(name, "lampshade-job_7_copy_1.goo");
         let dest = put(&usb, &job, &name).unwrap();
         assert_eq!(std::fs::read(&dest).unwrap(), std::fs::read(&job).unwrap());
         let removed = remove_ended(&usb, Some(&name)).unwrap();
-        assert_eq!(removed, vec![file_name_for("old-1")]);
+        assert_eq!(removed, vec![file_name_for("old-1", Format::Goo)]);
         assert!(usb.join("user-model.ctb").exists(), "a file we did not write stays");
         assert!(dest.exists());
         assert_eq!(remove_ended(&usb, None).unwrap(), vec![name]);

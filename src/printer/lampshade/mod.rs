@@ -140,8 +140,8 @@ impl PrinterDriver for LampshadeDriver {
         mut control: ControlReceiver,
         shutdown: CancellationToken,
     ) -> Result<Outcome, DriverError> {
-        let source = crate::slice::format::goo::open_job(&job.path)
-            .map_err(|e| self.err(ErrorKind::Job, format!("{e:#}")))?;
+        let source: Box<dyn crate::job::LayerSource> =
+            crate::slice::format::open(&job.path).map_err(|e| self.err(ErrorKind::Job, format!("{e:#}")))?;
         let resume = matches!(start, Start::Resume { .. });
         if resume {
             self.unpause_if_paused(&job.print_id).await?;

@@ -11,7 +11,7 @@ use super::protocol::{
     DiscoveryAnswer, DiscoveryData, PrintInfo, PrintState, Request, Status, UploadReply,
 };
 use crate::printer::journal::{self, JournalEntry};
-use crate::slice::format::goo::{GooHeader, GooReader};
+use crate::slice::format::JobReader;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{DefaultBodyLimit, Multipart, State};
 use axum::http::StatusCode;
@@ -190,7 +190,7 @@ enum Push {
 
 struct Print {
     name: String,
-    reader: GooReader,
+    reader: Box<dyn JobReader>,
     layers: u32,
     /// `None` while homing.
     layer: Option<u32>,
@@ -676,22 +676,18 @@ impl Machine {
         if !self.files.contains_key(name) {
             return (2, None);
         }
-        let mut reader = match GooReader::open(&self.o.storage.join(name)) {
+        let mut reader = match crate::slice::format::open(&self.o.storage.join(name)) {
             Ok(r) => r,
             Err(_) => return (4, None),
         };
         let h = reader.header();
-        if (h.x_resolution as u32, h.y_resolution as u32) != self.o.resolution {
+        if (h.resolution_px[0], h.resolution_px[1]) != self.o.resolution {
             self.info.error_number = 3;
             return (5, None);
         }
         let layers = reader.layer_count();
         let total_s = HOMING_S
-            + (0..layers)
-                .map(|i| {
-                    reader.layer_def(i).map_or(0.0, |d| crate::printer::chitu::status::layer_seconds(&d))
-                })
-                .sum::<f64>();
+            + (0..layers).map(|i| reader.layer_settings(i).map_or(0.0, |l| l.seconds())).sum::<f64>();
         let task_id = format!("{:016x}{:016x}", fastrand::u64(..), fastrand::u64(..));
         self.info = PrintInfo {
             status: PrintState::Homing.code(),
@@ -800,29 +796,36 @@ impl Machine {
             let push = Push::Text(text(error_message(&self.o.mainboard_id, 1)));
             return (UploadReply::failed(&[("S-File-MD5", json!("File MD5 check failed"))]), vec![push]);
         }
-        match GooHeader::from_bytes(&p.data) {
-            Ok(h) if (h.x_resolution as u32, h.y_resolution as u32) != self.o.resolution => {
-                record(self, "refused: resolution");
-                return (
-                    UploadReply::failed(&[(
-                        "File",
-                        json!(format!(
-                            "Resolution mismatch: the file is {}x{}, the printer {}x{}",
-                            h.x_resolution, h.y_resolution, self.o.resolution.0, self.o.resolution.1
-                        )),
-                    )]),
-                    Vec::new(),
-                );
-            }
-            Ok(_) => {}
-            Err(e) => {
-                record(self, "refused: format");
-                let push = Push::Text(text(error_message(&self.o.mainboard_id, 2)));
-                return (UploadReply::failed(&[("File", json!(format!("Unknown format: {e}")))]), vec![push]);
-            }
-        }
+        // The printer parses what it stored: write it aside, open it, and keep it only if it prints.
         let path = self.o.storage.join(&p.name);
-        if let Err(e) = std::fs::write(&path, &p.data) {
+        let part = self.o.storage.join(format!(".{}.part", p.name));
+        let stored = std::fs::write(&part, &p.data);
+        let opened = stored.as_ref().ok().map(|_| crate::slice::format::open(&part));
+        let refusal = match &opened {
+            Some(Ok(r))
+                if (r.header().resolution_px[0], r.header().resolution_px[1]) != self.o.resolution =>
+            {
+                let [w, h] = r.header().resolution_px;
+                Some((
+                    "refused: resolution",
+                    format!(
+                        "Resolution mismatch: the file is {w}x{h}, the printer {}x{}",
+                        self.o.resolution.0, self.o.resolution.1
+                    ),
+                ))
+            }
+            Some(Err(e)) => Some(("refused: format", format!("Unknown format: {e}"))),
+            _ => None,
+        };
+        drop(opened);
+        if let Some((what, message)) = refusal {
+            let _ = std::fs::remove_file(&part);
+            record(self, what);
+            let push =
+                (what == "refused: format").then(|| Push::Text(text(error_message(&self.o.mainboard_id, 2))));
+            return (UploadReply::failed(&[("File", json!(message))]), push.into_iter().collect());
+        }
+        if let Err(e) = stored.and_then(|_| std::fs::rename(&part, &path)) {
             record(self, "refused: write");
             return (
                 UploadReply::failed(&[("common_field", json!(-3)), ("File", json!(e.to_string()))]),
@@ -851,8 +854,8 @@ impl Machine {
             pushes.push(self.set_state(PrintState::Complete));
             return pushes;
         }
-        let d = match self.print.as_mut().map(|p| p.reader.layer_def(next)) {
-            Some(Ok(d)) => crate::printer::chitu::status::layer_seconds(&d),
+        let d = match self.print.as_mut().map(|p| p.reader.layer_settings(next)) {
+            Some(Ok(l)) => l.seconds(),
             _ => 0.0,
         };
         let end = Instant::now() + self.scaled(d);
@@ -871,8 +874,8 @@ impl Machine {
     /// Layer `index` is exposed and lifted: journal it.
     fn expose(&mut self, s: &Shared, index: u32) {
         let Some(p) = &mut self.print else { return };
-        let Ok((def, data)) = p.reader.read_layer(index) else { return };
-        let e = JournalEntry::of_goo_layer(&p.name, index, &def, &data);
+        let Ok(layer) = p.reader.layer(index) else { return };
+        let e = JournalEntry::of_layer(&p.name, &layer);
         journal::record(e, self.journal_file.as_mut(), &s.journal);
     }
 

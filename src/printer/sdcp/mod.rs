@@ -15,12 +15,12 @@ pub mod mock;
 pub mod protocol;
 pub mod upload;
 
-use crate::printer::chitu::storage::{file_name_for, FILE_PREFIX};
 use crate::printer::driver::{
     Backoff, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec,
     ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
 use crate::printer::ends::{self, End, Plan, Seen, Word};
+use crate::printer::job_name::{file_name_for, is_file_of, is_ours};
 use link::{Link, LinkError};
 use protocol::{
     ack_of, print_ack_is_mismatch, print_ack_words, Attributes, Cmd, Incoming, PrintState, Status,
@@ -273,7 +273,7 @@ impl SdcpDriver {
             .iter()
             .filter(|f| f.get("type").and_then(|t| t.as_u64()) == Some(1))
             .filter_map(|f| f.get("name").and_then(|n| n.as_str()).map(str::to_string))
-            .filter(|n| n.rsplit('/').next().is_some_and(|b| b.starts_with(FILE_PREFIX)))
+            .filter(|n| is_ours(n))
             .collect())
     }
 
@@ -793,7 +793,7 @@ impl PrinterDriver for SdcpDriver {
         shutdown: CancellationToken,
     ) -> Result<Outcome, DriverError> {
         let claimed_at = Instant::now();
-        let name = file_name_for(&job.print_id);
+        let name = file_name_for(&job.print_id, job.format.format);
         let st = self.fresh_status().await?;
         let _ = events.send(DriverEvent::Connected(self.info()));
         let pi = &st.print_info;
@@ -857,12 +857,12 @@ impl PrinterDriver for SdcpDriver {
     }
 
     async fn proof_of(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
-        let name = file_name_for(print_id);
         let st = self.fresh_status().await?;
         let pi = &st.print_info;
+        let name = pi.filename.rsplit('/').next().unwrap_or_default().to_string();
         let printing =
             pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing);
-        let ours = pi.filename.rsplit('/').next() == Some(name.as_str());
+        let ours = is_file_of(print_id, &name);
         if printing && ours {
             return Ok(Proof::Holds(pi.current_layer.checked_sub(1)));
         }

@@ -3,56 +3,10 @@
 
 use super::*;
 use crate::job::{LayerError, PrintLayer};
+use crate::slice::format::sync::{BackgroundSync, SYNC_EVERY};
 use std::fs::File;
 use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
-
-/// Bytes written between background syncs.
-const SYNC_EVERY: u64 = 64 << 20;
-
-/// Flushes a file being written to the disk on its own thread, so the final sync finds little left.
-///
-/// A 300 MB job synced only at the end waits for all of it (0.3 s and more on a slow card); synced
-/// as it goes, the writer never waits for the disk: a request while one runs is skipped.
-struct BackgroundSync {
-    wake: Option<std::sync::mpsc::SyncSender<()>>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl BackgroundSync {
-    fn start(file: &File) -> Option<BackgroundSync> {
-        let file = file.try_clone().ok()?;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
-        let thread = std::thread::Builder::new()
-            .name("goo-sync".into())
-            .spawn(move || {
-                // Errors surface at the final sync, which the writer checks.
-                while rx.recv().is_ok() {
-                    let _ = file.sync_data();
-                }
-            })
-            .ok()?;
-        Some(BackgroundSync { wake: Some(tx), thread: Some(thread) })
-    }
-
-    fn request(&self) {
-        if let Some(tx) = &self.wake {
-            let _ = tx.try_send(());
-        }
-    }
-
-    fn stop(&mut self) {
-        self.wake = None;
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-impl Drop for BackgroundSync {
-    fn drop(&mut self) {
-        self.stop();
-    }
-}
+use std::path::PathBuf;
 
 /// Writes a `.goo` file layer by layer.
 pub struct GooWriter {
@@ -265,16 +219,6 @@ impl LayerSource for GooReader {
 
     fn layer(&mut self, index: u32) -> Result<PrintLayer, LayerError> {
         let (def, mask) = self.read_layer(index).map_err(|e| LayerError { index, reason: e.to_string() })?;
-        Ok(PrintLayer {
-            index,
-            z_mm: def.z_mm,
-            exposure_s: def.exposure_s,
-            light_off_delay_s: def.off_time_s,
-            lift_mm: def.lift_mm,
-            lift_speed_mm_min: def.lift_speed,
-            retract_speed_mm_min: def.retract_speed,
-            pwm: def.pwm.min(255) as u8,
-            mask,
-        })
+        Ok(PrintLayer { mask, ..def.to_print(index) })
     }
 }

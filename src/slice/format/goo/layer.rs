@@ -43,6 +43,21 @@ impl LayerDef {
         }
     }
 
+    /// The printer layer `index` this definition describes (no mask).
+    pub fn to_print(&self, index: u32) -> PrintLayer {
+        PrintLayer {
+            index,
+            z_mm: self.z_mm,
+            exposure_s: self.exposure_s,
+            light_off_delay_s: self.off_time_s,
+            lift_mm: self.lift_mm,
+            lift_speed_mm_min: self.lift_speed,
+            retract_speed_mm_min: self.retract_speed,
+            pwm: self.pwm.min(255) as u8,
+            mask: Vec::new(),
+        }
+    }
+
     pub(super) fn to_bytes(&self) -> [u8; LAYER_DEF_SIZE] {
         let mut p = Put(Vec::with_capacity(LAYER_DEF_SIZE));
         p.u16(self.pause as u16);

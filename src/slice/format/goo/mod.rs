@@ -13,6 +13,7 @@
 mod fields;
 pub mod file;
 pub mod header;
+pub mod job;
 pub mod layer;
 pub mod preview;
 pub mod rle;
@@ -25,7 +26,7 @@ pub(crate) use rle::{check_image_data, verify_image_data};
 pub use rle::{decode_runs, RleEncoder};
 
 use crate::job::LayerSource;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The format version string written and expected.
 pub(crate) const VERSION: &[u8; 4] = b"V3.0";
@@ -44,26 +45,8 @@ pub(crate) const LAYER_DEF_SIZE: usize = 66;
 /// First byte of every layer's image data.
 pub(crate) const IMAGE_MAGIC: u8 = 0x55;
 
-/// What is wrong with a `.goo` file or layer.
-#[derive(Debug, thiserror::Error)]
-pub enum GooError {
-    /// Reading or writing failed.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
-    },
-    /// The content breaks the format.
-    #[error("{path}: {what}")]
-    Format {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong and where.
-        what: String,
-    },
-}
+/// What is wrong with a `.goo` file or layer (the formats' common error).
+pub type GooError = super::FormatError;
 
 /// A layer's image data that does not decode.
 #[derive(Debug, PartialEq, Eq, thiserror::Error)]
