@@ -5,7 +5,7 @@
 //! image data (the slicer's native encoding, decoded run by run, never as a bitmap), and headers as
 //! [`JobHeader`]. The printer link reads every format through [`open`], never a module directly.
 //!
-//! Families: [`goo`] (Elegoo `.goo`), [`chitu`] (Chitubox `.ctb`, `.cbddlp`, `.photon`), [`pws`]
+//! Families: [`goo`] (Elegoo `.goo`, Phrozen `.prz`), [`chitu`] (Chitubox `.ctb`, `.cbddlp`, `.photon`), [`pws`]
 //! (Anycubic Photon Workshop `.pwmo` … `.pm5s`), [`sl1`] (Prusa `.sl1` / `.sl1s`, a zip of PNGs).
 
 pub mod chitu;
@@ -48,13 +48,13 @@ pub enum Format {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Family {
-    /// Elegoo `.goo`.
+    /// Elegoo `.goo` (and Phrozen `.prz`, the same layout under another name).
     Goo,
     /// Chitubox `.ctb`, `.cbddlp`, `.photon` (ChiTu boards).
     Chitu,
     /// Anycubic Photon Workshop `.pw*` / `.pm*`.
     PhotonWorkshop,
-    /// Prusa `.sl1`, `.sl1s` and Phrozen `.prz`: a zip of layer PNGs and an ini.
+    /// Prusa `.sl1`, `.sl1s`: a zip of layer PNGs and an ini.
     Zip,
 }
 
@@ -112,9 +112,9 @@ impl Format {
     /// The family whose module reads and writes this format.
     pub fn family(self) -> Family {
         match self {
-            Format::Goo => Family::Goo,
+            Format::Goo | Format::Prz => Family::Goo,
             Format::Ctb | Format::Cbddlp | Format::Photon => Family::Chitu,
-            Format::Sl1 | Format::Sl1s | Format::Prz => Family::Zip,
+            Format::Sl1 | Format::Sl1s => Family::Zip,
             _ => Family::PhotonWorkshop,
         }
     }
@@ -124,7 +124,7 @@ impl Format {
         match self {
             Format::Ctb => &[3, 4],
             Format::Cbddlp | Format::Photon => &[2],
-            Format::Goo => &[3],
+            Format::Goo | Format::Prz => &[3],
             _ => &[1],
         }
     }
@@ -388,7 +388,7 @@ pub fn open(path: &Path) -> Result<Box<dyn JobReader>, FormatError> {
     };
     let format = by_name.filter(|f| f.family() == family);
     match family {
-        Family::Goo => goo::job::open(path),
+        Family::Goo => goo::job::open(path, format.unwrap_or(Format::Goo)),
         Family::Chitu => chitu::open(path, format),
         Family::PhotonWorkshop => pws::open(path, format),
         Family::Zip => sl1::open(path, format),

@@ -177,10 +177,11 @@ impl JobReader for GooJobReader {
     }
 }
 
-/// Open the `.goo` at `path` behind the format interface.
-pub(crate) fn open(path: &Path) -> Result<Box<dyn JobReader>, FormatError> {
+/// Open the `.goo` (or `.prz`, as `format` says) at `path` behind the format interface.
+pub(crate) fn open(path: &Path, format: Format) -> Result<Box<dyn JobReader>, FormatError> {
     let reader = GooReader::open(path)?;
-    let header = reader.header().to_job();
+    let mut header = reader.header().to_job();
+    header.format = FileFormat::new(format);
     Ok(Box::new(GooJobReader { reader, header }))
 }
 

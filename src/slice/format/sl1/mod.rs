@@ -1,4 +1,4 @@
-//! Prusa `.sl1` / `.sl1s` and Phrozen `.prz`: a zip of one PNG per layer and `config.ini`.
+//! Prusa `.sl1` / `.sl1s`: a zip of one PNG per layer and `config.ini`.
 
 use super::{Format, FormatError, JobHeader, JobReader, JobWriter};
 use std::path::Path;
@@ -8,7 +8,7 @@ pub(crate) fn sniff(_head: &[u8]) -> bool {
     false
 }
 
-/// A writer for `header.format` (`.sl1`, `.sl1s` or `.prz`) at `path`.
+/// A writer for `header.format` (`.sl1` or `.sl1s`) at `path`.
 pub(crate) fn create(path: &Path, header: &JobHeader) -> Result<Box<dyn JobWriter>, FormatError> {
     Err(FormatError::Unsupported { path: path.into(), what: format!("{} is not written yet", header.format) })
 }
