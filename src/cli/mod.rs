@@ -7,6 +7,7 @@ pub mod daemon;
 pub mod demo;
 pub mod discover;
 pub mod generate;
+pub mod inspect;
 pub mod job;
 pub mod mock_printer;
 pub mod preview;
@@ -35,10 +36,12 @@ pub enum Command {
     Surface(surface::Args),
     /// Render a preview sheet of a generated lampshade, lit from inside, with a fidelity score.
     Preview(preview::Args),
-    /// Slice a closed mesh into anti-aliased resin layer masks (.goo).
+    /// Slice a closed mesh into anti-aliased resin layer masks, in the printer's file format.
     Slice(slice::Args),
     /// List built-in printer profiles and materials.
     Printers(printers::Args),
+    /// Show what a printer would see in a job file (any format), checking every layer.
+    Inspect(inspect::Args),
     /// Run a mock resin printer behind a pseudo-terminal (sdcp: on a network address).
     MockPrinter(mock_printer::Args),
     /// Print a sliced job on a printer: over a serial line, or (sdcp) over the network.
@@ -73,6 +76,7 @@ pub fn main() -> ExitCode {
         Command::Preview(a) => preview::run(a),
         Command::Slice(a) => slice::run(a),
         Command::Printers(a) => printers::run(a),
+        Command::Inspect(a) => inspect::run(a),
         Command::MockPrinter(a) => mock_printer::run(a),
         Command::Print(a) => print::run(a),
         Command::Send(a) => send::run(a),
