@@ -237,6 +237,7 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
         let p = profiles.printer(key)?;
         spec.expected_model = Some(key.clone());
         spec.expected_resolution = Some((p.resolution_px[0], p.resolution_px[1]));
+        spec.expected_format = Some(p.format);
     }
     if args.driver == DriverKind::Direct && args.resume && args.record.is_none() {
         // The host is the controller: without its record nothing proves where the print is.

@@ -42,6 +42,7 @@ pub(crate) fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec 
     // (an SDCP printer tells its own, and the driver checks that).
     if let Ok(profile) = profiles.printer(&p.slice_profile()) {
         s.expected_resolution = Some((profile.resolution_px[0], profile.resolution_px[1]));
+        s.expected_format = Some(profile.format);
     }
     s
 }

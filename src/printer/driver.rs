@@ -399,6 +399,33 @@ pub(crate) fn check_configured_resolution(spec: &DriverSpec, job: &JobFile) -> R
     check_resolution(&spec.name, &configured, job)
 }
 
+/// Refuse a job file the printer cannot open: one not in the format its profile names, or in none of
+/// the formats this back end's printers read (`reads`; empty: any).
+pub(crate) fn check_file_format(
+    spec: &DriverSpec,
+    reads: &[crate::slice::format::Format],
+    job: &JobFile,
+) -> Result<(), DriverError> {
+    let got = job.format.format;
+    let refuse = |why: String| {
+        Err(DriverError::new(
+            &spec.name,
+            ErrorKind::Mismatch,
+            format!("{} is a {got} file: {why}", job.path.display()),
+        ))
+    };
+    if let Some(want) = spec.expected_format.filter(|&w| w != got) {
+        return refuse(format!(
+            "the printer's profile says it opens {want} files; slice the job for this printer"
+        ));
+    }
+    if !reads.is_empty() && !reads.contains(&got) {
+        let names: Vec<String> = reads.iter().map(|f| f.to_string()).collect();
+        return refuse(format!("{} printers open only {}", spec.kind, names.join(", ")));
+    }
+    Ok(())
+}
+
 /// One printer as the farm and `lampshade print` drive it, whatever the back end.
 #[async_trait::async_trait]
 pub trait PrinterDriver: Send {
@@ -470,6 +497,9 @@ pub struct DriverSpec {
     pub expected_model: Option<String>,
     /// The display the printer must have, when known.
     pub expected_resolution: Option<(u32, u32)>,
+    /// The file format the printer's profile says it opens (`None`: not configured, any format the
+    /// back end can send).
+    pub expected_format: Option<crate::slice::format::Format>,
     /// Keep reconnecting a lost link this long before giving up.
     pub reconnect_for: Duration,
 }
@@ -497,6 +527,7 @@ impl DriverSpec {
             time_scale: 1.0,
             expected_model: None,
             expected_resolution: None,
+            expected_format: None,
             reconnect_for: Duration::from_secs(30),
         }
     }

@@ -670,6 +670,7 @@ impl PrinterDriver for ChituDriver {
         // A ChiTu board does not report its display: the configured profile's resolution is the
         // check, before anything is copied.
         check_configured_resolution(&self.spec, job)?;
+        crate::printer::driver::check_file_format(&self.spec, &[], job)?;
         let dir = self.storage_dir()?;
         let need = std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?

@@ -781,6 +781,7 @@ impl PrinterDriver for SdcpDriver {
         self.attrs = Some(fresh);
         std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;
+        crate::printer::driver::check_file_format(&self.spec, &[], job)?;
         self.check_attributes(job)
     }
 
