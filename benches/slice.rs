@@ -11,6 +11,10 @@
 //! - `freeform`: the twisted three-lobed band (`lampshade surface --shape freeform`), same again.
 //! - `builtin`: `solids::lampshade_shell(150, 500, 500)`, the bench's former 1M-face shell.
 //!
+//! Formats (`LAMPSHADE_BENCH_FORMATS=goo,ctb,cbddlp,pwmx,sl1s`, default those five, one per family
+//! and `.cbddlp`'s bit planes): every shell is written in each, the Saturn 3 Ultra's panel with its
+//! format swapped, and each line gives its wall time against `.goo`'s (issue 29: within 1.3×).
+//!
 //! Generated shells are cached under `target/bench-cache/` by their parameters, so a re-run measures
 //! only slicing. Peak memory is VmHWM, reset (`/proc/self/clear_refs`) before each shell.
 
@@ -18,6 +22,7 @@ mod shared;
 
 use lampshade::litho::{generate_with, Params};
 use lampshade::mesh::{io, shapes, TriMesh};
+use lampshade::slice::format::Format;
 use lampshade::slice::pipeline::{slice_file, SliceFile};
 use lampshade::slice::profile::Profiles;
 use lampshade::slice::SliceOptions;
@@ -107,34 +112,58 @@ fn main() {
         rayon::current_num_threads(),
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
+    let formats: Vec<Format> = std::env::var("LAMPSHADE_BENCH_FORMATS")
+        .unwrap_or_else(|_| "goo,ctb,cbddlp,pwmx,sl1s".into())
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            Format::from_path(Path::new(&format!("x.{s}"))).unwrap_or_else(|| panic!("unknown format {s}"))
+        })
+        .collect();
     for name in shells.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let stl = shell_stl(name);
-        let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join(format!("{name}.goo"));
-        // Peak memory per shell: reset VmHWM to the current resident size.
-        let _ = std::fs::write("/proc/self/clear_refs", "5");
-        let rss0 = status_mb("VmRSS:");
-        let job = SliceFile {
-            mesh: &stl,
-            printer,
-            material_key: "standard",
-            material,
-            opts: SliceOptions { layer_height_mm: Some(0.05), aa: 16 },
-            out: &out,
-            plate: lampshade::litho::fitting::Rim::Bottom,
-            // As `lampshade slice` renders them.
-            render: &|m, sizes| {
-                lampshade::farm::pipeline::file_thumbnails(m, &lampshade::preview::Optics::default(), sizes)
-            },
-        };
-        let (t, c) = (Instant::now(), cpu_seconds());
-        let run = slice_file(&job, |_| Ok(())).expect("slice");
-        let wall = t.elapsed().as_secs_f64();
-        let cpu = cpu_seconds() - c;
-        let size = std::fs::metadata(&out).unwrap().len();
-        let s = &run.summary;
-        println!(
-            "{name}: {} faces, {} layers -> {:.1} MB .goo: {wall:.2} s wall, {cpu:.2} s CPU ({:.2} ms/layer), \
+        let mut goo_wall = None;
+        for &format in &formats {
+            let printer = &lampshade::slice::profile::PrinterProfile {
+                format,
+                format_version: None,
+                ..printer.clone()
+            };
+            let dir = tempfile::tempdir().unwrap();
+            let out = dir.path().join(format!("{name}.{}", format.extension()));
+            // Peak memory per shell: reset VmHWM to the current resident size.
+            let _ = std::fs::write("/proc/self/clear_refs", "5");
+            let rss0 = status_mb("VmRSS:");
+            let job = SliceFile {
+                mesh: &stl,
+                printer,
+                material_key: "standard",
+                material,
+                opts: SliceOptions { layer_height_mm: Some(0.05), aa: 16 },
+                out: &out,
+                plate: lampshade::litho::fitting::Rim::Bottom,
+                // As `lampshade slice` renders them.
+                render: &|m, sizes| {
+                    lampshade::farm::pipeline::file_thumbnails(
+                        m,
+                        &lampshade::preview::Optics::default(),
+                        sizes,
+                    )
+                },
+            };
+            let (t, c) = (Instant::now(), cpu_seconds());
+            let run = slice_file(&job, |_| Ok(())).expect("slice");
+            let wall = t.elapsed().as_secs_f64();
+            let cpu = cpu_seconds() - c;
+            let size = std::fs::metadata(&out).unwrap().len();
+            let s = &run.summary;
+            if format == Format::Goo {
+                goo_wall = Some(wall);
+            }
+            let ratio = goo_wall.map_or(String::new(), |g| format!(" ({:.2}x .goo)", wall / g));
+            println!(
+            "{name}: {} faces, {} layers -> {:.1} MB {format}: {wall:.2} s wall{ratio}, {cpu:.2} s CPU ({:.2} ms/layer), \
              peak RSS {:.0} MB (from {:.0} MB), resin {:.1} ml",
             run.faces,
             s.layers,
@@ -144,9 +173,10 @@ fn main() {
             rss0,
             s.resin_volume_mm3 / 1000.0,
         );
-        let stages: Vec<String> =
-            run.stage_seconds.iter().map(|st| format!("{} {:.3}", st.stage, st.seconds)).collect();
-        println!("  stages (s): {}", stages.join(", "));
+            let stages: Vec<String> =
+                run.stage_seconds.iter().map(|st| format!("{} {:.3}", st.stage, st.seconds)).collect();
+            println!("  stages (s): {}", stages.join(", "));
+        }
     }
     if let Ok(l) = std::fs::read_to_string("/proc/loadavg") {
         println!("load average: {}", l.trim());
