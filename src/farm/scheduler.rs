@@ -1392,6 +1392,7 @@ fn prepare_job(
     transition(job, JobState::Slicing, "", status)?;
     let fits = pipeline.fit(&stl, &targets)?;
     let targets = fitting_targets(&targets, &fits)?;
+    let targets = least_loaded_first(targets, cfg, job.dir.parent().unwrap_or(&job.dir));
     let mut errors = Vec::new();
     let mut sliced = None;
     for t in &targets {
@@ -1535,6 +1536,38 @@ fn free_mb(root: &Path) -> Option<u64> {
 }
 
 /// Distinct (profile, material) pairs of the printers this job may use, in config order.
+/// `targets` ordered by the work already waiting for or on their printers (sliced jobs not yet done,
+/// per printer of that target), least first; config order breaks ties. A farm of a Mars 2 Pro and a
+/// Saturn 3 Ultra then spreads its jobs over both, each sliced in its printer's format, instead of
+/// queueing everything for the first printer that fits.
+fn least_loaded_first(targets: Vec<SliceTarget>, cfg: &Config, work: &Path) -> Vec<SliceTarget> {
+    if targets.len() < 2 {
+        return targets;
+    }
+    let records = super::spool::read_records(work);
+    let load = |t: &SliceTarget| {
+        let printers = cfg
+            .printers
+            .iter()
+            .filter(|p| p.slice_profile() == t.profile && p.material.eq_ignore_ascii_case(&t.material))
+            .count()
+            .max(1);
+        let waiting = records
+            .iter()
+            .filter(|r| matches!(r.state, JobState::Queued | JobState::Printing | JobState::Paused))
+            .filter(|r| {
+                r.profile.as_deref() == Some(t.profile.as_str())
+                    && r.material.as_deref().is_some_and(|m| m.eq_ignore_ascii_case(&t.material))
+            })
+            .count();
+        waiting as f64 / printers as f64
+    };
+    let mut loaded: Vec<(f64, SliceTarget)> = targets.into_iter().map(|t| (load(&t), t)).collect();
+    // Stable: equal loads keep the config's order.
+    loaded.sort_by(|a, b| a.0.total_cmp(&b.0));
+    loaded.into_iter().map(|(_, t)| t).collect()
+}
+
 fn slice_targets(cfg: &Config, s: &ResolvedJob) -> Vec<SliceTarget> {
     let mut v: Vec<SliceTarget> = Vec::new();
     for p in cfg.printers.iter().filter(|p| s.fits(p)) {
