@@ -100,3 +100,39 @@ fn slice_refuses_an_extension_the_printer_does_not_read() {
     assert!(!ok && err.contains("ring.ctb") && err.contains(".goo") && err.contains("*.goo"), "{err}");
     assert!(!out.exists());
 }
+
+/// A missing input is named once, with its path and the OS's reason once (issue 32 item 5: it
+/// said "No such file or directory (os error 2)" twice).
+#[test]
+fn a_missing_file_is_said_once_with_its_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let nope = dir.path().join("nope.stl");
+    let out = dir.path().join("o.stl");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    for args in [
+        vec![
+            "generate".to_string(),
+            "--surface".into(),
+            s(&nope),
+            "--image".into(),
+            s(&nope),
+            "--out".into(),
+            s(&out),
+        ],
+        vec![
+            "slice".into(),
+            "--mesh".into(),
+            s(&nope),
+            "--printer".into(),
+            "generic-4k".into(),
+            "--out".into(),
+            s(&dir.path().join("o.goo")),
+        ],
+        vec!["inspect".into(), s(&dir.path().join("nope.goo"))],
+    ] {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let (ok, _, err) = lampshade(&a);
+        assert!(!ok && err.contains("nope."), "{args:?}: {err}");
+        assert_eq!(err.matches("os error 2").count(), 1, "{args:?}: {err}");
+    }
+}

@@ -45,7 +45,8 @@ pub struct Args {
     /// Faults, comma-separated. lampshade: bit-error=P,drop-ack=P,busy=P,resend=P,disconnect-at=K,
     /// reboot-at=K,error-at=K,error-clear-s=S,stall-at=K,stall-s=S; chitu: disconnect-at, reboot-at,
     /// error-at; direct: disconnect-at=K,disconnect-lit=K (hang up mid-exposure),
-    /// disconnect-on-light=K (hang up right after the light-on's ok),error-at=K,drop-ok=P,bit-error=P.
+    /// disconnect-on-light=K (hang up right after the light-on's ok),error-at=K,drop-ok=P,bit-error=P;
+    /// sdcp: disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N (the N-th upload chunk).
     #[arg(long, default_value = "")]
     pub faults: String,
     /// Plain G-code mode (for `lampshade send`): journal every executed line.

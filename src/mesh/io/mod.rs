@@ -26,12 +26,12 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum MeshIoError {
     /// The file could not be opened, read or written.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// The operating system's reason.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The file has no bytes.
     #[error("{}: empty file", path.display())]
@@ -126,7 +126,7 @@ enum Format {
 
 /// Read a surface with explicit options (weld tolerance, triangle limit).
 pub fn read_mesh_with(path: &Path, opts: &ReadOptions) -> Result<TriMesh, MeshIoError> {
-    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let io_err = |error| MeshIoError::Io { path: path.to_path_buf(), error };
     let mut file = File::open(path).map_err(io_err)?;
     let size = file.metadata().map_err(io_err)?.len();
     if size == 0 {

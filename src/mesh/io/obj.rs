@@ -7,7 +7,7 @@ use std::io::BufReader;
 use std::path::Path;
 
 pub(super) fn read_obj(path: &Path, file: File, opts: &ReadOptions) -> Result<RawMesh, MeshIoError> {
-    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let io_err = |error| MeshIoError::Io { path: path.to_path_buf(), error };
     let mut lines = Lines::new(BufReader::with_capacity(1 << 16, file));
     let mut positions: Vec<[f64; 3]> = Vec::new();
     let mut triangles: Vec<[u32; 3]> = Vec::new();

@@ -80,7 +80,7 @@ struct PlyElement {
 }
 
 pub(super) fn read_ply(path: &Path, file: File, opts: &ReadOptions) -> Result<RawMesh, MeshIoError> {
-    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let io_err = |error| MeshIoError::Io { path: path.to_path_buf(), error };
     let mut lines = Lines::new(BufReader::with_capacity(1 << 16, file));
     let mut format = None;
     let mut elements: Vec<PlyElement> = Vec::new();

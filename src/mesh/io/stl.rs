@@ -18,7 +18,7 @@ pub(super) fn read_stl(
     size: u64,
     opts: &ReadOptions,
 ) -> Result<RawMesh, MeshIoError> {
-    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let io_err = |error| MeshIoError::Io { path: path.to_path_buf(), error };
     let mut capacity = 0usize;
     if format == Format::BinaryStl {
         if size < 84 {
@@ -203,7 +203,7 @@ type WeldedRun = (CornerIndex, Vec<[f64; 3]>, Vec<[u32; 3]>, bool);
 /// ASCII STL by hand: `stl_io`'s reader needs "solid " with a space, allocates per line and
 /// reports NaN as a generic parse error; this one takes any `solid` line and names the line.
 pub(super) fn read_ascii_stl(path: &Path, file: File, opts: &ReadOptions) -> Result<RawMesh, MeshIoError> {
-    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let io_err = |error| MeshIoError::Io { path: path.to_path_buf(), error };
     let mut lines = Lines::new(BufReader::with_capacity(1 << 16, file));
     let mut positions: Vec<[f64; 3]> = Vec::new();
     let mut triangles: Vec<[u32; 3]> = Vec::new();
@@ -403,7 +403,7 @@ impl CornerIndex {
 /// Write a binary STL, through a temporary file renamed into place so a failed write never
 /// leaves a half-written file where a good one was.
 pub fn write_stl(path: &Path, mesh: &TriMesh) -> Result<(), MeshIoError> {
-    let io_err = |source| MeshIoError::Io { path: path.to_path_buf(), source };
+    let io_err = |error| MeshIoError::Io { path: path.to_path_buf(), error };
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let mut tmp =
         tempfile::Builder::new().prefix(".lampshade-").suffix(".stl.tmp").tempfile_in(dir).map_err(io_err)?;

@@ -273,12 +273,12 @@ pub struct JobHeader {
 #[derive(Debug, thiserror::Error)]
 pub enum FormatError {
     /// Reading or writing failed.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The I/O error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The content breaks the format.
     #[error("{path}: {what}")]
@@ -301,7 +301,7 @@ pub enum FormatError {
 impl FormatError {
     /// An I/O error on `path`.
     pub fn io(path: &Path) -> impl Fn(std::io::Error) -> FormatError + '_ {
-        move |source| FormatError::Io { path: path.to_path_buf(), source }
+        move |error| FormatError::Io { path: path.to_path_buf(), error }
     }
 
     /// A format error on `path`.

@@ -12,35 +12,35 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum LayerPngError {
     /// Creating or writing the file failed.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: PathBuf,
         /// The I/O error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The PNG encoder failed.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Encode {
         /// The file.
         path: PathBuf,
         /// The encoder's error.
-        source: png::EncodingError,
+        error: png::EncodingError,
     },
     /// The layer's image data is corrupt or does not fill the image.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Data {
         /// The file.
         path: PathBuf,
         /// What is wrong with the data.
-        source: RleError,
+        error: RleError,
     },
 }
 
 /// Write a layer's `.goo` image data (`0x55`, chunks, checksum) as a `width` × `height` grey PNG.
 pub fn write_layer_png(path: &Path, width: u32, height: u32, image_data: &[u8]) -> Result<(), LayerPngError> {
-    let encode = |source| LayerPngError::Encode { path: path.to_path_buf(), source };
-    let file = File::create(path).map_err(|source| LayerPngError::Io { path: path.to_path_buf(), source })?;
+    let encode = |error| LayerPngError::Encode { path: path.to_path_buf(), error };
+    let file = File::create(path).map_err(|error| LayerPngError::Io { path: path.to_path_buf(), error })?;
     let mut enc = png::Encoder::new(BufWriter::with_capacity(1 << 16, file), width, height);
     enc.set_color(png::ColorType::Grayscale);
     enc.set_depth(png::BitDepth::Eight);
@@ -67,10 +67,10 @@ pub fn write_layer_png(path: &Path, width: u32, height: u32, image_data: &[u8]) 
             }
         }
     });
-    let data = |source| LayerPngError::Data { path: path.to_path_buf(), source };
+    let data = |error| LayerPngError::Data { path: path.to_path_buf(), error };
     let pixels = decoded.map_err(data)?;
-    if let Some(source) = failed {
-        return Err(LayerPngError::Io { path: path.to_path_buf(), source });
+    if let Some(error) = failed {
+        return Err(LayerPngError::Io { path: path.to_path_buf(), error });
     }
     let expected = width as u64 * height as u64;
     if pixels != expected {
@@ -103,7 +103,7 @@ mod tests {
         short.run(0, 14);
         assert!(matches!(
             write_layer_png(&path, 5, 3, &short.finish()),
-            Err(LayerPngError::Data { source: RleError::PixelCount { .. }, .. })
+            Err(LayerPngError::Data { error: RleError::PixelCount { .. }, .. })
         ));
     }
 }

@@ -26,7 +26,7 @@ impl GooWriter {
         let mut name = path.file_name().unwrap_or_default().to_os_string();
         name.push(".part");
         let part = path.with_file_name(name);
-        let io = |source| GooError::Io { path: part.clone(), source };
+        let io = |error| GooError::Io { path: part.clone(), error };
         let mut out = BufWriter::with_capacity(1 << 20, File::create(&part).map_err(io)?);
         out.write_all(&header.to_bytes()).map_err(io)?;
         let sync = BackgroundSync::start(out.get_ref());
@@ -49,7 +49,7 @@ impl GooWriter {
             path: self.path.clone(),
             what: format!("layer {}: {e}", self.layers),
         })?;
-        let io = |source| GooError::Io { path: self.part.clone(), source };
+        let io = |error| GooError::Io { path: self.part.clone(), error };
         self.out.write_all(&def.to_bytes()).map_err(io)?;
         self.out.write_all(&(image_data.len() as u32).to_be_bytes()).map_err(io)?;
         self.out.write_all(image_data).map_err(io)?;
@@ -78,7 +78,7 @@ impl GooWriter {
         header.total_layers = self.layers;
         header.layer_content_offset = HEADER_SIZE as u32;
         let part = self.part.clone();
-        let io = |source| GooError::Io { path: part.clone(), source };
+        let io = |error| GooError::Io { path: part.clone(), error };
         self.out.write_all(&ENDING).map_err(io)?;
         self.out.seek(SeekFrom::Start(0)).map_err(io)?;
         self.out.write_all(&header.to_bytes()).map_err(io)?;
@@ -119,7 +119,7 @@ pub struct GooReader {
 impl GooReader {
     /// Open `path`, parse the header and index every layer (reading definitions and sizes only).
     pub fn open(path: &Path) -> Result<Self, GooError> {
-        let io = |source| GooError::Io { path: path.to_path_buf(), source };
+        let io = |error| GooError::Io { path: path.to_path_buf(), error };
         let fmt = |what: String| GooError::Format { path: path.to_path_buf(), what };
         let f = File::open(path).map_err(io)?;
         let file_len = f.metadata().map_err(io)?.len();
@@ -184,7 +184,7 @@ impl GooReader {
         let Some(&at) = self.offsets.get(index as usize) else {
             return Err(fmt(format!("no layer {index} (the file has {})", self.offsets.len())));
         };
-        let io = |source| GooError::Io { path: self.path.clone(), source };
+        let io = |error| GooError::Io { path: self.path.clone(), error };
         self.file.seek(SeekFrom::Start(at)).map_err(io)?;
         let mut def = [0u8; LAYER_DEF_SIZE];
         self.file.read_exact(&mut def).map_err(io)?;
@@ -197,7 +197,7 @@ impl GooReader {
         // The definition leaves the file at the layer's data size field.
         let def = self.layer_def(index)?;
         let fmt = |what: String| GooError::Format { path: self.path.clone(), what };
-        let io = |source| GooError::Io { path: self.path.clone(), source };
+        let io = |error| GooError::Io { path: self.path.clone(), error };
         let mut size = [0u8; 4];
         self.file.read_exact(&mut size).map_err(io)?;
         let mut data = vec![0u8; u32::from_be_bytes(size) as usize + 2];
