@@ -29,10 +29,12 @@ pub(crate) struct Hit {
     pub exiting: bool,
 }
 
+/// Bounds are f32, rounded outwards: half the memory of f64 (a 1.56M-face shell's hierarchy and
+/// triangles took 280 MB as f64, most of `lampshade slice`'s peak), and a box never shrinks.
 #[derive(Clone, Copy, Debug)]
 struct Node {
-    lo: [f64; 3],
-    hi: [f64; 3],
+    lo: [f32; 3],
+    hi: [f32; 3],
     /// Leaf: first index into `order`; inner node: index of the second child (the first is next).
     start: u32,
     /// Leaf: number of triangles; 0 for an inner node.
@@ -44,8 +46,33 @@ pub(crate) struct TriangleBvh {
     nodes: Vec<Node>,
     /// Face index of each triangle in leaf order.
     order: Vec<u32>,
-    /// Corners of each triangle in leaf order.
-    tris: Vec<[[f64; 3]; 3]>,
+    /// Corners of each triangle in leaf order, as f32: exact for meshes read from STL (f32 on
+    /// disk); within 1e-5 mm for generated ones, far below any wall a preview measures.
+    tris: Vec<[[f32; 3]; 3]>,
+}
+
+/// `x` as the largest f32 not above it.
+fn down(x: f64) -> f32 {
+    let f = x as f32;
+    if f as f64 > x {
+        f.next_down()
+    } else {
+        f
+    }
+}
+
+/// `x` as the smallest f32 not below it.
+fn up(x: f64) -> f32 {
+    let f = x as f32;
+    if (f as f64) < x {
+        f.next_up()
+    } else {
+        f
+    }
+}
+
+fn widen(p: [f32; 3]) -> [f64; 3] {
+    p.map(f64::from)
 }
 
 impl TriangleBvh {
@@ -58,9 +85,9 @@ impl TriangleBvh {
                 let c = mesh.corners(f);
                 let (lo, hi) = mesh.face_bounds(f);
                 Item {
-                    lo,
-                    hi,
-                    centre: [0, 1, 2].map(|k| (c[0][k] + c[1][k] + c[2][k]) / 3.0),
+                    lo: lo.map(down),
+                    hi: hi.map(up),
+                    centre: [0, 1, 2].map(|k| ((c[0][k] + c[1][k] + c[2][k]) / 3.0) as f32),
                     face: f as u32,
                 }
             })
@@ -68,7 +95,9 @@ impl TriangleBvh {
         // Items are partitioned in place (not through an index), so building reads memory in order.
         let nodes = if n > 0 { build_parallel(&mut items, 0, 0) } else { Vec::new() };
         let order: Vec<u32> = items.iter().map(|it| it.face).collect();
-        let tris = order.par_iter().map(|&f| mesh.corners(f as usize)).collect();
+        // Gone before the triangles are copied: the two never peak together.
+        drop(items);
+        let tris = order.par_iter().map(|&f| mesh.corners(f as usize).map(|p| p.map(|c| c as f32))).collect();
         Self { nodes, order, tris }
     }
 
@@ -139,7 +168,7 @@ impl TriangleBvh {
         }
         let inv = [1.0 / dir[0], 1.0 / dir[1], 1.0 / dir[2]];
         let mut limit = t_max;
-        let Some(entry0) = slab_entry(&self.nodes[0].lo, &self.nodes[0].hi, origin, inv, t_min, limit) else {
+        let Some(entry0) = slab_entry(self.nodes[0].lo, self.nodes[0].hi, origin, inv, t_min, limit) else {
             return;
         };
         // Depth is about log2(faces / LEAF_SIZE) and each level leaves at most one entry behind.
@@ -156,7 +185,7 @@ impl TriangleBvh {
             if node.count > 0 {
                 let s = node.start as usize;
                 for k in s..s + node.count as usize {
-                    if let Some((t, exiting)) = ray_triangle(origin, dir, &self.tris[k]) {
+                    if let Some((t, exiting)) = ray_triangle(origin, dir, &self.tris[k].map(widen)) {
                         if t > t_min && t <= limit {
                             limit = on_hit(Hit { t, face: self.order[k], exiting }, limit);
                         }
@@ -165,16 +194,16 @@ impl TriangleBvh {
             } else {
                 let (a, b) = (ni + 1, node.start);
                 let ea = slab_entry(
-                    &self.nodes[a as usize].lo,
-                    &self.nodes[a as usize].hi,
+                    self.nodes[a as usize].lo,
+                    self.nodes[a as usize].hi,
                     origin,
                     inv,
                     t_min,
                     limit,
                 );
                 let eb = slab_entry(
-                    &self.nodes[b as usize].lo,
-                    &self.nodes[b as usize].hi,
+                    self.nodes[b as usize].lo,
+                    self.nodes[b as usize].hi,
                     origin,
                     inv,
                     t_min,
@@ -210,9 +239,9 @@ impl TriangleBvh {
 /// A face's bounding box and centroid, for building.
 #[derive(Clone, Copy)]
 struct Item {
-    lo: [f64; 3],
-    hi: [f64; 3],
-    centre: [f64; 3],
+    lo: [f32; 3],
+    hi: [f32; 3],
+    centre: [f32; 3],
     face: u32,
 }
 
@@ -263,9 +292,9 @@ fn build(order: &mut [Item], offset: usize, nodes: &mut Vec<Node>) {
     nodes[me].count = 0;
 }
 
-fn bounds(order: &[Item]) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
+fn bounds(order: &[Item]) -> ([f32; 3], [f32; 3]) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
     for it in order {
         for k in 0..3 {
             lo[k] = lo[k].min(it.lo[k]);
@@ -275,16 +304,16 @@ fn bounds(order: &[Item]) -> ([f64; 3], [f64; 3]) {
     (lo, hi)
 }
 
-fn half_area(lo: [f64; 3], hi: [f64; 3]) -> f64 {
-    let d = [0, 1, 2].map(|k| (hi[k] - lo[k]).max(0.0));
+fn half_area(lo: [f32; 3], hi: [f32; 3]) -> f64 {
+    let d = [0, 1, 2].map(|k| (hi[k] as f64 - lo[k] as f64).max(0.0));
     d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
 }
 
 /// Reorder `order` into two non-empty halves and return the size of the first: the cheapest of
 /// `BINS` planes along the longest centroid axis by the surface-area heuristic, or the median.
 fn split(order: &mut [Item]) -> usize {
-    let mut clo = [f64::INFINITY; 3];
-    let mut chi = [f64::NEG_INFINITY; 3];
+    let mut clo = [f32::INFINITY; 3];
+    let mut chi = [f32::NEG_INFINITY; 3];
     for it in order.iter() {
         let c = it.centre;
         for k in 0..3 {
@@ -293,7 +322,7 @@ fn split(order: &mut [Item]) -> usize {
         }
     }
     let axis = (0..3).max_by(|&a, &b| (chi[a] - clo[a]).total_cmp(&(chi[b] - clo[b]))).unwrap_or(0);
-    let extent = chi[axis] - clo[axis];
+    let extent = chi[axis] as f64 - clo[axis] as f64;
     let mid = order.len() / 2;
     let median = |order: &mut [Item]| {
         order.select_nth_unstable_by(mid, |a, b| {
@@ -304,10 +333,12 @@ fn split(order: &mut [Item]) -> usize {
     if extent.is_nan() || extent <= 0.0 {
         return median(order);
     }
-    let bin_of = |it: &Item| (((it.centre[axis] - clo[axis]) / extent * BINS as f64) as usize).min(BINS - 1);
+    let bin_of = |it: &Item| {
+        (((it.centre[axis] as f64 - clo[axis] as f64) / extent * BINS as f64) as usize).min(BINS - 1)
+    };
     let mut count = [0usize; BINS];
-    let mut blo = [[f64::INFINITY; 3]; BINS];
-    let mut bhi = [[f64::NEG_INFINITY; 3]; BINS];
+    let mut blo = [[f32::INFINITY; 3]; BINS];
+    let mut bhi = [[f32::NEG_INFINITY; 3]; BINS];
     for it in order.iter() {
         let b = bin_of(it);
         count[b] += 1;
@@ -318,7 +349,7 @@ fn split(order: &mut [Item]) -> usize {
     }
     // Sweep from the right to get the cost of every "bins < s | bins ≥ s" split.
     let mut right_cost = [0.0f64; BINS];
-    let (mut lo, mut hi, mut n) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], 0usize);
+    let (mut lo, mut hi, mut n) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3], 0usize);
     for s in (1..BINS).rev() {
         for k in 0..3 {
             lo[k] = lo[k].min(blo[s][k]);
@@ -328,7 +359,7 @@ fn split(order: &mut [Item]) -> usize {
         right_cost[s] = half_area(lo, hi) * n as f64;
     }
     let (mut best, mut best_cost) = (0, f64::INFINITY);
-    let (mut lo, mut hi, mut n) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], 0usize);
+    let (mut lo, mut hi, mut n) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3], 0usize);
     for s in 1..BINS {
         for k in 0..3 {
             lo[k] = lo[k].min(blo[s - 1][k]);
@@ -358,14 +389,8 @@ fn split(order: &mut [Item]) -> usize {
 }
 
 /// Slab test: where the ray enters the box, if it meets it within (t_min, t_max].
-fn slab_entry(
-    lo: &[f64; 3],
-    hi: &[f64; 3],
-    o: [f64; 3],
-    inv: [f64; 3],
-    t_min: f64,
-    t_max: f64,
-) -> Option<f64> {
+fn slab_entry(lo: [f32; 3], hi: [f32; 3], o: [f64; 3], inv: [f64; 3], t_min: f64, t_max: f64) -> Option<f64> {
+    let (lo, hi) = (widen(lo), widen(hi));
     let mut t0 = t_min;
     let mut t1 = t_max;
     for k in 0..3 {
@@ -463,13 +488,22 @@ mod tests {
             let n = dot(d, d).sqrt();
             let d = [d[0] / n, d[1] / n, d[2] / n];
             let fast = bvh.closest_hit(o, d, 0.0, 1e9, Crossing::Any).map(|h| h.t);
-            let slow = (0..m.face_count())
-                .filter_map(|f| ray_triangle(o, d, &m.corners(f)).map(|x| x.0))
-                .filter(|&t| t > 0.0)
-                .min_by(f64::total_cmp);
-            assert_eq!(fast.is_some(), slow.is_some());
-            if let (Some(a), Some(b)) = (fast, slow) {
+            // Against every face as the hierarchy stores it (f32 corners): the same hit exactly;
+            // against the f64 mesh within f32's rounding.
+            let brute = |corners: &dyn Fn(usize) -> [[f64; 3]; 3]| {
+                (0..m.face_count())
+                    .filter_map(|f| ray_triangle(o, d, &corners(f)).map(|x| x.0))
+                    .filter(|&t| t > 0.0)
+                    .min_by(f64::total_cmp)
+            };
+            let stored = brute(&|f| m.corners(f).map(|p| p.map(|c| c as f32 as f64)));
+            let exact = brute(&|f| m.corners(f));
+            assert_eq!(fast.is_some(), stored.is_some());
+            if let (Some(a), Some(b)) = (fast, stored) {
                 assert!((a - b).abs() < 1e-9);
+            }
+            if let (Some(a), Some(b)) = (fast, exact) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
             }
         }
     }
