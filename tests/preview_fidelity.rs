@@ -147,9 +147,8 @@ fn holes_and_foreign_meshes_are_reported_not_guessed() {
         if p[2] > 0.0 && p[0].abs() < 9.0 {
             assert_eq!(*r, Err(Unmeasured::NoOuterWall), "vertex {v} at {p:?}");
         }
-        // The probe keeps triangles as f32: within 1e-5 mm of the f64 wall.
         if let Ok(d) = r {
-            assert!((d - 1.5).abs() < 1e-5, "vertex {v} at {p:?}: {d}");
+            assert!((d - 1.5).abs() < 1e-6, "vertex {v} at {p:?}: {d}");
         }
     }
     // A foreign mesh: the shell of a wider cylinder does not contain this inner surface.

@@ -6,11 +6,11 @@
 //! cover-fit crop ([`flatmap`]), SSIM and PSNR between the two ([`fidelity`]), all laid out on one sheet
 //! ([`sheet`]); the same front render fills the job files' preview images ([`thumbnail`]).
 
-pub mod bvh;
 pub(crate) mod colormap;
 pub mod fidelity;
 pub mod flatmap;
 pub(crate) mod font;
+pub(crate) mod grid;
 pub(crate) mod raster;
 pub mod render;
 pub mod sheet;

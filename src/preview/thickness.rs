@@ -1,6 +1,6 @@
 //! Measuring the wall of a finished mesh: how thick it really is where light goes through.
 
-use super::bvh::TriangleBvh;
+use super::grid::FaceGrid;
 use crate::mesh::vector::{cross, dot, sub};
 use crate::mesh::TriMesh;
 use rayon::prelude::*;
@@ -15,8 +15,8 @@ pub enum Unmeasured {
 }
 
 /// Casts rays through the wall of a closed mesh.
-pub struct WallProbe {
-    bvh: TriangleBvh,
+pub struct WallProbe<'a> {
+    grid: FaceGrid<'a>,
     /// The ray starts this far before the point, so the wall the point lies on is crossed first.
     back_off_mm: f64,
     /// How far from the point that first crossing may be and still count as "on the wall".
@@ -25,10 +25,10 @@ pub struct WallProbe {
     max_mm: f64,
 }
 
-impl WallProbe {
+impl<'a> WallProbe<'a> {
     /// Index `mesh` (the final closed solid); walls thicker than `max_mm` count as not measured.
-    pub fn new(mesh: &TriMesh, max_mm: f64) -> Self {
-        Self { bvh: TriangleBvh::new(mesh), back_off_mm: 0.1, on_wall_tol_mm: 0.05, max_mm }
+    pub fn new(mesh: &'a TriMesh, max_mm: f64) -> Self {
+        Self { grid: FaceGrid::new(mesh), back_off_mm: 0.1, on_wall_tol_mm: 0.05, max_mm }
     }
 
     /// Wall thickness at `p`, a point on the solid's boundary, measured along `into` (unit, pointing
@@ -39,7 +39,7 @@ impl WallProbe {
         let reach = b + self.max_mm;
         // The ray enters the wall the point lies on within the tolerance of `b` (where faces meet at
         // the point, e.g. a rim, the entering one counts), and leaves it beyond.
-        let (entry, out) = self.bvh.entry_and_exit(o, into, 0.0, b + self.on_wall_tol_mm, reach);
+        let (entry, out) = self.grid.entry_and_exit(o, into, 0.0, b + self.on_wall_tol_mm, reach);
         let first = entry.filter(|e| (e.t - b).abs() <= self.on_wall_tol_mm).ok_or(Unmeasured::NotOnMesh)?;
         let out = out.ok_or(Unmeasured::NoOuterWall)?;
         Ok(out.t - first.t)
