@@ -1,7 +1,7 @@
 //! `lampshade printers`.
 
 use anyhow::Context;
-use lampshade::slice::profile::{load_profiles, Profiles, DEFAULT_MATERIAL};
+use lampshade::slice::profile::{load_profiles, Profiles, DEFAULT_MATERIAL, REFUSED_PRINTERS};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `lampshade printers`.
@@ -28,11 +28,11 @@ pub fn profiles_with(config: Option<&Path>) -> anyhow::Result<Profiles> {
 /// Run `lampshade printers`: list printer profiles and materials.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let profiles = profiles_with(args.config.as_deref())?;
-    println!("Printers:");
+    println!("Printers (key, model, display, build height, pixel, orientation, job file format):");
     for (key, p) in &profiles.printers {
         let [px, py] = p.pitch_mm();
         println!(
-            "  {key:<18} {:<28} {:>5} × {:<5} px  {:>7.2} × {:<7.2} mm  z {:>5.1} mm  pixel {:.1} × {:.1} µm  {}",
+            "  {key:<20} {:<30} {:>5} × {:<5} px  {:>7.2} × {:<7.2} mm  z {:>5.1} mm  pixel {:.1} × {:.1} µm  {:<25}  {}",
             p.name,
             p.resolution_px[0],
             p.resolution_px[1],
@@ -46,8 +46,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 (true, false) => "image mirrored in x",
                 (false, true) => "image mirrored in y",
                 (true, true) => "image mirrored in x and y",
-            }
+            },
+            p.file_format()
         );
+    }
+    // Known by name so that asking for one says why, never sliced for (see `lampshade slice --printer`).
+    println!("Refused printers (no job file is written for them; `--printer KEY` says why and what works instead):");
+    for r in REFUSED_PRINTERS {
+        let panel = match (r.resolution_px, r.display_mm) {
+            (Some([w, h]), Some([dx, dy])) => format!("{w:>5} × {h:<5} px  {dx:>7.2} × {dy:<7.2} mm"),
+            (Some([w, h]), None) => format!("{w:>5} × {h:<5} px  {:>17}", "? mm"),
+            _ => format!("{:>14}  {:>17}", "? px", "? mm"),
+        };
+        let z = r.z_max_mm.map_or_else(|| "z     ? mm".to_string(), |z| format!("z {z:>5.1} mm"));
+        println!("  {:<20} {:<30} {panel}  {z}  refused: {}", r.key, r.name, r.needs);
     }
     println!("Drivers ([[printer]] driver = …, lampshade print --driver …):");
     for k in lampshade::printer::driver::DriverKind::ALL {

@@ -333,12 +333,13 @@ impl RefusedPrinter {
     }
 }
 
-const ENCRYPTED_CTB: &str = "its firmware reads only encrypted .ctb (v5), and every CTB v4/v5 file \
-    carries CBD Technology's notice forbidding decrypting or reverse engineering their format, so it \
-    is not built here without a legal decision (../shared/specs/printer-formats.md §2)";
+const ENCRYPTED_CTB: &str = "its firmware reads only encrypted .ctb (v5, AES-encrypted and signed), \
+    whose files carry CBD Technology's notice forbidding decrypting or reverse engineering the format, \
+    so it is not built here without a legal decision (../shared/specs/printer-formats.md §2)";
 const UNCONFIRMED_CTB: &str = "UVtools' profiles say encrypted .ctb; .goo acceptance unconfirmed. \
-    Encrypted .ctb (v5) carries CBD Technology's notice forbidding decrypting or reverse engineering \
-    their format, so it is not built here without a legal decision (../shared/specs/printer-formats.md §2)";
+    Encrypted .ctb (v5, AES-encrypted and signed) files carry CBD Technology's notice forbidding \
+    decrypting or reverse engineering the format, so it is not built here without a legal decision \
+    (../shared/specs/printer-formats.md §2)";
 const DRIVE_DIRECTLY: &str = "drive the panel directly: the `direct` driver (src/printer/direct/; \
     README, \"direct\") shows each mask on the LCD through a framebuffer of this host and moves Z and \
     switches the light by G-code to a Marlin or Klipper board, so the printer's own firmware and file \
@@ -834,7 +835,6 @@ pub fn load_profiles(toml_text: Option<&str>) -> Result<Profiles, ProfileError> 
 fn at_value(text: &str, key: &str, e: ProfileError) -> ProfileError {
     #[derive(Deserialize)]
     struct Entry {
-        format: Option<toml::Spanned<toml::Value>>,
         format_version: Option<toml::Spanned<toml::Value>>,
         resolution_px: Option<toml::Spanned<toml::Value>>,
         display_mm: Option<toml::Spanned<toml::Value>>,
