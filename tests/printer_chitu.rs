@@ -2,12 +2,13 @@
 //! `mock-printer --dialect chitu` (a mock ChiTu board printing from a storage directory on its own
 //! clock), and the driver in-process where the test must answer a printer error with a resume.
 
+use lampshade::job::PrintLayer;
 use lampshade::printer::chitu::mock::{ChituMock, ChituMockOptions, ERROR_WORDS};
 use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, DriverKind};
 use lampshade::printer::driver::{DriverSpec, JobFile, Outcome, Start};
 use lampshade::printer::journal::read_journal;
 use lampshade::printer::lampshade::mock::Faults;
-use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
+use lampshade::slice::format::{mask_from_runs, FileFormat, Format, JobHeader, PrintSettings};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -24,37 +25,65 @@ fn small_job(dir: &Path) -> PathBuf {
 }
 
 /// The same job, its last `tail` layers 0.02 printer seconds each (no lift): shorter than the
-/// host's poll, so it rarely sees them printing.
+/// host's poll, so it rarely sees them printing. A `.ctb` (v3): what a ChiTu board opens.
 fn job_with_tail(dir: &Path, tail: u32) -> PathBuf {
-    let path = dir.join("ring.goo");
-    let header = GooHeader {
+    job_in(dir, tail, FileFormat::new(Format::Ctb))
+}
+
+/// The job in `format`.
+fn job_in(dir: &Path, tail: u32, format: FileFormat) -> PathBuf {
+    let path = dir.join(format!("ring.{}", format.format.extension()));
+    let header = JobHeader {
+        format,
         printer_name: "test board".into(),
-        x_resolution: 16,
-        y_resolution: 8,
-        ..GooHeader::default()
+        material_name: "standard".into(),
+        resolution_px: [16, 8],
+        display_mm: [1.6, 0.8],
+        z_max_mm: 10.0,
+        mirror_x: true,
+        mirror_y: false,
+        layer_height_mm: 0.05,
+        layers: LAYERS,
+        aa: 1,
+        settings: PrintSettings { exposure_s: 3.0, bottom_exposure_s: 3.0, ..PrintSettings::default() },
+        print_time_s: 0.0,
+        volume_mm3: 0.0,
+        weight_g: 0.0,
+        price: 0.0,
     };
-    let mut w = GooWriter::create(&path, header.clone()).unwrap();
+    let mut w = lampshade::slice::format::create(&path, &header).unwrap();
     for k in 0..LAYERS {
-        let mut e = RleEncoder::new();
         let lit = 1 + (k * 7) % 120;
-        e.run(0, 128 - lit);
-        e.run(255, lit);
-        let def = if k + tail >= LAYERS {
-            LayerDef { z_mm: 0.05 * (k + 1) as f32, exposure_s: 0.02, ..LayerDef::default() }
+        let mask = mask_from_runs([(0, 128 - lit), (255, lit)]);
+        let z_mm = 0.05 * (k + 1) as f32;
+        let layer = if k + tail >= LAYERS {
+            PrintLayer {
+                index: k,
+                z_mm,
+                exposure_s: 0.02,
+                light_off_delay_s: 0.0,
+                lift_mm: 0.0,
+                lift_speed_mm_min: 0.0,
+                retract_speed_mm_min: 0.0,
+                pwm: 255,
+                mask,
+            }
         } else {
-            LayerDef {
-                z_mm: 0.05 * (k + 1) as f32,
+            PrintLayer {
+                index: k,
+                z_mm,
                 exposure_s: 3.0,
+                light_off_delay_s: 0.0,
                 lift_mm: 2.0,
-                lift_speed: 120.0,
-                retract_mm: 2.0,
-                retract_speed: 120.0,
-                ..LayerDef::default()
+                lift_speed_mm_min: 120.0,
+                retract_speed_mm_min: 120.0,
+                pwm: 255,
+                mask,
             }
         };
-        w.write_layer(&def, &e.finish()).unwrap();
+        w.write_layer(&layer).unwrap();
     }
-    w.finish(header).unwrap();
+    w.finish(&header, &[]).unwrap();
     path
 }
 
@@ -150,7 +179,7 @@ impl Rig {
         let pid = self.mock.as_ref().unwrap().0.id();
         let cfg = format!(
             "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
-             [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [16, 8]\ndisplay_mm = [1.6, 0.8]\n\
+             [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [16, 8]\ndisplay_mm = [1.6, 0.8]\nformat = \"ctb\"\n\
              [[printer]]\nname = \"vat-1\"\ndriver = \"chitu-serial\"\nport = {link:?}\nstorage = {storage:?}\n\
              storage_reattach = \"kill -USR1 {pid}\"\ntime_scale = {SCALE}\nprofile = \"tiny-chitu\"\nmaterial = \"standard\"\n",
             link = self.link,
@@ -219,7 +248,7 @@ fn assert_printed_whole(r: &Rig, out: &Output) {
 fn a_job_prints_through_chitu_serial_from_storage_to_the_last_layer() {
     let r = Rig::new(&[]);
     // A file of an earlier print of ours is cleared; a user's own file is not touched.
-    std::fs::write(r.storage.join("lampshade-old-1.goo"), b"ended print").unwrap();
+    std::fs::write(r.storage.join("lampshade-old-1.ctb"), b"ended print").unwrap();
     std::fs::write(r.storage.join("benchy.ctb"), b"the user's file").unwrap();
     let out = r.print(&[]);
     assert_printed_whole(&r, &out);
@@ -439,7 +468,7 @@ fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
         })
         .collect();
     assert_eq!(finished, (1..=LAYERS).collect::<Vec<_>>());
-    let name = lampshade::printer::job_name::file_name_for("job-7", lampshade::slice::format::Format::Goo);
+    let name = lampshade::printer::job_name::file_name_for("job-7", Format::Ctb);
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     assert!(mock.commands().iter().any(|c| c == "M24"), "resumed with M24");
 }
@@ -514,7 +543,7 @@ fn shutdown_lets_go_at_once_and_a_new_driver_proves_and_follows_the_print() {
     assert_eq!(late.last(), Some(&LAYERS), "{late:?}");
     assert!(late.windows(2).all(|w| w[1] == w[0] + 1), "each layer once, in order: {late:?}");
     // The printer printed on its own meanwhile: every layer exposed once, and started once.
-    let name = lampshade::printer::job_name::file_name_for("job-8", lampshade::slice::format::Format::Goo);
+    let name = lampshade::printer::job_name::file_name_for("job-8", Format::Ctb);
     assert_eq!(mock.journal(), expected_journal(&job_path, &name));
     assert_eq!(mock.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1);
 }
@@ -532,7 +561,7 @@ fn the_daemon_refuses_a_job_for_another_display_before_the_copy() {
     let pid = r.mock.as_ref().unwrap().0.id();
     let cfg = format!(
         "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
-         [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [32, 16]\ndisplay_mm = [3.2, 1.6]\n\
+         [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [32, 16]\ndisplay_mm = [3.2, 1.6]\nformat = \"ctb\"\n\
          [[printer]]\nname = \"vat-1\"\ndriver = \"chitu-serial\"\nport = {link:?}\nstorage = {storage:?}\n\
          storage_reattach = \"kill -USR1 {pid}\"\ntime_scale = 0.02\nprofile = \"tiny-chitu\"\nmaterial = \"standard\"\n",
         link = r.link,
@@ -601,10 +630,7 @@ fn a_print_that_finished_while_the_daemon_was_down_is_done() {
     assert!(notes.contains("selected"), "{notes}");
     assert!(notes.contains("Z at the last layer's height (0.600 mm)"), "{notes}");
     assert!(notes.contains("the remaining layers' time elapsed"), "{notes}");
-    let name = lampshade::printer::job_name::file_name_for(
-        &format!("{id}.c0"),
-        lampshade::slice::format::Format::Goo,
-    );
+    let name = lampshade::printer::job_name::file_name_for(&format!("{id}.c0"), Format::Ctb);
     assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
     assert_eq!(r.commands().iter().filter(|c| c.starts_with("M6030")).count(), 1, "started once");
     assert!(r.our_files(&r.storage).is_empty(), "the ended job's file stays on the drive");
@@ -629,10 +655,7 @@ fn a_board_that_goes_idle_the_instant_its_last_layer_ends_is_done() {
     let notes = common::farm::history_notes(&done);
     assert!(notes.contains("vat-1: the print ended: idle with"), "{notes}");
     assert!(notes.contains("selected") && notes.contains("Z at the last layer's height"), "{notes}");
-    let name = lampshade::printer::job_name::file_name_for(
-        &format!("{id}.c0"),
-        lampshade::slice::format::Format::Goo,
-    );
+    let name = lampshade::printer::job_name::file_name_for(&format!("{id}.c0"), Format::Ctb);
     assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
 }
 

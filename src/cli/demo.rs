@@ -20,6 +20,9 @@ use std::time::{Duration, Instant};
 /// The printer profile the demo's mock printer and slicer use.
 const DEMO_PRINTER: &str = "saturn3-ultra";
 
+/// The profile for `--driver chitu`: a ChiTu-board printer, which opens `.ctb` (not `.goo`).
+const DEMO_CHITU_PRINTER: &str = "mars2-pro";
+
 /// The profile for `--driver direct`: a 4K panel, since the host writes every mask to the
 /// (file-backed) framebuffer itself and a 12K frame is 59 MB a layer.
 const DEMO_DIRECT_PRINTER: &str = "generic-4k";
@@ -87,7 +90,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let link = dir.join("printer0");
     let journal = dir.join("printer0-journal.jsonl");
     let profiles = lampshade::slice::profile::Profiles::builtin();
-    let demo_printer = if args.driver == "direct" { DEMO_DIRECT_PRINTER } else { DEMO_PRINTER };
+    let demo_printer = match args.driver.as_str() {
+        "direct" => DEMO_DIRECT_PRINTER,
+        "chitu" => DEMO_CHITU_PRINTER,
+        _ => DEMO_PRINTER,
+    };
     let model = mock_model(demo_printer, profiles.printer(demo_printer)?);
     // The `[[printer]]` entry naming the mock, by back end.
     let (mut printer, printer_cfg) = match args.driver.as_str() {
@@ -172,8 +179,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stage = dir.join("staging");
     std::fs::create_dir_all(&stage)?;
     std::fs::write(stage.join("astronaut.jpg"), SAMPLE_PHOTO)?;
-    // A real size: 90 mm across, 80 mm tall, 0.05 mm layers on a 12K printer.
-    let shade = lampshade::mesh::shapes::cone(45.0, 35.0, 80.0, 256, 80);
+    // A real size: 90 mm across, 80 mm tall, 0.05 mm layers on a 12K printer; 72 mm across on the
+    // Mars 2 Pro, whose plate is 82.62 mm wide.
+    let (r0, r1, h) = if args.driver == "chitu" { (36.0, 28.0, 70.0) } else { (45.0, 35.0, 80.0) };
+    let shade = lampshade::mesh::shapes::cone(r0, r1, h, 256, 80);
     lampshade::mesh::io::write_stl(&stage.join("astronaut.stl"), &shade)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;

@@ -302,13 +302,15 @@ impl FarmRig {
 
     /// Check a done job's journal against its sliced file, layer for layer, exactly once each.
     pub fn assert_printed_once(&self, r: &JobRecord) {
-        assert_journal_matches(&self.journal(), &self.root.join("done").join(&r.id).join("job.goo"), &r.id);
+        let file = self.root.join("done").join(&r.id).join(r.job_file_name());
+        assert_journal_matches(&self.journal(), &file, &r.id);
     }
 }
 
-/// The journal lines of job `id` are the layers of `goo`, in order, each exactly once.
+/// The journal lines of job `id` are the layers of the job file `goo` (any format), in order, each
+/// exactly once.
 pub fn assert_journal_matches(journal: &[JournalLine], goo: &Path, id: &str) {
-    let mut src = lampshade::slice::format::goo::open_job(goo).unwrap();
+    let mut src = lampshade::slice::format::open(goo).unwrap();
     let mine: Vec<_> = journal.iter().filter(|j| j.1.starts_with(id)).collect();
     let indices: Vec<u32> = mine.iter().map(|j| j.2).collect();
     assert_eq!(indices, (0..src.layer_count()).collect::<Vec<_>>(), "{id}: each layer once, in order");
@@ -373,7 +375,9 @@ pub fn queue_sliced_job(root: &Path, id: &str, goo: &Path, profile: &str, layers
     use lampshade::farm::spool::{Inputs, JobState};
     let job_dir = root.join("work").join(id);
     fs::create_dir_all(job_dir.join("inputs")).unwrap();
-    fs::copy(goo, job_dir.join("job.goo")).unwrap();
+    // The spool keeps the job file under its format's extension, as the farm slices it.
+    let name = format!("job.{}", goo.extension().and_then(|e| e.to_str()).unwrap_or("goo"));
+    fs::copy(goo, job_dir.join(&name)).unwrap();
     fs::write(job_dir.join("inputs/ring.png"), b"png").unwrap();
     fs::write(job_dir.join("inputs/ring.stl"), b"stl").unwrap();
     let record = JobRecord {
@@ -398,7 +402,7 @@ pub fn queue_sliced_job(root: &Path, id: &str, goo: &Path, profile: &str, layers
         }),
         profile: Some(profile.into()),
         material: Some("standard".into()),
-        job_file: None,
+        job_file: Some(name),
         layers: Some(layers),
         printer: None,
         last_finished_layer: None,

@@ -315,7 +315,13 @@ impl Board {
                 if self.selected.as_deref() != Some(name.as_str()) || !self.listing.contains_key(&name) {
                     return self.say(&format!("//############Error!cann't open file {name}!\r\n{OK}"));
                 }
-                match crate::slice::format::open(&self.o.storage.join(&name)) {
+                // The firmware opens only its own formats (mariner refuses others too): a `.goo`
+                // on the drive is a print that never starts.
+                let opened = crate::slice::format::open(&self.o.storage.join(&name));
+                if opened.as_ref().is_ok_and(|r| !super::READS.contains(&r.header().format.format)) {
+                    return self.say(&format!("//############Error!cann't open file {name}!\r\n{OK}"));
+                }
+                match opened {
                     Ok(reader) => {
                         let spans = reader.layer_spans();
                         let size = self.listing[&name];

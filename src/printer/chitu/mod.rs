@@ -3,7 +3,8 @@
 //!
 //! The job is copied into the directory the board sees as its USB drive, the drive re-attached,
 //! the file selected with `M23` and started with `M6030`. The board prints on its own clock; the
-//! host follows it by polling `M4000` and mapping its byte counter through the `.goo` layer table.
+//! host follows it by polling `M4000` and mapping its byte counter through the job file's layer table
+//! (`.ctb`, `.cbddlp` or `.photon`: the only files the board opens, [`READS`]).
 //! Stock firmware cannot say it completed a file: once the board is idle, the end is judged
 //! ([`crate::printer::ends`]) from the selected file (`M4006`), Z (`M114`) and the layer times.
 
@@ -26,6 +27,14 @@ use std::path::PathBuf;
 use std::time::Duration;
 use tokio::time::Instant;
 use uart::{error_in, Uart, UartError};
+
+/// The job files a ChiTu board opens (mariner's list; Chitubox's encrypted `.ctb` v5 is not among
+/// them: printers that need it are refused by profile).
+pub const READS: [crate::slice::format::Format; 3] = [
+    crate::slice::format::Format::Ctb,
+    crate::slice::format::Format::Cbddlp,
+    crate::slice::format::Format::Photon,
+];
 
 /// How long a plain command may take to answer.
 const REPLY_TIMEOUT: Duration = Duration::from_secs(2);
@@ -670,7 +679,7 @@ impl PrinterDriver for ChituDriver {
         // A ChiTu board does not report its display: the configured profile's resolution is the
         // check, before anything is copied.
         check_configured_resolution(&self.spec, job)?;
-        crate::printer::driver::check_file_format(&self.spec, &[], job)?;
+        crate::printer::driver::check_file_format(&self.spec, &READS, job)?;
         let dir = self.storage_dir()?;
         let need = std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?
