@@ -125,6 +125,15 @@ impl Format {
             Format::Ctb => &[3, 4],
             Format::Cbddlp | Format::Photon => &[2],
             Format::Goo | Format::Prz => &[3],
+            // Photon Workshop: the versions UVtools' AnycubicFile.cs allows per extension, the
+            // default first — 1 (what PrusaSlicer 2.9 writes) where allowed, else the version of
+            // the model's profile (UVtools' PrusaSlicer/printer/*.ini FILEVERSION_*); pm4n has no
+            // list there and is taken as its generation's (pm3n, pm5) 517.
+            Format::Pwmo | Format::Pwms | Format::Pwmx => &[1, 515, 516],
+            Format::Pwma | Format::Pm3 => &[516, 515],
+            Format::Pwmb => &[516, 515, 517],
+            Format::Pm3n | Format::Pm4n | Format::Pm5 => &[517],
+            Format::Pm5s => &[518],
             _ => &[1],
         }
     }
