@@ -117,8 +117,9 @@ impl PwsWriter {
         if w == 0 || h == 0 || (version >= 518 && (w > u16::MAX as u32 || h > u16::MAX as u32)) {
             return Err(unsupported(format!("{format} v{version} cannot hold a {w} × {h} display")));
         }
-        let layout = Layout::new(version, header.layers)
-            .ok_or_else(|| unsupported(format!("{} layers do not fit a {format} layer table", header.layers)))?;
+        let layout = Layout::new(version, header.layers).ok_or_else(|| {
+            unsupported(format!("{} layers do not fit a {format} layer table", header.layers))
+        })?;
         let part = part_path(path);
         let io = FormatError::io(&part);
         let mut out = BufWriter::with_capacity(1 << 20, File::create(&part).map_err(&io)?);
@@ -154,7 +155,10 @@ impl PwsWriter {
             // The format has no light power field: the printer would expose at full power.
             return Err(FormatError::Unsupported {
                 path: self.path.clone(),
-                what: format!("layer {index} asks for light PWM {}; Photon Workshop files have none (full power only)", layer.pwm),
+                what: format!(
+                    "layer {index} asks for light PWM {}; Photon Workshop files have none (full power only)",
+                    layer.pwm
+                ),
             });
         }
         let FileFormat { format, .. } = self.created.format;
@@ -169,7 +173,8 @@ impl PwsWriter {
             if level > 0 {
                 let (first, last) = (at, at + n as u64 - 1);
                 let (y0, y1) = ((first / w) as u32, (last / w) as u32);
-                let (x0, x1) = if y0 == y1 { ((first % w) as u32, (last % w) as u32) } else { (0, w as u32 - 1) };
+                let (x0, x1) =
+                    if y0 == y1 { ((first % w) as u32, (last % w) as u32) } else { (0, w as u32 - 1) };
                 let b = bounds.get_or_insert([x0, y0, x1, y1]);
                 *b = [b[0].min(x0), b[1].min(y0), b[2].max(x1), b[3].max(y1)];
             }
@@ -408,12 +413,14 @@ impl PwsReader {
         if w == 0 || h == 0 {
             return Err(r.error(format!("HEADER (byte {}) gives a {w} × {h} display", mark.header)));
         }
-        for (at, name) in [(mark.preview, "PREVIEW"), (if v >= 518 { mark.preview2 } else { 0 }, "PREVIEW2")] {
+        for (at, name) in [(mark.preview, "PREVIEW"), (if v >= 518 { mark.preview2 } else { 0 }, "PREVIEW2")]
+        {
             if at == 0 {
                 continue;
             }
             let base = r.read_at(at as u64, SECTION_BASE + preview::FIELDS, name)?;
-            let (pw, ph) = preview::dimensions(&base, name).map_err(|e| r.error(format!("at byte {at}: {e}")))?;
+            let (pw, ph) =
+                preview::dimensions(&base, name).map_err(|e| r.error(format!("at byte {at}: {e}")))?;
             let data = at as u64 + (SECTION_BASE + preview::FIELDS) as u64;
             r.check_range(data, pw as u64 * ph as u64 * 2, &format!("{name}'s pixels"))?;
             r.previews.push((data, pw, ph));
@@ -429,9 +436,9 @@ impl PwsReader {
         }
         let want = 4 + LAYER_ENTRY as u64 * count as u64;
         if table_len as u64 != want {
-            return Err(r.error(format!(
-                "LAYERDEF (byte {at}) says {table_len} bytes; {count} layers take {want}"
-            )));
+            return Err(
+                r.error(format!("LAYERDEF (byte {at}) says {table_len} bytes; {count} layers take {want}"))
+            );
         }
         let table_at = at as u64 + (SECTION_BASE + 4) as u64;
         r.check_range(table_at, want - 4, "the LAYERDEF table")?;
@@ -471,10 +478,8 @@ impl PwsReader {
         // The format: the extension's, else the one whose machine the file names, else by display.
         let by_machine = machine_sec.as_ref().and_then(|m| MACHINES.iter().find(|k| m.name.contains(k.name)));
         let by_display = || MACHINES.iter().find(|k| k.resolution_px == [w, h]);
-        let format = named
-            .or(by_machine.map(|k| k.format))
-            .or(by_display().map(|k| k.format))
-            .unwrap_or(Format::Pwmx);
+        let format =
+            named.or(by_machine.map(|k| k.format)).or(by_display().map(|k| k.format)).unwrap_or(Format::Pwmx);
         let known: &Machine = machine(format).expect("a Photon Workshop format");
         let first = r.entries.first().copied().unwrap_or_default();
         // Versions before 516 keep the bottom motion only in the bottom layers' entries (UVtools).
@@ -595,9 +600,10 @@ impl PwsReader {
 
     /// Layer `index`'s table entry.
     pub fn entry(&self, index: u32) -> Result<LayerEntry, FormatError> {
-        self.entries.get(index as usize).copied().ok_or_else(|| {
-            self.error(format!("no layer {index} (the file has {})", self.entries.len()))
-        })
+        self.entries
+            .get(index as usize)
+            .copied()
+            .ok_or_else(|| self.error(format!("no layer {index} (the file has {})", self.entries.len())))
     }
 
     /// Layer `index` without its mask.

@@ -164,7 +164,10 @@ impl FileMark {
         }
         let size = Self::size(version);
         if b.len() < size {
-            return Err(format!("the version {version} file mark needs {size} bytes, the file has {}", b.len()));
+            return Err(format!(
+                "the version {version} file mark needs {size} bytes, the file has {}",
+                b.len()
+            ));
         }
         let mut g = Get { b, at: 12 };
         let mut m = FileMark { version: g.u32(), ..FileMark::default() };
@@ -294,7 +297,9 @@ impl Header {
         }
         let len = len as usize;
         if len < 80 || b.len() < SECTION_BASE + len {
-            return Err(format!("HEADER says it has {len} bytes; at least 80 are needed and the file has them"));
+            return Err(format!(
+                "HEADER says it has {len} bytes; at least 80 are needed and the file has them"
+            ));
         }
         let mut f = [0f32; 10];
         for v in &mut f {
@@ -434,9 +439,14 @@ impl Extra {
         for m in [self.bottom, self.normal] {
             p.u32(2);
             // UVtools' field order: lift 1, speed 1, retract 2, lift 2, speed 2, retract 1.
-            for v in
-                [m.lift_mm, m.lift_speed_mm_s, m.retract2_speed_mm_s, m.lift2_mm, m.lift2_speed_mm_s, m.retract_speed_mm_s]
-            {
+            for v in [
+                m.lift_mm,
+                m.lift_speed_mm_s,
+                m.retract2_speed_mm_s,
+                m.lift2_mm,
+                m.lift2_speed_mm_s,
+                m.retract_speed_mm_s,
+            ] {
                 p.f32(v);
             }
         }
@@ -454,7 +464,14 @@ impl Extra {
             let _count = g.u32();
             let (lift_mm, lift_speed_mm_s, retract2_speed_mm_s) = (g.f32(), g.f32(), g.f32());
             let (lift2_mm, lift2_speed_mm_s, retract_speed_mm_s) = (g.f32(), g.f32(), g.f32());
-            Motion { lift_mm, lift_speed_mm_s, lift2_mm, lift2_speed_mm_s, retract_speed_mm_s, retract2_speed_mm_s }
+            Motion {
+                lift_mm,
+                lift_speed_mm_s,
+                lift2_mm,
+                lift2_speed_mm_s,
+                retract_speed_mm_s,
+                retract2_speed_mm_s,
+            }
         };
         let bottom = motion();
         let normal = motion();
@@ -526,7 +543,9 @@ impl MachineSection {
         }
         let len = len as usize;
         if len < 156 || b.len() < len {
-            return Err(format!("MACHINE says it has {len} bytes; at least 156 are needed and the file has them"));
+            return Err(format!(
+                "MACHINE says it has {len} bytes; at least 156 are needed and the file has them"
+            ));
         }
         let mut m = MachineSection {
             name: g.str(96),
@@ -599,7 +618,12 @@ mod tests {
     #[test]
     fn file_mark_sizes_follow_the_version() {
         for v in VERSIONS {
-            let m = FileMark { version: v, tables: FileMark::tables_for(v), layer_image: 7, ..FileMark::default() };
+            let m = FileMark {
+                version: v,
+                tables: FileMark::tables_for(v),
+                layer_image: 7,
+                ..FileMark::default()
+            };
             let b = m.to_bytes();
             assert_eq!(b.len(), FileMark::size(v), "version {v}");
             assert_eq!(FileMark::from_bytes(&b).unwrap(), m);
@@ -619,13 +643,20 @@ mod tests {
             assert_eq!(back.grey, if v >= 517 { 3 } else { 0 });
             assert_eq!(back.intelligent_mode, (v >= 518) as u32);
         }
-        let m = MachineSection { name: "Photon Mono M5s".into(), resolution_px: [11520, 5120], ..Default::default() };
+        let m = MachineSection {
+            name: "Photon Mono M5s".into(),
+            resolution_px: [11520, 5120],
+            ..Default::default()
+        };
         assert_eq!(m.to_bytes(516).len(), 156);
         let b = m.to_bytes(518);
         assert_eq!(b.len(), 224);
         assert_eq!(MachineSection::from_bytes(&b).unwrap(), m);
         let e = Extra { bottom: Motion { lift_mm: 8.0, ..Motion::default() }, normal: Motion::default() };
         assert_eq!(Extra::from_bytes(&e.to_bytes()).unwrap(), e);
-        assert_eq!(color_table(16)[8..24], [15, 31, 47, 63, 79, 95, 111, 127, 143, 159, 175, 191, 207, 223, 239, 255]);
+        assert_eq!(
+            color_table(16)[8..24],
+            [15, 31, 47, 63, 79, 95, 111, 127, 143, 159, 175, 191, 207, 223, 239, 255]
+        );
     }
 }
