@@ -61,7 +61,7 @@ fn printers_lists_thirty_printers_with_their_formats_and_the_refused_ones() {
         ("jupiter-se", ".goo"),
         ("sonic-mini-8k-s", ".prz"),
         ("photon", ".photon"),
-        ("photon-mono-x-6k", ".pwmb"),
+        ("photon-mono-x-6k", ".pwmb v516"),
         ("photon-mono-m5s", ".pm5s"),
         ("sl1s", ".sl1s"),
         ("ld-002h", ".ctb v3"),
