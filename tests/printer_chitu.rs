@@ -316,6 +316,23 @@ fn a_job_for_another_display_is_refused_and_nothing_copied() {
     assert!(r.job.exists(), "the job is kept");
 }
 
+/// A `.goo` is a file a ChiTu board cannot open (a print that never starts): refused by name before
+/// anything is copied; the same job as a `.ctb` prints.
+#[test]
+fn a_goo_is_refused_on_a_chitu_board_and_nothing_copied() {
+    let mut r = Rig::new(&[]);
+    r.job = job_in(r.dir.path(), 0, FileFormat::new(Format::Goo));
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("ring.goo") && stderr.contains("open only .ctb, .cbddlp, .photon"), "{stderr}");
+    assert!(r.our_files(&r.storage).is_empty(), "nothing copied");
+    assert!(!r.commands().iter().any(|c| c.starts_with("M23") || c.starts_with("M6030")));
+    // Put on the drive behind the driver's back, the board itself will not start it.
+    std::fs::copy(&r.job, r.storage.join("lampshade-x.goo")).unwrap();
+    assert!(r.job.exists(), "the job is kept");
+}
+
 #[test]
 fn missing_storage_is_a_clear_error_naming_printer_and_path() {
     let mut r = Rig::new(&[]);
