@@ -581,11 +581,8 @@ fn read_notes(notes: &str, p: &Keys<'_>) -> Result<(Option<Motion>, Option<u8>),
         n => {
             // UVtools reads each alone with its own default; this project keeps all or none, so
             // a partial set would mix someone's values with made-up ones.
-            let missing: Vec<&str> = MOTION_KEYWORDS
-                .iter()
-                .copied()
-                .filter(|k| find(k).ok().flatten().is_none())
-                .collect();
+            let missing: Vec<&str> =
+                MOTION_KEYWORDS.iter().copied().filter(|k| find(k).ok().flatten().is_none()).collect();
             return Err(p.err(format!(
                 "printer_notes has {n} of the 10 motion keywords; missing {}",
                 missing.join(", ")
@@ -636,7 +633,7 @@ mod tests {
             print_time_s: 1234.5,
             volume_mm3: 4321.123,
             weight_g: 4.7532,
-            price: 0.129_633_69,
+            price: 0.1296,
         }
     }
 

@@ -86,14 +86,19 @@ impl Sl1Writer {
     pub fn create(path: &Path, header: &JobHeader) -> Result<Self, FormatError> {
         let format = header.format.format;
         if !matches!(format, Format::Sl1 | Format::Sl1s) {
-            return Err(FormatError::Unsupported { path: path.into(), what: format!("{format} is not a zip job") });
+            return Err(FormatError::Unsupported {
+                path: path.into(),
+                what: format!("{format} is not a zip job"),
+            });
         }
         // The layers are named after the file, as PrusaSlicer names them after its project.
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let job_dir = if stem.is_empty() { "job".to_string() } else { stem };
         // Refuse what the printer cannot do before any layer is made.
-        Sl1Config::from_job(header, &job_dir, 0)
-            .map_err(|what| FormatError::Unsupported { path: path.into(), what: format!("{format}: {what}") })?;
+        Sl1Config::from_job(header, &job_dir, 0).map_err(|what| FormatError::Unsupported {
+            path: path.into(),
+            what: format!("{format}: {what}"),
+        })?;
         let part = part_path(path);
         let file = File::create(&part).map_err(FormatError::io(&part))?;
         let sync = BackgroundSync::start(&file);
@@ -145,12 +150,13 @@ impl JobWriter for Sl1Writer {
         let zip = self.zip.as_mut().expect("writer not finished");
         zip.start_file(name.as_str(), options).map_err(|e| zip_error(&self.part, &name, e))?;
         let mut out = Counting { inner: zip, bytes: 0 };
-        let written = write_png(&mut out, self.resolution, self.orientation, &layer.mask).map_err(|e| match e {
-            super::layer::LayerPngError::Encode(png::EncodingError::IoError(source)) => {
-                FormatError::Io { path: self.part.clone(), source }
-            }
-            e => FormatError::format(&self.path, format!("layer {index} ({name}): {e}")),
-        })?;
+        let written =
+            write_png(&mut out, self.resolution, self.orientation, &layer.mask).map_err(|e| match e {
+                super::layer::LayerPngError::Encode(png::EncodingError::IoError(source)) => {
+                    FormatError::Io { path: self.part.clone(), source }
+                }
+                e => FormatError::format(&self.path, format!("layer {index} ({name}): {e}")),
+            })?;
         let pixels = self.resolution[0] as f64 * self.resolution[1] as f64;
         if written.grey_sum as f64 / 255.0 > pixels * AREA_FILL_PERCENT / 100.0 {
             self.slow_layers += 1;
@@ -192,7 +198,8 @@ impl JobWriter for Sl1Writer {
         let part = self.part.clone();
         let zip = self.zip.take().expect("writer not finished");
         let out = zip.finish().map_err(|e| zip_error(&part, "closing the archive", e))?;
-        let file = out.into_inner().map_err(|e| FormatError::Io { path: part.clone(), source: e.into_error() })?;
+        let file =
+            out.into_inner().map_err(|e| FormatError::Io { path: part.clone(), source: e.into_error() })?;
         if let Some(mut s) = self.sync.take() {
             s.stop();
         }
@@ -254,8 +261,8 @@ impl Sl1Reader {
         })?;
         let config_ini = entry_text(&mut zip, path, CONFIG_INI)?;
         let prusaslicer_ini = entry_text(&mut zip, path, PRUSASLICER_INI)?;
-        let config =
-            Sl1Config::read(&config_ini, &prusaslicer_ini).map_err(|e| FormatError::format(path, e.to_string()))?;
+        let config = Sl1Config::read(&config_ini, &prusaslicer_ini)
+            .map_err(|e| FormatError::format(path, e.to_string()))?;
         let n = config.layers();
         let mut layers = Vec::with_capacity((n as usize).min(zip.len()));
         for i in 0..n {
@@ -279,10 +286,9 @@ impl Sl1Reader {
             let digits = name.strip_prefix(jd).and_then(|s| s.strip_suffix(".png"));
             digits.and_then(|d| d.parse::<u32>().ok()).is_some_and(|i| i < n && config.layer_name(i) == name)
         };
-        if let Some(extra) = zip
-            .file_names()
-            .find(|name| name.starts_with(jd) && name.ends_with(".png") && !is_thumbnail(name) && !counted(name))
-        {
+        if let Some(extra) = zip.file_names().find(|name| {
+            name.starts_with(jd) && name.ends_with(".png") && !is_thumbnail(name) && !counted(name)
+        }) {
             return Err(FormatError::format(
                 path,
                 format!("entry {extra} is a layer image beyond the {n} layers config.ini counts"),
@@ -315,7 +321,8 @@ impl Sl1Reader {
             ));
         };
         let what = |e: &dyn std::fmt::Display, name: &str| format!("layer {index} ({name}): {e}");
-        let mut f = self.zip.by_index(e.index).map_err(|err| zip_error(&self.path, &what(&err, &e.name), err))?;
+        let mut f =
+            self.zip.by_index(e.index).map_err(|err| zip_error(&self.path, &what(&err, &e.name), err))?;
         let mask = read_png(&mut f, self.header.resolution_px, self.config.orientation)
             .map_err(|err| FormatError::format(&self.path, what(&err, &e.name)))?;
         // Read the entry to its end, where the zip checks its CRC-32.
@@ -347,7 +354,10 @@ impl JobReader for Sl1Reader {
             let mut f = self.zip.by_index(*index).map_err(|e| zip_error(&self.path, name, e))?;
             let mut bytes = Vec::new();
             f.read_to_end(&mut bytes).map_err(|e| FormatError::format(&self.path, format!("{name}: {e}")))?;
-            out.push(decode_thumbnail(&bytes).map_err(|e| FormatError::format(&self.path, format!("{name}: {e}")))?);
+            out.push(
+                decode_thumbnail(&bytes)
+                    .map_err(|e| FormatError::format(&self.path, format!("{name}: {e}")))?,
+            );
         }
         Ok(out)
     }

@@ -301,8 +301,10 @@ mod tests {
             let mut short = RleEncoder::new();
             short.run(0, 14);
             let e = write_png(Vec::new(), [5, 3], o, &short.finish()).unwrap_err();
-            assert!(matches!(e, LayerPngError::Mask(RleError::PixelCount { found: 14, expected: 15 })), "{e}");
+            assert!(
+                matches!(e, LayerPngError::Mask(RleError::PixelCount { found: 14, expected: 15 })),
+                "{e}"
+            );
         }
     }
-
 }
