@@ -62,7 +62,7 @@ impl DriverKind {
 
 /// A driver name no back end has.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("unknown driver `{0}` (known: lampshade, chitu-serial, direct, sdcp)")]
+#[error("unknown driver `{0}` (known: lampshade, chitu-serial, direct, sdcp, storage)")]
 pub struct UnknownDriver(pub String);
 
 impl std::str::FromStr for DriverKind {

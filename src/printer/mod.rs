@@ -9,6 +9,7 @@
 
 pub mod chitu;
 pub mod direct;
+pub mod drive;
 pub mod driver;
 pub mod ends;
 pub mod faults;

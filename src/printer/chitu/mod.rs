@@ -9,7 +9,6 @@
 
 pub mod mock;
 pub mod status;
-pub mod storage;
 pub(crate) mod uart;
 
 use crate::printer::driver::{
@@ -17,6 +16,7 @@ use crate::printer::driver::{
     DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver,
     PrinterInfo, Progress, Proof, Start,
 };
+use crate::printer::drive;
 use crate::printer::ends::{self, End, Seen, Since, Word};
 use crate::printer::link::OpenError;
 use status::{
@@ -221,7 +221,7 @@ impl ChituDriver {
 
     async fn reattach(&self) -> Result<(), DriverError> {
         if let Some(cmd) = &self.spec.storage_reattach {
-            storage::reattach(cmd).await.map_err(|e| self.err(ErrorKind::Storage, e))?;
+            drive::reattach(cmd).await.map_err(|e| self.err(ErrorKind::Storage, e))?;
         }
         Ok(())
     }
@@ -229,7 +229,7 @@ impl ChituDriver {
     /// Remove the files of ended prints (all ours but `keep`) and re-attach when something went.
     async fn clean_storage(&self, keep: Option<String>, events: &EventSender) -> Result<(), DriverError> {
         let dir = self.storage_dir()?;
-        let removed = tokio::task::spawn_blocking(move || storage::remove_ended(&dir, keep.as_deref()))
+        let removed = tokio::task::spawn_blocking(move || drive::remove_ended(&dir, keep.as_deref()))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))?;
@@ -252,7 +252,7 @@ impl ChituDriver {
         self.clean_storage(None, events).await?;
         let (d, src, n) = (dir.clone(), job.path.clone(), name.to_string());
         let t0 = Instant::now();
-        let dest = tokio::task::spawn_blocking(move || storage::put(&d, &src, &n))
+        let dest = tokio::task::spawn_blocking(move || drive::put(&d, &src, &n))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))?;
@@ -675,7 +675,7 @@ impl PrinterDriver for ChituDriver {
         let need = std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?
             .len();
-        tokio::task::spawn_blocking(move || storage::check_usable(&dir, need))
+        tokio::task::spawn_blocking(move || drive::check_usable(&dir, need))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))

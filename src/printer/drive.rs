@@ -1,13 +1,15 @@
-//! The directory a ChiTu board sees as its USB drive: put a job there whole and verified, re-attach
-//! the drive after every change, and remove the files of ended prints so it never fills.
+//! A printer's drive as the host reaches it: the directory a printer reads job files from (a USB
+//! mass-storage gadget's image mount, a stick, a share). Put a job there whole and verified, re-attach
+//! the drive after a change, and remove the files of ended prints so it never fills. What the file
+//! printers without a network upload share (`chitu-serial`, `storage`).
 //!
-//! Blocking file I/O: the driver calls these from `spawn_blocking`.
+//! Blocking file I/O: drivers call these from `spawn_blocking`.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// Every job file this driver writes starts with this, so it removes only its own files.
+/// Every job file a driver writes starts with this, so it removes only its own files.
 pub(crate) use crate::printer::job_name::FILE_PREFIX;
 
 /// How long the re-attach command may take (re-binding a USB gadget takes about a second).
@@ -178,7 +180,7 @@ pub(crate) fn size_and_crc(path: &Path) -> std::io::Result<(u64, u32)> {
     }
 }
 
-/// Remove this driver's job files (and stale temporaries) except `keep`; returns the names removed.
+/// Remove the daemon's job files (and stale temporaries) except `keep`; returns the names removed.
 pub(crate) fn remove_ended(dir: &Path, keep: Option<&str>) -> Result<Vec<String>, StorageError> {
     let io = |what: &str| {
         let what = what.to_string();
