@@ -1,4 +1,4 @@
-//! `lampshade retry|cancel|pause|resume ID`: an operator's request for one job.
+//! `lampshade retry|cancel|pause|resume|printed|failed ID`: an operator's request for one job.
 
 use lampshade::farm::config::Config;
 use lampshade::farm::operator::{self, Request};
@@ -15,6 +15,9 @@ pub struct Args {
     /// (retry) An interrupted job of the farm's shared queue: it waits again for any host, from layer 0.
     #[arg(long)]
     pub farm: bool,
+    /// (failed) What went wrong at the printer, in your words: the job's recorded error.
+    #[arg(long)]
+    pub reason: Option<String>,
 }
 
 /// Record `request` for the job; the daemon acts on it within a second while it prints, else at its
@@ -37,8 +40,9 @@ pub fn run(args: Args, request: Request) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let rec = operator::request(&cfg.spool.root, &args.id, request)?;
-    let state = format!("{:?}", rec.state).to_lowercase();
-    println!("{}: {} requested (job was {state})", rec.id, request.as_str());
+    anyhow::ensure!(args.reason.is_none() || request == Request::Failed, "--reason goes with failed only");
+    let words = args.reason.as_deref().unwrap_or("");
+    let rec = operator::request_with(&cfg.spool.root, &args.id, request, words)?;
+    println!("{}: {} requested (job was {})", rec.id, request.as_str(), rec.state);
     Ok(())
 }

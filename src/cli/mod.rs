@@ -62,6 +62,10 @@ pub enum Command {
     Pause(job::Args),
     /// Resume a paused print (after a printer error was cleared).
     Resume(job::Args),
+    /// Say that a job waiting at a printer with no link (at-printer) printed: the copy is done.
+    Printed(job::Args),
+    /// Say that a job waiting at a printer with no link failed there (--reason): it goes to failed/.
+    Failed(job::Args),
     /// End-to-end demo: temp spool, mock printer, sample pair, printed.
     Demo(demo::Args),
 }
@@ -87,6 +91,8 @@ pub fn main() -> ExitCode {
         Command::Cancel(a) => job::run(a, lampshade::farm::operator::Request::Cancel),
         Command::Pause(a) => job::run(a, lampshade::farm::operator::Request::Pause),
         Command::Resume(a) => job::run(a, lampshade::farm::operator::Request::Resume),
+        Command::Printed(a) => job::run(a, lampshade::farm::operator::Request::Printed),
+        Command::Failed(a) => job::run(a, lampshade::farm::operator::Request::Failed),
         Command::Demo(a) => demo::run(a),
     };
     match result {

@@ -68,6 +68,13 @@ pub struct Args {
 
 /// Run `lampshade print`.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.driver == DriverKind::Storage {
+        // Nothing but the operator can say how such a print went: that takes the daemon's job record.
+        anyhow::bail!(
+            "--driver storage: a printer with no link is printed through the daemon ([[printer]] driver = \"storage\"), \
+             which copies each job to its drive and waits for `lampshade printed|failed ID`"
+        );
+    }
     if args.driver == DriverKind::Sdcp {
         if args.address.is_none() && args.mainboard_id.is_none() {
             anyhow::bail!("--driver sdcp needs --address HOST[:PORT] or --mainboard-id ID");
@@ -321,6 +328,9 @@ fn report_driver(e: &DriverEvent) {
         DriverEvent::Reconnected => eprintln!("reconnected"),
         DriverEvent::Note(what) => eprintln!("{what}"),
         DriverEvent::Ended { how } => eprintln!("the print ended: {how}"),
+        DriverEvent::AtPrinter { path } => {
+            eprintln!("the job file is on the printer's drive: {}", path.display())
+        }
         DriverEvent::Connected(_) | DriverEvent::LayerStarted(_) => {}
     }
 }

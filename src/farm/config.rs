@@ -58,6 +58,16 @@ pub(crate) enum KeyError {
         /// The address as written.
         address: String,
     },
+    /// A printer with no link given a serial port.
+    #[error(
+        "printer {0:?}: a printer with no link (driver \"storage\") is reached by `storage`, not `port`"
+    )]
+    PortOnStorage(String),
+    /// A printer with no link without its drive.
+    #[error(
+        "printer {0:?}: driver \"storage\" needs `storage` (the directory the printer reads job files from)"
+    )]
+    NoStorage(String),
     /// A serial back end without its port.
     #[error("printer {printer:?}: driver \"{driver}\" needs `port` (its serial port)")]
     NoPort {
@@ -449,11 +459,12 @@ pub enum FailurePolicy {
 pub struct PrinterConfig {
     /// Name used in job settings and status.
     pub name: String,
-    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct` or `sdcp`.
+    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct`, `sdcp` or `storage`.
     #[serde(default)]
     pub driver: crate::printer::driver::DriverKind,
     /// Serial port: the printer's link, a ChiTu board's UART, or a direct-drive motion board
-    /// (a udev symlink such as /dev/lampshade-saturn-1 is best). Every driver but `sdcp` needs it.
+    /// (a udev symlink such as /dev/lampshade-saturn-1 is best). Every driver but `sdcp` and
+    /// `storage` needs it.
     #[serde(default)]
     pub port: Option<PathBuf>,
     /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
@@ -468,10 +479,11 @@ pub struct PrinterConfig {
     /// `sdcp`: where discovery probes go (default the local segment's broadcast, 255.255.255.255).
     #[serde(default)]
     pub discovery_address: Option<std::net::IpAddr>,
-    /// `chitu-serial`: the directory the printer sees as its USB drive.
+    /// `chitu-serial`, `storage`: the directory the printer sees as its drive.
     #[serde(default)]
     pub storage: Option<PathBuf>,
-    /// `chitu-serial`: command run (by `sh -c`) after the storage changed, e.g. re-binding the gadget.
+    /// `chitu-serial`, `storage`: command run (by `sh -c`) after the storage changed, e.g. re-binding
+    /// the gadget.
     #[serde(default)]
     pub storage_reattach: Option<String>,
     /// `direct`: the framebuffer the masks are shown on (`/dev/fb0`).
@@ -502,13 +514,14 @@ pub struct PrinterConfig {
 }
 
 impl PrinterConfig {
-    /// What reaches the printer, for status lines and logs: its serial port or network address.
+    /// What reaches the printer, for status lines and logs: its serial port, network address, or
+    /// (no link) its drive.
     pub(crate) fn endpoint(&self) -> PathBuf {
         match (&self.port, &self.address, &self.mainboard_id) {
             (Some(p), _, _) => p.clone(),
             (None, Some(a), _) => PathBuf::from(crate::printer::sdcp::server_of(a)),
             (None, None, Some(m)) => PathBuf::from(format!("mainboard {m}")),
-            (None, None, None) => PathBuf::new(),
+            (None, None, None) => self.storage.clone().unwrap_or_default(),
         }
     }
 
@@ -532,6 +545,17 @@ impl PrinterConfig {
                     if a.trim().is_empty() || a.contains(['/', ' ']) {
                         return Err(KeyError::BadAddress { printer: name(), address: a.clone() });
                     }
+                }
+            }
+            DriverKind::Storage => {
+                if self.port.is_some() {
+                    return Err(KeyError::PortOnStorage(name()));
+                }
+                if self.storage.as_ref().is_none_or(|p| p.as_os_str().is_empty()) {
+                    return Err(KeyError::NoStorage(name()));
+                }
+                if network {
+                    return Err(KeyError::NetworkKeys { printer: name(), driver: self.driver });
                 }
             }
             driver => {
@@ -1040,6 +1064,12 @@ mod tests {
         let e = parse("port = \"/dev/x\"\naddress = \"h\"\n").unwrap_err();
         assert!(e.contains("for driver \"sdcp\""), "{e}");
         assert_eq!(parse("port = \"/dev/x\"\n").unwrap().printers[0].endpoint(), PathBuf::from("/dev/x"));
+        let c = parse("driver = \"storage\"\nstorage = \"/srv/photon\"\n").unwrap();
+        assert_eq!(c.printers[0].endpoint(), PathBuf::from("/srv/photon"));
+        let e = parse("driver = \"storage\"\n").unwrap_err();
+        assert!(e.contains("needs `storage`"), "{e}");
+        let e = parse("driver = \"storage\"\nstorage = \"/srv/p\"\nport = \"/dev/x\"\n").unwrap_err();
+        assert!(e.contains("not `port`"), "{e}");
     }
 
     #[test]

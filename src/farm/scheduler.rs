@@ -256,7 +256,7 @@ impl Farm {
                     self.submit(job);
                 }
             }
-            JobState::Printing | JobState::Paused => {
+            JobState::Printing | JobState::Paused | JobState::AtPrinter => {
                 let printer = job.record.printer.clone().unwrap_or_default();
                 if self.config().printer(&printer).is_some() {
                     self.status.job(&job.record);
@@ -670,7 +670,12 @@ impl Farm {
                 p.started_at = Some(super::spool::unix_now());
                 p.started_layer = Some(from);
             });
-            if let Err(e) = job.transition(JobState::Printing, note) {
+            // A job whose file waited at a printer with no link waits there again: it is not printing.
+            let state = match start {
+                Start::Resume { .. } if job.record.state == JobState::AtPrinter => JobState::AtPrinter,
+                _ => JobState::Printing,
+            };
+            if let Err(e) = job.transition(state, note) {
                 if start == Start::Beginning {
                     // Nothing is on the printer yet: a print the farm could not account for after a
                     // crash must not start. The job waits in the queue until its state can be written.
@@ -713,6 +718,8 @@ impl Farm {
                 }
             };
             let mut operator_cancel = false;
+            // The operator's reason, when a print at a printer with no link failed there.
+            let mut failed_at_printer: Option<String> = None;
             let checked = if start == Start::Beginning { driver.check(&jf).await } else { Ok(()) };
             let result = match checked {
                 Err(e) => Err(e),
@@ -751,6 +758,15 @@ impl Farm {
                                     // The part is on the plate: a retry of a paused print goes on with it.
                                     if operator::take(&job.dir, Request::Resume) || operator::take(&job.dir, Request::Retry) {
                                         let _ = ctl_tx.send(PrintControl::Resume);
+                                    }
+                                    // How a print at a printer with no link went: only the operator can say.
+                                    if job.record.state == JobState::AtPrinter {
+                                        if operator::take(&job.dir, Request::Printed) {
+                                            let _ = ctl_tx.send(PrintControl::Printed);
+                                        } else if let Some(why) = operator::take_words(&job.dir, Request::Failed) {
+                                            failed_at_printer = Some(why);
+                                            let _ = ctl_tx.send(PrintControl::Stop);
+                                        }
                                     }
                                 }
                             }
@@ -795,25 +811,28 @@ impl Farm {
                 }
                 Ok(Outcome::Stopped { last_finished }) => {
                     let who = if operator_cancel { "the operator" } else { "request" };
-                    let reason = format!(
-                        "{}: print stopped by {who} after layer {}",
-                        pc.name,
-                        last_finished.map_or("none".into(), |l| l.to_string())
-                    );
+                    let (reason, hint) = match failed_at_printer.take() {
+                        // The operator's words are the reason: they saw what the daemon cannot.
+                        Some(why) if !operator_cancel => (
+                            format!("failed at the printer: {why}"),
+                            "fix the printer as the reason says; drop the inputs again to print it",
+                        ),
+                        _ => (
+                            format!(
+                                "{}: print stopped by {who} after layer {}",
+                                pc.name,
+                                last_finished.map_or("none".into(), |l| l.to_string())
+                            ),
+                            "clear the plate; drop the inputs again to print it",
+                        ),
+                    };
                     job.log(&reason);
                     self.status.printer(&pc.name, |p| {
                         p.state = PrinterState::Idle;
                         p.job = None;
                         p.last_error = None;
                     });
-                    self.fail(
-                        job,
-                        StageError::new(
-                            JobStage::Print,
-                            reason,
-                            "clear the plate; drop the inputs again to print it",
-                        ),
-                    );
+                    self.fail(job, StageError::new(JobStage::Print, reason, hint));
                     return;
                 }
                 Ok(Outcome::Interrupted { last_finished, reason }) => {
@@ -945,6 +964,21 @@ impl Farm {
             }
             DriverEvent::Reconnected => job.log(&format!("{name}: reconnected")),
             DriverEvent::Note(what) => job.log(&format!("{name}: {what}")),
+            DriverEvent::AtPrinter { path } => {
+                let note = format!(
+                    "{name}: the job file is on the printer's drive as {}; start it at the printer, then \
+                     `lampshade printed {id}` (or `lampshade failed {id} --reason \"…\"`)",
+                    path.display(),
+                    id = job.id()
+                );
+                tracing::info!(job = job.id(), printer = %name, "waiting at the printer: {}", path.display());
+                job.log(&note);
+                // Found there again after a restart: the record says so already.
+                if job.record.state != JobState::AtPrinter {
+                    saved = job.transition(JobState::AtPrinter, note);
+                    self.status.job(&job.record);
+                }
+            }
             DriverEvent::Ended { how } => {
                 // The record says how the end was judged: a printer that cannot say "complete".
                 let note = format!("{name}: the print ended: {how}");

@@ -109,6 +109,9 @@ pub enum JobState {
     /// On a printer that paused (a printer error in its own words, or an operator's pause): resumes
     /// when the printer clears or on `lampshade resume ID`; `lampshade cancel ID` ends it.
     Paused,
+    /// The job file is on the drive of a printer with no link (`storage`): waits for the operator to
+    /// print it there and say how it went (`lampshade printed ID`, `lampshade failed ID --reason …`).
+    AtPrinter,
     /// Found mid-print after a restart and the printer could not prove where it stopped: waits for an
     /// operator (create `work/<id>/retry` to print it again from layer 0).
     Interrupted,
@@ -128,6 +131,7 @@ impl JobState {
             JobState::Queued => "queued",
             JobState::Printing => "printing",
             JobState::Paused => "paused",
+            JobState::AtPrinter => "at-printer",
             JobState::Interrupted => "interrupted",
             JobState::Done => "done",
             JobState::Failed => "failed",

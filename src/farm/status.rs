@@ -274,7 +274,8 @@ impl StatusBoard {
             }
             state => {
                 let total = r.settings.as_ref().map_or(1, |s| s.copies);
-                let printer = if matches!(state, JobState::Printing | JobState::Paused) {
+                let printer = if matches!(state, JobState::Printing | JobState::Paused | JobState::AtPrinter)
+                {
                     r.printer.clone()
                 } else {
                     None

@@ -3,7 +3,9 @@
 //! A back end is either *file + control* (the job file goes to the printer's storage, the printer
 //! prints it on its own clock and the host follows: `chitu-serial`, `sdcp`), *direct drive* (the
 //! host is the controller: it shows each mask and moves Z itself: `direct`), or the project's own
-//! framed protocol (`lampshade`). The farm sees the same outcomes whatever the back end.
+//! framed protocol (`lampshade`), or *file only* (`storage`: a printer with no link, the job file
+//! on its drive and the operator's word on how the print went). The farm sees the same outcomes
+//! whatever the back end.
 //!
 //! Architecture invariant: drivers know job files (through `slice::format`) and layers, never meshes or the drop
 //! folder. Everything here is async; shutdown is a [`CancellationToken`], never a polled flag.
@@ -26,12 +28,20 @@ pub enum DriverKind {
     Direct,
     /// An Elegoo network printer speaking SDCP V3: WebSocket control, HTTP upload.
     Sdcp,
+    /// A printer with no link (stick-fed): the job file goes to its drive, the operator starts the
+    /// print at the printer and says how it went.
+    Storage,
 }
 
 impl DriverKind {
     /// Every back end, in the order `lampshade printers` lists them.
-    pub const ALL: [DriverKind; 4] =
-        [DriverKind::Lampshade, DriverKind::ChituSerial, DriverKind::Direct, DriverKind::Sdcp];
+    pub const ALL: [DriverKind; 5] = [
+        DriverKind::Lampshade,
+        DriverKind::ChituSerial,
+        DriverKind::Direct,
+        DriverKind::Sdcp,
+        DriverKind::Storage,
+    ];
 
     /// The name used in the config and on the command line.
     pub fn as_str(self) -> &'static str {
@@ -40,6 +50,7 @@ impl DriverKind {
             DriverKind::ChituSerial => "chitu-serial",
             DriverKind::Direct => "direct",
             DriverKind::Sdcp => "sdcp",
+            DriverKind::Storage => "storage",
         }
     }
 
@@ -55,6 +66,9 @@ impl DriverKind {
             }
             DriverKind::Sdcp => {
                 "Elegoo network printer, SDCP V3 (`address` host[:port], or `mainboard_id` found by discovery on `discovery_port`)"
+            }
+            DriverKind::Storage => {
+                "no link (stick-fed): job file copied to the printer's drive (`storage`, optional `storage_reattach`); the operator starts it and reports `lampshade printed|failed ID`"
             }
         }
     }
@@ -74,6 +88,7 @@ impl std::str::FromStr for DriverKind {
             "chitu-serial" | "chitu" => Ok(DriverKind::ChituSerial),
             "direct" => Ok(DriverKind::Direct),
             "sdcp" => Ok(DriverKind::Sdcp),
+            "storage" => Ok(DriverKind::Storage),
             _ => Err(UnknownDriver(s.to_string())),
         }
     }
@@ -205,6 +220,12 @@ pub enum DriverEvent {
     Reconnected,
     /// Something worth a log line (resends, slow link, storage copy).
     Note(String),
+    /// The job file is on the printer's drive at `path`, verified: the print waits for the operator
+    /// to start it at the printer and to say how it went ([`Control::Printed`] or [`Control::Stop`]).
+    AtPrinter {
+        /// Where the file is, as the host sees the drive.
+        path: PathBuf,
+    },
     /// The printer no longer prints the job and the driver judged it finished (the
     /// [`Outcome::Finished`] follows); how it was judged, for the job's record.
     Ended {
@@ -220,8 +241,11 @@ pub enum Control {
     Pause,
     /// Resume (also after a printer error has been cleared).
     Resume,
-    /// Stop the print on the printer (operator cancel).
+    /// Stop the print on the printer (operator cancel; at a printer with no link: it failed there).
     Stop,
+    /// The operator says the print came out (a printer with no link cannot tell; other back ends
+    /// follow their printer and ignore it).
+    Printed,
 }
 
 /// How a print ended without a driver error.
@@ -479,9 +503,9 @@ pub struct DriverSpec {
     pub discovery: std::net::SocketAddr,
     /// Line rate.
     pub baud: u32,
-    /// `chitu-serial`: the directory the printer sees as its USB drive.
+    /// `chitu-serial`, `storage`: the directory the printer sees as its drive.
     pub storage: Option<PathBuf>,
-    /// `chitu-serial`: shell command run after the storage changed (re-attach the gadget).
+    /// `chitu-serial`, `storage`: shell command run after the storage changed (re-attach the gadget).
     pub storage_reattach: Option<String>,
     /// `direct`: the framebuffer device (or a file standing in for one).
     pub framebuffer: Option<PathBuf>,

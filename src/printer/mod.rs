@@ -1,8 +1,9 @@
 //! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
 //! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
 //! [`chitu`] (ChiTu boards: UART + USB storage), [`direct`] (framebuffer + G-code board) and
-//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload); [`ends`] judges how a print on a
-//! file printer ended.
+//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload) and [`storage`] (printers with no
+//! link: the file on their drive, the operator's word); [`drive`] is the drive the file printers
+//! without an upload share, [`ends`] judges how a print on a file printer ended.
 //!
 //! Architecture invariant: this module knows job files, layers and masks, never meshes, and never
 //! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
@@ -21,6 +22,7 @@ pub mod link;
 pub(crate) mod marlin;
 pub mod pty;
 pub mod sdcp;
+pub mod storage;
 
 use driver::{DriverError, DriverKind, DriverSpec, PrinterDriver};
 
@@ -31,5 +33,6 @@ pub fn open_driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverErr
         DriverKind::ChituSerial => chitu::driver(spec),
         DriverKind::Direct => direct::driver(spec),
         DriverKind::Sdcp => sdcp::driver(spec),
+        DriverKind::Storage => storage::driver(spec),
     }
 }

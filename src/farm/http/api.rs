@@ -198,6 +198,7 @@ fn request_error(e: RequestError) -> ApiError {
     let status = match &e {
         RequestError::NoSuchJob { .. } | RequestError::Ambiguous { .. } => StatusCode::NOT_FOUND,
         RequestError::WrongState { .. } => StatusCode::CONFLICT,
+        RequestError::NoReason => StatusCode::BAD_REQUEST,
         RequestError::Io { .. } => StatusCode::INTERNAL_SERVER_ERROR,
     };
     ApiError::new(status, e.to_string())
@@ -205,6 +206,16 @@ fn request_error(e: RequestError) -> ApiError {
 
 /// Record an operator request for exactly job `id` (no prefixes over HTTP: a click names one job).
 fn job_request(st: &AppState, id: &str, r: Request) -> Result<Json<serde_json::Value>, ApiError> {
+    job_request_with(st, id, r, "")
+}
+
+/// [`job_request`] with the operator's words (a failure's reason).
+fn job_request_with(
+    st: &AppState,
+    id: &str,
+    r: Request,
+    words: &str,
+) -> Result<Json<serde_json::Value>, ApiError> {
     let (_, place) = job_dir(st.farm.spool(), id)?;
     if place != "work" {
         return Err(ApiError::new(
@@ -212,7 +223,7 @@ fn job_request(st: &AppState, id: &str, r: Request) -> Result<Json<serde_json::V
             format!("job {id} is finished (in {place}/); `{}` applies to jobs in work/", r.as_str()),
         ));
     }
-    let rec = operator::request(&st.farm.spool().root, id, r).map_err(request_error)?;
+    let rec = operator::request_with(&st.farm.spool().root, id, r, words).map_err(request_error)?;
     Ok(Json(serde_json::json!({ "id": rec.id, "requested": r.as_str(), "state": rec.state })))
 }
 
@@ -230,6 +241,37 @@ pub(crate) async fn cancel(
     UrlPath(id): UrlPath<String>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     tokio::task::spawn_blocking(move || job_request(&st, &id, Request::Cancel)).await.map_err(internal)?
+}
+
+/// `POST /api/jobs/{id}/printed`: the print at a printer with no link came out.
+pub(crate) async fn printed(
+    State(st): State<Arc<AppState>>,
+    UrlPath(id): UrlPath<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    tokio::task::spawn_blocking(move || job_request(&st, &id, Request::Printed)).await.map_err(internal)?
+}
+
+/// What `POST /api/jobs/{id}/failed` carries.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FailedBody {
+    /// What went wrong at the printer, in the operator's words.
+    reason: String,
+}
+
+/// `POST /api/jobs/{id}/failed` with `{"reason": "…"}`: the print at a printer with no link failed.
+pub(crate) async fn failed(
+    State(st): State<Arc<AppState>>,
+    UrlPath(id): UrlPath<String>,
+    body: axum::body::Bytes,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    // Parsed here, not by an extractor, so a bad body is answered like every other error.
+    let body: FailedBody = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(StatusCode::BAD_REQUEST, format!("the body must be {{\"reason\": \"…\"}}: {e}"))
+    })?;
+    tokio::task::spawn_blocking(move || job_request_with(&st, &id, Request::Failed, &body.reason))
+        .await
+        .map_err(internal)?
 }
 
 /// Pause or resume the job on printer `name`, through the same marker as `lampshade pause|resume`.

@@ -166,10 +166,12 @@ fn router(state: Arc<AppState>) -> axum::Router {
         .route("/api/jobs/{id}/preview.png", get(api::preview))
         .route("/api/jobs/{id}/retry", post(api::retry))
         .route("/api/jobs/{id}/cancel", post(api::cancel))
+        .route("/api/jobs/{id}/printed", post(api::printed))
+        .route("/api/jobs/{id}/failed", post(api::failed))
         .route("/api/printers/{name}/pause", post(api::pause))
         .route("/api/printers/{name}/resume", post(api::resume))
         .fallback(api::not_found)
-        // Bodies of requests other than uploads are small (operator requests carry none).
+        // Bodies of requests other than uploads are small (operator requests carry at most a reason).
         .layer(axum::extract::DefaultBodyLimit::max(64 << 10))
         .layer(axum::middleware::from_fn_with_state(state.clone(), authorize))
         .with_state(state)

@@ -514,7 +514,10 @@ impl JobQueue for HostQueue {
         let Some(epoch) = HostQueue::recorded_epoch(&job.dir) else { return true };
         let state = job.record.state;
         let lease = Lease { job: job.id().to_string(), epoch };
-        let started = matches!(state, JobState::Printing | JobState::Paused | JobState::Interrupted);
+        let started = matches!(
+            state,
+            JobState::Printing | JobState::Paused | JobState::AtPrinter | JobState::Interrupted
+        );
         let kept = if started {
             match self.queue.reacquire(job.id(), state.as_str()).await {
                 Ok(Some(l)) => Some(l),

@@ -552,7 +552,7 @@ impl SharedQueue {
                      FOR UPDATE)
                  UPDATE jobs SET state = $3, printer = COALESCE($4, printer), layers = COALESCE($5, layers),
                      last_layer = $6, copies_done = $7, error = $8, outputs = COALESCE($9::text::jsonb, outputs),
-                     started = started OR $3 IN ('printing', 'paused'),
+                     started = started OR $3 IN ('printing', 'paused', 'at-printer'),
                      lease_until = CASE WHEN $3 IN ('done', 'failed') THEN NULL
                                         ELSE now() + $10 * interval '1 second' END,
                      updated_at = now()
@@ -615,7 +615,7 @@ impl SharedQueue {
                 "WITH gone AS (
                      UPDATE jobs SET state = 'interrupted', epoch = epoch + 1, updated_at = now(),
                          error = 'host ' || host || ' stopped renewing its lease during the print'
-                     WHERE started AND state IN ('printing', 'paused') AND lease_until < now()
+                     WHERE started AND state IN ('printing', 'paused', 'at-printer') AND lease_until < now()
                      RETURNING id, host, epoch)
                  INSERT INTO events (job_id, host, epoch, state, note)
                  SELECT id, $1, epoch, 'interrupted', 'lease of ' || host || ' expired mid-print' FROM gone
@@ -634,9 +634,9 @@ impl SharedQueue {
         let row = c
             .query_opt(
                 "UPDATE jobs SET epoch = epoch + 1, state = $3, error = NULL, updated_at = now(),
-                     started = $3 IN ('printing', 'paused', 'interrupted'),
+                     started = $3 IN ('printing', 'paused', 'at-printer', 'interrupted'),
                      lease_until = now() + $4 * interval '1 second'
-                 WHERE id = $1 AND host = $2 AND started AND state IN ('printing', 'paused', 'interrupted')
+                 WHERE id = $1 AND host = $2 AND started AND state IN ('printing', 'paused', 'at-printer', 'interrupted')
                  RETURNING epoch",
                 &[&job, &self.host, &state, &secs(self.lease)],
             )

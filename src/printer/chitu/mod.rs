@@ -11,12 +11,12 @@ pub mod mock;
 pub mod status;
 pub(crate) mod uart;
 
+use crate::printer::drive;
 use crate::printer::driver::{
     check_configured_resolution, Backoff, CancellationToken, Control, ControlReceiver, DriverError,
     DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver,
     PrinterInfo, Progress, Proof, Start,
 };
-use crate::printer::drive;
 use crate::printer::ends::{self, End, Seen, Since, Word};
 use crate::printer::link::OpenError;
 use status::{
@@ -444,6 +444,8 @@ impl ChituDriver {
                     Control::Pause => ("M25", "ok"),
                     Control::Resume => ("M24", "ok"),
                     Control::Stop => ("M33", ""),
+                    // The board is followed to its end: the operator's word is not needed.
+                    Control::Printed => continue,
                 };
                 match self.cmd(command, REPLY_TIMEOUT).await {
                     Err(UartError::Closed(why)) => {
@@ -487,6 +489,7 @@ impl ChituDriver {
                                 f.printer_paused = false;
                                 let _ = events.send(DriverEvent::Resumed);
                             }
+                            Control::Printed => {}
                         }
                     }
                 }

@@ -516,6 +516,8 @@ impl DirectDriver {
                     Some(Control::Stop) => return Err(Fail::Stopped),
                     Some(Control::Pause) => *pause = true,
                     Some(Control::Resume) => *pause = false,
+                    // The host prints every layer itself: it knows when the print is done.
+                    Some(Control::Printed) => {}
                     None => *open = false,
                 },
             }
@@ -652,7 +654,7 @@ impl DirectDriver {
                 c = control.recv(), if *open => match c {
                     Some(Control::Resume) => return AfterPause::Resume,
                     Some(Control::Stop) => return AfterPause::Stop,
-                    Some(Control::Pause) => {}
+                    Some(Control::Pause) | Some(Control::Printed) => {}
                     None => *open = false,
                 },
                 _ = shutdown.cancelled() => return AfterPause::Detach,
@@ -749,6 +751,7 @@ impl DirectDriver {
                 match c {
                     Control::Pause => pause = true,
                     Control::Resume => pause = false,
+                    Control::Printed => {}
                     Control::Stop => {
                         self.lift(current.as_ref()).await;
                         self.go_dark(&panel).await;

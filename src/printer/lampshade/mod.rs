@@ -179,7 +179,8 @@ impl PrinterDriver for LampshadeDriver {
                         Some(Control::Pause) => hctl.pause(),
                         Some(Control::Resume) => hctl.resume(),
                         Some(Control::Stop) => { stopping = true; hctl.cancel() }
-                        None => {}
+                        // The printer reports its own end.
+                        Some(Control::Printed) | None => {}
                     },
                     _ = shutdown.cancelled(), if !detaching => {
                         // The printer pauses after the layer exposing now (and lifts).

@@ -632,6 +632,8 @@ impl SdcpDriver {
             Control::Pause => Cmd::Pause,
             Control::Resume => Cmd::Resume,
             Control::Stop => Cmd::Stop,
+            // The printer reports its own end.
+            Control::Printed => return Ok(None),
         };
         let data = self.request(cmd, json!({})).await?;
         let ack = ack_of(&data).unwrap_or(u64::MAX);
@@ -663,6 +665,7 @@ impl SdcpDriver {
                 f.printer_paused = false;
                 let _ = events.send(DriverEvent::Resumed);
             }
+            Control::Printed => {}
         }
         Ok(None)
     }

@@ -1,5 +1,5 @@
 // The farm's page: status from GET /api/status, then live from the SSE stream /api/events;
-// changes (upload, retry, cancel, pause, resume) POSTed with the operator's bearer token.
+// changes (upload, retry, cancel, pause, resume, printed, failed) POSTed with the operator's bearer token.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -29,8 +29,10 @@ function headers() {
   return t ? { Authorization: `Bearer ${t}` } : {};
 }
 
-async function post(url, body) {
-  const r = await fetch(url, { method: "POST", headers: headers(), body });
+async function post(url, body, type) {
+  const h = headers();
+  if (type) h["Content-Type"] = type;
+  const r = await fetch(url, { method: "POST", headers: h, body });
   let doc = {};
   try { doc = await r.json(); } catch (_) { /* a body that is not JSON */ }
   if (!r.ok) throw new Error(doc.error || `${r.status} ${r.statusText}`);
@@ -43,6 +45,20 @@ function action(label, url, cls) {
     b.disabled = true;
     try { await post(url); flash(`${label}: requested`); }
     catch (e) { flash(`${label}: ${e.message}`, true); }
+    finally { b.disabled = false; }
+  });
+  return b;
+}
+
+// "Failed…": the operator's reason is asked first and becomes the job's recorded error.
+function failedAction(url) {
+  const b = el("button", { type: "button", class: "danger" }, "Failed…");
+  b.addEventListener("click", async () => {
+    const reason = (window.prompt("What went wrong at the printer?") || "").trim();
+    if (!reason) return;
+    b.disabled = true;
+    try { await post(url, JSON.stringify({ reason }), "application/json"); flash("Failed: requested"); }
+    catch (e) { flash(`Failed: ${e.message}`, true); }
     finally { b.disabled = false; }
   });
   return b;
@@ -61,7 +77,7 @@ function bar(percent) {
   return el("div", { class: "bar" }, fill);
 }
 
-function printerCard(p) {
+function printerCard(p, jobs) {
   const layers = p.layers ? `layer ${(p.layer ?? -1) + 1} of ${p.layers}` : "";
   const eta = p.eta_s != null ? `ETA ${hms(p.eta_s)}` : "";
   const name = encodeURIComponent(p.name);
@@ -73,7 +89,9 @@ function printerCard(p) {
     p.job ? el("p", { class: "muted" }, [layers, p.percent != null ? `${p.percent.toFixed(1)} %` : "", eta].filter(Boolean).join(" · ")) : null,
     p.last_error ? el("p", { class: "bad" }, p.last_error) : null,
   );
-  if (p.state === "printing") card.append(action("Pause", `/api/printers/${name}/pause`));
+  // A job waiting at a printer with no link cannot be paused from here.
+  const waiting = jobs.some((j) => j.id === p.job && j.state === "at-printer");
+  if (p.state === "printing" && !waiting) card.append(action("Pause", `/api/printers/${name}/pause`));
   if (p.state === "paused") card.append(action("Resume", `/api/printers/${name}/resume`));
   return card;
 }
@@ -95,7 +113,10 @@ function jobCard(j, printers) {
   facts.push(`copies ${j.copies}`);
   if (j.printer) facts.push(`on ${j.printer}`);
   card.append(el("p", { class: "muted" }, facts.join(" · ")));
-  if (on && on.layers) {
+  if (j.state === "at-printer") {
+    card.append(el("p", { class: "hint" }, "The job file is on the printer's drive: start it at the printer, then say how it went."));
+    card.append(action("Printed", `/api/jobs/${id}/printed`), failedAction(`/api/jobs/${id}/failed`));
+  } else if (on && on.layers) {
     card.append(bar(on.percent), el("p", { class: "muted" }, `layer ${(on.layer ?? -1) + 1} of ${on.layers}${on.eta_s != null ? ` · ETA ${hms(on.eta_s)}` : ""}`));
   }
   if (j.error && (j.state === "failed" || j.state === "interrupted")) {
@@ -111,7 +132,7 @@ function render(s) {
   const counts = Object.entries(s.by_state || {}).map(([k, v]) => `${v} ${k}`).join(", ");
   $("summary").textContent = `${s.host} · ${s.accepting ? "accepting jobs" : "stopping"} · ${counts || "no jobs"}` +
     (s.disk ? ` · ${s.disk}` : "") + (s.config_error ? ` · config reload refused: ${s.config_error}` : "");
-  $("printers").replaceChildren(...s.printers.map(printerCard));
+  $("printers").replaceChildren(...s.printers.map((p) => printerCard(p, s.jobs)));
   $("jobs").replaceChildren(...s.jobs.map((j) => jobCard(j, s.printers)));
 }
 
