@@ -214,11 +214,11 @@ impl PrinterDriver for StorageDriver {
     async fn proof_of(&mut self, print_id: &str, _recorded: Option<u32>) -> Result<Proof, DriverError> {
         let dir = self.dir.clone();
         let names = tokio::task::spawn_blocking(move || {
-            std::fs::read_dir(&dir)?
+            let files = std::fs::read_dir(&dir)?
                 .filter_map(|e| e.ok())
                 .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
-                .map(|e| Ok(e.file_name().to_string_lossy().into_owned()))
-                .collect::<std::io::Result<Vec<String>>>()
+                .map(|e| e.file_name().to_string_lossy().into_owned());
+            Ok::<Vec<String>, std::io::Error>(files.collect())
         })
         .await
         .map_err(|e| self.err(ErrorKind::Storage, e))?
