@@ -10,9 +10,9 @@
 
 pub mod mock;
 pub mod status;
-pub mod storage;
 pub(crate) mod uart;
 
+use crate::printer::drive;
 use crate::printer::driver::{
     check_configured_resolution, Backoff, CancellationToken, Control, ControlReceiver, DriverError,
     DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome, PrinterDriver,
@@ -230,7 +230,7 @@ impl ChituDriver {
 
     async fn reattach(&self) -> Result<(), DriverError> {
         if let Some(cmd) = &self.spec.storage_reattach {
-            storage::reattach(cmd).await.map_err(|e| self.err(ErrorKind::Storage, e))?;
+            drive::reattach(cmd).await.map_err(|e| self.err(ErrorKind::Storage, e))?;
         }
         Ok(())
     }
@@ -238,7 +238,7 @@ impl ChituDriver {
     /// Remove the files of ended prints (all ours but `keep`) and re-attach when something went.
     async fn clean_storage(&self, keep: Option<String>, events: &EventSender) -> Result<(), DriverError> {
         let dir = self.storage_dir()?;
-        let removed = tokio::task::spawn_blocking(move || storage::remove_ended(&dir, keep.as_deref()))
+        let removed = tokio::task::spawn_blocking(move || drive::remove_ended(&dir, keep.as_deref()))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))?;
@@ -261,7 +261,7 @@ impl ChituDriver {
         self.clean_storage(None, events).await?;
         let (d, src, n) = (dir.clone(), job.path.clone(), name.to_string());
         let t0 = Instant::now();
-        let dest = tokio::task::spawn_blocking(move || storage::put(&d, &src, &n))
+        let dest = tokio::task::spawn_blocking(move || drive::put(&d, &src, &n))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))?;
@@ -453,6 +453,8 @@ impl ChituDriver {
                     Control::Pause => ("M25", "ok"),
                     Control::Resume => ("M24", "ok"),
                     Control::Stop => ("M33", ""),
+                    // The board is followed to its end: the operator's word is not needed.
+                    Control::Printed => continue,
                 };
                 match self.cmd(command, REPLY_TIMEOUT).await {
                     Err(UartError::Closed(why)) => {
@@ -496,6 +498,7 @@ impl ChituDriver {
                                 f.printer_paused = false;
                                 let _ = events.send(DriverEvent::Resumed);
                             }
+                            Control::Printed => {}
                         }
                     }
                 }
@@ -684,7 +687,7 @@ impl PrinterDriver for ChituDriver {
         let need = std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?
             .len();
-        tokio::task::spawn_blocking(move || storage::check_usable(&dir, need))
+        tokio::task::spawn_blocking(move || drive::check_usable(&dir, need))
             .await
             .map_err(|e| self.err(ErrorKind::Storage, e))?
             .map_err(|e| self.err(ErrorKind::Storage, e))
