@@ -104,6 +104,8 @@ fn main() {
     let profiles = Profiles::builtin();
     let printer = profiles.printer("saturn3-ultra").unwrap();
     let material = profiles.material("standard").unwrap();
+    // Prusa's firmware exposes exactly one first layer: the .sl1 writer refuses more.
+    let one_bottom = lampshade::slice::profile::Material { bottom_layers: 1, ..material.clone() };
     println!(
         "bench slice: {} at {}x{}, 0.05 mm layers, aa 16; {} rayon threads, {} cores",
         printer.name,
@@ -139,7 +141,11 @@ fn main() {
                 mesh: &stl,
                 printer,
                 material_key: "standard",
-                material,
+                material: if format.family() == lampshade::slice::format::Family::Zip {
+                    &one_bottom
+                } else {
+                    material
+                },
                 opts: SliceOptions { layer_height_mm: Some(0.05), aa: 16 },
                 out: &out,
                 plate: lampshade::litho::fitting::Rim::Bottom,

@@ -8,7 +8,6 @@ mod common;
 use common::farm::{history_notes, kill9, spawn_daemon, wait_until, Proc};
 use lampshade::farm::spool::{read_records, JobRecord, JobState};
 use lampshade::printer::job_name::file_name_for;
-use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
 use lampshade::slice::format::Format;
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
@@ -18,28 +17,53 @@ use std::time::Duration;
 const LAYERS: u32 = 6;
 const TOKEN: &str = "stick-token-7c1d";
 
-/// A small job for the 16x8 display of the `tiny-photon` profile, its layers differing.
+/// A small job for the 16x8 display of the `tiny-photon` profile, its layers differing: a `.pm5s`,
+/// what an Anycubic Photon Mono M5s reads from its stick.
 fn small_job(dir: &Path) -> PathBuf {
-    let path = dir.join("ring.goo");
-    let header = GooHeader {
+    use lampshade::job::PrintLayer;
+    use lampshade::slice::format::{mask_from_runs, FileFormat, Format, JobHeader, PrintSettings};
+    let path = dir.join("ring.pm5s");
+    let header = JobHeader {
+        format: FileFormat::new(Format::Pm5s),
         printer_name: "Tiny Photon".into(),
-        x_resolution: 16,
-        y_resolution: 8,
-        ..GooHeader::default()
+        material_name: "standard".into(),
+        resolution_px: [16, 8],
+        display_mm: [1.6, 0.8],
+        z_max_mm: 10.0,
+        mirror_x: true,
+        mirror_y: false,
+        layer_height_mm: 0.05,
+        layers: LAYERS,
+        aa: 1,
+        settings: PrintSettings {
+            exposure_s: 2.0,
+            bottom_exposure_s: 2.0,
+            pwm: 255,
+            bottom_pwm: 255,
+            ..PrintSettings::default()
+        },
+        print_time_s: 0.0,
+        volume_mm3: 0.0,
+        weight_g: 0.0,
+        price: 0.0,
     };
-    let mut w = GooWriter::create(&path, header.clone()).unwrap();
+    let mut w = lampshade::slice::format::create(&path, &header).unwrap();
     for k in 0..LAYERS {
-        let mut e = RleEncoder::new();
         let lit = 1 + (k * 11) % 120;
-        e.run(0, 128 - lit);
-        e.run(255, lit);
-        w.write_layer(
-            &LayerDef { z_mm: 0.05 * (k + 1) as f32, exposure_s: 2.0, ..LayerDef::default() },
-            &e.finish(),
-        )
+        w.write_layer(&PrintLayer {
+            index: k,
+            z_mm: 0.05 * (k + 1) as f32,
+            exposure_s: 2.0,
+            light_off_delay_s: 0.0,
+            lift_mm: 0.0,
+            lift_speed_mm_min: 0.0,
+            retract_speed_mm_min: 0.0,
+            pwm: 255,
+            mask: mask_from_runs([(0, 128 - lit), (255, lit)]),
+        })
         .unwrap();
     }
-    w.finish(header).unwrap();
+    w.finish(&header, &[]).unwrap();
     path
 }
 
@@ -97,7 +121,7 @@ impl Rig {
 
     /// Where job `id`'s (first copy's) file goes on the drive.
     fn file(&self, id: &str) -> PathBuf {
-        self.stick.join(file_name_for(&format!("{id}.c0"), Format::Goo))
+        self.stick.join(file_name_for(&format!("{id}.c0"), Format::Pm5s))
     }
 
     fn record(&self, sub: &str, id: &str) -> Option<JobRecord> {
