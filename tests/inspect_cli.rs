@@ -14,27 +14,12 @@ fn lampshade(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-fn write_stl(path: &Path, mesh: &lampshade::mesh::TriMesh) {
-    let mut b = vec![0u8; 80];
-    b.extend_from_slice(&(mesh.face_count() as u32).to_le_bytes());
-    for f in 0..mesh.face_count() {
-        b.extend_from_slice(&[0u8; 12]);
-        for p in mesh.corners(f) {
-            for c in p {
-                b.extend_from_slice(&(c as f32).to_le_bytes());
-            }
-        }
-        b.extend_from_slice(&[0, 0]);
-    }
-    std::fs::write(path, b).unwrap();
-}
-
 #[test]
 fn inspect_reads_a_sliced_job_checks_every_layer_and_writes_one_as_png() {
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
     // A 30 mm ring, 2 mm wall, 1 mm tall: 20 layers of 0.05 mm on the generic 4K panel.
-    write_stl(&stl, &solids::closed_ring(15.0, 2.0, 1.0, 512));
+    common::write_stl(&stl, &solids::closed_ring(15.0, 2.0, 1.0, 512));
     let job = dir.path().join("ring.goo");
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let (ok, _, err) =
@@ -86,7 +71,7 @@ fn inspect_reads_a_sliced_job_checks_every_layer_and_writes_one_as_png() {
 fn slice_refuses_an_extension_the_printer_does_not_read() {
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
-    write_stl(&stl, &solids::closed_ring(15.0, 2.0, 1.0, 64));
+    common::write_stl(&stl, &solids::closed_ring(15.0, 2.0, 1.0, 64));
     let out = dir.path().join("ring.ctb");
     let (ok, _, err) = lampshade(&[
         "slice",

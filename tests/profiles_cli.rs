@@ -19,22 +19,6 @@ fn section<'a>(out: &'a str, heading: &str) -> Vec<&'a str> {
     out.lines().skip_while(|l| !l.starts_with(heading)).skip(1).take_while(|l| l.starts_with("  ")).collect()
 }
 
-/// A binary STL of `mesh`.
-fn write_stl(path: &Path, mesh: &lampshade::mesh::TriMesh) {
-    let mut b = vec![0u8; 80];
-    b.extend_from_slice(&(mesh.face_count() as u32).to_le_bytes());
-    for f in 0..mesh.face_count() {
-        b.extend_from_slice(&[0u8; 12]);
-        for p in mesh.corners(f) {
-            for c in p {
-                b.extend_from_slice(&(c as f32).to_le_bytes());
-            }
-        }
-        b.extend_from_slice(&[0, 0]);
-    }
-    std::fs::write(path, b).unwrap();
-}
-
 #[test]
 fn printers_lists_thirty_printers_with_their_formats_and_the_refused_ones() {
     let (ok, out, err) = lampshade(&["printers"]);
@@ -88,7 +72,7 @@ fn printers_lists_thirty_printers_with_their_formats_and_the_refused_ones() {
 fn slicing_for_a_refused_printer_fails_naming_why_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
-    write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 0.3, 64));
+    common::write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 0.3, 64));
     let out_dir = dir.path().join("out");
     std::fs::create_dir(&out_dir).unwrap();
     for out in ["job.ctb", "job.goo"] {

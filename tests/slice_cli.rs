@@ -13,22 +13,6 @@ fn lampshade(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-/// A binary STL of `mesh`.
-fn write_stl(path: &Path, mesh: &lampshade::mesh::TriMesh) {
-    let mut b = vec![0u8; 80];
-    b.extend_from_slice(&(mesh.face_count() as u32).to_le_bytes());
-    for f in 0..mesh.face_count() {
-        b.extend_from_slice(&[0u8; 12]);
-        for p in mesh.corners(f) {
-            for c in p {
-                b.extend_from_slice(&(c as f32).to_le_bytes());
-            }
-        }
-        b.extend_from_slice(&[0, 0]);
-    }
-    std::fs::write(path, b).unwrap();
-}
-
 #[test]
 fn printers_lists_builtins_and_config_additions() {
     let (ok, out, err) = lampshade(&["printers"]);
@@ -100,7 +84,7 @@ fn bad_config_unknown_printer_and_missing_mesh_are_clear_errors() {
 fn slice_writes_goo_pngs_and_report() {
     let dir = tempfile::tempdir().unwrap();
     let stl = dir.path().join("ring.stl");
-    write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 0.3, 512));
+    common::write_stl(&stl, &common::solids::closed_ring(20.0, 2.0, 0.3, 512));
     let out = dir.path().join("ring.goo");
     let pngs = dir.path().join("layers");
     let report = dir.path().join("slice.json");
@@ -139,7 +123,7 @@ fn slice_refuses_a_part_too_large_and_an_open_mesh() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("big.goo");
     let stl = dir.path().join("big.stl");
-    write_stl(&stl, &common::solids::closed_ring(70.0, 2.0, 10.0, 128));
+    common::write_stl(&stl, &common::solids::closed_ring(70.0, 2.0, 10.0, 128));
     let (ok, _, err) = lampshade(&[
         "slice",
         "--mesh",
@@ -153,7 +137,7 @@ fn slice_refuses_a_part_too_large_and_an_open_mesh() {
     assert!(!out.exists() && !dir.path().join("big.goo.part").exists());
     let mut open = common::solids::closed_ring(20.0, 2.0, 1.0, 64);
     open.triangles.truncate(open.triangles.len() - 2);
-    write_stl(&stl, &open);
+    common::write_stl(&stl, &open);
     let (ok, _, err) = lampshade(&[
         "slice",
         "--mesh",
@@ -172,7 +156,7 @@ fn a_118_by_127_mm_part_fits_the_saturn_turned_and_says_so() {
     let stl = dir.path().join("shade.stl");
     // Mesh (x, y, z) = 118 × 0.1 × 127: on the plate 118 (x) × 127 (y) × 0.1 (z), deeper than the
     // Saturn's 122.88 mm y, so it fits only turned a quarter.
-    write_stl(&stl, &common::solids::block([118.0, 0.1, 127.0]));
+    common::write_stl(&stl, &common::solids::block([118.0, 0.1, 127.0]));
     let out = dir.path().join("shade.goo");
     let report = dir.path().join("slice.json");
     let (ok, _, err) = lampshade(&[

@@ -18,6 +18,11 @@ pub fn expected_journal(job: &Path, name: &str) -> Vec<lampshade::printer::journ
         .collect()
 }
 
+/// A binary STL of `mesh` (the library's writer: the slicer's reader is what these tests check).
+pub fn write_stl(path: &Path, mesh: &lampshade::mesh::TriMesh) {
+    lampshade::mesh::io::write_stl(path, mesh).unwrap();
+}
+
 /// The binary under test.
 pub const BIN: &str = env!("CARGO_BIN_EXE_lampshade");
 
