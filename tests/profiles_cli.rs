@@ -1,8 +1,6 @@
 //! `lampshade printers` lists every built-in with its job file format and the refused printers;
 //! `lampshade slice` refuses those by name and writes nothing (the real binary).
 
-use std::path::Path;
-
 mod common;
 
 fn lampshade(args: &[&str]) -> (bool, String, String) {

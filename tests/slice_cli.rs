@@ -1,7 +1,5 @@
 //! `lampshade slice` and `lampshade printers` run as the real binary.
 
-use std::path::Path;
-
 mod common;
 
 fn lampshade(args: &[&str]) -> (bool, String, String) {
