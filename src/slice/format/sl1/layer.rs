@@ -1,11 +1,12 @@
 //! One layer as an 8-bit grey PNG: encoded from the `.goo` runs, decoded back to them.
 //!
-//! A landscape layer goes row by row both ways (the `png` crate's stream writer and row reader, as
-//! [`crate::slice::format::png`] does), so only one row is held; a portrait layer is a quarter turn
-//! of the mask, which needs the whole image once (one layer: 4 MB on the SL1S).
+//! A landscape layer is written run by run ([`RunPng`]) and read row by row (the `png` crate's row
+//! reader), so no bitmap is held; a portrait layer is a quarter turn of the mask, which needs the
+//! whole image once (one layer: 4 MB on the SL1S).
 
 use super::Orientation;
 use crate::slice::format::goo::{decode_runs, RleEncoder, RleError};
+use crate::slice::format::png::RunPng;
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom, Write};
 
 /// Why a layer could not be encoded or decoded.
@@ -54,46 +55,14 @@ pub fn write_png<W: Write>(
 ) -> Result<Written, LayerPngError> {
     let [w, h] = resolution;
     let (pw, ph) = orientation.png_size(resolution);
-    let mut enc = png::Encoder::new(out, pw, ph);
-    enc.set_color(png::ColorType::Grayscale);
-    enc.set_depth(png::BitDepth::Eight);
-    // Masks are long constant runs: the fast deflate compresses them well, the archive's deflate
-    // then squeezes its output (PrusaSlicer's files are layered the same way).
-    enc.set_compression(png::Compression::Fast);
-    enc.set_filter(png::Filter::NoFilter);
-    let mut writer = enc.write_header()?;
+    let mut png = RunPng::new(pw, ph);
     let mut grey_sum = 0u64;
     let expected = w as u64 * h as u64;
-    match orientation {
-        Orientation::Landscape => {
-            let mut stream = writer.stream_writer()?;
-            let mut row = vec![0u8; w as usize];
-            let (mut fill, mut rows, mut failed) = (0usize, 0u32, None);
-            let pixels = decode_runs(mask, |value, len| {
-                grey_sum += value as u64 * len as u64;
-                let mut len = len as usize;
-                while len > 0 && failed.is_none() && rows < h {
-                    let n = len.min(row.len() - fill);
-                    row[fill..fill + n].fill(value);
-                    fill += n;
-                    len -= n;
-                    if fill == row.len() {
-                        if let Err(e) = stream.write_all(&row) {
-                            failed = Some(e);
-                        }
-                        fill = 0;
-                        rows += 1;
-                    }
-                }
-            })?;
-            if let Some(e) = failed {
-                return Err(png::EncodingError::IoError(e).into());
-            }
-            if pixels != expected {
-                return Err(RleError::PixelCount { found: pixels, expected }.into());
-            }
-            stream.finish()?;
-        }
+    let pixels = match orientation {
+        Orientation::Landscape => decode_runs(mask, |value, len| {
+            grey_sum += value as u64 * len as u64;
+            png.run(value, len as u64);
+        })?,
         Orientation::Portrait => {
             let mut image = Vec::with_capacity(expected as usize);
             let pixels = decode_runs(mask, |value, len| {
@@ -102,23 +71,21 @@ pub fn write_png<W: Write>(
                 let room = (expected as usize).saturating_sub(image.len());
                 image.resize(image.len() + (len as usize).min(room), value);
             })?;
-            if pixels != expected {
-                return Err(RleError::PixelCount { found: pixels, expected }.into());
-            }
-            let mut stream = writer.stream_writer()?;
-            let mut row = vec![0u8; pw as usize];
-            // PNG row r is mask column r, read from the mask's last row up (see `Orientation`).
-            for r in 0..ph as usize {
-                for (c, px) in row.iter_mut().enumerate() {
-                    let v = pw as usize - 1 - c;
-                    *px = image[v * w as usize + r];
+            if pixels == expected {
+                // PNG row r is mask column r, read from the mask's last row up (see `Orientation`).
+                for r in 0..ph as usize {
+                    for c in 0..pw as usize {
+                        png.run(image[(pw as usize - 1 - c) * w as usize + r], 1);
+                    }
                 }
-                stream.write_all(&row).map_err(png::EncodingError::IoError)?;
             }
-            stream.finish()?;
+            pixels
         }
+    };
+    if pixels != expected {
+        return Err(RleError::PixelCount { found: pixels, expected }.into());
     }
-    writer.finish()?;
+    png.finish(out).map_err(png::EncodingError::IoError)?;
     Ok(Written { grey_sum })
 }
 
