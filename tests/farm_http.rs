@@ -493,7 +493,7 @@ fn start_chromedriver() -> Driver {
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
-        .expect("chromedriver (Debian: chromium-driver; .ci/run installs it)");
+        .expect("chromedriver (Debian: chromium-driver; scripts/test installs it)");
     let d = Driver(Proc(child), port);
     let t0 = Instant::now();
     while TcpStream::connect(("127.0.0.1", port)).is_err() {

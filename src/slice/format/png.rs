@@ -12,10 +12,13 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 /// Lengths a deflate copy can have, and the codes (257 + index) whose bases these are.
-const LENGTH_BASE: [u16; 29] =
-    [3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 15, 17, 19, 23, 27, 31, 35, 43, 51, 59, 67, 83, 99, 115, 131, 163, 195, 227, 258];
+const LENGTH_BASE: [u16; 29] = [
+    3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 15, 17, 19, 23, 27, 31, 35, 43, 51, 59, 67, 83, 99, 115, 131, 163, 195,
+    227, 258,
+];
 /// Extra bits after each length code.
-const LENGTH_EXTRA: [u8; 29] = [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, 0];
+const LENGTH_EXTRA: [u8; 29] =
+    [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, 0];
 /// The order code-length code lengths are sent in (RFC 1951 §3.2.7).
 const CL_ORDER: [usize; 19] = [16, 17, 18, 0, 8, 7, 9, 6, 10, 5, 11, 4, 12, 3, 13, 2, 14, 1, 15];
 /// The Adler-32 modulus.
@@ -80,22 +83,15 @@ impl RunDeflate {
         for (s, e) in litlen.iter_mut().enumerate() {
             *e = (codes[s], lengths[s]);
         }
-        let mut d = RunDeflate {
-            out: Vec::new(),
-            bits: 0,
-            nbits: 0,
-            pending: None,
-            litlen,
-            adler_a: 1,
-            adler_b: 0,
-        };
+        let mut d =
+            RunDeflate { out: Vec::new(), bits: 0, nbits: 0, pending: None, litlen, adler_a: 1, adler_b: 0 };
         // zlib header: deflate, 32 KiB window, no dictionary; (0x78 · 256 + 0x01) is a multiple of 31.
         d.out.extend_from_slice(&[0x78, 0x01]);
         d.put(1, 1); // BFINAL
         d.put(2, 2); // BTYPE: dynamic Huffman
         d.put(286 - 257, 5); // HLIT
         d.put(2 - 1, 5); // HDIST: distance codes 0 and 1, one bit each (only 0 is used)
-        // The code-length code: 9 → "0", 1 → "10", 10 → "11" (canonical, complete).
+                         // The code-length code: 9 → "0", 1 → "10", 10 → "11" (canonical, complete).
         let mut cl = [0u8; 19];
         cl[9] = 1;
         cl[1] = 2;
@@ -379,7 +375,8 @@ mod tests {
         let (z, raw) = (dir.path().join("z"), dir.path().join("raw"));
         std::fs::write(&z, &png[41..41 + len]).unwrap();
         let script = "import sys, zlib; open(sys.argv[2], 'wb').write(zlib.decompress(open(sys.argv[1], 'rb').read()))";
-        let st = std::process::Command::new("python3").args(["-c", script]).arg(&z).arg(&raw).status().unwrap();
+        let st =
+            std::process::Command::new("python3").args(["-c", script]).arg(&z).arg(&raw).status().unwrap();
         assert!(st.success(), "zlib refused the stream");
         let pixels = pixels_of(&runs);
         let expected: Vec<u8> =
