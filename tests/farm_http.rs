@@ -850,3 +850,79 @@ fn slow_headers_and_bodies_time_out() {
     std::thread::sleep(Duration::from_millis(500));
     assert!(web.spool_files().is_empty(), "{:?}", web.spool_files());
 }
+
+/// The samples of `text` as a Prometheus text parser nobody here wrote reads them.
+fn scrape(text: &str) -> prometheus_parse::Scrape {
+    prometheus_parse::Scrape::parse(text.lines().map(|l| Ok(l.to_string()))).expect("Prometheus text parses")
+}
+
+/// The value of the one sample `name` with these labels.
+fn sample(s: &prometheus_parse::Scrape, name: &str, labels: &[(&str, &str)]) -> f64 {
+    use prometheus_parse::Value;
+    let found: Vec<_> = s
+        .samples
+        .iter()
+        .filter(|x| x.metric == name && labels.iter().all(|(k, v)| x.labels.get(k) == Some(*v)))
+        .collect();
+    assert_eq!(found.len(), 1, "one {name}{labels:?} among {:#?}", s.samples);
+    match &found[0].value {
+        Value::Counter(v) | Value::Gauge(v) | Value::Untyped(v) => *v,
+        Value::Histogram(h) => h.iter().map(|b| b.count).fold(0.0, f64::max),
+        Value::Summary(_) => panic!("{name} is a summary"),
+    }
+}
+
+#[test]
+fn metrics_count_a_printed_job_and_a_failed_one_as_prometheus_reads_them() {
+    let web = Web::new(FarmOptions::default());
+    let _d = web.start();
+    let r = web.get("/metrics");
+    assert_eq!(r.status(), StatusCode::OK);
+    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("application/openmetrics-text"));
+    let s = scrape(&r.text().unwrap());
+    for st in ["printing", "idle"] {
+        assert!(sample(&s, "lampshade_printers", &[("state", st)]) <= 1.0);
+    }
+    assert_eq!(sample(&s, "lampshade_queue_depth", &[]), 0.0);
+
+    let (code, body) = web.upload(pair("Anna photo", 12.0), Some(TOKEN));
+    assert_eq!(code, StatusCode::CREATED, "{body:#}\n{}", web.rig.log());
+    let id = body["id"].as_str().unwrap().to_string();
+    // While it prints, its printer's layer is in the exposition and within the job's layers.
+    let t0 = Instant::now();
+    loop {
+        let s = scrape(&web.get("/metrics").text().unwrap());
+        let on = s.samples.iter().find(|x| x.metric == "lampshade_printer_layer");
+        if let Some(x) = on {
+            let layer = match x.value {
+                prometheus_parse::Value::Gauge(v) => v,
+                ref v => panic!("printer_layer is {v:?}"),
+            };
+            let layers = sample(&s, "lampshade_printer_layers", &[("printer", "p0")]);
+            assert!(layer >= 1.0 && layer <= layers, "layer {layer} of {layers}");
+            assert_eq!(
+                sample(&s, "lampshade_printer_state", &[("printer", "p0"), ("state", "printing")]),
+                1.0
+            );
+            assert_eq!(sample(&s, "lampshade_jobs", &[("state", "printing")]), 1.0);
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "never seen printing\n{}", web.rig.log());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    web.wait_job(&id, "the job done", 120.0, |j| j["place"] == "done");
+    web.rig.drop_pair("broken", 12.0, true);
+    web.rig.wait_for("the broken pair failed", 60.0, |r| !r.records("failed").is_empty());
+    let failed = &web.rig.records("failed")[0];
+    let stage = failed.error.as_ref().expect("a failed job says why").stage.as_str().to_string();
+
+    let s = scrape(&web.get("/metrics").text().unwrap());
+    assert_eq!(sample(&s, "lampshade_jobs_finished_total", &[("outcome", "done")]), 1.0);
+    assert_eq!(sample(&s, "lampshade_jobs_finished_total", &[("outcome", "failed")]), 1.0);
+    assert_eq!(sample(&s, "lampshade_failures_total", &[("stage", &stage)]), 1.0);
+    // One generate and one slice observed: each histogram's +Inf bucket holds one.
+    assert_eq!(sample(&s, "lampshade_generate_seconds", &[]), 1.0);
+    assert_eq!(sample(&s, "lampshade_slice_seconds", &[]), 1.0);
+    assert_eq!(sample(&s, "lampshade_printers", &[("state", "idle")]), 1.0);
+    assert!(s.samples.iter().all(|x| x.metric != "lampshade_printer_layer"), "no layer once idle");
+}

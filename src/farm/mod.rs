@@ -7,6 +7,7 @@ pub mod config;
 pub mod descriptors;
 pub mod http;
 pub mod intake;
+pub mod metrics;
 pub mod operator;
 pub mod pipeline;
 pub mod printers;

@@ -1411,6 +1411,7 @@ fn prepare_job(
     if !stl.exists() {
         transition(job, JobState::Generating, "", status)?;
         let report = job.dir.join("generate.json");
+        let t0 = std::time::Instant::now();
         pipeline.generate(&GenerateRequest {
             image: &image,
             surface: &surface,
@@ -1421,6 +1422,7 @@ fn prepare_job(
             preview_out: Some(&job.dir.join("preview.png")),
             first_target: targets.first(),
         })?;
+        status.metrics.stage_took(JobStage::Generate, t0.elapsed().as_secs_f64());
         job.log("generated lampshade.stl");
     }
     transition(job, JobState::Slicing, "", status)?;
@@ -1429,6 +1431,7 @@ fn prepare_job(
     let targets = least_loaded_first(targets, cfg, job.dir.parent().unwrap_or(&job.dir));
     let mut errors = Vec::new();
     let mut sliced = None;
+    let t0 = std::time::Instant::now();
     for t in &targets {
         // The job file is in the format of the printer it is sliced for.
         let name = format!("job.{}", pipeline.file_format(t).extension());
@@ -1447,6 +1450,7 @@ fn prepare_job(
             "scale the shade to fit a configured printer, or fix the mesh problems named",
         ));
     };
+    status.metrics.stage_took(JobStage::Slice, t0.elapsed().as_secs_f64());
     job.log(&format!("sliced for {}/{}: {} layers", target.profile, target.material, s.layers));
     job.record.profile = Some(target.profile);
     job.record.material = Some(target.material);

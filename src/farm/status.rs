@@ -215,6 +215,8 @@ pub struct StatusBoard {
     /// A change counter for any number of listeners (the web page's event streams): `changed`
     /// wakes one waiter only, and the status writer is that one.
     version: tokio::sync::watch::Sender<u64>,
+    /// Stage times and failures since start, for `GET /metrics`.
+    pub metrics: super::metrics::Metrics,
 }
 
 impl Default for StatusBoard {
@@ -223,6 +225,7 @@ impl Default for StatusBoard {
             inner: Mutex::default(),
             changed: tokio::sync::Notify::new(),
             version: tokio::sync::watch::channel(0).0,
+            metrics: super::metrics::Metrics::default(),
         }
     }
 }
@@ -271,6 +274,7 @@ impl StatusBoard {
             JobState::Failed => {
                 i.jobs.remove(&r.id);
                 i.status.failed += 1;
+                self.metrics.failed(r.error.as_ref().map(|e| e.stage));
             }
             state => {
                 let total = r.settings.as_ref().map_or(1, |s| s.copies);
@@ -303,6 +307,9 @@ impl StatusBoard {
     /// Count drops that failed before they became jobs (unpaired, ambiguous).
     pub(crate) fn count_failed(&self, n: u64) {
         if n > 0 {
+            for _ in 0..n {
+                self.metrics.failed(Some(super::spool::JobStage::Pair));
+            }
             self.edit(|i| i.status.failed += n);
         }
     }

@@ -140,6 +140,13 @@ pub(crate) async fn status(State(st): State<Arc<AppState>>) -> Result<Json<WebSt
     tokio::task::spawn_blocking(move || Json(web_status(&st))).await.map_err(internal)
 }
 
+/// `GET /metrics`: the farm in OpenMetrics text, for Prometheus.
+pub(crate) async fn metrics(State(st): State<Arc<AppState>>) -> Response {
+    let board = &st.farm.status;
+    let text = board.metrics.render(&board.snapshot());
+    ([(header::CONTENT_TYPE, crate::farm::metrics::CONTENT_TYPE)], text).into_response()
+}
+
 fn internal(e: impl std::fmt::Display) -> ApiError {
     ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())
 }

@@ -160,6 +160,7 @@ fn router(state: Arc<AppState>) -> axum::Router {
         .route("/app.js", get(page::script))
         .route("/style.css", get(page::style))
         .route("/api/status", get(api::status))
+        .route("/metrics", get(api::metrics))
         .route("/api/events", get(events::events))
         .route("/api/jobs", upload)
         .route("/api/jobs/{id}", get(api::job))
