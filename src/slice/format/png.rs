@@ -71,6 +71,9 @@ struct RunDeflate {
     /// The run not yet coded (a following run of the same byte extends it).
     pending: Option<(u8, u64)>,
     litlen: [(u16, u8); 286],
+    /// For each copy length 3..=258 (index len − 3): its length code, extra bits and distance code
+    /// as one bit string, and that string's length.
+    copies: Vec<(u32, u32)>,
     adler_a: u64,
     adler_b: u64,
 }
@@ -83,8 +86,26 @@ impl RunDeflate {
         for (s, e) in litlen.iter_mut().enumerate() {
             *e = (codes[s], lengths[s]);
         }
-        let mut d =
-            RunDeflate { out: Vec::new(), bits: 0, nbits: 0, pending: None, litlen, adler_a: 1, adler_b: 0 };
+        let copies = (3..=MAX_COPY)
+            .map(|len| {
+                let i = LENGTH_BASE.partition_point(|&b| b as u64 <= len) - 1;
+                let (code, n) = litlen[257 + i];
+                let extra = LENGTH_EXTRA[i] as u32;
+                // Then distance code 0 (distance 1): a zero bit.
+                let bits = code as u32 | ((len - LENGTH_BASE[i] as u64) as u32) << n;
+                (bits, n as u32 + extra + 1)
+            })
+            .collect();
+        let mut d = RunDeflate {
+            out: Vec::new(),
+            bits: 0,
+            nbits: 0,
+            pending: None,
+            litlen,
+            copies,
+            adler_a: 1,
+            adler_b: 0,
+        };
         // zlib header: deflate, 32 KiB window, no dictionary; (0x78 · 256 + 0x01) is a multiple of 31.
         d.out.extend_from_slice(&[0x78, 0x01]);
         d.put(1, 1); // BFINAL
@@ -142,10 +163,8 @@ impl RunDeflate {
 
     /// A copy of the previous byte, `len` (3..=258) times.
     fn copy(&mut self, len: u64) {
-        let i = LENGTH_BASE.partition_point(|&b| b as u64 <= len) - 1;
-        self.symbol(257 + i);
-        self.put(len - LENGTH_BASE[i] as u64, LENGTH_EXTRA[i] as u32);
-        self.put(0, 1); // distance code 0: distance 1
+        let (bits, n) = self.copies[len as usize - 3];
+        self.put(bits as u64, n);
     }
 
     fn run(&mut self, value: u8, len: u64) {
@@ -162,7 +181,9 @@ impl RunDeflate {
     fn code_pending(&mut self) {
         let Some((v, n)) = self.pending.take() else { return };
         // Adler-32 over n bytes of v: a += n v, b += n a + v n (n + 1) / 2 (mod 65521).
-        let tri = ((n as u128 * (n as u128 + 1) / 2) % ADLER as u128) as u64;
+        // n (n + 1) / 2 mod 65521, halving whichever factor is even so nothing overflows.
+        let (p, q) = if n % 2 == 0 { (n / 2, n + 1) } else { (n, n.div_ceil(2)) };
+        let tri = (p % ADLER) * (q % ADLER) % ADLER;
         self.adler_b = (self.adler_b + (n % ADLER) * self.adler_a + v as u64 * tri) % ADLER;
         self.adler_a = (self.adler_a + (n % ADLER) * v as u64) % ADLER;
         self.symbol(v as usize);
@@ -365,23 +386,33 @@ mod tests {
             eprintln!("skipped: no python3 with zlib here");
             return;
         }
-        let (w, h) = (1021u32, 97u32);
-        let runs = awkward_runs(w as u64 * h as u64);
-        let png = encoded(w, h, &runs);
-        // The IDAT chunk follows the 8-byte signature and the 25-byte IHDR chunk.
-        let len = u32::from_be_bytes(png[33..37].try_into().unwrap()) as usize;
-        assert_eq!(&png[37..41], b"IDAT");
-        let dir = tempfile::tempdir().unwrap();
-        let (z, raw) = (dir.path().join("z"), dir.path().join("raw"));
-        std::fs::write(&z, &png[41..41 + len]).unwrap();
-        let script = "import sys, zlib; open(sys.argv[2], 'wb').write(zlib.decompress(open(sys.argv[1], 'rb').read()))";
-        let st =
-            std::process::Command::new("python3").args(["-c", script]).arg(&z).arg(&raw).status().unwrap();
-        assert!(st.success(), "zlib refused the stream");
-        let pixels = pixels_of(&runs);
-        let expected: Vec<u8> =
-            pixels.chunks(w as usize).flat_map(|row| std::iter::once(0).chain(row.iter().copied())).collect();
-        assert!(std::fs::read(&raw).unwrap() == expected, "filtered rows differ");
+        // Short runs of every form, and runs of tens of millions of bytes (the Adler-32 sums' closed
+        // form on long runs: a dark 12K layer's background is one 59 M-byte run).
+        let big = [(0u8, 4_000_000u64), (255, 3), (0, 20_000_000), (7, 1), (200, 5_999_996)];
+        for (w, h, runs) in [(1021u32, 97u32, awkward_runs(1021 * 97)), (6000, 5000, big.to_vec())] {
+            let png = encoded(w, h, &runs);
+            // The IDAT chunk follows the 8-byte signature and the 25-byte IHDR chunk.
+            let len = u32::from_be_bytes(png[33..37].try_into().unwrap()) as usize;
+            assert_eq!(&png[37..41], b"IDAT");
+            let dir = tempfile::tempdir().unwrap();
+            let (z, raw) = (dir.path().join("z"), dir.path().join("raw"));
+            std::fs::write(&z, &png[41..41 + len]).unwrap();
+            let script =
+                "import sys, zlib; open(sys.argv[2], 'wb').write(zlib.decompress(open(sys.argv[1], 'rb').read()))";
+            let st = std::process::Command::new("python3")
+                .args(["-c", script])
+                .arg(&z)
+                .arg(&raw)
+                .status()
+                .unwrap();
+            assert!(st.success(), "zlib refused the stream of the {w} × {h} image");
+            let pixels = pixels_of(&runs);
+            let expected: Vec<u8> = pixels
+                .chunks(w as usize)
+                .flat_map(|row| std::iter::once(0).chain(row.iter().copied()))
+                .collect();
+            assert!(std::fs::read(&raw).unwrap() == expected, "filtered rows of the {w} × {h} image differ");
+        }
     }
 
     #[test]

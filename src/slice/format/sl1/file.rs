@@ -16,10 +16,6 @@ use std::path::{Path, PathBuf};
 use zip::write::SimpleFileOptions;
 use zip::{CompressionMethod, ZipArchive, ZipWriter};
 
-/// Deflate level of the layer entries: their PNGs are deflated already, so the cheapest level
-/// takes most of what is left (a mostly dark 4K layer: 9.4 kB of PNG → a few hundred bytes).
-const LAYER_LEVEL: i64 = 1;
-
 /// A zip error on `path` as the formats' error: I/O stays I/O, the rest says what was being done.
 fn zip_error(path: &Path, doing: &str, e: zip::result::ZipError) -> FormatError {
     match e {
@@ -121,16 +117,13 @@ impl Sl1Writer {
         })
     }
 
-    fn options(&self, level: Option<i64>) -> SimpleFileOptions {
-        SimpleFileOptions::default()
-            .compression_method(CompressionMethod::Deflated)
-            .compression_level(level)
-            .last_modified_time(self.time)
+    fn options(&self, method: CompressionMethod) -> SimpleFileOptions {
+        SimpleFileOptions::default().compression_method(method).last_modified_time(self.time)
     }
 
     /// Add a whole entry (the ini files, thumbnails).
     fn entry(&mut self, name: &str, bytes: &[u8]) -> Result<(), FormatError> {
-        let options = self.options(None);
+        let options = self.options(CompressionMethod::Deflated);
         let zip = self.zip.as_mut().expect("writer not finished");
         zip.start_file(name, options).map_err(|e| zip_error(&self.part, name, e))?;
         zip.write_all(bytes).map_err(FormatError::io(&self.part))
@@ -146,7 +139,9 @@ impl JobWriter for Sl1Writer {
     fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
         let index = self.layers;
         let name = format!("{}{index:05}.png", self.job_dir);
-        let options = self.options(Some(LAYER_LEVEL));
+        // Stored: the PNG is deflated already, near deflate's limit where the layer is dark, and a
+        // second deflate cost more than the whole PNG coding (a 12K job: 2.2 s CPU for 2× smaller).
+        let options = self.options(CompressionMethod::Stored);
         let zip = self.zip.as_mut().expect("writer not finished");
         zip.start_file(name.as_str(), options).map_err(|e| zip_error(&self.part, &name, e))?;
         let mut out = Counting { inner: zip, bytes: 0 };
