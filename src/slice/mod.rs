@@ -357,30 +357,18 @@ pub fn slice_mesh(
     opts: &SliceOptions,
     mut sink: impl FnMut(SlicedLayer) -> Result<(), SinkError>,
 ) -> Result<SliceSummary, SliceError> {
-    slice_layers(mesh, printer, material, opts, |l| sink(l).map(|()| None))
+    slice_layers(mesh, printer, material, opts, None, |l, _| sink(l).map(|()| None))
 }
 
-/// [`slice_mesh`] with a sink that only borrows each layer, so its mask buffer is reused.
-pub(crate) fn slice_mesh_borrowed(
-    mesh: &TriMesh,
-    printer: &PrinterProfile,
-    material: &Material,
-    opts: &SliceOptions,
-    mut sink: impl FnMut(&SlicedLayer) -> Result<(), SinkError>,
-) -> Result<SliceSummary, SliceError> {
-    slice_layers(mesh, printer, material, opts, |l| {
-        sink(&l)?;
-        Ok(Some(l.layer.mask))
-    })
-}
-
-/// The slicer: `sink` gets each layer in order and may hand its mask buffer back for reuse.
+/// The slicer: `sink` gets each layer in order, with its data from `encoder` (run in parallel with
+/// the other layers of its batch) when there is one, and may hand its mask buffer back for reuse.
 fn slice_layers(
     mesh: &TriMesh,
     printer: &PrinterProfile,
     material: &Material,
     opts: &SliceOptions,
-    mut sink: impl FnMut(SlicedLayer) -> Result<Option<Vec<u8>>, SinkError>,
+    encoder: Option<&dyn format::LayerEncoder>,
+    mut sink: impl FnMut(SlicedLayer, Option<format::EncodedLayer>) -> Result<Option<Vec<u8>>, SinkError>,
 ) -> Result<SliceSummary, SliceError> {
     let h = opts.layer_height_mm.unwrap_or(material.layer_height_mm);
     if !(h.is_finite() && (0.005..=0.5).contains(&h)) {
@@ -472,7 +460,8 @@ fn slice_layers(
     // A producer thread makes batches (each in parallel on rayon's pool) while this thread hands
     // the previous batch to the sink, so writing overlaps slicing. The channel holds one batch:
     // at most three batches of layers exist at once, whatever the layer count.
-    type Batch = (u32, Vec<Result<(Vec<u8>, f64), SliceError>>);
+    type Made = (Vec<u8>, f64, Option<format::EncodedLayer>);
+    type Batch = (u32, Vec<Result<Made, SliceError>>);
     std::thread::scope(|scope| -> Result<(), SliceError> {
         let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(1);
         let buckets = &buckets;
@@ -487,7 +476,15 @@ fn slice_layers(
                     let (first, last) = buckets.span(t);
                     Active { t, first, last }
                 }));
-                let made = (start..end).into_par_iter().map(|i| make_layer(i, &active)).collect();
+                let made = (start..end)
+                    .into_par_iter()
+                    .map(|i| {
+                        let (mask, lit) = make_layer(i, &active)?;
+                        // The format's own encoding, here on the pool rather than on the writer's thread.
+                        let encoded = encoder.map(|e| e.encode(i, &mask)).transpose()?;
+                        Ok((mask, lit, encoded))
+                    })
+                    .collect();
                 // A closed channel means the consumer stopped on an error: stop too.
                 if tx.send((start, made)).is_err() {
                     return;
@@ -497,14 +494,14 @@ fn slice_layers(
         });
         for (start, made) in rx {
             for (i, r) in (start..).zip(made) {
-                let (mask, lit) = r?;
+                let (mask, lit, encoded) = r?;
                 let mut layer = layer_settings(material, i, h);
                 summary.print_time_s += layer_seconds(&layer);
                 summary.resin_volume_mm3 += lit * h;
                 summary.lit_area_mm2.push(lit);
                 summary.mask_bytes += mask.len() as u64;
                 layer.mask = mask;
-                if let Some(spare) = sink(SlicedLayer { layer, lit_area_mm2: lit })? {
+                if let Some(spare) = sink(SlicedLayer { layer, lit_area_mm2: lit }, encoded)? {
                     spare_masks.lock().unwrap_or_else(|e| e.into_inner()).push(spare);
                 }
             }
@@ -559,6 +556,7 @@ pub(crate) fn slice_to_file_timed(
     let sizes = header.format.format.preview_sizes();
     // The previews go in with the final header, so they are rendered while the layers are made.
     let mut writer = format::create(out, &header)?;
+    let encoder = writer.encoder();
     let started = Instant::now();
     let (summary, previews, preview_s) = std::thread::scope(|scope| {
         let previews = scope.spawn(|| {
@@ -566,9 +564,13 @@ pub(crate) fn slice_to_file_timed(
             let p = previews(sizes);
             (p, t.elapsed().as_secs_f64())
         });
-        let summary = slice_mesh_borrowed(mesh, printer, material, opts, |l| {
-            writer.write_layer(&l.layer)?;
-            also(l)
+        let summary = slice_layers(mesh, printer, material, opts, encoder.as_deref(), |l, encoded| {
+            match encoded {
+                Some(e) => writer.write_encoded(&l.layer, e)?,
+                None => writer.write_layer(&l.layer)?,
+            }
+            also(&l)?;
+            Ok(Some(l.layer.mask))
         });
         let (p, s) = previews.join().expect("preview thread");
         summary.map(|summary| (summary, p, s))

@@ -324,9 +324,46 @@ impl FormatError {
 pub trait JobWriter: Send {
     /// Append the next layer (layers come in order, 0 first; the mask is `.goo` image data).
     fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError>;
+    /// An encoder of this file's layer data that works apart from the writer, so that the slicer
+    /// encodes the layers in flight in parallel; `None` where the mask is written as it is (`.goo`).
+    fn encoder(&self) -> Option<Box<dyn LayerEncoder>> {
+        None
+    }
+    /// Append the next layer, its data already made by this writer's [`JobWriter::encoder`].
+    fn write_encoded(&mut self, layer: &PrintLayer, encoded: EncodedLayer) -> Result<(), FormatError> {
+        let _ = encoded;
+        self.write_layer(layer)
+    }
     /// Write the final header (totals known) and previews (at `format.preview_sizes()`, in that
     /// order; other sizes are scaled), sync, and rename into place.
     fn finish(self: Box<Self>, header: &JobHeader, previews: &[RgbImage]) -> Result<(), FormatError>;
+}
+
+/// Encodes layer masks into one file's layer data; shared by the slicer's threads.
+pub trait LayerEncoder: Send + Sync {
+    /// Layer `index`'s data from its mask (`.goo` image data).
+    fn encode(&self, index: u32, mask: &[u8]) -> Result<EncodedLayer, FormatError>;
+}
+
+/// A layer's data in a format's own encoding, as its module's encoder made it (opaque elsewhere).
+pub struct EncodedLayer(Box<dyn std::any::Any + Send>);
+
+impl EncodedLayer {
+    /// Wrap a module's own encoded layer.
+    pub(crate) fn new<T: Send + 'static>(data: T) -> EncodedLayer {
+        EncodedLayer(Box::new(data))
+    }
+
+    /// The module's own value back, or `None` if another module's encoder made it.
+    pub(crate) fn into_inner<T: 'static>(self) -> Option<T> {
+        self.0.downcast::<T>().ok().map(|b| *b)
+    }
+}
+
+impl std::fmt::Debug for EncodedLayer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("EncodedLayer")
+    }
 }
 
 /// A job file opened for reading: header parsed, layers indexed, layers decoded on demand (each

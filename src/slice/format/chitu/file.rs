@@ -81,7 +81,6 @@ pub struct ChituWriter {
     part: PathBuf,
     path: PathBuf,
     format: FileFormat,
-    pixels: u64,
     /// Bit planes a layer (`.cbddlp` / `.photon`: the anti-aliasing level; `.ctb`: 1).
     planes: u32,
     /// Layers announced at `create`: the room the layer table has.
@@ -89,9 +88,9 @@ pub struct ChituWriter {
     layout: Layout,
     at: u64,
     layers: Vec<Written>,
-    scratch: Vec<u8>,
-    bit_planes: Vec<Rle1Encoder>,
-    plane_bufs: Vec<Vec<u8>>,
+    encoder: ChituEncoder,
+    /// The layer being written: `.ctb` one part, `.cbddlp` / `.photon` one per bit plane.
+    parts: Vec<Vec<u8>>,
     synced_at: u64,
     sync: Option<BackgroundSync>,
     finished: bool,
@@ -99,6 +98,61 @@ pub struct ChituWriter {
 
 fn is_ctb(f: Format) -> bool {
     f == Format::Ctb
+}
+
+/// Encodes masks into one file's layer data: `.ctb` scrambled 7-bit runs, or the bit planes.
+#[derive(Clone, Debug)]
+struct ChituEncoder {
+    path: PathBuf,
+    format: Format,
+    planes: u32,
+    pixels: u64,
+}
+
+/// One layer's data as [`ChituEncoder`] made it.
+struct ChituLayer(Vec<Vec<u8>>);
+
+impl ChituEncoder {
+    /// Layer `index`'s data into `parts` (their buffers reused).
+    fn encode_into(&self, index: u32, mask: &[u8], parts: &mut Vec<Vec<u8>>) -> Result<(), FormatError> {
+        let bad = |what: String| FormatError::format(&self.path, format!("layer {index}: {what}"));
+        parts.resize_with(if is_ctb(self.format) { 1 } else { self.planes as usize }, Vec::new);
+        let pixels = if is_ctb(self.format) {
+            let mut e = Rle7Encoder::with_buffer(std::mem::take(&mut parts[0]));
+            let n = decode_runs(mask, |g, len| e.run(level(127, g), len))
+                .map_err(|e| bad(format!("its mask does not decode: {e}")))?;
+            parts[0] = e.finish();
+            scramble(WRITE_KEY, index, &mut parts[0]);
+            n
+        } else {
+            let planes = self.planes;
+            let mut enc: Vec<Rle1Encoder> = (0..planes).map(|_| Rle1Encoder::default()).collect();
+            let n = decode_runs(mask, |g, len| {
+                let k = level(planes, g) as u32;
+                // Plane 0 holds the fully lit pixels, the last every pixel lit at all: a reader of
+                // plane 0 alone (a board without anti-aliasing) prints the solid part.
+                for (j, p) in enc.iter_mut().enumerate() {
+                    p.run(k >= planes - j as u32, len);
+                }
+            });
+            for (p, buf) in enc.iter_mut().zip(parts.iter_mut()) {
+                p.take(buf);
+            }
+            n.map_err(|e| bad(format!("its mask does not decode: {e}")))?
+        };
+        if pixels != self.pixels {
+            return Err(bad(format!("its mask covers {pixels} pixels, the display has {}", self.pixels)));
+        }
+        Ok(())
+    }
+}
+
+impl LayerEncoder for ChituEncoder {
+    fn encode(&self, index: u32, mask: &[u8]) -> Result<EncodedLayer, FormatError> {
+        let mut parts = Vec::new();
+        self.encode_into(index, mask, &mut parts)?;
+        Ok(EncodedLayer::new(ChituLayer(parts)))
+    }
 }
 
 impl ChituWriter {
@@ -140,15 +194,18 @@ impl ChituWriter {
             part,
             path: path.to_path_buf(),
             format: f,
-            pixels: w as u64 * h as u64,
             planes,
             announced: header.layers,
             at: ahead,
             layout,
             layers: Vec::with_capacity(header.layers.min(1 << 20) as usize),
-            scratch: Vec::new(),
-            bit_planes: (0..planes).map(|_| Rle1Encoder::default()).collect(),
-            plane_bufs: vec![Vec::new(); planes as usize],
+            encoder: ChituEncoder {
+                path: path.to_path_buf(),
+                format: f.format,
+                planes,
+                pixels: w as u64 * h as u64,
+            },
+            parts: Vec::new(),
             synced_at: 0,
             sync,
             finished: false,
@@ -159,44 +216,11 @@ impl ChituWriter {
         is_ctb(self.format.format) && self.format.version >= 3
     }
 
-    /// Encode a layer's mask into the scratch buffer (`.ctb`) or the plane buffers.
-    fn encode(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
-        let index = layer.index;
-        let bad = |what: String| FormatError::format(&self.path, format!("layer {index}: {what}"));
-        let pixels = if is_ctb(self.format.format) {
-            let mut e = Rle7Encoder::with_buffer(std::mem::take(&mut self.scratch));
-            let n = decode_runs(&layer.mask, |g, len| e.run(level(127, g), len))
-                .map_err(|e| bad(format!("its mask does not decode: {e}")))?;
-            self.scratch = e.finish();
-            scramble(WRITE_KEY, index, &mut self.scratch);
-            n
-        } else {
-            let planes = self.planes;
-            let enc = &mut self.bit_planes;
-            let n = decode_runs(&layer.mask, |g, len| {
-                let k = level(planes, g) as u32;
-                // Plane 0 holds the fully lit pixels, the last every pixel lit at all: a reader of
-                // plane 0 alone (a board without anti-aliasing) prints the solid part.
-                for (j, p) in enc.iter_mut().enumerate() {
-                    p.run(k >= planes - j as u32, len);
-                }
-            });
-            for (p, buf) in self.bit_planes.iter_mut().zip(&mut self.plane_bufs) {
-                p.take(buf);
-            }
-            n.map_err(|e| bad(format!("its mask does not decode: {e}")))?
-        };
-        if pixels != self.pixels {
-            return Err(bad(format!("its mask covers {pixels} pixels, the display has {}", self.pixels)));
-        }
-        Ok(())
-    }
-
     fn append(&mut self, layer: &PrintLayer) -> Result<Vec<(u64, u32)>, FormatError> {
         let io = FormatError::io(&self.part);
         let mut planes = Vec::with_capacity(self.planes as usize);
         if is_ctb(self.format.format) {
-            let len = self.scratch.len() as u32;
+            let len = self.parts[0].len() as u32;
             if self.has_ext() {
                 let def = LayerDef {
                     z_mm: layer.z_mm,
@@ -218,11 +242,11 @@ impl ChituWriter {
                 self.out.write_all(&ext.to_bytes()).map_err(&io)?;
                 self.at += LAYER_DEF_EX_SIZE as u64;
             }
-            self.out.write_all(&self.scratch).map_err(&io)?;
+            self.out.write_all(&self.parts[0]).map_err(&io)?;
             planes.push((self.at, len));
             self.at += len as u64;
         } else {
-            for buf in &self.plane_bufs {
+            for buf in &self.parts {
                 self.out.write_all(buf).map_err(&io)?;
                 planes.push((self.at, buf.len() as u32));
                 self.at += buf.len() as u64;
@@ -402,6 +426,35 @@ fn truncated(s: &str, max: usize) -> &str {
 
 impl JobWriter for ChituWriter {
     fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
+        self.check_next(layer)?;
+        let mut parts = std::mem::take(&mut self.parts);
+        let encoded = self.encoder.encode_into(layer.index, &layer.mask, &mut parts);
+        self.parts = parts;
+        encoded?;
+        self.append_layer(layer)
+    }
+
+    fn encoder(&self) -> Option<Box<dyn LayerEncoder>> {
+        Some(Box::new(self.encoder.clone()))
+    }
+
+    fn write_encoded(&mut self, layer: &PrintLayer, encoded: EncodedLayer) -> Result<(), FormatError> {
+        self.check_next(layer)?;
+        let Some(ChituLayer(parts)) = encoded.into_inner() else {
+            return Err(FormatError::format(&self.path, "a layer encoded for another format".to_string()));
+        };
+        self.parts = parts;
+        self.append_layer(layer)
+    }
+
+    fn finish(mut self: Box<Self>, header: &JobHeader, previews: &[RgbImage]) -> Result<(), FormatError> {
+        self.finish_file(header, previews)
+    }
+}
+
+impl ChituWriter {
+    /// Refuse a layer out of order or past the layer table's room.
+    fn check_next(&self, layer: &PrintLayer) -> Result<(), FormatError> {
         let i = self.layers.len() as u32;
         if layer.index != i || i >= self.announced {
             return Err(FormatError::format(
@@ -412,7 +465,11 @@ impl JobWriter for ChituWriter {
                 ),
             ));
         }
-        self.encode(layer)?;
+        Ok(())
+    }
+
+    /// Append the layer whose data is in `parts`, and sync now and then.
+    fn append_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
         let planes = self.append(layer)?;
         self.layers.push(Written { settings: without_mask(layer), planes });
         if self.at - self.synced_at >= SYNC_EVERY {
@@ -424,10 +481,6 @@ impl JobWriter for ChituWriter {
             self.synced_at = self.at;
         }
         Ok(())
-    }
-
-    fn finish(mut self: Box<Self>, header: &JobHeader, previews: &[RgbImage]) -> Result<(), FormatError> {
-        self.finish_file(header, previews)
     }
 }
 

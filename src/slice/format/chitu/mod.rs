@@ -24,7 +24,7 @@ pub use file::{ChituReader, ChituWriter};
 pub use header::{ChituHeader, FileHeader, ParamsV4, PreviewHeader, PrintParams, SlicerInfo};
 pub use layer::{LayerDef, LayerDefEx};
 
-use super::{Format, FormatError, JobHeader, JobReader, JobWriter};
+use super::{EncodedLayer, Format, FormatError, JobHeader, JobReader, JobWriter, LayerEncoder};
 use std::path::Path;
 
 /// Magic of `.cbddlp` and `.photon` files.

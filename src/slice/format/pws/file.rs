@@ -8,8 +8,8 @@ use super::{machine, preview, Machine, MACHINES};
 use crate::job::{LayerError, LayerSource, PrintLayer};
 use crate::slice::format::sync::{BackgroundSync, SYNC_EVERY};
 use crate::slice::format::{
-    goo, mask_from_runs, part_path, FileFormat, Format, FormatError, JobHeader, JobReader, JobWriter,
-    PrintSettings,
+    goo, mask_from_runs, part_path, EncodedLayer, FileFormat, Format, FormatError, JobHeader, JobReader,
+    JobWriter, LayerEncoder, PrintSettings,
 };
 use image::RgbImage;
 use std::fs::File;
@@ -146,10 +146,29 @@ impl PwsWriter {
 
     /// Append the next layer: its mask quantised to the format's 16 levels and PW0-encoded.
     pub fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
+        self.check_next(layer)?;
         let index = self.entries.len() as u32;
-        let fmt = |what: String| FormatError::format(&self.path, format!("layer {index}: {what}"));
+        let encoded = self.layer_encoder().encode_into(index, &layer.mask, std::mem::take(&mut self.buf))?;
+        self.append_layer(layer, encoded)
+    }
+
+    fn layer_encoder(&self) -> PwsEncoder {
+        PwsEncoder {
+            path: self.path.clone(),
+            format: self.created.format.format,
+            aa: self.created.aa,
+            resolution: self.created.resolution_px,
+        }
+    }
+
+    /// Refuse a layer past the layer table's room or one the format cannot express.
+    fn check_next(&self, layer: &PrintLayer) -> Result<(), FormatError> {
+        let index = self.entries.len() as u32;
         if index >= self.created.layers {
-            return Err(fmt(format!("the file was created for {} layers", self.created.layers)));
+            return Err(FormatError::format(
+                &self.path,
+                format!("layer {index}: the file was created for {} layers", self.created.layers),
+            ));
         }
         if layer.pwm != 255 {
             // The format has no light power field: the printer would expose at full power.
@@ -161,34 +180,22 @@ impl PwsWriter {
                 ),
             });
         }
-        let FileFormat { format, .. } = self.created.format;
-        let aa = self.created.aa;
-        let w = self.created.resolution_px[0] as u64;
-        let mut enc = Pw0Encoder::with_buffer(std::mem::take(&mut self.buf));
-        let mut at = 0u64;
-        let mut bounds = self.bounds;
-        goo::decode_runs(&layer.mask, |g, n| {
-            let level = grey_level(format.stored_grey(aa, g));
-            enc.run(level, n);
-            if level > 0 {
-                let (first, last) = (at, at + n as u64 - 1);
-                let (y0, y1) = ((first / w) as u32, (last / w) as u32);
-                let (x0, x1) =
-                    if y0 == y1 { ((first % w) as u32, (last % w) as u32) } else { (0, w as u32 - 1) };
-                let b = bounds.get_or_insert([x0, y0, x1, y1]);
-                *b = [b[0].min(x0), b[1].min(y0), b[2].max(x1), b[3].max(y1)];
-            }
-            at += n as u64;
-        })
-        .map_err(|e| fmt(format!("its mask: {e}")))?;
-        let pixels = w * self.created.resolution_px[1] as u64;
-        if enc.pixels() != pixels {
-            return Err(fmt(format!("its mask covers {} pixels, the display has {pixels}", enc.pixels())));
+        Ok(())
+    }
+
+    /// Append a layer with its encoded data.
+    fn append_layer(&mut self, layer: &PrintLayer, encoded: PwsLayer) -> Result<(), FormatError> {
+        let index = self.entries.len() as u32;
+        let PwsLayer { data, lit, bounds } = encoded;
+        if let Some([x0, y0, x1, y1]) = bounds {
+            let b = self.bounds.get_or_insert([x0, y0, x1, y1]);
+            *b = [b[0].min(x0), b[1].min(y0), b[2].max(x1), b[3].max(y1)];
         }
-        self.bounds = bounds;
-        let (data, lit) = enc.finish();
         if self.written + data.len() as u64 > u32::MAX as u64 {
-            return Err(fmt("the file would pass 4 GiB, beyond the format's 32-bit addresses".into()));
+            return Err(FormatError::format(
+                &self.path,
+                format!("layer {index}: the file would pass 4 GiB, beyond the format's 32-bit addresses"),
+            ));
         }
         let io = FormatError::io(&self.part);
         self.out.write_all(&data).map_err(&io)?;
@@ -341,9 +348,75 @@ impl Drop for PwsWriter {
     }
 }
 
+/// Encodes masks into one file's PW0 layer data.
+#[derive(Clone, Debug)]
+struct PwsEncoder {
+    path: PathBuf,
+    format: Format,
+    aa: u8,
+    resolution: [u32; 2],
+}
+
+/// One layer as [`PwsEncoder`] made it: its data, lit pixels and their bounds.
+struct PwsLayer {
+    data: Vec<u8>,
+    lit: u64,
+    bounds: Option<[u32; 4]>,
+}
+
+impl PwsEncoder {
+    /// Layer `index`'s data, written into `buf` (its capacity reused).
+    fn encode_into(&self, index: u32, mask: &[u8], buf: Vec<u8>) -> Result<PwsLayer, FormatError> {
+        let fmt = |what: String| FormatError::format(&self.path, format!("layer {index}: {what}"));
+        let (format, aa) = (self.format, self.aa);
+        let w = self.resolution[0] as u64;
+        let mut enc = Pw0Encoder::with_buffer(buf);
+        let mut at = 0u64;
+        let mut bounds: Option<[u32; 4]> = None;
+        goo::decode_runs(mask, |g, n| {
+            let level = grey_level(format.stored_grey(aa, g));
+            enc.run(level, n);
+            if level > 0 {
+                let (first, last) = (at, at + n as u64 - 1);
+                let (y0, y1) = ((first / w) as u32, (last / w) as u32);
+                let (x0, x1) =
+                    if y0 == y1 { ((first % w) as u32, (last % w) as u32) } else { (0, w as u32 - 1) };
+                let b = bounds.get_or_insert([x0, y0, x1, y1]);
+                *b = [b[0].min(x0), b[1].min(y0), b[2].max(x1), b[3].max(y1)];
+            }
+            at += n as u64;
+        })
+        .map_err(|e| fmt(format!("its mask: {e}")))?;
+        let pixels = w * self.resolution[1] as u64;
+        if enc.pixels() != pixels {
+            return Err(fmt(format!("its mask covers {} pixels, the display has {pixels}", enc.pixels())));
+        }
+        let (data, lit) = enc.finish();
+        Ok(PwsLayer { data, lit, bounds })
+    }
+}
+
+impl LayerEncoder for PwsEncoder {
+    fn encode(&self, index: u32, mask: &[u8]) -> Result<EncodedLayer, FormatError> {
+        Ok(EncodedLayer::new(self.encode_into(index, mask, Vec::new())?))
+    }
+}
+
 impl JobWriter for PwsWriter {
     fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
         PwsWriter::write_layer(self, layer)
+    }
+
+    fn encoder(&self) -> Option<Box<dyn LayerEncoder>> {
+        Some(Box::new(self.layer_encoder()))
+    }
+
+    fn write_encoded(&mut self, layer: &PrintLayer, encoded: EncodedLayer) -> Result<(), FormatError> {
+        self.check_next(layer)?;
+        let Some(l) = encoded.into_inner::<PwsLayer>() else {
+            return Err(FormatError::format(&self.path, "a layer encoded for another format".to_string()));
+        };
+        self.append_layer(layer, l)
     }
 
     fn finish(self: Box<Self>, header: &JobHeader, previews: &[RgbImage]) -> Result<(), FormatError> {

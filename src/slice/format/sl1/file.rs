@@ -7,7 +7,9 @@ use super::preview::{decode_thumbnail, encode_thumbnail, is_thumbnail, thumbnail
 use super::{Orientation, CONFIG_INI, PRUSASLICER_INI};
 use crate::job::{LayerError, LayerSource, PrintLayer};
 use crate::slice::format::sync::{BackgroundSync, SYNC_EVERY};
-use crate::slice::format::{fit_preview, part_path, Format, FormatError, JobHeader, JobReader, JobWriter};
+use crate::slice::format::{
+    fit_preview, part_path, EncodedLayer, Format, FormatError, JobHeader, JobReader, JobWriter, LayerEncoder,
+};
 use image::RgbImage;
 use std::fs::File;
 use std::io::{BufReader, BufWriter, Read, Write};
@@ -38,24 +40,6 @@ fn now() -> (zip::DateTime, String) {
     )
     .unwrap_or_default();
     (dt, format!("{} at {} UTC", &t[..10], &t[11..]))
-}
-
-/// Counts the bytes going into the archive (for the background sync).
-struct Counting<'a, W> {
-    inner: &'a mut W,
-    bytes: u64,
-}
-
-impl<W: Write> Write for Counting<'_, W> {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        let n = self.inner.write(buf)?;
-        self.bytes += n as u64;
-        Ok(n)
-    }
-
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush()
-    }
 }
 
 /// Writes a `.sl1` / `.sl1s` layer by layer: each layer's PNG goes into the archive as it comes,
@@ -135,8 +119,36 @@ impl Sl1Writer {
     }
 }
 
-impl JobWriter for Sl1Writer {
-    fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
+/// Encodes masks into one file's layer PNGs.
+#[derive(Clone, Debug)]
+struct Sl1Encoder {
+    path: PathBuf,
+    resolution: [u32; 2],
+    orientation: Orientation,
+}
+
+/// One layer as [`Sl1Encoder`] made it: the PNG and its Σ grey.
+struct Sl1Layer {
+    png: Vec<u8>,
+    grey_sum: u64,
+}
+
+impl LayerEncoder for Sl1Encoder {
+    fn encode(&self, index: u32, mask: &[u8]) -> Result<EncodedLayer, FormatError> {
+        let mut png = Vec::new();
+        let written = write_png(&mut png, self.resolution, self.orientation, mask)
+            .map_err(|e| FormatError::format(&self.path, format!("layer {index}: {e}")))?;
+        Ok(EncodedLayer::new(Sl1Layer { png, grey_sum: written.grey_sum }))
+    }
+}
+
+impl Sl1Writer {
+    fn layer_encoder(&self) -> Sl1Encoder {
+        Sl1Encoder { path: self.path.clone(), resolution: self.resolution, orientation: self.orientation }
+    }
+
+    /// Add the next layer's PNG to the archive, and sync now and then.
+    fn append_layer(&mut self, layer: Sl1Layer) -> Result<(), FormatError> {
         let index = self.layers;
         let name = format!("{}{index:05}.png", self.job_dir);
         // Stored: the PNG is deflated already, near deflate's limit where the layer is dark, and a
@@ -144,29 +156,40 @@ impl JobWriter for Sl1Writer {
         let options = self.options(CompressionMethod::Stored);
         let zip = self.zip.as_mut().expect("writer not finished");
         zip.start_file(name.as_str(), options).map_err(|e| zip_error(&self.part, &name, e))?;
-        let mut out = Counting { inner: zip, bytes: 0 };
-        let written =
-            write_png(&mut out, self.resolution, self.orientation, &layer.mask).map_err(|e| match e {
-                super::layer::LayerPngError::Encode(png::EncodingError::IoError(error)) => {
-                    FormatError::Io { path: self.part.clone(), error }
-                }
-                e => FormatError::format(&self.path, format!("layer {index} ({name}): {e}")),
-            })?;
+        zip.write_all(&layer.png).map_err(FormatError::io(&self.part))?;
         let pixels = self.resolution[0] as f64 * self.resolution[1] as f64;
-        if written.grey_sum as f64 / 255.0 > pixels * AREA_FILL_PERCENT / 100.0 {
+        if layer.grey_sum as f64 / 255.0 > pixels * AREA_FILL_PERCENT / 100.0 {
             self.slow_layers += 1;
         }
         self.layers += 1;
-        self.written += out.bytes;
+        self.written += layer.png.len() as u64;
         if self.written - self.synced_at >= SYNC_EVERY {
             if let Some(s) = &self.sync {
                 // What is still buffered goes with the next request.
-                out.flush().map_err(FormatError::io(&self.part))?;
+                zip.flush().map_err(FormatError::io(&self.part))?;
                 s.request();
             }
             self.synced_at = self.written;
         }
         Ok(())
+    }
+}
+
+impl JobWriter for Sl1Writer {
+    fn write_layer(&mut self, layer: &PrintLayer) -> Result<(), FormatError> {
+        let encoded = self.layer_encoder().encode(self.layers, &layer.mask)?;
+        self.write_encoded(layer, encoded)
+    }
+
+    fn encoder(&self) -> Option<Box<dyn LayerEncoder>> {
+        Some(Box::new(self.layer_encoder()))
+    }
+
+    fn write_encoded(&mut self, _layer: &PrintLayer, encoded: EncodedLayer) -> Result<(), FormatError> {
+        let Some(l) = encoded.into_inner::<Sl1Layer>() else {
+            return Err(FormatError::format(&self.path, "a layer encoded for another format".to_string()));
+        };
+        self.append_layer(l)
     }
 
     fn finish(mut self: Box<Self>, header: &JobHeader, previews: &[RgbImage]) -> Result<(), FormatError> {
