@@ -3,7 +3,8 @@
 //! [`chitu`] (ChiTu boards: UART + USB storage), [`direct`] (framebuffer + G-code board) and
 //! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload) and [`storage`] (printers with no
 //! link: the file on their drive, the operator's word); [`drive`] is the drive the file printers
-//! without an upload share, [`ends`] judges how a print on a file printer ended.
+//! without an upload share, [`ends`] judges how a print on a file printer ended, [`follow`] is the
+//! one follow loop every file printer runs over its own transport.
 //!
 //! Architecture invariant: this module knows job files, layers and masks, never meshes, and never
 //! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
@@ -14,6 +15,7 @@ pub mod drive;
 pub mod driver;
 pub mod ends;
 pub mod faults;
+pub mod follow;
 pub mod gcode;
 pub mod job_name;
 pub mod journal;

@@ -3,7 +3,8 @@
 //!
 //! The driver opens the printer's WebSocket (`ws://ADDR:3030/websocket`), checks its attributes
 //! (display) against the job before anything is sent, uploads the `.goo` in 1 MB chunks by HTTP,
-//! starts it (Cmd 128) and follows the status pushes (current layer / total). A dropped WebSocket
+//! starts it (Cmd 128) and follows the status pushes (current layer / total) — the file printers'
+//! follower ([`crate::printer::follow`]) over [`SdcpV3`]. A dropped WebSocket
 //! is reopened with back-off and the print followed on; a printer found idle afterwards rebooted
 //! (`interrupted`). A printer that reports the job's file `Complete` finished it, also when it did
 //! so while the daemon was down ([`crate::printer::ends`] judges and words every end). SDCP has no
@@ -16,11 +17,12 @@ pub mod protocol;
 pub mod upload;
 
 use crate::printer::driver::{
-    Backoff, CancellationToken, Control, ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec,
-    ErrorKind, EventSender, JobFile, Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
+    Control, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile,
+    PrinterDriver, PrinterInfo, Start,
 };
-use crate::printer::ends::{self, End, Plan, Seen, Word};
-use crate::printer::job_name::{file_name_for, is_file_of, is_ours};
+use crate::printer::ends::{Plan, Seen, Word};
+use crate::printer::follow::{Answer, Evidence, Fault, Followed, Follower, Found, Report, Transport};
+use crate::printer::job_name::{is_file_of, is_ours};
 use link::{Link, LinkError};
 use protocol::{
     ack_of, print_ack_is_mismatch, print_ack_words, Attributes, Cmd, Incoming, PrintState, Status,
@@ -40,8 +42,6 @@ const DISCOVERY_TIMEOUT: Duration = Duration::from_secs(3);
 const PING: Duration = Duration::from_secs(10);
 /// Heartbeats without a word from the printer before the link counts as lost.
 const SILENT_PINGS: u32 = 3;
-/// Printer seconds a printer may take from Cmd 128 to its first status showing the print.
-const START_GRACE_S: f64 = 60.0;
 
 /// The `sdcp` driver for `spec`.
 pub fn driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverError> {
@@ -59,8 +59,23 @@ pub struct Timings {
     pub claim_to_first_layer: Option<Duration>,
 }
 
-/// An SDCP V3 printer on the network.
-pub struct SdcpDriver {
+/// The `sdcp` driver: the file printers' follower over an SDCP V3 session.
+pub type SdcpDriver = Follower<SdcpV3>;
+
+impl Follower<SdcpV3> {
+    /// A driver for `spec` (nothing is opened yet).
+    pub fn new(spec: DriverSpec) -> Result<SdcpDriver, DriverError> {
+        Ok(Follower::over(SdcpV3::new(spec)?))
+    }
+
+    /// What the host measured so far.
+    pub fn timings(&self) -> &Timings {
+        &self.transport().timings
+    }
+}
+
+/// An SDCP V3 printer on the network: the transport under [`SdcpDriver`].
+pub struct SdcpV3 {
     spec: DriverSpec,
     http: reqwest::Client,
     link: Option<Link>,
@@ -68,29 +83,26 @@ pub struct SdcpDriver {
     /// `host:port` of the WebSocket and upload server, once known.
     server: Option<String>,
     timings: Timings,
-}
-
-/// Where a followed print is.
-struct Follow {
-    name: String,
+    /// Layers in the followed (or last proven) print.
     total: u32,
-    /// Layers finished (reported).
-    done: u32,
+    /// The printer's task of the followed print, once seen.
     task_id: Option<String>,
-    seen_printing: bool,
-    host_paused: bool,
-    printer_paused: bool,
-    /// When Cmd 128 was acknowledged (`None` when following a print met running).
-    started_at: Option<Instant>,
+    /// The last print info the printer pushed (its pause reason).
+    last_pi: Option<protocol::PrintInfo>,
     /// When [`PrinterDriver::print`] was called.
     claimed_at: Instant,
-    since: Instant,
+    /// When the next heartbeat is due.
+    next_ping: Instant,
 }
 
-impl Follow {
-    fn last_finished(&self) -> Option<u32> {
-        self.done.checked_sub(1)
-    }
+/// What the printer has told while a print is followed.
+// One per message, taken apart at once: boxing the large variant would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum Tick {
+    /// A message from the printer (or why the link failed).
+    Msg(Result<Incoming, LinkError>),
+    /// A heartbeat is due.
+    Ping,
 }
 
 /// `host` or `host:port` → `host:port` (port 3030 when left out; IPv6 in brackets).
@@ -108,26 +120,26 @@ pub(crate) fn server_of(address: &str) -> String {
     }
 }
 
-impl SdcpDriver {
-    /// A driver for `spec` (nothing is opened yet).
-    pub fn new(spec: DriverSpec) -> Result<SdcpDriver, DriverError> {
+impl SdcpV3 {
+    /// A transport for `spec` (nothing is opened yet).
+    pub fn new(spec: DriverSpec) -> Result<SdcpV3, DriverError> {
         let http = reqwest::Client::builder()
             .connect_timeout(CONNECT_TIMEOUT)
             .build()
             .map_err(|e| DriverError::new(&spec.name, ErrorKind::Connect, format!("HTTP client: {e}")))?;
-        Ok(SdcpDriver {
+        Ok(SdcpV3 {
             server: spec.address.as_deref().map(server_of),
             spec,
             http,
             link: None,
             attrs: None,
             timings: Timings::default(),
+            total: 0,
+            task_id: None,
+            last_pi: None,
+            claimed_at: Instant::now(),
+            next_ping: Instant::now(),
         })
-    }
-
-    /// What the host measured so far.
-    pub fn timings(&self) -> &Timings {
-        &self.timings
     }
 
     fn err(&self, kind: ErrorKind, e: impl std::fmt::Display) -> DriverError {
@@ -146,7 +158,7 @@ impl SdcpDriver {
         PING.mul_f64(self.spec.time_scale.clamp(0.0, 1.0)).max(Duration::from_millis(50))
     }
 
-    fn info(&self) -> PrinterInfo {
+    fn printer_info(&self) -> PrinterInfo {
         let a = self.attrs.clone().unwrap_or_default();
         PrinterInfo {
             model: a.machine_name.clone(),
@@ -192,7 +204,7 @@ impl SdcpDriver {
     }
 
     /// Open the WebSocket and read the attributes (checking the mainboard id when configured).
-    async fn open(&mut self) -> Result<(), DriverError> {
+    async fn open_link(&mut self) -> Result<(), DriverError> {
         if self.link.is_some() {
             return Ok(());
         }
@@ -227,6 +239,7 @@ impl SdcpDriver {
         link.set_mainboard(&attrs.mainboard_id);
         self.attrs = Some(attrs);
         self.link = Some(link);
+        self.next_ping = Instant::now() + self.ping_interval();
         Ok(())
     }
 
@@ -244,23 +257,23 @@ impl SdcpDriver {
         self.link()?.request(cmd, data, REPLY_TIMEOUT).await
     }
 
-    async fn status(&mut self) -> Result<Status, LinkError> {
+    async fn ask_status(&mut self) -> Result<Status, LinkError> {
         self.link()?.status(REPLY_TIMEOUT).await
     }
 
     /// The status on a link known to work: a session left open since the last job (which the
     /// printer may have closed meanwhile) is opened again once; queued news of that job is dropped.
     async fn fresh_status(&mut self) -> Result<Status, DriverError> {
-        self.open().await?;
+        self.open_link().await?;
         if let Some(l) = self.link.as_mut() {
             l.discard_queued();
         }
-        match self.status().await {
+        match self.ask_status().await {
             Ok(s) => Ok(s),
             Err(_) => {
                 self.drop_link().await;
-                self.open().await?;
-                self.status().await.map_err(|e| self.err(ErrorKind::Connect, e))
+                self.open_link().await?;
+                self.ask_status().await.map_err(|e| self.err(ErrorKind::Connect, e))
             }
         }
     }
@@ -292,14 +305,6 @@ impl SdcpDriver {
             if failed > 0 { format!(" ({failed} could not be deleted)") } else { String::new() }
         )));
         Ok(())
-    }
-
-    /// The print ended on the printer: its file goes from the printer's storage.
-    async fn ended(&mut self, outcome: Outcome, events: &EventSender) -> Result<Outcome, DriverError> {
-        if let Err(e) = self.clean_storage(None, events).await {
-            let _ = events.send(DriverEvent::Note(format!("could not remove the ended job file: {e}")));
-        }
-        Ok(outcome)
     }
 
     /// Refuse a job for another display, in the printer's own words.
@@ -349,13 +354,13 @@ impl SdcpDriver {
     async fn upload_and_start(
         &mut self,
         job: &JobFile,
-        f: &mut Follow,
+        name: &str,
         events: &EventSender,
     ) -> Result<(), DriverError> {
         self.clean_storage(None, events).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
         let url = format!("http://{}{}", self.server.clone().unwrap_or_default(), protocol::UPLOAD_PATH);
         let ev = events.clone();
-        let report = upload::upload(&self.http, &url, &job.path, &f.name, protocol::CHUNK, |n| {
+        let report = upload::upload(&self.http, &url, &job.path, &name, protocol::CHUNK, |n| {
             let _ = ev.send(DriverEvent::Note(n));
         })
         .await
@@ -367,7 +372,7 @@ impl SdcpDriver {
         let _ = events.send(DriverEvent::Note(format!(
             "uploaded {} as {} ({:.1} MB in {} requests, {:.1} MB/s{})",
             job.path.display(),
-            f.name,
+            name,
             report.bytes as f64 / 1e6,
             report.requests,
             report.mb_per_s(),
@@ -380,14 +385,14 @@ impl SdcpDriver {
         self.timings.upload = Some(report);
         // The printer keeps only files that passed its check: the list proves this one did.
         let files = self.our_files().await.map_err(|e| self.err(ErrorKind::Connect, e))?;
-        if !files.iter().any(|n| n.ends_with(&f.name)) {
+        if !files.iter().any(|n| n.ends_with(&name)) {
             return Err(self.err(
                 ErrorKind::Storage,
-                format!("the printer acknowledged the upload of {} but does not list it ({files:?})", f.name),
+                format!("the printer acknowledged the upload of {} but does not list it ({files:?})", name),
             ));
         }
         let data = self
-            .request(Cmd::Start, json!({ "Filename": f.name, "StartLayer": 0 }))
+            .request(Cmd::Start, json!({ "Filename": name, "StartLayer": 0 }))
             .await
             .map_err(|e| self.err(ErrorKind::Connect, e))?;
         match ack_of(&data) {
@@ -397,28 +402,21 @@ impl SdcpDriver {
                 let kind = if print_ack_is_mismatch(ack) { ErrorKind::Mismatch } else { ErrorKind::Refused };
                 let e = self.err(
                     kind,
-                    format!("the printer refused to start {} (Ack {ack}: {})", f.name, print_ack_words(ack)),
+                    format!("the printer refused to start {} (Ack {ack}: {})", name, print_ack_words(ack)),
                 );
                 let _ = self.clean_storage(None, events).await;
                 return Err(e);
             }
         }
-        self.timings.claim_to_start = Some(f.claimed_at.elapsed());
-        f.started_at = Some(Instant::now());
-        f.since = Instant::now();
+        self.timings.claim_to_start = Some(self.claimed_at.elapsed());
+        // The upload kept the printer busy, not silent: the heartbeat starts now.
+        self.next_ping = Instant::now() + self.ping_interval();
         Ok(())
     }
 
-    fn progress(&self, f: &Follow) -> Progress {
-        let elapsed = f.since.elapsed();
-        let eta =
-            (f.done > 0).then(|| elapsed.mul_f64(f.total.saturating_sub(f.done) as f64 / f.done as f64));
-        Progress { layer: f.done, total: f.total, elapsed, eta }
-    }
-
-    /// How the print of `name` (`total` layers, `done` known finished) ended, judged from the
-    /// printer's word on its file (`pi`).
-    fn judge_end(name: &str, total: u32, done: u32, pi: &protocol::PrintInfo) -> End {
+    /// What the printer's print info `pi` shows of the job `name` it no longer prints (`done`
+    /// layers known finished): its own word on the end, and whether it still names the file.
+    fn seen_of(name: &str, done: u32, pi: &protocol::PrintInfo) -> Seen {
         let ours = pi.filename.rsplit('/').next() == Some(name);
         let word = match pi.state() {
             PrintState::Complete if ours => Word::Complete,
@@ -430,7 +428,7 @@ impl SdcpDriver {
             }
             _ => Word::Silent,
         };
-        let seen = Seen {
+        Seen {
             file: name.to_string(),
             word,
             selected: Some(ours),
@@ -438,64 +436,29 @@ impl SdcpDriver {
             done,
             last_layer_read: false,
             since: None,
-        };
-        ends::judge(&Plan { layers: total, seconds: &[], top_z: None }, &seen)
-    }
-
-    /// The outcome of a judged end: a finish reports the layers left and how it was judged.
-    fn judged(&self, f: &mut Follow, end: End, events: &EventSender) -> Outcome {
-        match end {
-            End::Finished { how } => {
-                self.advance(f, f.total, events);
-                let _ = events.send(DriverEvent::Ended { how });
-                Outcome::Finished
-            }
-            End::Interrupted { reason } => Outcome::Interrupted { last_finished: f.last_finished(), reason },
         }
     }
 
-    /// Report every layer up to `done` finished.
-    fn advance(&self, f: &mut Follow, done: u32, events: &EventSender) {
-        let done = done.min(f.total);
-        while f.done < done {
-            f.done += 1;
-            let _ = events.send(DriverEvent::LayerFinished(self.progress(f)));
-            if f.done < f.total {
-                let _ = events.send(DriverEvent::LayerStarted(f.done));
-            }
-        }
-    }
-
-    /// Take in a status push; `Some` when the print ended.
-    fn on_status(
-        &mut self,
-        f: &mut Follow,
-        s: &Status,
-        events: &EventSender,
-    ) -> Result<Option<Outcome>, DriverError> {
+    /// What a status push says about the followed print `f`.
+    fn on_status(&mut self, f: &Followed, s: &Status) -> Report {
         let pi = &s.print_info;
+        self.last_pi = Some(pi.clone());
         let ours = pi.filename.rsplit('/').next() == Some(f.name.as_str());
         let state = pi.state();
-        let interrupted = |f: &Follow, reason: String| {
-            Ok(Some(Outcome::Interrupted { last_finished: f.last_finished(), reason }))
-        };
         if !ours && !pi.filename.is_empty() && (f.seen_printing || state.is_running()) {
             if f.seen_printing || f.started_at.is_some_and(|t| t.elapsed().as_secs_f64() > 1.0) {
-                return interrupted(f, format!("the printer prints {}, not {}", pi.filename, f.name));
+                return Report::Interrupted(format!("the printer prints {}, not {}", pi.filename, f.name));
             }
-            return Ok(None);
+            return Report::Quiet;
         }
         if ours && !pi.task_id.is_empty() {
-            match &f.task_id {
-                None => f.task_id = Some(pi.task_id.clone()),
+            match &self.task_id {
+                None => self.task_id = Some(pi.task_id.clone()),
                 Some(t) if *t != pi.task_id => {
-                    return interrupted(
-                        f,
-                        format!(
-                            "the printer runs task {} of {}, not task {t}: it started the file again",
-                            pi.task_id, f.name
-                        ),
-                    );
+                    return Report::Interrupted(format!(
+                        "the printer runs task {} of {}, not task {t}: it started the file again",
+                        pi.task_id, f.name
+                    ));
                 }
                 Some(_) => {}
             }
@@ -503,274 +466,66 @@ impl SdcpDriver {
         if ours && pi.error_number != 0 && !f.seen_printing {
             let n = pi.error_number;
             let kind = if matches!(n, 3..=5) { ErrorKind::Mismatch } else { ErrorKind::Refused };
-            return Err(self
-                .err(
-                    kind,
-                    format!(
-                        "the printer refused {} (ErrorNumber {n}: {})",
-                        f.name,
-                        protocol::print_error_words(n)
-                    ),
-                )
-                .after(f.last_finished()));
+            return Report::Refused(self.err(
+                kind,
+                format!(
+                    "the printer refused {} (ErrorNumber {n}: {})",
+                    f.name,
+                    protocol::print_error_words(n)
+                ),
+            ));
         }
         match state {
             _ if state.is_running() && ours => {
-                if !f.seen_printing {
-                    f.seen_printing = true;
-                    let _ = events.send(DriverEvent::LayerStarted(f.done));
-                }
                 if state == PrintState::Exposing && self.timings.claim_to_first_layer.is_none() {
-                    self.timings.claim_to_first_layer = Some(f.claimed_at.elapsed());
+                    self.timings.claim_to_first_layer = Some(self.claimed_at.elapsed());
                 }
                 // `CurrentLayer` is the layer being worked on: those before it are finished.
-                self.advance(f, pi.current_layer, events);
-                if f.host_paused || f.printer_paused {
-                    f.host_paused = false;
-                    f.printer_paused = false;
-                    let _ = events.send(DriverEvent::Resumed);
-                }
+                Report::Printing { done: Some(pi.current_layer), paused: false }
             }
             PrintState::Pausing | PrintState::Paused if ours => {
-                f.seen_printing = true;
-                self.advance(f, pi.current_layer, events);
-                if !f.host_paused && !f.printer_paused {
-                    f.printer_paused = true;
-                    let reason = match pi.error_status_reason {
-                        0 => "the printer paused the print itself (it gave no reason)".to_string(),
-                        c => format!("{} (ErrorStatusReason {c})", protocol::cause_words(c)),
-                    };
-                    let _ = events.send(DriverEvent::Paused { reason, printer_error: true });
-                }
+                Report::Printing { done: Some(pi.current_layer), paused: true }
             }
             PrintState::Stopping | PrintState::Stopped | PrintState::Complete
                 if ours && (f.seen_printing || f.started_at.is_some()) =>
             {
-                let end = Self::judge_end(&f.name, f.total, f.done, pi);
-                return Ok(Some(self.judged(f, end, events)));
+                Report::Ended(Self::seen_of(&f.name, f.done, pi))
             }
-            _ if f.seen_printing => {
-                // Its print of our file is gone: it rebooted or lost the job.
-                let end = Self::judge_end(&f.name, f.total, f.done, pi);
-                return Ok(Some(self.judged(f, end, events)));
-            }
-            _ => {
-                let waited = f.started_at.map_or(f64::INFINITY, |t| t.elapsed().as_secs_f64());
-                if waited > START_GRACE_S * self.spec.time_scale.max(0.0) {
-                    return interrupted(f, format!("the printer did not start printing {}", f.name));
-                }
-            }
-        }
-        Ok(None)
-    }
-
-    /// Reconnect with back-off until `reconnect_for` runs out; `None` when shutdown fired first.
-    async fn reconnect(
-        &mut self,
-        reason: String,
-        f: &Follow,
-        events: &EventSender,
-        shutdown: &CancellationToken,
-    ) -> Result<Option<()>, DriverError> {
-        self.drop_link().await;
-        let mut backoff = Backoff::new(Duration::from_millis(50), self.spec.reconnect_for);
-        let mut last = reason.clone();
-        loop {
-            backoff.announce(events, &last);
-            match self.open().await {
-                Ok(()) => {
-                    let _ = events.send(DriverEvent::Reconnected);
-                    return Ok(Some(()));
-                }
-                Err(e) => last = e.message,
-            }
-            if backoff.exhausted() {
-                return Err(self
-                    .err(
-                        ErrorKind::Link,
-                        format!(
-                            "link to {} lost ({reason}); no answer for {:.0} s ({last})",
-                            self.where_(),
-                            self.spec.reconnect_for.as_secs_f64()
-                        ),
-                    )
-                    .after(f.last_finished()));
-            }
-            if !backoff.pause(shutdown).await {
-                return Ok(None);
-            }
-        }
-    }
-
-    /// After a lost link: reopen, then read the status afresh. `Some` when the print ended.
-    async fn recover(
-        &mut self,
-        why: String,
-        f: &mut Follow,
-        events: &EventSender,
-        shutdown: &CancellationToken,
-    ) -> Result<Option<Outcome>, DriverError> {
-        let mut why = why;
-        loop {
-            if self.reconnect(why, f, events, shutdown).await?.is_none() {
-                return Ok(Some(Outcome::Detached { last_finished: f.last_finished() }));
-            }
-            match self.status().await {
-                Ok(s) => return self.on_status(f, &s, events),
-                Err(e) => why = e.to_string(),
-            }
-        }
-    }
-
-    async fn control(
-        &mut self,
-        c: Control,
-        f: &mut Follow,
-        events: &EventSender,
-    ) -> Result<Option<Outcome>, LinkError> {
-        let cmd = match c {
-            Control::Pause => Cmd::Pause,
-            Control::Resume => Cmd::Resume,
-            Control::Stop => Cmd::Stop,
-            // The printer reports its own end.
-            Control::Printed => return Ok(None),
-        };
-        let data = self.request(cmd, json!({})).await?;
-        let ack = ack_of(&data).unwrap_or(u64::MAX);
-        match c {
-            // Stopping a print the printer already ended is still stopped.
-            Control::Stop => {
-                let _ = events.send(DriverEvent::Note(match ack {
-                    0 => "stopped on the printer (Cmd 130)".to_string(),
-                    a => format!("Cmd 130: Ack {a} ({})", print_ack_words(a)),
-                }));
-                return Ok(Some(Outcome::Stopped { last_finished: f.last_finished() }));
-            }
-            _ if ack != 0 => {
-                let _ = events.send(DriverEvent::Note(format!(
-                    "Cmd {} refused: Ack {ack} ({})",
-                    cmd.code(),
-                    print_ack_words(ack)
-                )));
-            }
-            Control::Pause => {
-                f.host_paused = true;
-                let _ = events.send(DriverEvent::Paused {
-                    reason: "paused by the host (Cmd 129)".into(),
-                    printer_error: false,
-                });
-            }
-            Control::Resume => {
-                f.host_paused = false;
-                f.printer_paused = false;
-                let _ = events.send(DriverEvent::Resumed);
-            }
-            Control::Printed => {}
-        }
-        Ok(None)
-    }
-
-    async fn follow(
-        &mut self,
-        mut f: Follow,
-        events: &EventSender,
-        control: &mut ControlReceiver,
-        shutdown: &CancellationToken,
-    ) -> Result<Outcome, DriverError> {
-        // One value per loop turn, taken apart at once: boxing the large variant would only add
-        // an allocation per message.
-        #[allow(clippy::large_enum_variant)]
-        enum Ev {
-            Shutdown,
-            Control(Option<Control>),
-            Msg(Result<Incoming, LinkError>),
-            Ping,
-        }
-        let ping = self.ping_interval();
-        let mut next_ping = Instant::now() + ping;
-        let mut control_open = true;
-        loop {
-            let ev = match self.link.as_mut() {
-                None => Ev::Msg(Err(LinkError::Closed("not connected".into()))),
-                Some(link) => tokio::select! {
-                    biased;
-                    _ = shutdown.cancelled() => Ev::Shutdown,
-                    c = control.recv(), if control_open => Ev::Control(c),
-                    m = link.next() => Ev::Msg(m),
-                    _ = tokio::time::sleep_until(next_ping) => Ev::Ping,
-                },
-            };
-            let lost = match ev {
-                Ev::Shutdown => return Ok(Outcome::Detached { last_finished: f.last_finished() }),
-                Ev::Control(None) => {
-                    control_open = false;
-                    None
-                }
-                Ev::Control(Some(c)) => match self.control(c, &mut f, events).await {
-                    Ok(Some(o)) => return self.ended(o, events).await,
-                    Ok(None) => None,
-                    Err(e) => Some(e.to_string()),
-                },
-                Ev::Msg(Ok(Incoming::Status(s))) => match self.on_status(&mut f, &s, events)? {
-                    Some(o) => return self.ended(o, events).await,
-                    None => None,
-                },
-                Ev::Msg(Ok(Incoming::Error(code))) => {
-                    let _ = events.send(DriverEvent::Note(format!(
-                        "the printer reports error {code}: {}",
-                        protocol::error_code_words(code)
-                    )));
-                    None
-                }
-                Ev::Msg(Ok(Incoming::Notice(m))) => {
-                    let _ = events.send(DriverEvent::Note(format!("the printer says: {m}")));
-                    None
-                }
-                Ev::Msg(Ok(Incoming::Attributes(a))) => {
-                    self.attrs = Some(a);
-                    None
-                }
-                Ev::Msg(Ok(Incoming::Response { .. } | Incoming::Pong)) => None,
-                Ev::Msg(Err(e)) => Some(e.to_string()),
-                Ev::Ping => {
-                    next_ping = Instant::now() + ping;
-                    let silent = self.link.as_ref().map_or(Duration::MAX, |l| l.last_heard().elapsed());
-                    if silent > ping * SILENT_PINGS {
-                        Some(format!("no word from the printer for {:.1} s", silent.as_secs_f64()))
-                    } else {
-                        match self.link.as_mut() {
-                            Some(l) => l.ping().await.err().map(|e| e.to_string()),
-                            None => Some("not connected".into()),
-                        }
-                    }
-                }
-            };
-            if let Some(why) = lost {
-                if let Some(o) = self.recover(why, &mut f, events, shutdown).await? {
-                    if matches!(o, Outcome::Detached { .. }) {
-                        return Ok(o);
-                    }
-                    return self.ended(o, events).await;
-                }
-                next_ping = Instant::now() + ping;
-            }
+            // Its print of our file is gone: it rebooted or lost the job.
+            _ if f.seen_printing => Report::Ended(Self::seen_of(&f.name, f.done, pi)),
+            _ => Report::NotStarted,
         }
     }
 }
 
 #[async_trait::async_trait]
-impl PrinterDriver for SdcpDriver {
-    fn name(&self) -> &str {
-        &self.spec.name
-    }
+impl Transport for SdcpV3 {
+    type Tick = Tick;
+    const START_GRACE_S: f64 = 60.0;
+    const FIRST_RETRY: Duration = Duration::from_millis(50);
 
     fn kind(&self) -> DriverKind {
         DriverKind::Sdcp
     }
 
-    async fn connect(&mut self) -> Result<PrinterInfo, DriverError> {
-        self.open().await?;
-        Ok(self.info())
+    fn spec(&self) -> &DriverSpec {
+        &self.spec
+    }
+
+    fn address(&self) -> String {
+        self.where_()
+    }
+
+    fn info(&self) -> PrinterInfo {
+        self.printer_info()
+    }
+
+    async fn open(&mut self) -> Result<(), DriverError> {
+        self.open_link().await
+    }
+
+    async fn close(&mut self) {
+        self.drop_link().await;
     }
 
     async fn check(&mut self, job: &JobFile) -> Result<(), DriverError> {
@@ -788,79 +543,147 @@ impl PrinterDriver for SdcpDriver {
         self.check_attributes(job)
     }
 
-    async fn print(
-        &mut self,
-        job: &JobFile,
-        start: Start,
-        events: EventSender,
-        mut control: ControlReceiver,
-        shutdown: CancellationToken,
-    ) -> Result<Outcome, DriverError> {
-        let claimed_at = Instant::now();
-        let name = file_name_for(&job.print_id, job.format.format);
-        let st = self.fresh_status().await?;
-        let _ = events.send(DriverEvent::Connected(self.info()));
-        let pi = &st.print_info;
-        let holds = pi.filename.rsplit('/').next() == Some(name.as_str())
-            && (pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing));
-        let mut f = Follow {
-            name: name.clone(),
-            total: job.layers,
-            done: 0,
-            task_id: holds.then(|| pi.task_id.clone()).filter(|t| !t.is_empty()),
-            seen_printing: false,
-            host_paused: false,
-            printer_paused: false,
-            started_at: None,
-            claimed_at,
-            since: Instant::now(),
-        };
-        if let Start::Resume { next } = start {
-            let ended =
-                matches!(pi.state(), PrintState::Complete | PrintState::Stopped | PrintState::Stopping);
-            if !holds && ended && pi.filename.rsplit('/').next() == Some(name.as_str()) {
-                // It ended since it proved the print: its word says how.
-                f.done = next.min(job.layers);
-                let end = Self::judge_end(&f.name, f.total, f.done, pi);
-                let o = self.judged(&mut f, end, &events);
-                return self.ended(o, &events).await;
-            }
-            if !holds {
-                return Ok(Outcome::Interrupted {
-                    last_finished: next.checked_sub(1),
-                    reason: format!(
-                        "the printer does not print {name} (it shows {:?}, state {:?}); a print is never continued blind",
-                        pi.filename,
-                        pi.state()
-                    ),
-                });
-            }
-            f.done = next.min(job.layers);
-        }
-        if holds {
-            let _ = events
-                .send(DriverEvent::Note(format!("the printer is already printing {name}: following it")));
-            let s = st.clone();
-            if let Some(o) = self.on_status(&mut f, &s, &events)? {
-                return self.ended(o, &events).await;
-            }
-        } else {
-            let busy = st.current_status.iter().any(|&c| c != protocol::machine::IDLE);
-            if busy {
-                return Err(self.err(
-                    ErrorKind::Refused,
-                    format!(
-                        "the printer is busy (CurrentStatus {:?}, printing {:?})",
-                        st.current_status, pi.filename
-                    ),
-                ));
-            }
-            self.upload_and_start(job, &mut f, &events).await?;
-        }
-        self.follow(f, &events, &mut control, &shutdown).await
+    async fn prepare(&mut self, job: &JobFile) -> Result<(), DriverError> {
+        self.claimed_at = Instant::now();
+        self.total = job.layers;
+        self.task_id = None;
+        Ok(())
     }
 
-    async fn proof_of(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
+    fn plan(&self) -> Plan<'_> {
+        Plan { layers: self.total, seconds: &[], top_z: None }
+    }
+
+    async fn find(&mut self, name: &str, start: Start) -> Result<Found<Tick>, DriverError> {
+        let st = self.fresh_status().await?;
+        let pi = &st.print_info;
+        let named = pi.filename.rsplit('/').next() == Some(name);
+        let holds = named
+            && (pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing));
+        self.task_id = holds.then(|| pi.task_id.clone()).filter(|t| !t.is_empty());
+        let ended = match start {
+            // It ended since it proved the print: its word says how.
+            Start::Resume { next }
+                if !holds
+                    && named
+                    && matches!(
+                        pi.state(),
+                        PrintState::Complete | PrintState::Stopped | PrintState::Stopping
+                    ) =>
+            {
+                Some(Self::seen_of(name, next.min(self.total), pi))
+            }
+            _ => None,
+        };
+        let busy = st.current_status.iter().any(|&c| c != protocol::machine::IDLE).then(|| {
+            format!("the printer is busy (CurrentStatus {:?}, printing {:?})", st.current_status, pi.filename)
+        });
+        let why_not = format!(
+            "the printer does not print {name} (it shows {:?}, state {:?}); a print is never continued blind",
+            pi.filename,
+            pi.state()
+        );
+        Ok(Found { holds, ended, busy, why_not, first: holds.then(|| Tick::Msg(Ok(Incoming::Status(st)))) })
+    }
+
+    async fn put_and_start(
+        &mut self,
+        job: &JobFile,
+        name: &str,
+        events: &EventSender,
+    ) -> Result<(), DriverError> {
+        self.upload_and_start(job, name, events).await
+    }
+
+    async fn wait(&mut self) -> Tick {
+        let next_ping = self.next_ping;
+        match self.link.as_mut() {
+            None => Tick::Msg(Err(LinkError::Closed("not connected".into()))),
+            Some(link) => tokio::select! {
+                biased;
+                m = link.next() => Tick::Msg(m),
+                _ = tokio::time::sleep_until(next_ping) => Tick::Ping,
+            },
+        }
+    }
+
+    async fn status(&mut self, tick: Tick, f: &Followed, events: &EventSender) -> Result<Report, Fault> {
+        Ok(match tick {
+            Tick::Msg(Ok(Incoming::Status(s))) => self.on_status(f, &s),
+            Tick::Msg(Ok(Incoming::Error(code))) => {
+                let _ = events.send(DriverEvent::Note(format!(
+                    "the printer reports error {code}: {}",
+                    protocol::error_code_words(code)
+                )));
+                Report::Quiet
+            }
+            Tick::Msg(Ok(Incoming::Notice(m))) => {
+                let _ = events.send(DriverEvent::Note(format!("the printer says: {m}")));
+                Report::Quiet
+            }
+            Tick::Msg(Ok(Incoming::Attributes(a))) => {
+                self.attrs = Some(a);
+                Report::Quiet
+            }
+            Tick::Msg(Ok(Incoming::Response { .. } | Incoming::Pong)) => Report::Quiet,
+            Tick::Msg(Err(e)) => return Err(Fault::Lost(e.to_string())),
+            Tick::Ping => {
+                let ping = self.ping_interval();
+                self.next_ping = Instant::now() + ping;
+                let silent = self.link.as_ref().map_or(Duration::MAX, |l| l.last_heard().elapsed());
+                if silent > ping * SILENT_PINGS {
+                    return Err(Fault::Lost(format!(
+                        "no word from the printer for {:.1} s",
+                        silent.as_secs_f64()
+                    )));
+                }
+                match self.link.as_mut() {
+                    Some(l) => l.ping().await.map_err(|e| Fault::Lost(e.to_string()))?,
+                    None => return Err(Fault::Lost("not connected".into())),
+                }
+                Report::Quiet
+            }
+        })
+    }
+
+    async fn after_reconnect(&mut self, f: &Followed, _: &EventSender) -> Result<Report, Fault> {
+        match self.ask_status().await {
+            Ok(s) => Ok(self.on_status(f, &s)),
+            Err(e) => Err(Fault::Lost(e.to_string())),
+        }
+    }
+
+    async fn control(&mut self, c: Control) -> Result<Answer, Fault> {
+        let cmd = match c {
+            Control::Pause => Cmd::Pause,
+            Control::Resume => Cmd::Resume,
+            Control::Stop => Cmd::Stop,
+            Control::Printed => return Ok(Answer::Done(String::new())),
+        };
+        let data = self.request(cmd, json!({})).await.map_err(|e| Fault::Lost(e.to_string()))?;
+        Ok(match (c, ack_of(&data).unwrap_or(u64::MAX)) {
+            (Control::Stop, 0) => Answer::Done("stopped on the printer (Cmd 130)".into()),
+            (Control::Stop, a) => Answer::Refused(format!("Cmd 130: Ack {a} ({})", print_ack_words(a))),
+            (_, 0) if c == Control::Pause => Answer::Done("paused by the host (Cmd 129)".into()),
+            (_, 0) => Answer::Done(format!("resumed (Cmd {})", cmd.code())),
+            (_, ack) => {
+                Answer::Refused(format!("Cmd {} refused: Ack {ack} ({})", cmd.code(), print_ack_words(ack)))
+            }
+        })
+    }
+
+    fn pause_reason(&mut self) -> String {
+        match self.last_pi.as_ref().map_or(0, |pi| pi.error_status_reason) {
+            0 => "the printer paused the print itself (it gave no reason)".to_string(),
+            c => format!("{} (ErrorStatusReason {c})", protocol::cause_words(c)),
+        }
+    }
+
+    async fn remove_ended(&mut self, events: &EventSender) -> Result<(), String> {
+        self.clean_storage(None, events).await.map_err(|e| e.to_string())
+    }
+
+    async fn evidence(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Evidence, DriverError> {
         let st = self.fresh_status().await?;
         let pi = &st.print_info;
         let name = pi.filename.rsplit('/').next().unwrap_or_default().to_string();
@@ -868,23 +691,14 @@ impl PrinterDriver for SdcpDriver {
             pi.state().is_running() || matches!(pi.state(), PrintState::Paused | PrintState::Pausing);
         let ours = is_file_of(print_id, &name);
         if printing && ours {
-            return Ok(Proof::Holds(pi.current_layer.checked_sub(1)));
+            return Ok(Evidence::Holds(pi.current_layer.checked_sub(1)));
         }
         // A file it reports complete is a print that finished while the daemon was down.
         if ours && pi.state() == PrintState::Complete {
-            let done = recorded.map_or(0, |k| k + 1);
-            if let End::Finished { how } = Self::judge_end(&name, pi.total_layer, done, pi) {
-                // Its file goes from the printer, as after a finish followed to the end.
-                let (quiet, _) = tokio::sync::mpsc::unbounded_channel();
-                let _ = self.clean_storage(None, &quiet).await;
-                return Ok(Proof::Finished { how });
-            }
+            self.total = pi.total_layer;
+            return Ok(Evidence::Ended(Self::seen_of(&name, recorded.map_or(0, |k| k + 1), pi)));
         }
-        Ok(Proof::Nothing)
-    }
-
-    async fn close(&mut self) {
-        self.drop_link().await;
+        Ok(Evidence::Nothing)
     }
 }
 
