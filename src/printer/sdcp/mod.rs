@@ -360,7 +360,7 @@ impl SdcpV3 {
         self.clean_storage(None, events).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
         let url = format!("http://{}{}", self.server.clone().unwrap_or_default(), protocol::UPLOAD_PATH);
         let ev = events.clone();
-        let report = upload::upload(&self.http, &url, &job.path, &name, protocol::CHUNK, |n| {
+        let report = upload::upload(&self.http, &url, &job.path, name, protocol::CHUNK, |n| {
             let _ = ev.send(DriverEvent::Note(n));
         })
         .await
@@ -385,7 +385,7 @@ impl SdcpV3 {
         self.timings.upload = Some(report);
         // The printer keeps only files that passed its check: the list proves this one did.
         let files = self.our_files().await.map_err(|e| self.err(ErrorKind::Connect, e))?;
-        if !files.iter().any(|n| n.ends_with(&name)) {
+        if !files.iter().any(|n| n.ends_with(name)) {
             return Err(self.err(
                 ErrorKind::Storage,
                 format!("the printer acknowledged the upload of {} but does not list it ({files:?})", name),
@@ -583,7 +583,7 @@ impl Transport for SdcpV3 {
             pi.filename,
             pi.state()
         );
-        Ok(Found { holds, ended, busy, why_not, first: holds.then(|| Tick::Msg(Ok(Incoming::Status(st)))) })
+        Ok(Found { holds, ended, busy, why_not, first: holds.then_some(Tick::Msg(Ok(Incoming::Status(st)))) })
     }
 
     async fn put_and_start(
