@@ -46,7 +46,8 @@ pub struct Args {
     /// reboot-at=K,error-at=K,error-clear-s=S,stall-at=K,stall-s=S; chitu: disconnect-at, reboot-at,
     /// error-at; direct: disconnect-at=K,disconnect-lit=K (hang up mid-exposure),
     /// disconnect-on-light=K (hang up right after the light-on's ok),error-at=K,drop-ok=P,bit-error=P;
-    /// sdcp: disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N (the N-th upload chunk).
+    /// sdcp: disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N (the N-th upload chunk);
+    /// chitu-network: drop=P (lost datagrams), reorder=P, resend-at=K (the K-th data datagram).
     #[arg(long, default_value = "")]
     pub faults: String,
     /// Plain G-code mode (for `lampshade send`): journal every executed line.
@@ -63,8 +64,9 @@ pub struct Args {
     pub max_payload: u32,
     /// What the printer speaks: lampshade (the framed protocol), chitu (a ChiTu board's M-codes,
     /// printing from --storage), direct (a Marlin motion board behind a framebuffer), sdcp (an
-    /// Elegoo SDCP V3 network printer on --listen).
-    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct", "sdcp"])]
+    /// Elegoo SDCP V3 network printer on --listen), chitu-network (a networked ChiTu board on the
+    /// UDP address --listen, keeping files in --storage).
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "chitu-network", "direct", "sdcp"])]
     pub dialect: String,
     /// direct: the file-backed framebuffer read at each light-on (made when missing).
     #[arg(long)]
@@ -95,6 +97,9 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.dialect == "sdcp" {
         return run_sdcp(args);
+    }
+    if args.dialect == "chitu-network" {
+        return run_chitu_network(args);
     }
     let Some(link) = args.link.clone() else {
         anyhow::bail!("--dialect {} needs --link PATH (where the pty's symlink goes)", args.dialect);
@@ -249,6 +254,41 @@ fn run_chitu(args: Args, link: PathBuf) -> anyhow::Result<()> {
     let layers = m.journal().len();
     m.stop();
     eprintln!("mock ChiTu board stopped: {layers} layers exposed");
+    Ok(())
+}
+
+/// `lampshade mock-printer --dialect chitu-network`: a mock networked ChiTu board on the UDP
+/// address `--listen`, keeping files in `--storage`, until SIGINT or SIGTERM.
+fn run_chitu_network(args: Args) -> anyhow::Result<()> {
+    use lampshade::printer::chitu_network::mock::{ChituNetMock, ChituNetMockOptions, NetFaults};
+    let Some(listen) = args.listen else {
+        anyhow::bail!("--dialect chitu-network needs --listen ADDR:PORT (e.g. 127.0.0.1:3000)");
+    };
+    let storage =
+        args.storage.ok_or_else(|| anyhow::anyhow!("--dialect chitu-network needs --storage DIR"))?;
+    if !storage.is_dir() {
+        anyhow::bail!("--storage {}: not a directory", storage.display());
+    }
+    if !(args.time_scale >= 0.0 && args.time_scale.is_finite()) {
+        anyhow::bail!("--time-scale {}: must be a finite number ≥ 0", args.time_scale);
+    }
+    let mut o = ChituNetMockOptions::new(listen, &storage);
+    o.time_scale = args.time_scale;
+    o.journal = args.journal;
+    o.command_log = args.command_log;
+    o.faults = NetFaults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    o.seed = args.seed;
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let mut m = ChituNetMock::spawn(o).with_context(|| format!("--listen {listen}"))?;
+    eprintln!("mock networked ChiTu board on udp://{} keeping files in {}", m.addr(), storage.display());
+    while !stop.load(Ordering::Relaxed) && m.is_running() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let layers = m.journal().len();
+    m.stop();
+    eprintln!("mock networked ChiTu board stopped: {layers} layers exposed");
     Ok(())
 }
 

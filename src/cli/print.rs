@@ -13,7 +13,8 @@ pub struct Args {
     /// Serial port of the printer (/dev/ttyACM0, /dev/ttyUSB0, a mock printer's link); not for sdcp.
     #[arg(long, default_value = "")]
     pub port: String,
-    /// sdcp: the printer's address, host or host:port (port 3030 when left out).
+    /// sdcp, chitu-network: the printer's address, host or host:port (port 3030 for sdcp, 3000 for
+    /// chitu-network when left out).
     #[arg(long)]
     pub address: Option<String>,
     /// sdcp: the printer's mainboard id (checked; found by discovery when there is no --address).
@@ -78,6 +79,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.driver == DriverKind::Sdcp {
         if args.address.is_none() && args.mainboard_id.is_none() {
             anyhow::bail!("--driver sdcp needs --address HOST[:PORT] or --mainboard-id ID");
+        }
+    } else if args.driver == DriverKind::ChituNetwork {
+        if args.address.is_none() {
+            anyhow::bail!("--driver chitu-network needs --address HOST[:PORT] (UDP port 3000 when left out)");
         }
     } else if args.port.is_empty() {
         anyhow::bail!("--driver {} needs --port (the printer's serial port)", args.driver);

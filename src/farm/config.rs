@@ -42,12 +42,12 @@ pub enum ConfigError {
 /// A printer's keys that do not fit its driver.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub(crate) enum KeyError {
-    /// An sdcp printer given a serial port.
-    #[error("printer {0:?}: an sdcp printer is reached by `address` or `mainboard_id`, not `port`")]
+    /// A network printer given a serial port.
+    #[error("printer {0:?}: a network printer (sdcp, chitu-network) is reached by `address`, not `port`")]
     PortOnNetwork(String),
-    /// An sdcp printer with no way to reach it.
+    /// A network printer with no way to reach it.
     #[error(
-        "printer {0:?}: driver \"sdcp\" needs `address` (host or host:port) or `mainboard_id` (found by `lampshade discover`)"
+        "printer {0:?}: driver \"sdcp\" needs `address` (host or host:port) or `mainboard_id` (found by `lampshade discover`); \"chitu-network\" needs `address`"
     )]
     NoAddress(String),
     /// An address that is not a host or host:port.
@@ -519,6 +519,9 @@ impl PrinterConfig {
     pub(crate) fn endpoint(&self) -> PathBuf {
         match (&self.port, &self.address, &self.mainboard_id) {
             (Some(p), _, _) => p.clone(),
+            (None, Some(a), _) if self.driver == crate::printer::driver::DriverKind::ChituNetwork => {
+                PathBuf::from(crate::printer::chitu_network::board_address(a))
+            }
             (None, Some(a), _) => PathBuf::from(crate::printer::sdcp::server_of(a)),
             (None, None, Some(m)) => PathBuf::from(format!("mainboard {m}")),
             (None, None, None) => self.storage.clone().unwrap_or_default(),
@@ -545,6 +548,24 @@ impl PrinterConfig {
                     if a.trim().is_empty() || a.contains(['/', ' ']) {
                         return Err(KeyError::BadAddress { printer: name(), address: a.clone() });
                     }
+                }
+            }
+            DriverKind::ChituNetwork => {
+                if self.port.is_some() {
+                    return Err(KeyError::PortOnNetwork(name()));
+                }
+                if self.mainboard_id.is_some()
+                    || self.discovery_port.is_some()
+                    || self.discovery_address.is_some()
+                {
+                    return Err(KeyError::NetworkKeys { printer: name(), driver: self.driver });
+                }
+                match &self.address {
+                    None => return Err(KeyError::NoAddress(name())),
+                    Some(a) if a.trim().is_empty() || a.contains(['/', ' ']) => {
+                        return Err(KeyError::BadAddress { printer: name(), address: a.clone() })
+                    }
+                    Some(_) => {}
                 }
             }
             DriverKind::Storage => {

@@ -24,6 +24,8 @@ pub enum DriverKind {
     Lampshade,
     /// A ChiTu mainboard over its UART, the job file on a USB drive the host provides (mariner's way).
     ChituSerial,
+    /// A networked ChiTu mainboard over UDP port 3000: the job file uploaded with `M28`.
+    ChituNetwork,
     /// The host drives the printer: masks on a Linux framebuffer, Z and light by G-code to a board.
     Direct,
     /// An Elegoo network printer speaking SDCP V3: WebSocket control, HTTP upload.
@@ -35,9 +37,10 @@ pub enum DriverKind {
 
 impl DriverKind {
     /// Every back end, in the order `lampshade printers` lists them.
-    pub const ALL: [DriverKind; 5] = [
+    pub const ALL: [DriverKind; 6] = [
         DriverKind::Lampshade,
         DriverKind::ChituSerial,
+        DriverKind::ChituNetwork,
         DriverKind::Direct,
         DriverKind::Sdcp,
         DriverKind::Storage,
@@ -48,6 +51,7 @@ impl DriverKind {
         match self {
             DriverKind::Lampshade => "lampshade",
             DriverKind::ChituSerial => "chitu-serial",
+            DriverKind::ChituNetwork => "chitu-network",
             DriverKind::Direct => "direct",
             DriverKind::Sdcp => "sdcp",
             DriverKind::Storage => "storage",
@@ -60,6 +64,9 @@ impl DriverKind {
             DriverKind::Lampshade => "framed layer protocol over a serial port (`port`, `baud`)",
             DriverKind::ChituSerial => {
                 "ChiTu board over its UART (`port`, `baud` 115200) + USB-drive storage directory (`storage`, optional `storage_reattach`)"
+            }
+            DriverKind::ChituNetwork => {
+                "networked ChiTu board over UDP (`address` host or host:port, port 3000 when left out); no authentication: keep it on its own segment"
             }
             DriverKind::Direct => {
                 "host-driven: masks on a framebuffer (`framebuffer`), Z and light by G-code to a Marlin/Klipper board (`port`)"
@@ -76,7 +83,7 @@ impl DriverKind {
 
 /// A driver name no back end has.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("unknown driver `{0}` (known: lampshade, chitu-serial, direct, sdcp, storage)")]
+#[error("unknown driver `{0}` (known: lampshade, chitu-serial, chitu-network, direct, sdcp, storage)")]
 pub struct UnknownDriver(pub String);
 
 impl std::str::FromStr for DriverKind {
@@ -86,6 +93,7 @@ impl std::str::FromStr for DriverKind {
         match s.to_ascii_lowercase().as_str() {
             "lampshade" => Ok(DriverKind::Lampshade),
             "chitu-serial" | "chitu" => Ok(DriverKind::ChituSerial),
+            "chitu-network" => Ok(DriverKind::ChituNetwork),
             "direct" => Ok(DriverKind::Direct),
             "sdcp" => Ok(DriverKind::Sdcp),
             "storage" => Ok(DriverKind::Storage),
@@ -495,7 +503,8 @@ pub struct DriverSpec {
     pub kind: DriverKind,
     /// Serial port: the framed link, the ChiTu UART, or the direct-drive motion board (empty for `sdcp`).
     pub port: PathBuf,
-    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
+    /// `sdcp`, `chitu-network`: the printer's address, `host` or `host:port` (port 3030 for sdcp,
+    /// 3000 for chitu-network when left out).
     pub address: Option<String>,
     /// `sdcp`: the printer's mainboard id (checked on connect; found by discovery without `address`).
     pub mainboard_id: Option<String>,

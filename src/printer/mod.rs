@@ -1,6 +1,7 @@
 //! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
 //! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
-//! [`chitu`] (ChiTu boards: UART + USB storage), [`direct`] (framebuffer + G-code board) and
+//! [`chitu`] (ChiTu boards: UART + USB storage; what every ChiTu board speaks is
+//! [`chitu_board`] and [`chitu_status`]), [`chitu_network`] (networked ChiTu boards: UDP), [`direct`] (framebuffer + G-code board) and
 //! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload) and [`storage`] (printers with no
 //! link: the file on their drive, the operator's word); [`drive`] is the drive the file printers
 //! without an upload share, [`ends`] judges how a print on a file printer ended, [`follow`] is the
@@ -10,6 +11,9 @@
 //! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
 
 pub mod chitu;
+pub mod chitu_board;
+pub mod chitu_network;
+pub mod chitu_status;
 pub mod direct;
 pub mod drive;
 pub mod driver;
@@ -33,6 +37,7 @@ pub fn open_driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverErr
     match spec.kind {
         DriverKind::Lampshade => lampshade::driver(spec),
         DriverKind::ChituSerial => chitu::driver(spec),
+        DriverKind::ChituNetwork => chitu_network::driver(spec),
         DriverKind::Direct => direct::driver(spec),
         DriverKind::Sdcp => sdcp::driver(spec),
         DriverKind::Storage => storage::driver(spec),

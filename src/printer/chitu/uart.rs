@@ -92,8 +92,3 @@ impl Uart {
         self.link.close().await;
     }
 }
-
-/// The first line of a reply that says an error, if any.
-pub(crate) fn error_in(reply: &[String]) -> Option<&str> {
-    reply.iter().map(String::as_str).find(|l| l.contains("Error"))
-}

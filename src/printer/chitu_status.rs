@@ -1,4 +1,5 @@
-//! What a ChiTu board's `M4000` says, and which layer of the job its byte counter is in.
+//! What a ChiTu board's `M4000` says (over its UART or its UDP port alike), and which layer of the
+//! job its byte counter is in.
 //!
 //! The board reports progress as a byte offset into the file it prints (`D:a/b/paused`), not as a
 //! layer; the host maps it through the `.goo`'s own layer table. Some firmware counts bytes read,
@@ -121,7 +122,7 @@ impl CounterSense {
 
 /// The job's layer table: where each layer lies in the file and how long the printer takes for it.
 #[derive(Clone, Debug, PartialEq)]
-pub(crate) struct LayerTable {
+pub struct LayerTable {
     spans: Vec<Range<u64>>,
     seconds: Vec<f64>,
     /// Z of the last layer and of the one below it (mm).
