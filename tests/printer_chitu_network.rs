@@ -295,3 +295,44 @@ fn pause_and_resume_over_udp_finish_the_print() {
     assert!(paused.is_some() && resumed > paused, "{events:?}");
     assert_eq!(mock.journal(), expected_journal(&job, "lampshade-net-1.ctb"));
 }
+
+#[test]
+fn the_chitubox_package_lists_uploads_to_and_starts_a_print_on_the_mock() {
+    // An independent client: PyPI `chitubox`'s `chitucli` (it talks to UDP port 3000 only).
+    let python = Command::new("python3").args(["-c", "import chitubox"]).output();
+    if !python.is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: python3 with the `chitubox` package (pip install chitubox) is not available");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let storage = dir.path().join("sd");
+    std::fs::create_dir(&storage).unwrap();
+    // A loopback address of its own, so port 3000 is free whatever else runs.
+    let ip = "127.0.30.1";
+    let mut o = ChituNetMockOptions::new(format!("{ip}:3000").parse().unwrap(), &storage);
+    o.time_scale = 0.02;
+    let mock = match ChituNetMock::spawn(o) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("skipped: cannot listen on {ip}:3000 ({e})");
+            return;
+        }
+    };
+    let job = job(dir.path(), 16, 8);
+    let name = job.file_name().unwrap().to_str().unwrap().to_string();
+    let cli = |args: &[&str]| {
+        let out = Command::new("python3").args(["-m", "chitubox", "--ip", ip]).args(args).output().unwrap();
+        assert!(out.status.success(), "chitucli {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    cli(&["--upload", job.to_str().unwrap()]);
+    assert_eq!(std::fs::read(storage.join(&name)).unwrap(), std::fs::read(&job).unwrap());
+    assert!(cli(&["--list"]).contains(&name), "the list names the upload");
+    cli(&["--print", &name]);
+    let t = Instant::now();
+    while mock.journal().len() < LAYERS as usize {
+        assert!(t.elapsed() < Duration::from_secs(20), "the print did not finish: {:?}", mock.journal());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(mock.journal(), expected_journal(&job, &name));
+}

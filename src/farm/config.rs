@@ -1085,6 +1085,12 @@ mod tests {
         let e = parse("port = \"/dev/x\"\naddress = \"h\"\n").unwrap_err();
         assert!(e.contains("for driver \"sdcp\""), "{e}");
         assert_eq!(parse("port = \"/dev/x\"\n").unwrap().printers[0].endpoint(), PathBuf::from("/dev/x"));
+        let c = parse("driver = \"chitu-network\"\naddress = \"192.0.2.50\"\n").unwrap();
+        assert_eq!(c.printers[0].endpoint(), PathBuf::from("192.0.2.50:3000"));
+        let e = parse("driver = \"chitu-network\"\n").unwrap_err();
+        assert!(e.contains("\"chitu-network\" needs `address`"), "{e}");
+        let e = parse("driver = \"chitu-network\"\naddress = \"h\"\nport = \"/dev/x\"\n").unwrap_err();
+        assert!(e.contains("not `port`"), "{e}");
         let c = parse("driver = \"storage\"\nstorage = \"/srv/photon\"\n").unwrap();
         assert_eq!(c.printers[0].endpoint(), PathBuf::from("/srv/photon"));
         let e = parse("driver = \"storage\"\n").unwrap_err();
