@@ -336,3 +336,57 @@ fn the_chitubox_package_lists_uploads_to_and_starts_a_print_on_the_mock() {
     }
     assert_eq!(mock.journal(), expected_journal(&job, &name));
 }
+
+#[test]
+fn shutdown_lets_go_and_a_new_driver_proves_and_follows_the_print() {
+    let dir = tempfile::tempdir().unwrap();
+    let storage = dir.path().join("sd");
+    std::fs::create_dir(&storage).unwrap();
+    let mut o = ChituNetMockOptions::new("127.0.0.1:0".parse().unwrap(), &storage);
+    o.time_scale = 0.02;
+    let mock = ChituNetMock::spawn(o).unwrap();
+    let path = job(dir.path(), 16, 8);
+    let jf = JobFile::open("net-2", &path).unwrap();
+    let mut spec = DriverSpec::new("vat-net", DriverKind::ChituNetwork, "");
+    spec.address = Some(mock.addr().to_string());
+    spec.time_scale = 0.02;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (detached, proof, resumed) = rt.block_on(async move {
+        let mut first = ChituNetworkDriver::new(spec.clone());
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_control, control_rx) = control_channel();
+        let shutdown = CancellationToken::new();
+        let s = shutdown.clone();
+        let watch = tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                if matches!(e, DriverEvent::LayerFinished(ref p) if p.layer == 3) {
+                    s.cancel();
+                }
+            }
+        });
+        let detached = first.print(&jf, Start::Beginning, tx, control_rx, shutdown).await.unwrap();
+        first.close().await;
+        let _ = watch.await;
+        let mut second = ChituNetworkDriver::new(spec);
+        let proof = second.proof_of("net-2", Some(2)).await.unwrap();
+        let (tx, _rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_control, control_rx) = control_channel();
+        let next = match detached {
+            Outcome::Detached { last_finished } => last_finished.map_or(0, |l| l + 1),
+            _ => 0,
+        };
+        let resumed = second
+            .print(&jf, Start::Resume { next }, tx, control_rx, CancellationToken::new())
+            .await
+            .unwrap();
+        (detached, proof, resumed)
+    });
+    assert!(matches!(detached, Outcome::Detached { last_finished: Some(l) } if l >= 2), "{detached:?}");
+    assert!(matches!(proof, lampshade::printer::driver::Proof::Holds(_)), "{proof:?}");
+    assert_eq!(resumed, Outcome::Finished);
+    assert_eq!(
+        mock.journal(),
+        expected_journal(&path, "lampshade-net-2.ctb"),
+        "every layer once, none again"
+    );
+}
