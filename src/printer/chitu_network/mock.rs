@@ -212,8 +212,12 @@ impl Board {
                 continue;
             }
             let d = buf[..n].to_vec();
-            if self.upload.is_some() && parse_chunk(&d).is_some() && !d.starts_with(b"M29") {
-                self.data(&d, from);
+            if parse_chunk(&d).is_some() {
+                match self.upload.is_some() {
+                    true => self.data(&d, from),
+                    // Data for a file that is not open (its M28 was lost): nothing is written.
+                    false => self.say("Error:no file open for writing", from),
+                }
                 continue;
             }
             let line = String::from_utf8_lossy(&d).trim_matches(['\0', '\r', '\n', ' ']).to_string();

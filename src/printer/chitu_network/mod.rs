@@ -24,8 +24,8 @@ use std::time::{Duration, SystemTime};
 use tokio::time::Instant;
 use udp::{ChunkReply, Udp, UdpError, CHUNK, PORT};
 
-/// One try's wait for a reply at real speed (scaled by the spec's time scale down to a twentieth,
-/// so loopback tests lose less time to a dropped datagram).
+/// One try's wait for a reply at real speed (scaled by the spec's time scale down to a quarter, so
+/// loopback tests lose less time to a dropped datagram yet a loaded host still answers in time).
 const TRY: Duration = Duration::from_millis(400);
 /// Tries of one command before the board counts as gone.
 const TRIES: u32 = 6;
@@ -117,7 +117,7 @@ impl UdpBoard {
 
     /// One try's wait, scaled for tests.
     fn try_wait(&self) -> Duration {
-        TRY.mul_f64(self.spec.time_scale.clamp(0.05, 1.0))
+        TRY.mul_f64(self.spec.time_scale.clamp(0.25, 1.0))
     }
 
     async fn cmd(&mut self, command: &str, timeout: Duration, tries: u32) -> Result<Vec<String>, LinkFault> {
@@ -267,7 +267,19 @@ impl UdpBoard {
         let mut listed = Vec::new();
         while up.attempts < UPLOADS {
             up.attempts += 1;
-            self.send_file(&data, name, &mut up).await?;
+            match self.send_file(&data, name, &mut up).await {
+                Ok(()) => {}
+                // The board refused a datagram (its file not open: an `M28` lost on the way and
+                // another reply taken for its `ok`): the file goes again whole.
+                Err(e) if e.kind == ErrorKind::Storage && up.attempts < UPLOADS => {
+                    let _ = events.send(DriverEvent::Note(format!(
+                        "upload {} of {name} failed ({e}): sending it again",
+                        up.attempts
+                    )));
+                    continue;
+                }
+                Err(e) => return Err(e),
+            }
             listed = self.list().await?;
             if listed.iter().any(|(n, s)| n == name && *s == data.len() as u64) {
                 up.took = t0.elapsed();
