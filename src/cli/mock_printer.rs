@@ -1,5 +1,5 @@
-//! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal (or, `--dialect sdcp`,
-//! on a loopback network address).
+//! `lampshade mock-printer`: a mock resin printer behind a pseudo-terminal (or, `--dialect sdcp`
+//! or `prusalink`, on a loopback network address).
 
 use anyhow::Context;
 use lampshade::printer::lampshade::mock::{Faults, MockModel, MockOptions, MockPrinter};
@@ -15,9 +15,19 @@ pub struct Args {
     /// Where to place the symlink to the pty the host opens (e.g. /tmp/printer0); not for sdcp.
     #[arg(long)]
     pub link: Option<PathBuf>,
-    /// sdcp: the TCP address of the WebSocket and upload server (e.g. 127.0.0.1:3030).
+    /// sdcp: the TCP address of the WebSocket and upload server (e.g. 127.0.0.1:3030);
+    /// prusalink: of its HTTP API (e.g. 127.0.0.1:8080).
     #[arg(long)]
     pub listen: Option<std::net::SocketAddr>,
+    /// prusalink: the API key it takes (X-Api-Key).
+    #[arg(long)]
+    pub api_key: Option<String>,
+    /// prusalink: the HTTP Digest password it takes (for --user).
+    #[arg(long)]
+    pub password: Option<String>,
+    /// prusalink: the HTTP Digest user.
+    #[arg(long, default_value = lampshade::printer::prusalink::client::DEFAULT_USER)]
+    pub user: String,
     /// sdcp: answer discovery (M99999) on this UDP port, on the --listen address.
     #[arg(long)]
     pub discovery_port: Option<u16>,
@@ -46,7 +56,8 @@ pub struct Args {
     /// reboot-at=K,error-at=K,error-clear-s=S,stall-at=K,stall-s=S; chitu: disconnect-at, reboot-at,
     /// error-at; direct: disconnect-at=K,disconnect-lit=K (hang up mid-exposure),
     /// disconnect-on-light=K (hang up right after the light-on's ok),error-at=K,drop-ok=P,bit-error=P;
-    /// sdcp: disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N (the N-th upload chunk).
+    /// sdcp: disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N (the N-th upload chunk);
+    /// prusalink: disconnect-at=K,reboot-at=K,error-at=K.
     #[arg(long, default_value = "")]
     pub faults: String,
     /// Plain G-code mode (for `lampshade send`): journal every executed line.
@@ -63,8 +74,9 @@ pub struct Args {
     pub max_payload: u32,
     /// What the printer speaks: lampshade (the framed protocol), chitu (a ChiTu board's M-codes,
     /// printing from --storage), direct (a Marlin motion board behind a framebuffer), sdcp (an
-    /// Elegoo SDCP V3 network printer on --listen).
-    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct", "sdcp"])]
+    /// Elegoo SDCP V3 network printer on --listen), prusalink (a Prusa SL1/SL1S's PrusaLink API on
+    /// --listen; give it --printer sl1s or sl1).
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "direct", "sdcp", "prusalink"])]
     pub dialect: String,
     /// direct: the file-backed framebuffer read at each light-on (made when missing).
     #[arg(long)]
@@ -79,14 +91,15 @@ pub struct Args {
     #[arg(long, default_value = "M107")]
     pub light_off: String,
     /// chitu: the directory the board sees as its USB drive (re-read on SIGUSR1, the re-attach);
-    /// sdcp: where uploaded files are kept (a temporary directory when left out).
+    /// sdcp, prusalink: where uploaded files are kept (a temporary directory when left out).
     #[arg(long)]
     pub storage: Option<PathBuf>,
     /// chitu: reproduce known firmware: bytes-remaining (M4000 counts down), broken-m4000, or
     /// idle-at-end (idle the instant the last layer ends).
     #[arg(long)]
     pub firmware_quirk: Option<String>,
-    /// chitu, direct: append every line the board receives to this file.
+    /// chitu, direct: append every line the board receives to this file; prusalink: one line per
+    /// request answered (METHOD /path STATUS).
     #[arg(long)]
     pub command_log: Option<PathBuf>,
 }
@@ -95,6 +108,9 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.dialect == "sdcp" {
         return run_sdcp(args);
+    }
+    if args.dialect == "prusalink" {
+        return run_prusalink(args);
     }
     let Some(link) = args.link.clone() else {
         anyhow::bail!("--dialect {} needs --link PATH (where the pty's symlink goes)", args.dialect);
@@ -304,6 +320,66 @@ fn run_sdcp(args: Args) -> anyhow::Result<()> {
     let chunks = m.chunks().len();
     m.stop();
     eprintln!("mock SDCP printer stopped: {layers} layers exposed, {chunks} upload chunks received");
+    Ok(())
+}
+
+/// `lampshade mock-printer --dialect prusalink`: a mock Prusa SL1/SL1S behind PrusaLink's legacy
+/// API on `--listen`, with the display of `--printer`, until SIGINT or SIGTERM.
+fn run_prusalink(args: Args) -> anyhow::Result<()> {
+    use lampshade::printer::prusalink::mock::{PrusaLinkFaults, PrusaLinkMock, PrusaLinkMockOptions};
+    use lampshade::slice::format::Format;
+    let Some(listen) = args.listen else {
+        anyhow::bail!("--dialect prusalink needs --listen ADDR:PORT (e.g. 127.0.0.1:8080)");
+    };
+    if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
+        anyhow::bail!("--time-scale {}: must be a finite number > 0", args.time_scale);
+    }
+    let profiles = super::printers::profiles_with(args.config.as_deref())?;
+    let p = profiles.printer(&args.printer)?;
+    // Kept until the mock stops when no --storage was given.
+    let scratch;
+    let storage = match &args.storage {
+        Some(s) => s.clone(),
+        None => {
+            scratch = tempfile::tempdir()?;
+            scratch.path().to_path_buf()
+        }
+    };
+    let mut o = PrusaLinkMockOptions::new(listen, &storage);
+    o.model = if p.format == Format::Sl1 { "SL1" } else { "SL1S" }.into();
+    o.resolution = (p.resolution_px[0], p.resolution_px[1]);
+    o.time_scale = args.time_scale;
+    o.api_key = args.api_key.clone();
+    o.user = args.user.clone();
+    o.password = args.password.clone();
+    o.journal = args.journal.clone();
+    o.request_log = args.command_log.clone();
+    o.faults = PrusaLinkFaults::parse(&args.faults).map_err(|e| anyhow::anyhow!("--faults: {e}"))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
+    let mut m = PrusaLinkMock::spawn(o)?;
+    let auth = match (&args.api_key, &args.password) {
+        (Some(_), Some(_)) => format!("API key or Digest user {}", args.user),
+        (Some(_), None) => "API key".to_string(),
+        (None, Some(_)) => format!("Digest user {}", args.user),
+        (None, None) => "no authentication".to_string(),
+    };
+    eprintln!(
+        "mock PrusaLink printer {} ({}x{} px) on http://{} ({auth}), files in {}",
+        p.name,
+        p.resolution_px[0],
+        p.resolution_px[1],
+        m.addr(),
+        storage.display()
+    );
+    while !stop.load(Ordering::Relaxed) && m.is_running() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let layers = m.journal().len();
+    let requests = m.requests().len();
+    m.stop();
+    eprintln!("mock PrusaLink printer stopped: {layers} layers exposed, {requests} requests answered");
     Ok(())
 }
 

@@ -13,9 +13,19 @@ pub struct Args {
     /// Serial port of the printer (/dev/ttyACM0, /dev/ttyUSB0, a mock printer's link); not for sdcp.
     #[arg(long, default_value = "")]
     pub port: String,
-    /// sdcp: the printer's address, host or host:port (port 3030 when left out).
+    /// sdcp: the printer's address, host or host:port (port 3030 when left out); prusalink: its
+    /// web address (port 80 when left out).
     #[arg(long)]
     pub address: Option<String>,
+    /// prusalink: file whose first line is the printer's API key.
+    #[arg(long)]
+    pub api_key_file: Option<PathBuf>,
+    /// prusalink: file whose first line is the printer's HTTP Digest password (for --user).
+    #[arg(long)]
+    pub password_file: Option<PathBuf>,
+    /// prusalink: the HTTP Digest user (maker when left out).
+    #[arg(long)]
+    pub user: Option<String>,
     /// sdcp: the printer's mainboard id (checked; found by discovery when there is no --address).
     #[arg(long)]
     pub mainboard_id: Option<String>,
@@ -35,7 +45,8 @@ pub struct Args {
     #[arg(long)]
     pub resume: bool,
     /// Back end: lampshade (framed protocol), chitu-serial (ChiTu UART + USB storage), direct
-    /// (framebuffer + G-code board), sdcp (Elegoo network printer). See `lampshade printers`.
+    /// (framebuffer + G-code board), sdcp (Elegoo network printer), prusalink (Prusa SL1/SL1S).
+    /// See `lampshade printers`.
     #[arg(long, default_value = "lampshade")]
     pub driver: DriverKind,
     /// chitu-serial: the directory the printer sees as its USB drive.
@@ -78,6 +89,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.driver == DriverKind::Sdcp {
         if args.address.is_none() && args.mainboard_id.is_none() {
             anyhow::bail!("--driver sdcp needs --address HOST[:PORT] or --mainboard-id ID");
+        }
+    } else if args.driver == DriverKind::Prusalink {
+        if args.address.is_none() {
+            anyhow::bail!("--driver prusalink needs --address HOST[:PORT] (the printer's PrusaLink)");
+        }
+        if args.api_key_file.is_some() == args.password_file.is_some() {
+            anyhow::bail!("--driver prusalink needs --api-key-file FILE or --password-file FILE (with --user), one of them");
         }
     } else if args.port.is_empty() {
         anyhow::bail!("--driver {} needs --port (the printer's serial port)", args.driver);
@@ -231,6 +249,9 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
     };
     let mut spec = DriverSpec::new(&name, args.driver, &args.port);
     spec.address = args.address.clone();
+    spec.api_key_file = args.api_key_file.clone();
+    spec.password_file = args.password_file.clone();
+    spec.user = args.user.clone();
     spec.mainboard_id = args.mainboard_id.clone();
     spec.discovery = std::net::SocketAddr::new(args.discovery_address, args.discovery_port);
     spec.baud = args.baud;

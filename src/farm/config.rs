@@ -58,6 +58,14 @@ pub(crate) enum KeyError {
         /// The address as written.
         address: String,
     },
+    /// A PrusaLink printer's keys do not fit it.
+    #[error("printer {printer:?}: driver \"prusalink\" {why}")]
+    Prusalink {
+        /// The printer's name.
+        printer: String,
+        /// What is wrong.
+        why: &'static str,
+    },
     /// A printer with no link given a serial port.
     #[error(
         "printer {0:?}: a printer with no link (driver \"storage\") is reached by `storage`, not `port`"
@@ -78,7 +86,7 @@ pub(crate) enum KeyError {
     },
     /// Network keys on a serial back end.
     #[error(
-        "printer {printer:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\", not \"{driver}\""
+        "printer {printer:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\" (`address`, `api_key_file`, `password_file` and `user` for \"prusalink\"), not \"{driver}\""
     )]
     NetworkKeys {
         /// The printer's name.
@@ -459,7 +467,8 @@ pub enum FailurePolicy {
 pub struct PrinterConfig {
     /// Name used in job settings and status.
     pub name: String,
-    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct`, `sdcp` or `storage`.
+    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct`, `sdcp`, `prusalink`
+    /// or `storage`.
     #[serde(default)]
     pub driver: crate::printer::driver::DriverKind,
     /// Serial port: the printer's link, a ChiTu board's UART, or a direct-drive motion board
@@ -467,9 +476,19 @@ pub struct PrinterConfig {
     /// `storage` needs it.
     #[serde(default)]
     pub port: Option<PathBuf>,
-    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
+    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out);
+    /// `prusalink`: its web address, `host` or `host:port` (port 80 when left out).
     #[serde(default)]
     pub address: Option<String>,
+    /// `prusalink`: file whose first line is the printer's API key (X-Api-Key).
+    #[serde(default)]
+    pub api_key_file: Option<PathBuf>,
+    /// `prusalink`: file whose first line is the printer's HTTP Digest password.
+    #[serde(default)]
+    pub password_file: Option<PathBuf>,
+    /// `prusalink`: the HTTP Digest user (default `maker`, PrusaLink's).
+    #[serde(default)]
+    pub user: Option<String>,
     /// `sdcp`: the printer's mainboard id; without `address` the printer is found by discovery.
     #[serde(default)]
     pub mainboard_id: Option<String>,
@@ -519,6 +538,9 @@ impl PrinterConfig {
     pub(crate) fn endpoint(&self) -> PathBuf {
         match (&self.port, &self.address, &self.mainboard_id) {
             (Some(p), _, _) => p.clone(),
+            (None, Some(a), _) if self.driver == crate::printer::driver::DriverKind::Prusalink => {
+                PathBuf::from(crate::printer::prusalink::client::base_url(a))
+            }
             (None, Some(a), _) => PathBuf::from(crate::printer::sdcp::server_of(a)),
             (None, None, Some(m)) => PathBuf::from(format!("mainboard {m}")),
             (None, None, None) => self.storage.clone().unwrap_or_default(),
@@ -533,7 +555,38 @@ impl PrinterConfig {
             || self.mainboard_id.is_some()
             || self.discovery_port.is_some()
             || self.discovery_address.is_some();
+        let prusalink_keys = self.api_key_file.is_some() || self.password_file.is_some() || self.user.is_some();
+        if prusalink_keys && self.driver != DriverKind::Prusalink {
+            return Err(KeyError::NetworkKeys { printer: name(), driver: self.driver });
+        }
         match self.driver {
+            DriverKind::Prusalink => {
+                let why = |why| Err(KeyError::Prusalink { printer: name(), why });
+                if self.port.is_some() {
+                    return why("is reached by `address`, not `port`");
+                }
+                if self.mainboard_id.is_some() || self.discovery_port.is_some() || self.discovery_address.is_some() {
+                    return why("is reached by `address`; `mainboard_id` and discovery are sdcp's");
+                }
+                let Some(a) = &self.address else {
+                    return why("needs `address` (host or host:port of the printer's PrusaLink)");
+                };
+                if a.trim().is_empty() || a.contains(' ') {
+                    return Err(KeyError::BadAddress { printer: name(), address: a.clone() });
+                }
+                match (&self.api_key_file, &self.password_file) {
+                    (None, None) => {
+                        return why(
+                            "needs `api_key_file` (the printer's API key) or `password_file` (its Digest password, for `user`)",
+                        )
+                    }
+                    (Some(_), Some(_)) => return why("takes `api_key_file` or `password_file`, not both"),
+                    (Some(_), None) if self.user.is_some() => {
+                        return why("`user` goes with `password_file` (HTTP Digest), not `api_key_file`")
+                    }
+                    _ => {}
+                }
+            }
             DriverKind::Sdcp => {
                 if self.port.is_some() {
                     return Err(KeyError::PortOnNetwork(name()));

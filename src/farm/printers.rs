@@ -18,6 +18,9 @@ pub type DriverFactory =
 pub(crate) fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec {
     let mut s = DriverSpec::new(&p.name, p.driver, p.port.clone().unwrap_or_default());
     s.address = p.address.clone();
+    s.api_key_file = p.api_key_file.clone();
+    s.password_file = p.password_file.clone();
+    s.user = p.user.clone();
     s.mainboard_id = p.mainboard_id.clone();
     if let Some(port) = p.discovery_port {
         s.discovery.set_port(port);

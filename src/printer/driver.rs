@@ -31,16 +31,19 @@ pub enum DriverKind {
     /// A printer with no link (stick-fed): the job file goes to its drive, the operator starts the
     /// print at the printer and says how it went.
     Storage,
+    /// A Prusa SL1 / SL1S over PrusaLink's legacy HTTP API: multipart upload, polled status.
+    Prusalink,
 }
 
 impl DriverKind {
     /// Every back end, in the order `lampshade printers` lists them.
-    pub const ALL: [DriverKind; 5] = [
+    pub const ALL: [DriverKind; 6] = [
         DriverKind::Lampshade,
         DriverKind::ChituSerial,
         DriverKind::Direct,
         DriverKind::Sdcp,
         DriverKind::Storage,
+        DriverKind::Prusalink,
     ];
 
     /// The name used in the config and on the command line.
@@ -51,6 +54,7 @@ impl DriverKind {
             DriverKind::Direct => "direct",
             DriverKind::Sdcp => "sdcp",
             DriverKind::Storage => "storage",
+            DriverKind::Prusalink => "prusalink",
         }
     }
 
@@ -70,13 +74,16 @@ impl DriverKind {
             DriverKind::Storage => {
                 "no link (stick-fed): job file copied to the printer's drive (`storage`, optional `storage_reattach`); the operator starts it and reports `lampshade printed|failed ID`"
             }
+            DriverKind::Prusalink => {
+                "Prusa SL1/SL1S over PrusaLink (`address` host[:port], `api_key_file`, or `password_file` with `user`, default maker)"
+            }
         }
     }
 }
 
 /// A driver name no back end has.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("unknown driver `{0}` (known: lampshade, chitu-serial, direct, sdcp, storage)")]
+#[error("unknown driver `{0}` (known: lampshade, chitu-serial, direct, sdcp, storage, prusalink)")]
 pub struct UnknownDriver(pub String);
 
 impl std::str::FromStr for DriverKind {
@@ -89,6 +96,7 @@ impl std::str::FromStr for DriverKind {
             "direct" => Ok(DriverKind::Direct),
             "sdcp" => Ok(DriverKind::Sdcp),
             "storage" => Ok(DriverKind::Storage),
+            "prusalink" => Ok(DriverKind::Prusalink),
             _ => Err(UnknownDriver(s.to_string())),
         }
     }
@@ -495,8 +503,15 @@ pub struct DriverSpec {
     pub kind: DriverKind,
     /// Serial port: the framed link, the ChiTu UART, or the direct-drive motion board (empty for `sdcp`).
     pub port: PathBuf,
-    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
+    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out);
+    /// `prusalink`: its web address (port 80 when left out).
     pub address: Option<String>,
+    /// `prusalink`: the file holding the printer's API key (first line).
+    pub api_key_file: Option<PathBuf>,
+    /// `prusalink`: the file holding the printer's HTTP Digest password (first line).
+    pub password_file: Option<PathBuf>,
+    /// `prusalink`: the HTTP Digest user (`maker` when left out).
+    pub user: Option<String>,
     /// `sdcp`: the printer's mainboard id (checked on connect; found by discovery without `address`).
     pub mainboard_id: Option<String>,
     /// `sdcp`: where discovery probes go (the limited broadcast, port 3000, by default).
@@ -536,6 +551,9 @@ impl DriverSpec {
             kind,
             port: port.into(),
             address: None,
+            api_key_file: None,
+            password_file: None,
+            user: None,
             mainboard_id: None,
             discovery: std::net::SocketAddr::new(
                 std::net::Ipv4Addr::BROADCAST.into(),

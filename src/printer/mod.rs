@@ -1,10 +1,11 @@
 //! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
 //! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
 //! [`chitu`] (ChiTu boards: UART + USB storage), [`direct`] (framebuffer + G-code board) and
-//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload) and [`storage`] (printers with no
-//! link: the file on their drive, the operator's word); [`drive`] is the drive the file printers
-//! without an upload share, [`ends`] judges how a print on a file printer ended, [`follow`] is the
-//! one follow loop every file printer runs over its own transport.
+//! [`sdcp`] (Elegoo network printers: WebSocket + HTTP upload), [`prusalink`] (Prusa SL1/SL1S:
+//! PrusaLink's HTTP API) and [`storage`] (printers with no link: the file on their drive, the
+//! operator's word); [`drive`] is the drive the file printers without an upload share, [`ends`]
+//! judges how a print on a file printer ended, [`follow`] is the one follow loop every file
+//! printer runs over its own transport.
 //!
 //! Architecture invariant: this module knows job files, layers and masks, never meshes, and never
 //! the drop folder; `crate::farm` drives it only through [`driver::PrinterDriver`].
@@ -22,6 +23,7 @@ pub mod journal;
 pub mod lampshade;
 pub mod link;
 pub(crate) mod marlin;
+pub mod prusalink;
 pub mod pty;
 pub mod sdcp;
 pub mod storage;
@@ -36,5 +38,6 @@ pub fn open_driver(spec: DriverSpec) -> Result<Box<dyn PrinterDriver>, DriverErr
         DriverKind::Direct => direct::driver(spec),
         DriverKind::Sdcp => sdcp::driver(spec),
         DriverKind::Storage => storage::driver(spec),
+        DriverKind::Prusalink => prusalink::driver(spec),
     }
 }
