@@ -118,7 +118,10 @@ impl Rig {
         let mock = Mock(child);
         let t0 = Instant::now();
         while std::net::TcpStream::connect(&addr).is_err() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "the mock PrusaLink printer did not listen on {addr}");
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "the mock PrusaLink printer did not listen on {addr}"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
         Rig { _dir: dir, addr, storage, journal, requests, job, key_file, password_file, _mock: mock }
@@ -183,7 +186,10 @@ fn an_sl1s_job_goes_up_with_the_api_key_and_prints_layer_for_layer() {
     let req = r.requests();
     assert_eq!(r.uploads(), 1, "{req:?}");
     assert!(req.iter().any(|l| l == "POST /api/files/local 201"), "{req:?}");
-    assert!(req.iter().any(|l| l.starts_with("POST /api/files/local/lampshade-") && l.ends_with(" 204")), "{req:?}");
+    assert!(
+        req.iter().any(|l| l.starts_with("POST /api/files/local/lampshade-") && l.ends_with(" 204")),
+        "{req:?}"
+    );
     assert!(req.iter().all(|l| !l.ends_with(" 401")), "the key is sent with every request: {req:?}");
 }
 
@@ -216,7 +222,9 @@ fn a_wrong_api_key_is_refused_with_a_clear_error_before_anything_is_sent() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(
-        stderr.contains("refused the API key") && stderr.contains("HTTP 401") && stderr.contains("api_key_file"),
+        stderr.contains("refused the API key")
+            && stderr.contains("HTTP 401")
+            && stderr.contains("api_key_file"),
         "{stderr}"
     );
     assert_eq!(r.uploads(), 0, "{:?}", r.requests());
@@ -321,7 +329,8 @@ fn a_printer_error_pauses_with_its_words_and_resume_finishes() {
         (o, seen)
     });
     assert_eq!(outcome, Ok(Outcome::Finished));
-    let paused: Vec<&DriverEvent> = events.iter().filter(|e| matches!(e, DriverEvent::Paused { .. })).collect();
+    let paused: Vec<&DriverEvent> =
+        events.iter().filter(|e| matches!(e, DriverEvent::Paused { .. })).collect();
     match paused.as_slice() {
         [DriverEvent::Paused { reason, printer_error: true }] => {
             assert!(reason.contains("RESIN TOO LOW") && reason.contains("10108"), "{reason}")

@@ -555,7 +555,8 @@ impl PrinterConfig {
             || self.mainboard_id.is_some()
             || self.discovery_port.is_some()
             || self.discovery_address.is_some();
-        let prusalink_keys = self.api_key_file.is_some() || self.password_file.is_some() || self.user.is_some();
+        let prusalink_keys =
+            self.api_key_file.is_some() || self.password_file.is_some() || self.user.is_some();
         if prusalink_keys && self.driver != DriverKind::Prusalink {
             return Err(KeyError::NetworkKeys { printer: name(), driver: self.driver });
         }
@@ -565,7 +566,10 @@ impl PrinterConfig {
                 if self.port.is_some() {
                     return why("is reached by `address`, not `port`");
                 }
-                if self.mainboard_id.is_some() || self.discovery_port.is_some() || self.discovery_address.is_some() {
+                if self.mainboard_id.is_some()
+                    || self.discovery_port.is_some()
+                    || self.discovery_address.is_some()
+                {
                     return why("is reached by `address`; `mainboard_id` and discovery are sdcp's");
                 }
                 let Some(a) = &self.address else {
@@ -1123,6 +1127,33 @@ mod tests {
         assert!(e.contains("needs `storage`"), "{e}");
         let e = parse("driver = \"storage\"\nstorage = \"/srv/p\"\nport = \"/dev/x\"\n").unwrap_err();
         assert!(e.contains("not `port`"), "{e}");
+    }
+
+    #[test]
+    fn a_prusalink_printer_takes_an_address_and_one_credential() {
+        let parse = |keys: &str| {
+            let text = format!("{MIN}[[printer]]\nname = \"a\"\ndriver = \"prusalink\"\n{keys}profile = \"p\"\nmaterial = \"m\"\n");
+            Config::parse(Path::new("l.toml"), &text).map_err(|e| e.to_string())
+        };
+        let c = parse("address = \"192.0.2.20\"\napi_key_file = \"/etc/k\"\n").unwrap();
+        assert_eq!(c.printers[0].endpoint(), PathBuf::from("http://192.0.2.20:80"));
+        let c = parse("address = \"h:8080\"\npassword_file = \"/etc/p\"\nuser = \"maker\"\n").unwrap();
+        assert_eq!(c.printers[0].user.as_deref(), Some("maker"));
+        for (keys, want) in [
+            ("api_key_file = \"/k\"\n", "needs `address`"),
+            ("address = \"h\"\n", "needs `api_key_file`"),
+            ("address = \"h\"\napi_key_file = \"/k\"\npassword_file = \"/p\"\n", "not both"),
+            ("address = \"h\"\napi_key_file = \"/k\"\nuser = \"u\"\n", "`user` goes with `password_file`"),
+            ("address = \"h\"\napi_key_file = \"/k\"\nport = \"/dev/x\"\n", "not `port`"),
+            ("address = \"h\"\napi_key_file = \"/k\"\nmainboard_id = \"1\"\n", "sdcp's"),
+        ] {
+            let e = parse(keys).unwrap_err();
+            assert!(e.contains(want), "{keys}: {e}");
+        }
+        // The credentials belong to prusalink only.
+        let text = format!("{MIN}[[printer]]\nname = \"a\"\nport = \"/dev/x\"\napi_key_file = \"/k\"\nprofile = \"p\"\nmaterial = \"m\"\n");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+        assert!(e.contains("for \"prusalink\""), "{e}");
     }
 
     #[test]

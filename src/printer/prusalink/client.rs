@@ -53,7 +53,10 @@ impl Auth {
             .map_err(|e| ClientError::Setup(format!("{}: {e}", path.display())))?;
         let secret = text.lines().next().unwrap_or("").trim().to_string();
         if secret.is_empty() {
-            return Err(ClientError::Setup(format!("{}: empty (the first line is the secret)", path.display())));
+            return Err(ClientError::Setup(format!(
+                "{}: empty (the first line is the secret)",
+                path.display()
+            )));
         }
         Ok(match digest_user {
             Some(u) => Auth::Digest { user: u.to_string(), password: secret },
@@ -385,10 +388,8 @@ impl Client {
     ) -> Result<reqwest::Response, ClientError> {
         let url = format!("{}{uri}", self.base);
         for attempt in 0..2 {
-            let mut rb = self
-                .http
-                .request(method.clone(), &url)
-                .header(reqwest::header::ACCEPT, "application/json");
+            let mut rb =
+                self.http.request(method.clone(), &url).header(reqwest::header::ACCEPT, "application/json");
             match &self.auth {
                 Auth::ApiKey(k) => rb = rb.header("X-Api-Key", k),
                 Auth::Digest { .. } => {
@@ -435,7 +436,10 @@ impl Client {
                 }
             )));
         }
-        Err(ClientError::Unauthorized(format!("{what}: the printer at {} keeps asking for credentials", self.base)))
+        Err(ClientError::Unauthorized(format!(
+            "{what}: the printer at {} keeps asking for credentials",
+            self.base
+        )))
     }
 
     /// The answer, or its status and the printer's words as the error.
@@ -486,8 +490,9 @@ impl Client {
     /// `GET /api/job` and `GET /api/printer` (and the error's words when it flags one).
     pub async fn status(&self) -> Result<Status, ClientError> {
         let job: JobAnswer = match self.get_json("/api/job").await? {
-            Some(v) => serde_json::from_value(v)
-                .map_err(|e| ClientError::Protocol(format!("GET /api/job: {e}")))?,
+            Some(v) => {
+                serde_json::from_value(v).map_err(|e| ClientError::Protocol(format!("GET /api/job: {e}")))?
+            }
             None => JobAnswer::default(),
         };
         let printer: PrinterAnswer = match self.get_json("/api/printer").await? {
@@ -560,7 +565,9 @@ impl Client {
     /// not started; `timeout` bounds the whole transfer.
     pub async fn upload(&self, path: &Path, name: &str, timeout: Duration) -> Result<u64, ClientError> {
         let what = format!("POST {UPLOAD_PATH} ({name})");
-        if matches!(self.auth, Auth::Digest { .. }) && self.challenge.lock().map(|c| c.is_none()).unwrap_or(true) {
+        if matches!(self.auth, Auth::Digest { .. })
+            && self.challenge.lock().map(|c| c.is_none()).unwrap_or(true)
+        {
             // Take the challenge on a small request first: the file is sent once.
             self.version().await?;
         }
@@ -680,7 +687,11 @@ mod tests {
         assert_eq!(s.layers_done(), Some(10));
         s.state = State::Paused;
         s.error_flag = true;
-        s.fault = Some(PrinterFault { code: "10108".into(), title: "RESIN TOO LOW".into(), text: "Refill.".into() });
+        s.fault = Some(PrinterFault {
+            code: "10108".into(),
+            title: "RESIN TOO LOW".into(),
+            text: "Refill.".into(),
+        });
         assert_eq!(s.printer_error().unwrap(), "RESIN TOO LOW: Refill. (Prusa error 10108)");
         assert_eq!(State::parse("Cancelling"), State::Cancelling);
         assert!(State::Paused.in_print() && !State::Operational.in_print());

@@ -189,7 +189,15 @@ impl Challenge {
     }
 
     /// The `Authorization` value for `method uri` as `user`, the `nc`-th use of this nonce.
-    pub fn authorize(&self, user: &str, password: &str, method: &str, uri: &str, nc: u32, cnonce: &str) -> String {
+    pub fn authorize(
+        &self,
+        user: &str,
+        password: &str,
+        method: &str,
+        uri: &str,
+        nc: u32,
+        cnonce: &str,
+    ) -> String {
         let a = Answer {
             user: user.to_string(),
             realm: self.realm.clone(),

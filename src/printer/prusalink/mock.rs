@@ -51,7 +51,9 @@ impl PrusaLinkFaults {
                 "disconnect-at" => &mut f.disconnect_at,
                 "reboot-at" => &mut f.reboot_at,
                 "error-at" => &mut f.error_at,
-                _ => return Err(item.unknown("the prusalink dialect knows disconnect-at, reboot-at, error-at")),
+                _ => {
+                    return Err(item.unknown("the prusalink dialect knows disconnect-at, reboot-at, error-at"))
+                }
             };
             *slot = Some(item.layer()?);
         }
@@ -262,7 +264,11 @@ impl PrusaLinkMock {
         let thread = std::thread::Builder::new()
             .name("mock-prusalink".into())
             .spawn(move || {
-                let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+                let rt = match tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .enable_all()
+                    .build()
+                {
                     Ok(rt) => rt,
                     Err(e) => return tracing::error!("mock prusalink: no runtime: {e}"),
                 };
@@ -445,7 +451,9 @@ async fn printer(State(s): State<St>) -> Response {
 async fn printer_error(State(s): State<St>) -> Response {
     let Ok(m) = s.m.lock() else { return StatusCode::INTERNAL_SERVER_ERROR.into_response() };
     match &m.fault {
-        Some((code, title, text)) => Json(json!({ "code": code, "title": title, "text": text })).into_response(),
+        Some((code, title, text)) => {
+            Json(json!({ "code": code, "title": title, "text": text })).into_response()
+        }
         None => StatusCode::NO_CONTENT.into_response(),
     }
 }
@@ -498,7 +506,11 @@ async fn upload(State(s): State<St>, mut form: Multipart) -> Response {
     m.store(&name, &data, print)
 }
 
-async fn file_command(State(s): State<St>, UrlPath(name): UrlPath<String>, body: Option<Json<Value>>) -> Response {
+async fn file_command(
+    State(s): State<St>,
+    UrlPath(name): UrlPath<String>,
+    body: Option<Json<Value>>,
+) -> Response {
     let body = body.map(|Json(v)| v).unwrap_or(Value::Null);
     if body.get("command").and_then(Value::as_str) != Some("select") {
         return refuse(StatusCode::NOT_IMPLEMENTED, "NOT IMPLEMENTED", "Only the select command is.");
@@ -579,11 +591,14 @@ async fn job_command(State(s): State<St>, body: Option<Json<Value>>) -> Response
                 return refuse(StatusCode::CONFLICT, "NOT PRINTING", "No print to cancel.");
             };
             let done = p.done;
-            m.ended = Some(Ended { completion: 100.0 * done as f64 / p.layers.max(1) as f64, current_layer: done });
+            m.ended =
+                Some(Ended { completion: 100.0 * done as f64 / p.layers.max(1) as f64, current_layer: done });
             m.fault = None;
             StatusCode::NO_CONTENT.into_response()
         }
-        c => refuse(StatusCode::NOT_IMPLEMENTED, "NOT IMPLEMENTED", format!("Command {c:?} is not supported.")),
+        c => {
+            refuse(StatusCode::NOT_IMPLEMENTED, "NOT IMPLEMENTED", format!("Command {c:?} is not supported."))
+        }
     }
 }
 
@@ -681,7 +696,9 @@ impl Machine {
             (None, Some(e)) => json!({
                 "completion": e.completion, "printTime": null, "printTimeLeft": 0, "currentLayer": e.current_layer
             }),
-            (None, None) => json!({ "completion": null, "printTime": null, "printTimeLeft": null, "currentLayer": null }),
+            (None, None) => {
+                json!({ "completion": null, "printTime": null, "printTimeLeft": null, "currentLayer": null })
+            }
         };
         json!({ "job": { "file": file, "estimatedPrintTime": self.print.as_ref().map(|p| p.total_s.round()) },
                 "progress": progress, "state": self.state() })
@@ -691,13 +708,21 @@ impl Machine {
     fn store(&mut self, name: &str, data: &[u8], print: bool) -> Response {
         let ext = std::path::Path::new(name).extension().and_then(|e| e.to_str()).unwrap_or("");
         if !matches!(ext.to_ascii_lowercase().as_str(), "sl1" | "sl1s") {
-            return refuse(StatusCode::UNSUPPORTED_MEDIA_TYPE, "UNSUPPORTED FILE", format!("{name}: not an .sl1 or .sl1s project."));
+            return refuse(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "UNSUPPORTED FILE",
+                format!("{name}: not an .sl1 or .sl1s project."),
+            );
         }
         if name.contains('/') || name.starts_with('.') {
             return refuse(StatusCode::BAD_REQUEST, "BAD FILE NAME", format!("{name:?}"));
         }
         if self.files.contains_key(name) {
-            return refuse(StatusCode::CONFLICT, "FILE EXISTS", "Project with same name has been already uploaded.");
+            return refuse(
+                StatusCode::CONFLICT,
+                "FILE EXISTS",
+                "Project with same name has been already uploaded.",
+            );
         }
         let path = self.o.storage.join(name);
         let part = self.o.storage.join(format!(".{name}.part"));
@@ -752,8 +777,8 @@ impl Machine {
         if !print {
             return Ok(());
         }
-        let total_s =
-            HOMING_S + (0..layers).map(|i| reader.layer_settings(i).map_or(0.0, |l| l.seconds())).sum::<f64>();
+        let total_s = HOMING_S
+            + (0..layers).map(|i| reader.layer_settings(i).map_or(0.0, |l| l.seconds())).sum::<f64>();
         self.print = Some(Print {
             name: name.to_string(),
             reader,
@@ -780,7 +805,11 @@ impl Machine {
             p.exposing = false;
             p.done += 1;
             if let Ok(layer) = p.reader.layer(index) {
-                journal::record(JournalEntry::of_layer(&p.name, &layer), self.journal_file.as_mut(), &s.journal);
+                journal::record(
+                    JournalEntry::of_layer(&p.name, &layer),
+                    self.journal_file.as_mut(),
+                    &s.journal,
+                );
             }
             if p.done >= p.layers {
                 let layers = p.layers;
@@ -808,7 +837,8 @@ impl Machine {
         let f = self.o.faults.clone();
         if f.disconnect_at == Some(index) && !self.fired[0] {
             self.fired[0] = true;
-            self.away_until = Some(Instant::now() + self.scaled(DISCONNECT_S).max(Duration::from_millis(200)));
+            self.away_until =
+                Some(Instant::now() + self.scaled(DISCONNECT_S).max(Duration::from_millis(200)));
         }
         if f.reboot_at == Some(index) && !self.fired[1] {
             self.fired[1] = true;

@@ -12,8 +12,8 @@ pub mod mock;
 
 use crate::printer::driver::{
     check_configured_resolution, check_file_format, check_resolution, Backoff, CancellationToken, Control,
-    ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile, Outcome,
-    PrinterDriver, PrinterInfo, Progress, Proof, Start,
+    ControlReceiver, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile,
+    Outcome, PrinterDriver, PrinterInfo, Progress, Proof, Start,
 };
 use crate::printer::ends::{self, End, Plan, Seen, Word};
 use crate::printer::job_name::{file_name_for, is_file_of, is_ours};
@@ -116,10 +116,14 @@ impl PrusaLinkDriver {
                 None => v.text.clone(),
             },
             firmware: v.firmware.clone(),
-            resolution: model
-                .and_then(crate::slice::format::sl1::prusa_panel)
-                .map(|[w, h]| (w, h)),
-            detail: format!("PrusaLink {} \"{}\" ({}) at {}", v.server, v.hostname, v.text, self.client.base()),
+            resolution: model.and_then(crate::slice::format::sl1::prusa_panel).map(|[w, h]| (w, h)),
+            detail: format!(
+                "PrusaLink {} \"{}\" ({}) at {}",
+                v.server,
+                v.hostname,
+                v.text,
+                self.client.base()
+            ),
         }
     }
 
@@ -142,17 +146,26 @@ impl PrusaLinkDriver {
             match self.client.delete(f).await {
                 Ok(()) => gone.push(f.clone()),
                 Err(e) => {
-                    let _ = events.send(DriverEvent::Note(format!("could not remove {f} from the printer: {e}")));
+                    let _ =
+                        events.send(DriverEvent::Note(format!("could not remove {f} from the printer: {e}")));
                 }
             }
         }
         if !gone.is_empty() {
-            let _ = events.send(DriverEvent::Note(format!("removed ended job files from the printer: {}", gone.join(", "))));
+            let _ = events.send(DriverEvent::Note(format!(
+                "removed ended job files from the printer: {}",
+                gone.join(", ")
+            )));
         }
     }
 
     /// Upload the job, see the printer list it (it keeps only projects it opened), start it.
-    async fn upload_and_start(&self, job: &JobFile, f: &mut Follow, events: &EventSender) -> Result<(), DriverError> {
+    async fn upload_and_start(
+        &self,
+        job: &JobFile,
+        f: &mut Follow,
+        events: &EventSender,
+    ) -> Result<(), DriverError> {
         self.clean_storage(events).await;
         let size = std::fs::metadata(&job.path).map(|m| m.len()).unwrap_or(0);
         let timeout = REQUEST_TIMEOUT + UPLOAD_PER_MB.mul_f64(size as f64 / 1e6);
@@ -189,7 +202,8 @@ impl PrusaLinkDriver {
 
     fn progress(f: &Follow) -> Progress {
         let elapsed = f.since.elapsed();
-        let eta = (f.done > 0).then(|| elapsed.mul_f64(f.total.saturating_sub(f.done) as f64 / f.done as f64));
+        let eta =
+            (f.done > 0).then(|| elapsed.mul_f64(f.total.saturating_sub(f.done) as f64 / f.done as f64));
         Progress { layer: f.done, total: f.total, elapsed, eta }
     }
 
@@ -209,7 +223,8 @@ impl PrusaLinkDriver {
     /// of it is the printer's word that it completed it.
     fn judge_end(name: &str, total: u32, done: u32, s: &Status) -> End {
         let ours = s.file.as_deref() == Some(name);
-        let word = if ours && s.completion.is_some_and(|c| c >= 100.0) { Word::Complete } else { Word::Silent };
+        let word =
+            if ours && s.completion.is_some_and(|c| c >= 100.0) { Word::Complete } else { Word::Silent };
         let seen = Seen {
             file: name.to_string(),
             word,
@@ -315,7 +330,9 @@ impl PrusaLinkDriver {
                     let _ = events.send(DriverEvent::Reconnected);
                     return Ok(Some(s));
                 }
-                Err(e @ ClientError::Unauthorized(_)) => return Err(self.client_err(e).after(f.last_finished())),
+                Err(e @ ClientError::Unauthorized(_)) => {
+                    return Err(self.client_err(e).after(f.last_finished()))
+                }
                 Err(e) => last = e.to_string(),
             }
             if backoff.exhausted() {
@@ -333,7 +350,12 @@ impl PrusaLinkDriver {
         }
     }
 
-    async fn control(&self, c: Control, f: &mut Follow, events: &EventSender) -> Result<Option<Outcome>, DriverError> {
+    async fn control(
+        &self,
+        c: Control,
+        f: &mut Follow,
+        events: &EventSender,
+    ) -> Result<Option<Outcome>, DriverError> {
         let r = match c {
             Control::Pause => self.client.pause().await,
             Control::Resume => self.client.resume().await,
@@ -356,7 +378,8 @@ impl PrusaLinkDriver {
             }
             (Control::Pause, Ok(())) => {
                 f.host_paused = true;
-                let _ = events.send(DriverEvent::Paused { reason: "paused by the host".into(), printer_error: false });
+                let _ = events
+                    .send(DriverEvent::Paused { reason: "paused by the host".into(), printer_error: false });
                 Ok(None)
             }
             (_, Ok(())) => {
@@ -402,7 +425,9 @@ impl PrusaLinkDriver {
                 Some(why) => Err(why),
                 None => match self.client.status().await {
                     Ok(s) => Ok(s),
-                    Err(e @ ClientError::Unauthorized(_)) => return Err(self.client_err(e).after(f.last_finished())),
+                    Err(e @ ClientError::Unauthorized(_)) => {
+                        return Err(self.client_err(e).after(f.last_finished()))
+                    }
                     Err(e) => Err(e.to_string()),
                 },
             };
@@ -444,7 +469,8 @@ impl PrinterDriver for PrusaLinkDriver {
     async fn check(&mut self, job: &JobFile) -> Result<(), DriverError> {
         // What the printer says it is now, before anything is sent.
         self.open().await?;
-        std::fs::metadata(&job.path).map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;
+        std::fs::metadata(&job.path)
+            .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;
         check_file_format(&self.spec, &READS, job)?;
         check_configured_resolution(&self.spec, job)?;
         check_resolution(&self.spec.name, &self.info(), job)
@@ -496,7 +522,8 @@ impl PrinterDriver for PrusaLinkDriver {
             }
         }
         if holds {
-            let _ = events.send(DriverEvent::Note(format!("the printer is already printing {name}: following it")));
+            let _ = events
+                .send(DriverEvent::Note(format!("the printer is already printing {name}: following it")));
             if let Some(o) = self.on_status(&mut f, &s, &events) {
                 return self.ended(o, &events).await;
             }
@@ -518,7 +545,9 @@ impl PrinterDriver for PrusaLinkDriver {
 
     async fn proof_of(&mut self, print_id: &str, recorded: Option<u32>) -> Result<Proof, DriverError> {
         let s = self.status().await?;
-        let Some(file) = s.file.clone().filter(|f| is_file_of(print_id, f)) else { return Ok(Proof::Nothing) };
+        let Some(file) = s.file.clone().filter(|f| is_file_of(print_id, f)) else {
+            return Ok(Proof::Nothing);
+        };
         if s.state.in_print() || s.state == State::Error {
             return Ok(Proof::Holds(s.layers_done().and_then(|d| d.checked_sub(1))));
         }
