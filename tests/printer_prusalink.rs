@@ -337,7 +337,7 @@ fn a_printer_error_pauses_with_its_words_and_resume_finishes() {
         }
         p => panic!("{p:?}"),
     }
-    assert!(events.iter().any(|e| *e == DriverEvent::Resumed));
+    assert!(events.contains(&DriverEvent::Resumed));
     let name = mock.journal()[0].job.clone();
     assert_eq!(mock.journal(), expected_journal(&path, &name));
 }
