@@ -1,7 +1,8 @@
 //! `prusalink` end to end on loopback: the real binary's `print --driver prusalink` against
 //! `mock-printer --dialect prusalink` (a mock SL1S behind PrusaLink's legacy API: API key or HTTP
-//! Digest, multipart upload opened through the format reader, its own print clock), and the driver
-//! and client in-process where a test must answer a printer error or look at one request.
+//! Digest, multipart upload opened through the format reader, its own print clock), the real
+//! daemon printing a queued job on it, and the driver and client in-process where a test must
+//! answer a printer error or look at one request.
 
 use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, DriverKind};
 use lampshade::printer::driver::{DriverSpec, JobFile, Outcome, Proof, Start};
@@ -76,7 +77,7 @@ fn free_tcp_port() -> u16 {
 }
 
 struct Rig {
-    _dir: tempfile::TempDir,
+    dir: tempfile::TempDir,
     addr: String,
     storage: PathBuf,
     journal: PathBuf,
@@ -124,7 +125,7 @@ impl Rig {
             );
             std::thread::sleep(Duration::from_millis(20));
         }
-        Rig { _dir: dir, addr, storage, journal, requests, job, key_file, password_file, _mock: mock }
+        Rig { dir, addr, storage, journal, requests, job, key_file, password_file, _mock: mock }
     }
 
     fn print(&self, auth: &[&std::ffi::OsStr]) -> Output {
@@ -385,4 +386,54 @@ fn after_shutdown_a_new_driver_proves_the_print_and_follows_it_to_the_end() {
     let name = mock.journal()[0].job.clone();
     assert_eq!(mock.journal(), expected_journal(&path, &name));
     assert_eq!(mock.requests().iter().filter(|l| l.starts_with("POST /api/files/local ")).count(), 1);
+}
+
+/// The daemon prints a queued `.sl1s` job on a PrusaLink printer named in its config (API key in
+/// a file): the printer exposed it layer for layer, the job is done, its file gone from the printer.
+#[test]
+fn the_daemon_prints_a_queued_job_on_a_prusalink_printer() {
+    use lampshade::farm::spool::{read_records, JobState};
+    let r = Rig::new("sl1s", &[]);
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261224-1";
+    let layers = format::open(&r.job).unwrap().layer_count();
+    common::farm::queue_sliced_job(&root, id, &r.job, "sl1s", layers);
+    let cfg = format!(
+        "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
+         [[printer]]\nname = \"sl1s-1\"\ndriver = \"prusalink\"\naddress = \"{}\"\napi_key_file = {:?}\n\
+         time_scale = 0.02\nprofile = \"sl1s\"\nmaterial = \"standard\"\n",
+        r.addr, r.key_file
+    );
+    let cfg_path = r.dir.path().join("lampshade.toml");
+    std::fs::write(&cfg_path, cfg).unwrap();
+    let log = r.dir.path().join("daemon.log");
+    let daemon = Mock(
+        Command::new(BIN)
+            .args(["daemon", "--config"])
+            .arg(&cfg_path)
+            .env("RUST_LOG", "info")
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = Instant::now();
+    let done = loop {
+        if let Some(d) = read_records(&root.join("done")).into_iter().find(|j| j.id == id) {
+            break d;
+        }
+        let failed = read_records(&root.join("failed"));
+        assert!(
+            failed.is_empty() && t0.elapsed() < Duration::from_secs(60),
+            "the job did not finish: work {:?}\nfailed {failed:?}\n{}",
+            read_records(&root.join("work")),
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    drop(daemon);
+    assert_eq!(done.state, JobState::Done, "{done:?}");
+    let name = lampshade::printer::job_name::file_name_for(&format!("{id}.c0"), format::Format::Sl1s);
+    let j = read_journal(&r.journal).unwrap();
+    assert_eq!(j, expected_journal(&root.join("done").join(id).join("job.sl1s"), &name));
+    assert!(r.our_files().is_empty(), "the ended job's file stays on the printer: {:?}", r.our_files());
 }
