@@ -571,12 +571,18 @@ impl Client {
             // Take the challenge on a small request first: the file is sent once.
             self.version().await?;
         }
-        let data = std::fs::read(path).map_err(|e| ClientError::Setup(format!("{}: {e}", path.display())))?;
+        let read = || std::fs::read(path).map_err(|e| ClientError::Setup(format!("{}: {e}", path.display())));
+        let data = read()?;
         let size = data.len() as u64;
-        let data = std::sync::Arc::new(data);
+        // Sent as read; a second attempt (a stale nonce) reads the file again rather than keep a copy.
+        let first = Mutex::new(Some(data));
         let resp = self
             .send(&what, reqwest::Method::POST, UPLOAD_PATH, |rb| {
-                let part = reqwest::multipart::Part::bytes(data.as_ref().clone())
+                let data = match first.lock().ok().and_then(|mut d| d.take()) {
+                    Some(d) => d,
+                    None => read()?,
+                };
+                let part = reqwest::multipart::Part::bytes(data)
                     .file_name(name.to_string())
                     .mime_str("application/octet-stream")
                     .map_err(|e| ClientError::Setup(e.to_string()))?;
