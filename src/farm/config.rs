@@ -58,6 +58,14 @@ pub(crate) enum KeyError {
         /// The address as written.
         address: String,
     },
+    /// A PrusaLink printer's keys do not fit it.
+    #[error("printer {printer:?}: driver \"prusalink\" {why}")]
+    Prusalink {
+        /// The printer's name.
+        printer: String,
+        /// What is wrong.
+        why: &'static str,
+    },
     /// A printer with no link given a serial port.
     #[error(
         "printer {0:?}: a printer with no link (driver \"storage\") is reached by `storage`, not `port`"
@@ -78,7 +86,7 @@ pub(crate) enum KeyError {
     },
     /// Network keys on a serial back end.
     #[error(
-        "printer {printer:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\", not \"{driver}\""
+        "printer {printer:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\" (`address`, `api_key_file`, `password_file` and `user` for \"prusalink\"), not \"{driver}\""
     )]
     NetworkKeys {
         /// The printer's name.
@@ -459,7 +467,8 @@ pub enum FailurePolicy {
 pub struct PrinterConfig {
     /// Name used in job settings and status.
     pub name: String,
-    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct`, `sdcp` or `storage`.
+    /// Back end: `lampshade` (framed protocol, default), `chitu-serial`, `direct`, `sdcp`, `prusalink`
+    /// or `storage`.
     #[serde(default)]
     pub driver: crate::printer::driver::DriverKind,
     /// Serial port: the printer's link, a ChiTu board's UART, or a direct-drive motion board
@@ -467,9 +476,19 @@ pub struct PrinterConfig {
     /// `storage` needs it.
     #[serde(default)]
     pub port: Option<PathBuf>,
-    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out).
+    /// `sdcp`: the printer's address, `host` or `host:port` (port 3030 when left out);
+    /// `prusalink`: its web address, `host` or `host:port` (port 80 when left out).
     #[serde(default)]
     pub address: Option<String>,
+    /// `prusalink`: file whose first line is the printer's API key (X-Api-Key).
+    #[serde(default)]
+    pub api_key_file: Option<PathBuf>,
+    /// `prusalink`: file whose first line is the printer's HTTP Digest password.
+    #[serde(default)]
+    pub password_file: Option<PathBuf>,
+    /// `prusalink`: the HTTP Digest user (default `maker`, PrusaLink's).
+    #[serde(default)]
+    pub user: Option<String>,
     /// `sdcp`: the printer's mainboard id; without `address` the printer is found by discovery.
     #[serde(default)]
     pub mainboard_id: Option<String>,
@@ -522,6 +541,9 @@ impl PrinterConfig {
             (None, Some(a), _) if self.driver == crate::printer::driver::DriverKind::ChituNetwork => {
                 PathBuf::from(crate::printer::chitu_network::board_address(a))
             }
+            (None, Some(a), _) if self.driver == crate::printer::driver::DriverKind::Prusalink => {
+                PathBuf::from(crate::printer::prusalink::client::base_url(a))
+            }
             (None, Some(a), _) => PathBuf::from(crate::printer::sdcp::server_of(a)),
             (None, None, Some(m)) => PathBuf::from(format!("mainboard {m}")),
             (None, None, None) => self.storage.clone().unwrap_or_default(),
@@ -536,7 +558,42 @@ impl PrinterConfig {
             || self.mainboard_id.is_some()
             || self.discovery_port.is_some()
             || self.discovery_address.is_some();
+        let prusalink_keys =
+            self.api_key_file.is_some() || self.password_file.is_some() || self.user.is_some();
+        if prusalink_keys && self.driver != DriverKind::Prusalink {
+            return Err(KeyError::NetworkKeys { printer: name(), driver: self.driver });
+        }
         match self.driver {
+            DriverKind::Prusalink => {
+                let why = |why| Err(KeyError::Prusalink { printer: name(), why });
+                if self.port.is_some() {
+                    return why("is reached by `address`, not `port`");
+                }
+                if self.mainboard_id.is_some()
+                    || self.discovery_port.is_some()
+                    || self.discovery_address.is_some()
+                {
+                    return why("is reached by `address`; `mainboard_id` and discovery are sdcp's");
+                }
+                let Some(a) = &self.address else {
+                    return why("needs `address` (host or host:port of the printer's PrusaLink)");
+                };
+                if a.trim().is_empty() || a.contains(' ') {
+                    return Err(KeyError::BadAddress { printer: name(), address: a.clone() });
+                }
+                match (&self.api_key_file, &self.password_file) {
+                    (None, None) => {
+                        return why(
+                            "needs `api_key_file` (the printer's API key) or `password_file` (its Digest password, for `user`)",
+                        )
+                    }
+                    (Some(_), Some(_)) => return why("takes `api_key_file` or `password_file`, not both"),
+                    (Some(_), None) if self.user.is_some() => {
+                        return why("`user` goes with `password_file` (HTTP Digest), not `api_key_file`")
+                    }
+                    _ => {}
+                }
+            }
             DriverKind::Sdcp => {
                 if self.port.is_some() {
                     return Err(KeyError::PortOnNetwork(name()));
@@ -1097,6 +1154,33 @@ mod tests {
         assert!(e.contains("needs `storage`"), "{e}");
         let e = parse("driver = \"storage\"\nstorage = \"/srv/p\"\nport = \"/dev/x\"\n").unwrap_err();
         assert!(e.contains("not `port`"), "{e}");
+    }
+
+    #[test]
+    fn a_prusalink_printer_takes_an_address_and_one_credential() {
+        let parse = |keys: &str| {
+            let text = format!("{MIN}[[printer]]\nname = \"a\"\ndriver = \"prusalink\"\n{keys}profile = \"p\"\nmaterial = \"m\"\n");
+            Config::parse(Path::new("l.toml"), &text).map_err(|e| e.to_string())
+        };
+        let c = parse("address = \"192.0.2.20\"\napi_key_file = \"/etc/k\"\n").unwrap();
+        assert_eq!(c.printers[0].endpoint(), PathBuf::from("http://192.0.2.20:80"));
+        let c = parse("address = \"h:8080\"\npassword_file = \"/etc/p\"\nuser = \"maker\"\n").unwrap();
+        assert_eq!(c.printers[0].user.as_deref(), Some("maker"));
+        for (keys, want) in [
+            ("api_key_file = \"/k\"\n", "needs `address`"),
+            ("address = \"h\"\n", "needs `api_key_file`"),
+            ("address = \"h\"\napi_key_file = \"/k\"\npassword_file = \"/p\"\n", "not both"),
+            ("address = \"h\"\napi_key_file = \"/k\"\nuser = \"u\"\n", "`user` goes with `password_file`"),
+            ("address = \"h\"\napi_key_file = \"/k\"\nport = \"/dev/x\"\n", "not `port`"),
+            ("address = \"h\"\napi_key_file = \"/k\"\nmainboard_id = \"1\"\n", "sdcp's"),
+        ] {
+            let e = parse(keys).unwrap_err();
+            assert!(e.contains(want), "{keys}: {e}");
+        }
+        // The credentials belong to prusalink only.
+        let text = format!("{MIN}[[printer]]\nname = \"a\"\nport = \"/dev/x\"\napi_key_file = \"/k\"\nprofile = \"p\"\nmaterial = \"m\"\n");
+        let e = Config::parse(Path::new("l.toml"), &text).unwrap_err().to_string();
+        assert!(e.contains("for \"prusalink\""), "{e}");
     }
 
     #[test]
