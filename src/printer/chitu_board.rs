@@ -148,10 +148,22 @@ impl<L: BoardLink> ChituBoard<L> {
         self.link.command(command, REPLY_TIMEOUT).await
     }
 
+    /// The selected file (M4006; `None`: none is). A reply without M4006's quoted name is not its
+    /// answer (over UDP, a late answer to an earlier command) and is asked again, a few times:
+    /// taken for "nothing selected" it would judge a finished print interrupted.
+    async fn selected_file(&mut self) -> Result<Option<String>, LinkFault> {
+        for _ in 0..3 {
+            let lines = self.cmd("M4006").await?;
+            if lines.iter().any(|l| l.matches('\'').count() >= 2) {
+                return Ok(lines.iter().find_map(|l| parse_m4006(l)));
+            }
+        }
+        Ok(None)
+    }
+
     /// The selected file (M4006) and the status (M4000; `None` when the reply has no `D:`).
     async fn board_state(&mut self) -> Result<(Option<String>, Option<BoardStatus>), LinkFault> {
-        let sel = self.cmd("M4006").await?;
-        let sel = sel.iter().find_map(|l| parse_m4006(l));
+        let sel = self.selected_file().await?;
         let st = self.cmd("M4000").await?;
         Ok((sel, st.iter().find_map(|l| parse_m4000(l))))
     }
@@ -188,7 +200,7 @@ impl<L: BoardLink> ChituBoard<L> {
         done: u32,
         seen_at: Option<(u32, Instant)>,
     ) -> Result<Seen, LinkFault> {
-        let sel = self.cmd("M4006").await?.iter().find_map(|l| parse_m4006(l));
+        let sel = self.selected_file().await?;
         let z = self.cmd("M114").await?.iter().find_map(|l| parse_z(l));
         let layers = self.plan().layers;
         Ok(Seen {

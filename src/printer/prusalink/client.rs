@@ -487,18 +487,21 @@ impl Client {
         }
     }
 
-    /// `GET /api/job` and `GET /api/printer` (and the error's words when it flags one).
+    /// `GET /api/printer` and `GET /api/job` (and the error's words when it flags one).
     pub async fn status(&self) -> Result<Status, ClientError> {
+        // The printer's state first: a print that ends between the two requests then reads as still
+        // printing with its job at 100 % (judged at the next poll), never as idle at the job's last
+        // progress, which would look like a print stopped short.
+        let printer: PrinterAnswer = match self.get_json("/api/printer").await? {
+            Some(v) => serde_json::from_value(v)
+                .map_err(|e| ClientError::Protocol(format!("GET /api/printer: {e}")))?,
+            None => PrinterAnswer::default(),
+        };
         let job: JobAnswer = match self.get_json("/api/job").await? {
             Some(v) => {
                 serde_json::from_value(v).map_err(|e| ClientError::Protocol(format!("GET /api/job: {e}")))?
             }
             None => JobAnswer::default(),
-        };
-        let printer: PrinterAnswer = match self.get_json("/api/printer").await? {
-            Some(v) => serde_json::from_value(v)
-                .map_err(|e| ClientError::Protocol(format!("GET /api/printer: {e}")))?,
-            None => PrinterAnswer::default(),
         };
         let ps = printer.state.unwrap_or_default();
         let flags = ps.flags.unwrap_or_default();
