@@ -68,8 +68,10 @@ struct RunDeflate {
     out: Vec<u8>,
     bits: u64,
     nbits: u32,
-    /// The run not yet coded (a following run of the same byte extends it).
-    pending: Option<(u8, u64)>,
+    /// The byte of the run not yet coded (a following run of the same byte extends it)…
+    pending_v: u8,
+    /// …and its length (0: none).
+    pending_n: u64,
     litlen: [(u16, u8); 286],
     /// For each copy length 3..=258 (index len − 3): its length code, extra bits and distance code
     /// as one bit string, and that string's length.
@@ -100,12 +102,14 @@ impl RunDeflate {
             out: Vec::new(),
             bits: 0,
             nbits: 0,
-            pending: None,
+            pending_v: 0,
+            pending_n: 0,
             litlen,
             copies,
             adler_a: 1,
             adler_b: 0,
         };
+        d.out.reserve(64 << 10);
         // zlib header: deflate, 32 KiB window, no dictionary; (0x78 · 256 + 0x01) is a multiple of 31.
         d.out.extend_from_slice(&[0x78, 0x01]);
         d.put(1, 1); // BFINAL
@@ -130,6 +134,7 @@ impl RunDeflate {
     }
 
     /// Append `nbits` low bits of `value` to the stream.
+    #[inline(always)]
     fn put(&mut self, value: u64, nbits: u32) {
         self.bits |= value << self.nbits;
         self.nbits += nbits;
@@ -142,9 +147,13 @@ impl RunDeflate {
 
     /// Append `n` zero bits: what `n / 2` 258-byte copies at distance 1 code as.
     fn zeros(&mut self, mut n: u64) {
-        while n > 0 && self.nbits % 8 != 0 {
-            self.put(0, 1);
-            n -= 1;
+        // Up to the next byte boundary in one put.
+        let to_byte = ((8 - self.nbits % 8) % 8) as u64;
+        let k = to_byte.min(n);
+        self.put(0, k as u32);
+        n -= k;
+        if n == 0 {
+            return;
         }
         // On a byte boundary: pending bits go out whole, then the zeros as bytes.
         while self.nbits >= 8 {
@@ -156,6 +165,7 @@ impl RunDeflate {
         self.put(0, (n % 8) as u32);
     }
 
+    #[inline(always)]
     fn symbol(&mut self, s: usize) {
         let (code, len) = self.litlen[s];
         self.put(code as u64, len as u32);
@@ -167,25 +177,33 @@ impl RunDeflate {
         self.put(bits as u64, n);
     }
 
+    #[inline]
     fn run(&mut self, value: u8, len: u64) {
-        match &mut self.pending {
-            Some((v, n)) if *v == value => *n += len,
-            _ => {
-                self.code_pending();
-                self.pending = Some((value, len));
-            }
+        if value == self.pending_v {
+            self.pending_n += len;
+            return;
         }
+        if self.pending_n == 1 {
+            // Most runs of a layer are one edge pixel: a literal, inline.
+            let v = self.pending_v;
+            self.adler_a += v as u64;
+            self.adler_b += self.adler_a;
+            self.adler_reduce();
+            self.symbol(v as usize);
+        } else {
+            self.code_pending();
+        }
+        self.pending_v = value;
+        self.pending_n = len;
     }
 
     /// Code the pending run: its first byte as a literal, the rest as copies of it.
     fn code_pending(&mut self) {
-        let Some((v, n)) = self.pending.take() else { return };
-        // Adler-32 over n bytes of v: a += n v, b += n a + v n (n + 1) / 2 (mod 65521).
-        // n (n + 1) / 2 mod 65521, halving whichever factor is even so nothing overflows.
-        let (p, q) = if n % 2 == 0 { (n / 2, n + 1) } else { (n, n.div_ceil(2)) };
-        let tri = (p % ADLER) * (q % ADLER) % ADLER;
-        self.adler_b = (self.adler_b + (n % ADLER) * self.adler_a + v as u64 * tri) % ADLER;
-        self.adler_a = (self.adler_a + (n % ADLER) * v as u64) % ADLER;
+        let (v, n) = (self.pending_v, std::mem::take(&mut self.pending_n));
+        if n == 0 {
+            return;
+        }
+        self.adler_run(v, n);
         self.symbol(v as usize);
         let mut rest = n - 1;
         // Whole 258-byte copies, leaving 0 or ≥ 3 for the tail.
@@ -194,7 +212,9 @@ impl RunDeflate {
             whole -= 1;
         }
         debug_assert_eq!(self.litlen[285], (0, 1));
-        self.zeros(2 * whole);
+        if whole > 0 {
+            self.zeros(2 * whole);
+        }
         rest -= whole * MAX_COPY;
         // Now 0..=2 (a short run) or 3..=260.
         if rest > MAX_COPY {
@@ -210,6 +230,36 @@ impl RunDeflate {
         }
     }
 
+    /// Adds `n` bytes of `v` to the Adler-32: a += n v, b += n a + v n (n + 1) / 2 (mod 65521).
+    ///
+    /// The sums are kept unreduced while they are small (below 2^36 and 2^62), so the common short
+    /// run costs no division; they are reduced before they could overflow.
+    fn adler_run(&mut self, v: u8, n: u64) {
+        let v = v as u64;
+        if n < 1 << 20 {
+            // n a < 2^56, v n (n + 1) / 2 < 2^48: b stays below 2^63.
+            self.adler_b += n * self.adler_a + v * (n * (n + 1) / 2);
+            self.adler_a += n * v;
+            self.adler_reduce();
+            return;
+        }
+        let (a, b) = (self.adler_a % ADLER, self.adler_b % ADLER);
+        // n (n + 1) / 2 mod 65521, halving whichever factor is even so nothing overflows.
+        let (p, q) = if n % 2 == 0 { (n / 2, n + 1) } else { (n, n.div_ceil(2)) };
+        let tri = (p % ADLER) * (q % ADLER) % ADLER;
+        self.adler_b = (b + (n % ADLER) * a + v * tri) % ADLER;
+        self.adler_a = (a + (n % ADLER) * v) % ADLER;
+    }
+
+    /// Reduces the Adler-32 sums before they could overflow (a below 2^36, b below 2^62).
+    #[inline(always)]
+    fn adler_reduce(&mut self) {
+        if self.adler_a >= 1 << 36 || self.adler_b >= 1 << 62 {
+            self.adler_a %= ADLER;
+            self.adler_b %= ADLER;
+        }
+    }
+
     /// The finished zlib stream.
     fn finish(mut self) -> Vec<u8> {
         self.code_pending();
@@ -220,7 +270,7 @@ impl RunDeflate {
             self.bits >>= 8;
             self.nbits -= 8;
         }
-        let adler = ((self.adler_b << 16) | self.adler_a) as u32;
+        let adler = (((self.adler_b % ADLER) << 16) | (self.adler_a % ADLER)) as u32;
         self.out.extend_from_slice(&adler.to_be_bytes());
         self.out
     }
@@ -242,7 +292,19 @@ impl RunPng {
     }
 
     /// The next `len` pixels of grey `value`, wrapping across rows; pixels past the image are dropped.
-    pub fn run(&mut self, value: u8, mut len: u64) {
+    #[inline(always)]
+    pub fn run(&mut self, value: u8, len: u64) {
+        // Most runs lie inside a row, after its start.
+        if self.column != 0 && len < (self.width - self.column) as u64 {
+            self.deflate.run(value, len);
+            self.column += len as u32;
+        } else {
+            self.run_across_rows(value, len);
+        }
+    }
+
+    /// [`run`](RunPng::run) where the run starts a row, ends one or goes past it.
+    fn run_across_rows(&mut self, value: u8, mut len: u64) {
         while len > 0 && self.rows < self.height {
             if self.column == 0 {
                 self.deflate.run(0, 1); // filter type None
