@@ -210,6 +210,7 @@ async fn authorize(State(st): State<Arc<AppState>>, req: Request, next: Next) ->
     match check_token(st.token.as_deref(), req.headers(), changing) {
         Ok(()) => next.run(req).await,
         Err(why) => {
+            drain_small_body(req).await;
             // Reads beyond loopback may use the browser's own login prompt (Basic, token as password);
             // changes only the Bearer header, which a page on another site cannot make a browser send.
             let challenge = if changing {
@@ -222,6 +223,22 @@ async fn authorize(State(st): State<Arc<AppState>>, req: Request, next: Next) ->
             r
         }
     }
+}
+
+/// Largest body read (and dropped) before a refusal is answered.
+const DRAIN_MAX: usize = 64 << 10;
+
+/// Reads and drops a refused request's body when it is small (at most [`DRAIN_MAX`], for at most
+/// 2 s), so a client still sending it reads the answer instead of a connection closed under it.
+/// A larger body is left unread: the connection closes, as it must not carry it.
+async fn drain_small_body(req: Request) {
+    let declared =
+        req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > DRAIN_MAX as u64) {
+        return;
+    }
+    let read = axum::body::to_bytes(req.into_body(), DRAIN_MAX);
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(2), read).await;
 }
 
 /// Why a request may not go on.
