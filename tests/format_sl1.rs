@@ -462,3 +462,62 @@ fn prusaslicer_cli_sl1s_reads_back_when_installed() {
     assert!(area > 0.0, "the model is lit");
     assert_eq!(png_sizes(&job).values().next(), Some(&(1620, 2560)));
 }
+
+/// Reads an `.sl1`/`.sl1s` with Python's zipfile (every entry's CRC-32 checked) and Pillow:
+/// config.ini's keys, and per layer PNG its name, mode, size and Σ grey.
+const PY_READ_SL1: &str = r#"
+import sys, json, zipfile, io
+from PIL import Image
+z = zipfile.ZipFile(sys.argv[1])
+bad = z.testzip()
+config = dict(l.split(" = ", 1) for l in z.read("config.ini").decode().splitlines() if " = " in l)
+layers = []
+for name in sorted(n for n in z.namelist() if n.endswith(".png") and not n.startswith("thumbnail/")):
+    im = Image.open(io.BytesIO(z.read(name)))
+    im.load()
+    layers.append({"name": name, "mode": im.mode, "size": list(im.size), "grey": sum(im.getdata())})
+print(json.dumps({"bad": bad, "config": config, "layers": layers}))
+"#;
+
+/// Python's zipfile and Pillow (a zip and PNG reader nobody here wrote) read our `.sl1s` as PrusaSlicer
+/// would: every CRC good, config.ini's counts and times, one 8-bit grey PNG per layer of the panel's
+/// size whose grey sum is the mask's. Skips where python3 with Pillow is not installed.
+#[test]
+fn python_zipfile_and_pillow_read_our_sl1s() {
+    let probe = std::process::Command::new("python3").args(["-c", "import PIL, zipfile"]).output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: python3 with Pillow is not available (pip install pillow)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ring.sl1s");
+    let printer = prusa_printer(Format::Sl1s);
+    let m = sl1_material(2.0, 25.0, 4, 0.05);
+    let (header, layers) = write_job(&solids::closed_ring(12.0, 2.0, 1.0, 256), &printer, &m, &path);
+    let out = std::process::Command::new("python3").arg("-c").arg(PY_READ_SL1).arg(&path).output().unwrap();
+    assert!(out.status.success(), "python: {}", String::from_utf8_lossy(&out.stderr));
+    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(py["bad"].is_null(), "zipfile found a bad CRC in {}", py["bad"]);
+    let config = &py["config"];
+    let count = |k: &str| config[k].as_str().unwrap().parse::<usize>().unwrap();
+    assert_eq!(count("numFast") + count("numSlow"), layers.len());
+    assert_eq!(config["expTime"].as_str().unwrap().parse::<f32>().unwrap(), header.settings.exposure_s);
+    assert_eq!(
+        config["expTimeFirst"].as_str().unwrap().parse::<f32>().unwrap(),
+        header.settings.bottom_exposure_s
+    );
+    assert_eq!(config["printerModel"], "SL1S");
+    let got = py["layers"].as_array().unwrap();
+    assert_eq!(got.len(), layers.len());
+    for (i, (l, g)) in layers.iter().zip(got).enumerate() {
+        assert_eq!(g["name"], format!("ring{i:05}.png"));
+        assert_eq!(
+            (g["mode"].as_str(), &g["size"]),
+            (Some("L"), &serde_json::json!([1620, 2560])),
+            "layer {i}"
+        );
+        let grey: u64 = mask_runs(&l.mask).unwrap().iter().map(|&(v, n)| v as u64 * n as u64).sum();
+        assert!(grey > 0, "layer {i} is lit");
+        assert_eq!(g["grey"].as_u64().unwrap(), grey, "layer {i}: Pillow's Σ grey is the mask's");
+    }
+}
