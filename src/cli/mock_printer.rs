@@ -58,6 +58,7 @@ pub struct Args {
     /// disconnect-on-light=K (hang up right after the light-on's ok),error-at=K,drop-ok=P,bit-error=P;
     /// sdcp: disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N (the N-th upload chunk);
     /// chitu-network: drop=P (lost datagrams), reorder=P, resend-at=K (the K-th data datagram);
+    /// sdcp-v1: disconnect-at=K,reboot-at=K,error-at=K,download-corrupt=N (the N-th download);
     /// prusalink: disconnect-at=K,reboot-at=K,error-at=K.
     #[arg(long, default_value = "")]
     pub faults: String,
@@ -75,10 +76,11 @@ pub struct Args {
     pub max_payload: u32,
     /// What the printer speaks: lampshade (the framed protocol), chitu (a ChiTu board's M-codes,
     /// printing from --storage), direct (a Marlin motion board behind a framebuffer), sdcp (an
-    /// Elegoo SDCP V3 network printer on --listen), chitu-network (a networked ChiTu board on the
+    /// Elegoo SDCP V3 network printer on --listen), sdcp-v1 (an SDCP V1 printer answering UDP on
+    /// --listen, joining the broker M66666 names), chitu-network (a networked ChiTu board on the
     /// UDP address --listen, keeping files in --storage), prusalink (a Prusa SL1/SL1S's PrusaLink API
     /// on --listen; give it --printer sl1s or sl1).
-    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "chitu-network", "direct", "sdcp", "prusalink"])]
+    #[arg(long, default_value = "lampshade", value_parser = ["lampshade", "chitu", "chitu-network", "direct", "sdcp", "sdcp-v1", "prusalink"])]
     pub dialect: String,
     /// direct: the file-backed framebuffer read at each light-on (made when missing).
     #[arg(long)]
@@ -108,7 +110,7 @@ pub struct Args {
 
 /// Run `lampshade mock-printer` until SIGINT or SIGTERM.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if args.dialect == "sdcp" {
+    if args.dialect == "sdcp" || args.dialect == "sdcp-v1" {
         return run_sdcp(args);
     }
     if args.dialect == "chitu-network" {
@@ -309,12 +311,22 @@ fn run_chitu_network(args: Args) -> anyhow::Result<()> {
 }
 
 /// `lampshade mock-printer --dialect sdcp`: a mock SDCP V3 printer on `--listen` (and discovery on
-/// `--discovery-port`), with the display of `--printer`, until SIGINT or SIGTERM.
+/// `--discovery-port`), with the display of `--printer`, until SIGINT or SIGTERM; `--dialect
+/// sdcp-v1`: the same printer speaking V1 on the UDP address `--listen`.
 fn run_sdcp(args: Args) -> anyhow::Result<()> {
     use lampshade::printer::sdcp::mock::{SdcpFaults, SdcpMock, SdcpMockOptions};
+    use lampshade::printer::sdcp::Protocol;
+    let v1 = args.dialect == "sdcp-v1";
     let Some(listen) = args.listen else {
-        anyhow::bail!("--dialect sdcp needs --listen ADDR:PORT (e.g. 127.0.0.1:3030)");
+        anyhow::bail!(
+            "--dialect {} needs --listen ADDR:PORT (e.g. {})",
+            args.dialect,
+            if v1 { "127.0.0.1:3000, UDP" } else { "127.0.0.1:3030" }
+        );
     };
+    if v1 && args.discovery_port.is_some() {
+        anyhow::bail!("--dialect sdcp-v1 answers discovery on --listen itself: leave out --discovery-port");
+    }
     if !(args.time_scale > 0.0 && args.time_scale.is_finite()) {
         anyhow::bail!("--time-scale {}: must be a finite number > 0", args.time_scale);
     }
@@ -330,6 +342,7 @@ fn run_sdcp(args: Args) -> anyhow::Result<()> {
         }
     };
     let mut o = SdcpMockOptions::new(listen, &storage);
+    o.protocol = if v1 { Protocol::V1 } else { Protocol::V3 };
     o.discovery = args.discovery_port.map(|port| std::net::SocketAddr::new(listen.ip(), port));
     o.machine_name = p.name.clone();
     o.name = format!("mock-{}", args.printer);
@@ -343,14 +356,21 @@ fn run_sdcp(args: Args) -> anyhow::Result<()> {
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
     signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone())?;
     let mut m = SdcpMock::spawn(o)?;
+    let face = if v1 {
+        format!("udp://{} (SDCP V1)", m.addr())
+    } else {
+        format!(
+            "ws://{}/websocket{}",
+            m.addr(),
+            m.discovery_addr().map_or(String::new(), |d| format!(", discovery on udp {d}"))
+        )
+    };
     eprintln!(
-        "mock SDCP printer {} ({}x{} px, mainboard {}) on ws://{}/websocket{}, files in {}",
+        "mock SDCP printer {} ({}x{} px, mainboard {}) on {face}, files in {}",
         p.name,
         p.resolution_px[0],
         p.resolution_px[1],
         args.mainboard_id,
-        m.addr(),
-        m.discovery_addr().map_or(String::new(), |d| format!(", discovery on udp {d}")),
         storage.display()
     );
     while !stop.load(Ordering::Relaxed) && m.is_running() {
@@ -359,7 +379,10 @@ fn run_sdcp(args: Args) -> anyhow::Result<()> {
     let layers = m.journal().len();
     let chunks = m.chunks().len();
     m.stop();
-    eprintln!("mock SDCP printer stopped: {layers} layers exposed, {chunks} upload chunks received");
+    eprintln!(
+        "mock SDCP printer stopped: {layers} layers exposed, {chunks} {} received",
+        if v1 { "downloads" } else { "upload chunks" }
+    );
     Ok(())
 }
 

@@ -13,8 +13,8 @@ pub struct Args {
     /// Serial port of the printer (/dev/ttyACM0, /dev/ttyUSB0, a mock printer's link); not for sdcp.
     #[arg(long, default_value = "")]
     pub port: String,
-    /// sdcp, chitu-network: the printer's address, host or host:port (port 3030 for sdcp, 3000 for
-    /// chitu-network when left out); prusalink: its web address (port 80 when left out).
+    /// sdcp, chitu-network: the printer's address, host or host:port (port 3030 for sdcp V3, 3000
+    /// for sdcp V1 and chitu-network when left out); prusalink: its web address (port 80 when left out).
     #[arg(long)]
     pub address: Option<String>,
     /// prusalink: file whose first line is the printer's API key.
@@ -29,6 +29,19 @@ pub struct Args {
     /// sdcp: the printer's mainboard id (checked; found by discovery when there is no --address).
     #[arg(long)]
     pub mainboard_id: Option<String>,
+    /// sdcp: the version, v1 or v3 (read from the printer's discovery answer when left out).
+    #[arg(long)]
+    pub protocol: Option<lampshade::printer::sdcp::Protocol>,
+    /// sdcp v1: the MQTT broker the printer joins: embedded (started here, on --broker-listen) or
+    /// mqtt://HOST:PORT of one running on this host.
+    #[arg(long, default_value = "embedded")]
+    pub broker: String,
+    /// sdcp v1: where the embedded broker listens (port 0: any free port).
+    #[arg(long, default_value = "0.0.0.0:1883")]
+    pub broker_listen: std::net::SocketAddr,
+    /// sdcp v1: where the file server the printer downloads the job from listens (port 0: any).
+    #[arg(long, default_value = "0.0.0.0:8081")]
+    pub serve: std::net::SocketAddr,
     /// sdcp: the UDP port discovery probes go to.
     #[arg(long, default_value_t = lampshade::printer::sdcp::protocol::DISCOVERY_PORT)]
     pub discovery_port: u16,
@@ -258,6 +271,11 @@ fn run_driver(args: Args) -> anyhow::Result<()> {
     spec.user = args.user.clone();
     spec.mainboard_id = args.mainboard_id.clone();
     spec.discovery = std::net::SocketAddr::new(args.discovery_address, args.discovery_port);
+    spec.sdcp.protocol = args.protocol;
+    spec.sdcp.broker =
+        lampshade::printer::sdcp::broker::BrokerConfig::parse(&args.broker, args.broker_listen)
+            .map_err(|e| anyhow::anyhow!("--broker: {e}"))?;
+    spec.sdcp.serve = args.serve;
     spec.baud = args.baud;
     spec.storage = args.storage.clone();
     spec.storage_reattach = args.storage_reattach.clone();

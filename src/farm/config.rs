@@ -86,7 +86,7 @@ pub(crate) enum KeyError {
     },
     /// Network keys on a serial back end.
     #[error(
-        "printer {printer:?}: `address`, `mainboard_id` and the discovery keys are for driver \"sdcp\" (`address`, `api_key_file`, `password_file` and `user` for \"prusalink\"), not \"{driver}\""
+        "printer {printer:?}: `address`, `mainboard_id`, `protocol` and the discovery keys are for driver \"sdcp\" (`address`, `api_key_file`, `password_file` and `user` for \"prusalink\"), not \"{driver}\""
     )]
     NetworkKeys {
         /// The printer's name.
@@ -156,6 +156,9 @@ pub struct Config {
     /// Seconds SIGTERM may take (keep below the unit's `TimeoutStopSec`).
     #[serde(default = "default_stop_timeout", deserialize_with = "positive_secs")]
     pub stop_timeout_secs: f64,
+    /// SDCP V1 printers' broker and file server (`[sdcp]`).
+    #[serde(default)]
+    pub sdcp: SdcpConfig,
     /// The printers this host drives.
     #[serde(default, rename = "printer")]
     pub printers: Vec<PrinterConfig>,
@@ -165,6 +168,61 @@ pub struct Config {
     /// Printer-profile overrides/additions, by name; passed through to the slicer's profiles.
     #[serde(default)]
     pub profiles: toml::Table,
+}
+
+/// `[sdcp]`: what SDCP V1 printers (MQTT clients that download their jobs) meet on this host.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SdcpConfig {
+    /// `embedded` (started by the daemon on `broker_listen`) or `mqtt://host:port` of a broker
+    /// running on this host (a V1 printer connects to the host that told it the port).
+    #[serde(default = "default_broker")]
+    pub broker: String,
+    /// Where the embedded broker listens.
+    #[serde(default = "default_broker_listen")]
+    pub broker_listen: std::net::SocketAddr,
+    /// Where the file server listens that printers download jobs from (printers must reach it).
+    #[serde(default = "default_serve")]
+    pub serve: std::net::SocketAddr,
+}
+
+impl Default for SdcpConfig {
+    fn default() -> SdcpConfig {
+        SdcpConfig {
+            broker: default_broker(),
+            broker_listen: default_broker_listen(),
+            serve: default_serve(),
+        }
+    }
+}
+
+fn default_broker() -> String {
+    "embedded".into()
+}
+
+fn default_broker_listen() -> std::net::SocketAddr {
+    std::net::SocketAddr::new(
+        std::net::Ipv4Addr::UNSPECIFIED.into(),
+        crate::printer::sdcp::broker::DEFAULT_PORT,
+    )
+}
+
+fn default_serve() -> std::net::SocketAddr {
+    crate::printer::sdcp::DEFAULT_SERVE
+}
+
+impl SdcpConfig {
+    /// The driver's settings for a printer of `protocol`.
+    pub(crate) fn options(
+        &self,
+        protocol: Option<crate::printer::sdcp::Protocol>,
+    ) -> Result<crate::printer::sdcp::SdcpOptions, crate::printer::sdcp::broker::BrokerError> {
+        Ok(crate::printer::sdcp::SdcpOptions {
+            protocol,
+            broker: crate::printer::sdcp::broker::BrokerConfig::parse(&self.broker, self.broker_listen)?,
+            serve: self.serve,
+        })
+    }
 }
 
 /// The drop folder and its timing.
@@ -492,6 +550,12 @@ pub struct PrinterConfig {
     /// `sdcp`: the printer's mainboard id; without `address` the printer is found by discovery.
     #[serde(default)]
     pub mainboard_id: Option<String>,
+    /// `sdcp`: the version, `v1` or `v3` (read from the printer's discovery answer when left out).
+    #[serde(default, deserialize_with = "sdcp_protocol")]
+    pub protocol: Option<crate::printer::sdcp::Protocol>,
+    /// `[sdcp]`, copied here when the config is read (what a V1 printer's driver needs).
+    #[serde(skip)]
+    pub sdcp: SdcpConfig,
     /// `sdcp`: the UDP port discovery probes go to (default 3000).
     #[serde(default)]
     pub discovery_port: Option<u16>,
@@ -558,6 +622,9 @@ impl PrinterConfig {
             || self.mainboard_id.is_some()
             || self.discovery_port.is_some()
             || self.discovery_address.is_some();
+        if self.protocol.is_some() && self.driver != DriverKind::Sdcp {
+            return Err(KeyError::NetworkKeys { printer: name(), driver: self.driver });
+        }
         let prusalink_keys =
             self.api_key_file.is_some() || self.password_file.is_some() || self.user.is_some();
         if prusalink_keys && self.driver != DriverKind::Prusalink {
@@ -712,6 +779,13 @@ fn positive_usize<'de, D: Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
 fn positive_u64<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
     positive_usize(d).map(|v| v as u64)
 }
+fn sdcp_protocol<'de, D: Deserializer<'de>>(
+    d: D,
+) -> Result<Option<crate::printer::sdcp::Protocol>, D::Error> {
+    let s = String::deserialize(d)?;
+    s.parse().map(Some).map_err(serde::de::Error::custom)
+}
+
 fn positive_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
     let v = positive_usize(d)?;
     u32::try_from(v).map_err(|_| serde::de::Error::custom(format!("{v} is too large")))
@@ -727,7 +801,7 @@ impl Config {
 
     /// Parse and check config text (`path` only names it in errors).
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
-        let cfg: Config = parse_toml(path, text)?;
+        let mut cfg: Config = parse_toml(path, text)?;
         let locate = |needle: &str| text.find(needle).map(|s| s..s + needle.len());
         let g = &cfg.generate;
         if g.tmin >= g.tmax {
@@ -792,6 +866,12 @@ impl Config {
                     format!("two printers are named {:?}", p.name),
                 ));
             }
+        }
+        if let Err(e) = cfg.sdcp.options(None) {
+            return Err(error_at(path, text, locate("broker"), format!("sdcp.{e}")));
+        }
+        for p in &mut cfg.printers {
+            p.sdcp = cfg.sdcp.clone();
         }
         Ok(cfg)
     }

@@ -22,6 +22,10 @@ pub(crate) fn driver_spec(p: &PrinterConfig, profiles: &Profiles) -> DriverSpec 
     s.password_file = p.password_file.clone();
     s.user = p.user.clone();
     s.mainboard_id = p.mainboard_id.clone();
+    // `[sdcp]` was checked when the config was read.
+    if let Ok(o) = p.sdcp.options(p.protocol) {
+        s.sdcp = o;
+    }
     if let Some(port) = p.discovery_port {
         s.discovery.set_port(port);
     }

@@ -526,6 +526,8 @@ pub struct DriverSpec {
     pub mainboard_id: Option<String>,
     /// `sdcp`: where discovery probes go (the limited broadcast, port 3000, by default).
     pub discovery: std::net::SocketAddr,
+    /// `sdcp`: the version (read from the printer when not set) and V1's broker and file server.
+    pub sdcp: crate::printer::sdcp::SdcpOptions,
     /// Line rate.
     pub baud: u32,
     /// `chitu-serial`, `storage`: the directory the printer sees as its drive.
@@ -569,6 +571,7 @@ impl DriverSpec {
                 std::net::Ipv4Addr::BROADCAST.into(),
                 crate::printer::sdcp::protocol::DISCOVERY_PORT,
             ),
+            sdcp: crate::printer::sdcp::SdcpOptions::default(),
             baud: 115_200,
             storage: None,
             storage_reattach: None,

@@ -4,6 +4,7 @@
 pub mod cylinder_shell;
 pub mod farm;
 pub mod pg;
+pub mod sdcp;
 pub mod solids;
 
 use std::path::Path;

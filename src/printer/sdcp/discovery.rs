@@ -1,7 +1,7 @@
 //! Finding SDCP printers: `M99999` by UDP to the discovery port (broadcast on a LAN; a loopback
-//! address and port for a mock), every JSON answer a printer.
+//! address and port for a mock), every JSON answer a printer, V1 and V3 alike.
 
-use super::protocol::{DiscoveryAnswer, DiscoveryData, DISCOVERY_PROBE};
+use super::protocol::{parse_discovery, Attributes, DiscoveryData, DISCOVERY_PROBE};
 use std::net::{IpAddr, SocketAddr};
 use std::time::Duration;
 use tokio::net::UdpSocket;
@@ -14,9 +14,16 @@ pub struct Found {
     pub from: SocketAddr,
     /// What it said.
     pub data: DiscoveryData,
+    /// A V1 printer's attributes (its display among them), which its answer carries whole.
+    pub attributes: Option<Attributes>,
 }
 
 impl Found {
+    /// True for a printer speaking SDCP V1 (MQTT, `ProtocolVersion` `V1.x`).
+    pub fn is_v1(&self) -> bool {
+        super::protocol::is_v1(&self.data.protocol_version)
+    }
+
     /// The address to reach it at: the one it names, else (none, or a wildcard such as
     /// 0.0.0.0) the one it answered from.
     pub fn ip(&self) -> IpAddr {
@@ -66,10 +73,10 @@ pub async fn discover(
         let wait = if probes < 3 { deadline.min(next_probe) } else { deadline };
         let got = tokio::time::timeout_at(wait, sock.recv_from(&mut buf)).await;
         if let Ok(Ok((n, from))) = got {
-            if let Ok(a) = serde_json::from_slice::<DiscoveryAnswer>(&buf[..n]) {
-                if !found.iter().any(|f| f.data.mainboard_id == a.data.mainboard_id) {
-                    let hit = mainboard_id.is_some_and(|m| m.eq_ignore_ascii_case(&a.data.mainboard_id));
-                    found.push(Found { from, data: a.data });
+            if let Some((data, attributes)) = parse_discovery(&buf[..n]) {
+                if !found.iter().any(|f| f.data.mainboard_id == data.mainboard_id) {
+                    let hit = mainboard_id.is_some_and(|m| m.eq_ignore_ascii_case(&data.mainboard_id));
+                    found.push(Found { from, data, attributes });
                     if hit {
                         break;
                     }

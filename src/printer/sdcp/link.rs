@@ -1,10 +1,11 @@
-//! One WebSocket session with an SDCP printer: requests matched to their responses by
-//! `RequestID`, pushes (status, attributes, errors, notices) kept in order for the follower, and
-//! the `ping`/`pong` heartbeat.
+//! One session with an SDCP printer — a V3 WebSocket, or (V1) the printer's topics on an MQTT
+//! broker: requests matched to their responses by `RequestID`, pushes (status, attributes, errors,
+//! notices) kept in order for the follower, and the heartbeat (V3's `ping`/`pong`, V1's Cmd 0).
 
-use super::protocol::{parse_incoming, Attributes, Cmd, Incoming, Request, Status};
+use super::protocol::{parse_incoming, parse_v1, Attributes, Cmd, Incoming, Request, Status};
 use futures_util::stream::SplitSink;
 use futures_util::{SinkExt, StreamExt};
+use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 use serde_json::Value;
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -41,11 +42,19 @@ pub enum LinkError {
     },
 }
 
-/// An open WebSocket session.
+/// Where requests go.
+enum Out {
+    /// V3: text frames on the WebSocket.
+    Ws(Box<Sink>),
+    /// V1: publishes to `/sdcp/request/<MainboardID>`.
+    Mqtt(AsyncClient),
+}
+
+/// An open session.
 pub struct Link {
     url: String,
     mainboard: String,
-    sink: Sink,
+    out: Out,
     rx: mpsc::UnboundedReceiver<Result<Incoming, LinkError>>,
     reader: JoinHandle<()>,
     backlog: VecDeque<Incoming>,
@@ -97,7 +106,64 @@ impl Link {
         Ok(Link {
             url: url.to_string(),
             mainboard: mainboard.to_string(),
-            sink,
+            out: Out::Ws(Box::new(sink)),
+            rx,
+            reader,
+            backlog: VecDeque::new(),
+            seq: 0,
+            last_heard: Instant::now(),
+        })
+    }
+
+    /// Join the broker at `host:port` (within `timeout`) as the host, on the topics of the V1
+    /// printer `mainboard`: its responses, status and attributes.
+    pub async fn mqtt(host: &str, port: u16, mainboard: &str, timeout: Duration) -> Result<Link, LinkError> {
+        let url = format!("mqtt://{host}:{port}");
+        let err = |detail: String| LinkError::Connect { url: url.clone(), detail };
+        let mut o = MqttOptions::new(format!("lampshade-{:016x}", fastrand::u64(..)), host, port);
+        o.set_keep_alive(Duration::from_secs(5));
+        o.set_max_packet_size(1 << 20, 1 << 20);
+        let (client, mut ev) = AsyncClient::new(o, 256);
+        let topics = ["response", "status", "attributes"].map(|k| format!("/sdcp/{k}/{mainboard}"));
+        for t in &topics {
+            client.subscribe(t, QoS::AtMostOnce).await.map_err(|e| err(e.to_string()))?;
+        }
+        // Requests sent before the broker took the subscriptions would lose their answers.
+        let deadline = Instant::now() + timeout;
+        let mut acked = 0;
+        while acked < topics.len() {
+            match tokio::time::timeout_at(deadline, ev.poll()).await {
+                Err(_) => return Err(err(format!("no answer within {:.1} s", timeout.as_secs_f64()))),
+                Ok(Err(e)) => return Err(err(e.to_string())),
+                Ok(Ok(Event::Incoming(Packet::SubAck(_)))) => acked += 1,
+                Ok(Ok(_)) => {}
+            }
+        }
+        let (tx, rx) = mpsc::unbounded_channel();
+        let where_ = url.clone();
+        let reader = tokio::spawn(async move {
+            loop {
+                match ev.poll().await {
+                    Ok(Event::Incoming(Packet::Publish(p))) => match parse_v1(&p.topic, &p.payload) {
+                        Ok(m) => {
+                            if tx.send(Ok(m)).is_err() {
+                                return;
+                            }
+                        }
+                        Err(e) => tracing::debug!("sdcp: skipped a message on {} ({e})", p.topic),
+                    },
+                    Ok(_) => {}
+                    Err(e) => {
+                        let _ = tx.send(Err(LinkError::Closed(format!("the MQTT broker at {where_}: {e}"))));
+                        return;
+                    }
+                }
+            }
+        });
+        Ok(Link {
+            url,
+            mainboard: mainboard.to_string(),
+            out: Out::Mqtt(client),
             rx,
             reader,
             backlog: VecDeque::new(),
@@ -122,10 +188,16 @@ impl Link {
     }
 
     async fn send_text(&mut self, text: String) -> Result<(), LinkError> {
-        self.sink
-            .send(Message::Text(text.into()))
-            .await
-            .map_err(|e| LinkError::Closed(format!("send failed: {e}")))
+        match &mut self.out {
+            Out::Ws(sink) => sink
+                .send(Message::Text(text.into()))
+                .await
+                .map_err(|e| LinkError::Closed(format!("send failed: {e}"))),
+            Out::Mqtt(client) => client
+                .publish(format!("/sdcp/request/{}", self.mainboard), QoS::AtMostOnce, false, text)
+                .await
+                .map_err(|e| LinkError::Closed(format!("publish to {} failed: {e}", self.url))),
+        }
     }
 
     /// Send `cmd` with `data`; the request's id.
@@ -133,7 +205,12 @@ impl Link {
         self.seq += 1;
         let id = format!("{:016x}{:08x}", fastrand::u64(..), self.seq);
         let req = Request::new(cmd, &self.mainboard, &id, data);
-        let text = serde_json::to_string(&req).expect("a request serializes");
+        let mut v = serde_json::to_value(&req).expect("a request serializes");
+        if let (Out::Mqtt(_), Some(o)) = (&self.out, v.as_object_mut()) {
+            // V1 names the topic by the MQTT topic alone.
+            o.remove("Topic");
+        }
+        let text = v.to_string();
         self.send_text(text).await?;
         Ok(id)
     }
@@ -154,7 +231,11 @@ impl Link {
 
     /// The heartbeat.
     pub(crate) async fn ping(&mut self) -> Result<(), LinkError> {
-        self.send_text("ping".into()).await
+        match self.out {
+            Out::Ws(_) => self.send_text("ping".into()).await,
+            // V1 has no ping: a status request is answered as surely.
+            Out::Mqtt(_) => self.send(Cmd::Status, serde_json::json!({})).await.map(|_| ()),
+        }
     }
 
     /// The next message from the printer (pushes kept back by [`Link::request`] first). Cancel-safe.
@@ -234,7 +315,16 @@ impl Link {
 
     /// Close the session.
     pub async fn close(mut self) {
-        let _ = tokio::time::timeout(Duration::from_millis(500), self.sink.close()).await;
+        match &mut self.out {
+            Out::Ws(sink) => {
+                let _ = tokio::time::timeout(Duration::from_millis(500), sink.close()).await;
+            }
+            Out::Mqtt(client) => {
+                let _ = client.try_disconnect();
+                // The reader polls the disconnect out before it is stopped.
+                let _ = tokio::time::timeout(Duration::from_millis(200), &mut self.reader).await;
+            }
+        }
         self.reader.abort();
     }
 }

@@ -2,7 +2,10 @@
 //! chunked upload (`/uploadFile/upload`, MD5 and display checked) on one TCP port, prints the
 //! uploaded `.goo` on its own clock pushing status on every change, and journals each layer like
 //! the other mocks. Faults on request: a dropped WebSocket, a chunk lost or corrupted, a printer
-//! error that pauses the print, a reboot.
+//! error that pauses the print, a reboot. With [`Protocol::V1`] the same printer speaks SDCP V1
+//! instead ([`v1`]): UDP on `listen`, the host's MQTT broker, downloads by Cmd 256.
+
+mod v1;
 
 use crate::printer::faults::{fault_list, FaultListError};
 
@@ -10,6 +13,7 @@ use super::protocol::{
     self, attributes_message, error_message, response_message, status_message, Attributes, Cmd,
     DiscoveryAnswer, DiscoveryData, PrintInfo, PrintState, Request, Status, UploadReply,
 };
+use super::Protocol;
 use crate::printer::journal::{self, JournalEntry};
 use crate::slice::format::JobReader;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
@@ -42,10 +46,12 @@ pub struct SdcpFaults {
     pub chunk_lost: Option<u32>,
     /// The n-th chunk received (0-based) is stored with a byte flipped (the file's MD5 then fails).
     pub chunk_corrupt: Option<u32>,
+    /// V1: the n-th download (0-based) arrives with a byte flipped (the printer's MD5 check fails).
+    pub download_corrupt: Option<u32>,
 }
 
 impl SdcpFaults {
-    /// Parse `disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N`.
+    /// Parse `disconnect-at=K,reboot-at=K,error-at=K,chunk-lost=N,chunk-corrupt=N,download-corrupt=N`.
     pub fn parse(s: &str) -> Result<SdcpFaults, FaultListError> {
         let mut f = SdcpFaults::default();
         for item in fault_list(s) {
@@ -57,8 +63,9 @@ impl SdcpFaults {
                 "error-at" => &mut f.error_at,
                 "chunk-lost" => &mut f.chunk_lost,
                 "chunk-corrupt" => &mut f.chunk_corrupt,
+                "download-corrupt" => &mut f.download_corrupt,
                 _ => return Err(item.unknown(
-                    "the sdcp dialect knows disconnect-at, reboot-at, error-at, chunk-lost, chunk-corrupt",
+                    "the sdcp dialects know disconnect-at, reboot-at, error-at, chunk-lost, chunk-corrupt (V3), download-corrupt (V1)",
                 )),
             };
             *slot = Some(item.count()?);
@@ -70,7 +77,10 @@ impl SdcpFaults {
 /// How to run a mock SDCP printer.
 #[derive(Clone, Debug)]
 pub struct SdcpMockOptions {
-    /// TCP address of the WebSocket and upload server (port 0: any free port).
+    /// The version it speaks.
+    pub protocol: Protocol,
+    /// V3: TCP address of the WebSocket and upload server; V1: the UDP address it answers
+    /// discovery and `M66666` on (port 0: any free port).
     pub listen: SocketAddr,
     /// UDP address discovery is answered on (`None`: no discovery).
     pub discovery: Option<SocketAddr>,
@@ -100,6 +110,7 @@ impl SdcpMockOptions {
     /// A 12K Saturn-like printer on `listen`, keeping files in `storage`, time scale 0.001.
     pub fn new(listen: SocketAddr, storage: impl Into<PathBuf>) -> SdcpMockOptions {
         SdcpMockOptions {
+            protocol: Protocol::V3,
             listen,
             discovery: None,
             name: "mock-sdcp".into(),
@@ -218,8 +229,12 @@ struct Machine {
     info: PrintInfo,
     transferring: bool,
     booting_until: Option<Instant>,
-    /// disconnect, reboot, error, lost, corrupt fired.
-    fired: [bool; 5],
+    /// disconnect, reboot, error, lost, corrupt, download-corrupt fired.
+    fired: [bool; 6],
+    /// V1: the download the printer makes (or made last).
+    transfer: protocol::FileTransferInfo,
+    /// V1: downloads begun.
+    downloads: u32,
     journal_file: Option<std::fs::File>,
     upload_log: Option<std::fs::File>,
 }
@@ -228,18 +243,33 @@ impl SdcpMock {
     /// Bind the addresses and start the printer.
     pub fn spawn(o: SdcpMockOptions) -> Result<SdcpMock, SdcpMockError> {
         let bind = |addr: SocketAddr| move |source| SdcpMockError::Bind { addr, source };
-        let tcp = std::net::TcpListener::bind(o.listen).map_err(bind(o.listen))?;
-        tcp.set_nonblocking(true).map_err(bind(o.listen))?;
-        let addr = tcp.local_addr().map_err(bind(o.listen))?;
-        let udp = match o.discovery {
-            Some(d) => {
+        let v1 = o.protocol == Protocol::V1;
+        let tcp = if v1 {
+            None
+        } else {
+            let t = std::net::TcpListener::bind(o.listen).map_err(bind(o.listen))?;
+            t.set_nonblocking(true).map_err(bind(o.listen))?;
+            Some(t)
+        };
+        let udp = match (v1, o.discovery) {
+            // A V1 printer answers everything on its one UDP port.
+            (true, _) => {
+                let s = std::net::UdpSocket::bind(o.listen).map_err(bind(o.listen))?;
+                s.set_nonblocking(true).map_err(bind(o.listen))?;
+                Some(s)
+            }
+            (false, Some(d)) => {
                 let s = std::net::UdpSocket::bind(d).map_err(bind(d))?;
                 s.set_nonblocking(true).map_err(bind(d))?;
                 Some(s)
             }
-            None => None,
+            (false, None) => None,
         };
         let discovery = udp.as_ref().and_then(|s| s.local_addr().ok());
+        let addr = match &tcp {
+            Some(t) => t.local_addr().map_err(bind(o.listen))?,
+            None => discovery.unwrap_or(o.listen),
+        };
         std::fs::create_dir_all(&o.storage)
             .map_err(|source| SdcpMockError::File { path: o.storage.clone(), source })?;
         let open = |p: &Option<PathBuf>| -> Result<Option<std::fs::File>, SdcpMockError> {
@@ -277,7 +307,9 @@ impl SdcpMock {
                 info: PrintInfo::default(),
                 transferring: false,
                 booting_until: None,
-                fired: [false; 5],
+                fired: [false; 6],
+                transfer: protocol::FileTransferInfo::default(),
+                downloads: 0,
                 journal_file,
                 upload_log,
             }),
@@ -304,7 +336,7 @@ impl SdcpMock {
         Ok(SdcpMock { addr, discovery, shared, stop, thread: Some(thread) })
     }
 
-    /// The WebSocket and upload server's address.
+    /// The WebSocket and upload server's address (V1: its UDP address).
     pub fn addr(&self) -> SocketAddr {
         self.addr
     }
@@ -357,9 +389,15 @@ impl Drop for SdcpMock {
 async fn serve(
     s: Arc<Shared>,
     stop: CancellationToken,
-    tcp: std::net::TcpListener,
+    tcp: Option<std::net::TcpListener>,
     udp: Option<std::net::UdpSocket>,
 ) {
+    let Some(tcp) = tcp else {
+        if let Some(udp) = udp {
+            v1::serve(s, stop, udp).await;
+        }
+        return;
+    };
     let tcp = match tokio::net::TcpListener::from_std(tcp) {
         Ok(t) => t,
         Err(e) => return tracing::error!("mock sdcp: {e}"),
@@ -527,6 +565,13 @@ fn text(v: Value) -> String {
 }
 
 impl Machine {
+    fn version(&self) -> &'static str {
+        match self.o.protocol {
+            Protocol::V1 => "V1.0.0",
+            Protocol::V3 => "V3.0.0",
+        }
+    }
+
     fn booting(&self) -> bool {
         self.booting_until.is_some_and(|t| Instant::now() < t)
     }
@@ -540,7 +585,7 @@ impl Machine {
             name: self.o.name.clone(),
             machine_name: self.o.machine_name.clone(),
             brand_name: "ELEGOO".into(),
-            protocol_version: "V3.0.0".into(),
+            protocol_version: self.version().into(),
             firmware_version: self.o.firmware.clone(),
             resolution: format!("{}x{}", self.o.resolution.0, self.o.resolution.1),
             xyz_size: "218.88x122.88x220".into(),
@@ -567,7 +612,12 @@ impl Machine {
         if current.is_empty() {
             current.push(protocol::machine::IDLE);
         }
-        Status { current_status: current, previous_status: 0, print_info: info }
+        Status {
+            current_status: current,
+            previous_status: 0,
+            print_info: info,
+            file_transfer_info: self.transfer.clone(),
+        }
     }
 
     fn status_push(&self) -> Push {
@@ -664,7 +714,8 @@ impl Machine {
                 };
                 (vec![respond(data)], Vec::new())
             }
-            None => (vec![respond(ack(1))], Vec::new()),
+            // V1's commands: the V1 face answers them itself.
+            None | Some(Cmd::Download | Cmd::Disconnect) => (vec![respond(ack(1))], Vec::new()),
         }
     }
 
@@ -796,10 +847,31 @@ impl Machine {
             let push = Push::Text(text(error_message(&self.o.mainboard_id, 1)));
             return (UploadReply::failed(&[("S-File-MD5", json!("File MD5 check failed"))]), vec![push]);
         }
+        match self.store(&p.name, &p.data) {
+            Ok(()) => {
+                self.files.insert(p.name.clone(), p.total);
+                record(self, outcome);
+                (UploadReply::ok(), Vec::new())
+            }
+            Err((what, message)) => {
+                record(self, what);
+                let push = (what == "refused: format")
+                    .then(|| Push::Text(text(error_message(&self.o.mainboard_id, 2))));
+                let mut reasons = vec![("File", json!(message))];
+                if what == "refused: write" {
+                    reasons.insert(0, ("common_field", json!(-3)));
+                }
+                (UploadReply::failed(&reasons), push.into_iter().collect())
+            }
+        }
+    }
+
+    /// Keep `data` as `name` if it is a job for this printer's display: what was refused and why.
+    fn store(&mut self, name: &str, data: &[u8]) -> Result<(), (&'static str, String)> {
         // The printer parses what it stored: write it aside, open it, and keep it only if it prints.
-        let path = self.o.storage.join(&p.name);
-        let part = self.o.storage.join(format!(".{}.part", p.name));
-        let stored = std::fs::write(&part, &p.data);
+        let path = self.o.storage.join(name);
+        let part = self.o.storage.join(format!(".{name}.part"));
+        let stored = std::fs::write(&part, data);
         let opened = stored.as_ref().ok().map(|_| crate::slice::format::open(&part));
         let refusal = match &opened {
             Some(Ok(r))
@@ -818,23 +890,11 @@ impl Machine {
             _ => None,
         };
         drop(opened);
-        if let Some((what, message)) = refusal {
+        if let Some(r) = refusal {
             let _ = std::fs::remove_file(&part);
-            record(self, what);
-            let push =
-                (what == "refused: format").then(|| Push::Text(text(error_message(&self.o.mainboard_id, 2))));
-            return (UploadReply::failed(&[("File", json!(message))]), push.into_iter().collect());
+            return Err(r);
         }
-        if let Err(e) = stored.and_then(|_| std::fs::rename(&part, &path)) {
-            record(self, "refused: write");
-            return (
-                UploadReply::failed(&[("common_field", json!(-3)), ("File", json!(e.to_string()))]),
-                Vec::new(),
-            );
-        }
-        self.files.insert(p.name.clone(), p.total);
-        record(self, outcome);
-        (UploadReply::ok(), Vec::new())
+        stored.and_then(|_| std::fs::rename(&part, &path)).map_err(|e| ("refused: write", e.to_string()))
     }
 
     fn tick(&mut self, s: &Shared) -> Vec<Push> {
@@ -891,6 +951,7 @@ impl Machine {
             self.print = None;
             self.uploads.clear();
             self.transferring = false;
+            self.transfer = protocol::FileTransferInfo::default();
             self.info = PrintInfo::default();
             self.booting_until = Some(Instant::now() + self.scaled(BOOT_S).max(Duration::from_millis(50)));
             pushes.clear();
@@ -922,7 +983,8 @@ mod tests {
                 reboot_at: Some(9),
                 error_at: Some(2),
                 chunk_lost: Some(0),
-                chunk_corrupt: Some(1)
+                chunk_corrupt: Some(1),
+                download_corrupt: None,
             }
         );
         assert_eq!(SdcpFaults::parse("").unwrap(), SdcpFaults::default());

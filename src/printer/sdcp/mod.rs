@@ -1,20 +1,27 @@
 //! `sdcp`: Elegoo network printers speaking SDCP V3 (Saturn 4 Ultra, Mars 5 Ultra and later;
-//! `../shared/specs/real-printers.md` §3). *File + control*, like `chitu-serial`, over the network.
+//! `../shared/specs/real-printers.md` §3) or SDCP V1 (Saturn 3 Ultra, Mars 4 Ultra, Saturn 2,
+//! Mars 3; `../shared/specs/printer-formats.md` §3). *File + control*, like `chitu-serial`, over
+//! the network.
 //!
-//! The driver opens the printer's WebSocket (`ws://ADDR:3030/websocket`), checks its attributes
-//! (display) against the job before anything is sent, uploads the `.goo` in 1 MB chunks by HTTP,
-//! starts it (Cmd 128) and follows the status pushes (current layer / total) — the file printers'
-//! follower ([`crate::printer::follow`]) over [`SdcpV3`]. A dropped WebSocket
-//! is reopened with back-off and the print followed on; a printer found idle afterwards rebooted
-//! (`interrupted`). A printer that reports the job's file `Complete` finished it, also when it did
-//! so while the daemon was down ([`crate::printer::ends`] judges and words every end). SDCP has no
-//! authentication: printers belong on their own network segment.
+//! V3: the driver opens the printer's WebSocket (`ws://ADDR:3030/websocket`) and uploads the
+//! `.goo` in 1 MB chunks by HTTP. V1 ([`v1`]): the printer is a client — told by UDP to join an
+//! MQTT broker ([`broker`]) on this host, it downloads the job from this host's [`file_server`].
+//! Either way the driver checks the printer's attributes (display) against the job before anything
+//! is sent, starts it (Cmd 128) and follows the status pushes (current layer / total) — the file
+//! printers' follower ([`crate::printer::follow`]) over [`Sdcp`], one transport for both wires.
+//! A dropped link is reopened with back-off and the print followed on; a printer found idle
+//! afterwards rebooted (`interrupted`). A printer that reports the job's file `Complete` finished
+//! it, also when it did so while the daemon was down ([`crate::printer::ends`] judges and words
+//! every end). SDCP has no authentication: printers belong on their own network segment.
 
+pub mod broker;
 pub mod discovery;
+pub mod file_server;
 pub mod link;
 pub mod mock;
 pub mod protocol;
 pub mod upload;
+pub mod v1;
 
 use crate::printer::driver::{
     Control, DriverError, DriverEvent, DriverKind, DriverSpec, ErrorKind, EventSender, JobFile,
@@ -36,6 +43,10 @@ use tokio::time::Instant;
 const REPLY_TIMEOUT: Duration = Duration::from_secs(5);
 /// How long opening the WebSocket may take.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long a printer of unknown version given by address may take to answer discovery.
+const DETECT_TIMEOUT: Duration = Duration::from_secs(1);
+/// How often a V1 printer is offered the file when its check of the download fails.
+const DOWNLOAD_TRIES: u32 = 3;
 /// How long discovery looks for a printer named by its mainboard id.
 const DISCOVERY_TIMEOUT: Duration = Duration::from_secs(3);
 /// The heartbeat at real speed (scaled by the spec's time scale, so tests notice a dead link sooner).
@@ -59,13 +70,64 @@ pub struct Timings {
     pub claim_to_first_layer: Option<Duration>,
 }
 
-/// The `sdcp` driver: the file printers' follower over an SDCP V3 session.
-pub type SdcpDriver = Follower<SdcpV3>;
+/// The SDCP version a printer speaks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Protocol {
+    /// V1: MQTT (the printer a client of the host's broker), HTTP download by the printer.
+    V1,
+    /// V3: WebSocket on the printer, HTTP upload to it.
+    V3,
+}
 
-impl Follower<SdcpV3> {
+impl std::str::FromStr for Protocol {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Protocol, String> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "v1" | "1" | "v1.0.0" => Ok(Protocol::V1),
+            "v3" | "3" | "v3.0.0" => Ok(Protocol::V3),
+            _ => Err(format!("protocol {s:?}: not \"v1\" or \"v3\"")),
+        }
+    }
+}
+
+impl std::fmt::Display for Protocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Protocol::V1 => "V1",
+            Protocol::V3 => "V3",
+        })
+    }
+}
+
+/// The `sdcp` driver's own settings (`[[printer]] protocol`, `[sdcp]`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SdcpOptions {
+    /// The version, when configured (otherwise read from the printer's discovery answer).
+    pub protocol: Option<Protocol>,
+    /// V1: the broker printers join.
+    pub broker: broker::BrokerConfig,
+    /// V1: where the file server listens (printers must reach it).
+    pub serve: SocketAddr,
+}
+
+/// Where the V1 file server listens unless configured.
+pub const DEFAULT_SERVE: SocketAddr =
+    SocketAddr::new(std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED), 8081);
+
+impl Default for SdcpOptions {
+    fn default() -> SdcpOptions {
+        SdcpOptions { protocol: None, broker: broker::BrokerConfig::default(), serve: DEFAULT_SERVE }
+    }
+}
+
+/// The `sdcp` driver: the file printers' follower over an SDCP session (V1 or V3).
+pub type SdcpDriver = Follower<Sdcp>;
+
+impl Follower<Sdcp> {
     /// A driver for `spec` (nothing is opened yet).
     pub fn new(spec: DriverSpec) -> Result<SdcpDriver, DriverError> {
-        Ok(Follower::over(SdcpV3::new(spec)?))
+        Ok(Follower::over(Sdcp::new(spec)?))
     }
 
     /// What the host measured so far.
@@ -74,13 +136,15 @@ impl Follower<SdcpV3> {
     }
 }
 
-/// An SDCP V3 printer on the network: the transport under [`SdcpDriver`].
-pub struct SdcpV3 {
+/// An SDCP printer on the network: the transport under [`SdcpDriver`].
+pub struct Sdcp {
     spec: DriverSpec,
     http: reqwest::Client,
     link: Option<Link>,
     attrs: Option<Attributes>,
-    /// `host:port` of the WebSocket and upload server, once known.
+    /// The version, once configured or read from the printer.
+    protocol: Option<Protocol>,
+    /// V3: `host:port` of the WebSocket and upload server; V1: of the printer's UDP port.
     server: Option<String>,
     timings: Timings,
     /// Layers in the followed (or last proven) print.
@@ -120,15 +184,20 @@ pub(crate) fn server_of(address: &str) -> String {
     }
 }
 
-impl SdcpV3 {
+impl Sdcp {
     /// A transport for `spec` (nothing is opened yet).
-    pub fn new(spec: DriverSpec) -> Result<SdcpV3, DriverError> {
+    pub fn new(spec: DriverSpec) -> Result<Sdcp, DriverError> {
         let http = reqwest::Client::builder()
             .connect_timeout(CONNECT_TIMEOUT)
             .build()
             .map_err(|e| DriverError::new(&spec.name, ErrorKind::Connect, format!("HTTP client: {e}")))?;
-        Ok(SdcpV3 {
-            server: spec.address.as_deref().map(server_of),
+        let protocol = spec.sdcp.protocol;
+        Ok(Sdcp {
+            server: spec.address.as_deref().map(|a| match protocol {
+                Some(Protocol::V1) => v1::printer_of(a),
+                _ => server_of(a),
+            }),
+            protocol,
             spec,
             http,
             link: None,
@@ -198,9 +267,68 @@ impl SdcpV3 {
                 ),
             ));
         };
-        let s = SocketAddr::new(f.ip(), protocol::CONTROL_PORT).to_string();
+        if self.protocol.is_none() {
+            self.protocol = Some(if f.is_v1() { Protocol::V1 } else { Protocol::V3 });
+        }
+        let s = match self.protocol {
+            // A V1 printer is told things on the port it answered from.
+            Some(Protocol::V1) => SocketAddr::new(f.ip(), f.from.port()).to_string(),
+            _ => SocketAddr::new(f.ip(), protocol::CONTROL_PORT).to_string(),
+        };
         self.server = Some(s.clone());
         Ok(s)
+    }
+
+    /// A printer configured by address whose version is not set, with no WebSocket there: true
+    /// when it answers discovery at the address as a V1 printer (then it is one from now on).
+    async fn detect_v1(&mut self) -> bool {
+        let Some(a) = self.spec.address.clone() else { return false };
+        let printer = v1::printer_of(&a);
+        let Ok(to) = v1::resolve(&printer).await else { return false };
+        match v1::ask(to, DETECT_TIMEOUT).await {
+            Ok((d, Some(_), _)) if protocol::is_v1(&d.protocol_version) => {
+                self.protocol = Some(Protocol::V1);
+                self.server = Some(printer);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// V1: ask the printer what it is by UDP, join the broker and have the printer join it.
+    async fn open_v1(&mut self, printer: &str) -> Result<(), DriverError> {
+        let to = v1::resolve(printer).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+        let attrs = self.v1_attributes(to).await?;
+        let want = self.spec.mainboard_id.clone().unwrap_or_default();
+        if !want.is_empty() && !attrs.mainboard_id.eq_ignore_ascii_case(&want) {
+            return Err(self.err(
+                ErrorKind::Connect,
+                format!("the printer at {printer} is mainboard {}, not {want}", attrs.mainboard_id),
+            ));
+        }
+        let (host, port) = self.spec.sdcp.broker.endpoint().map_err(|e| self.err(ErrorKind::Connect, e))?;
+        let link = v1::connect((&host, port), to, &attrs.mainboard_id, CONNECT_TIMEOUT)
+            .await
+            .map_err(|e| self.err(ErrorKind::Connect, format!("{printer}: {e}")))?;
+        self.attrs = Some(attrs);
+        self.link = Some(link);
+        self.next_ping = Instant::now() + self.ping_interval();
+        Ok(())
+    }
+
+    /// V1: the attributes the printer at `to` tells by UDP.
+    async fn v1_attributes(&self, to: SocketAddr) -> Result<Attributes, DriverError> {
+        let (d, attrs, _) =
+            v1::ask(to, CONNECT_TIMEOUT).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+        attrs.ok_or_else(|| {
+            self.err(
+                ErrorKind::Connect,
+                format!(
+                    "the printer at {to} answered discovery as SDCP {} without V1's attributes (set protocol = \"v3\")",
+                    d.protocol_version
+                ),
+            )
+        })
     }
 
     /// Open the WebSocket and read the attributes (checking the mainboard id when configured).
@@ -209,10 +337,24 @@ impl SdcpV3 {
             return Ok(());
         }
         let server = self.locate().await?;
+        if self.protocol == Some(Protocol::V1) {
+            return self.open_v1(&server).await;
+        }
         let url = format!("ws://{server}{}", protocol::WEBSOCKET_PATH);
         let want = self.spec.mainboard_id.clone().unwrap_or_default();
-        let mut link =
-            Link::connect(&url, &want, CONNECT_TIMEOUT).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+        let mut link = match Link::connect(&url, &want, CONNECT_TIMEOUT).await {
+            Ok(l) => l,
+            // No WebSocket there and no version set: a V1 printer answers discovery instead.
+            Err(e) if self.protocol.is_none() => {
+                if self.detect_v1().await {
+                    let printer = self.server.clone().unwrap_or_default();
+                    return self.open_v1(&printer).await;
+                }
+                return Err(self
+                    .err(ErrorKind::Connect, format!("{e} (nor does a V1 printer answer discovery there)")));
+            }
+            Err(e) => return Err(self.err(ErrorKind::Connect, e)),
+        };
         let mut attrs = link.attributes(REPLY_TIMEOUT).await;
         if attrs.is_err() && !want.is_empty() {
             // A printer ignores requests for another mainboard: ask unaddressed who is there, so
@@ -239,6 +381,7 @@ impl SdcpV3 {
         link.set_mainboard(&attrs.mainboard_id);
         self.attrs = Some(attrs);
         self.link = Some(link);
+        self.protocol = Some(Protocol::V3);
         self.next_ping = Instant::now() + self.ping_interval();
         Ok(())
     }
@@ -278,8 +421,16 @@ impl SdcpV3 {
         }
     }
 
-    /// Our files on the printer's storage (`/local/lampshade-…`).
+    fn is_v1(&self) -> bool {
+        self.protocol == Some(Protocol::V1)
+    }
+
+    /// Our files on the printer's storage (`/local/lampshade-…`); V1 lists none (it has no file
+    /// list: each download clears the printer's cache, `CleanCache`).
     async fn our_files(&mut self) -> Result<Vec<String>, LinkError> {
+        if self.is_v1() {
+            return Ok(Vec::new());
+        }
         let data = self.request(Cmd::List, json!({ "Url": "/local/" })).await?;
         let list = data.get("FileList").and_then(|l| l.as_array()).cloned().unwrap_or_default();
         Ok(list
@@ -350,14 +501,69 @@ impl SdcpV3 {
         Ok(())
     }
 
-    /// Upload the job (verified by the printer's MD5 check and its file list) and start it.
-    async fn upload_and_start(
-        &mut self,
-        job: &JobFile,
-        name: &str,
-        events: &EventSender,
-    ) -> Result<(), DriverError> {
-        self.clean_storage(None, events).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+    /// V1: have the printer download the job from the file server (checked by its MD5; offered
+    /// again when the check fails).
+    async fn download(&mut self, job: &JobFile, name: &str, events: &EventSender) -> Result<(), DriverError> {
+        let server =
+            file_server::FileServer::at(self.spec.sdcp.serve).map_err(|e| self.err(ErrorKind::Connect, e))?;
+        let p = job.path.clone();
+        let md5 = tokio::task::spawn_blocking(move || upload::file_md5(&p))
+            .await
+            .map_err(|e| self.err(ErrorKind::Job, e))?
+            .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;
+        let bytes = std::fs::metadata(&job.path).map(|m| m.len()).unwrap_or(0);
+        let t0 = Instant::now();
+        let mut report = upload::UploadReport { bytes, ..upload::UploadReport::default() };
+        for attempt in 1..=DOWNLOAD_TRIES {
+            let before = self.ask_status().await.map(|s| s.file_transfer_info).unwrap_or_default();
+            if let Some(l) = self.link.as_mut() {
+                l.discard_queued();
+            }
+            let link = self
+                .link
+                .as_mut()
+                .ok_or_else(|| DriverError::new(&self.spec.name, ErrorKind::Connect, "not connected"))?;
+            report.requests += 1;
+            let fetched = v1::download(link, &server, &job.path, name, &md5, &before, REPLY_TIMEOUT)
+                .await
+                .map_err(|e| self.err(ErrorKind::Connect, e))?;
+            match fetched {
+                v1::Fetched::Done => {
+                    report.elapsed = t0.elapsed();
+                    let _ = events.send(DriverEvent::Note(format!(
+                        "the printer downloaded {} as {} from http://{} ({:.1} MB, {:.1} MB/s{})",
+                        job.path.display(),
+                        name,
+                        server.addr(),
+                        bytes as f64 / 1e6,
+                        report.mb_per_s(),
+                        if report.restarted > 0 {
+                            format!(", {} whole re-sends", report.restarted)
+                        } else {
+                            String::new()
+                        }
+                    )));
+                    self.timings.upload = Some(report);
+                    return Ok(());
+                }
+                v1::Fetched::Failed(words) if attempt < DOWNLOAD_TRIES => {
+                    report.restarted += 1;
+                    report.refusals.push(words.clone());
+                    let _ = events.send(DriverEvent::Note(format!("{words}: offering {name} again")));
+                }
+                v1::Fetched::Failed(words) => {
+                    return Err(
+                        self.err(ErrorKind::Storage, format!("{words}, {DOWNLOAD_TRIES} times for {name}"))
+                    )
+                }
+                v1::Fetched::Error(words) => return Err(self.err(ErrorKind::Storage, words)),
+            }
+        }
+        unreachable!("the last attempt returns")
+    }
+
+    /// V3: upload the job (verified by the printer's MD5 check and its file list).
+    async fn upload(&mut self, job: &JobFile, name: &str, events: &EventSender) -> Result<(), DriverError> {
         let url = format!("http://{}{}", self.server.clone().unwrap_or_default(), protocol::UPLOAD_PATH);
         let ev = events.clone();
         let report = upload::upload(&self.http, &url, &job.path, name, protocol::CHUNK, |n| {
@@ -390,6 +596,22 @@ impl SdcpV3 {
                 ErrorKind::Storage,
                 format!("the printer acknowledged the upload of {} but does not list it ({files:?})", name),
             ));
+        }
+        Ok(())
+    }
+
+    /// Put the job on the printer (V3's upload, V1's download) and start it.
+    async fn upload_and_start(
+        &mut self,
+        job: &JobFile,
+        name: &str,
+        events: &EventSender,
+    ) -> Result<(), DriverError> {
+        self.clean_storage(None, events).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+        if self.is_v1() {
+            self.download(job, name, events).await?;
+        } else {
+            self.upload(job, name, events).await?;
         }
         let data = self
             .request(Cmd::Start, json!({ "Filename": name, "StartLayer": 0 }))
@@ -499,7 +721,7 @@ impl SdcpV3 {
 }
 
 #[async_trait::async_trait]
-impl Transport for SdcpV3 {
+impl Transport for Sdcp {
     type Tick = Tick;
     const START_GRACE_S: f64 = 60.0;
     const FIRST_RETRY: Duration = Duration::from_millis(50);
@@ -531,11 +753,17 @@ impl Transport for SdcpV3 {
     async fn check(&mut self, job: &JobFile) -> Result<(), DriverError> {
         // Fresh attributes: the display is what the printer says now, before anything is sent.
         self.fresh_status().await?;
-        let fresh = match self.link.as_mut() {
-            Some(l) => l.attributes(REPLY_TIMEOUT).await,
-            None => Err(LinkError::Closed("not connected".into())),
+        let fresh = if self.is_v1() {
+            let printer = self.server.clone().unwrap_or_default();
+            let to = v1::resolve(&printer).await.map_err(|e| self.err(ErrorKind::Connect, e))?;
+            self.v1_attributes(to).await?
+        } else {
+            let fresh = match self.link.as_mut() {
+                Some(l) => l.attributes(REPLY_TIMEOUT).await,
+                None => Err(LinkError::Closed("not connected".into())),
+            };
+            fresh.map_err(|e| self.err(ErrorKind::Connect, e))?
         };
-        let fresh = fresh.map_err(|e| self.err(ErrorKind::Connect, e))?;
         self.attrs = Some(fresh);
         std::fs::metadata(&job.path)
             .map_err(|e| self.err(ErrorKind::Job, format!("{}: {e}", job.path.display())))?;

@@ -1,6 +1,8 @@
-//! SDCP V3 messages as they travel on the WebSocket and the discovery port: requests with a `Cmd`
-//! number, the printer's responses, status and attribute pushes, and the codes' meanings in words
-//! (from the published specification, `cbd-tech/SDCP-Smart-Device-Control-Protocol-V3.0.0`).
+//! SDCP messages as they travel on the V3 WebSocket, the V1 MQTT topics and the discovery port:
+//! requests with a `Cmd` number, the printer's responses, status and attribute pushes, and the
+//! codes' meanings in words (from the published V3 specification,
+//! `cbd-tech/SDCP-Smart-Device-Control-Protocol-V3.0.0`; V1's envelope and codes as the Saturn 3
+//! Ultra sends them, `../shared/specs/printer-formats.md` §3).
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -37,6 +39,11 @@ pub enum Cmd {
     Resume,
     /// 255: terminate a file transfer.
     CancelTransfer,
+    /// 256 (V1): download the file at `URL` (`MD5`, `FileSize`, `Filename`, `Check`, `CleanCache`,
+    /// `Compress`).
+    Download,
+    /// 64 (V1): leave the broker.
+    Disconnect,
     /// 258: list files under `Url`.
     List,
     /// 259: delete files.
@@ -54,6 +61,8 @@ impl Cmd {
             Cmd::Stop => 130,
             Cmd::Resume => 131,
             Cmd::CancelTransfer => 255,
+            Cmd::Download => 256,
+            Cmd::Disconnect => 64,
             Cmd::List => 258,
             Cmd::Delete => 259,
         }
@@ -69,6 +78,8 @@ impl Cmd {
             130 => Cmd::Stop,
             131 => Cmd::Resume,
             255 => Cmd::CancelTransfer,
+            256 => Cmd::Download,
+            64 => Cmd::Disconnect,
             258 => Cmd::List,
             259 => Cmd::Delete,
             _ => return None,
@@ -174,6 +185,11 @@ impl Attributes {
     pub fn resolution(&self) -> Option<(u32, u32)> {
         parse_resolution(&self.resolution)
     }
+}
+
+/// True for a `ProtocolVersion` of SDCP V1 (`V1.0.0`).
+pub fn is_v1(version: &str) -> bool {
+    version.trim().trim_start_matches(['V', 'v']).starts_with("1.")
 }
 
 /// `"11520x5120"` → (11520, 5120).
@@ -308,12 +324,72 @@ impl PrintInfo {
 #[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "PascalCase", default)]
 pub struct Status {
-    /// Top-level states ([`machine`]).
+    /// Top-level states ([`machine`]): a list in V3, one number in V1.
+    #[serde(deserialize_with = "one_or_many")]
     pub current_status: Vec<u32>,
     /// The one before.
     pub previous_status: u32,
     /// The print.
     pub print_info: PrintInfo,
+    /// V1: the download the printer makes of a file (Cmd 256).
+    #[serde(skip_serializing_if = "FileTransferInfo::is_none")]
+    pub file_transfer_info: FileTransferInfo,
+}
+
+/// V1's `FileTransferInfo`: the printer's download of a file (Cmd 256).
+#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "PascalCase", default)]
+pub struct FileTransferInfo {
+    /// [`transfer`]: 0 none or under way, 2 done and checked, 3 failed.
+    pub status: u32,
+    /// Bytes downloaded.
+    pub download_offset: u64,
+    /// Bytes checked.
+    pub check_offset: u64,
+    /// The file's size.
+    pub file_total_size: u64,
+    /// The file downloaded.
+    pub filename: String,
+}
+
+impl FileTransferInfo {
+    fn is_none(&self) -> bool {
+        *self == FileTransferInfo::default()
+    }
+}
+
+/// V1's `FileTransferInfo.Status` codes.
+pub mod transfer {
+    /// No download, or one under way.
+    pub const NONE: u32 = 0;
+    /// Downloaded and checked.
+    pub const DONE: u32 = 2;
+    /// The download or its check failed.
+    pub const FAILED: u32 = 3;
+}
+
+/// A number or a list of numbers, as a list (V1 sends `CurrentStatus` as one number).
+fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<u32>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMany {
+        One(u32),
+        Many(Vec<u32>),
+    }
+    Ok(match OneOrMany::deserialize(d)? {
+        OneOrMany::One(n) => vec![n],
+        OneOrMany::Many(v) => v,
+    })
+}
+
+/// V1's print sub-state codes as V3's: the Saturn 3 Ultra ends a print at 16 (complete) and 14
+/// (stopped), 13 cancelled; the rest match.
+pub(crate) fn v1_print_state(code: u32) -> u32 {
+    match code {
+        16 => PrintState::Complete.code(),
+        13 | 14 => PrintState::Stopped.code(),
+        n => n,
+    }
 }
 
 /// A message from the printer, sorted by its topic.
@@ -358,18 +434,33 @@ pub(crate) fn parse_incoming(text: &str) -> Result<Incoming, ParseError> {
     }
     let v: Value = serde_json::from_str(text)?;
     let topic = v.get("Topic").and_then(Value::as_str).unwrap_or("");
-    let kind = topic.split('/').nth(1).unwrap_or("");
+    parse_message(topic, &v)
+}
+
+/// Parse one V1 MQTT message: the topic (`/sdcp/status/<id>`, …) and its payload, whose pushes
+/// carry `Status` and `Attributes` inside `Data`, with V1's print codes.
+pub(crate) fn parse_v1(topic: &str, payload: &[u8]) -> Result<Incoming, ParseError> {
+    let v: Value = serde_json::from_slice(payload)?;
+    let mut m = parse_message(topic, &v)?;
+    if let Incoming::Status(s) = &mut m {
+        s.print_info.status = v1_print_state(s.print_info.status);
+    }
+    Ok(m)
+}
+
+fn parse_message(topic: &str, v: &Value) -> Result<Incoming, ParseError> {
+    let kind = topic.trim_start_matches('/').split('/').nth(1).unwrap_or("");
     let inner = |k: &str| v.get("Data").and_then(|d| d.get(k)).cloned().unwrap_or(Value::Null);
+    // V3 pushes carry `Status` / `Attributes` at the top, V1 inside `Data`.
+    let pushed = |k: &str| v.get(k).cloned().filter(|x| !x.is_null()).unwrap_or_else(|| inner(k));
     Ok(match kind {
         "response" => Incoming::Response {
             cmd: inner("Cmd").as_u64().unwrap_or(u64::MAX) as u32,
             request_id: inner("RequestID").as_str().unwrap_or("").to_string(),
             data: inner("Data"),
         },
-        "status" => Incoming::Status(serde_json::from_value(v.get("Status").cloned().unwrap_or_default())?),
-        "attributes" => {
-            Incoming::Attributes(serde_json::from_value(v.get("Attributes").cloned().unwrap_or_default())?)
-        }
+        "status" => Incoming::Status(serde_json::from_value(pushed("Status"))?),
+        "attributes" => Incoming::Attributes(serde_json::from_value(pushed("Attributes"))?),
         "error" => {
             let code = inner("Data").get("ErrorCode").cloned().unwrap_or_default();
             // The specification shows the code as a string; accept a number too.
@@ -539,6 +630,27 @@ pub(crate) struct DiscoveryAnswer {
     /// What the printer is.
     #[serde(rename = "Data", default)]
     pub data: DiscoveryData,
+}
+
+/// Parse a discovery answer of either version: what it is, and (V1) its full attributes.
+pub(crate) fn parse_discovery(bytes: &[u8]) -> Option<(DiscoveryData, Option<Attributes>)> {
+    let v: Value = serde_json::from_slice(bytes).ok()?;
+    let data = v.get("Data")?;
+    if let Some(a) = data.get("Attributes") {
+        let a: Attributes = serde_json::from_value(a.clone()).ok()?;
+        let d = DiscoveryData {
+            name: a.name.clone(),
+            machine_name: a.machine_name.clone(),
+            brand_name: a.brand_name.clone(),
+            mainboard_ip: a.mainboard_ip.clone(),
+            mainboard_id: a.mainboard_id.clone(),
+            protocol_version: a.protocol_version.clone(),
+            firmware_version: a.firmware_version.clone(),
+        };
+        return Some((d, Some(a)));
+    }
+    let d: DiscoveryData = serde_json::from_value(data.clone()).ok()?;
+    Some((d, None))
 }
 
 /// What a chunk upload answered.
