@@ -1195,6 +1195,29 @@ mod tests {
     }
 
     #[test]
+    fn sdcp_v1_printers_take_a_protocol_and_the_sdcp_section() {
+        use crate::printer::sdcp::{broker::BrokerConfig, Protocol};
+        let p = "[[printer]]\nname = \"s3u\"\ndriver = \"sdcp\"\nprotocol = \"v1\"\naddress = \"192.0.2.11\"\nprofile = \"p\"\nmaterial = \"m\"\n";
+        let text = format!("{MIN}[sdcp]\nbroker = \"mqtt://127.0.0.1:1884\"\nserve = \"0.0.0.0:9090\"\n{p}");
+        let cfg = Config::parse(Path::new("l.toml"), &text).unwrap();
+        let o = cfg.printers[0].sdcp.options(cfg.printers[0].protocol).unwrap();
+        assert_eq!(o.protocol, Some(Protocol::V1));
+        assert_eq!(o.broker, BrokerConfig::External { host: "127.0.0.1".into(), port: 1884 });
+        assert_eq!(o.serve, "0.0.0.0:9090".parse().unwrap());
+        let text = format!("{MIN}{p}");
+        let o = Config::parse(Path::new("l.toml"), &text).unwrap().printers[0].sdcp.options(None).unwrap();
+        assert_eq!(o.broker, BrokerConfig::Embedded("0.0.0.0:1883".parse().unwrap()), "embedded by default");
+        let e = Config::parse(Path::new("l.toml"), &format!("{MIN}[sdcp]\nbroker = \"tcp://h\"\n{p}"))
+            .unwrap_err();
+        assert!(e.to_string().contains("sdcp.broker"), "{e}");
+        let e = Config::parse(Path::new("l.toml"), &format!("{MIN}{}", p.replace("v1", "v2"))).unwrap_err();
+        assert!(e.to_string().contains("v2"), "{e}");
+        let serial = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprotocol = \"v1\"\nprofile = \"p\"\nmaterial = \"m\"\n";
+        let e = Config::parse(Path::new("l.toml"), &format!("{MIN}{serial}")).unwrap_err();
+        assert!(e.to_string().contains("`protocol`"), "{e}");
+    }
+
+    #[test]
     fn duplicate_printer_names_are_refused() {
         let p = "[[printer]]\nname = \"a\"\nport = \"/dev/x\"\nprofile = \"p\"\nmaterial = \"m\"\n";
         let text = format!("{MIN}{p}{p}");

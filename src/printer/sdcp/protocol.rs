@@ -794,6 +794,33 @@ mod tests {
     }
 
     #[test]
+    fn v1_messages_and_discovery_answers_parse() {
+        // As the Saturn 3 Ultra sends them: `Data` around the status, one `CurrentStatus`, 16 for
+        // complete.
+        let status = br#"{"Id":"f2","Data":{"Status":{"CurrentStatus":1,"PreviousStatus":0,
+            "PrintInfo":{"Status":16,"CurrentLayer":310,"TotalLayer":310,"Filename":"a.goo"},
+            "FileTransferInfo":{"Status":2,"DownloadOffset":5,"CheckOffset":5,"FileTotalSize":5,"Filename":"a.goo"}},
+            "MainboardID":"ABCD","TimeStamp":1}}"#;
+        let Incoming::Status(s) = parse_v1("/sdcp/status/ABCD", status).unwrap() else { panic!() };
+        assert_eq!(s.current_status, vec![1]);
+        assert_eq!(s.print_info.state(), PrintState::Complete);
+        assert_eq!(s.file_transfer_info.status, transfer::DONE);
+        let r = br#"{"Id":"f2","Data":{"Cmd":1,"Data":{"Ack":0},"RequestID":"13","MainboardID":"ABCD","TimeStamp":1}}"#;
+        let Incoming::Response { request_id, .. } = parse_v1("/sdcp/response/ABCD", r).unwrap() else {
+            panic!()
+        };
+        assert_eq!(request_id, "13");
+        let d = br#"{"Id":"0a","Data":{"Attributes":{"Name":"S3U","MachineName":"ELEGOO Saturn 3 Ultra",
+            "ProtocolVersion":"V1.0.0","Resolution":"11520x5120","MainboardID":"ABCD"},"Status":{"CurrentStatus":0}}}"#;
+        let (data, attrs) = parse_discovery(d).unwrap();
+        assert!(is_v1(&data.protocol_version) && data.mainboard_id == "ABCD");
+        assert_eq!(attrs.unwrap().resolution(), Some((11520, 5120)));
+        let v3 = br#"{"Id":"x","Data":{"Name":"P","MachineName":"Saturn 4 Ultra","ProtocolVersion":"V3.0.0","MainboardID":"m"}}"#;
+        let (data, attrs) = parse_discovery(v3).unwrap();
+        assert!(!is_v1(&data.protocol_version) && attrs.is_none());
+    }
+
+    #[test]
     fn upload_failures_are_told_in_words() {
         let r = UploadReply::failed(&[("common_field", serde_json::json!(-2))]);
         assert_eq!(r.words(), "error -2 (offset not match)");
