@@ -1,7 +1,8 @@
 //! The printers: one driver interface ([`driver`]) and a folder per back end, each with its mock
 //! beside it — [`lampshade`] (the project's framed protocol, docs/printer-protocol.md),
 //! [`chitu`] (ChiTu boards: UART + USB storage; what every ChiTu board speaks is
-//! [`chitu_board`] and [`chitu_status`]), [`chitu_network`] (networked ChiTu boards: UDP),
+//! [`chitu_board`] and [`chitu_status`]; the board both ChiTu mocks simulate is [`chitu_board_mock`]),
+//! [`chitu_network`] (networked ChiTu boards: UDP),
 //! [`direct`] (framebuffer + G-code board), [`sdcp`] (Elegoo network printers: WebSocket + HTTP
 //! upload), [`prusalink`] (Prusa SL1/SL1S: PrusaLink's HTTP API) and [`storage`] (printers with no
 //! link: the file on their drive, the operator's word); [`drive`] is the drive the file printers
@@ -13,6 +14,7 @@
 
 pub mod chitu;
 pub mod chitu_board;
+pub mod chitu_board_mock;
 pub mod chitu_network;
 pub mod chitu_status;
 pub mod direct;
