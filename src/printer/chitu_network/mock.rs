@@ -1,20 +1,25 @@
 //! A mock networked ChiTu board on a UDP port: greets nobody before `M4001`, takes files with
 //! `M28` / data datagrams / `M29` into its storage directory (checking each datagram's XOR byte and
 //! offset, asking `resend` for what it lacks), lists them with `M20`, deletes with `M30`, and
-//! prints a `.ctb` / `.cbddlp` / `.photon` started with `M6030` on its own clock, reporting bytes in
-//! `M4000` and journaling each exposed layer like the other mocks.
+//! prints a `.ctb` / `.cbddlp` / `.photon` started with `M6030` on the ChiTu board's clock
+//! ([`crate::printer::chitu_board_mock`], the serial mock's too), reporting bytes in `M4000` and
+//! journaling each exposed layer like the other mocks.
 //!
 //! Faults, as a busy LAN has them: `drop` loses datagrams either way, `reorder` holds a reply back
-//! until after the next, `resend-at` makes the board refuse the K-th data datagram once.
+//! until after the next, `resend-at` makes the board refuse the K-th data datagram once. And as a
+//! board has them, after layer K: `disconnect-at` (the board answers nothing for `disconnect-s`
+//! real seconds, printing on), `reboot-at` (it forgets the print, the selection and who greeted
+//! it, and answers nothing while it boots), `error-at` (it pauses, saying [`ERROR_WORDS`]).
 
+use crate::printer::chitu_board_mock::{append_to, BoardFaults, BoardSim, StartRefused, Struck};
+pub use crate::printer::chitu_board_mock::{ENDING_S, ERROR_WORDS, HOMING_S};
 use crate::printer::chitu_network::udp::{parse_chunk, CHUNK};
 use crate::printer::faults::{fault_list, FaultListError};
-use crate::printer::journal::{self, JournalEntry};
-use crate::slice::format::JobReader;
+use crate::printer::journal::JournalEntry;
+use std::collections::BTreeSet;
 use std::fs::File;
 use std::io::Write;
 use std::net::{SocketAddr, UdpSocket};
-use std::ops::Range;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -22,13 +27,14 @@ use std::time::{Duration, Instant};
 
 /// The firmware version the mock reports.
 pub const FIRMWARE: &str = "V4.13.2_LCDC";
-/// Printer seconds the board homes before the first layer.
-pub const HOMING_S: f64 = 2.0;
-/// Printer seconds the board ends a print after its last layer (it reports the whole file read).
-pub const ENDING_S: f64 = 2.0;
+/// Real seconds the board answers nothing after `disconnect-at`, unless `disconnect-s` says: longer
+/// than a host at real speed waits for a command (its tries of 0.4 s), so any host sees the link go.
+pub const DISCONNECT_S: f64 = 3.0;
+/// Printer seconds a reboot takes (the board answers nothing meanwhile).
+pub const BOOT_S: f64 = 5.0;
 
-/// The lossy network the mock stands behind.
-#[derive(Clone, Debug, Default, PartialEq)]
+/// The lossy network the mock stands behind, and the board's own faults.
+#[derive(Clone, Debug, PartialEq)]
 pub struct NetFaults {
     /// Probability each datagram (in or out) is lost.
     pub drop: f64,
@@ -36,10 +42,32 @@ pub struct NetFaults {
     pub reorder: f64,
     /// The data datagram (1-based count of those received) the board refuses once with `resend`.
     pub resend_at: Option<u32>,
+    /// After this layer the board answers nothing for `disconnect_s`, printing on.
+    pub disconnect_at: Option<u32>,
+    /// Real seconds the `disconnect_at` silence lasts.
+    pub disconnect_s: f64,
+    /// After this layer the board reboots: the print is forgotten.
+    pub reboot_at: Option<u32>,
+    /// After this layer the board pauses with [`ERROR_WORDS`].
+    pub error_at: Option<u32>,
+}
+
+impl Default for NetFaults {
+    fn default() -> NetFaults {
+        NetFaults {
+            drop: 0.0,
+            reorder: 0.0,
+            resend_at: None,
+            disconnect_at: None,
+            disconnect_s: DISCONNECT_S,
+            reboot_at: None,
+            error_at: None,
+        }
+    }
 }
 
 impl NetFaults {
-    /// `drop=P,reorder=P,resend-at=K`.
+    /// `drop=P,reorder=P,resend-at=K,disconnect-at=K,disconnect-s=S,reboot-at=K,error-at=K`.
     pub fn parse(list: &str) -> Result<NetFaults, FaultListError> {
         let mut f = NetFaults::default();
         for item in fault_list(list) {
@@ -48,10 +76,22 @@ impl NetFaults {
                 "drop" => f.drop = item.probability()?,
                 "reorder" => f.reorder = item.probability()?,
                 "resend-at" => f.resend_at = Some(item.count()?),
-                _ => return Err(item.unknown("drop=P, reorder=P, resend-at=K")),
+                "disconnect-at" => f.disconnect_at = Some(item.layer()?),
+                "disconnect-s" => f.disconnect_s = item.seconds(3600.0)?,
+                "reboot-at" => f.reboot_at = Some(item.layer()?),
+                "error-at" => f.error_at = Some(item.layer()?),
+                _ => {
+                    return Err(item.unknown(
+                        "drop=P, reorder=P, resend-at=K, disconnect-at=K, disconnect-s=S, reboot-at=K, error-at=K",
+                    ))
+                }
             }
         }
         Ok(f)
+    }
+
+    fn board(&self) -> BoardFaults {
+        BoardFaults { disconnect_at: self.disconnect_at, reboot_at: self.reboot_at, error_at: self.error_at }
     }
 }
 
@@ -103,26 +143,27 @@ impl ChituNetMock {
         let sock = UdpSocket::bind(o.listen)?;
         sock.set_read_timeout(Some(Duration::from_millis(5)))?;
         let addr = sock.local_addr()?;
-        let open = |p: &Option<PathBuf>| -> std::io::Result<Option<File>> {
-            p.as_ref().map(|p| std::fs::OpenOptions::new().create(true).append(true).open(p)).transpose()
-        };
         let journal = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
+        let sim = BoardSim::new(
+            o.time_scale,
+            crate::printer::chitu_board_mock::Quirk::None,
+            o.faults.board(),
+            append_to(&o.journal)?,
+            journal.clone(),
+        );
         let mut b = Board {
             rng: fastrand::Rng::with_seed(o.seed),
-            journal_file: open(&o.journal)?,
-            log_file: open(&o.command_log)?,
+            log_file: append_to(&o.command_log)?,
             o,
             sock,
-            greeted: Default::default(),
+            greeted: BTreeSet::new(),
             held: None,
             upload: None,
             data_seen: 0,
             resend_fired: false,
-            selected: None,
-            print: None,
-            journal: journal.clone(),
-            z: 0.0,
+            silent_until: None,
+            sim,
         };
         let s = stop.clone();
         let thread = std::thread::Builder::new().name("mock-chitu-net".into()).spawn(move || b.run(&s))?;
@@ -168,47 +209,34 @@ struct Upload {
     last: Option<u64>,
 }
 
-struct Print {
-    name: String,
-    reader: Box<dyn JobReader>,
-    spans: Vec<Range<u64>>,
-    size: u64,
-    /// `None` while homing.
-    layer: Option<u32>,
-    ending: bool,
-    phase_end: Instant,
-    paused: Option<Duration>,
-}
-
 struct Board {
     o: ChituNetMockOptions,
     sock: UdpSocket,
     rng: fastrand::Rng,
     /// Hosts that sent `M4001`.
-    greeted: std::collections::BTreeSet<SocketAddr>,
+    greeted: BTreeSet<SocketAddr>,
     /// A reply held back by the `reorder` fault.
     held: Option<(Vec<u8>, SocketAddr)>,
     upload: Option<Upload>,
     data_seen: u32,
     resend_fired: bool,
-    selected: Option<String>,
-    print: Option<Print>,
-    journal_file: Option<File>,
+    /// The board answers nothing until then (a link gone, a reboot).
+    silent_until: Option<Instant>,
+    sim: BoardSim,
     log_file: Option<File>,
-    journal: Arc<Mutex<Vec<JournalEntry>>>,
-    z: f32,
 }
 
 impl Board {
     fn run(&mut self, stop: &AtomicBool) {
         let mut buf = vec![0u8; 65536];
         while !stop.load(Ordering::Relaxed) {
-            self.tick();
+            let struck = self.sim.tick();
+            self.wire(struck);
             let (n, from) = match self.sock.recv_from(&mut buf) {
                 Ok(r) => r,
                 Err(_) => continue,
             };
-            if self.rng.f64() < self.o.faults.drop {
+            if self.silent_until.is_some_and(|t| Instant::now() < t) || self.rng.f64() < self.o.faults.drop {
                 continue;
             }
             let d = buf[..n].to_vec();
@@ -225,6 +253,34 @@ impl Board {
                 continue;
             }
             self.command(&line, from);
+        }
+    }
+
+    /// What the network port does about faults that struck the board.
+    fn wire(&mut self, struck: Vec<Struck>) {
+        for s in struck {
+            match s {
+                Struck::Disconnect => {
+                    self.log("<disconnected>");
+                    self.silent_until =
+                        Some(Instant::now() + Duration::from_secs_f64(self.o.faults.disconnect_s));
+                }
+                Struck::Reboot => {
+                    // It comes back knowing nobody: a host greets it again with M4001.
+                    self.log("<rebooted>");
+                    self.greeted.clear();
+                    self.upload = None;
+                    self.held = None;
+                    let boot = self.sim.real(BOOT_S).max(Duration::from_millis(50));
+                    self.silent_until = Some(Instant::now() + boot);
+                }
+                Struck::Error => {
+                    // Said on its own, to every host that greeted it.
+                    for to in self.greeted.clone() {
+                        self.say(ERROR_WORDS, to);
+                    }
+                }
+            }
         }
     }
 
@@ -248,10 +304,6 @@ impl Board {
         if let Some(f) = &mut self.log_file {
             let _ = writeln!(f, "{line}");
         }
-    }
-
-    fn scaled(&self, printer_s: f64) -> Duration {
-        Duration::from_secs_f64((printer_s * self.o.time_scale).max(0.0))
     }
 
     fn files(&self) -> Vec<(String, u64)> {
@@ -320,12 +372,13 @@ impl Board {
             "M4002" => self.say(&format!("ok {FIRMWARE}"), from),
             "M4000" => self.status(from),
             "M4006" => {
-                let s = format!("ok '{}'", self.selected.clone().unwrap_or_default());
+                let s = format!("ok '{}'", self.sim.selected().unwrap_or_default());
                 self.say(&s, from)
             }
             "M114" => {
-                self.tick();
-                let s = format!("ok X:0.000000 Y:0.000000 Z:{:.6} E:0.000000", self.z);
+                let struck = self.sim.tick();
+                self.wire(struck);
+                let s = format!("ok X:0.000000 Y:0.000000 Z:{:.6} E:0.000000", self.sim.z());
                 self.say(&s, from)
             }
             "M22" => self.say("ok", from),
@@ -346,8 +399,8 @@ impl Board {
             }
             "M28" => {
                 let name = name_of(arg);
-                if let Some(p) = &self.print {
-                    let s = format!("Error!File: {} is opened", p.name);
+                if let Some(p) = self.sim.printing() {
+                    let s = format!("Error!File: {p} is opened");
                     return self.say(&s, from);
                 }
                 match File::create(self.o.storage.join(&name)) {
@@ -365,105 +418,36 @@ impl Board {
                 }
                 self.say("ok", from)
             }
-            "M6030" => self.start(&name_of(arg), from),
-            "M25" => match &mut self.print {
-                Some(p) if p.paused.is_none() => {
-                    p.paused = Some(p.phase_end.saturating_duration_since(Instant::now()));
-                    self.say("ok", from)
+            "M6030" => {
+                let name = name_of(arg);
+                match self.sim.start(&self.o.storage.join(&name), &name) {
+                    Ok(()) => self.say("ok", from),
+                    Err(StartRefused::Printing) => self.say("Error:printing now!", from),
+                    Err(_) => self.say(&format!("Error:cann't open file {name}"), from),
                 }
-                _ => self.say("Error:It's not printing now!", from),
+            }
+            "M25" => match self.sim.pause() {
+                true => self.say("ok", from),
+                false => self.say("Error:It's not printing now!", from),
             },
             "M24" => {
-                if let Some(p) = &mut self.print {
-                    if let Some(left) = p.paused.take() {
-                        p.phase_end = Instant::now() + left;
-                    }
-                }
+                self.sim.resume();
                 self.say("ok", from)
             }
-            "M33" => {
-                if self.print.take().is_some() {
-                    self.say("ok", from)
-                } else {
-                    self.say("Error:It's not printing now!", from)
-                }
-            }
+            "M33" => match self.sim.stop() {
+                true => self.say("ok", from),
+                false => self.say("Error:It's not printing now!", from),
+            },
             _ => self.say("ok", from),
         }
     }
 
-    fn start(&mut self, name: &str, from: SocketAddr) {
-        if self.print.is_some() {
-            return self.say("Error:printing now!", from);
-        }
-        let path = self.o.storage.join(name);
-        let opened = crate::slice::format::open(&path);
-        // The firmware opens only its own formats.
-        let reads = crate::printer::chitu_board::READS;
-        match opened {
-            Ok(reader) if reads.contains(&reader.header().format.format) => {
-                let spans = reader.layer_spans();
-                let size = std::fs::metadata(&path).map_or(0, |m| m.len());
-                let phase_end = Instant::now() + self.scaled(HOMING_S);
-                self.selected = Some(name.to_string());
-                self.print = Some(Print {
-                    name: name.to_string(),
-                    reader,
-                    spans,
-                    size,
-                    layer: None,
-                    ending: false,
-                    phase_end,
-                    paused: None,
-                });
-                self.say("ok", from)
-            }
-            _ => self.say(&format!("Error:cann't open file {name}"), from),
-        }
-    }
-
     fn status(&mut self, from: SocketAddr) {
-        self.tick();
-        let (a, b, paused) = match &self.print {
-            None => (0, 0, 0),
-            Some(p) => {
-                let read = if p.ending { p.size } else { p.layer.map_or(0, |l| p.spans[l as usize].end) };
-                (read, p.size, u8::from(p.paused.is_some()))
-            }
-        };
-        let s =
-            format!("ok B:0/0 E1:0/0 E2:0/0 X:0.000 Y:0.000 Z:{:.3} F:0/0 D:{a}/{b}/{paused} T:0", self.z);
+        let (c, struck) = self.sim.counter();
+        self.wire(struck);
+        let (a, b, paused) = c.map_or((0, 0, 0), |c| (c.counter, c.size, u8::from(c.paused)));
+        let z = self.sim.z();
+        let s = format!("ok B:0/0 E1:0/0 E2:0/0 X:0.000 Y:0.000 Z:{z:.3} F:0/0 D:{a}/{b}/{paused} T:0");
         self.say(&s, from);
-    }
-
-    /// Run every phase that has ended by now.
-    fn tick(&mut self) {
-        loop {
-            let now = Instant::now();
-            let Some(p) = &mut self.print else { return };
-            if p.paused.is_some() || now < p.phase_end {
-                return;
-            }
-            if p.ending {
-                self.print = None;
-                return;
-            }
-            if let Some(index) = p.layer {
-                if let Ok(layer) = p.reader.layer(index) {
-                    self.z = layer.z_mm;
-                    let e = JournalEntry::of_layer(&p.name, &layer);
-                    journal::record(e, self.journal_file.as_mut(), &self.journal);
-                }
-            }
-            let next = p.layer.map_or(0, |i| i + 1);
-            if next as usize >= p.spans.len() {
-                p.ending = true;
-                p.phase_end = now + Duration::from_secs_f64((ENDING_S * self.o.time_scale).max(0.0));
-                continue;
-            }
-            let secs = p.reader.layer_settings(next).map_or(0.0, |l| l.seconds());
-            p.layer = Some(next);
-            p.phase_end = now + Duration::from_secs_f64((secs * self.o.time_scale).max(0.0));
-        }
     }
 }

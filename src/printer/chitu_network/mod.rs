@@ -143,13 +143,17 @@ impl UdpBoard {
             let reply = self.ok("M20 '/'").await?;
             let begin = reply.iter().position(|l| l == "Begin file list");
             let end = reply.iter().position(|l| l == "End file list");
-            let (Some(b), Some(e)) = (begin, end) else {
+            if begin.is_none() || end.is_none() {
                 last = reply.join(" | ");
                 continue;
-            };
-            return Ok(reply[b + 1..e]
+            }
+            // A reordered datagram can put an entry before `Begin file list` or after `End file
+            // list`: every line of the reply that is neither a marker nor a terminal line (only
+            // the list has such lines) is an entry.
+            return Ok(reply
                 .iter()
-                .filter(|l| !l.starts_with("->"))
+                .filter(|l| *l != "Begin file list" && *l != "End file list")
+                .filter(|l| !l.starts_with("->") && !l.starts_with("ok") && !l.starts_with("Error"))
                 .filter_map(|l| {
                     let (name, size) = l.rsplit_once(' ')?;
                     Some((name.trim_start_matches('/').to_string(), size.trim().parse().ok()?))
@@ -280,8 +284,15 @@ impl UdpBoard {
                 }
                 Err(e) => return Err(e),
             }
-            listed = self.list().await?;
-            if listed.iter().any(|(n, s)| n == name && *s == data.len() as u64) {
+            // A list that lost our entry on the way is asked again before the file goes again.
+            let whole = |l: &[(String, u64)]| l.iter().any(|(n, s)| n == name && *s == data.len() as u64);
+            for _ in 0..3 {
+                listed = self.list().await?;
+                if whole(&listed) || listed.iter().any(|(n, _)| n == name) {
+                    break;
+                }
+            }
+            if whole(&listed) {
                 up.took = t0.elapsed();
                 let _ = events.send(DriverEvent::Note(format!(
                     "uploaded {} as {name} ({:.1} MB in {} datagrams, {} re-sent after a timeout, {} resends asked, {:.1} MB/s; the board lists it whole)",
@@ -366,7 +377,13 @@ impl BoardLink for UdpBoard {
         self.cmd(command, t, TRIES).await
     }
 
-    fn note_error(&mut self, _: &str) {}
+    /// An `Error…` line that ended another command's exchange (the board said it on its own
+    /// while a reply was awaited) is the board's own words, for the pause that follows.
+    fn note_error(&mut self, line: &str) {
+        if let Some(u) = self.udp.as_mut() {
+            u.note_error(line);
+        }
+    }
 
     fn take_unsolicited_error(&mut self) -> Option<String> {
         self.udp.as_mut().and_then(Udp::take_unsolicited_error)

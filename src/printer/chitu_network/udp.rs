@@ -204,6 +204,11 @@ impl Udp {
         last
     }
 
+    /// Keep `line`, an `Error…` the board said on its own, as if it came outside an exchange.
+    pub fn note_error(&mut self, line: &str) {
+        self.unsolicited.push(line.to_string());
+    }
+
     /// Where the board is.
     pub fn peer(&self) -> SocketAddr {
         self.peer
