@@ -77,7 +77,9 @@ fn free_udp_port() -> u16 {
 }
 
 struct Rig {
-    _dir: tempfile::TempDir,
+    dir: tempfile::TempDir,
+    /// The mock's clock and the host's poll both run at this scale.
+    scale: String,
     addr: String,
     storage: PathBuf,
     journal: PathBuf,
@@ -89,13 +91,18 @@ struct Rig {
 impl Rig {
     /// The mock on a free loopback port, with `faults`, and a small job.
     fn new(faults: &str) -> Rig {
+        Rig::at_scale(faults, SCALE)
+    }
+
+    /// The same with both clocks at `scale`.
+    fn at_scale(faults: &str, scale: &str) -> Rig {
         let dir = tempfile::tempdir().unwrap();
         let storage = dir.path().join("sd");
         std::fs::create_dir(&storage).unwrap();
         let (journal, log) = (dir.path().join("journal.jsonl"), dir.path().join("commands.log"));
         let addr = format!("127.0.0.1:{}", free_udp_port());
         let child = Command::new(BIN)
-            .args(["mock-printer", "--dialect", "chitu-network", "--listen", &addr, "--time-scale", SCALE])
+            .args(["mock-printer", "--dialect", "chitu-network", "--listen", &addr, "--time-scale", scale])
             .arg("--storage")
             .arg(&storage)
             .arg("--journal")
@@ -120,12 +127,20 @@ impl Rig {
             assert!(t.elapsed() < Duration::from_secs(5), "the mock did not answer on {addr}");
         }
         let job = job(dir.path(), 16, 8);
-        Rig { addr, storage, journal, log, job, _dir: dir, _mock: mock }
+        Rig { addr, storage, journal, log, job, scale: scale.to_string(), dir, _mock: mock }
     }
 
     fn print(&self, extra: &[&str]) -> Output {
         Command::new(BIN)
-            .args(["print", "--driver", "chitu-network", "--address", &self.addr, "--time-scale", SCALE])
+            .args([
+                "print",
+                "--driver",
+                "chitu-network",
+                "--address",
+                &self.addr,
+                "--time-scale",
+                &self.scale,
+            ])
             .arg("--job")
             .arg(&self.job)
             .args(extra)
@@ -135,6 +150,27 @@ impl Rig {
 
     fn commands(&self) -> Vec<String> {
         std::fs::read_to_string(&self.log).unwrap_or_default().lines().map(str::to_string).collect()
+    }
+
+    /// A daemon config for the spool at `root`: one printer `vat-net` on this board, its profile
+    /// the job's 16x8 display.
+    fn daemon_config(&self, root: &Path) -> PathBuf {
+        let cfg = format!(
+            "on_printer_failure = \"fail\"\n[spool]\nroot = {root:?}\nsettle_secs = 0.2\npoll_interval_secs = 0.5\n\
+             [profiles.tiny-chitu]\nbase = \"saturn3-ultra\"\nname = \"Tiny ChiTu\"\nresolution_px = [16, 8]\ndisplay_mm = [1.6, 0.8]\nformat = \"ctb\"\n\
+             [[printer]]\nname = \"vat-net\"\ndriver = \"chitu-network\"\naddress = \"{addr}\"\n\
+             time_scale = {scale}\nprofile = \"tiny-chitu\"\nmaterial = \"standard\"\n",
+            addr = self.addr,
+            scale = self.scale,
+        );
+        let path = self.dir.path().join("lampshade.toml");
+        std::fs::write(&path, cfg).unwrap();
+        path
+    }
+
+    /// The layers the board exposed so far.
+    fn exposed(&self) -> usize {
+        read_journal(&self.journal).map_or(0, |j| j.len())
     }
 
     /// The job file's name on the board, from its `M28`.
@@ -194,18 +230,32 @@ fn a_job_for_another_display_is_refused_before_upload() {
     assert!(std::fs::read_dir(&r.storage).unwrap().next().is_none());
 }
 
-/// The driver in-process against an in-process mock with `faults`.
+/// What an in-process run left: the outcome, every event, the mock, the job and the run's folder.
+type Run = (Outcome, Vec<DriverEvent>, ChituNetMock, PathBuf, PathBuf);
+
+/// The driver in-process against an in-process mock with `faults`, both clocks at 0.02.
 fn in_process(
     faults: NetFaults,
     w: u32,
     h: u32,
     act: impl Fn(&DriverEvent, &Path, &tokio::sync::mpsc::UnboundedSender<Control>) + Send + 'static,
-) -> (Outcome, Vec<DriverEvent>, ChituNetMock, PathBuf, PathBuf) {
+) -> Run {
+    in_process_at(0.02, faults, w, h, act)
+}
+
+/// The same with both clocks at `scale`.
+fn in_process_at(
+    scale: f64,
+    faults: NetFaults,
+    w: u32,
+    h: u32,
+    act: impl Fn(&DriverEvent, &Path, &tokio::sync::mpsc::UnboundedSender<Control>) + Send + 'static,
+) -> Run {
     let dir = tempfile::tempdir().unwrap().keep();
     let storage = dir.join("sd");
     std::fs::create_dir(&storage).unwrap();
     let mut o = ChituNetMockOptions::new("127.0.0.1:0".parse().unwrap(), &storage);
-    o.time_scale = 0.02;
+    o.time_scale = scale;
     o.faults = faults;
     o.seed = 7;
     let mock = ChituNetMock::spawn(o).unwrap();
@@ -213,7 +263,7 @@ fn in_process(
     let jf = JobFile::open("net-1", &path).unwrap();
     let mut spec = DriverSpec::new("vat-net", DriverKind::ChituNetwork, "");
     spec.address = Some(mock.addr().to_string());
-    spec.time_scale = 0.02;
+    spec.time_scale = scale;
     let rt = tokio::runtime::Runtime::new().unwrap();
     let (outcome, events) = rt.block_on(async move {
         let mut d = ChituNetworkDriver::new(spec);
@@ -244,7 +294,7 @@ fn over_a_lossy_reordering_lan_the_file_on_the_board_is_byte_identical() {
     let c = copy.clone();
     // The board's copy, read the moment the print starts (it is deleted once the print ends).
     let (outcome, events, mock, job, _dir) = in_process(
-        NetFaults { drop: 0.05, reorder: 0.05, resend_at: None },
+        NetFaults { drop: 0.05, reorder: 0.05, ..NetFaults::default() },
         400,
         300,
         move |e, storage, _| {
@@ -389,4 +439,202 @@ fn shutdown_lets_go_and_a_new_driver_proves_and_follows_the_print() {
         expected_journal(&path, "lampshade-net-2.ctb"),
         "every layer once, none again"
     );
+}
+
+#[test]
+fn a_board_that_stops_answering_mid_print_is_followed_to_the_end_once_it_answers_again() {
+    // Slow enough (a layer is 0.5 s) that the board still prints when it answers again.
+    let r = Rig::at_scale("disconnect-at=2,disconnect-s=1.5", "0.1");
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("link lost"), "{stderr}");
+    assert!(stderr.contains("reconnected"), "{stderr}");
+    assert!(stderr.contains(&format!("layer {LAYERS} of {LAYERS}")), "{stderr}");
+    let cmds = r.commands();
+    let gone = cmds.iter().position(|c| c == "<disconnected>").expect("the board went silent");
+    let greeted_again = cmds.iter().skip(gone).filter(|c| *c == "M4001").count();
+    assert!(greeted_again >= 1, "the host greeted the board again after the silence: {cmds:?}");
+    // Followed, not started again: one M6030, every layer once.
+    assert_eq!(cmds.iter().filter(|c| c.starts_with("M6030")).count(), 1, "{cmds:?}");
+    assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &r.name()));
+    assert!(!r.storage.join(r.name()).exists(), "the ended job's file stays on the board");
+}
+
+#[test]
+fn a_board_that_rebooted_mid_print_is_interrupted() {
+    let r = Rig::new("reboot-at=5");
+    let out = r.print(&[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("interrupted after layer"), "{stderr}");
+    assert!(stderr.contains("rebooted or lost the job"), "{stderr}");
+    let j = read_journal(&r.journal).unwrap();
+    assert_eq!(j.len(), 6, "the board exposed layers 0..=5 before it rebooted");
+    assert!(!r.storage.join(r.name()).exists(), "the interrupted print's file stays on the board");
+}
+
+#[test]
+fn a_printer_error_pauses_in_its_own_words_and_resume_finishes() {
+    use lampshade::printer::chitu_network::mock::ERROR_WORDS;
+    let (outcome, events, mock, job, _dir) =
+        in_process(NetFaults { error_at: Some(3), ..NetFaults::default() }, 16, 8, |e, _, control| {
+            if matches!(e, DriverEvent::Paused { printer_error: true, .. }) {
+                let _ = control.send(Control::Resume);
+            }
+        });
+    assert_eq!(outcome, Outcome::Finished, "{events:?}");
+    let paused: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            DriverEvent::Paused { reason, printer_error } => Some((reason.clone(), *printer_error)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(paused, vec![(ERROR_WORDS.to_string(), true)], "{events:?}");
+    let at_pause = events.iter().position(|e| matches!(e, DriverEvent::Paused { .. })).unwrap();
+    let resumed = events.iter().position(|e| *e == DriverEvent::Resumed).expect("resumed");
+    assert!(resumed > at_pause, "{events:?}");
+    let finished: Vec<u32> = events
+        .iter()
+        .filter_map(|e| match e {
+            DriverEvent::LayerFinished(p) => Some(p.layer),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(finished, (1..=LAYERS).collect::<Vec<_>>());
+    assert_eq!(mock.journal(), expected_journal(&job, "lampshade-net-1.ctb"));
+}
+
+/// The driver let go (a daemon shutting down) and the board printed on alone to its end: a new
+/// driver finds the board idle with the print's file selected, and going on with the job judges
+/// the end from what the board tells (its selected file, Z at the last layer's height).
+#[test]
+fn a_print_that_ended_while_no_driver_followed_it_is_proven_finished_by_a_new_driver() {
+    use lampshade::printer::driver::Proof;
+    let dir = tempfile::tempdir().unwrap();
+    let storage = dir.path().join("sd");
+    std::fs::create_dir(&storage).unwrap();
+    let log = dir.path().join("commands.log");
+    let mut o = ChituNetMockOptions::new("127.0.0.1:0".parse().unwrap(), &storage);
+    o.time_scale = 0.02;
+    o.command_log = Some(log.clone());
+    let mock = ChituNetMock::spawn(o).unwrap();
+    let path = job(dir.path(), 16, 8);
+    let jf = JobFile::open("net-3", &path).unwrap();
+    let mut spec = DriverSpec::new("vat-net", DriverKind::ChituNetwork, "");
+    spec.address = Some(mock.addr().to_string());
+    spec.time_scale = 0.02;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (detached, proof, outcome, events) = rt.block_on(async {
+        let mut first = ChituNetworkDriver::new(spec.clone());
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_control, control_rx) = control_channel();
+        let shutdown = CancellationToken::new();
+        let s = shutdown.clone();
+        tokio::spawn(async move {
+            while let Some(e) = rx.recv().await {
+                if matches!(e, DriverEvent::LayerFinished(ref p) if p.layer == 3) {
+                    s.cancel();
+                }
+            }
+        });
+        let detached = first.print(&jf, Start::Beginning, tx, control_rx, shutdown).await.unwrap();
+        first.close().await;
+        // The board prints on alone, to its end and past its end phase.
+        let t = Instant::now();
+        while mock.journal().len() < LAYERS as usize {
+            assert!(t.elapsed() < Duration::from_secs(20), "the board did not finish: {:?}", mock.journal());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let recorded = match detached {
+            Outcome::Detached { last_finished } => last_finished,
+            _ => None,
+        };
+        let mut second = ChituNetworkDriver::new(spec);
+        let proof = second.proof_of("net-3", recorded).await.unwrap();
+        let next = match proof {
+            Proof::Holds(l) => l.map_or(0, |l| l + 1),
+            _ => 0,
+        };
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let (_control, control_rx) = control_channel();
+        let outcome = second
+            .print(&jf, Start::Resume { next }, tx, control_rx, CancellationToken::new())
+            .await
+            .unwrap();
+        second.close().await;
+        let mut events = Vec::new();
+        while let Ok(e) = rx.try_recv() {
+            events.push(e);
+        }
+        (detached, proof, outcome, events)
+    });
+    let Outcome::Detached { last_finished: Some(k) } = detached else { panic!("{detached:?}") };
+    assert!(k >= 2, "let go after layer 3 finished: {k}");
+    assert_eq!(proof, Proof::Holds(Some(k)), "the board holds the print's file; the record's layer stands");
+    assert_eq!(outcome, Outcome::Finished, "{events:?}");
+    let how = events
+        .iter()
+        .find_map(|e| match e {
+            DriverEvent::Ended { how } => Some(how.clone()),
+            _ => None,
+        })
+        .unwrap_or_else(|| panic!("no end judged: {events:?}"));
+    assert!(how.contains("lampshade-net-3.ctb selected"), "{how}");
+    assert!(how.contains("Z at the last layer's height (0.600 mm)"), "{how}");
+    assert_eq!(mock.journal(), expected_journal(&path, "lampshade-net-3.ctb"), "every layer once");
+    let cmds: Vec<String> = std::fs::read_to_string(&log).unwrap().lines().map(str::to_string).collect();
+    assert_eq!(cmds.iter().filter(|c| c.starts_with("M6030")).count(), 1, "started once: {cmds:?}");
+    assert!(!storage.join("lampshade-net-3.ctb").exists(), "the ended job's file stays on the board");
+}
+
+/// Issue 30: the daemon is killed mid-print and the board finishes the print on its own, idle with
+/// the file selected at the last layer's height. The daemon restarted asks the board what it holds
+/// and judges the end from what the board tells: the job is done, neither uploaded nor started again,
+/// every layer exposed once.
+#[test]
+fn a_print_that_finished_while_the_daemon_was_down_is_done() {
+    use lampshade::farm::spool::{read_records, JobState};
+    let r = Rig::new("");
+    let root = r.dir.path().join("spool");
+    let id = "ring-20261224-1";
+    common::farm::queue_sliced_job(&root, id, &r.job, "tiny-chitu", LAYERS);
+    let cfg = r.daemon_config(&root);
+    let killed = r.dir.path().join("daemon-killed.log");
+    let mut d = common::farm::spawn_daemon(&cfg, r.dir.path(), &killed);
+    common::farm::wait_until(30.0, "a layer recorded finished", &killed, || {
+        let work = read_records(&root.join("work"));
+        work.into_iter().find(|j| j.id == id && j.last_finished_layer >= Some(2)).map(|_| ())
+    });
+    common::farm::kill9(&mut d);
+    assert!(r.exposed() < LAYERS as usize, "the daemon was killed mid-print");
+    let log = r.dir.path().join("daemon.log");
+    common::farm::wait_until(30.0, "the board to finish on its own", &killed, || {
+        (r.exposed() == LAYERS as usize).then_some(())
+    });
+    // Past its end phase (2 printer s): idle, the file still selected.
+    std::thread::sleep(Duration::from_millis(400));
+    let _d = common::farm::spawn_daemon(&cfg, r.dir.path(), &log);
+    let done = common::farm::wait_until(30.0, "the job done", &log, || {
+        let work = read_records(&root.join("work"));
+        if let Some(j) = work.iter().find(|j| j.id == id && j.state == JobState::Interrupted) {
+            panic!("interrupted: {:?}\n{}", j.error, common::farm::history_notes(j));
+        }
+        read_records(&root.join("done")).into_iter().find(|j| j.id == id)
+    });
+    let notes = common::farm::history_notes(&done);
+    // Resumed from the layer the board was proven at, not started again from layer 0.
+    let from: Vec<u32> =
+        notes.lines().filter_map(|l| l.split("copy 1/1 from layer ").nth(1)?.trim().parse().ok()).collect();
+    assert!(from.len() == 2 && from[0] == 0 && from[1] > 0, "{notes}");
+    assert!(notes.contains("idle with") && notes.contains("selected"), "{notes}");
+    assert!(notes.contains("Z at the last layer's height (0.600 mm)"), "{notes}");
+    let name = r.name();
+    assert_eq!(read_journal(&r.journal).unwrap(), expected_journal(&r.job, &name), "each layer once");
+    let cmds = r.commands();
+    assert_eq!(cmds.iter().filter(|c| c.starts_with("M28")).count(), 1, "uploaded once: {cmds:?}");
+    assert_eq!(cmds.iter().filter(|c| c.starts_with("M6030")).count(), 1, "started once: {cmds:?}");
+    assert!(!r.storage.join(&name).exists(), "the ended job's file stays on the board");
 }

@@ -499,10 +499,16 @@ impl<L: BoardLink> Transport for ChituBoard<L> {
                 let seen = self.seen_end(&name, done, None).await;
                 return Ok(Evidence::Ended(seen.map_err(|e| self.err(ErrorKind::Connect, e))?));
             }
+            // The same, with the board's copy out of the host's reach (a board on the network):
+            // the board holds the print's file, and its end is judged when the print goes on with
+            // the job's own table (the follower finds it ended), from what the board tells then.
+            (Some(BoardStatus::Idle), false) => return Ok(Evidence::Holds(recorded)),
             _ => return Ok(Evidence::Nothing),
         };
         let Some(table) = self.table.as_ref() else {
-            return Ok(Evidence::Holds(None));
+            // Which layer, only the job's table can say: the host's record stands until the
+            // print goes on with it and the board's counter shows where it is.
+            return Ok(Evidence::Holds(recorded));
         };
         if self.counting == Counting::Unknown {
             self.counting = table.counting_of(counter, total);
