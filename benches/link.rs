@@ -28,6 +28,16 @@
 //!    and the time from the claim (the driver's `print`) to the printer's first layer, split into
 //!    upload, start and the printer's own homing. `LINK_BENCH_ONLY=sdcp` runs parts 1 and 6 alone.
 //!
+//! 7. Uploads (issue 30.8): a ~300 MB job (`LINK_BENCH_UPLOAD_MB`, default 300) in each network
+//!    printer's own format, written by the project's writers with synthetic layers (runs of varied
+//!    length, so the files do not compress to nothing; the slicer's lampshade is not ~300 MB in every
+//!    format), uploaded on loopback to the mock of each: `chitu-network` (`.ctb` at 12K over UDP,
+//!    0x500-byte datagrams each answered), `prusalink` (`.sl1s` at 1620×2560, one multipart POST)
+//!    and `sdcp` V3 (`.goo` at 12K, 1 MB chunks, MD5). Reports the upload rate the driver measured
+//!    and, from the claim (the driver's `print`), the upload's end, the printer first seen printing
+//!    and its first layer finished (clock × `LINK_BENCH_UPLOAD_SCALE`, default 0.01; stopped after
+//!    that layer). `LINK_BENCH_ONLY=upload` runs this part alone.
+//!
 //! Run: `CARGO_TARGET_DIR=/work/bench-target cargo bench --bench link`
 //! (`LINK_BENCH_LAYERS=300` shortens part 3, `LINK_BENCH_SCALE` sets s, default 0.005: at a smaller
 //! s, scheduling jitter on a loaded machine (milliseconds) becomes many printer-seconds).
@@ -430,9 +440,249 @@ fn bench_sdcp(job: &[PrintLayer]) {
     println!("mock journal: {} layers exposed before the stop", mock.journal().len());
 }
 
+/// A synthetic job of about `target` bytes at `path` in `format` for `profile`'s display: layers of
+/// 0/255 runs whose lengths vary from 1 to `2 * mean - 1` px (layer `k` shifts the pattern, so no two
+/// layers are alike); its size and layer count. The layer count is found from a 3-layer probe.
+fn synthetic_job(
+    path: &std::path::Path,
+    profile: &str,
+    format: lampshade::slice::format::Format,
+    mean: u32,
+    target: u64,
+) -> (u64, u32) {
+    use lampshade::slice::format::{self, FileFormat};
+    let profiles = Profiles::builtin();
+    let printer = profiles.printer(profile).unwrap();
+    let material = profiles.material("standard").unwrap();
+    let [w, h] = printer.resolution_px;
+    let layer = |k: u32| {
+        let mut runs = Vec::new();
+        let (mut left, mut i) = (w * h, 0u32);
+        while left > 0 {
+            let n = (1 + (i.wrapping_mul(2_654_435_761) ^ k.wrapping_mul(40_503)) % (2 * mean - 1)).min(left);
+            runs.push((if i % 2 == 0 { 0u8 } else { 255u8 }, n));
+            left -= n;
+            i += 1;
+        }
+        PrintLayer {
+            index: k,
+            z_mm: 0.05 * (k + 1) as f32,
+            exposure_s: if k == 0 { 2.0 } else { 1.5 },
+            light_off_delay_s: 0.5,
+            lift_mm: 5.0,
+            lift_speed_mm_min: 180.0,
+            retract_speed_mm_min: 180.0,
+            pwm: 255,
+            mask: format::mask_from_runs(runs),
+        }
+    };
+    let write = |layers: u32| {
+        let mut header = lampshade::slice::job_header(printer, "standard", material, 0.05, 1, None);
+        header.format = FileFormat::new(format);
+        header.layers = layers;
+        let mut wr = format::create(path, &header).unwrap();
+        for k in 0..layers {
+            wr.write_layer(&layer(k)).unwrap();
+        }
+        let previews: Vec<image::RgbImage> =
+            format.preview_sizes().iter().map(|&(pw, ph)| image::RgbImage::new(pw, ph)).collect();
+        wr.finish(&header, &previews).unwrap();
+        std::fs::metadata(path).unwrap().len()
+    };
+    let (one, three) = (write(1), write(3));
+    let per_layer = ((three - one) / 2).max(1);
+    let layers = (target.saturating_sub(one) / per_layer + 1).max(2) as u32;
+    (write(layers), layers)
+}
+
+/// When each step of a print happened, from the claim (the driver's `print`).
+#[derive(Debug, Default)]
+struct Steps {
+    uploaded: Option<std::time::Duration>,
+    note: String,
+    printing: Option<std::time::Duration>,
+    first_layer: Option<std::time::Duration>,
+}
+
+/// Print `jf` on `d` until its first layer finished, then stop it; when each step came.
+async fn print_first_layer(
+    d: &mut dyn lampshade::printer::driver::PrinterDriver,
+    jf: &lampshade::printer::driver::JobFile,
+) -> (Result<lampshade::printer::driver::Outcome, lampshade::printer::driver::DriverError>, Steps) {
+    use lampshade::printer::driver::{control_channel, CancellationToken, Control, DriverEvent, Start};
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let (ctl, crx) = control_channel();
+    let t0 = tokio::time::Instant::now();
+    let watch = tokio::spawn(async move {
+        let mut s = Steps::default();
+        while let Some(e) = rx.recv().await {
+            match e {
+                DriverEvent::Note(n) if n.starts_with("uploaded ") && s.uploaded.is_none() => {
+                    s.uploaded = Some(t0.elapsed());
+                    s.note = n;
+                }
+                DriverEvent::LayerStarted(0) if s.printing.is_none() => s.printing = Some(t0.elapsed()),
+                DriverEvent::LayerFinished(_) if s.first_layer.is_none() => {
+                    s.first_layer = Some(t0.elapsed());
+                    let _ = ctl.send(Control::Stop);
+                }
+                _ => {}
+            }
+        }
+        s
+    });
+    let out = d.print(jf, Start::Beginning, tx, crx, CancellationToken::new()).await;
+    d.close().await;
+    (out, watch.await.unwrap())
+}
+
+/// Part 7: upload rate and claim → first layer on each network printer's mock, a ~300 MB job each.
+fn bench_uploads() {
+    use lampshade::printer::driver::{DriverKind, DriverSpec, JobFile, PrinterDriver};
+    use lampshade::slice::format::Format;
+    let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let scale = env("LINK_BENCH_UPLOAD_SCALE", 0.01);
+    let target = (env("LINK_BENCH_UPLOAD_MB", 300.0) * 1e6) as u64;
+    let dir = tempfile::tempdir().unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let ms = |d: Option<std::time::Duration>| d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e3);
+    let report = |what: &str, size: u64, out: &dyn std::fmt::Debug, s: &Steps, homing_s: f64| {
+        println!("{what}: {out:?}; the driver's note: {}", s.note);
+        let up = ms(s.uploaded);
+        println!(
+            "  claim → upload done {up:.0} ms ({:.1} MB/s over the claim, clean-up and checks included); → printer seen printing {:.0} ms; → first layer finished {:.0} ms (homing {homing_s:.1} printer-s × {scale} = {:.0} ms, then layer 0's time)",
+            size as f64 / 1e6 / (up / 1e3),
+            ms(s.printing),
+            ms(s.first_layer),
+            homing_s * scale * 1e3
+        );
+    };
+
+    // chitu-network: a .ctb at 12K over UDP.
+    {
+        use lampshade::printer::chitu_network::mock::{ChituNetMock, ChituNetMockOptions, HOMING_S};
+        use lampshade::printer::chitu_network::ChituNetworkDriver;
+        let path = dir.path().join("job-12k.ctb");
+        let t = Instant::now();
+        let (size, layers) = synthetic_job(&path, "saturn3-ultra", Format::Ctb, 150, target);
+        println!(
+            "\n== uploads: chitu-network, {:.1} MB .ctb, {layers} synthetic 12K layers (written in {:.1} s), mock board on loopback UDP (load {}) ==",
+            size as f64 / 1e6,
+            t.elapsed().as_secs_f64(),
+            load()
+        );
+        let storage = dir.path().join("chitu-sd");
+        std::fs::create_dir(&storage).unwrap();
+        let mut o = ChituNetMockOptions::new("127.0.0.1:0".parse().unwrap(), &storage);
+        o.time_scale = scale;
+        let mock = ChituNetMock::spawn(o).unwrap();
+        let mut spec = DriverSpec::new("bench-chitu-net", DriverKind::ChituNetwork, "");
+        spec.address = Some(mock.addr().to_string());
+        spec.time_scale = scale;
+        let jf = JobFile::open("bench-net", &path).unwrap();
+        let (out, steps, up) = rt.block_on(async {
+            let mut d = ChituNetworkDriver::new(spec);
+            d.check(&jf).await.unwrap();
+            let (out, steps) = print_first_layer(&mut d, &jf).await;
+            (out, steps, d.last_upload().cloned())
+        });
+        report("chitu-network", size, &out, &steps, HOMING_S);
+        if let Some(u) = up {
+            println!(
+                "  upload {:.1} MB in {:.1} s = {:.1} MB/s: {} datagrams, {} re-sent after a timeout, {} resends asked, {} whole uploads",
+                u.bytes as f64 / 1e6,
+                u.took.as_secs_f64(),
+                u.bytes as f64 / 1e6 / u.took.as_secs_f64(),
+                u.datagrams,
+                u.timeouts,
+                u.resends,
+                u.attempts
+            );
+        }
+        drop(mock);
+        let _ = std::fs::remove_file(&path);
+    }
+
+    // prusalink: an .sl1s at the SL1S's 1620×2560, one multipart POST.
+    {
+        use lampshade::printer::prusalink::mock::{PrusaLinkMock, PrusaLinkMockOptions, HOMING_S};
+        use lampshade::printer::prusalink::PrusaLinkDriver;
+        let path = dir.path().join("job-sl1s.sl1s");
+        let t = Instant::now();
+        let (size, layers) = synthetic_job(&path, "sl1s", Format::Sl1s, 12, target);
+        println!(
+            "\n== uploads: prusalink, {:.1} MB .sl1s, {layers} synthetic 1620×2560 layers (written in {:.1} s), mock SL1S on loopback HTTP (load {}) ==",
+            size as f64 / 1e6,
+            t.elapsed().as_secs_f64(),
+            load()
+        );
+        let key = dir.path().join("sl1s.key");
+        std::fs::write(&key, "bench-key-0123456789\n").unwrap();
+        let mut o =
+            PrusaLinkMockOptions::new("127.0.0.1:0".parse().unwrap(), dir.path().join("sl1s-storage"));
+        o.api_key = Some("bench-key-0123456789".into());
+        o.time_scale = scale;
+        let mock = PrusaLinkMock::spawn(o).unwrap();
+        let mut spec = DriverSpec::new("bench-sl1s", DriverKind::Prusalink, "");
+        spec.address = Some(mock.addr().to_string());
+        spec.api_key_file = Some(key);
+        spec.time_scale = scale;
+        let jf = JobFile::open("bench-sl1s", &path).unwrap();
+        let (out, steps) = rt.block_on(async {
+            let mut d = PrusaLinkDriver::new(spec).unwrap();
+            d.check(&jf).await.unwrap();
+            print_first_layer(&mut d, &jf).await
+        });
+        report("prusalink", size, &out, &steps, HOMING_S);
+        drop(mock);
+        let _ = std::fs::remove_file(&path);
+    }
+
+    // sdcp V3: a .goo at 12K, 1 MB multipart chunks with the file's MD5.
+    {
+        use lampshade::printer::sdcp::mock::{SdcpMock, SdcpMockOptions, HOMING_S};
+        use lampshade::printer::sdcp::SdcpDriver;
+        let path = dir.path().join("job-12k.goo");
+        let t = Instant::now();
+        let (size, layers) = synthetic_job(&path, "saturn3-ultra", Format::Goo, 150, target);
+        println!(
+            "\n== uploads: sdcp V3, {:.1} MB .goo, {layers} synthetic 12K layers (written in {:.1} s), mock printer on loopback HTTP (load {}) ==",
+            size as f64 / 1e6,
+            t.elapsed().as_secs_f64(),
+            load()
+        );
+        let mut o = SdcpMockOptions::new("127.0.0.1:0".parse().unwrap(), dir.path().join("sdcp-storage"));
+        o.time_scale = scale;
+        let mock = SdcpMock::spawn(o).unwrap();
+        let mut spec = DriverSpec::new("bench-sdcp-up", DriverKind::Sdcp, "");
+        spec.address = Some(mock.addr().to_string());
+        spec.time_scale = scale;
+        let jf = JobFile::open("bench-sdcp-up", &path).unwrap();
+        let (out, steps, t) = rt.block_on(async {
+            let mut d = SdcpDriver::new(spec).unwrap();
+            d.check(&jf).await.unwrap();
+            let (out, steps) = print_first_layer(&mut d, &jf).await;
+            (out, steps, d.timings().clone())
+        });
+        report("sdcp V3", size, &out, &steps, HOMING_S);
+        println!(
+            "  the driver's own: claim → Cmd 128 acknowledged {:.0} ms, claim → first status with layer 0 exposing {:.0} ms",
+            ms(t.claim_to_start),
+            ms(t.claim_to_first_layer)
+        );
+        drop(mock);
+    }
+}
+
 fn main() {
     println!("load average at start: {}", load());
     let only = std::env::var("LINK_BENCH_ONLY").unwrap_or_default();
+    if only.is_empty() || only == "upload" {
+        bench_uploads();
+    }
+    if only == "upload" {
+        return;
+    }
     if only.is_empty() || only == "direct" {
         bench_direct();
     }
