@@ -450,10 +450,15 @@ fn synthetic_job(
     mean: u32,
     target: u64,
 ) -> (u64, u32) {
-    use lampshade::slice::format::{self, FileFormat};
+    use lampshade::slice::format::{self, FileFormat, Format};
     let profiles = Profiles::builtin();
     let printer = profiles.printer(profile).unwrap();
-    let material = profiles.material("standard").unwrap();
+    let mut material = profiles.material("standard").unwrap().clone();
+    if format == Format::Sl1s {
+        // Prusa's firmware exposes one bottom layer, then its faded ones.
+        (material.bottom_layers, material.transition_layers) = (1, 1);
+    }
+    let material = &material;
     let [w, h] = printer.resolution_px;
     let layer = |k: u32| {
         let mut runs = Vec::new();
