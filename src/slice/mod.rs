@@ -345,6 +345,11 @@ thread_local! {
 
 /// Layers made per parallel batch: enough to keep the cores busy, few enough to keep memory flat.
 const BATCH: u32 = 32;
+/// Bytes (masks and encoded data) a batch may hold: a format whose layers are large (`.cbddlp`'s
+/// bit planes at 12K are 7.6 MB a layer) makes smaller batches, so memory stays bounded by bytes.
+const BATCH_BYTES: usize = 24 << 20;
+/// Fewest layers a batch holds, whatever their size: one per core and then some.
+const MIN_BATCH: u32 = 4;
 
 /// Slice `mesh` for `printer` and `material`, calling `sink` with each layer in order as it is made.
 ///
@@ -459,7 +464,8 @@ fn slice_layers(
     };
     // A producer thread makes batches (each in parallel on rayon's pool) while this thread hands
     // the previous batch to the sink, so writing overlaps slicing. The channel holds one batch:
-    // at most three batches of layers exist at once, whatever the layer count.
+    // at most three batches of layers exist at once, whatever the layer count, each of at most
+    // BATCH_BYTES once its layers are known to be large.
     type Made = (Vec<u8>, f64, Option<format::EncodedLayer>);
     type Batch = (u32, Vec<Result<Made, SliceError>>);
     std::thread::scope(|scope| -> Result<(), SliceError> {
@@ -469,8 +475,9 @@ fn slice_layers(
         scope.spawn(move || {
             let mut active: Vec<Active> = Vec::new();
             let mut start = 0;
+            let mut batch = BATCH;
             while start < n {
-                let end = (start + BATCH).min(n);
+                let end = (start + batch).min(n);
                 active.retain(|a| a.last >= start);
                 active.extend(buckets.starting_in(start..end).iter().map(|&t| {
                     let (first, last) = buckets.span(t);
@@ -484,7 +491,16 @@ fn slice_layers(
                         let encoded = encoder.map(|e| e.encode(i, &mask)).transpose()?;
                         Ok((mask, lit, encoded))
                     })
-                    .collect();
+                    .collect::<Vec<Result<Made, SliceError>>>();
+                // The next batch as large as the byte budget allows, by this batch's layer sizes.
+                let held: usize = made
+                    .iter()
+                    .flatten()
+                    .map(|(mask, _, e)| mask.len() + e.as_ref().map_or(0, format::EncodedLayer::bytes))
+                    .sum();
+                let per_layer = held / made.len().max(1);
+                batch =
+                    u32::try_from(BATCH_BYTES / per_layer.max(1)).unwrap_or(BATCH).clamp(MIN_BATCH, BATCH);
                 // A closed channel means the consumer stopped on an error: stop too.
                 if tx.send((start, made)).is_err() {
                     return;

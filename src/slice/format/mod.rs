@@ -346,17 +346,25 @@ pub trait LayerEncoder: Send + Sync {
 }
 
 /// A layer's data in a format's own encoding, as its module's encoder made it (opaque elsewhere).
-pub struct EncodedLayer(Box<dyn std::any::Any + Send>);
+pub struct EncodedLayer {
+    data: Box<dyn std::any::Any + Send>,
+    bytes: usize,
+}
 
 impl EncodedLayer {
-    /// Wrap a module's own encoded layer.
-    pub(crate) fn new<T: Send + 'static>(data: T) -> EncodedLayer {
-        EncodedLayer(Box::new(data))
+    /// Wrap a module's own encoded layer, which holds about `bytes` bytes.
+    pub(crate) fn new<T: Send + 'static>(data: T, bytes: usize) -> EncodedLayer {
+        EncodedLayer { data: Box::new(data), bytes }
+    }
+
+    /// About how many bytes the encoded layer holds (what bounds the layers kept in flight).
+    pub fn bytes(&self) -> usize {
+        self.bytes
     }
 
     /// The module's own value back, or `None` if another module's encoder made it.
     pub(crate) fn into_inner<T: 'static>(self) -> Option<T> {
-        self.0.downcast::<T>().ok().map(|b| *b)
+        self.data.downcast::<T>().ok().map(|b| *b)
     }
 }
 

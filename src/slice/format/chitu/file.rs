@@ -151,7 +151,8 @@ impl LayerEncoder for ChituEncoder {
     fn encode(&self, index: u32, mask: &[u8]) -> Result<EncodedLayer, FormatError> {
         let mut parts = Vec::new();
         self.encode_into(index, mask, &mut parts)?;
-        Ok(EncodedLayer::new(ChituLayer(parts)))
+        let bytes = parts.iter().map(Vec::len).sum();
+        Ok(EncodedLayer::new(ChituLayer(parts), bytes))
     }
 }
 

@@ -398,7 +398,9 @@ impl PwsEncoder {
 
 impl LayerEncoder for PwsEncoder {
     fn encode(&self, index: u32, mask: &[u8]) -> Result<EncodedLayer, FormatError> {
-        Ok(EncodedLayer::new(self.encode_into(index, mask, Vec::new())?))
+        let layer = self.encode_into(index, mask, Vec::new())?;
+        let bytes = layer.data.len();
+        Ok(EncodedLayer::new(layer, bytes))
     }
 }
 

@@ -138,7 +138,8 @@ impl LayerEncoder for Sl1Encoder {
         let mut png = Vec::new();
         let written = write_png(&mut png, self.resolution, self.orientation, mask)
             .map_err(|e| FormatError::format(&self.path, format!("layer {index}: {e}")))?;
-        Ok(EncodedLayer::new(Sl1Layer { png, grey_sum: written.grey_sum }))
+        let bytes = png.len();
+        Ok(EncodedLayer::new(Sl1Layer { png, grey_sum: written.grey_sum }, bytes))
     }
 }
 
