@@ -7,62 +7,13 @@ use lampshade::printer::driver::{control_channel, CancellationToken, Control, Dr
 use lampshade::printer::driver::{DriverSpec, JobFile, Outcome, Start};
 use lampshade::printer::journal::read_journal;
 use lampshade::printer::sdcp::mock::{SdcpFaults, SdcpMock, SdcpMockOptions};
-use lampshade::slice::format::goo::{GooHeader, GooWriter, LayerDef, RleEncoder};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
+use common::sdcp::{free_tcp_port, free_udp_port, noisy_job, LAYERS, PROFILE, RES, SCALE};
 use common::{expected_journal, Mock, BIN};
-
-const LAYERS: u32 = 24;
-/// The display of the test profile (and of the job): 256 × 128 px.
-const RES: (u32, u32) = (256, 128);
-/// The mock's clock and the host's heartbeat run at this scale: a layer (5 printer s) is 100 ms.
-const SCALE: &str = "0.02";
-/// A profile with the job's display, for the mock (`--config`) and the daemon.
-const PROFILE: &str = "[profiles.tiny-sdcp]\nbase = \"saturn3-ultra\"\nname = \"Tiny SDCP\"\n\
-                       resolution_px = [256, 128]\ndisplay_mm = [25.6, 12.8]\n";
-
-/// A job of `LAYERS` noisy layers (so the file takes two 1 MB chunks and the CRCs differ).
-fn noisy_job(path: &Path) -> PathBuf {
-    let header = GooHeader {
-        printer_name: "Tiny SDCP".into(),
-        x_resolution: RES.0 as u16,
-        y_resolution: RES.1 as u16,
-        ..GooHeader::default()
-    };
-    let mut w = GooWriter::create(path, header.clone()).unwrap();
-    let mut rng = fastrand::Rng::with_seed(13);
-    for k in 0..LAYERS {
-        let mut e = RleEncoder::new();
-        for _ in 0..RES.0 * RES.1 {
-            // Grey values take two bytes a pixel: the file is over 1 MB.
-            e.run(rng.u8(1..255), 1);
-        }
-        let def = LayerDef {
-            z_mm: 0.05 * (k + 1) as f32,
-            exposure_s: 3.0,
-            lift_mm: 2.0,
-            lift_speed: 120.0,
-            retract_mm: 2.0,
-            retract_speed: 120.0,
-            ..LayerDef::default()
-        };
-        w.write_layer(&def, &e.finish()).unwrap();
-    }
-    w.finish(header).unwrap();
-    path.to_path_buf()
-}
-
-/// What the printer must have exposed: every layer of `job` once, in order, under `name`.
-fn free_tcp_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 struct Rig {
     dir: tempfile::TempDir,
